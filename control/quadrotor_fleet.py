@@ -45,7 +45,7 @@ from control.runge_kutta import ButcherTableau, tableau
 
 #: Up to this many drones the scalar kernel is faster than the vectorised one (measured with
 #: ``groundstation bench sim``; see docs/BENCHMARKS.md).
-SCALAR_BACKEND_MAX_DRONES = 2
+SCALAR_BACKEND_MAX_DRONES = 3
 
 # State layout of one drone, shared by both kernels:
 #   [q0..q3, ωx, ωy, ωz, vx, vy, vz, 1, px, py, pz]

@@ -1,0 +1,72 @@
+"""The groundstation command line: help, honest not-built stubs, bench JSON, clear errors."""
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from groundstation.cli import NOT_BUILT, main
+
+
+def run_cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "groundstation", *args], capture_output=True,
+                          text=True, timeout=120, check=False)
+
+
+def test_help_lists_every_subcommand():
+    out = run_cli("--help")
+    assert out.returncode == 0
+    for name in (*NOT_BUILT, "bench", "physics-demo"):
+        assert name in out.stdout
+
+
+@pytest.mark.parametrize("name", sorted(NOT_BUILT))
+def test_unbuilt_subcommands_say_so_and_exit_2(name, capsys):
+    assert main([name]) == 2
+    err = capsys.readouterr().err
+    assert "not built yet" in err and "Nothing was run" in err
+
+
+def test_unknown_subcommand_is_a_clear_error_without_traceback():
+    out = run_cli("takeoff")
+    assert out.returncode == 2
+    assert "invalid choice: 'takeoff'" in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize("value", ["-0.001", "0", "nan", "inf", "fast"])
+def test_bad_step_size_names_the_value(value):
+    out = run_cli("bench", "sim", "--step", value)
+    assert out.returncode == 2
+    assert repr(value) in out.stderr
+    assert "Traceback" not in out.stderr
+
+
+def test_too_coarse_step_is_reported_by_the_physics_not_a_traceback():
+    out = run_cli("physics-demo", "--step", "0.05")
+    assert out.returncode == 2
+    assert "0.05 s is too coarse" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_bench_sim_prints_and_writes_real_time_factors(tmp_path):
+    path = tmp_path / "out" / "bench.json"
+    out = run_cli("bench", "sim", "--drones", "1,3", "--seconds", "0.2", "--json", str(path))
+    assert out.returncode == 0, out.stderr
+    assert "real-time factor" in out.stdout
+    report = json.loads(path.read_text())
+    rtf = report["real_time_factor"]
+    assert set(rtf) == {"1", "3"}
+    assert all(v > 0.0 for v in rtf.values())  # a measurement, not a target: never fails on speed
+    assert report["step_s"] == 0.001 and report["machine"]["cores"] >= 1
+
+
+def test_bench_sim_rejects_bad_drone_counts():
+    out = run_cli("bench", "sim", "--drones", "0,10")
+    assert out.returncode == 2 and "between 1 and 1000" in out.stderr
+
+
+def test_physics_demo_prints_a_summary():
+    out = run_cli("physics-demo")
+    assert out.returncode == 0, out.stderr
+    assert "hover 10 s" in out.stdout and "static thrust vs Bitcraze" in out.stdout
