@@ -40,7 +40,7 @@ def run_physics_demo(step: float = 1e-3, integrator: str = "rk4") -> int:
     world.run_for(10.0)
     sim_total += world.time
     dz = abs(world.state(0).position[2] - 1.0)
-    rows.append(("hover 10 s at 1 m (M⁻¹ speeds)", f"altitude error {dz * 1e3:.3g} mm",
+    rows.append(("hover 10 s at 1 m (M⁻¹ speeds)", f"altitude error {dz * 1e3:.3f} mm",
                  f"duty {duty[0] * 100:.1f} % per motor"))
 
     # 2. Free fall from 1 m with the motors off: compare the touchdown time with sqrt(2h/g).
