@@ -402,6 +402,37 @@ class QuadrotorFleet:
         self._sync_to_arrays()
         return self._z[:, :, 1].copy()
 
+    def specific_force_body(self) -> NDArray[np.float64]:
+        """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ).
+
+        In flight this is ``(T/m) ẑ + R{q}ᵀ (F_ext − d_air V)/m`` with the current rotor speeds
+        (the thrust is along body z; gravity is not felt). On the floor the ground carries the
+        drone, so it is ``R{q}ᵀ g ẑ`` (+g on body z when level) [A-19].
+        """
+        self._sync_to_arrays()
+        out = np.empty((self.n, 3))
+        q = self._x[:, _Q]
+        v = self._x[:, _V]
+        om = self._z[:, :, 0]
+        for i, c in enumerate(self._consts):
+            qi = q[i]
+            if self.on_ground[i]:
+                world = np.array([0.0, 0.0, c.gravity])
+                thrust = 0.0
+            else:
+                world = (self._force[i] - self.params[i].d_air * v[i]) * c.inv_mass
+                thrust = c.k_l * float(np.sum(om[i] * om[i])) * c.inv_mass
+            # R{q}ᵀ w for unit q
+            w0, w1, w2, w3 = qi
+            rt = np.array([
+                [w0 * w0 + w1 * w1 - w2 * w2 - w3 * w3, 2 * (w1 * w2 + w0 * w3), 2 * (w1 * w3 - w0 * w2)],
+                [2 * (w1 * w2 - w0 * w3), w0 * w0 - w1 * w1 + w2 * w2 - w3 * w3, 2 * (w2 * w3 + w0 * w1)],
+                [2 * (w1 * w3 + w0 * w2), 2 * (w2 * w3 - w0 * w1), w0 * w0 - w1 * w1 - w2 * w2 + w3 * w3],
+            ])
+            out[i] = rt @ world
+            out[i, 2] += thrust
+        return out
+
     def state_vector(self) -> NDArray[np.float64]:
         """All states as one (N, 21) array [q, ω, P, V, Ω, i_a] (for logging and determinism)."""
         self._sync_to_arrays()

@@ -341,3 +341,25 @@ def test_bad_inputs_are_rejected():
     fleet.set_motor_duty([[2.0, -1.0, 1.0, 0.0]])
     np.testing.assert_allclose(fleet.drive_ratio[0, 1], 0.0)
     assert fleet.drive_ratio[0, 0] == fleet.drive_ratio[0, 2] <= 1.0
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_accelerometer_reads_plus_one_g_at_rest_and_thrust_over_mass_in_flight(backend):
+    fleet = hover_fleet(P, backend, n=2)
+    fleet.set_state(1, position=(1.0, 0.0, 0.0))  # resting on the floor, motors off
+    fleet.set_motor_duty([[duty_for_rotor_speed(P, P.hover_rotor_speed)] * 4, [0.0] * 4])
+    fleet.step(5)
+    f = fleet.specific_force_body()
+    np.testing.assert_allclose(f[0], [0.0, 0.0, P.gravity], atol=1e-6)  # hover: thrust = weight
+    np.testing.assert_allclose(f[1], [0.0, 0.0, P.gravity], atol=1e-12)  # floor carries it
+    # Free fall: an accelerometer reads nothing (no drag at rest, motors off).
+    falling = QuadrotorFleet([P.perturbed(drag_factor=0.0)], backend=backend)
+    falling.set_state(0, position=(0.0, 0.0, 5.0), quaternion=quat.from_euler_zyx(0.3, 0.2, 0.1))
+    falling.step(10)
+    np.testing.assert_allclose(falling.specific_force_body()[0], 0.0, atol=1e-12)
+    # Tilted on the floor: gravity's reaction seen in the body frame (R^T g z).
+    tilted = QuadrotorFleet([P], backend=backend)
+    q = quat.from_euler_zyx(0.0, 0.0, 0.7)
+    tilted.set_state(0, quaternion=q)
+    tilted.step(2)
+    np.testing.assert_allclose(tilted.specific_force_body()[0], [0.0, 0.0, P.gravity], atol=1e-12)
