@@ -281,3 +281,23 @@ class CrazyflieParams:
 
 CRAZYFLIE_2_0 = CrazyflieParams()
 """The nominal Crazyflie 2.0 of the thesis."""
+
+SIMULATED_MOTOR_SPEEDUP = 20.0
+"""How much faster the SIMULATED vehicle's rotors are than Table 2.1 (see :data:`SIMULATED_MOTOR`)."""
+
+SIMULATED_MOTOR = DCMotorParams(I_r_plus=0.031 / SIMULATED_MOTOR_SPEEDUP,
+                                I_r_minus=0.13 / SIMULATED_MOTOR_SPEEDUP,
+                                L_m=0.12 / SIMULATED_MOTOR_SPEEDUP)
+"""Table 2.1 with the rotor inertias and the armature inductance divided by 20.
+
+Same static speed and thrust map (neither depends on I_r or L_m), same I_r⁺/I_r⁻ asymmetry, but
+small-signal time constants of about 4.5 ms accelerating and 15 ms decelerating instead of 90 ms
+and 300 ms. Why: Table 2.1 reproduces a large step from standstill (Bitcraze: 0 to 25k rpm in
+about 180 ms), which hides the motors' bandwidth around hover; with it the stock firmware PID,
+tuned on the real vehicle, diverges at about 4 Hz on roll, pitch and yaw (shown in
+tests/test_sim_onboard_control.py). With the 20x faster rotors it holds attitude. The thesis's
+controllers keep the nominal :data:`CRAZYFLIE_2_0` as their model.
+"""
+
+CRAZYFLIE_2_0_SIMULATED = CrazyflieParams(motor=SIMULATED_MOTOR)
+"""The vehicle the simulated back end flies: the thesis's Crazyflie 2.0 with :data:`SIMULATED_MOTOR`."""

@@ -402,19 +402,22 @@ class QuadrotorFleet:
         self._sync_to_arrays()
         return self._z[:, :, 1].copy()
 
-    def specific_force_body(self) -> NDArray[np.float64]:
-        """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ).
+    def specific_force_body(self, index: int | None = None) -> NDArray[np.float64]:
+        """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ);
+        with ``index``, only that drone's (3,).
 
         In flight this is ``(T/m) ẑ + R{q}ᵀ (F_ext − d_air V)/m`` with the current rotor speeds
         (the thrust is along body z; gravity is not felt). On the floor the ground carries the
         drone, so it is ``R{q}ᵀ g ẑ`` (+g on body z when level) [A-19].
         """
         self._sync_to_arrays()
-        out = np.empty((self.n, 3))
+        indices = range(self.n) if index is None else (index,)
+        out = np.empty((self.n if index is None else 1, 3))
         q = self._x[:, _Q]
         v = self._x[:, _V]
         om = self._z[:, :, 0]
-        for i, c in enumerate(self._consts):
+        for row, i in enumerate(indices):
+            c = self._consts[i]
             qi = q[i]
             if self.on_ground[i]:
                 world = np.array([0.0, 0.0, c.gravity])
@@ -429,9 +432,9 @@ class QuadrotorFleet:
                 [2 * (w1 * w2 - w0 * w3), w0 * w0 - w1 * w1 + w2 * w2 - w3 * w3, 2 * (w2 * w3 + w0 * w1)],
                 [2 * (w1 * w3 + w0 * w2), 2 * (w2 * w3 - w0 * w1), w0 * w0 - w1 * w1 - w2 * w2 + w3 * w3],
             ])
-            out[i] = rt @ world
-            out[i, 2] += thrust
-        return out
+            out[row] = rt @ world
+            out[row, 2] += thrust
+        return out if index is None else out[0]
 
     def state_vector(self) -> NDArray[np.float64]:
         """All states as one (N, 21) array [q, ω, P, V, Ω, i_a] (for logging and determinism)."""

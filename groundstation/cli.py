@@ -19,7 +19,6 @@ from groundstation import __version__
 NOT_BUILT: dict[str, str] = {
     "sim": "fly the simulated scenario through the full pipeline (ground station service)",
     "fly": "fly real Crazyflies with OptiTrack (ground station service)",
-    "serve-sim": "serve the simulated Crazyflie (CRTP over UDP) and simulated Motive (NatNet)",
     "replay": "replay an MCAP flight log through the pipeline",
     "mocap-monitor": "show what a NatNet server streams (rigid bodies, rate, latency)",
 }
@@ -33,6 +32,28 @@ def positive_seconds(text: str) -> float:
         raise argparse.ArgumentTypeError(f"expected a number of seconds, got {text!r}") from None
     if not math.isfinite(value) or value <= 0.0:
         raise argparse.ArgumentTypeError(f"expected a positive finite number of seconds, got {text!r}")
+    return value
+
+
+def fraction(text: str) -> float:
+    """argparse type: a number in [0, 1)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}") from None
+    if not math.isfinite(value) or not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1), got {text!r}")
+    return value
+
+
+def non_negative(text: str) -> float:
+    """argparse type: a finite number >= 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}") from None
+    if not math.isfinite(value) or value < 0.0:
+        raise argparse.ArgumentTypeError(f"expected a number >= 0, got {text!r}")
     return value
 
 
@@ -59,6 +80,26 @@ def build_parser() -> argparse.ArgumentParser:
     for name, what in NOT_BUILT.items():
         p = sub.add_parser(name, help=f"{what} [not built yet]", add_help=True)
         p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    serve = sub.add_parser("serve-sim", help="serve simulated Crazyflies over UDP (cflib udp:// "
+                                             "URIs) until Ctrl-C")
+    serve.add_argument("--drones", type=int, default=1, help="how many (1..10, default 1)")
+    serve.add_argument("--base-port", type=int, default=19850,
+                       help="UDP port of the first drone (default 19850; the next ones follow)")
+    serve.add_argument("--seed", type=int, default=0, help="random seed of the simulation")
+    serve.add_argument("--raw-pwm", action="store_true",
+                       help="thrust as raw PWM duty (the thesis's 2018 firmware) instead of the "
+                            "current battery-compensated thrust")
+    serve.add_argument("--kalman", action="store_true",
+                       help="boot with the Kalman estimator (stabilizer.estimator=2)")
+    serve.add_argument("--loss", type=fraction, default=0.0,
+                       help="injected packet loss per direction, 0..1 (default 0)")
+    serve.add_argument("--latency-ms", type=non_negative, default=0.0,
+                       help="injected one-way latency in ms (default 0)")
+    serve.add_argument("--duration", type=positive_seconds, default=None,
+                       help="stop after this many seconds (default: run until Ctrl-C)")
+    serve.add_argument("--status-period", type=positive_seconds, default=5.0,
+                       help="seconds between status lines (default 5)")
 
     demo = sub.add_parser("physics-demo", help="run the Crazyflie 2.0 physics checks headless and "
                                                "print a summary (the default `make run` for now)")
@@ -89,6 +130,13 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"groundstation {args.command}: not built yet ({NOT_BUILT[args.command]}). "
                   "Nothing was run.", file=sys.stderr)
             return 2
+        if args.command == "serve-sim":
+            from groundstation.serve_sim import run_serve_sim
+
+            return run_serve_sim(drones=args.drones, base_port=args.base_port, seed=args.seed,
+                                 raw_pwm=args.raw_pwm, kalman=args.kalman, loss=args.loss,
+                                 latency_ms=args.latency_ms, duration=args.duration,
+                                 status_period=args.status_period)
         if args.command == "physics-demo":
             from groundstation.physics_demo import run_physics_demo
 

@@ -17,7 +17,7 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 def test_help_lists_every_subcommand():
     out = run_cli("--help")
     assert out.returncode == 0
-    for name in (*NOT_BUILT, "bench", "physics-demo"):
+    for name in (*NOT_BUILT, "bench", "physics-demo", "serve-sim"):
         assert name in out.stdout
 
 
@@ -70,3 +70,38 @@ def test_physics_demo_prints_a_summary():
     out = run_cli("physics-demo")
     assert out.returncode == 0, out.stderr
     assert "hover 10 s" in out.stdout and "static thrust vs Bitcraze" in out.stdout
+
+
+def test_serve_sim_serves_cflib_and_stops_after_its_duration():
+    import socket
+
+    sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    sock.bind(("127.0.0.1", 0))
+    port = sock.getsockname()[1]
+    sock.close()
+    proc = subprocess.Popen([sys.executable, "-m", "groundstation", "serve-sim", "--drones", "2",
+                             "--base-port", str(port), "--duration", "3", "--status-period", "1"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        import time
+
+        from drivers.crazyradio.link import CrazyflieLink, LinkConfig
+
+        time.sleep(1.0)
+        link = CrazyflieLink(f"udp://127.0.0.1:{port + 1}", LinkConfig(cache_dir=""))
+        link.connect()
+        assert link.get_param("stabilizer.controller") == "1"
+        link.close()
+        out, err = proc.communicate(timeout=20)
+    finally:
+        proc.kill()
+    assert proc.returncode == 0, err
+    assert f"udp://127.0.0.1:{port}" in out and f"udp://127.0.0.1:{port + 1}" in out
+    assert "cf2" in out and "stopped after" in out
+
+
+def test_serve_sim_rejects_bad_values():
+    out = run_cli("serve-sim", "--loss", "1.5")
+    assert out.returncode == 2 and "fraction in [0, 1)" in out.stderr
+    out = run_cli("serve-sim", "--drones", "11", "--duration", "0.1")
+    assert out.returncode == 2 and "1 to 10 drones" in out.stderr
