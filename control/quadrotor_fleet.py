@@ -21,8 +21,9 @@ The rigid body is then integrated with an explicit Runge-Kutta tableau (RK4 by d
 Rotor speeds never go below zero. The quaternion is renormalised each step.
 
 Floor. The ground is the plane z = 0. A drone whose step ends below it is put back on it, at rest,
-with its roll and pitch levelled and its yaw kept (it sits on its four motor mounts); the vertical
-speed at contact is recorded as the impact speed.
+with its roll and pitch levelled and its yaw kept (it sits on its four motor mounts), or upside
+down if it arrived with its body z pointing down (so a crash can leave it on its back, as the
+firmware's tumble detection expects); the vertical speed at contact is recorded as the impact speed.
 
 Two kernels compute the same step: a vectorised numpy kernel, whose cost barely grows with N, and
 a scalar pure-Python kernel, which is faster for one or two drones because numpy's per-call
@@ -456,11 +457,16 @@ class QuadrotorFleet:
                 step_one()
         self.steps_taken += count
 
-    def _contact_reset(self, q: tuple[float, float, float, float]) -> tuple[float, float]:
-        """Yaw-only attitude (cos, sin of half yaw) of a drone put back on the floor."""
+    @staticmethod
+    def _contact_reset(q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
+        """Attitude of a drone put back on the floor: level with its yaw kept, or, if it arrived
+        with its body z pointing down, upside down (rolled by 180°) with its yaw kept."""
         q0, q1, q2, q3 = q
         yaw = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
-        return math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+        c, s = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+        if q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3 < 0.0:  # R33 < 0: upside down
+            return 0.0, c, s, 0.0  # q_z(yaw) ⊗ q_x(π)
+        return c, 0.0, 0.0, s
 
     # ---- vector kernel
 
@@ -556,10 +562,10 @@ class QuadrotorFleet:
             if not self.on_ground[i]:
                 self.last_impact_speed[i] = impact
             self.max_impact_speed[i] = max(self.max_impact_speed[i], impact)
-            cw, sw = self._contact_reset((row[0], row[1], row[2], row[3]))
+            r0, r1, r2, r3 = self._contact_reset((row[0], row[1], row[2], row[3]))
             px, py = row[11], row[12]
             row[:_NSTATE] = 0.0
-            row[0], row[3], row[_ONE], row[11], row[12] = cw, sw, 1.0, px, py
+            row[0], row[1], row[2], row[3], row[_ONE], row[11], row[12] = r0, r1, r2, r3, 1.0, px, py
 
     # ---- scalar kernel
 
@@ -756,8 +762,8 @@ class QuadrotorFleet:
                     self.last_impact_speed[i] = impact
                 if impact > self.max_impact_speed[i]:
                     self.max_impact_speed[i] = impact
-                cw, sw = self._contact_reset((xn[0], xn[1], xn[2], xn[3]))
-                xn = [cw, 0.0, 0.0, sw, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, xn[11], xn[12], 0.0]
+                r0, r1, r2, r3 = self._contact_reset((xn[0], xn[1], xn[2], xn[3]))
+                xn = [r0, r1, r2, r3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, xn[11], xn[12], 0.0]
                 on_ground[i] = True
                 self._any_on_ground = True
             elif self._any_on_ground and on_ground[i]:

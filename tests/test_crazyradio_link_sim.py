@@ -451,3 +451,81 @@ def test_log_and_param_errors_are_answered_as_the_firmware_does(sim):
     replies = raw_exchange(port, [b"\x2d" + struct.pack("<H", rw.ident)])
     assert len(replies[0]) == 1 + 3 + 4  # exactly sizeof(float) value bytes
     assert fw.ext_pos_std == pytest.approx(0.01)
+
+
+# ---------------------------------------------------------------------------------------- health
+
+def test_link_lost_and_restored_events_and_reconnect(sim, tmp_path):
+    link, rec = open_link(sim, tmp_path, link_lost_timeout_s=0.3)
+    try:
+        time.sleep(0.3)
+        sim.server.set_faults(0, LinkFaults(silent=True))
+        t_silent = time.monotonic()
+        assert wait_for(lambda: any(getattr(m, "kind", "") == "link_lost" for m in rec.messages), 2.0)
+        lost = next(m for m in rec.messages if getattr(m, "kind", "") == "link_lost")
+        assert 0.25 < lost.receive_time - t_silent < 0.8
+        assert not link.is_connected
+        sim.server.set_faults(0, LinkFaults())
+        assert wait_for(lambda: any(getattr(m, "kind", "") == "link_restored" for m in rec.messages), 2.0)
+        link.reconnect()
+        assert link.is_connected
+        assert any(getattr(m, "kind", "") == "reconnected" for m in rec.messages)
+    finally:
+        link.close()
+
+
+def test_injected_latency_shows_in_the_ping(sim, tmp_path):
+    sim.server.set_faults(0, LinkFaults(extra_latency_s=0.02))
+    link, _ = open_link(sim, tmp_path)
+    try:
+        time.sleep(1.5)
+        latency = link.health().latency_ms
+    finally:
+        link.close()
+    assert 40.0 <= latency < 80.0  # 2 x 20 ms each way, plus the loopback
+
+
+def test_two_drones_two_links_and_the_asyncio_adapter(tmp_path):
+    import asyncio
+
+    from drivers.crazyradio.async_link import AsyncCrazyflieLink
+
+    two = Sim(n=2)
+
+    async def main() -> dict:
+        links = [AsyncCrazyflieLink(uri, LinkConfig(cache_dir=str(tmp_path / "toc")))
+                 for uri in two.server.uris]
+        await asyncio.gather(*(link.connect() for link in links))
+        counts = {}
+        for link in links:
+            n = 0
+            async for msg in link.messages():
+                if isinstance(msg, ImuTelemetry):
+                    assert msg.uri == link.uri
+                    n += 1
+                    if n == 50:
+                        break
+            counts[link.uri] = n
+            link.unlock_thrust()
+            link.send_setpoint(RpytSetpoint(0.0, 0.0, 0.0, CLIMB_THRUST))
+        await asyncio.sleep(0.2)
+        await asyncio.gather(*(link.close() for link in links))
+        return counts
+
+    try:
+        wait_for(lambda: all(fw.supervisor.state is FlightState.READY_TO_FLY for fw in two.firmwares), 3)
+        counts = asyncio.run(asyncio.wait_for(main(), 20.0))
+        assert sorted(counts.values()) == [50, 50]
+        assert all(max(fw.motor_ratio) > 0 or fw.commander.accepted > 0 for fw in two.firmwares)
+        assert all(not fw.commander.thrust_locked for fw in two.firmwares)
+    finally:
+        two.stop()
+
+
+def test_one_slot_mailbox_keeps_only_the_newest():
+    from drivers.crazyradio.link import OneSlotMailbox
+
+    box = OneSlotMailbox()
+    for k in range(5):
+        box.put(k)
+    assert box.take() == 4 and box.take() is None and box.superseded == 4

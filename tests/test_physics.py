@@ -238,6 +238,14 @@ def test_the_drone_never_goes_below_the_floor_and_rests_on_it(backend):
     assert abs(roll) < 1e-12 and abs(pitch) < 1e-12  # settled level on its motor mounts
     assert fleet.last_impact_speed[0] == pytest.approx(math.sqrt(2 * P.gravity * 1.5), rel=0.01)
     assert fleet.state(1).on_ground and fleet.positions[1, 2] == 0.0
+    # Arriving upside down, it stays on its back.
+    flipped = QuadrotorFleet([P], backend=backend)
+    flipped.set_state(0, position=(0.0, 0.0, 0.3), quaternion=quat.from_euler_zyx(3.0, 0.1, 0.5))
+    flipped.step(400)
+    s = flipped.state(0)
+    assert s.on_ground and quat.rotate(s.quaternion, [0.0, 0.0, 1.0])[2] == pytest.approx(-1.0)
+    assert quat.to_euler_zyx(s.quaternion)[2] == pytest.approx(0.5, abs=1e-9)  # yaw kept
+    np.testing.assert_allclose(flipped.specific_force_body()[0], [0.0, 0.0, -P.gravity], atol=1e-9)
     # Enough duty lifts it off again.
     fleet.set_motor_duty([[0.7] * 4, [0.7] * 4])
     fleet.step(800)

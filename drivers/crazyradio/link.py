@@ -236,14 +236,21 @@ class CrazyflieLink:
         self._poses.put(pose)
         self._wake.set()
 
-    def unlock_thrust(self) -> None:
-        """Send one zero setpoint, in order and never superseded: the firmware ignores thrust until
-        it has seen a zero-thrust setpoint since boot (the thrust lock)."""
+    def unlock_thrust(self, repeats: int = 5) -> None:
+        """Send zero setpoints, in order and never superseded: the firmware ignores thrust until
+        it has seen a zero-thrust setpoint since boot (the thrust lock). Sent ``repeats`` times,
+        10 ms apart, because nothing acknowledges it and one lost packet would leave the drone
+        locked (over UDP cflib never resends)."""
+        if not 1 <= repeats <= 50:
+            raise LinkError(f"unlock repeats must be within 1..50, got {repeats!r}")
         self._setpoints.clear()
 
         def run(cf: Any) -> None:
-            cf.commander.send_setpoint(0.0, 0.0, 0.0, 0)
-            self.setpoints_sent += 1
+            for k in range(repeats):
+                if k:
+                    time.sleep(0.01)
+                cf.commander.send_setpoint(0.0, 0.0, 0.0, 0)
+                self.setpoints_sent += 1
         self._command(run)
 
     def stop(self) -> None:

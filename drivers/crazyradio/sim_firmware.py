@@ -178,6 +178,7 @@ class SimulatedCrazyflie:
         self.crash_detect_gs = 0.0
         self._last_rx_ms: int | None = None
         self._gyro_calibration: list[np.ndarray] = []
+        self._last_duty: list[float] = []
         self.gyro_bias_estimate_dps: np.ndarray | None = None
         self._console_sent = False
         self.log_toc = Toc(self._log_specs(), "log")
@@ -567,7 +568,7 @@ class SimulatedCrazyflie:
         calibrated = self.gyro_bias_estimate_dps is not None
         if calibrated and now % 4 == 0:
             self.complementary.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), 0.004)
-        if calibrated:
+        if calibrated and self.estimator_type == ESTIMATOR_KALMAN:
             self.kalman.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), 0.001,
                                    flying=self.supervisor.is_flying)
         # 100 Hz: idle high-level planner and battery.
@@ -614,7 +615,9 @@ class SimulatedCrazyflie:
         duty = [r / 65535.0 for r in ratios]
         if self.faults.stuck_motor is not None:
             duty[self.faults.stuck_motor] = self.faults.stuck_duty
-        self.world.set_motor_duty(duty, index=self.index)
+        if duty != self._last_duty:  # re-deriving the motor inputs is not free; skip repeats
+            self._last_duty = duty
+            self.world.set_motor_duty(duty, index=self.index)
 
     def _calibrate_gyro(self, raw_gyro: np.ndarray) -> None:
         # 512 still samples (variance below the firmware's threshold); restart if it moves.
@@ -627,6 +630,20 @@ class SimulatedCrazyflie:
             self.console(f"SIM: gyro bias calibrated ({', '.join(f'{b:+.2f}' for b in samples.mean(0))}"
                          " deg/s)")
         self._gyro_calibration.clear()
+
+    # ------------------------------------------------------------------ fault injection
+
+    def set_battery_charge(self, soc: float) -> None:
+        """Fault: set the battery's state of charge (0..1), e.g. 0.05 for a nearly empty one."""
+        self.battery.set_state_of_charge(soc)
+
+    def set_stuck_motor(self, motor: int | None, duty: float = 0.0) -> None:
+        """Fault: freeze motor 0..3 (M1..M4) at ``duty``; None clears it."""
+        if motor is not None and motor not in (0, 1, 2, 3):
+            raise ParameterError(f"stuck motor must be 0..3 (M1..M4) or None, got {motor!r}")
+        if not 0.0 <= duty <= 1.0:
+            raise ParameterError(f"stuck motor duty must be within [0, 1], got {duty!r}")
+        self.faults = FirmwareFaults(stuck_motor=motor, stuck_duty=duty)
 
     # ------------------------------------------------------------------ truth, for tests
 

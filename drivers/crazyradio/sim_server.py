@@ -21,7 +21,7 @@ import selectors
 import socket
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -237,11 +237,22 @@ class SimServer:
                 self._transmit(index, data)
 
     def _advance(self, steps: int) -> None:
-        for _ in range(steps):
-            for i, d in enumerate(self.drones):
-                for out in d.firmware.tick():
-                    self._send(i, out)
-            self.world.step(1)
+        advance(self.world, [d.firmware for d in self.drones], steps, self._send)
+
+
+def advance(world: SimWorld, firmwares: Sequence[SimulatedCrazyflie], steps: int,
+            send: Callable[[int, bytes], None] | None = None) -> None:
+    """Advance firmwares and physics together by ``steps`` 1 ms steps: each firmware runs its
+    loops on the current state (setting its motors), then the world steps. The UDP server and the
+    lockstep simulation both advance through here; ``send(i, datagram)`` receives what drone ``i``
+    transmits (dropped when None)."""
+    for _ in range(steps):
+        for i, fw in enumerate(firmwares):
+            out = fw.tick()
+            if send is not None:
+                for datagram in out:
+                    send(i, datagram)
+        world.step(1)
 
 
 def build_simulation(n: int, *, params: CrazyflieParams | None = None,
