@@ -258,6 +258,72 @@ class QuadrotorFleet:
         self._drive[:] = u
         self._inputs_changed()
 
+    def set_drone_motor_duty(self, index: int, duty: Sequence[float]) -> None:
+        """Fast path of :meth:`set_motor_duty` for one drone (four floats, same map and clipping),
+        for the simulated firmware that sets its motors every millisecond."""
+        c = self._consts[index]
+        u = []
+        for d in duty:
+            d = float(d)
+            if not math.isfinite(d):
+                raise ParameterError(f"motor duty must be finite, got {list(duty)}")
+            d = min(max(d, 0.0), 1.0)
+            pwm = d * c.map_pwm_max
+            grams = max((c.map_a * pwm + c.map_b) * pwm + c.map_c, 0.0)
+            u.append(min(math.sqrt(grams) * c.map_speed_scale, 1.0))
+        if len(u) != 4:
+            raise ParameterError(f"motor duty of one drone must be 4 numbers, got {list(duty)}")
+        self._drive[index] = u
+        self._drone_inputs_changed(index)
+
+    def set_drone_battery_voltage(self, index: int, voltage: float) -> None:
+        """Fast path of :meth:`set_battery_voltage` for one drone [V], in [0, 5]."""
+        v = float(voltage)
+        if not math.isfinite(v) or not 0.0 <= v <= 5.0:
+            raise ParameterError(f"battery voltage must be within [0, 5] V, got {voltage!r}")
+        self._voltage[index] = v
+        self._drone_inputs_changed(index)
+
+    def _drone_inputs_changed(self, i: int) -> None:
+        v = float(self._voltage[i])
+        applied = [float(u) * v for u in self._drive[i]]
+        if self.backend == "vector":
+            self._z[i, :, 2] = applied
+        else:
+            self._s_inputs[i] = (applied, self._s_inputs[i][1])
+
+    def sensor_truth(self, index: int) -> tuple[tuple[float, float, float], tuple[float, float, float],
+                                                float, tuple[float, float, float, float]]:
+        """What the simulated sensors need of drone ``index``, as floats: body rates ω_B [rad/s],
+        specific force in the body frame [m/s²] (see :meth:`specific_force_body`), height z [m],
+        and rotor speeds Ω [rad/s]. Cheaper than :meth:`state` + :meth:`specific_force_body`."""
+        if self.backend == "scalar":
+            x = self._s_x[index]
+            om = self._s_om[index]
+        else:
+            x = self._x[index, :_NSTATE].tolist()
+            om = self._z[index, :, 0].tolist()
+        q0, q1, q2, q3 = x[0], x[1], x[2], x[3]
+        c = self._consts[index]
+        if self.on_ground[index]:
+            wx, wy, wz = 0.0, 0.0, c.gravity
+            thrust = 0.0
+        else:
+            f = self._force[index]
+            dm = c.drag_over_mass
+            wx = float(f[0]) * c.inv_mass - dm * x[7]
+            wy = float(f[1]) * c.inv_mass - dm * x[8]
+            wz = float(f[2]) * c.inv_mass - dm * x[9]
+            thrust = c.k_l * (om[0] * om[0] + om[1] * om[1] + om[2] * om[2] + om[3] * om[3]) * c.inv_mass
+        # R{q}ᵀ w
+        sx = ((q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3) * wx + 2 * (q1 * q2 + q0 * q3) * wy
+              + 2 * (q1 * q3 - q0 * q2) * wz)
+        sy = (2 * (q1 * q2 - q0 * q3) * wx + (q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3) * wy
+              + 2 * (q2 * q3 + q0 * q1) * wz)
+        sz = (2 * (q1 * q3 + q0 * q2) * wx + 2 * (q2 * q3 - q0 * q1) * wy
+              + (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) * wz + thrust)
+        return (x[4], x[5], x[6]), (sx, sy, sz), x[13], (om[0], om[1], om[2], om[3])
+
     def set_drive_ratio(self, drive_ratio: ArrayLike) -> None:
         """Set U_m ∈ [0, 1] of (2.33) directly (bypassing the PWM map), shape (N, 4)."""
         u = self._checked(drive_ratio, (self.n, 4), "drive ratio")

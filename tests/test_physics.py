@@ -371,3 +371,31 @@ def test_accelerometer_reads_plus_one_g_at_rest_and_thrust_over_mass_in_flight(b
     tilted.set_state(0, quaternion=q)
     tilted.step(2)
     np.testing.assert_allclose(tilted.specific_force_body()[0], [0.0, 0.0, P.gravity], atol=1e-12)
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_fast_single_drone_paths_match_the_array_paths(backend):
+    a = QuadrotorFleet([P, P], backend=backend)
+    b = QuadrotorFleet([P, P], backend=backend)
+    for f in (a, b):
+        f.set_state(0, position=(0.0, 0.0, 1.0), quaternion=quat.from_euler_zyx(0.2, -0.1, 0.4),
+                    velocity=(0.3, 0.0, -0.2), rotor_speed=[1700.0] * 4)
+        f.set_state(1, position=(1.0, 0.0, 0.0))
+    duty = [[0.55, 0.5, 0.6, 0.52], [0.0, 0.0, 0.0, 0.0]]
+    a.set_motor_duty(duty)
+    a.set_battery_voltage([3.5, 3.7])
+    b.set_drone_motor_duty(0, duty[0])
+    b.set_drone_battery_voltage(0, 3.5)
+    np.testing.assert_array_equal(a.drive_ratio, b.drive_ratio)
+    a.step(50)
+    b.step(50)
+    np.testing.assert_array_equal(a.state_vector(), b.state_vector())
+    for i in range(2):
+        w, f, z, om = b.sensor_truth(i)
+        np.testing.assert_allclose(f, b.specific_force_body(i), atol=1e-12)
+        np.testing.assert_allclose(w, b.angular_velocities[i], atol=0)
+        assert z == b.positions[i, 2] and om == tuple(b.rotor_speeds[i])
+    with pytest.raises(ParameterError, match="finite"):
+        b.set_drone_motor_duty(0, [0.5, math.nan, 0.5, 0.5])
+    with pytest.raises(ParameterError, match="battery voltage"):
+        b.set_drone_battery_voltage(0, 6.0)

@@ -551,16 +551,15 @@ class SimulatedCrazyflie:
         world = self.world
         i = self.index
         # 1 kHz: sensors from the physics.
-        state = world.fleet.state(i)
-        specific_force = world.fleet.specific_force_body(i)
-        self.acc_g, raw_gyro = self.imu.sample(specific_force, state.angular_velocity, 1e-3)
+        body_rate, specific_force, height, rotor_speed = world.fleet.sensor_truth(i)
+        self.acc_g, raw_gyro = self.imu.sample(specific_force, body_rate, 1e-3)
         if self.gyro_bias_estimate_dps is None:
             self._calibrate_gyro(raw_gyro)
             self.gyro_dps = np.zeros(3)
         else:
             self.gyro_dps = raw_gyro - self.gyro_bias_estimate_dps
         if now % 20 == 0:
-            reading = self.baro.sample(float(state.position[2]), 0.02)
+            reading = self.baro.sample(height, 0.02)
             self.baro_asl, self.baro_pressure, self.baro_temp = (
                 reading.asl_m, reading.pressure_mbar, reading.temperature_c)
             self.complementary.update_baro(self.baro_asl, 0.02)
@@ -575,8 +574,7 @@ class SimulatedCrazyflie:
         if now % 10 == 0:
             if self.supervisor.can_fly:
                 self.commander.high_level_idle(now)
-            omega = state.rotor_speed
-            grams = self.params_physical.k_l * float(np.sum(omega * omega)) * 1000.0 / 9.81
+            grams = self.params_physical.k_l * sum(w * w for w in rotor_speed) * 1000.0 / 9.81
             v = self.battery.step(motor_current_estimate(grams), 0.01)
             world.set_battery_voltage(v, i)
         # 25 Hz: supervisor.

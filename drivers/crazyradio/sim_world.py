@@ -161,9 +161,7 @@ class SimWorld:
         d = np.asarray(duty, dtype=np.float64)
         if d.shape != (4,):
             raise ParameterError(f"motor duty of one drone must have shape (4,), got {d.shape}")
-        current = self._duty.copy()
-        current[index] = d
-        self.fleet.set_motor_duty(current)
+        self.fleet.set_drone_motor_duty(int(index), d.tolist())
         self._duty[index] = np.clip(d, 0.0, 1.0)
 
     @property
@@ -174,9 +172,7 @@ class SimWorld:
     def set_battery_voltage(self, voltage: float, index: int) -> None:
         """Battery voltage [V] of drone ``index`` (the firmware's battery model drives this)."""
         self._check_index(index)
-        v = self.fleet.battery_voltage
-        v[index] = voltage
-        self.fleet.set_battery_voltage(v)
+        self.fleet.set_drone_battery_voltage(int(index), voltage)
 
     def _check_index(self, index: int) -> None:
         if not isinstance(index, int | np.integer) or not 0 <= index < self.n:
