@@ -20,7 +20,6 @@ NOT_BUILT: dict[str, str] = {
     "sim": "fly the simulated scenario through the full pipeline (ground station service)",
     "fly": "fly real Crazyflies with OptiTrack (ground station service)",
     "replay": "replay an MCAP flight log through the pipeline",
-    "mocap-monitor": "show what a NatNet server streams (rigid bodies, rate, latency)",
 }
 
 
@@ -100,6 +99,35 @@ def build_parser() -> argparse.ArgumentParser:
                        help="stop after this many seconds (default: run until Ctrl-C)")
     serve.add_argument("--status-period", type=positive_seconds, default=5.0,
                        help="seconds between status lines (default 5)")
+    serve.add_argument("--no-natnet", action="store_true", help="do not run the simulated Motive")
+    serve.add_argument("--natnet-version", default="4.1", choices=("3.0", "3.1", "4.0", "4.1"),
+                       help="NatNet version the simulated Motive streams (default 4.1)")
+    serve.add_argument("--natnet-multicast", metavar="GROUP", default=None,
+                       help="stream to this multicast group instead of unicast (e.g. 239.255.42.99)")
+    serve.add_argument("--natnet-rate", type=float, default=120.0, choices=(100.0, 120.0, 240.0, 360.0),
+                       help="mocap frame rate in Hz (default 120)")
+    serve.add_argument("--natnet-port", type=int, default=1510,
+                       help="NatNet command port (default 1510)")
+    serve.add_argument("--up-axis", choices=("y", "z"), default="y",
+                       help="Motive's streaming up axis (default y, as Motive)")
+
+    mon = sub.add_parser("mocap-monitor", help="live table of the rigid bodies a NatNet server "
+                                                "(Motive) streams: the check before a flight")
+    mon.add_argument("--server", default="127.0.0.1", help="Motive's address (default 127.0.0.1)")
+    mon.add_argument("--port", type=int, default=1510, help="NatNet command port (default 1510)")
+    group = mon.add_mutually_exclusive_group()
+    group.add_argument("--multicast", action="store_true", help="receive frames by multicast")
+    group.add_argument("--unicast", action="store_true", help="receive frames by unicast (default)")
+    mon.add_argument("--interface", default="0.0.0.0",
+                     help="local interface address to join the multicast group on")
+    mon.add_argument("--version", dest="natnet_version", default=None,
+                     choices=("3.0", "3.1", "4.0", "4.1"),
+                     help="ask the server to stream this NatNet version (default: its own)")
+    mon.add_argument("--up-axis", choices=("y", "z"), default="y",
+                     help="Motive's streaming up axis (default y)")
+    mon.add_argument("--duration", type=positive_seconds, default=None,
+                     help="stop after this many seconds (default: until Ctrl-C)")
+    mon.add_argument("--json", action="store_true", help="one JSON object per refresh, per line")
 
     demo = sub.add_parser("physics-demo", help="run the Crazyflie 2.0 physics checks headless and "
                                                "print a summary (the default `make run` for now)")
@@ -119,6 +147,12 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--integrator", choices=("rk4", "rk5"), default="rk4")
     bsim.add_argument("--backend", choices=("auto", "scalar", "vector"), default="auto")
     bsim.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
+    bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
+    bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
+    bnat.add_argument("--version", dest="natnet_version", default="4.1",
+                      choices=("3.0", "3.1", "4.0", "4.1"))
+    bnat.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     return parser
 
 
@@ -136,18 +170,33 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_serve_sim(drones=args.drones, base_port=args.base_port, seed=args.seed,
                                  raw_pwm=args.raw_pwm, kalman=args.kalman, loss=args.loss,
                                  latency_ms=args.latency_ms, duration=args.duration,
-                                 status_period=args.status_period)
+                                 status_period=args.status_period, natnet=not args.no_natnet,
+                                 natnet_version=args.natnet_version,
+                                 natnet_multicast=args.natnet_multicast, natnet_rate=args.natnet_rate,
+                                 natnet_port=args.natnet_port, up_axis=args.up_axis)
         if args.command == "physics-demo":
             from groundstation.physics_demo import run_physics_demo
 
             return run_physics_demo(step=args.step, integrator=args.integrator)
+        if args.command == "mocap-monitor":
+            from groundstation.mocap_monitor import run_mocap_monitor
+
+            return run_mocap_monitor(server=args.server, port=args.port, multicast=args.multicast,
+                                     version=args.natnet_version, duration=args.duration,
+                                     as_json=args.json, up_axis=args.up_axis,
+                                     interface=args.interface)
+        if args.command == "bench" and args.bench == "natnet":
+            from groundstation.bench_natnet import run_bench_natnet
+
+            return run_bench_natnet(frames=args.frames, rigid_bodies=args.rigid_bodies,
+                                    version=args.natnet_version, json_path=args.json)
         if args.command == "bench" and args.bench == "sim":
             from groundstation.bench_sim import run_bench_sim
 
             return run_bench_sim(drone_counts=args.drones, step=args.step,
                                  seconds=args.seconds, integrator=args.integrator,
                                  backend=args.backend, json_path=args.json)
-    except ParameterError as exc:
+    except (ParameterError, ValueError) as exc:
         print(f"groundstation: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:

@@ -80,7 +80,8 @@ def test_serve_sim_serves_cflib_and_stops_after_its_duration():
     port = sock.getsockname()[1]
     sock.close()
     proc = subprocess.Popen([sys.executable, "-m", "groundstation", "serve-sim", "--drones", "2",
-                             "--base-port", str(port), "--duration", "3", "--status-period", "1"],
+                             "--base-port", str(port), "--duration", "3", "--status-period", "1",
+                             "--natnet-port", str(port + 5)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         import time

@@ -105,6 +105,8 @@ class SimServer:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.pacer = RealTimePacer(world, speed=speed, step_fn=self._advance, max_batch=20)
+        self.lock = threading.Lock()
+        """Held while the world steps: take it to read a consistent snapshot from another thread."""
         self.error: BaseException | None = None
 
     # ------------------------------------------------------------------ public
@@ -237,7 +239,8 @@ class SimServer:
                 self._transmit(index, data)
 
     def _advance(self, steps: int) -> None:
-        advance(self.world, [d.firmware for d in self.drones], steps, self._send)
+        with self.lock:
+            advance(self.world, [d.firmware for d in self.drones], steps, self._send)
 
 
 def advance(world: SimWorld, firmwares: Sequence[SimulatedCrazyflie], steps: int,
