@@ -196,6 +196,8 @@ class NatNetClient:
         self.duplicate_ids = 0
         self.out_of_order = 0
         self.version_mismatch = 0
+        self.skipped_during_switch = 0
+        self._switching_from: NatNetVersion | None = None
         self._consecutive_bad = 0
 
     # ------------------------------------------------------------------ lifecycle
@@ -225,6 +227,9 @@ class NatNetClient:
         if wanted is not None and (wanted.major, wanted.minor) != (self.version.major, self.version.minor):
             reply = await self._ask("response", encode_request(f"Bitstream,{wanted.major}.{wanted.minor}"))
             if isinstance(reply, Response) and len(reply.raw) == 4 and reply.as_int() == 0:
+                # Frames already on their way keep the old layout until one carries the
+                # "bitstream changed" flag (natnet.md §5.6): skip those, they are not malformed.
+                self._switching_from = self.version
                 self.version = NatNetVersion(wanted.major, wanted.minor)
             else:
                 raise MocapError(f"the NatNet server refused to stream version {cfg.version} "
@@ -418,11 +423,20 @@ class NatNetClient:
         try:
             frame = decode_frame(data, version)
         except NatNetDecodeError as exc:
+            if self._switching_from is not None:
+                try:
+                    decode_frame(data, self._switching_from)
+                    self.skipped_during_switch += 1
+                    return
+                except NatNetDecodeError:
+                    pass
             self.malformed += 1
             self._consecutive_bad += 1
             self._diagnose(data, exc)
             return
         self._consecutive_bad = 0
+        if self._switching_from is not None and frame.bitstream_changed:
+            self._switching_from = None
         if frame.tracked_models_changed and self._command is not None:
             self._send(encode_request_modeldef())  # Motive's list of models changed
         if self._last_frame_number is not None and frame.frame_number <= self._last_frame_number:
