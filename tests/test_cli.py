@@ -106,3 +106,36 @@ def test_serve_sim_rejects_bad_values():
     assert out.returncode == 2 and "fraction in [0, 1)" in out.stderr
     out = run_cli("serve-sim", "--drones", "11", "--duration", "0.1")
     assert out.returncode == 2 and "1 to 10 drones" in out.stderr
+
+
+def test_mocap_monitor_json_lines_against_the_simulated_motive():
+    import json as _json
+
+    from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, SimulatedMotive
+
+    body = MotiveBody(3, "cf3", (1.0, 2.0, 0.5), (1.0, 0.0, 0.0, 0.0))
+    with SimulatedMotive(lambda: [body], MotiveConfig(command_port=0, data_port=0)) as motive:
+        out = run_cli("mocap-monitor", "--port", str(motive.command_port), "--duration", "1.2",
+                      "--json")
+    assert out.returncode == 0, out.stderr
+    lines = [_json.loads(line) for line in out.stdout.splitlines() if line.strip()]
+    assert len(lines) >= 2
+    last = lines[-1]
+    assert set(last) >= {"t", "bodies", "malformed"}
+    (b,) = last["bodies"]
+    assert b["name"] == "cf3" and b["id"] == 3 and b["tracking_valid"]
+    assert b["position"] == pytest.approx([1.0, 2.0, 0.5], abs=0.002)  # Z-up world frame
+    # Rates and latencies are wall-clock figures: bounds loose enough for a loaded CI machine.
+    assert len(b["quaternion_wxyz"]) == 4 and b["rate_hz"] > 50
+    assert 0 < b["latency_ms"] < 500 and last["malformed"] == 0
+
+
+def test_mocap_monitor_without_a_server_fails_clearly():
+    import socket
+
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    out = run_cli("mocap-monitor", "--port", str(port), "--duration", "1")
+    assert out.returncode == 1 and "no serverinfo reply" in out.stderr and "Traceback" not in out.stderr
