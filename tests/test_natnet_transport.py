@@ -305,3 +305,42 @@ def test_rogue_server_bad_frames_are_counted_never_presented():
     assert last.frame_number == 18
     np.testing.assert_allclose(last.position, (0.1, 0.2, 1.0), atol=1e-6)  # y-up converted
     assert client.log.counts["version-mismatch"] >= 1
+
+
+def test_client_keeps_serving_good_frames_under_a_flood_of_garbage():
+    """2000 seeded garbage datagrams (random bytes, truncated and bit-flipped real frames) sent to
+    the client's socket while the simulated Motive streams: all counted, none presented, and the
+    good frames keep coming."""
+    rng = np.random.default_rng(11)
+    config = MotiveConfig(command_port=0, data_port=0, noise=NO_NOISE, rate_hz=240.0)
+    with SimulatedMotive(lambda: TRUTH[:1], config) as motive:
+        async def main():
+            async with NatNetClient(NatNetClientConfig(command_port=motive.command_port)) as client:
+                await asyncio.sleep(0.2)
+                port = client._command.get_extra_info("sockname")[1]
+                good = frame(1, [GOOD])
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                frames_before = client.frames
+                for k in range(2000):
+                    kind = k % 3
+                    if kind == 0:
+                        junk = rng.bytes(int(rng.integers(0, 600)))
+                        junk = struct.pack("<H", 7) + junk[2:] if len(junk) > 2 else junk
+                    elif kind == 1:
+                        junk = good[: int(rng.integers(0, len(good) - 1))]
+                    else:
+                        b = bytearray(good)
+                        b[int(rng.integers(4, len(b)))] ^= 1 << int(rng.integers(0, 8))
+                        junk = bytes(b)
+                    sock.sendto(junk, ("127.0.0.1", port))
+                    if k % 200 == 0:
+                        await asyncio.sleep(0.01)
+                sock.close()
+                await asyncio.sleep(0.3)
+                return client, client.frames - frames_before, client.latest("cf1")
+        client, good_frames, pose = run(main())
+    assert good_frames > 50  # the stream went on
+    assert pose is not None
+    np.testing.assert_allclose(pose.position, TRUTH[0].position, atol=1e-6)
+    h = client.health()
+    assert h.malformed + h.out_of_order + h.invalid_poses >= 1000  # counted, not crashed

@@ -59,6 +59,8 @@ from drivers.rate_limited_log import RateLimitedLog
 log = logging.getLogger(__name__)
 
 _SUPPORTED = ((3, 0), (3, 1), (4, 0), (4, 1))
+#: A frame number this far behind the last one is a new numbering (restart), not a late frame.
+_RESYNC_FRAMES = 1000
 
 
 class MocapError(RuntimeError):
@@ -197,6 +199,7 @@ class NatNetClient:
         self.out_of_order = 0
         self.version_mismatch = 0
         self.skipped_during_switch = 0
+        self.frame_number_resets = 0
         self._switching_from: NatNetVersion | None = None
         self._consecutive_bad = 0
 
@@ -439,9 +442,18 @@ class NatNetClient:
             self._switching_from = None
         if frame.tracked_models_changed and self._command is not None:
             self._send(encode_request_modeldef())  # Motive's list of models changed
-        if self._last_frame_number is not None and frame.frame_number <= self._last_frame_number:
-            self.out_of_order += 1
-            return
+        last = self._last_frame_number
+        if last is not None and frame.frame_number <= last:
+            if last - frame.frame_number < _RESYNC_FRAMES:
+                self.out_of_order += 1
+                return
+            # A big step back: Motive restarted, or the previous number was corrupt. Follow the
+            # stream instead of discarding it for ever.
+            self.frame_number_resets += 1
+            self.log.warn("frame-reset", f"NatNet: frame number went back from {last} to "
+                                         f"{frame.frame_number}; following the new numbering")
+            for tracker in self._trackers.values():
+                tracker.last_frame = None
         self._last_frame_number = frame.frame_number
         self._last_frame_time = now
         self.frames += 1
