@@ -200,6 +200,7 @@ class NatNetClient:
         self.version_mismatch = 0
         self.skipped_during_switch = 0
         self.frame_number_resets = 0
+        self.before_server_info = 0
         self._switching_from: NatNetVersion | None = None
         self._consecutive_bad = 0
 
@@ -401,6 +402,10 @@ class NatNetClient:
             self.log.warn("malformed-command", f"NatNet: malformed reply from {addr}: {exc}")
             return
         if isinstance(msg, ServerInfo):
+            if self.version is None:
+                # Set it here, not after connect() resumes: frames can follow in the same batch.
+                self.server_info = msg
+                self.version = msg.natnet_version
             self._resolve("serverinfo", msg)
         elif isinstance(msg, ModelDefinitions):
             self._set_models(msg)
@@ -419,9 +424,12 @@ class NatNetClient:
 
     def _frame_datagram(self, data: bytes, now: float) -> None:
         version = self.version
-        if version is None or not self._supported(version):
+        if version is None:
+            self.before_server_info += 1  # not malformed: we just cannot read it yet
+            return
+        if not self._supported(version):
             self.malformed += 1
-            self.log.warn("no-version", "NatNet: frame before SERVERINFO or in an unsupported version")
+            self.log.warn("no-version", f"NatNet: frame in unsupported version {version}")
             return
         try:
             frame = decode_frame(data, version)
