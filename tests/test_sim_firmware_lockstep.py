@@ -124,3 +124,31 @@ def test_log_blocks_reset_after_a_second_of_silence_but_boot_state_stays():
     advance(world, [fw], 1100)
     assert fw.logs.blocks == {} and fw.stats.log_resets_on_inactivity == 1
     assert not fw.commander.thrust_locked  # boot state is not connection state
+
+
+def test_onboard_attitude_smc_flies_level_when_selected_by_parameter():
+    world, fw = booted()
+    ident = fw.param_toc.by_name("stabilizer.controller").ident
+    reply = fw.handle(encode(Port.PARAM, 2, struct.pack("<HB", ident, 6)))
+    assert reply and reply[0][1:] == struct.pack("<HB", ident, 6)  # echoed: accepted
+    assert fw.controller_type == 6
+    tilts = []
+    for _ in range(200):
+        fly(world, fw, 0.01, thrust=37000)
+        roll, pitch, _ = fw.true_attitude_deg()
+        tilts.append(max(abs(roll), abs(pitch)))
+    assert world.state(0).position[2] > 0.3  # it took off on the SMC
+    assert max(tilts) < 5.0  # and held attitude
+    # Roll command 10 deg: the SMC tracks it (right-handed roll = cflib roll).
+    fly(world, fw, 0.5, thrust=37000, roll=10.0)
+    rolls, estimated = [], []
+    for _ in range(30):
+        fly(world, fw, 0.01, thrust=37000, roll=10.0)
+        rolls.append(fw.true_attitude_deg()[0])
+        estimated.append(fw.estimate().roll_deg)
+    # The SMC tracks its onboard estimate; the complementary filter itself reads a sustained,
+    # accelerating bank a few degrees low, so the true roll ends up a little beyond 10 degrees.
+    assert float(np.mean(estimated)) == pytest.approx(10.0, abs=1.0)
+    assert 8.0 < float(np.mean(rolls)) < 15.0
+    fw.handle(encode(Port.PARAM, 2, struct.pack("<HB", ident, 1)))
+    assert fw.controller_type == 1

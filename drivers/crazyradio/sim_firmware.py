@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control import quaternion as quat
-from control.params import ParameterError
+from control.attitude_smc import AttitudeSmc, AttitudeSmcGains
+from control.params import CRAZYFLIE_2_0, ParameterError
 from drivers.crazyradio.crtp import MAX_PAYLOAD, CrtpError, Port, decode, encode
 from drivers.crazyradio.sim_battery import BatteryModel, BatteryParams, motor_current_estimate
 from drivers.crazyradio.sim_commander import Commander
@@ -71,6 +72,11 @@ LINK_INACTIVITY_MS = 1000
 
 ESTIMATOR_COMPLEMENTARY, ESTIMATOR_KALMAN = 1, 2
 CONTROLLER_PID = 1
+CONTROLLER_SMC = 6
+"""Simulation only (not a firmware value): the thesis's attitude SMC (3.25)-(3.47) onboard."""
+FIRMWARE_THRUST_MAX_N = 0.12
+"""Per-motor thrust at a full command for the battery-compensated firmware (platform_defaults_cf2.h);
+the onboard SMC reads the RPYT thrust command as a total thrust with it."""
 
 # Link port channels and platform commands
 LINK_ECHO, LINK_SOURCE, LINK_SINK = 0, 1, 2
@@ -151,6 +157,10 @@ class SimulatedCrazyflie:
         self.commander = Commander()
         self.supervisor = Supervisor(tumble_check=self.config.tumble_check)
         self.controller = OnboardPidController()
+        self.smc = AttitudeSmc(CRAZYFLIE_2_0,  # the thesis nominal model, as its controller
+                               AttitudeSmcGains.cascade())
+        self._smc_yaw_deg = 0.0
+        self._smc_duty: list[float] | None = None
         self.power = PowerDistribution(PowerDistributionConfig(
             battery_compensated=self.config.battery_compensated))
         self.complementary = ComplementaryEstimator()
@@ -305,8 +315,14 @@ class SimulatedCrazyflie:
         self.estimator_type = value
 
     def _set_controller(self, v: float) -> None:
-        if int(v) not in (0, CONTROLLER_PID):
-            self.console(f"SIM: controller {int(v)} not simulated, keeping PID")
+        value = int(v)
+        if value == CONTROLLER_SMC:
+            if self.controller_type != CONTROLLER_SMC:
+                self.smc.reset()
+            self.controller_type = CONTROLLER_SMC
+            return
+        if value not in (0, CONTROLLER_PID):
+            self.console(f"SIM: controller {value} not simulated, keeping PID")
         self.controller_type = CONTROLLER_PID
 
     def _set_stop(self, v: float) -> None:
@@ -602,15 +618,43 @@ class SimulatedCrazyflie:
             roll_rate_mode=self.stab_mode[0] == 0, pitch_rate_mode=self.stab_mode[1] == 0,
             roll_rate_dps=sp.roll_deg, pitch_rate_dps=sp.pitch_deg)
         est = self.estimate()
+        if self.controller_type == CONTROLLER_SMC:
+            self._smc_step(sp, est)
+            return
+        self._smc_duty = None
         self.control = self.controller.update(self.target, est.roll_deg, est.pitch_deg, est.yaw_deg,
                                               (float(self.gyro_dps[0]), float(self.gyro_dps[1]),
                                                float(self.gyro_dps[2])))
 
+    def _smc_step(self, sp, est) -> None:
+        """The thesis's attitude SMC in place of the PID: desired attitude from the RPYT setpoint
+        (roll, legacy pitch, integrated yaw rate), thrust from the command read as the compensated
+        firmware's linear map, motor duties straight from the controller's allocation."""
+        if sp.thrust <= 0.0 or not self.supervisor.motors_allowed:
+            self._smc_yaw_deg = est.yaw_deg
+            self.smc.reset()
+            self._smc_duty = [0.0, 0.0, 0.0, 0.0]
+            self.control = ControlOutput(0, 0, 0, 0.0)
+            return
+        self._smc_yaw_deg = (self._smc_yaw_deg + sp.yaw_rate_dps * 0.002 + 180.0) % 360.0 - 180.0
+        q_d = quat.from_euler_zyx(math.radians(sp.roll_deg), -math.radians(sp.pitch_deg),
+                                  math.radians(self._smc_yaw_deg))
+        thrust_n = sp.thrust / 65535.0 * 4.0 * FIRMWARE_THRUST_MAX_N
+        out = self.smc.update(self.uptime_ms / 1000.0, tuple(est.quaternion),
+                              tuple(math.radians(float(g)) for g in self.gyro_dps), tuple(q_d), thrust_n,
+                              battery_voltage=self.battery.voltage)
+        self._smc_duty = [float(d) for d in out.duty]
+        self.control = ControlOutput(0, 0, 0, float(sp.thrust))
+
     def _motor_step(self) -> None:
         allowed = self.supervisor.motors_allowed
-        ratios = list(self.power.update(self.control, self.battery.voltage, motors_allowed=allowed))
-        self.motor_ratio = ratios
-        duty = [r / 65535.0 for r in ratios]
+        if self.controller_type == CONTROLLER_SMC and self._smc_duty is not None:
+            duty = list(self._smc_duty) if allowed else [0.0, 0.0, 0.0, 0.0]
+            self.motor_ratio = [round(d * 65535) for d in duty]
+        else:
+            ratios = list(self.power.update(self.control, self.battery.voltage, motors_allowed=allowed))
+            self.motor_ratio = ratios
+            duty = [r / 65535.0 for r in ratios]
         if self.faults.stuck_motor is not None:
             duty[self.faults.stuck_motor] = self.faults.stuck_duty
         if duty != self._last_duty:  # re-deriving the motor inputs is not free; skip repeats
