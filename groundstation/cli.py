@@ -147,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     bsim.add_argument("--integrator", choices=("rk4", "rk5"), default="rk4")
     bsim.add_argument("--backend", choices=("auto", "scalar", "vector"), default="auto")
     bsim.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bctl = bench_sub.add_parser("control", help="the thesis's control results in the lockstep simulator")
+    bctl.add_argument("--quick", action="store_true", help="shorter runs (for a smoke test)")
+    bctl.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -185,6 +188,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                                      version=args.natnet_version, duration=args.duration,
                                      as_json=args.json, up_axis=args.up_axis,
                                      interface=args.interface)
+        if args.command == "bench" and args.bench == "control":
+            from groundstation.bench_control import run_bench_control
+
+            return run_bench_control(json_path=args.json, quick=args.quick)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 

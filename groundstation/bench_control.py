@@ -1,0 +1,269 @@
+"""``groundstation bench control``: the thesis's control results, reproduced in the lockstep simulator.
+
+(a) §3.5 cascade: position SMC + attitude SMC (1 kHz, ZOH) on the physics with +80 % mass, +5 %
+    inertia, 0.1 cos(3t) N on all axes and the rotor dynamics; constant reference and helix.
+(b) Chapter 5 set-up: position SMC on the ground at 100 Hz -> RPYT setpoints -> the simulated
+    firmware (PID attitude, its own estimator, yaw starting at 0) for every initial heading.
+(c) Table 5.1 robustness: +3 g payload and a 2.5 V battery, no retuning, SMC versus integral LQR,
+    for a z step.
+(d) Thrust-map mismatch: polynomial map against battery-compensated firmware and the other way.
+
+Deterministic: fixed seeds, lockstep time. Prints a table and writes JSON with ``--json``.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import struct
+import sys
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from control import quaternion as quat
+from control.attitude_smc import AttitudeSmc, AttitudeSmcGains
+from control.command_conversion import thrust_vector_to_attitude_command
+from control.desired_attitude import desired_attitude
+from control.disturbances import SinusoidalWrench
+from control.lqr_position import IntegralLqrPosition
+from control.params import CRAZYFLIE_2_0, CRAZYFLIE_2_0_SIMULATED, CrazyflieParams
+from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
+from control.thrust_map import LinearThrustMap, PolynomialThrustMap
+from drivers.crazyradio.crtp import Port, encode
+from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
+from drivers.crazyradio.sim_server import advance
+from drivers.crazyradio.sim_world import SimWorld, WorldConfig
+
+# ----------------------------------------------------------------------------------- references
+
+
+def constant_reference(p: tuple[float, float, float]) -> Callable[[float], PositionReference]:
+    def ref(t: float) -> PositionReference:
+        return PositionReference(p, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    return ref
+
+
+def helix_reference(radius: float = 0.2, freq_hz: float = 0.2, climb: float = 0.1,
+                    z0: float = 0.0) -> Callable[[float], PositionReference]:
+    """SPEC §2.6: P_d = [r cos 2πft, r sin 2πft, 0.1 t] with analytic derivatives."""
+    w = 2.0 * math.pi * freq_hz
+
+    def ref(t: float) -> PositionReference:
+        c, s = math.cos(w * t), math.sin(w * t)
+        return PositionReference((radius * c, radius * s, z0 + climb * t),
+                                 (-radius * w * s, radius * w * c, climb),
+                                 (-radius * w * w * c, -radius * w * w * s, 0.0))
+    return ref
+
+
+@dataclass(frozen=True)
+class TrackingResult:
+    rmse_m: tuple[float, float, float]
+    max_error_m: tuple[float, float, float]
+    diverged: bool
+
+    def as_dict(self) -> dict:
+        return {"rmse_m": [round(v, 5) for v in self.rmse_m],
+                "max_error_m": [round(v, 5) for v in self.max_error_m], "diverged": self.diverged}
+
+
+def _errors(errors: list[np.ndarray]) -> TrackingResult:
+    e = np.array(errors)
+    bad = not np.all(np.isfinite(e)) or (e.size and np.abs(e).max() > 2.0)
+    if e.size == 0 or not np.all(np.isfinite(e)):
+        return TrackingResult((math.inf,) * 3, (math.inf,) * 3, True)
+    return TrackingResult(tuple(np.sqrt(np.mean(e * e, axis=0))), tuple(np.abs(e).max(axis=0)), bool(bad))
+
+
+# ----------------------------------------------------------------------------------- (a) cascade
+
+
+def run_cascade(reference: Callable[[float], PositionReference], duration: float = 12.0,
+                plant: CrazyflieParams | None = None, settle_s: float = 2.0,
+                seed: int = 1) -> TrackingResult:
+    """Position SMC + attitude SMC at 1 kHz on the perturbed plant (thesis §3.5, Table 3.1)."""
+    nominal = CRAZYFLIE_2_0
+    true = (plant or CRAZYFLIE_2_0_SIMULATED).perturbed(mass_factor=1.8, inertia_factor=1.05)
+    disturbance = SinusoidalWrench(amplitude=0.1, angular_frequency=3.0)
+    world = SimWorld([true], WorldConfig(seed=seed), disturbances=[disturbance],
+                     initial_positions=[list(reference(0.0).position)])
+    hover = math.sqrt(true.weight / (4 * true.k_l))
+    world.fleet.set_state(0, position=reference(0.0).position, rotor_speed=[hover] * 4)
+    position = PositionSmc(nominal, PositionSmcGains.cascade())
+    attitude = AttitudeSmc(nominal, AttitudeSmcGains.cascade())
+    errors = []
+    dt = world.dt
+    for k in range(round(duration / dt)):
+        t = k * dt
+        s = world.state(0)
+        ref = reference(t)
+        out = position.update(t, tuple(s.position), tuple(s.velocity), ref)
+        q_d, thrust = desired_attitude(out.thrust_vector_n, ref.yaw_rad)
+        cmd = attitude.update(t, tuple(s.quaternion), tuple(s.angular_velocity), tuple(q_d), thrust)
+        world.set_motor_duty(list(cmd.duty), index=0)
+        world.step(1)
+        if t >= settle_s:
+            errors.append(np.asarray(world.state(0).position) - np.asarray(reference(t + dt).position))
+        if not np.all(np.isfinite(s.position)) or abs(s.position[2]) > 50:
+            break
+    return _errors(errors)
+
+
+# ----------------------------------------------------------------------------------- (b) radio path
+
+
+def _rpyt(roll: float, pitch: float, yaw_rate: float, thrust: int) -> bytes:
+    return encode(Port.SETPOINT_RPYT, 0, struct.pack("<fffH", roll, pitch, yaw_rate, thrust))
+
+
+def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: float = 10.0,
+                    settle_s: float = 5.0, battery_compensated: bool = True, thrust_map=None,
+                    plant: CrazyflieParams | None = None, seed: int = 2,
+                    controller: str = "smc", reference=None) -> tuple[TrackingResult, list]:
+    """The thesis's chapter-5 set-up: a 100 Hz ground loop sends RPYT setpoints to the simulated
+    firmware, whose PID does the attitude; feedback is the mocap truth (the estimation issue's
+    filter will replace it). The drone starts on the floor facing ``heading_deg``; its onboard
+    yaw estimate starts at 0 whatever the heading, as on a real Crazyflie."""
+    vehicle = plant or CRAZYFLIE_2_0_SIMULATED
+    world = SimWorld([vehicle], WorldConfig(seed=seed), initial_positions=[[target[0], target[1], 0.0]])
+    heading = math.radians(heading_deg)
+    world.fleet.set_state(0, position=(target[0], target[1], 0.0),
+                          quaternion=quat.from_euler_zyx(0.0, 0.0, heading))
+    fw = SimulatedCrazyflie(world, 0, SimFirmwareConfig(battery_compensated=battery_compensated))
+    advance(world, [fw], 700)  # gyro calibration, pre-flight checks
+    fw.handle(_rpyt(0.0, 0.0, 0.0, 0))  # release the thrust lock
+    tmap = thrust_map or (LinearThrustMap() if battery_compensated else PolynomialThrustMap())
+    nominal = CRAZYFLIE_2_0
+    ctl = (PositionSmc(nominal, PositionSmcGains.hardware()) if controller == "smc"
+           else IntegralLqrPosition(nominal))
+    ref_fn = reference or constant_reference(tuple(target))
+    errors, trace = [], []
+    t0 = world.time
+    for k in range(round(duration * 100)):
+        t = k * 0.01
+        s = world.state(0)
+        yaw = quat.to_euler_zyx(s.quaternion)[2]
+        ref = ref_fn(t)
+        ref = PositionReference(ref.position, ref.velocity, ref.acceleration, heading)
+        out = ctl.update(t, tuple(s.position), tuple(s.velocity), ref)
+        cmd = thrust_vector_to_attitude_command(out.thrust_vector_n, heading, float(yaw), tmap,
+                                                battery_voltage=fw.battery.voltage)
+        fw.handle(_rpyt(cmd.roll_deg, cmd.pitch_deg, cmd.yaw_rate_dps, cmd.thrust))
+        advance(world, [fw], 10)
+        p = world.state(0).position
+        trace.append((world.time - t0, *p))
+        if t >= settle_s:
+            errors.append(np.asarray(p) - np.asarray(ref_fn(t + 0.01).position))
+        if not np.all(np.isfinite(p)) or np.abs(np.asarray(p) - np.asarray(target)).max() > 5.0:
+            errors.append(np.full(3, math.inf))
+            break
+    return _errors(errors), trace
+
+
+def heading_sweep(duration: float = 10.0) -> dict:
+    results = {}
+    for heading in range(-180, 181, 30):
+        r, _ = run_ground_loop(float(heading), duration=duration)
+        results[heading] = r
+    rmse = [math.sqrt(sum(v * v for v in r.rmse_m)) for r in results.values()]
+    return {"max_rmse_m": round(max(rmse), 5), "diverged": sum(r.diverged for r in results.values()),
+            "per_heading": {str(h): r.as_dict() for h, r in results.items()}}
+
+
+# ----------------------------------------------------------------------------------- (c) robustness
+
+
+def step_metrics(trace: list, t_step: float, z0: float, z1: float) -> dict:
+    t = np.array([row[0] for row in trace])
+    z = np.array([row[3] for row in trace])
+    after = t >= t_step
+    tt, zz = t[after] - t_step, z[after]
+    span = z1 - z0
+    overshoot = max(0.0, (zz.max() - z1) / span * 100.0) if span > 0 else 0.0
+    rise = math.nan
+    lo, hi = z0 + 0.1 * span, z0 + 0.9 * span
+    i_lo = np.argmax(zz >= lo) if np.any(zz >= lo) else None
+    i_hi = np.argmax(zz >= hi) if np.any(zz >= hi) else None
+    if i_lo is not None and i_hi is not None:
+        rise = float(tt[i_hi] - tt[i_lo])
+    tail = zz[tt >= tt[-1] - 1.0]
+    return {"overshoot_pct": round(overshoot, 2), "rise_time_s": round(rise, 3),
+            "sse_m": round(float(abs(tail.mean() - z1)), 4)}
+
+
+def robustness(controller: str) -> dict:
+    """z step 0.3 -> 0.6 m at t = 6 s, nominal versus +3 g payload and a 2.5 V battery."""
+    z0, z1, t_step = 0.3, 0.6, 6.0
+
+    def ref(t: float) -> PositionReference:
+        return PositionReference((0.0, 0.0, z0 if t < t_step else z1), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+
+    out = {}
+    for label, plant in (("nominal", CRAZYFLIE_2_0_SIMULATED),
+                         ("perturbed", CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=3.0,
+                                                                           battery_voltage=2.5))):
+        _, trace = run_ground_loop(0.0, target=(0.0, 0.0, z0), duration=14.0, settle_s=100.0,
+                                   plant=plant, controller=controller, reference=ref,
+                                   battery_compensated=False)
+        out[label] = step_metrics(trace, t_step, z0, z1)
+    n, p = out["nominal"], out["perturbed"]
+    out["overshoot_diff_pct"] = round(p["overshoot_pct"] - n["overshoot_pct"], 2)
+    out["rise_time_diff_s"] = round(p["rise_time_s"] - n["rise_time_s"], 3)
+    out["sse_diff_m"] = round(p["sse_m"] - n["sse_m"], 4)
+    return out
+
+
+# ----------------------------------------------------------------------------------- command
+
+
+def run_bench_control(json_path: str | None, quick: bool = False) -> int:
+    t0 = time.perf_counter()
+    dur = 6.0 if quick else 12.0
+    print("bench control: thesis scenarios in the lockstep simulator (deterministic seeds)")
+    constant = run_cascade(constant_reference((0.2, 0.2, 0.5)), duration=dur)
+    helix = run_cascade(helix_reference(z0=0.0), duration=dur)
+    print(f"  (a) cascade SMC, +80 % mass, +5 % inertia, 0.1 cos 3t N: constant RMSE "
+          f"{_fmt(constant.rmse_m)} m, max {_fmt(constant.max_error_m)} m; helix RMSE "
+          f"{_fmt(helix.rmse_m)} m, max {_fmt(helix.max_error_m)} m", flush=True)
+    sweep = heading_sweep(duration=8.0 if quick else 10.0)
+    print(f"  (b) ground SMC -> RPYT -> firmware PID, headings -180..180: max RMSE "
+          f"{sweep['max_rmse_m'] * 100:.2f} cm, diverged {sweep['diverged']}", flush=True)
+    smc = robustness("smc")
+    lqr = robustness("lqr")
+    print("  (c) +3 g and 2.5 V vs nominal, z step 0.3 -> 0.6 m (thesis Table 5.1: SMC 6 %, 0.34 s, "
+          "0.01 m; LQR 56 %, 6.14 s, 0.03 m)")
+    for name, r in (("SMC", smc), ("LQR", lqr)):
+        print(f"      {name}: overshoot diff {r['overshoot_diff_pct']:+.1f} %, rise time diff "
+              f"{r['rise_time_diff_s']:+.2f} s, steady-state error diff {r['sse_diff_m']:+.3f} m", flush=True)
+    poly_vs_comp, _ = run_ground_loop(0.0, battery_compensated=True, thrust_map=PolynomialThrustMap())
+    lin_vs_raw, _ = run_ground_loop(0.0, battery_compensated=False, thrust_map=LinearThrustMap())
+    print(f"  (d) thrust-map mismatch: polynomial map on compensated firmware RMSE "
+          f"{_fmt(poly_vs_comp.rmse_m)} m; linear map on raw firmware RMSE {_fmt(lin_vs_raw.rmse_m)} m")
+    report = {
+        "benchmark": "control",
+        "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "cascade_constant": constant.as_dict(), "cascade_helix": helix.as_dict(),
+        "hover_heading_sweep": sweep, "robustness": {"smc": smc, "lqr": lqr},
+        "thrust_map_mismatch": {"polynomial_on_compensated": poly_vs_comp.as_dict(),
+                                "linear_on_raw": lin_vs_raw.as_dict()},
+        "wall_s": round(time.perf_counter() - t0, 1),
+    }
+    print(f"  ({report['wall_s']} s of wall time)")
+    if json_path:
+        try:
+            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
+            Path(json_path).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+        except OSError as exc:
+            print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
+            return 2
+        print(f"  wrote {json_path}")
+    return 0
+
+
+def _fmt(v: tuple[float, float, float]) -> str:
+    return "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
