@@ -85,17 +85,24 @@ def _errors(errors: list[np.ndarray]) -> TrackingResult:
 
 def run_cascade(reference: Callable[[float], PositionReference], duration: float = 12.0,
                 plant: CrazyflieParams | None = None, settle_s: float = 2.0,
-                seed: int = 1) -> TrackingResult:
-    """Position SMC + attitude SMC at 1 kHz on the perturbed plant (thesis §3.5, Table 3.1)."""
-    nominal = CRAZYFLIE_2_0
-    true = (plant or CRAZYFLIE_2_0_SIMULATED).perturbed(mass_factor=1.8, inertia_factor=1.05)
+                seed: int = 1, battery_voltage: float = 3.7) -> TrackingResult:
+    """Position SMC + attitude SMC at 1 kHz on the perturbed plant (thesis §3.5, Table 3.1).
+
+    At the thesis's 3.7 V the +80 % mass needs 89 % of the rotors' maximum thrust (0.477 of
+    0.538 N), so the 0.1 N disturbance and any attitude correction saturate the rotors; the bench
+    also runs it at a full battery (4.2 V, 0.69 N) to separate the controller from that limit."""
+    from control.position_smc import PositionLimits
+
+    nominal = CRAZYFLIE_2_0.perturbed(battery_voltage=battery_voltage)
+    true = (plant or CRAZYFLIE_2_0_SIMULATED).perturbed(mass_factor=1.8, inertia_factor=1.05,
+                                                        battery_voltage=battery_voltage)
     disturbance = SinusoidalWrench(amplitude=0.1, angular_frequency=3.0)
     world = SimWorld([true], WorldConfig(seed=seed), disturbances=[disturbance],
                      initial_positions=[list(reference(0.0).position)])
     hover = math.sqrt(true.weight / (4 * true.k_l))
     world.fleet.set_state(0, position=reference(0.0).position, rotor_speed=[hover] * 4)
-    position = PositionSmc(nominal, PositionSmcGains.cascade())
-    attitude = AttitudeSmc(nominal, AttitudeSmcGains.cascade())
+    position = PositionSmc(nominal, PositionSmcGains.cascade(), limits=PositionLimits.for_params(nominal))
+    attitude = AttitudeSmc(nominal, AttitudeSmcGains.cascade(), battery_voltage=battery_voltage)
     errors = []
     dt = world.dt
     for k in range(round(duration / dt)):
@@ -117,14 +124,45 @@ def run_cascade(reference: Callable[[float], PositionReference], duration: float
 # ----------------------------------------------------------------------------------- (b) radio path
 
 
+def hover_calibrated_map(vehicle: CrazyflieParams, battery_compensated: bool, battery_voltage: float):
+    """The thrust map refitted from one simulated hover point, as one would from a logged hover:
+    the command whose settled thrust carries the vehicle at ``battery_voltage`` (found through the
+    simulated firmware's power distribution and the motors' static map)."""
+    from control.motor_model import static_thrust_grams
+    from control.thrust_map import fit_linear_thrust_map, fit_polynomial_thrust_map
+    from drivers.crazyradio.sim_onboard_control import (
+        ControlOutput,
+        PowerDistribution,
+        PowerDistributionConfig,
+    )
+
+    def grams(command: int) -> float:
+        pd = PowerDistribution(PowerDistributionConfig(battery_compensated=battery_compensated))
+        for _ in range(2000):  # let the firmware's battery filter settle
+            ratio = pd.update(ControlOutput(0, 0, 0, float(command)), battery_voltage)[0]
+        return static_thrust_grams(vehicle, ratio / 65535.0, battery_voltage)
+
+    target = vehicle.weight * 1000.0 / vehicle.gravity
+    lo, hi = 1000, 60000
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        lo, hi = (mid, hi) if grams(mid) < target else (lo, mid)
+    if battery_compensated:
+        return fit_linear_thrust_map([hi], [vehicle.weight])
+    return fit_polynomial_thrust_map([hi], [vehicle.weight], mode="scale")
+
+
 def _rpyt(roll: float, pitch: float, yaw_rate: float, thrust: int) -> bytes:
-    return encode(Port.SETPOINT_RPYT, 0, struct.pack("<fffH", roll, pitch, yaw_rate, thrust))
+    """The datagram cflib's ``send_setpoint(roll, pitch, yawrate, thrust)`` sends: it negates pitch
+    (CFL commander.py), which the firmware then reads as its legacy nose-up pitch."""
+    return encode(Port.SETPOINT_RPYT, 0, struct.pack("<fffH", roll, -pitch, yaw_rate, thrust))
 
 
 def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: float = 10.0,
                     settle_s: float = 5.0, battery_compensated: bool = True, thrust_map=None,
                     plant: CrazyflieParams | None = None, seed: int = 2,
-                    controller: str = "smc", reference=None) -> tuple[TrackingResult, list]:
+                    controller: str = "smc", reference=None,
+                    gains: PositionSmcGains | None = None) -> tuple[TrackingResult, list]:
     """The thesis's chapter-5 set-up: a 100 Hz ground loop sends RPYT setpoints to the simulated
     firmware, whose PID does the attitude; feedback is the mocap truth (the estimation issue's
     filter will replace it). The drone starts on the floor facing ``heading_deg``; its onboard
@@ -137,9 +175,9 @@ def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: 
     fw = SimulatedCrazyflie(world, 0, SimFirmwareConfig(battery_compensated=battery_compensated))
     advance(world, [fw], 700)  # gyro calibration, pre-flight checks
     fw.handle(_rpyt(0.0, 0.0, 0.0, 0))  # release the thrust lock
-    tmap = thrust_map or (LinearThrustMap() if battery_compensated else PolynomialThrustMap())
+    tmap = thrust_map or hover_calibrated_map(vehicle, battery_compensated, 3.8)
     nominal = CRAZYFLIE_2_0
-    ctl = (PositionSmc(nominal, PositionSmcGains.hardware()) if controller == "smc"
+    ctl = (PositionSmc(nominal, gains or PositionSmcGains.cascade()) if controller == "smc"
            else IntegralLqrPosition(nominal))
     ref_fn = reference or constant_reference(tuple(target))
     errors, trace = [], []
@@ -225,11 +263,15 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
     t0 = time.perf_counter()
     dur = 6.0 if quick else 12.0
     print("bench control: thesis scenarios in the lockstep simulator (deterministic seeds)")
-    constant = run_cascade(constant_reference((0.2, 0.2, 0.5)), duration=dur)
-    helix = run_cascade(helix_reference(z0=0.0), duration=dur)
-    print(f"  (a) cascade SMC, +80 % mass, +5 % inertia, 0.1 cos 3t N: constant RMSE "
-          f"{_fmt(constant.rmse_m)} m, max {_fmt(constant.max_error_m)} m; helix RMSE "
-          f"{_fmt(helix.rmse_m)} m, max {_fmt(helix.max_error_m)} m", flush=True)
+    cascade = {}
+    for volts in (3.7, 4.2):
+        constant = run_cascade(constant_reference((0.2, 0.2, 0.5)), duration=dur, battery_voltage=volts)
+        helix = run_cascade(helix_reference(z0=0.5), duration=dur, battery_voltage=volts)
+        cascade[volts] = (constant, helix)
+        print(f"  (a) cascade SMC at {volts} V, +80 % mass, +5 % inertia, 0.1 cos 3t N:\n"
+              f"      constant RMSE {_fmt(constant.rmse_m)} m, max {_fmt(constant.max_error_m)} m\n"
+              f"      helix    RMSE {_fmt(helix.rmse_m)} m, max {_fmt(helix.max_error_m)} m", flush=True)
+    constant, helix = cascade[4.2]
     sweep = heading_sweep(duration=8.0 if quick else 10.0)
     print(f"  (b) ground SMC -> RPYT -> firmware PID, headings -180..180: max RMSE "
           f"{sweep['max_rmse_m'] * 100:.2f} cm, diverged {sweep['diverged']}", flush=True)
@@ -248,6 +290,7 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
         "benchmark": "control",
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "cascade_constant": constant.as_dict(), "cascade_helix": helix.as_dict(),
+        "cascade_at_3_7_v": {"constant": cascade[3.7][0].as_dict(), "helix": cascade[3.7][1].as_dict()},
         "hover_heading_sweep": sweep, "robustness": {"smc": smc, "lqr": lqr},
         "thrust_map_mismatch": {"polynomial_on_compensated": poly_vs_comp.as_dict(),
                                 "linear_on_raw": lin_vs_raw.as_dict()},
