@@ -162,7 +162,8 @@ def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: 
                     settle_s: float = 5.0, battery_compensated: bool = True, thrust_map=None,
                     plant: CrazyflieParams | None = None, seed: int = 2,
                     controller: str = "smc", reference=None,
-                    gains: PositionSmcGains | None = None) -> tuple[TrackingResult, list]:
+                    gains: PositionSmcGains | None = None,
+                    battery_override_v: float | None = None) -> tuple[TrackingResult, list]:
     """The thesis's chapter-5 set-up: a 100 Hz ground loop sends RPYT setpoints to the simulated
     firmware, whose PID does the attitude; feedback is the mocap truth (the estimation issue's
     filter will replace it). The drone starts on the floor facing ``heading_deg``; its onboard
@@ -173,6 +174,8 @@ def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: 
     world.fleet.set_state(0, position=(target[0], target[1], 0.0),
                           quaternion=quat.from_euler_zyx(0.0, 0.0, heading))
     fw = SimulatedCrazyflie(world, 0, SimFirmwareConfig(battery_compensated=battery_compensated))
+    if battery_override_v is not None:
+        fw.set_battery_voltage_override(battery_override_v)
     advance(world, [fw], 700)  # gyro calibration, pre-flight checks
     fw.handle(_rpyt(0.0, 0.0, 0.0, 0))  # release the thrust lock
     tmap = thrust_map or hover_calibrated_map(vehicle, battery_compensated, 3.8)
@@ -190,7 +193,7 @@ def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: 
         ref = PositionReference(ref.position, ref.velocity, ref.acceleration, heading)
         out = ctl.update(t, tuple(s.position), tuple(s.velocity), ref)
         cmd = thrust_vector_to_attitude_command(out.thrust_vector_n, heading, float(yaw), tmap,
-                                                battery_voltage=fw.battery.voltage)
+                                                battery_voltage=fw.battery_voltage)
         fw.handle(_rpyt(cmd.roll_deg, cmd.pitch_deg, cmd.yaw_rate_dps, cmd.thrust))
         advance(world, [fw], 10)
         p = world.state(0).position
@@ -234,21 +237,25 @@ def step_metrics(trace: list, t_step: float, z0: float, z1: float) -> dict:
             "sse_m": round(float(abs(tail.mean() - z1)), 4)}
 
 
-def robustness(controller: str) -> dict:
-    """z step 0.3 -> 0.6 m at t = 6 s, nominal versus +3 g payload and a 2.5 V battery."""
+def robustness(controller: str, battery_v: float = 2.5) -> dict:
+    """z step 0.3 -> 0.6 m at t = 6 s on the raw-PWM firmware (the thesis's), nominal (fresh
+    battery) versus +3 g payload and a battery held at ``battery_v`` — no retuning."""
     z0, z1, t_step = 0.3, 0.6, 6.0
 
     def ref(t: float) -> PositionReference:
         return PositionReference((0.0, 0.0, z0 if t < t_step else z1), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
 
     out = {}
-    for label, plant in (("nominal", CRAZYFLIE_2_0_SIMULATED),
-                         ("perturbed", CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=3.0,
-                                                                           battery_voltage=2.5))):
-        _, trace = run_ground_loop(0.0, target=(0.0, 0.0, z0), duration=14.0, settle_s=100.0,
-                                   plant=plant, controller=controller, reference=ref,
-                                   battery_compensated=False)
+    for label, plant, volts in (
+            ("nominal", CRAZYFLIE_2_0_SIMULATED, None),
+            ("perturbed", CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=3.0), battery_v)):
+        result, trace = run_ground_loop(0.0, target=(0.0, 0.0, z0), duration=14.0, settle_s=100.0,
+                                        plant=plant, controller=controller, reference=ref,
+                                        battery_compensated=False, battery_override_v=volts)
         out[label] = step_metrics(trace, t_step, z0, z1)
+        z = np.array([row[3] for row in trace])
+        out[label]["diverged"] = bool(not np.all(np.isfinite(z)) or z.max() > 3.0)
+        out[label]["reached_target"] = bool(np.any(z >= z1 - 0.05))
     n, p = out["nominal"], out["perturbed"]
     out["overshoot_diff_pct"] = round(p["overshoot_pct"] - n["overshoot_pct"], 2)
     out["rise_time_diff_s"] = round(p["rise_time_s"] - n["rise_time_s"], 3)
@@ -275,13 +282,18 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
     sweep = heading_sweep(duration=8.0 if quick else 10.0)
     print(f"  (b) ground SMC -> RPYT -> firmware PID, headings -180..180: max RMSE "
           f"{sweep['max_rmse_m'] * 100:.2f} cm, diverged {sweep['diverged']}", flush=True)
-    smc = robustness("smc")
-    lqr = robustness("lqr")
-    print("  (c) +3 g and 2.5 V vs nominal, z step 0.3 -> 0.6 m (thesis Table 5.1: SMC 6 %, 0.34 s, "
-          "0.01 m; LQR 56 %, 6.14 s, 0.03 m)")
-    for name, r in (("SMC", smc), ("LQR", lqr)):
-        print(f"      {name}: overshoot diff {r['overshoot_diff_pct']:+.1f} %, rise time diff "
-              f"{r['rise_time_diff_s']:+.2f} s, steady-state error diff {r['sse_diff_m']:+.3f} m", flush=True)
+    print("  (c) +3 g and a low battery vs nominal, raw-PWM firmware, z step 0.3 -> 0.6 m, no retuning "
+          "(thesis Table 5.1 at 2.5 V: SMC 6 %, 0.34 s, 0.01 m; LQR 56 %, 6.14 s, 0.03 m)")
+    robust = {}
+    for volts in (2.5, 3.3):
+        robust[volts] = {"smc": robustness("smc", volts), "lqr": robustness("lqr", volts)}
+        for name in ("smc", "lqr"):
+            r = robust[volts][name]
+            note = "" if r["perturbed"]["reached_target"] else "  (perturbed drone never reached 0.6 m)"
+            print(f"      {volts} V {name.upper()}: overshoot diff {r['overshoot_diff_pct']:+.1f} %, rise "
+                  f"time diff {r['rise_time_diff_s']:+.2f} s, steady-state error diff "
+                  f"{r['sse_diff_m']:+.3f} m{note}", flush=True)
+    smc, lqr = robust[3.3]["smc"], robust[3.3]["lqr"]
     poly_vs_comp, _ = run_ground_loop(0.0, battery_compensated=True, thrust_map=PolynomialThrustMap())
     lin_vs_raw, _ = run_ground_loop(0.0, battery_compensated=False, thrust_map=LinearThrustMap())
     print(f"  (d) thrust-map mismatch: polynomial map on compensated firmware RMSE "
@@ -291,7 +303,9 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "cascade_constant": constant.as_dict(), "cascade_helix": helix.as_dict(),
         "cascade_at_3_7_v": {"constant": cascade[3.7][0].as_dict(), "helix": cascade[3.7][1].as_dict()},
-        "hover_heading_sweep": sweep, "robustness": {"smc": smc, "lqr": lqr},
+        "hover_heading_sweep": sweep,
+        "robustness": {"battery_v": 3.3, "smc": smc, "lqr": lqr},
+        "robustness_thesis_2_5_v": {"battery_v": 2.5, **robust[2.5]},
         "thrust_map_mismatch": {"polynomial_on_compensated": poly_vs_comp.as_dict(),
                                 "linear_on_raw": lin_vs_raw.as_dict()},
         "wall_s": round(time.perf_counter() - t0, 1),

@@ -189,6 +189,7 @@ class SimulatedCrazyflie:
         self._last_rx_ms: int | None = None
         self._gyro_calibration: list[np.ndarray] = []
         self._last_duty: list[float] = []
+        self._voltage_override: float | None = None
         self.gyro_bias_estimate_dps: np.ndarray | None = None
         self._console_sent = False
         self.log_toc = Toc(self._log_specs(), "log")
@@ -225,8 +226,8 @@ class SimulatedCrazyflie:
             TocSpec("gyro", "x", f, lambda: float(self.gyro_dps[0])),
             TocSpec("gyro", "y", f, lambda: float(self.gyro_dps[1])),
             TocSpec("gyro", "z", f, lambda: float(self.gyro_dps[2])),
-            TocSpec("pm", "vbat", f, lambda: self.battery.voltage),
-            TocSpec("pm", "vbatMV", LOG_UINT16, lambda: self.battery.voltage * 1000.0),
+            TocSpec("pm", "vbat", f, lambda: self.battery_voltage),
+            TocSpec("pm", "vbatMV", LOG_UINT16, lambda: self.battery_voltage * 1000.0),
             TocSpec("pm", "batteryLevel", LOG_UINT8, lambda: 100.0 * self.battery.soc),
             TocSpec("pm", "state", LOG_INT8, self._pm_state),
             TocSpec("baro", "asl", f, lambda: self.baro_asl),
@@ -592,7 +593,8 @@ class SimulatedCrazyflie:
                 self.commander.high_level_idle(now)
             grams = self.params_physical.k_l * sum(w * w for w in rotor_speed) * 1000.0 / 9.81
             v = self.battery.step(motor_current_estimate(grams), 0.01)
-            world.set_battery_voltage(v, i)
+            if self._voltage_override is None:
+                world.set_battery_voltage(v, i)
         # 25 Hz: supervisor.
         if calibrated and now % 40 == 0:
             self.supervisor.update(now, self.commander.age_ms(now), any(r > 0 for r in self.motor_ratio),
@@ -642,7 +644,7 @@ class SimulatedCrazyflie:
         thrust_n = sp.thrust / 65535.0 * 4.0 * FIRMWARE_THRUST_MAX_N
         out = self.smc.update(self.uptime_ms / 1000.0, tuple(est.quaternion),
                               tuple(math.radians(float(g)) for g in self.gyro_dps), tuple(q_d), thrust_n,
-                              battery_voltage=self.battery.voltage)
+                              battery_voltage=self.battery_voltage)
         self._smc_duty = [float(d) for d in out.duty]
         self.control = ControlOutput(0, 0, 0, float(sp.thrust))
 
@@ -652,7 +654,7 @@ class SimulatedCrazyflie:
             duty = list(self._smc_duty) if allowed else [0.0, 0.0, 0.0, 0.0]
             self.motor_ratio = [round(d * 65535) for d in duty]
         else:
-            ratios = list(self.power.update(self.control, self.battery.voltage, motors_allowed=allowed))
+            ratios = list(self.power.update(self.control, self.battery_voltage, motors_allowed=allowed))
             self.motor_ratio = ratios
             duty = [r / 65535.0 for r in ratios]
         if self.faults.stuck_motor is not None:
@@ -678,6 +680,20 @@ class SimulatedCrazyflie:
     def set_battery_charge(self, soc: float) -> None:
         """Fault: set the battery's state of charge (0..1), e.g. 0.05 for a nearly empty one."""
         self.battery.set_state_of_charge(soc)
+
+    def set_battery_voltage_override(self, voltage: float | None) -> None:
+        """Fault/test: hold the battery at ``voltage`` [V] (motors and pm.vbat), below the LiPo
+        curve if wanted (the thesis's 2.5 V battery); None returns to the battery model."""
+        if voltage is not None and not (math.isfinite(voltage) and 0.0 < voltage <= 5.0):
+            raise ParameterError(f"battery voltage override must be within (0, 5] V, got {voltage!r}")
+        self._voltage_override = voltage
+        if voltage is not None:
+            self.world.set_battery_voltage(voltage, self.index)
+
+    @property
+    def battery_voltage(self) -> float:
+        """What pm.vbat reports [V]."""
+        return self.battery.voltage if self._voltage_override is None else self._voltage_override
 
     def set_stuck_motor(self, motor: int | None, duty: float = 0.0) -> None:
         """Fault: freeze motor 0..3 (M1..M4) at ``duty``; None clears it."""
