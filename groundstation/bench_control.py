@@ -249,9 +249,9 @@ def robustness(controller: str, battery_v: float = 2.5) -> dict:
     for label, plant, volts in (
             ("nominal", CRAZYFLIE_2_0_SIMULATED, None),
             ("perturbed", CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=3.0), battery_v)):
-        result, trace = run_ground_loop(0.0, target=(0.0, 0.0, z0), duration=14.0, settle_s=100.0,
-                                        plant=plant, controller=controller, reference=ref,
-                                        battery_compensated=False, battery_override_v=volts)
+        _, trace = run_ground_loop(0.0, target=(0.0, 0.0, z0), duration=14.0, settle_s=100.0,
+                                   plant=plant, controller=controller, reference=ref,
+                                   battery_compensated=False, battery_override_v=volts)
         out[label] = step_metrics(trace, t_step, z0, z1)
         z = np.array([row[3] for row in trace])
         out[label]["diverged"] = bool(not np.all(np.isfinite(z)) or z.max() > 3.0)
