@@ -314,12 +314,25 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
     if json_path:
         try:
             Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-            Path(json_path).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
+            Path(json_path).write_text(json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n",
+                                       encoding="utf-8")
         except OSError as exc:
             print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
             return 2
         print(f"  wrote {json_path}")
     return 0
+
+
+def _json_safe(value):
+    """Plain floats, and None where a figure does not exist (NaN is not JSON)."""
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_json_safe(v) for v in value]
+    if isinstance(value, bool | int | str) or value is None:
+        return value
+    f = float(value)
+    return f if math.isfinite(f) else None
 
 
 def _fmt(v: tuple[float, float, float]) -> str:

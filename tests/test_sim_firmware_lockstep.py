@@ -152,3 +152,16 @@ def test_onboard_attitude_smc_flies_level_when_selected_by_parameter():
     assert 8.0 < float(np.mean(rolls)) < 15.0
     fw.handle(encode(Port.PARAM, 2, struct.pack("<HB", ident, 1)))
     assert fw.controller_type == 1
+
+
+def test_battery_voltage_override_holds_the_motors_and_pm_vbat():
+    world, fw = booted(battery_compensated=False)
+    fw.set_battery_voltage_override(2.5)
+    fly(world, fw, 1.0, thrust=50000)
+    assert fw.battery_voltage == 2.5 and world.fleet.battery_voltage[0] == 2.5
+    assert world.state(0).position[2] < 0.05  # raw PWM at 2.5 V cannot lift 27 g (0.25 N at most)
+    fw.set_battery_voltage_override(None)
+    fly(world, fw, 1.0, thrust=50000)
+    assert world.state(0).position[2] > 0.2
+    with pytest.raises(ValueError, match="override"):
+        fw.set_battery_voltage_override(9.0)
