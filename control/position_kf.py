@@ -1,0 +1,436 @@
+"""Position / attitude-drift Kalman filter of the thesis's Ch. 5, (5.2)-(5.4) and Algorithm 2 (SPEC §4.3).
+
+State (5.2), 12 entries::
+
+    X = [x, y, z, vx, vy, vz, phi_b, theta_b, psi_b, wxb, wyb, wzb]
+
+position [m] and velocity [m/s] in the global (mocap) frame, the drift of the onboard attitude
+estimate [rad] (the true attitude is the commanded one *plus* the drift) and the gyro biases that
+make the drift grow [rad/s]. The model is the small-angle, yaw ≈ 0 linearisation, so it is linear
+in the state and this is a plain (not extended) Kalman filter.
+
+Process model (5.2)/(5.3), per step ``Ts`` taken from the timestamps, with ``g`` = GRAVITY::
+
+    x+  = x + Ts vx + Ts²/2 · s_θ g (θ_r + θ_b)      vx+ = vx + Ts s_θ g (θ_r + θ_b) + w_x
+    y+  = y + Ts vy + Ts²/2 · s_φ g (φ_r + φ_b)      vy+ = vy + Ts s_φ g (φ_r + φ_b) + w_y
+    z+  = z + Ts vz + Ts²/2 (T/m − g)                vz+ = vz + Ts (T/m − g)        + w_z
+    φ_b+ = φ_b + Ts ω_xb,  θ_b+ = θ_b + Ts ω_yb,  ψ_b+ = ψ_b + Ts ω_zb,  ω_·b+ = ω_·b + w_ωb·
+
+Decisions:
+
+* **[A-26] signs.** The thesis printed ``+g`` on both horizontal rows. For a right-handed ZYX frame
+  with yaw 0, ``ẍ ≈ g θ`` and ``ÿ ≈ −g φ``; the signs are the convention flags ``pitch_sign`` (s_θ)
+  and ``roll_sign`` (s_φ) with the right-handed defaults ``+1`` and ``−1``. The commands are the
+  right-handed radians the ground station computes (SPEC §4.2: φ_r = asin(−T_y/T),
+  θ_r = atan2(T_x, T_z)); a firmware sign flip belongs in the command conversion, not here.
+* **[A-27] thrust.** ``T`` in N and ``m`` in kg: the consistent rows above (no stray ``g`` in the
+  z-row, no stray ``1/2`` in the vz-row).
+* **Process noise (5.3).** ``w_x, w_y, w_z`` are modelled as a piecewise-constant unmodelled
+  acceleration of standard deviation ``accel_process_std`` held over the step, so they enter with
+  ``E = [Ts²/2; Ts]`` in the (position, velocity) rows. (5.2) prints only the velocity-row entry,
+  its leading term; the position-row entry keeps the covariance consistent with the input model.
+  ``w_ωb`` is a random walk: variance ``gyro_bias_walk_std² · Ts`` per step.
+* **Measurement (5.4).** ``y = C X + ν = [x, y, z, ψ_b] + ν``: the mocap position and yaw (the
+  desired yaw is 0, so the measured yaw *is* the yaw drift). The yaw innovation is wrapped to
+  (−π, π].
+* **Algorithm 2, corrected (SPEC §4.3).** Prediction from the *estimate*; gain
+  ``K = C Hᵀ S⁻¹`` with ``S = H C Hᵀ + R`` (C the covariance, H ≡ C_kf); the missing state update
+  ``X̂(k+1|k+1) = X̂(k+1|k) + K ỹ`` is done; covariance by the Joseph form
+  ``(I − K H) C (I − K H)ᵀ + K R Kᵀ``.
+* **Outlier gate (not in the thesis).** A measurement whose squared Mahalanobis distance
+  ``ỹᵀ S⁻¹ ỹ`` exceeds ``gate_chi2`` (default 30: χ²(4) tail probability ≈ 5·10⁻⁶) is rejected
+  and ``update`` returns False. After ``max_consecutive_rejects`` rejections in a row the filter is
+  reported unhealthy (it has probably lost track; re-initialise from mocap).
+* **Bad input.** Non-finite values, timestamps going backwards, a gap over ``max_gap_s`` or an
+  uninitialised filter are refused: the estimate is left unchanged and :meth:`PositionKf.state`
+  reports ``healthy=False`` with the reason. A refused *input* (NaN, time going backwards) is
+  transient: the next accepted call makes the filter healthy again. A *gap* makes the estimate
+  stale: every call is refused until :meth:`PositionKf.initialize` is called again. No NaN ever
+  reaches the state.
+* **Timing.** ``predict(t, ...)`` propagates from the filter time to ``t`` with the command held
+  (zero-order hold) over that interval. ``update(t, ...)`` at a ``t`` later than the filter time
+  first propagates to ``t`` with the last command given to ``predict`` (hover thrust ``m g`` and
+  zero angles before the first one).
+
+How the drift is used (not stated in the thesis; SPEC §4.3): send ``φ_r − φ̂_b``, ``θ_r − θ̂_b``,
+see :meth:`PositionKf.compensated_attitude_command`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from control.params import GRAVITY
+
+N_STATE = 12
+N_MEAS = 4
+
+IX_POS = slice(0, 3)
+IX_VEL = slice(3, 6)
+IX_ATT_BIAS = slice(6, 9)
+IX_GYRO_BIAS = slice(9, 12)
+
+
+@dataclass(frozen=True)
+class PositionKfNoise:
+    """Noise levels of Σ_kf (5.3) and R_kf (5.4); the thesis gives none (Appendices K and M absent).
+
+    * ``accel_process_std`` = 0.3 m/s² per axis: the unmodelled acceleration ``w_x, w_y, w_z``.
+      It covers the small-angle and yaw ≈ 0 approximations, drag (a few 0.01 m/s² at 1 m/s),
+      the lag of the onboard attitude loop behind the command (0.01 rad ≈ 0.1 m/s²) and part of the
+      thrust-map error (SPEC §4.2: up to ~8 % of g in z, which mostly shows up as a slow offset).
+      Smaller values trust the commands more and smooth velocity more; larger ones follow the mocap.
+    * ``gyro_bias_walk_std`` = 1e-3 rad/s/√s: random walk of ``ω_b`` (the drift rate of the onboard
+      attitude estimate). The onboard complementary filter ties roll/pitch to the accelerometer, so
+      the drift is slow; 1e-3 rad/s/√s lets the drift move by ~0.5° over a minute.
+    * ``mocap_position_std_m`` = 0.5 mm per axis: OptiTrack-class position noise ("mm-level",
+      SPEC §6 Appendix M.3).
+    * ``mocap_yaw_std_rad`` = 0.005 rad (0.3°): mocap rigid-body yaw noise for a small marker base.
+    """
+
+    accel_process_std: float = 0.3
+    """Std of the unmodelled acceleration w_x, w_y, w_z [m/s²] per axis (5.3)."""
+    gyro_bias_walk_std: float = 1e-3
+    """Random-walk density of the gyro biases ω_xb, ω_yb, ω_zb [rad/s/√s] (5.3)."""
+    mocap_position_std_m: float = 0.0005
+    """Mocap position noise [m] per axis, R_kf (5.4)."""
+    mocap_yaw_std_rad: float = 0.005
+    """Mocap yaw noise [rad], R_kf (5.4)."""
+
+    def __post_init__(self) -> None:
+        for name, value in asdict(self).items():
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"PositionKfNoise.{name} must be finite and > 0, got {value!r}")
+
+
+@dataclass(frozen=True)
+class PositionKfState:
+    """A snapshot of the filter: the estimate of (5.2), its covariance and its health."""
+
+    time: float
+    """Filter time [s] (the timestamp of the last accepted call); NaN before initialisation."""
+    position: tuple[float, float, float]
+    """x, y, z [m], global frame."""
+    velocity: tuple[float, float, float]
+    """vx, vy, vz [m/s], global frame."""
+    attitude_bias: tuple[float, float, float]
+    """Drift (φ_b, θ_b, ψ_b) [rad]: true attitude = command + drift (5.2)."""
+    gyro_bias: tuple[float, float, float]
+    """Gyro biases (ω_xb, ω_yb, ω_zb) [rad/s] (5.2)."""
+    covariance: np.ndarray
+    """12x12 covariance C of the state error (read-only copy)."""
+    healthy: bool
+    """False if the last call was refused or the filter needs re-initialisation."""
+    reason: str
+    """Why the filter is unhealthy (or a note on the last call); "" when all is well."""
+
+    def as_dict(self) -> dict[str, object]:
+        """The fields as a plain dict (the covariance as nested lists)."""
+        d = {k: getattr(self, k) for k in self.__dataclass_fields__}
+        d["covariance"] = self.covariance.tolist()
+        return d
+
+
+def wrap_angle(a: float) -> float:
+    """Wrap an angle [rad] to (−π, π]."""
+    w = math.remainder(a, 2.0 * math.pi)
+    return math.pi if w == -math.pi else w
+
+
+def _finite(*values: float) -> bool:
+    return all(math.isfinite(v) for v in values)
+
+
+class PositionKf:
+    """The linear position/drift Kalman filter (5.2)-(5.4), Algorithm 2 with the SPEC's fixes.
+
+    Usage at each mocap frame ``t_k``: ``predict(t_k, φ_r, θ_r, T)`` with the command held since
+    the previous frame, then ``update(t_k, position, yaw)``.
+    """
+
+    def __init__(
+        self,
+        mass_kg: float,
+        noise: PositionKfNoise = PositionKfNoise(),  # frozen, so a shared default is safe
+        roll_sign: float = -1.0,
+        pitch_sign: float = +1.0,
+        *,
+        gravity: float = GRAVITY,
+        gate_chi2: float = 30.0,
+        max_gap_s: float = 0.5,
+        max_consecutive_rejects: int = 50,
+    ) -> None:
+        if not (math.isfinite(mass_kg) and mass_kg > 0.0):
+            raise ValueError(f"mass_kg must be finite and > 0, got {mass_kg!r}")
+        if roll_sign not in (-1.0, 1.0) or pitch_sign not in (-1.0, 1.0):
+            raise ValueError("roll_sign and pitch_sign must be +1 or -1 [A-26]")
+        if not (math.isfinite(gate_chi2) and gate_chi2 > 0.0):
+            raise ValueError("gate_chi2 must be finite and > 0")
+        if not (math.isfinite(max_gap_s) and max_gap_s > 0.0):
+            raise ValueError("max_gap_s must be finite and > 0")
+        if max_consecutive_rejects < 1:
+            raise ValueError("max_consecutive_rejects must be >= 1")
+        self.mass = float(mass_kg)
+        self.noise = noise
+        self.roll_sign = float(roll_sign)
+        self.pitch_sign = float(pitch_sign)
+        self.g = float(gravity)
+        self.gate_chi2 = float(gate_chi2)
+        self.max_gap_s = float(max_gap_s)
+        self.max_consecutive_rejects = int(max_consecutive_rejects)
+
+        # Measurement matrix C_kf = H (5.4) and R_kf.
+        self.H = np.zeros((N_MEAS, N_STATE))
+        self.H[0:3, IX_POS] = np.eye(3)
+        self.H[3, 8] = 1.0
+        self.R = np.diag([noise.mocap_position_std_m**2] * 3 + [noise.mocap_yaw_std_rad**2])
+
+        self._x = np.zeros(N_STATE)
+        self._P = np.eye(N_STATE)
+        self._t = math.nan
+        self._initialized = False
+        self._stale = False
+        self._healthy = False
+        self._reason = "not initialised"
+        self._rejects = 0
+        self._u = (0.0, 0.0, self.mass * self.g)
+        self.last_nis: float = math.nan
+        """Squared Mahalanobis distance (NIS) of the last measurement offered to :meth:`update`."""
+
+    # ------------------------------------------------------------------ set-up
+    def default_covariance(self) -> np.ndarray:
+        """Initial covariance C(0|0) when none is given (the thesis gives none).
+
+        Position: the mocap noise (the first fix); velocity 0.1 m/s (typically started at rest);
+        roll/pitch drift 0.05 rad (3°, a badly levelled estimator); yaw drift 0.1 rad; gyro biases
+        0.01 rad/s.
+        """
+        sp = self.noise.mocap_position_std_m
+        return np.diag([sp**2] * 3 + [0.1**2] * 3 + [0.05**2] * 2 + [0.1**2] + [0.01**2] * 3)
+
+    def initialize(
+        self,
+        t: float,
+        position: Sequence[float],
+        velocity: Sequence[float] = (0.0, 0.0, 0.0),
+        covariance: np.ndarray | None = None,
+    ) -> None:
+        """Set X̂(0|0) = μ_kf0 (Algorithm 2; drift and biases 0) and C(0|0) at time ``t`` [s].
+
+        Raises ValueError on non-finite or mis-shaped input (this is set-up, not a stream).
+        """
+        p = np.asarray(position, dtype=float).reshape(-1)
+        v = np.asarray(velocity, dtype=float).reshape(-1)
+        if p.shape != (3,) or v.shape != (3,):
+            raise ValueError("position and velocity must have 3 entries")
+        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            raise ValueError("initialize: non-finite time, position or velocity")
+        if covariance is None:
+            P = self.default_covariance()
+        else:
+            P = np.array(covariance, dtype=float)
+            if P.shape != (N_STATE, N_STATE) or not np.all(np.isfinite(P)):
+                raise ValueError("covariance must be a finite 12x12 matrix")
+            P = 0.5 * (P + P.T)
+            if np.min(np.linalg.eigvalsh(P)) < 0.0:
+                raise ValueError("covariance must be positive semi-definite")
+        self._x = np.zeros(N_STATE)
+        self._x[IX_POS] = p
+        self._x[IX_VEL] = v
+        self._P = P
+        self._t = float(t)
+        self._initialized = True
+        self._stale = False
+        self._rejects = 0
+        self._u = (0.0, 0.0, self.mass * self.g)
+        self._set_ok("")
+
+    # ------------------------------------------------------------------ model (5.2)/(5.3)
+    def model(self, Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """A_kf, B_kf and Q = E Σ_kf Eᵀ of (5.3) for a step ``Ts`` [s].
+
+        ``u = [φ_r, θ_r, T_th, g]`` (5.3). The drift enters through the same columns as the command,
+        i.e. the model acts on φ_r + φ_b and θ_r + θ_b (5.2).
+        """
+        g, h2 = self.g, 0.5 * Ts * Ts
+        A = np.eye(N_STATE)
+        for i in range(3):
+            A[i, 3 + i] = Ts  # position += Ts v
+            A[6 + i, 9 + i] = Ts  # drift += Ts ω_b
+        # x-row ↔ θ_b (index 7), y-row ↔ φ_b (index 6) [R]/[A-26].
+        A[0, 7] = h2 * self.pitch_sign * g
+        A[3, 7] = Ts * self.pitch_sign * g
+        A[1, 6] = h2 * self.roll_sign * g
+        A[4, 6] = Ts * self.roll_sign * g
+
+        B = np.zeros((N_STATE, 4))
+        B[0, 1] = h2 * self.pitch_sign * g
+        B[3, 1] = Ts * self.pitch_sign * g
+        B[1, 0] = h2 * self.roll_sign * g
+        B[4, 0] = Ts * self.roll_sign * g
+        B[2, 2] = h2 / self.mass  # [A-27]
+        B[5, 2] = Ts / self.mass
+        B[2, 3] = -h2
+        B[5, 3] = -Ts
+
+        E = np.zeros((N_STATE, 6))
+        for i in range(3):
+            E[i, i] = h2
+            E[3 + i, i] = Ts
+            E[9 + i, 3 + i] = 1.0
+        sig_w = np.diag(
+            [self.noise.accel_process_std**2] * 3 + [self.noise.gyro_bias_walk_std**2 * Ts] * 3
+        )
+        return A, B, E @ sig_w @ E.T
+
+    # ------------------------------------------------------------------ health helpers
+    def _set_ok(self, note: str) -> None:
+        self._healthy = True
+        self._reason = note
+
+    def _refuse(self, reason: str) -> None:
+        self._healthy = False
+        self._reason = reason
+
+    def _check_time(self, t: float, what: str) -> float | None:
+        """Ts = t − t_filter, or None (and the filter marked unhealthy) if the call is refused."""
+        if not self._initialized:
+            self._refuse(f"{what}: not initialised")
+            return None
+        if self._stale:
+            self._refuse(f"{what}: stale after a gap; re-initialise")
+            return None
+        if not math.isfinite(t):
+            self._refuse(f"{what}: non-finite timestamp")
+            return None
+        Ts = t - self._t
+        if Ts < 0.0:
+            self._refuse(f"{what}: timestamp {t:.6f} before filter time {self._t:.6f}")
+            return None
+        if Ts > self.max_gap_s:
+            self._stale = True
+            self._refuse(f"{what}: gap of {Ts:.3f} s > {self.max_gap_s:.3f} s; re-initialise")
+            return None
+        return Ts
+
+    def _propagate(self, Ts: float, u: tuple[float, float, float]) -> bool:
+        if Ts == 0.0:
+            return True
+        A, B, Q = self.model(Ts)
+        uk = np.array([u[0], u[1], u[2], self.g])
+        x = A @ self._x + B @ uk  # X̂(k+1|k) from X̂(k|k) (SPEC fix of Algorithm 2)
+        P = A @ self._P @ A.T + Q
+        P = 0.5 * (P + P.T)
+        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+            self._refuse("predict: numerical failure")
+            return False
+        self._x, self._P = x, P
+        return True
+
+    # ------------------------------------------------------------------ Algorithm 2
+    def predict(self, t: float, roll_cmd_rad: float, pitch_cmd_rad: float, thrust_n: float) -> None:
+        """Time update of Algorithm 2 with (5.2)/(5.3) from the filter time to ``t`` [s].
+
+        ``roll_cmd_rad``, ``pitch_cmd_rad`` are the right-handed commands φ_r, θ_r [rad] and
+        ``thrust_n`` the total thrust T_th [N] held over the interval; the drift states offset the
+        angles. Refused (state unchanged, ``healthy=False``) on bad input.
+        """
+        if not _finite(roll_cmd_rad, pitch_cmd_rad, thrust_n):
+            self._refuse("predict: non-finite command")
+            return
+        Ts = self._check_time(t, "predict")
+        if Ts is None:
+            return
+        u = (float(roll_cmd_rad), float(pitch_cmd_rad), float(thrust_n))
+        if not self._propagate(Ts, u):
+            return
+        self._u = u
+        self._t = float(t)
+        self._set_ok("")
+
+    def update(self, t: float, position: Sequence[float], yaw_rad: float) -> bool:
+        """Measurement update of Algorithm 2 with (5.4): mocap position [m] and yaw [rad] at ``t``.
+
+        Returns True if the measurement was used; False if refused (bad input) or gated out.
+        """
+        p = np.asarray(position, dtype=float).reshape(-1)
+        if p.shape != (3,):
+            self._refuse("update: position must have 3 entries")
+            return False
+        if not (np.all(np.isfinite(p)) and math.isfinite(yaw_rad)):
+            self._refuse("update: non-finite measurement")
+            return False
+        Ts = self._check_time(t, "update")
+        if Ts is None:
+            return False
+        x_pred, P_pred = self._x.copy(), self._P.copy()
+        if not self._propagate(Ts, self._u):
+            return False
+
+        H, R = self.H, self.R
+        y = np.concatenate([p, [yaw_rad]])
+        innov = y - H @ self._x
+        innov[3] = wrap_angle(float(innov[3]))
+        S = H @ self._P @ H.T + R
+        try:
+            S_inv = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            self._x, self._P = x_pred, P_pred
+            self._refuse("update: singular innovation covariance")
+            return False
+        nis = float(innov @ S_inv @ innov)
+        self.last_nis = nis
+        self._t = float(t)
+        if not math.isfinite(nis) or nis > self.gate_chi2:
+            self._rejects += 1
+            msg = f"update: outlier rejected (NIS {nis:.3g} > {self.gate_chi2:g})"
+            if self._rejects >= self.max_consecutive_rejects:
+                self._refuse(f"{msg}; {self._rejects} in a row, re-initialise")
+            else:
+                self._set_ok(msg)
+            return False
+
+        K = self._P @ H.T @ S_inv  # K = C Hᵀ S⁻¹ (SPEC fix of Algorithm 2)
+        x_new = self._x + K @ innov  # the state update missing in Algorithm 2
+        IKH = np.eye(N_STATE) - K @ H
+        P_new = IKH @ self._P @ IKH.T + K @ R @ K.T  # Joseph form
+        P_new = 0.5 * (P_new + P_new.T)
+        if not (np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new))):
+            self._x, self._P = x_pred, P_pred
+            self._refuse("update: numerical failure")
+            return False
+        x_new[8] = wrap_angle(float(x_new[8]))
+        self._x, self._P = x_new, P_new
+        self._rejects = 0
+        self._set_ok("")
+        return True
+
+    # ------------------------------------------------------------------ outputs
+    def compensated_attitude_command(self, roll_cmd_rad: float, pitch_cmd_rad: float) -> tuple[float, float]:
+        """(φ_r − φ̂_b, θ_r − θ̂_b): the command that makes the true attitude the desired one (SPEC §4.3)."""
+        return (roll_cmd_rad - float(self._x[6]), pitch_cmd_rad - float(self._x[7]))
+
+    def state(self) -> PositionKfState:
+        """A frozen snapshot of the estimate, its 12x12 covariance and the health flag."""
+        P = self._P.copy()
+        P.setflags(write=False)
+        x = self._x
+
+        def t3(sl: slice) -> tuple[float, float, float]:
+            a, b, c = (float(v) for v in x[sl])
+            return (a, b, c)
+
+        return PositionKfState(
+            time=self._t,
+            position=t3(IX_POS),
+            velocity=t3(IX_VEL),
+            attitude_bias=t3(IX_ATT_BIAS),
+            gyro_bias=t3(IX_GYRO_BIAS),
+            covariance=P,
+            healthy=self._healthy,
+            reason=self._reason,
+        )
