@@ -150,6 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     bctl = bench_sub.add_parser("control", help="the thesis's control results in the lockstep simulator")
     bctl.add_argument("--quick", action="store_true", help="shorter runs (for a smoke test)")
     bctl.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    best = bench_sub.add_parser("estimation", help="the thesis's filter test (ESEKF, KF) and the "
+                                                   "alternatives, in the lockstep simulator")
+    best.add_argument("--seeds", type=int, default=4, help="number of seeds (default 4)")
+    best.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -192,6 +196,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.bench_control import run_bench_control
 
             return run_bench_control(json_path=args.json, quick=args.quick)
+        if args.command == "bench" and args.bench == "estimation":
+            from groundstation.bench_estimation import run_bench_estimation
+
+            if not 1 <= args.seeds <= 50:
+                parser.error(f"--seeds must be within 1..50, got {args.seeds}")
+            return run_bench_estimation(json_path=args.json, seeds=args.seeds)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 
