@@ -63,11 +63,82 @@ _DEG = math.pi / 180.0
 _MICRO_G = 1e-6 * GRAVITY
 
 #: Indices of the deviation blocks (4.18).
+def _qmul(a: FloatArray, b: FloatArray) -> FloatArray:
+    """Hamilton product of two single quaternions on floats (the same formula as
+    control.quaternion.multiply, without its broadcasting overhead)."""
+    a0, a1, a2, a3 = float(a[0]), float(a[1]), float(a[2]), float(a[3])
+    b0, b1, b2, b3 = float(b[0]), float(b[1]), float(b[2]), float(b[3])
+    return np.array((a0 * b0 - a1 * b1 - a2 * b2 - a3 * b3, a0 * b1 + a1 * b0 + a2 * b3 - a3 * b2,
+                     a0 * b2 - a1 * b3 + a2 * b0 + a3 * b1, a0 * b3 + a1 * b2 - a2 * b1 + a3 * b0))
+
+
+def _qexp(phi: FloatArray) -> FloatArray:
+    """Exp of a rotation vector (SPEC §0.2), single vector on floats."""
+    x, y, z = float(phi[0]), float(phi[1]), float(phi[2])
+    angle = math.sqrt(x * x + y * y + z * z)
+    if angle < 1e-6:
+        k = 0.5 - angle * angle / 48.0
+        c = math.cos(0.5 * angle)
+    else:
+        k = math.sin(0.5 * angle) / angle
+        c = math.cos(0.5 * angle)
+    return np.array((c, k * x, k * y, k * z))
+
+
+def _qnormalize(q: FloatArray) -> FloatArray:
+    return q / math.sqrt(float(q @ q))
+
+
+def _qrotmat(q: FloatArray) -> FloatArray:
+    w, x, y, z = float(q[0]), float(q[1]), float(q[2]), float(q[3])
+    return np.array(((w * w + x * x - y * y - z * z, 2 * (x * y - w * z), 2 * (x * z + w * y)),
+                     (2 * (x * y + w * z), w * w - x * x + y * y - z * z, 2 * (y * z - w * x)),
+                     (2 * (x * z - w * y), 2 * (y * z + w * x), w * w - x * x - y * y + z * z)))
+
+
+def _skew(v: FloatArray) -> FloatArray:
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    return np.array(((0.0, -z, y), (z, 0.0, -x), (-y, x, 0.0)))
+
+
+def _mahalanobis3(S: FloatArray, r: FloatArray) -> float:
+    """rᵀ S⁻¹ r for a symmetric positive-definite 3x3 S, by cofactors on floats."""
+    a, b, c = float(S[0, 0]), float(S[0, 1]), float(S[0, 2])
+    d, e, f = float(S[1, 1]), float(S[1, 2]), float(S[2, 2])
+    x, y, z = float(r[0]), float(r[1]), float(r[2])
+    c00, c01, c02 = d * f - e * e, c * e - b * f, b * e - c * d
+    c11, c12, c22 = a * f - c * c, b * c - a * e, a * d - b * b
+    det = a * c00 + b * c01 + c * c02
+    if not det > 0.0:
+        return math.inf
+    return (x * (c00 * x + c01 * y + c02 * z) + y * (c01 * x + c11 * y + c12 * z)
+            + z * (c02 * x + c12 * y + c22 * z)) / det
+
+
+def _qlog_rel(q: FloatArray, qm: FloatArray) -> FloatArray:
+    """Log(q* ⊗ qm) on floats: the rotation vector taking q to qm, shortest (sign-free)."""
+    w0, x0, y0, z0 = float(q[0]), -float(q[1]), -float(q[2]), -float(q[3])
+    b0, b1, b2, b3 = float(qm[0]), float(qm[1]), float(qm[2]), float(qm[3])
+    w = w0 * b0 - x0 * b1 - y0 * b2 - z0 * b3
+    x = w0 * b1 + x0 * b0 + y0 * b3 - z0 * b2
+    y = w0 * b2 - x0 * b3 + y0 * b0 + z0 * b1
+    z = w0 * b3 + x0 * b2 - y0 * b1 + z0 * b0
+    if w < 0.0:
+        w, x, y, z = -w, -x, -y, -z
+    s = math.sqrt(x * x + y * y + z * z)
+    k = 2.0 / max(w, 1e-06) if s < 1e-06 else 2.0 * math.atan2(s, w) / s
+    return np.array((k * x, k * y, k * z))
+
+
 P_IDX = slice(0, 3)
 V_IDX = slice(3, 6)
 TH_IDX = slice(6, 9)
 AB_IDX = slice(9, 12)
 WB_IDX = slice(12, 15)
+_I3 = np.eye(3)
+_DIAG = np.diag_indices(15)
+_POS_SEL = np.arange(0, 3)
+_POSE_SEL = np.array([0, 1, 2, 6, 7, 8])
 
 #: chi-square 99.9 % quantile for 3 degrees of freedom (the default gate of both measurement blocks).
 CHI2_3DOF_999 = 16.266
@@ -158,7 +229,9 @@ def _vec(x: ArrayLike, n: int) -> FloatArray | None:
         a = np.asarray(x, dtype=np.float64).reshape(-1)
     except (TypeError, ValueError):
         return None
-    if a.shape != (n,) or not np.all(np.isfinite(a)):
+    # One reduction instead of a boolean array: the sum is finite iff every entry is (a NaN or an
+    # infinity makes it NaN or infinite; so does an overflow, which is just as unusable).
+    if a.shape != (n,) or not math.isfinite(float(a.sum())):
         return None
     return a
 
@@ -345,24 +418,25 @@ class Esekf:
         """Nominal (4.17) and covariance (4.19)-(4.20b) from snapshot ``s`` to time ``t``."""
         t0, p, v, q, ab, wb, C = s
         Ts = t - t0
-        R = quat.to_rotation_matrix(q)
+        R = _qrotmat(q)
         a_b = a_m - ab                      # bias-corrected accelerometer (Table 4.2)
         a_G = R @ a_b                       # R_GBn (a_m - a_bn)
         if self.specific_force_model:
-            a_G = a_G - np.array([0.0, 0.0, self.gravity])   # [A-19]
+            a_G[2] -= self.gravity          # [A-19]
         phi = (w_m - wb) * Ts               # (ω_m - ω_bn) Ts
-        dq = quat.from_rotation_vector(phi)
-        q_new = quat.normalize(quat.multiply(q, dq))                   # (4.17) attitude
+        dq = _qexp(phi)
+        q_new = _qnormalize(_qmul(q, dq))                              # (4.17) attitude
         p_new = p + Ts * v + (0.5 * Ts * Ts) * a_G                     # (4.17) position
         v_new = v + Ts * a_G                                           # (4.17) velocity
         # (4.19a) with [A-23]: attitude row R{(ω_m - ω_bn) Ts}ᵀ and -Ts I.
         F = np.eye(15)
-        F[P_IDX, V_IDX] = Ts * np.eye(3)
-        F[V_IDX, TH_IDX] = -Ts * (R @ quat.skew(a_b))
+        F[P_IDX, V_IDX] = Ts * _I3
+        F[V_IDX, TH_IDX] = -Ts * (R @ _skew(a_b))
         F[V_IDX, AB_IDX] = -Ts * R
-        F[TH_IDX, TH_IDX] = quat.to_rotation_matrix(dq).T
-        F[TH_IDX, WB_IDX] = -Ts * np.eye(3)
-        C_new = F @ C @ F.T + np.diag(Ts * self._psd)                 # (4.20b), Q of [A-24]
+        F[TH_IDX, TH_IDX] = _qrotmat(dq).T
+        F[TH_IDX, WB_IDX] = -Ts * _I3
+        C_new = F @ C @ F.T
+        C_new[_DIAG] += Ts * self._psd                                 # (4.20b), Q of [A-24]
         C_new = 0.5 * (C_new + C_new.T)
         return (t, p_new, v_new, q_new, ab, wb, C_new)
 
@@ -437,35 +511,35 @@ class Esekf:
         s = self._snap
         assert s is not None
         _, p, _, q, _, _, C = s
+        # H selects rows of the deviation ((4.21): ∂y_p/∂δP = I, ∂δθ_m/∂δθ = I), so H C = C[sel]
+        # and H C Hᵀ = C[sel, sel]; written as selections instead of products with H.
         if event[0] == "pos":
             _, _, y, sd = event
-            H = np.zeros((3, 15))
-            H[:, P_IDX] = np.eye(3)                 # (4.21): ∂y_p/∂δP = I
+            sel = _POS_SEL
             r = y - p                               # (4.22)
             Rm = np.diag(sd ** 2)
-            S = H @ C @ H.T + Rm                    # (4.23)
-            if float(r @ np.linalg.solve(S, r)) > self.gating_chi2_position:
+            S = C[np.ix_(sel, sel)] + Rm            # (4.23)
+            if _mahalanobis3(S, r) > self.gating_chi2_position:
                 if not self._replaying:
                     self._counts["gated_position"] += 1
                 return False
         else:
             _, _, y, qm, sp, sa = event
-            H = np.zeros((6, 15))
-            H[0:3, P_IDX] = np.eye(3)
-            H[3:6, TH_IDX] = np.eye(3)              # q_m ≈ q_n ⊗ Exp(δθ) → ∂δθ_m/∂δθ = I
-            dth = quat.to_rotation_vector(quat.multiply(quat.conjugate(q), qm))
+            sel = _POSE_SEL                         # q_m ≈ q_n ⊗ Exp(δθ) → ∂δθ_m/∂δθ = I
+            dth = _qlog_rel(q, qm)
             r = np.concatenate((y - p, dth))
             Rm = np.diag(np.concatenate((sp ** 2, sa ** 2)))
-            S = H @ C @ H.T + Rm
-            ok_p = float(r[:3] @ np.linalg.solve(S[:3, :3], r[:3])) <= self.gating_chi2_position
-            ok_a = float(r[3:] @ np.linalg.solve(S[3:, 3:], r[3:])) <= self.gating_chi2_attitude
+            S = C[np.ix_(sel, sel)] + Rm
+            ok_p = _mahalanobis3(S[:3, :3], r[:3]) <= self.gating_chi2_position
+            ok_a = _mahalanobis3(S[3:, 3:], r[3:]) <= self.gating_chi2_attitude
             if not (ok_p and ok_a):
                 if not self._replaying:
                     self._counts["gated_position" if not ok_p else "gated_attitude"] += 1
                 return False
-        K = np.linalg.solve(S, H @ C).T            # (4.24): K = C Hᵀ S⁻¹ (S, C symmetric)
+        K = np.linalg.solve(S, C[sel, :]).T        # (4.24): K = C Hᵀ S⁻¹ (S, C symmetric)
         dx = K @ r                                  # (4.25)
-        A = np.eye(15) - K @ H
+        A = np.eye(15)
+        A[:, sel] -= K                              # I - K H
         C_new = A @ C @ A.T + K @ Rm @ K.T          # (4.26) Joseph form
         C_new = 0.5 * (C_new + C_new.T)
         try:
@@ -487,7 +561,7 @@ class Esekf:
     def _inject(s: _Snapshot, dx: FloatArray, C: FloatArray) -> _Snapshot:
         """Injection (4.27) ``X_n ⊕ X_δ`` ([A-25] step 5) and reset (4.28) (no reset Jacobian)."""
         t, p, v, q, ab, wb, _ = s
-        q_new = quat.normalize(quat.multiply(q, quat.from_rotation_vector(dx[TH_IDX])))
+        q_new = _qnormalize(_qmul(q, _qexp(dx[TH_IDX])))
         return (t, p + dx[P_IDX], v + dx[V_IDX], q_new, ab + dx[AB_IDX], wb + dx[WB_IDX], C)
 
     # ------------------------------------------------------------------ bookkeeping
