@@ -139,6 +139,8 @@ _I3 = np.eye(3)
 _DIAG = np.diag_indices(15)
 _POS_SEL = np.arange(0, 3)
 _POSE_SEL = np.array([0, 1, 2, 6, 7, 8])
+_POS_IX = np.ix_(_POS_SEL, _POS_SEL)
+_POSE_IX = np.ix_(_POSE_SEL, _POSE_SEL)
 
 #: chi-square 99.9 % quantile for 3 degrees of freedom (the default gate of both measurement blocks).
 CHI2_3DOF_999 = 16.266
@@ -406,7 +408,7 @@ class Esekf:
         self._counts["imu_samples"] += 1
         self._record(("imu", t, w, a))
         new = self._propagate(s, t, w, a)
-        if not (np.all(np.isfinite(new[6])) and np.all(np.isfinite(new[1]))):
+        if not (math.isfinite(float(new[6].sum())) and math.isfinite(float(new[1].sum()))):
             # cannot happen with finite input and a bounded dt; guard against NaN propagation anyway
             self._log.pop()
             self._fault("non-finite state after prediction; sample refused")
@@ -466,9 +468,9 @@ class Esekf:
             _std(std_att, self.noise.attitude_std)
         qm = _vec(quaternion, 4)
         if (y is None or qm is None or sp is None or sa is None or not _finite_time(t)
-                or np.linalg.norm(qm) < 1e-6):
+                or float(qm @ qm) < 1e-12):
             return self._refuse_meas("refused non-finite or mis-shaped pose measurement")
-        return self._measure(("pose", float(t), y, quat.normalize(qm), sp, sa))
+        return self._measure(("pose", float(t), y, _qnormalize(qm), sp, sa))
 
     def _measure(self, event: tuple[Any, ...]) -> bool:
         """Apply a measurement event in time order, replaying later events if it is late."""
@@ -518,7 +520,7 @@ class Esekf:
             sel = _POS_SEL
             r = y - p                               # (4.22)
             Rm = np.diag(sd ** 2)
-            S = C[np.ix_(sel, sel)] + Rm            # (4.23)
+            S = C[_POS_IX] + Rm                     # (4.23)
             if _mahalanobis3(S, r) > self.gating_chi2_position:
                 if not self._replaying:
                     self._counts["gated_position"] += 1
@@ -529,7 +531,7 @@ class Esekf:
             dth = _qlog_rel(q, qm)
             r = np.concatenate((y - p, dth))
             Rm = np.diag(np.concatenate((sp ** 2, sa ** 2)))
-            S = C[np.ix_(sel, sel)] + Rm
+            S = C[_POSE_IX] + Rm
             ok_p = _mahalanobis3(S[:3, :3], r[:3]) <= self.gating_chi2_position
             ok_a = _mahalanobis3(S[3:, 3:], r[3:]) <= self.gating_chi2_attitude
             if not (ok_p and ok_a):
@@ -540,11 +542,11 @@ class Esekf:
         dx = K @ r                                  # (4.25)
         A = np.eye(15)
         A[:, sel] -= K                              # I - K H
-        C_new = A @ C @ A.T + K @ Rm @ K.T          # (4.26) Joseph form
+        C_new = A @ C @ A.T + (K * np.diag(Rm)) @ K.T   # (4.26) Joseph form (Rm is diagonal)
         C_new = 0.5 * (C_new + C_new.T)
         try:
             np.linalg.cholesky(C_new)
-            ok = bool(np.all(np.isfinite(dx)))
+            ok = math.isfinite(float(dx.sum()))
         except np.linalg.LinAlgError:
             ok = False
         if not ok:
