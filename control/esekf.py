@@ -144,6 +144,8 @@ _POSE_IX = np.ix_(_POSE_SEL, _POSE_SEL)
 
 #: chi-square 99.9 % quantile for 3 degrees of freedom (the default gate of both measurement blocks).
 CHI2_3DOF_999 = 16.266
+CHI2_1DOF_999 = 10.828
+"""99.9 % point of the chi-square distribution with 1 degree of freedom (barometer gate)."""
 
 
 @dataclass(frozen=True)
@@ -287,6 +289,7 @@ class Esekf:
         self.history_s = float(history_s)
         self.gravity = float(gravity)
         self._psd = self.noise.process_psd()
+        self._F = np.eye(15)
         self._initialized = False
         self._healthy = False
         self._reason = "not initialised"
@@ -298,7 +301,8 @@ class Esekf:
         self._replaying = False
         self._counts = dict.fromkeys(
             ("imu_samples", "imu_refused", "imu_gaps", "meas_accepted", "meas_refused",
-             "gated_position", "gated_attitude", "late_applied", "late_dropped", "not_pd"), 0)
+             "gated_position", "gated_attitude", "gated_baro", "gated_mag", "late_applied",
+             "late_dropped", "not_pd"), 0)
 
     # ------------------------------------------------------------------ initialisation / access
     def initialize(
@@ -430,16 +434,16 @@ class Esekf:
         q_new = _qnormalize(_qmul(q, dq))                              # (4.17) attitude
         p_new = p + Ts * v + (0.5 * Ts * Ts) * a_G                     # (4.17) position
         v_new = v + Ts * a_G                                           # (4.17) velocity
-        # (4.19a) with [A-23]: attitude row R{(ω_m - ω_bn) Ts}ᵀ and -Ts I.
-        F = np.eye(15)
+        # (4.19a) with [A-23]: attitude row R{(ω_m - ω_bn) Ts}ᵀ and -Ts I. F lives in a buffer whose
+        # identity and zero blocks never change; only the state-dependent blocks are written.
+        F = self._F
         F[P_IDX, V_IDX] = Ts * _I3
         F[V_IDX, TH_IDX] = -Ts * (R @ _skew(a_b))
         F[V_IDX, AB_IDX] = -Ts * R
         F[TH_IDX, TH_IDX] = _qrotmat(dq).T
         F[TH_IDX, WB_IDX] = -Ts * _I3
-        C_new = F @ C @ F.T
+        C_new = F @ C @ F.T   # symmetric to rounding; the updates re-symmetrise
         C_new[_DIAG] += Ts * self._psd                                 # (4.20b), Q of [A-24]
-        C_new = 0.5 * (C_new + C_new.T)
         return (t, p_new, v_new, q_new, ab, wb, C_new)
 
     # ------------------------------------------------------------------ updates
@@ -471,6 +475,63 @@ class Esekf:
                 or float(qm @ qm) < 1e-12):
             return self._refuse_meas("refused non-finite or mis-shaped pose measurement")
         return self._measure(("pose", float(t), y, _qnormalize(qm), sp, sa))
+
+    def update_barometer(self, t: float, altitude_m: float, std: float = 0.1,
+                         offset_m: float = 0.0) -> bool:
+        """Barometer update (4.5): ``y_bar = z_G + offset`` [m] (``offset`` maps the sensor's
+        above-sea-level altitude to the world frame), std [m]. 1-dof Mahalanobis gate."""
+        self._require()
+        try:
+            values = (float(t), float(altitude_m), float(std), float(offset_m))
+        except (TypeError, ValueError):
+            values = (math.nan,) * 4
+        if not all(math.isfinite(v) for v in values) or values[2] <= 0.0:
+            return self._refuse_meas("refused non-finite barometer measurement")
+        return self._measure(("baro", values[0], values[1], values[2], values[3]))
+
+    def update_magnetometer(self, t: float, field_body: ArrayLike, field_world: ArrayLike,
+                            std: float = 0.05) -> bool:
+        """Magnetometer update (4.3) with [A-22]'s transpose: ``y_m = R{q}ᵀ B_G``, in any consistent
+        unit (e.g. normalised); ``std`` per axis in that unit. 3-dof Mahalanobis gate."""
+        self._require()
+        y, b = _vec(field_body, 3), _vec(field_world, 3)
+        if y is None or b is None or not _finite_time(t) or not (math.isfinite(std) and std > 0.0):
+            return self._refuse_meas("refused non-finite magnetometer measurement")
+        return self._measure(("mag", float(t), y, b, float(std)))
+
+    def _apply_general(self, H: FloatArray, r: FloatArray, Rm: FloatArray, gate: float,
+                       counter: str) -> bool:
+        """(4.21)-(4.28) for a general measurement Jacobian ``H`` (barometer, magnetometer)."""
+        s = self._snap
+        assert s is not None
+        C = s[6]
+        S = H @ C @ H.T + Rm
+        try:
+            Sinv = np.linalg.inv(S)
+        except np.linalg.LinAlgError:
+            return self._refuse_meas("singular innovation covariance")
+        if float(r @ Sinv @ r) > gate:
+            if not self._replaying:
+                self._counts[counter] += 1
+            return False
+        K = C @ H.T @ Sinv
+        A = np.eye(15) - K @ H
+        C_new = A @ C @ A.T + K @ Rm @ K.T
+        C_new = 0.5 * (C_new + C_new.T)
+        dx = K @ r
+        try:
+            np.linalg.cholesky(C_new)
+        except np.linalg.LinAlgError:
+            self._counts["not_pd"] += 1
+            self._fault("covariance lost positive definiteness in an update; update rolled back")
+            return False
+        if not math.isfinite(float(dx.sum())):
+            return self._refuse_meas("non-finite correction")
+        self._snap = self._inject(s, dx, C_new)
+        if not self._replaying:
+            self._counts["meas_accepted"] += 1
+            self._healthy = True
+        return True
 
     def _measure(self, event: tuple[Any, ...]) -> bool:
         """Apply a measurement event in time order, replaying later events if it is late."""
@@ -513,6 +574,19 @@ class Esekf:
         s = self._snap
         assert s is not None
         _, p, _, q, _, _, C = s
+        if event[0] == "baro":
+            _, _, y, sd, offset = event
+            H = np.zeros((1, 15))
+            H[0, 2] = 1.0                                   # ∂y_bar/∂δz = 1 (4.5)
+            return self._apply_general(H, np.array([y - offset - p[2]]), np.array([[sd * sd]]),
+                                       CHI2_1DOF_999, "gated_baro")
+        if event[0] == "mag":
+            _, _, y, b, sd = event
+            m = _qrotmat(q).T @ b                           # predicted field in the body frame
+            H = np.zeros((3, 15))
+            H[:, TH_IDX] = _skew(m)                         # R(q ⊗ Exp(δθ))ᵀ B ≈ m + [m]× δθ
+            return self._apply_general(H, y - m, np.eye(3) * sd * sd, self.gating_chi2_attitude,
+                                       "gated_mag")
         # H selects rows of the deviation ((4.21): ∂y_p/∂δP = I, ∂δθ_m/∂δθ = I), so H C = C[sel]
         # and H C Hᵀ = C[sel, sel]; written as selections instead of products with H.
         if event[0] == "pos":
@@ -538,7 +612,7 @@ class Esekf:
                 if not self._replaying:
                     self._counts["gated_position" if not ok_p else "gated_attitude"] += 1
                 return False
-        K = np.linalg.solve(S, C[sel, :]).T        # (4.24): K = C Hᵀ S⁻¹ (S, C symmetric)
+        K = C[:, sel] @ np.linalg.inv(S)           # (4.24): K = C Hᵀ S⁻¹
         dx = K @ r                                  # (4.25)
         A = np.eye(15)
         A[:, sel] -= K                              # I - K H

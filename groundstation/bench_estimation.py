@@ -78,7 +78,8 @@ def run(
     g_std = noise.gyro_noise_density / math.sqrt(TS)
     a_std = noise.accel_noise_density / math.sqrt(TS)
     rows = []
-    timings = []
+    inputs = []  # what the ESEKF was fed, replayed afterwards to time it on its own
+    initial = None
     last_pm = None
     accepted_outliers = []
     for k in range(round(duration / TS) + 1):
@@ -110,11 +111,11 @@ def run(
             )
             esekf.initialize(t, pm, qm, velocity=v, covariance=std0**2)
             kf.initialize(t, pm, velocity=v)
+            initial = (t, pm, qm, v, std0)
         else:
-            t0 = time.perf_counter_ns()
             esekf.predict(t, gyro, acc)
             ok = esekf.update_pose(t, pm, qm) if visible else None
-            timings.append(time.perf_counter_ns() - t0)
+            inputs.append((t, gyro, acc, pm if visible else None, qm))
             if kind is not None:
                 accepted_outliers.append((kind, bool(ok)))
             kf.predict(t, float(roll), float(pitch), thrust)
@@ -148,7 +149,27 @@ def run(
                 "healthy": es.healthy,
             }
         )
-    return {"rows": rows, "timings_ns": timings, "outliers": accepted_outliers, "settle_s": settle_s}
+    return {"rows": rows, "inputs": inputs, "noise": noise, "outliers": accepted_outliers,
+            "settle_s": settle_s, "initial": initial}
+
+
+def time_filter(result: dict) -> np.ndarray:
+    """Per-step cost [µs] of predict + pose update, replaying the run's inputs through a fresh
+    filter on one pinned core with nothing else in between (the filter's own cost)."""
+    from groundstation.bench_sim import one_core
+
+    t0, p0, q0, v0, std0 = result["initial"]
+    esekf = Esekf(result["noise"])
+    esekf.initialize(t0, p0, q0, velocity=v0, covariance=std0 ** 2)
+    out = []
+    with one_core():
+        for t, gyro, acc, pm, qm in result["inputs"]:
+            start = time.perf_counter_ns()
+            esekf.predict(t, gyro, acc)
+            if pm is not None:
+                esekf.update_pose(t, pm, qm)
+            out.append(time.perf_counter_ns() - start)
+    return np.array(out) / 1000.0
 
 
 def _tilt_error(q_est, q_true) -> float:
@@ -173,7 +194,7 @@ def summarise(result: dict) -> dict:
     # too narrow; the per-sample band is the one the time average is held to.
     del n
     lo, hi = chi2.ppf(0.025, 9), chi2.ppf(0.975, 9)
-    t = np.array(result["timings_ns"]) / 1000.0
+    t = time_filter(result)
     return {
         "pos_rmse_m": _rms([np.linalg.norm(r["e_pos"]) for r in rows]),
         "vel_rmse_mps": _rms([np.linalg.norm(r["e_vel"]) for r in rows]),

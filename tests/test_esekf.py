@@ -340,3 +340,34 @@ def test_cost_of_predict_and_update():
     dt = (time.perf_counter() - t0) / n
     print(f"\npredict + update_position: {dt * 1e6:.0f} µs per step ({n} steps)")
     assert f.state().healthy
+
+
+def test_barometer_and_magnetometer_updates_correct_height_and_yaw():
+    """(4.5) and (4.3) [A-22]: a barometer pulls z, a magnetometer observes yaw (which position
+    alone observes only weakly); outliers are gated; bad values refused."""
+    import math as _m
+
+    import numpy as _np
+
+    from control import quaternion as _q
+    from control.esekf import Esekf as _Esekf
+
+    yaw = 0.2  # a linearised filter pulls in a small initial yaw error (large ones converge slowly)
+    q_true = _q.from_euler_zyx(0.0, 0.0, yaw)
+    e = _Esekf()
+    e.initialize(0.0, (0.0, 0.0, 1.0), (1.0, 0.0, 0.0, 0.0),
+                 covariance=_np.concatenate((_np.full(3, 0.2), _np.full(3, 0.1), _np.full(3, 1.0),
+                                             _np.full(3, 0.01), _np.full(3, 0.001))) ** 2)
+    # A mostly horizontal field: yaw is a rotation about z, so a vertical field would barely see it.
+    b_world = _np.array([0.9, 0.0, -0.4])
+    for k in range(1, 201):
+        t = 0.01 * k
+        e.predict(t, (0.0, 0.0, 0.0), (0.0, 0.0, 9.81))
+        assert e.update_barometer(t, 1.2 + 40.0, std=0.05, offset_m=40.0)
+        assert e.update_magnetometer(t, _q.rotate_inverse(q_true, b_world), b_world, std=0.02)
+    st = e.state()
+    assert st.position[2] == pytest.approx(1.2, abs=0.02)
+    assert _q.to_euler_zyx(st.quaternion)[2] == pytest.approx(yaw, abs=0.02)
+    assert not e.update_barometer(2.01, 41.2 + 5.0, std=0.05, offset_m=40.0)  # 5 m jump: gated
+    assert not e.update_barometer(2.01, _m.nan)
+    assert not e.update_magnetometer(2.01, (_m.inf, 0.0, 0.0), b_world)
