@@ -1,0 +1,225 @@
+"""Obstacle-free linear MPC (6.6)–(6.7) as a condensed QP solved by OSQP.
+
+Why condensed: the decision vector is only ΔU (3 H_u = 30 values by default) and the problem
+decouples per axis, so the Hessian is a 30×30 matrix with 300 structural non-zeros and the
+constraint matrix 3 H_u + 3 H_u + 3 H_p = 120 rows. The sparse (state-as-variable) form would
+carry 9 (H_p+1) + 30 = 219 variables and the dynamics as equality rows; for horizons this short
+the condensed form is smaller to factorise and its warm start is just the shifted ΔU.
+
+The sparsity pattern of P and A does not depend on Λ_c (every entry is a positive function of
+λ > 0 where the per-axis structure says it is non-zero), so a change of Λ_c (SPEC §5.3) is an
+OSQP value update on a fixed pattern, never a new setup. Per tick only q, l and u change.
+
+Cost (6.7): Σ_{i=0}^{H_p} (r_i − X_pa(k+i|k))ᵀ Q_s (r_i − X_pa(k+i|k)) + Σ_j Δu_jᵀ R_Δ Δu_j, with
+r_i = [Tr_d(k+i); 0_3]. The i = 0 term does not depend on ΔU and is dropped.
+Constraints: |Δu_j| ≤ a_max T_s per axis ([A-35] default), u_min ≤ u(k+j) ≤ u_max for
+j = 0..H_u−1 (u is held after H_u), V_min ≤ V(k+i) ≤ V_max for i = 1..H_p (6.6).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from planning.mpc_model import Prediction, augment, discretise, predict
+
+FloatArray = np.ndarray
+
+
+@dataclass(frozen=True)
+class MpcConfig:
+    """MPC parameters (SPEC §5.6). Defaults: H_p = 20, H_u = 10, Q_s = blkdiag(3 I_6, 5 I_3) and
+    R_Δ = 5 I_3 (6.38); |V| ≤ 5 m/s (6.32); |u| ≤ 5 m/s and |Δu| ≤ a_max T_s with
+    a_max = T_th,max / (3 m) ≈ 0.6 N / (3 · 0.027 kg) ≈ 7.4 m/s² ([A-35]).
+    T_s is not given by the thesis; 0.1 s gives a 2 s look-ahead at H_p = 20."""
+
+    sample_time_s: float = 0.1
+    horizon: int = 20
+    control_horizon: int = 10
+    state_weights: tuple[float, ...] = (3.0, 3.0, 3.0, 3.0, 3.0, 3.0, 5.0, 5.0, 5.0)
+    delta_u_weights: tuple[float, float, float] = (5.0, 5.0, 5.0)
+    max_speed_mps: float = 5.0
+    max_command_mps: float = 5.0
+    max_accel_mps2: float = 7.4
+    eps: float = 1e-4
+    max_iter: int = 200
+    time_limit_s: float = 2e-3
+
+    def __post_init__(self) -> None:
+        def positive(name: str, v: float) -> None:
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"MPC {name} must be a positive finite number, got {v!r}")
+        for name in ("sample_time_s", "max_speed_mps", "max_command_mps", "max_accel_mps2", "eps",
+                     "time_limit_s"):
+            positive(name, getattr(self, name))
+        if not (isinstance(self.horizon, int) and isinstance(self.control_horizon, int)
+                and 1 <= self.control_horizon <= self.horizon <= 500):
+            raise ValueError(f"MPC horizons must be integers with 1 <= H_u <= H_p <= 500, "
+                             f"got H_p={self.horizon!r}, H_u={self.control_horizon!r}")
+        if not (isinstance(self.max_iter, int) and self.max_iter >= 1):
+            raise ValueError(f"MPC max_iter must be a positive integer, got {self.max_iter!r}")
+        q = np.asarray(self.state_weights, dtype=float)
+        r = np.asarray(self.delta_u_weights, dtype=float)
+        if q.shape != (9,) or not np.all(np.isfinite(q)) or np.any(q <= 0):
+            raise ValueError(f"Q_s must be 9 positive weights (X_pa = [P; V; u]), got {self.state_weights!r}")
+        if r.shape != (3,) or not np.all(np.isfinite(r)) or np.any(r < 0):
+            raise ValueError(f"R_Δ must be 3 weights >= 0, got {self.delta_u_weights!r}")
+
+    @property
+    def delta_u_max(self) -> float:
+        """Per-axis bound on Δu [m/s per sample]: a_max T_s ([A-35])."""
+        return self.max_accel_mps2 * self.sample_time_s
+
+
+@dataclass(frozen=True)
+class MpcSolution:
+    """One solve. ``ok`` False means the solver gave no usable answer (``reason`` says why) and
+    ``delta_u`` is zero: the caller must take its fallback."""
+
+    ok: bool
+    delta_u: FloatArray
+    """(H_u, 3) Δu sequence [m/s per sample]."""
+    command: FloatArray
+    """u(k) = u(k−1) + Δu(k) [m/s]."""
+    predicted: FloatArray
+    """(H_p+1, 9) predicted X_pa = [P; V; u(k+i−1)]."""
+    iterations: int
+    solve_time_s: float
+    status: str
+    reason: str = ""
+    objective: float = field(default=math.nan)
+
+
+class LinearMpc:
+    """Obstacle-free MPC for one drone. Pure: no I/O, no clock (OSQP's own timer aside)."""
+
+    def __init__(self, config: MpcConfig | None = None,
+                 lambda_c: Sequence[float] = (1.0, 1.0, 1.0)) -> None:
+        self.config = config or MpcConfig()
+        c = self.config
+        self._nu = 3 * c.control_horizon
+        self._q_bar = np.asarray(c.state_weights, dtype=float)
+        self._r_bar = np.tile(np.asarray(c.delta_u_weights, dtype=float), c.control_horizon)
+        # u(k+j) = u(k-1) + S_j ΔU: block lower-triangular ones
+        self._s = np.kron(np.tril(np.ones((c.control_horizon, c.control_horizon))), np.eye(3))
+        self._solver: osqp.OSQP | None = None
+        # Warm start: OSQP keeps the previous primal and dual solution. Measured on the 3 m goal
+        # (60 ticks): that needs 930 iterations after the first tick, the solution shifted by one
+        # sample 1185 (x and y shifted alike), a cold start 1475, so the unshifted one is kept.
+        self._cold = False
+        self.lambda_c = np.ones(3)
+        self.set_model(lambda_c)
+
+    # -------------------------------------------------------------------------------- model
+    def set_model(self, lambda_c: Sequence[float]) -> None:
+        """Re-discretise for a new Λ_c (6.2)–(6.5); on a set-up solver this is a value update."""
+        c = self.config
+        a_d, b_d = discretise(lambda_c, c.sample_time_s)
+        self.a_d, self.b_d = a_d, b_d
+        self.a_da, self.b_da = augment(a_d, b_d)
+        self.prediction: Prediction = predict(self.a_da, self.b_da, c.horizon, c.control_horizon)
+        self.lambda_c = np.asarray(lambda_c, dtype=float).copy()
+        g = self.prediction.gamma[1:]                       # (H_p, 9, nu)
+        h = np.einsum("iak,a,ial->kl", g, self._q_bar, g) + np.diag(self._r_bar)
+        self._hessian = 2.0 * h
+        vel_rows = g[:, 3:6, :].reshape(-1, self._nu)       # V(k+i), i = 1..H_p
+        self._a_dense = np.vstack([np.eye(self._nu), self._s, vel_rows])
+        if self._solver is None:
+            self._setup()
+        else:
+            self._solver.update(Px=self._hessian[self._p_rows, self._p_cols],
+                                Ax=self._a_dense[self._a_rows, self._a_cols])
+
+    def _setup(self) -> None:
+        c = self.config
+        p_upper = sp.csc_matrix(np.triu(np.where(self._hessian != 0.0, 1.0, 0.0)))
+        a_mask = sp.csc_matrix(np.where(self._a_dense != 0.0, 1.0, 0.0))
+        p_upper.sort_indices()
+        a_mask.sort_indices()
+        self._p_rows, self._p_cols = _csc_coordinates(p_upper)
+        self._a_rows, self._a_cols = _csc_coordinates(a_mask)
+        p = sp.csc_matrix((self._hessian[self._p_rows, self._p_cols], p_upper.indices, p_upper.indptr),
+                          shape=p_upper.shape)
+        a = sp.csc_matrix((self._a_dense[self._a_rows, self._a_cols], a_mask.indices, a_mask.indptr),
+                          shape=a_mask.shape)
+        m = a.shape[0]
+        self._solver = osqp.OSQP()
+        self._solver.setup(p, np.zeros(self._nu), a, -np.ones(m), np.ones(m), verbose=False,
+                           eps_abs=c.eps, eps_rel=c.eps, max_iter=c.max_iter, polishing=False,
+                           warm_starting=True, time_limit=c.time_limit_s, check_termination=5)
+
+    # -------------------------------------------------------------------------------- QP terms
+    def qp_terms(self, state: Sequence[float], previous_command: Sequence[float],
+                 reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(P, q, A, l, u) of the QP for the current state; P dense symmetric (for checks and CVXPY)."""
+        c = self.config
+        x0 = np.concatenate([np.asarray(state, dtype=float), np.asarray(previous_command, dtype=float)])
+        ref = np.asarray(reference, dtype=float)
+        if ref.shape != (c.horizon + 1, 6):
+            raise ValueError(f"reference must be (H_p+1, 6) = ({c.horizon + 1}, 6) [P; V], got {ref.shape}")
+        r = np.zeros((c.horizon, 9))
+        r[:, 0:6] = ref[1:]
+        phi = self.prediction.phi[1:]
+        free = np.einsum("iab,b->ia", phi, x0)              # Φ_i x0
+        err = free - r
+        q = 2.0 * np.einsum("iak,a,ia->k", self.prediction.gamma[1:], self._q_bar, err)
+        du = c.delta_u_max
+        u_prev = np.tile(x0[6:9], c.control_horizon)
+        v_free = free[:, 3:6].reshape(-1)
+        lower = np.concatenate([np.full(self._nu, -du), -c.max_command_mps - u_prev,
+                                -c.max_speed_mps - v_free])
+        upper = np.concatenate([np.full(self._nu, du), c.max_command_mps - u_prev,
+                                c.max_speed_mps - v_free])
+        return self._hessian, q, self._a_dense, lower, upper
+
+    def solve(self, state: Sequence[float], previous_command: Sequence[float],
+              reference: FloatArray) -> MpcSolution:
+        """Solve (6.6) for X_p(k|k) = ``state`` [P; V], u(k−1) = ``previous_command`` and the
+        reference ``reference`` (H_p+1, 6) of [P_d; V_d] at k..k+H_p. Never raises on solver trouble."""
+        c = self.config
+        x0 = np.concatenate([np.asarray(state, dtype=float), np.asarray(previous_command, dtype=float)])
+        if x0.shape != (9,) or not np.all(np.isfinite(x0)):
+            return self._failed(x0, "state or previous command not 9 finite values")
+        ref = np.asarray(reference, dtype=float)
+        if ref.shape != (c.horizon + 1, 6) or not np.all(np.isfinite(ref)):
+            return self._failed(x0, f"reference not ({c.horizon + 1}, 6) finite values")
+        _, q, _, lower, upper = self.qp_terms(state, previous_command, ref)
+        assert self._solver is not None
+        self._solver.update(q=q, l=lower, u=upper)
+        if self._cold:
+            self._solver.warm_start(x=np.zeros(self._nu), y=np.zeros(self._a_dense.shape[0]))
+            self._cold = False
+        res = self._solver.solve(raise_error=False)
+        status = str(res.info.status)
+        x = res.x
+        usable = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+        if (res.info.status_val not in usable or x is None or not np.all(np.isfinite(x))):
+            self._cold = True
+            return self._failed(x0, f"OSQP status {status}", res.info.iter, res.info.solve_time)
+        delta_u = x.reshape(c.control_horizon, 3)
+        predicted = np.einsum("iab,b->ia", self.prediction.phi, x0) + np.einsum(
+            "iak,k->ia", self.prediction.gamma, x)
+        return MpcSolution(True, delta_u, x0[6:9] + delta_u[0], predicted, int(res.info.iter),
+                           float(res.info.solve_time), status, objective=float(res.info.obj_val))
+
+    def reset_warm_start(self) -> None:
+        """Start the next solve from zero primal and dual values (a cold start)."""
+        self._cold = True
+
+    def _failed(self, x0: FloatArray, reason: str, iterations: int = 0,
+                solve_time: float = 0.0) -> MpcSolution:
+        c = self.config
+        n = c.horizon + 1
+        return MpcSolution(False, np.zeros((c.control_horizon, 3)), np.zeros(3), np.full((n, 9), np.nan),
+                           int(iterations), float(solve_time), "failed", reason)
+
+
+def _csc_coordinates(m: sp.csc_matrix) -> tuple[FloatArray, FloatArray]:
+    """Row and column of every stored entry of ``m``, in OSQP's CSC data order."""
+    cols = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
+    return m.indices.copy(), cols
