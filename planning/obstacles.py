@@ -1,0 +1,226 @@
+"""Obstacle models for the MPC (SPEC §5.4, (6.12)–(6.27)) and their linearisations.
+
+All positions in the world frame G (z up) in metres. Every "outside" test is a quadratic form
+φ(P) = (P − c)ᵀ M (P − c) ≥ 1 (the "−1" applied once, [A-32]), equivalently ρ(P) = √φ(P) ≥ 1.
+ρ is a norm of P − c, hence convex, and its first-order expansion at a point P̄ is a lower bound,
+so the half-space
+    ∇ρ(P̄)ᵀ (P − P̄) + ρ(P̄) ≥ 1,   ∇ρ = M (P̄ − c) / ρ(P̄)
+is conservative: any P that satisfies it is outside the ellipsoid. Linearising ρ rather than φ
+gives exactly the tangent plane at the surface point on the ray from c through P̄ (linearising φ
+would push the plane out by up to (φ − 1)/(2φ) of the distance for a far P̄). This is what the
+sequential convexification of the MPC imposes, P̄ being the previous solution's prediction.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+FloatArray = np.ndarray
+
+#: Half the motor-to-motor diagonal of a Crazyflie 2.0 [m] (SPEC §5.4, l = 0.046 m).
+CRAZYFLIE_HALF_SIZE_M = 0.046
+#: Safety factors of the text (SPEC §5.6): cost threshold and hard constraint.
+SF_COST = 1.8
+SF_CONSTRAINT = 1.6
+
+
+def _vec3(name: str, value: Sequence[float]) -> FloatArray:
+    v = np.asarray(value, dtype=float).reshape(-1)
+    if v.shape != (3,) or not np.all(np.isfinite(v)):
+        raise ValueError(f"{name} must be three finite numbers, got {value!r}")
+    return v
+
+
+def _cov3(name: str, value: FloatArray | None) -> FloatArray:
+    if value is None:
+        return np.zeros((3, 3))
+    c = np.asarray(value, dtype=float)
+    if c.shape != (3, 3) or not np.all(np.isfinite(c)) or not np.allclose(c, c.T, atol=1e-12) \
+            or np.linalg.eigvalsh(c).min() < -1e-12:
+        raise ValueError(f"{name} must be a symmetric positive semi-definite 3×3 matrix [m²], got {value!r}")
+    return c
+
+
+def three_sigma(cov: FloatArray) -> float:
+    """3 √λ_max(C) [m] — the conservative margin of (6.14) and [A-31]."""
+    return 3.0 * math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(cov, float)).max()), 0.0))
+
+
+def self_radius(position_cov: FloatArray | None = None, half_size_m: float = CRAZYFLIE_HALF_SIZE_M) -> float:
+    """The drone's own sphere r_d = l + 3σ_d (6.14) [m]."""
+    return half_size_m + (three_sigma(position_cov) if position_cov is not None else 0.0)
+
+
+@dataclass(frozen=True)
+class HalfSpace:
+    """nᵀ P ≥ b, with ‖n‖ = 1 (world frame, m)."""
+
+    normal: FloatArray
+    offset: float
+
+    def margin(self, p: Sequence[float]) -> float:
+        """Signed distance of ``p`` to the plane [m], positive on the allowed side."""
+        return float(self.normal @ np.asarray(p, float) - self.offset)
+
+
+def _linearise(centre: FloatArray, m: FloatArray, p_bar: FloatArray, fallback_dir: FloatArray) -> HalfSpace:
+    d = p_bar - centre
+    grad = 2.0 * m @ d
+    phi = float(d @ m @ d)
+    g = float(np.linalg.norm(grad))
+    if g < 1e-9:
+        # at the centre the gradient vanishes: use the tangent plane where ``fallback_dir`` leaves it
+        u = fallback_dir / max(float(np.linalg.norm(fallback_dir)), 1e-12)
+        t = 1.0 / math.sqrt(float(u @ m @ u))
+        surface = centre + t * u
+        grad = 2.0 * m @ (surface - centre)
+        g = float(np.linalg.norm(grad))
+        return HalfSpace(grad / g, float(grad @ surface) / g)
+    rho = math.sqrt(phi)
+    # ∇ρᵀ (P − P̄) + ρ ≥ 1 with ∇ρ = ∇φ / (2ρ)  ⇔  ∇φᵀ P ≥ 2ρ (1 − ρ) + ∇φᵀ P̄
+    return HalfSpace(grad / g, (2.0 * rho * (1.0 - rho) + float(grad @ p_bar)) / g)
+
+
+@dataclass(frozen=True)
+class Ellipsoid:
+    """Non-agent obstacle (6.12)–(6.13): centre [m], half-axes r_x, r_y, r_z [m] in its own frame O,
+    rotation R_GO (O → G, so M_G = R_GO M_O R_GOᵀ, [A-29]) and centre covariance [m²]."""
+
+    centre: Sequence[float]
+    half_axes: Sequence[float]
+    rotation: FloatArray = field(default_factory=lambda: np.eye(3))
+    centre_cov: FloatArray | None = None
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "centre", _vec3("ellipsoid centre", self.centre))
+        axes = _vec3("ellipsoid half-axes", self.half_axes)
+        if np.any(axes <= 0):
+            raise ValueError(f"ellipsoid half-axes must be > 0 m, got {self.half_axes!r}")
+        object.__setattr__(self, "half_axes", axes)
+        r = np.asarray(self.rotation, float)
+        if r.shape != (3, 3) or not np.allclose(r @ r.T, np.eye(3), atol=1e-9) or np.linalg.det(r) < 0:
+            raise ValueError("ellipsoid rotation must be a proper 3×3 rotation matrix (obstacle to world)")
+        object.__setattr__(self, "rotation", r)
+        object.__setattr__(self, "centre_cov", _cov3("ellipsoid centre covariance", self.centre_cov))
+
+    def shape_matrix(self, self_radius_m: float = 0.0, safety_factor: float = 1.0) -> FloatArray:
+        """M_G with inflated half-axes sf (r_d + r_i + 3σ) ((6.24), (6.26); σ the largest, [A-31])."""
+        sigma3 = three_sigma(self.centre_cov)  # type: ignore[arg-type]
+        axes = safety_factor * (self_radius_m + np.asarray(self.half_axes) + sigma3)
+        r = self.rotation
+        return r @ np.diag(axes**-2) @ r.T
+
+    def quadratic_form(self, p: Sequence[float], m: FloatArray) -> float:
+        d = np.asarray(p, float) - np.asarray(self.centre)
+        return float(d @ m @ d)
+
+    def linearised(self, p_bar: Sequence[float], m: FloatArray,
+                   fallback_dir: Sequence[float] = (0.0, 0.0, 1.0)) -> HalfSpace:
+        """Conservative half-space for "outside (M)" linearised at ``p_bar``."""
+        return _linearise(np.asarray(self.centre), m, np.asarray(p_bar, float),
+                          np.asarray(fallback_dir, float))
+
+
+@dataclass(frozen=True)
+class AgentState:
+    """Another drone as shared between planners (SPEC §5.4): position [m], velocity [m/s], the 6×6
+    covariance of [P; V] and its half size l_oa [m], stamped at ``stamp_s`` on the sender's clock."""
+
+    name: str
+    position: Sequence[float]
+    velocity: Sequence[float]
+    covariance: FloatArray
+    stamp_s: float
+    half_size_m: float = CRAZYFLIE_HALF_SIZE_M
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "position", _vec3(f"agent {self.name!r} position", self.position))
+        object.__setattr__(self, "velocity", _vec3(f"agent {self.name!r} velocity", self.velocity))
+        c = np.asarray(self.covariance, float)
+        if c.shape != (6, 6) or not np.all(np.isfinite(c)) or not np.allclose(c, c.T, atol=1e-9) \
+                or np.linalg.eigvalsh(c).min() < -1e-9:
+            raise ValueError(f"agent {self.name!r} covariance must be a symmetric PSD 6×6 matrix")
+        object.__setattr__(self, "covariance", c)
+        if not math.isfinite(self.stamp_s):
+            raise ValueError(f"agent {self.name!r} stamp must be finite seconds, got {self.stamp_s!r}")
+        if not (math.isfinite(self.half_size_m) and self.half_size_m > 0):
+            raise ValueError(f"agent {self.name!r} half size must be > 0 m, got {self.half_size_m!r}")
+
+    def predict(self, sample_time_s: float, steps: int) -> tuple[FloatArray, FloatArray]:
+        """Constant-velocity prediction (6.20)–(6.21), recursive over i [A-30]:
+        positions (steps+1, 3) and the position std-dev margins 3σ_oa(i) (steps+1,)."""
+        a = np.eye(6)
+        a[0:3, 3:6] = sample_time_s * np.eye(3)
+        x = np.concatenate([self.position, self.velocity])
+        c = self.covariance.copy()
+        pos = np.empty((steps + 1, 3))
+        sig = np.empty(steps + 1)
+        for i in range(steps + 1):
+            pos[i] = x[0:3]
+            sig[i] = three_sigma(c[0:3, 0:3])
+            x = a @ x
+            c = a @ c @ a.T
+        return pos, sig
+
+
+def agent_radius(agent_margin_3sigma: float, agent_half_size_m: float, self_radius_m: float,
+                 safety_factor: float = SF_CONSTRAINT) -> float:
+    """r = sf (l_oa + 3σ_oa + r_d) [m]: (6.18) with sf_con, (6.16) with sf_cost."""
+    return safety_factor * (agent_half_size_m + agent_margin_3sigma + self_radius_m)
+
+
+def sphere_halfspace(centre: Sequence[float], radius_m: float, p_bar: Sequence[float],
+                     fallback_dir: Sequence[float] = (0.0, 0.0, 1.0)) -> HalfSpace:
+    """Conservative half-space for ‖P − c‖ ≥ r linearised at ``p_bar`` ((6.19) with M = r⁻² I)."""
+    m = np.eye(3) / radius_m**2
+    return _linearise(_vec3("sphere centre", centre), m, np.asarray(p_bar, float),
+                      np.asarray(fallback_dir, float))
+
+
+@dataclass(frozen=True)
+class Plane:
+    """Planar obstacle (6.27): the allowed side is n̂ᵀ(P − P_op) ≥ r_d ([A-32] default margin)."""
+
+    normal: Sequence[float]
+    point: Sequence[float]
+
+    def __post_init__(self) -> None:
+        n = _vec3("plane normal", self.normal)
+        norm = float(np.linalg.norm(n))
+        if norm < 1e-9:
+            raise ValueError(f"plane normal must be non-zero, got {self.normal!r}")
+        object.__setattr__(self, "normal", n / norm)
+        object.__setattr__(self, "point", _vec3("plane point", self.point))
+
+    def halfspace(self, self_radius_m: float) -> HalfSpace:
+        n = np.asarray(self.normal)
+        return HalfSpace(n, float(n @ np.asarray(self.point)) + self_radius_m)
+
+
+def geofence(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...]:
+    """Six planes of a box [m] (floor, ceiling and walls), normals pointing inside."""
+    lo, hi = _vec3("geofence lower corner", lower), _vec3("geofence upper corner", upper)
+    if np.any(hi <= lo):
+        raise ValueError(f"geofence upper corner {tuple(hi)} must exceed the lower corner {tuple(lo)} "
+                         "on every axis")
+    planes = []
+    for axis in range(3):
+        n = np.zeros(3)
+        n[axis] = 1.0
+        planes.append(Plane(n, lo))
+        planes.append(Plane(-n, hi))
+    return tuple(planes)
+
+
+def sigmoid_cost(phi: float, weight: float = 2.0, steepness: float = 6.0) -> tuple[float, float, float]:
+    """Q / (1 + exp(κ(φ − 1))) ((6.15), (6.23)) and its first and second derivatives in φ."""
+    z = steepness * (phi - 1.0)
+    s = 0.5 * (1.0 - math.tanh(0.5 * z))        # 1/(1+e^z) without overflow
+    value = weight * s
+    d1 = -weight * steepness * s * (1.0 - s)
+    d2 = weight * steepness**2 * s * (1.0 - s) * (1.0 - 2.0 * s)
+    return value, d1, d2
