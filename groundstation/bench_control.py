@@ -38,27 +38,7 @@ from drivers.crazyradio.crtp import Port, encode
 from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
 from drivers.crazyradio.sim_server import advance
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
-
-# ----------------------------------------------------------------------------------- references
-
-
-def constant_reference(p: tuple[float, float, float]) -> Callable[[float], PositionReference]:
-    def ref(t: float) -> PositionReference:
-        return PositionReference(p, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
-    return ref
-
-
-def helix_reference(radius: float = 0.2, freq_hz: float = 0.2, climb: float = 0.1,
-                    z0: float = 0.0) -> Callable[[float], PositionReference]:
-    """SPEC §2.6: P_d = [r cos 2πft, r sin 2πft, 0.1 t] with analytic derivatives."""
-    w = 2.0 * math.pi * freq_hz
-
-    def ref(t: float) -> PositionReference:
-        c, s = math.cos(w * t), math.sin(w * t)
-        return PositionReference((radius * c, radius * s, z0 + climb * t),
-                                 (-radius * w * s, radius * w * c, climb),
-                                 (-radius * w * w * c, -radius * w * w * s, 0.0))
-    return ref
+from planning.reference_trajectories import Helix, Hover
 
 
 @dataclass(frozen=True)
@@ -182,7 +162,7 @@ def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: 
     nominal = CRAZYFLIE_2_0
     ctl = (PositionSmc(nominal, gains or PositionSmcGains.cascade()) if controller == "smc"
            else IntegralLqrPosition(nominal))
-    ref_fn = reference or constant_reference(tuple(target))
+    ref_fn = reference or Hover(tuple(target))
     errors, trace = [], []
     t0 = world.time
     for k in range(round(duration * 100)):
@@ -272,8 +252,8 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
     print("bench control: thesis scenarios in the lockstep simulator (deterministic seeds)")
     cascade = {}
     for volts in (3.7, 4.2):
-        constant = run_cascade(constant_reference((0.2, 0.2, 0.5)), duration=dur, battery_voltage=volts)
-        helix = run_cascade(helix_reference(z0=0.5), duration=dur, battery_voltage=volts)
+        constant = run_cascade(Hover((0.2, 0.2, 0.5)), duration=dur, battery_voltage=volts)
+        helix = run_cascade(Helix(centre=(0.0, 0.0, 0.5)), duration=dur, battery_voltage=volts)
         cascade[volts] = (constant, helix)
         print(f"  (a) cascade SMC at {volts} V, +80 % mass, +5 % inertia, 0.1 cos 3t N:\n"
               f"      constant RMSE {_fmt(constant.rmse_m)} m, max {_fmt(constant.max_error_m)} m\n"

@@ -141,8 +141,8 @@ class LinearMpc:
         a_mask = sp.csc_matrix(np.where(self._a_dense != 0.0, 1.0, 0.0))
         p_upper.sort_indices()
         a_mask.sort_indices()
-        self._p_rows, self._p_cols = _csc_coordinates(p_upper)
-        self._a_rows, self._a_cols = _csc_coordinates(a_mask)
+        self._p_rows, self._p_cols = csc_coordinates(p_upper)
+        self._a_rows, self._a_cols = csc_coordinates(a_mask)
         p = sp.csc_matrix((self._hessian[self._p_rows, self._p_cols], p_upper.indices, p_upper.indptr),
                           shape=p_upper.shape)
         a = sp.csc_matrix((self._a_dense[self._a_rows, self._a_cols], a_mask.indices, a_mask.indptr),
@@ -219,7 +219,7 @@ class LinearMpc:
                            int(iterations), float(solve_time), "failed", reason)
 
 
-def _csc_coordinates(m: sp.csc_matrix) -> tuple[FloatArray, FloatArray]:
+def csc_coordinates(m: sp.csc_matrix) -> tuple[FloatArray, FloatArray]:
     """Row and column of every stored entry of ``m``, in OSQP's CSC data order."""
     cols = np.repeat(np.arange(m.shape[1]), np.diff(m.indptr))
     return m.indices.copy(), cols

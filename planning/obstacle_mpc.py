@@ -21,7 +21,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from planning.linear_mpc import LinearMpc, MpcConfig, MpcSolution
+from planning.linear_mpc import LinearMpc, MpcConfig, MpcSolution, csc_coordinates
 from planning.mpc_model import discretise
 from planning.obstacles import SF_CONSTRAINT, Ellipsoid, HalfSpace, Plane, sphere_halfspace
 
@@ -125,20 +125,15 @@ class ObstacleMpc:
                 r = k * self._slots + slot
                 mask[r, :self._nu] = cols
                 mask[r, self._nu + t * c.horizon + i] = 1.0
-        self._hs_mask = mask
-        self._hs_types = np.array(types)
         full_mask = np.vstack([np.where(base_rows != 0, 1.0, 0.0), mask, slack_rows])
         a_pat = sp.csc_matrix(full_mask)
         a_pat.sort_indices()
-        self._a_cols = np.repeat(np.arange(nz), np.diff(a_pat.indptr))
-        self._a_rows = a_pat.indices.copy()
-        self._a_pattern = a_pat
+        self._a_rows, self._a_cols = csc_coordinates(a_pat)
         self._a_dense = np.vstack([base_rows, mask, slack_rows])   # values fixed per tick below
         self._n_base = base_rows.shape[0]
         p_pat = sp.csc_matrix(np.triu(np.where(h != 0, 1.0, 0.0)))
         p_pat.sort_indices()
-        p = sp.csc_matrix((h[p_pat.indices, np.repeat(np.arange(nz), np.diff(p_pat.indptr))],
-                           p_pat.indices, p_pat.indptr), shape=h.shape)
+        p = sp.csc_matrix((h[csc_coordinates(p_pat)], p_pat.indices, p_pat.indptr), shape=h.shape)
         a = sp.csc_matrix((self._a_dense[self._a_rows, self._a_cols], a_pat.indices, a_pat.indptr),
                           shape=self._a_dense.shape)
         m = a.shape[0]
@@ -167,7 +162,6 @@ class ObstacleMpc:
             lin = free.copy()
         q = np.concatenate([q_base, np.zeros(self._ns)])
         masks = [m.shape_matrix(oc.self_radius_m, oc.safety_factor) for m in ellipsoids]
-        result: MpcSolution | None = None
         soft = False
         z = None
         for _ in range(oc.convexification_passes):
@@ -179,6 +173,8 @@ class ObstacleMpc:
                 upper = np.concatenate([u_base, np.full(rows_l.shape[0], _INF),
                                         np.zeros(self._ns) if hard else np.full(self._ns, _INF)])
                 assert self._solver is not None
+                # Ax is re-sent on the soft retry too: sending only the opened bounds was tried and
+                # the soft solve then failed in the ceiling test (not understood yet)
                 self._solver.update(q=q, l=lower, u=upper, Ax=a_vals[self._a_rows, self._a_cols])
                 res = self._solver.solve(raise_error=False)
                 good = (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,

@@ -6,12 +6,12 @@ import pytest
 
 from control.params import CRAZYFLIE_2_0_SIMULATED
 from groundstation.bench_control import (
-    constant_reference,
     hover_calibrated_map,
     run_cascade,
     run_ground_loop,
     step_metrics,
 )
+from planning.reference_trajectories import Hover
 
 pytestmark = pytest.mark.slow
 
@@ -36,7 +36,7 @@ def test_hover_calibration_finds_the_command_that_carries_the_weight():
 
 
 def test_cascade_smc_holds_a_constant_reference_with_a_full_battery():
-    r = run_cascade(constant_reference((0.2, 0.2, 0.5)), duration=4.0, battery_voltage=4.2)
+    r = run_cascade(Hover((0.2, 0.2, 0.5)), duration=4.0, battery_voltage=4.2)
     assert not r.diverged and max(r.max_error_m) < 0.2
 
 
