@@ -46,9 +46,9 @@ class MpcConfig:
     max_speed_mps: float = 5.0
     max_command_mps: float = 5.0
     max_accel_mps2: float = 7.4
-    eps: float = 1e-4
+    eps: float = 1e-3
     max_iter: int = 200
-    time_limit_s: float = 2e-3
+    time_limit_s: float = 4e-3
 
     def __post_init__(self) -> None:
         def positive(name: str, v: float) -> None:
@@ -201,7 +201,9 @@ class LinearMpc:
         if (res.info.status_val not in usable or x is None or not np.all(np.isfinite(x))):
             self._cold = True
             return self._failed(x0, f"OSQP status {status}", res.info.iter, res.info.solve_time)
-        delta_u = x.reshape(c.control_horizon, 3)
+        # ADMM meets the bounds only to within eps: clip, so that no command leaves its range
+        delta_u = clip_to_bounds(x.reshape(c.control_horizon, 3), x0[6:9], c)
+        x = delta_u.reshape(-1)
         predicted = np.einsum("iab,b->ia", self.prediction.phi, x0) + np.einsum(
             "iak,k->ia", self.prediction.gamma, x)
         return MpcSolution(True, delta_u, x0[6:9] + delta_u[0], predicted, int(res.info.iter),
@@ -217,6 +219,17 @@ class LinearMpc:
         n = c.horizon + 1
         return MpcSolution(False, np.zeros((c.control_horizon, 3)), np.zeros(3), np.full((n, 9), np.nan),
                            int(iterations), float(solve_time), "failed", reason)
+
+
+def clip_to_bounds(delta_u: FloatArray, previous_command: FloatArray, c: MpcConfig) -> FloatArray:
+    """Δu (H_u, 3) clipped to |Δu| ≤ a_max T_s and to |u(k+j)| ≤ u_max along the sequence."""
+    out = np.clip(delta_u, -c.delta_u_max, c.delta_u_max)
+    u = np.asarray(previous_command, float).copy()
+    for j in range(out.shape[0]):
+        nxt = np.clip(u + out[j], -c.max_command_mps, c.max_command_mps)
+        out[j] = nxt - u
+        u = nxt
+    return out
 
 
 def csc_coordinates(m: sp.csc_matrix) -> tuple[FloatArray, FloatArray]:

@@ -1,72 +1,171 @@
-"""MPC with obstacle, agent and plane constraints by sequential convexification (SPEC §5.5, (6.28)–(6.30)).
+"""MPC with obstacle, agent and plane avoidance by sequential convexification (SPEC §5.5, (6.28)–(6.30)).
 
-The QP of planning/linear_mpc.py gains, at every constraint point, half-spaces nᵀ P ≥ b − s:
-the tangent planes of planning/obstacles.py linearised at the previous solution's prediction. The
-points are the H_p nodes and N_c − 1 interpolated points inside each interval (sample time
-T_sc = T_s / N_c, thesis Fig. 6.5), all linear in ΔU. One slack per constraint type and interval
-(6.29), penalised by Q_s s² (6.30), bounded 0 ≤ s ≤ 0 for the hard problem and 0 ≤ s ≤ ∞ for the
-soft one, so Algorithm 4's "hard, then soft if infeasible" is two bound updates on one set-up QP.
+(6.28) is not a QP: the "outside" constraints are non-convex and the sigmoid costs (6.15)/(6.23)
+are neither convex nor quadratic. Each tick solves at most ``convexification_passes`` QPs on the
+condensed ΔU problem of planning/linear_mpc.py, each built around linearisation points P̄ (the
+previous tick's prediction shifted by one sample, then the last pass's prediction):
+
+* **Hard constraints** (6.19), (6.25), (6.27) become tangent half-spaces nᵀ P ≥ b at P̄
+  (planning/obstacles.py; conservative, so a point that satisfies them is outside the true set).
+  They are imposed at the H_p nodes and at N_c − 1 interpolated points inside each interval
+  (T_sc = T_s / N_c, thesis Fig. 6.5), all linear in ΔU. Planes need no linearisation.
+* **Sigmoid costs** (6.15) at the agents and (6.23) at the ellipsoids, on the nodes: the local
+  model c(φ̄) + c′ gᵀδ + ½ max(c″, 0) (gᵀδ)² in δ = P − P̄, g = ∇φ(P̄); the negative-curvature part is
+  dropped so that the QP stays convex.
+* **Slacks** (6.29): one per constraint type (ellipsoid, agent, plane) and interval, shared by all
+  points and obstacles of that type in the interval, s ≥ 0, cost Q s² (6.30) plus a linear ρ s.
+  The linear term makes the penalty exact: whenever the hard problem is feasible and ρ exceeds
+  its largest multiplier, the soft QP has the hard QP's solution with s = 0. So Algorithm 4's
+  "solve hard, if infeasible solve soft" is one QP per pass here, and OSQP never has to iterate
+  to an infeasibility certificate (which costs hundreds of iterations: the p99 killer).
+  ``soft`` reports whether any slack opened (> ``soft_slack_tol_m``).
+
+Size. Each interpolated point gets ``slots_per_point`` constraint rows (default 3), filled with
+the nearest half-spaces (by distance of P̄ to the tangent plane) among all ellipsoids, agents and
+planes; unused rows are 0 ≥ −∞. So the KKT size is fixed and small whatever the scene (4 × 40
+rows instead of one per obstacle and point, 3 × 40: the refactorisation after each matrix update is what
+dominates the solve). A point nearer than that to more obstacles is a crowd the planner cannot
+resolve anyway; the next pass or tick picks up whatever it left out.
+
+Fallback: when the QP fails (solver status, time limit without a usable iterate, non-finite
+output) or the input is unusable, the result is ``fallback`` with a ``reason``: brake to hover,
+u ramping to zero at the Δu limit, which on the (6.1) model stops as fast as the bounds allow.
+Never raises in :meth:`ObstacleMpc.solve`; configuration errors raise at construction.
+
 Variables z = [ΔU (3 H_u); s_ellipsoid (H_p); s_agent (H_p); s_plane (H_p)].
-Constraint slots are allocated once per type (``max_*``); unused slots get l = −∞.
-Not yet here: the sigmoid costs (6.15)/(6.23) (the hard constraints alone keep the clearance).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 import osqp
 import scipy.sparse as sp
 
-from planning.linear_mpc import LinearMpc, MpcConfig, MpcSolution, csc_coordinates
+from planning.linear_mpc import LinearMpc, MpcConfig, MpcSolution, clip_to_bounds, csc_coordinates
 from planning.mpc_model import discretise
-from planning.obstacles import SF_CONSTRAINT, Ellipsoid, HalfSpace, Plane, sphere_halfspace
+from planning.obstacles import (
+    SF_CONSTRAINT,
+    SF_COST,
+    AgentState,
+    Ellipsoid,
+    Plane,
+    agent_radius,
+    linearise_many,
+    sigmoid_terms,
+)
 
 FloatArray = np.ndarray
 _INF = 1e20
+_ELLIPSOID, _AGENT, _PLANE = 0, 1, 2
+OSQP_TUNING: dict = {}
 
 
 @dataclass(frozen=True)
 class ObstacleMpcConfig:
+    """Obstacle-handling parameters. Q_coe = Q_coa = 2, κ = 6, sf_cost = 1.8, sf_con = 1.6 (SPEC §5.6);
+    the slack weights are not given by the thesis ([A-33]: 10³–10⁵)."""
+
     substeps: int = 2
     max_ellipsoids: int = 4
     max_agents: int = 8
     max_planes: int = 6
+    slots_per_point: int = 3
     slack_weight: float = 1e4
+    slack_linear_weight: float = 1e3
     convexification_passes: int = 2
+    relinearise_tol_m: float = 0.05
+    activation_distance_m: float = 1.0
     self_radius_m: float = 0.046
     safety_factor: float = SF_CONSTRAINT
+    cost_safety_factor: float = SF_COST
+    cost_weight: float = 2.0
+    cost_steepness: float = 6.0
+    soft_slack_tol_m: float = 1e-3
+    iterate_tolerance: float = 5e-3
 
     def __post_init__(self) -> None:
-        for name in ("substeps", "convexification_passes"):
+        for name in ("substeps", "convexification_passes", "slots_per_point"):
             v = getattr(self, name)
-            if not (isinstance(v, int) and v >= 1):
-                raise ValueError(f"obstacle MPC {name} must be an integer >= 1, got {v!r}")
+            if not (isinstance(v, int) and 1 <= v <= 64):
+                raise ValueError(f"obstacle MPC {name} must be an integer in 1..64, got {v!r}")
         for name in ("max_ellipsoids", "max_agents", "max_planes"):
             v = getattr(self, name)
             if not (isinstance(v, int) and 0 <= v <= 64):
                 raise ValueError(f"obstacle MPC {name} must be an integer in 0..64, got {v!r}")
-        if not (math.isfinite(self.slack_weight) and self.slack_weight > 0):
-            raise ValueError(f"slack weight must be > 0, got {self.slack_weight!r}")
-        if not (math.isfinite(self.self_radius_m) and self.self_radius_m >= 0):
-            raise ValueError(f"self radius must be >= 0 m, got {self.self_radius_m!r}")
+        for name in ("slack_weight", "slack_linear_weight", "relinearise_tol_m", "soft_slack_tol_m",
+                     "activation_distance_m", "iterate_tolerance",
+                     "cost_steepness"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"obstacle MPC {name} must be a positive finite number, got {v!r}")
+        for name in ("self_radius_m", "cost_weight"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"obstacle MPC {name} must be a finite number >= 0, got {v!r}")
+        if not (1.0 <= self.safety_factor <= self.cost_safety_factor):
+            raise ValueError("safety factors must satisfy 1 <= sf_con <= sf_cost (SPEC §5.4), got "
+                             f"sf_con={self.safety_factor!r}, sf_cost={self.cost_safety_factor!r}")
+
+
+@dataclass(frozen=True)
+class AgentPrediction:
+    """Another drone over the horizon: positions (H_p+1, 3) [m] at k..k+H_p, the constraint radius
+    r_omin (6.18) and the cost threshold r_th (6.16) per step [m], both growing with its covariance."""
+
+    positions: FloatArray
+    constraint_radii: FloatArray
+    cost_radii: FloatArray
+
+    @classmethod
+    def from_state(cls, agent: AgentState, sample_time_s: float, horizon: int, self_radius_m: float,
+                   sf_con: float = SF_CONSTRAINT, sf_cost: float = SF_COST,
+                   age_s: float = 0.0) -> AgentPrediction:
+        """Constant-velocity prediction (6.20)–(6.21) from ``agent``, first brought forward by
+        ``age_s`` (the message's age) so that index 0 is now."""
+        if age_s > 0.0:
+            a = np.eye(6)
+            a[0:3, 3:6] = age_s * np.eye(3)
+            agent = AgentState(agent.name, a[0:3] @ np.concatenate([agent.position, agent.velocity]),
+                               agent.velocity, a @ agent.covariance @ a.T, agent.stamp_s + age_s,
+                               agent.half_size_m)
+        pos, sig3 = agent.predict(sample_time_s, horizon)
+        return cls(pos, agent_radius(sig3, agent.half_size_m, self_radius_m, sf_con),
+                   agent_radius(sig3, agent.half_size_m, self_radius_m, sf_cost))
 
 
 @dataclass(frozen=True)
 class ObstacleSolution:
-    """``solution`` as in LinearMpc; ``soft`` True when the slacks had to open (Algorithm 4 step 5);
-    ``points`` (H_p N_c, 3) the predicted constraint points; ``max_slack`` [m-ish]."""
+    """One tick. ``solution`` as in LinearMpc (``ok`` False on fallback, its command and prediction
+    then being the brake-to-hover ones); ``soft`` True when a slack opened (Algorithm 4 step 5);
+    ``points`` (H_p N_c, 3) the predicted constraint points; ``max_slack`` [m]; ``passes`` QPs
+    solved; ``solve_time_s`` OSQP's time summed over them; ``reason`` why it fell back."""
 
     solution: MpcSolution
     soft: bool
     points: FloatArray
     max_slack: float
+    fallback: bool = False
+    reason: str = ""
+    passes: int = 0
+    solve_time_s: float = 0.0
+    active_rows: int = field(default=0)
+
+    @property
+    def command(self) -> FloatArray:
+        return self.solution.command
+
+    @property
+    def predicted(self) -> FloatArray:
+        return self.solution.predicted
 
 
 class ObstacleMpc:
+    """One drone's local planner (Algorithm 4 without step 1, which is planning/time_constant_ekf.py)."""
+
     def __init__(self, config: MpcConfig | None = None, obstacle_config: ObstacleMpcConfig | None = None,
                  lambda_c: Sequence[float] = (1.0, 1.0, 1.0)) -> None:
         self.base = LinearMpc(config, lambda_c)
@@ -76,11 +175,27 @@ class ObstacleMpc:
         self._nu = 3 * c.control_horizon
         self._ns = 3 * c.horizon
         self._npts = c.horizon * oc.substeps
-        self._slots = oc.max_ellipsoids + oc.max_agents + oc.max_planes
+        self._k = oc.slots_per_point
+        self._nodes = np.arange(c.horizon) * oc.substeps + oc.substeps - 1   # point index of node i+1
+        self._interval = np.arange(self._npts) // oc.substeps
         self._build_point_maps()
-        self._solver: osqp.OSQP | None = None
         self._setup()
         self._last_points: FloatArray | None = None
+        self._last_ax: FloatArray | None = None
+        self._last_px: FloatArray | None = None
+        self._static_key: tuple | None = None
+        self._static: tuple = ()
+
+    @property
+    def lambda_c(self) -> FloatArray:
+        return self.base.lambda_c
+
+    def set_model(self, lambda_c: Sequence[float]) -> None:
+        """New Λ_c (6.2)–(6.5): re-discretise; the next solve sends the new matrix values."""
+        self.base.set_model(lambda_c)
+        self._build_point_maps()
+        self._refresh_templates()
+        self._last_ax = self._last_px = None
 
     # ---------------------------------------------------------------------------- predictions
     def _build_point_maps(self) -> None:
@@ -107,119 +222,390 @@ class ObstacleMpc:
         self._pos_phi, self._pos_gamma = phi, gam
 
     def _setup(self) -> None:
-        c, oc = self.config, self.oc
-        nz = self._nu + self._ns
-        h = np.zeros((nz, nz))
-        h[:self._nu, :self._nu] = self.base._hessian
-        h[self._nu:, self._nu:] = 2.0 * oc.slack_weight * np.eye(self._ns)
-        base_rows = np.hstack([self.base._a_dense, np.zeros((self.base._a_dense.shape[0], self._ns))])
-        slack_rows = np.hstack([np.zeros((self._ns, self._nu)), np.eye(self._ns)])
-        # half-space rows: pattern = causal ΔU columns (all axes) + its slack column
-        n_hs = self._npts * self._slots
-        mask = np.zeros((n_hs, nz))
-        types = [0] * oc.max_ellipsoids + [1] * oc.max_agents + [2] * oc.max_planes
-        for k in range(self._npts):
-            cols = np.any(self._pos_gamma[k] != 0.0, axis=0)
-            i = k // oc.substeps
-            for slot, t in enumerate(types):
-                r = k * self._slots + slot
-                mask[r, :self._nu] = cols
-                mask[r, self._nu + t * c.horizon + i] = 1.0
-        full_mask = np.vstack([np.where(base_rows != 0, 1.0, 0.0), mask, slack_rows])
-        a_pat = sp.csc_matrix(full_mask)
+        c = self.config
+        nu, ns, k = self._nu, self._ns, self._k
+        nz = nu + ns
+        base_a = self.base._a_dense
+        n_base = base_a.shape[0]
+        n_slot = self._npts * k
+        # structural pattern: base rows; slot rows = causal ΔU columns of the point + the three
+        # slack columns of its interval; slack rows = identity
+        mask = np.zeros((n_base + n_slot + ns, nz))
+        mask[:n_base, :nu] = base_a != 0.0
+        causal = np.any(self._pos_gamma != 0.0, axis=1)                  # (npts, nu)
+        for p in range(self._npts):
+            i = self._interval[p]
+            rows = slice(n_base + p * k, n_base + (p + 1) * k)
+            mask[rows, :nu] = causal[p]
+            for t in (_ELLIPSOID, _AGENT, _PLANE):
+                mask[rows, nu + t * c.horizon + i] = 1.0
+        mask[n_base + n_slot:, nu:] = np.eye(ns)
+        a_pat = sp.csc_matrix(mask)
         a_pat.sort_indices()
         self._a_rows, self._a_cols = csc_coordinates(a_pat)
-        self._a_dense = np.vstack([base_rows, mask, slack_rows])   # values fixed per tick below
-        self._n_base = base_rows.shape[0]
-        p_pat = sp.csc_matrix(np.triu(np.where(h != 0, 1.0, 0.0)))
+        self._a_pattern = a_pat
+        self._n_base, self._n_slot = n_base, n_slot
+        # P: the full upper triangle of the ΔU block (the sigmoid terms couple the axes) + slack diagonal
+        p_mask = np.zeros((nz, nz))
+        p_mask[:nu, :nu] = np.triu(np.ones((nu, nu)))
+        p_mask[nu:, nu:] = np.eye(ns)
+        p_pat = sp.csc_matrix(p_mask)
         p_pat.sort_indices()
-        p = sp.csc_matrix((h[csc_coordinates(p_pat)], p_pat.indices, p_pat.indptr), shape=h.shape)
-        a = sp.csc_matrix((self._a_dense[self._a_rows, self._a_cols], a_pat.indices, a_pat.indptr),
-                          shape=self._a_dense.shape)
+        self._p_rows, self._p_cols = csc_coordinates(p_pat)
+        # Ax = template (base and slack rows) with the slot entries scattered in from the slot
+        # block B (n_slot, nu + 3) = [nᵀ G | one-hot type]; the same for Px and the ΔU block
+        in_slot = (self._a_rows >= n_base) & (self._a_rows < n_base + n_slot)
+        local = self._a_rows[in_slot] - n_base
+        col = self._a_cols[in_slot]
+        block_col = np.where(col < nu, col, nu + (col - nu) // c.horizon)
+        self._slot_pos = np.flatnonzero(in_slot)
+        self._slot_flat = local * (nu + 3) + block_col
+        self._du_pos = np.flatnonzero(self._p_cols < nu)
+        self._refresh_templates()
+        p = sp.csc_matrix((self._px_template, p_pat.indices, p_pat.indptr), shape=(nz, nz))
+        a = sp.csc_matrix((self._ax_template, a_pat.indices, a_pat.indptr),
+                          shape=(n_base + n_slot + ns, nz))
         m = a.shape[0]
+        self._m = m
         self._solver = osqp.OSQP()
-        self._solver.setup(p, np.zeros(nz), a, -np.ones(m) * _INF, np.ones(m) * _INF, verbose=False,
+        self._solver.setup(p, np.zeros(nz), a, -np.full(m, _INF), np.full(m, _INF), verbose=False,
                            eps_abs=c.eps, eps_rel=c.eps, max_iter=max(c.max_iter, 400), polishing=False,
-                           warm_starting=True, time_limit=c.time_limit_s, check_termination=5)
+                           warm_starting=True, time_limit=c.time_limit_s, check_termination=5,
+                           **OSQP_TUNING)
+
+    def _refresh_templates(self) -> None:
+        """Matrix values that do not change from tick to tick (they change with Λ_c)."""
+        nu, ns = self._nu, self._ns
+        a = np.zeros((self._n_base + self._n_slot + ns, nu + ns))
+        a[:self._n_base, :nu] = self.base._a_dense
+        a[self._n_base + self._n_slot:, nu:] = np.eye(ns)
+        self._ax_template = a[self._a_rows, self._a_cols]
+        p = np.zeros((nu + ns, nu + ns))
+        p[:nu, :nu] = self.base._hessian
+        p[nu:, nu:] = 2.0 * self.oc.slack_weight * np.eye(ns)
+        self._px_template = p[self._p_rows, self._p_cols]
+        self._du_rows, self._du_cols = self._p_rows[self._du_pos], self._p_cols[self._du_pos]
 
     # ---------------------------------------------------------------------------- solve
     def solve(self, state: Sequence[float], previous_command: Sequence[float], reference: FloatArray,
-              ellipsoids: Sequence[Ellipsoid] = (), agents: Sequence[tuple[FloatArray, float]] = (),
-              planes: Sequence[Plane] = ()) -> ObstacleSolution:
-        """One tick. ``agents`` are (predicted positions (H_p+1, 3), constraint radius [m]) pairs."""
+              ellipsoids: Sequence[Ellipsoid] = (), agents: Sequence[AgentPrediction] = (),
+              planes: Sequence[Plane] = (), self_radius_m: float | None = None) -> ObstacleSolution:
+        """One tick of Algorithm 4 (steps 2–6). ``state`` X_p(k|k) = [P; V] [m, m/s], world frame;
+        ``previous_command`` u(k−1) [m/s]; ``reference`` (H_p+1, 6) [P_d; V_d] at k..k+H_p;
+        ``self_radius_m`` r_d (6.14), default the config's. Never raises: bad input or solver
+        trouble gives the brake-to-hover fallback with a reason."""
         c, oc = self.config, self.oc
-        x0 = np.concatenate([np.asarray(state, float), np.asarray(previous_command, float)])
-        if len(ellipsoids) > oc.max_ellipsoids or len(agents) > oc.max_agents or len(planes) > oc.max_planes:
-            raise ValueError(f"at most {oc.max_ellipsoids} ellipsoids, {oc.max_agents} agents and "
-                             f"{oc.max_planes} planes, got {len(ellipsoids)}, {len(agents)}, {len(planes)}")
-        _, q_base, _, l_base, u_base = self.base.qp_terms(state, previous_command, reference)
+        try:
+            x0 = np.concatenate([np.asarray(state, float).reshape(-1),
+                                 np.asarray(previous_command, float).reshape(-1)])
+        except (TypeError, ValueError) as exc:
+            return self._fallback(np.full(9, np.nan), f"state or previous command unusable: {exc}")
+        if x0.shape != (9,) or not np.all(np.isfinite(x0)):
+            return self._fallback(x0, "state [P; V] and previous command must be 9 finite values, "
+                                      f"got {x0.tolist()}")
+        ref = np.asarray(reference, dtype=float)
+        if ref.shape != (c.horizon + 1, 6) or not np.all(np.isfinite(ref)):
+            return self._fallback(x0, f"reference must be ({c.horizon + 1}, 6) finite values, got shape "
+                                      f"{ref.shape}")
+        counts = (len(ellipsoids), len(agents), len(planes))
+        limits = (oc.max_ellipsoids, oc.max_agents, oc.max_planes)
+        if any(n > lim for n, lim in zip(counts, limits, strict=True)):
+            return self._fallback(x0, f"at most {limits[0]} ellipsoids, {limits[1]} agents and {limits[2]} "
+                                      f"planes, got {counts[0]}, {counts[1]}, {counts[2]}")
+        r_d = oc.self_radius_m if self_radius_m is None else float(self_radius_m)
+        if not (math.isfinite(r_d) and r_d >= 0):
+            return self._fallback(x0, f"self radius must be a finite number >= 0 m, got {self_radius_m!r}")
+        for a in agents:
+            if (np.shape(a.positions) != (c.horizon + 1, 3) or not np.all(np.isfinite(a.positions))
+                    or not np.all(np.isfinite(a.constraint_radii)) or np.min(a.constraint_radii) <= 0):
+                return self._fallback(x0, f"agent prediction must be ({c.horizon + 1}, 3) finite positions "
+                                          "with positive radii")
+        try:
+            return self._solve(x0, ref, ellipsoids, agents, planes, r_d)
+        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:   # never out of the loop
+            return self._fallback(x0, f"planner error: {type(exc).__name__}: {exc}")
+
+    def _solve(self, x0: FloatArray, ref: FloatArray, ellipsoids: Sequence[Ellipsoid],
+               agents: Sequence[AgentPrediction], planes: Sequence[Plane], r_d: float) -> ObstacleSolution:
+        c, oc = self.config, self.oc
+        _, q_base, _, l_base, u_base = self.base.qp_terms(x0[0:6], x0[6:9], ref)
         free = np.einsum("kab,b->ka", self._pos_phi, x0)
-        # linearisation points: the previous prediction shifted by one interval, else the free response
         if self._last_points is not None:
             last = self._last_points
             lin = np.vstack([last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)])
         else:
             lin = free.copy()
-        q = np.concatenate([q_base, np.zeros(self._ns)])
-        masks = [m.shape_matrix(oc.self_radius_m, oc.safety_factor) for m in ellipsoids]
-        soft = False
+        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, oc, self._npts,
+                             self._nodes, len(ellipsoids), len(planes))
+        upper = np.concatenate([u_base, np.full(self._n_slot + self._ns, _INF)])
+        total_time, iterations, passes = 0.0, 0, 0
+        res = None
         z = None
         for _ in range(oc.convexification_passes):
-            rows_a, rows_l = self._halfspace_rows(lin, free, ellipsoids, masks, agents, planes)
-            a_vals = self._a_dense.copy()
-            a_vals[self._n_base:self._n_base + rows_a.shape[0], :self._nu] = rows_a
-            lower = np.concatenate([l_base, rows_l, np.zeros(self._ns)])
-            for hard in (True, False):
-                upper = np.concatenate([u_base, np.full(rows_l.shape[0], _INF),
-                                        np.zeros(self._ns) if hard else np.full(self._ns, _INF)])
-                assert self._solver is not None
-                # Ax is re-sent on the soft retry too: sending only the opened bounds was tried and
-                # the soft solve then failed in the ceiling test (not understood yet)
-                self._solver.update(q=q, l=lower, u=upper, Ax=a_vals[self._a_rows, self._a_cols])
-                res = self._solver.solve(raise_error=False)
-                good = (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
-                                                osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-                        and res.x is not None and np.all(np.isfinite(res.x)))
-                if good:
-                    z = res.x
-                    soft = soft or not hard
-                    break
-            if z is None:
+            block, slot_lower, active = self._slot_rows(lin, free, scene)
+            p_sig, q_sig = self._sigmoid_model(lin, free, scene)
+            q = np.concatenate([q_base + q_sig, np.full(self._ns, oc.slack_linear_weight)])
+            lower = np.concatenate([l_base, slot_lower, np.zeros(self._ns)])
+            ax = self._ax_template.copy()
+            ax[self._slot_pos] = block.reshape(-1)[self._slot_flat]
+            px = self._px_template.copy()
+            if p_sig is not None:
+                px[self._du_pos] += p_sig[self._du_rows, self._du_cols]
+            update: dict[str, FloatArray] = {"q": q, "l": lower, "u": upper}
+            if self._last_ax is None or not np.array_equal(ax, self._last_ax):
+                update["Ax"] = ax
+                self._last_ax = ax
+            if self._last_px is None or not np.array_equal(px, self._last_px):
+                update["Px"] = px
+                self._last_px = px
+            self._solver.update(**update)
+            res = self._solver.solve(raise_error=False)
+            passes += 1
+            total_time += float(res.info.solve_time)
+            iterations += int(res.info.iter)
+            good = (res.x is not None and np.all(np.isfinite(res.x))
+                    and (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
+                                                 osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+                         or self._usable_iterate(res, lower, upper)))
+            if not good:
+                self._last_points = None
+                self._solver.warm_start(x=np.zeros(self._nu + self._ns), y=np.zeros(self._m))
+                return self._fallback(x0, f"OSQP status {res.info.status} after {iterations} iterations",
+                                      passes=passes, solve_time_s=total_time)
+            z = res.x
+            new_lin = free + np.einsum("kab,b->ka", self._pos_gamma, z[:self._nu])
+            moved = float(np.max(np.linalg.norm(new_lin - lin, axis=1)))
+            lin = new_lin
+            if moved < oc.relinearise_tol_m:
                 break
-            lin = free + np.einsum("kab,b->ka", self._pos_gamma, z[:self._nu])
-        if z is None:
-            self._last_points = None
-            fail = self.base._failed(x0, "no feasible solution even with slacks (or solver failure)")
-            return ObstacleSolution(fail, True, np.full((self._npts, 3), np.nan), math.inf)
-        du = z[:self._nu]
+        assert z is not None and res is not None
+        du = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c).reshape(-1)
         pred = self.base.prediction
         predicted = np.einsum("iab,b->ia", pred.phi, x0) + np.einsum("iak,k->ia", pred.gamma, du)
         dmat = du.reshape(c.control_horizon, 3)
-        result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, int(res.info.iter),
-                             float(res.info.solve_time), str(res.info.status))
+        slack = float(np.max(z[self._nu:], initial=0.0))
+        result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, iterations, total_time,
+                             str(res.info.status), objective=float(res.info.obj_val))
         self._last_points = lin
-        return ObstacleSolution(result, soft, lin, float(np.max(z[self._nu:], initial=0.0)))
+        return ObstacleSolution(result, slack > oc.soft_slack_tol_m, lin, slack, passes=passes,
+                                solve_time_s=total_time, active_rows=active)
 
-    def _halfspace_rows(self, lin: FloatArray, free: FloatArray, ellipsoids, masks, agents, planes):
+    def _usable_iterate(self, res, lower: FloatArray, upper: FloatArray) -> bool:
+        """An iterate cut short by the iteration or time limit is kept when it satisfies every row
+        within ``iterate_tolerance`` (m, m/s): with the slacks in the QP that means a plan that
+        keeps the (linearised) clearance, if not quite the optimal one."""
+        if res.info.status_val not in (osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+                                       osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
+            return False
+        assert self._last_ax is not None
+        a = sp.csc_matrix((self._last_ax, self._a_pattern.indices, self._a_pattern.indptr),
+                          shape=self._a_pattern.shape)
+        az = a @ res.x
+        tol = self.oc.iterate_tolerance
+        return bool(np.all(az >= lower - tol) and np.all(az <= upper + tol))
+
+    def _static_scene(self, ellipsoids: Sequence[Ellipsoid], planes: Sequence[Plane], r_d: float):
+        """Ellipsoid shape matrices and plane offsets, recomputed only when the lists change."""
+        key = self._static_key
+        if (key is not None and key[0] == r_d and len(key[1]) == len(ellipsoids)
+                and len(key[2]) == len(planes)
+                and all(a is b for a, b in zip(key[1], ellipsoids, strict=True))
+                and all(a is b for a, b in zip(key[2], planes, strict=True))):
+            return self._static
         oc = self.oc
-        n_rows = self._npts * self._slots
-        rows = np.zeros((n_rows, self._nu))
-        lower = np.full(n_rows, -_INF)
-        for k in range(self._npts):
-            i = k // oc.substeps
-            base = k * self._slots
-            hs_list: list[tuple[int, HalfSpace]] = []
-            for e_idx, (e, m) in enumerate(zip(ellipsoids, masks, strict=True)):
-                hs_list.append((e_idx, e.linearised(lin[k], m)))
-            for a_idx, (a_pos, radius) in enumerate(agents):
-                frac = (k % oc.substeps + 1) / oc.substeps
-                centre = (1 - frac) * a_pos[i] + frac * a_pos[i + 1]
-                hs_list.append((oc.max_ellipsoids + a_idx, sphere_halfspace(centre, radius, lin[k])))
-            for p_idx, p in enumerate(planes):
-                hs_list.append((oc.max_ellipsoids + oc.max_agents + p_idx, p.halfspace(oc.self_radius_m)))
-            for slot, hs in hs_list:
-                r = base + slot
-                # nᵀ (free + G ΔU) + s ≥ b  ⇔  nᵀ G ΔU + s ≥ b − nᵀ free
-                rows[r] = hs.normal @ self._pos_gamma[k]
-                lower[r] = hs.offset - float(hs.normal @ free[k])
-        return rows, lower
+        n_e, n_p = len(ellipsoids), len(planes)
+        ell_c = np.array([e.centre for e in ellipsoids], float).reshape(n_e, 3)
+        ell_con = np.array([e.shape_matrix(r_d, oc.safety_factor) for e in ellipsoids]).reshape(n_e, 3, 3)
+        ell_cost = np.array([e.shape_matrix(r_d, oc.cost_safety_factor)
+                             for e in ellipsoids]).reshape(n_e, 3, 3)
+        p_n = np.array([p.normal for p in planes], float).reshape(n_p, 3)
+        p_b = np.array([float(np.asarray(p.normal) @ np.asarray(p.point)) + r_d for p in planes]).reshape(n_p)
+        self._static = (ell_c, ell_con, ell_cost, p_n, p_b)
+        self._static_key = (r_d, tuple(ellipsoids), tuple(planes))
+        return self._static
+
+    def qp_matrices(self) -> tuple[FloatArray, FloatArray]:
+        """The dense P and A of the last QP sent to OSQP (for checks and the CVXPY comparison)."""
+        p = np.zeros((self._nu + self._ns,) * 2)
+        a = np.zeros((self._m, self._nu + self._ns))
+        assert self._last_px is not None and self._last_ax is not None
+        p[self._p_rows, self._p_cols] = self._last_px
+        a[self._a_rows, self._a_cols] = self._last_ax
+        return p + np.triu(p, 1).T, a
+
+    # ---------------------------------------------------------------------------- terms
+    def _slot_rows(self, lin: FloatArray, free: FloatArray, scene: _Scene):
+        """The ``slots_per_point`` nearest tangent half-spaces at every point, as the slot block
+        [nᵀ G | one-hot slack type] (n_slot, nu + 3) and its lower bounds b − nᵀ free."""
+        k, nu = self._k, self._nu
+        block = np.zeros((self._npts, k, nu + 3))
+        lower = np.full((self._npts, k), -_INF)
+        if scene.count == 0:
+            return block, lower.reshape(-1), 0
+        normals, offsets = scene.halfspaces(lin)                    # (npts, C, 3), (npts, C)
+        margin = np.einsum("pca,pa->pc", normals, lin) - offsets
+        n_c = margin.shape[1]
+        if n_c > k:
+            pick = np.argpartition(margin, k - 1, axis=1)[:, :k]
+            sel_n = np.take_along_axis(normals, pick[:, :, None], axis=1)
+            sel_b = np.take_along_axis(offsets, pick, axis=1)
+            sel_t = scene.types[pick]
+        else:
+            sel_n, sel_b = normals, offsets
+            sel_t = np.broadcast_to(scene.types, (self._npts, n_c))
+        # half-spaces farther than the activation distance from P̄ stay out (zero rows, l = −∞):
+        # the matrix then does not change while the drone flies in the open, so OSQP need not
+        # refactorise; the relinearisation pass catches a plan that moved much farther than that
+        sel_m = np.einsum("pca,pa->pc", sel_n, lin) - sel_b
+        near = sel_m < self.oc.activation_distance_m
+        if not np.any(near):
+            return block, lower.reshape(-1), 0
+        pts, slots = np.nonzero(near)
+        block[pts, slots, :nu] = np.matmul(sel_n[pts, slots][:, None, :], self._pos_gamma[pts])[:, 0, :]
+        # nᵀ (free + G ΔU) + s ≥ b  ⇔  nᵀ G ΔU + s ≥ b − nᵀ free
+        lower[pts, slots] = sel_b[pts, slots] - np.einsum("ta,ta->t", sel_n[pts, slots], free[pts])
+        block[pts, slots, nu + sel_t[pts, slots]] = 1.0
+        return block, lower.reshape(-1), int(pts.size)
+
+    def _sigmoid_model(self, lin: FloatArray, free: FloatArray, scene: _Scene):
+        """Convex local model of (6.15) + (6.23) on the nodes: the ΔU block of P (None when no
+        term is live) and q. Per term c′ a + c″⁺ (gᵀe₀) a in q and c″⁺ a aᵀ in P, a = Gᵀ g."""
+        nu = self._nu
+        if scene.cost_count == 0 or self.oc.cost_weight == 0.0:
+            return None, np.zeros(nu)
+        pts = lin[self._nodes]
+        z, grad = scene.cost_arguments(pts)                         # (nodes, C), (nodes, C, 3)
+        _, d1, d2 = sigmoid_terms(z, self.oc.cost_weight, self.oc.cost_steepness)
+        node, cand = np.nonzero(np.abs(d1) > 1e-6)
+        if node.size == 0:
+            return None, np.zeros(nu)
+        g = grad[node, cand]                                        # (T, 3)
+        a = np.matmul(g[:, None, :], self._pos_gamma[self._nodes[node]])[:, 0, :]   # (T, nu)
+        e0 = np.einsum("ta,ta->t", g, free[self._nodes[node]] - pts[node])
+        h = np.maximum(d2[node, cand], 0.0)
+        q = (d1[node, cand] + h * e0) @ a
+        p = (a * h[:, None]).T @ a
+        return p, q
+
+    # ---------------------------------------------------------------------------- fallback
+    def _fallback(self, x0: FloatArray, reason: str, passes: int = 0,
+                  solve_time_s: float = 0.0) -> ObstacleSolution:
+        """Brake to hover: u(k+j) ramps to 0 at the Δu limit; predicted on the (6.1) model."""
+        c = self.config
+        self._last_points = None
+        if not np.all(np.isfinite(x0)):
+            # no usable state: a zero velocity command and no prediction
+            n = c.horizon + 1
+            sol = MpcSolution(False, np.zeros((c.control_horizon, 3)), np.zeros(3), np.full((n, 9), np.nan),
+                              0, solve_time_s, "fallback", reason)
+            return ObstacleSolution(sol, False, np.full((self._npts, 3), np.nan), 0.0, True, reason, passes,
+                                    solve_time_s)
+        u = np.clip(x0[6:9], -c.max_command_mps, c.max_command_mps)
+        du_max = c.delta_u_max
+        steps = np.zeros((c.control_horizon, 3))
+        for j in range(c.control_horizon):
+            steps[j] = np.clip(-u, -du_max, du_max)
+            u = u + steps[j]
+        steps[0] += np.clip(x0[6:9], -c.max_command_mps, c.max_command_mps) - x0[6:9]
+        du = steps.reshape(-1)
+        pred = self.base.prediction
+        predicted = np.einsum("iab,b->ia", pred.phi, x0) + np.einsum("iak,k->ia", pred.gamma, du)
+        points = np.einsum("kab,b->ka", self._pos_phi, x0) + np.einsum("kab,b->ka", self._pos_gamma, du)
+        sol = MpcSolution(False, steps, x0[6:9] + steps[0], predicted, 0, solve_time_s, "fallback", reason)
+        return ObstacleSolution(sol, False, points, 0.0, True, reason, passes, solve_time_s)
+
+
+@dataclass(frozen=True)
+class _Scene:
+    """The obstacles of one tick as arrays: candidates for the half-space slots and cost terms."""
+
+    types: FloatArray               # (C,) int type per candidate
+    count: int
+    cost_count: int
+    ell_centres: FloatArray          # (E, 3)
+    ell_con: FloatArray              # (E, 3, 3) constraint shape matrices (6.26)
+    ell_cost: FloatArray             # (E, 3, 3) cost shape matrices (6.24)
+    agent_centres: FloatArray        # (A, npts, 3) interpolated agent positions
+    agent_radii: FloatArray          # (A, npts) interpolated constraint radii
+    agent_node_centres: FloatArray   # (A, H_p, 3) at the nodes i = 1..H_p
+    agent_cost_radii: FloatArray     # (A, H_p)
+    plane_normals: FloatArray        # (Pl, 3)
+    plane_offsets: FloatArray        # (Pl,)
+
+    @classmethod
+    def build(cls, static: tuple, agents: Sequence[AgentPrediction], oc: ObstacleMpcConfig, npts: int,
+              nodes: FloatArray, n_e: int, n_p: int) -> _Scene:
+        ell_c, ell_con, ell_cost, p_n, p_b = static
+        n_a = len(agents)
+        # agent positions at the interpolated points: point p in interval i at fraction (m+1)/N_c
+        sub = oc.substeps
+        interval = np.arange(npts) // sub
+        frac = ((np.arange(npts) % sub) + 1) / sub
+        if n_a:
+            pos = np.stack([np.asarray(a.positions, float) for a in agents])        # (A, H_p+1, 3)
+            rad = np.stack([np.asarray(a.constraint_radii, float) for a in agents])  # (A, H_p+1)
+            crad = np.stack([np.asarray(a.cost_radii, float) for a in agents])
+            # the constraint radius already holds the self radius the agent was predicted with
+            a_c = (1 - frac)[None, :, None] * pos[:, interval] + frac[None, :, None] * pos[:, interval + 1]
+            a_r = (1 - frac)[None, :] * rad[:, interval] + frac[None, :] * rad[:, interval + 1]
+            node_c, node_r = pos[:, 1:], crad[:, 1:]
+        else:
+            a_c, a_r = np.zeros((0, npts, 3)), np.zeros((0, npts))
+            node_c, node_r = np.zeros((0, len(nodes), 3)), np.zeros((0, len(nodes)))
+        types = np.array([_ELLIPSOID] * n_e + [_AGENT] * n_a + [_PLANE] * n_p, dtype=int)
+        return cls(types, n_e + n_a + n_p, n_e + n_a, ell_c, ell_con, ell_cost, a_c, a_r, node_c, node_r,
+                   p_n, p_b)
+
+    def halfspaces(self, lin: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Tangent half-spaces of every candidate at every point: (npts, C, 3), (npts, C)."""
+        parts_n, parts_b = [], []
+        if self.ell_centres.shape[0]:
+            d = lin[None] - self.ell_centres[:, None]                          # (E, npts, 3)
+            grad = 2.0 * np.matmul(d, self.ell_con)                            # M symmetric
+            g = np.linalg.norm(grad, axis=2)
+            if np.any(g < 1e-9):
+                # a point at an ellipsoid's centre: the general routine has the fallback direction
+                n_e, npts = g.shape
+                n, b = linearise_many(np.repeat(self.ell_centres, npts, axis=0),
+                                      np.repeat(self.ell_con, npts, axis=0), np.tile(lin, (n_e, 1)))
+                parts_n.append(n.reshape(n_e, npts, 3))
+                parts_b.append(b.reshape(n_e, npts))
+            else:
+                rho = np.sqrt(0.5 * np.einsum("epa,epa->ep", d, grad))
+                parts_n.append(grad / g[:, :, None])
+                parts_b.append((2.0 * rho * (1.0 - rho) + np.einsum("epa,pa->ep", grad, lin)) / g)
+        if self.agent_centres.shape[0]:
+            d = lin[None] - self.agent_centres                                 # (A, npts, 3)
+            dist = np.linalg.norm(d, axis=2)
+            # at the centre: push upwards (the general routine's fallback direction)
+            safe = dist > 1e-9
+            n = np.where(safe[:, :, None], d / np.maximum(dist, 1e-9)[:, :, None], np.array([0.0, 0.0, 1.0]))
+            # tangent plane of the sphere at c + r n: nᵀ P ≥ nᵀ c + r
+            parts_n.append(n)
+            parts_b.append(np.einsum("kpx,kpx->kp", n, self.agent_centres) + self.agent_radii)
+        if self.plane_normals.shape[0]:
+            shape = (self.plane_normals.shape[0], lin.shape[0])
+            parts_n.append(np.broadcast_to(self.plane_normals[:, None], (*shape, 3)))
+            parts_b.append(np.broadcast_to(self.plane_offsets[:, None], shape))
+        normals = np.concatenate(parts_n, axis=0).transpose(1, 0, 2)
+        offsets = np.concatenate(parts_b, axis=0).T
+        return normals, offsets
+
+    def cost_arguments(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Sigmoid arguments z and their gradients ∂z/∂P at the nodes: z = φ_th − 1 (6.23) for the
+        ellipsoids, z = d − r_th (6.15) for the agents. (nodes, E + A), (nodes, E + A, 3)."""
+        n_e = self.ell_centres.shape[0]
+        n_a = self.agent_node_centres.shape[0]
+        z = np.empty((pts.shape[0], n_e + n_a))
+        grad = np.empty((pts.shape[0], n_e + n_a, 3))
+        if n_e:
+            d = pts[:, None, :] - self.ell_centres[None]                      # (n, E, 3)
+            md = np.einsum("eab,neb->nea", self.ell_cost, d)
+            z[:, :n_e] = np.einsum("nea,nea->ne", d, md) - 1.0
+            grad[:, :n_e] = 2.0 * md
+        if n_a:
+            d = pts[:, None, :] - self.agent_node_centres.transpose(1, 0, 2)   # (n, A, 3)
+            dist = np.maximum(np.linalg.norm(d, axis=2), 1e-6)
+            z[:, n_e:] = dist - self.agent_cost_radii.T
+            grad[:, n_e:] = d / dist[:, :, None]
+        return z, grad

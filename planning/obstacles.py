@@ -85,6 +85,42 @@ def _linearise(centre: FloatArray, m: FloatArray, p_bar: FloatArray, fallback_di
     return HalfSpace(grad / g, (2.0 * rho * (1.0 - rho) + float(grad @ p_bar)) / g)
 
 
+def linearise_many(centres: FloatArray, m: FloatArray, points: FloatArray,
+                   fallback_dir: Sequence[float] = (0.0, 0.0, 1.0)) -> tuple[FloatArray, FloatArray]:
+    """Vectorised :func:`_linearise` for many points at once (the MPC's hot path).
+
+    ``centres`` (n, 3) or (3,), ``m`` (3, 3) shared or (n, 3, 3), ``points`` (n, 3) [m].
+    Returns unit normals (n, 3) and offsets (n,) of the tangent half-spaces nᵀ P ≥ b; the margin
+    nᵀ P̄ − b is the distance of P̄ to its tangent plane [m], positive outside."""
+    centres = np.broadcast_to(np.asarray(centres, float), points.shape)
+    mats = np.broadcast_to(m, (points.shape[0], 3, 3))
+    d = points - centres
+    at_centre = np.einsum("na,na->n", d, d) < 1e-18
+    if np.any(at_centre):
+        # the gradient vanishes at the centre: take the surface point where ``fallback_dir`` leaves it
+        u = np.asarray(fallback_dir, float)
+        u = u / max(float(np.linalg.norm(u)), 1e-12)
+        t = 1.0 / np.sqrt(np.einsum("a,nab,b->n", u, mats[at_centre], u))
+        d = d.copy()
+        d[at_centre] = t[:, None] * u
+        points = centres + d
+    grad = 2.0 * np.einsum("nab,nb->na", mats, d)
+    rho = np.sqrt(0.5 * np.einsum("na,na->n", d, grad))
+    g = np.linalg.norm(grad, axis=1)
+    normals = grad / g[:, None]
+    offsets = (2.0 * rho * (1.0 - rho) + np.einsum("na,na->n", grad, points)) / g
+    return normals, offsets
+
+
+def sigmoid_terms(z: FloatArray, weight: float,
+                  steepness: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Q / (1 + exp(κ z)) and its first and second derivatives in z, element-wise (vectorised
+    :func:`sigmoid_cost` with z = φ − 1 for (6.23) or z = d − r_th for (6.15))."""
+    s = 0.5 * (1.0 - np.tanh(0.5 * steepness * z))
+    return (weight * s, -weight * steepness * s * (1.0 - s),
+            weight * steepness**2 * s * (1.0 - s) * (1.0 - 2.0 * s))
+
+
 @dataclass(frozen=True)
 class Ellipsoid:
     """Non-agent obstacle (6.12)–(6.13): centre [m], half-axes r_x, r_y, r_z [m] in its own frame O,
@@ -94,6 +130,7 @@ class Ellipsoid:
     half_axes: Sequence[float]
     rotation: FloatArray = field(default_factory=lambda: np.eye(3))
     centre_cov: FloatArray | None = None
+    _sigma3: float = field(default=0.0, init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "centre", _vec3("ellipsoid centre", self.centre))
@@ -106,13 +143,13 @@ class Ellipsoid:
             raise ValueError("ellipsoid rotation must be a proper 3×3 rotation matrix (obstacle to world)")
         object.__setattr__(self, "rotation", r)
         object.__setattr__(self, "centre_cov", _cov3("ellipsoid centre covariance", self.centre_cov))
+        object.__setattr__(self, "_sigma3", three_sigma(self.centre_cov))  # type: ignore[arg-type]
 
     def shape_matrix(self, self_radius_m: float = 0.0, safety_factor: float = 1.0) -> FloatArray:
         """M_G with inflated half-axes sf (r_d + r_i + 3σ) ((6.24), (6.26); σ the largest, [A-31])."""
-        sigma3 = three_sigma(self.centre_cov)  # type: ignore[arg-type]
-        axes = safety_factor * (self_radius_m + np.asarray(self.half_axes) + sigma3)
+        axes = safety_factor * (self_radius_m + np.asarray(self.half_axes) + self._sigma3)
         r = self.rotation
-        return r @ np.diag(axes**-2) @ r.T
+        return (r * axes**-2) @ r.T
 
     def quadratic_form(self, p: Sequence[float], m: FloatArray) -> float:
         d = np.asarray(p, float) - np.asarray(self.centre)

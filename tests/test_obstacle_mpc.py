@@ -10,8 +10,8 @@ import pytest
 
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
-from planning.obstacle_mpc import ObstacleMpc
-from planning.obstacles import Ellipsoid, geofence
+from planning.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig
+from planning.obstacles import AgentState, Ellipsoid, agent_radius, geofence
 
 L = 0.046
 
@@ -54,8 +54,158 @@ def test_geofence_ceiling_holds_a_goal_above_it_below_the_ceiling():
     assert path[-1, 2] == pytest.approx(1.5 - L, abs=0.03)
 
 
-def test_too_many_obstacles_is_a_configuration_error():
+def test_too_many_obstacles_at_run_time_brakes_with_a_reason():
     mpc = ObstacleMpc()
     e = Ellipsoid((2, 2, 2), (0.1, 0.1, 0.1))
-    with pytest.raises(ValueError, match="at most 4 ellipsoids"):
-        mpc.solve(np.zeros(6), np.zeros(3), np.zeros((21, 6)), ellipsoids=[e] * 5)
+    sol = mpc.solve(np.zeros(6), np.array([1.0, 0.0, 0.0]), np.zeros((21, 6)), ellipsoids=[e] * 5)
+    assert sol.fallback and "at most 4 ellipsoids" in sol.reason
+    # brake: the velocity command steps towards zero by at most a_max T_s
+    assert sol.command[0] == pytest.approx(1.0 - mpc.config.delta_u_max)
+
+
+def _phi(path, e: Ellipsoid, self_radius=L, sf=1.0):
+    m = e.shape_matrix(self_radius_m=self_radius, safety_factor=sf)
+    d = np.asarray(path) - e.centre
+    return np.einsum("ij,jk,ik->i", d, m, d)
+
+
+def test_hard_feasible_ticks_keep_the_slacks_closed():
+    """The exact penalty (linear + quadratic slack cost) reproduces the hard problem when it is
+    feasible: on the thesis scenario no slack ever opens."""
+    e = Ellipsoid((2, 2, 2), (8 * L, 8 * L, 10 * L))
+    mpc = ObstacleMpc(MpcConfig(time_limit_s=1.0))
+    ref = np.zeros((21, 6))
+    ref[:, 0:3] = 3.0
+    a, b = discretise((1.0, 1.0, 1.0), 0.1)
+    x, u = np.zeros(6), np.zeros(3)
+    for _ in range(80):
+        sol = mpc.solve(x, u, ref, ellipsoids=[e])
+        assert sol.solution.ok and not sol.soft and sol.max_slack < 1e-3
+        u = sol.command
+        x = a @ x + b @ u
+
+
+def test_start_inside_an_obstacle_gives_a_slack_solution_that_moves_out():
+    e = Ellipsoid((0.0, 0.0, 1.0), (0.3, 0.3, 0.3))
+    mpc = ObstacleMpc(MpcConfig(time_limit_s=1.0))
+    ref = np.zeros((21, 6))
+    ref[:, 0:3] = (2.0, 0.1, 1.0)                    # goal on the far side
+    start = np.array([0.1, 0.0, 1.0, 0, 0, 0])       # inside the inflated ellipsoid
+    assert _phi([start[0:3]], e, sf=1.6)[0] < 1.0
+    sol = mpc.solve(start, np.zeros(3), ref, ellipsoids=[e])
+    assert sol.solution.ok and sol.soft and sol.max_slack > 0.05
+    assert sol.command[0] > 0.0                      # out along +x, the shortest way out and on
+    a, b = discretise((1.0, 1.0, 1.0), 0.01)
+    x, u = start.copy(), np.zeros(3)
+    soft = []
+    path = []
+    for _ in range(150):
+        s = mpc.solve(x, u, ref, ellipsoids=[e])
+        assert s.solution.ok
+        soft.append(s.soft)
+        u = s.command
+        for _ in range(10):
+            x = a @ x + b @ u
+            path.append(x[0:3].copy())
+    assert not any(soft[20:])                        # once out, the hard problem is feasible again
+    assert _phi(path[200:], e, sf=1.0).min() > 1.0   # and the drone stays out of the real one
+    assert np.linalg.norm(np.asarray(path[-1]) - (2.0, 0.1, 1.0)) < 0.1
+
+
+def test_sigmoid_cost_widens_the_berth():
+    """The cost (6.23) acts before the constraint (sf_cost 1.8 > sf_con 1.6): the detour is wider."""
+    e = Ellipsoid((1.5, 0.0, 1.0), (0.3, 0.3, 0.3))
+    clear, berth = {}, {}
+    for w in (0.0, 2.0):
+        mpc = ObstacleMpc(MpcConfig(time_limit_s=1.0), ObstacleMpcConfig(cost_weight=w))
+        start = np.array([0.0, 0.02, 1.0])
+        ref = np.zeros((21, 6))
+        ref[:, 0:3] = (3.0, 0.02, 1.0)
+        a, b = discretise((1.0, 1.0, 1.0), 0.01)
+        x, u = np.concatenate([start, np.zeros(3)]), np.zeros(3)
+        path = []
+        for _ in range(60):
+            s = mpc.solve(x, u, ref, ellipsoids=[e])
+            u = s.command
+            for _ in range(10):
+                x = a @ x + b @ u
+                path.append(x[0:3].copy())
+        clear[w] = _phi(path, e, sf=1.0).min()
+        berth[w] = np.abs(np.asarray(path)[:, 1:3] - (0.02, 1.0)).max()
+    assert clear[0.0] > 1.0 and clear[2.0] > 1.0
+    assert berth[2.0] > berth[0.0] + 0.03
+
+
+def test_an_obstacle_list_that_changes_mid_flight_is_taken_as_it_comes():
+    e = Ellipsoid((1.5, 0.0, 1.0), (0.3, 0.3, 0.3))
+    mpc = ObstacleMpc(MpcConfig(time_limit_s=1.0))
+    ref = np.zeros((21, 6))
+    ref[:, 0:3] = (3.0, 0.0, 1.0)
+    a, b = discretise((1.0, 1.0, 1.0), 0.01)
+    x, u = np.array([0.0, 0.0, 1.0, 0, 0, 0]), np.zeros(3)
+    path = []
+    for k in range(150):
+        scene = [e] if 5 <= k < 40 else []           # appears in front, later vanishes
+        s = mpc.solve(x, u, ref, ellipsoids=scene)
+        assert s.solution.ok and not s.fallback
+        u = s.command
+        for _ in range(10):
+            x = a @ x + b @ u
+            path.append(x[0:3].copy())
+    assert _phi(path[50:400], e, sf=1.0).min() > 1.0
+    assert np.linalg.norm(path[-1] - np.array([3.0, 0.0, 1.0])) < 0.05
+
+
+def test_non_finite_solver_output_falls_back_to_braking(monkeypatch):
+    """Fault injection: OSQP is replaced by a stub returning NaN (a real OSQP does not do that on
+    demand); the planner must brake, not raise."""
+    mpc = ObstacleMpc()
+    real = mpc._solver.solve
+
+    def nan_solve(*args, **kwargs):
+        res = real(*args, **kwargs)
+        res.x[:] = np.nan
+        return res
+
+    monkeypatch.setattr(mpc._solver, "solve", nan_solve)
+    sol = mpc.solve(np.array([0, 0, 1.0, 2.0, 0, 0]), np.array([2.0, 0.0, 0.0]), np.zeros((21, 6)))
+    assert sol.fallback and "OSQP" in sol.reason
+    assert np.all(np.isfinite(sol.command)) and sol.command[0] == pytest.approx(2.0 - mpc.config.delta_u_max)
+    # the command ramps to zero; the predicted speed only decreases
+    assert sol.predicted[-1, 6] == pytest.approx(0.0, abs=1e-12)
+    assert np.all(np.isfinite(sol.predicted)) and np.all(np.diff(sol.predicted[1:, 3]) <= 1e-12)
+
+
+def test_two_drones_head_on_pass_each_other():
+    """Two planners sharing constant-velocity predictions (6.20)–(6.21) fly through each other's path."""
+    cfg = MpcConfig(time_limit_s=1.0)
+    mpcs = [ObstacleMpc(cfg), ObstacleMpc(cfg)]
+    goals = [np.array([3.0, 0.0, 1.0]), np.array([0.0, 0.01, 1.0])]
+    xs = [np.array([0.0, 0.0, 1.0, 0, 0, 0]), np.array([3.0, 0.01, 1.0, 0, 0, 0])]
+    us = [np.zeros(3), np.zeros(3)]
+    a, b = discretise((1.0, 1.0, 1.0), 0.01)
+    cov = np.diag([1e-6] * 3 + [1e-4] * 3)
+    r_min = agent_radius(3 * 1e-3, L, L)
+    dmin = np.inf
+    for _ in range(150):
+        preds = [AgentPrediction.from_state(AgentState(f"cf{j}", xs[j][0:3], xs[j][3:6], cov, 0.0),
+                                            0.1, 20, L) for j in range(2)]
+        for j in range(2):
+            ref = np.zeros((21, 6))
+            ref[:, 0:3] = goals[j]
+            s = mpcs[j].solve(xs[j], us[j], ref, agents=[preds[1 - j]])
+            assert s.solution.ok
+            us[j] = s.command
+        for _ in range(10):
+            xs = [a @ x + b @ u for x, u in zip(xs, us, strict=True)]
+            dmin = min(dmin, float(np.linalg.norm(xs[0][0:3] - xs[1][0:3])))
+    assert dmin > 0.9 * r_min
+    for j in range(2):
+        assert np.linalg.norm(xs[j][0:3] - goals[j]) < 0.05
+
+
+def test_bad_obstacle_configuration_is_rejected():
+    with pytest.raises(ValueError, match="slots_per_point"):
+        ObstacleMpcConfig(slots_per_point=0)
+    with pytest.raises(ValueError, match="sf_con"):
+        ObstacleMpcConfig(safety_factor=2.0, cost_safety_factor=1.8)
