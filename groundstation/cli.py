@@ -150,6 +150,10 @@ def build_parser() -> argparse.ArgumentParser:
     bctl = bench_sub.add_parser("control", help="the thesis's control results in the lockstep simulator")
     bctl.add_argument("--quick", action="store_true", help="shorter runs (for a smoke test)")
     bctl.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bmpc = bench_sub.add_parser("mpc", help="the MPC local planner: thesis obstacle scenario, swaps of 4 "
+                                            "and 8 drones, solve time per tick, CVXPY comparison")
+    bmpc.add_argument("--quick", action="store_true", help="shorter runs, no 8-drone swap (a smoke test)")
+    bmpc.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     best = bench_sub.add_parser("estimation", help="the thesis's filter test (ESEKF, KF) and the "
                                                    "alternatives, in the lockstep simulator")
     best.add_argument("--seeds", type=int, default=4, help="number of seeds (default 4)")
@@ -196,6 +200,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.bench_control import run_bench_control
 
             return run_bench_control(json_path=args.json, quick=args.quick)
+        if args.command == "bench" and args.bench == "mpc":
+            from groundstation.bench_mpc import run_bench_mpc
+
+            return run_bench_mpc(json_path=args.json, quick=args.quick)
         if args.command == "bench" and args.bench == "estimation":
             from groundstation.bench_estimation import run_bench_estimation
 

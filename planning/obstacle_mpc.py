@@ -77,7 +77,7 @@ class ObstacleMpcConfig:
     slack_weight: float = 1e4
     slack_linear_weight: float = 1e3
     convexification_passes: int = 2
-    relinearise_tol_m: float = 0.05
+    relinearise_tol_m: float = 0.15
     activation_distance_m: float = 1.0
     self_radius_m: float = 0.046
     safety_factor: float = SF_CONSTRAINT
@@ -184,6 +184,7 @@ class ObstacleMpc:
         self._last_ax: FloatArray | None = None
         self._last_px: FloatArray | None = None
         self._static_key: tuple | None = None
+        self._last_qp: tuple = ()
         self._static: tuple = ()
 
     @property
@@ -373,6 +374,7 @@ class ObstacleMpc:
                 return self._fallback(x0, f"OSQP status {res.info.status} after {iterations} iterations",
                                       passes=passes, solve_time_s=total_time)
             z = res.x
+            self._last_qp = (q, lower, upper, z.copy())
             new_lin = free + np.einsum("kab,b->ka", self._pos_gamma, z[:self._nu])
             moved = float(np.max(np.linalg.norm(new_lin - lin, axis=1)))
             lin = new_lin
@@ -424,6 +426,14 @@ class ObstacleMpc:
         self._static_key = (r_d, tuple(ellipsoids), tuple(planes))
         return self._static
 
+    def last_qp_vectors(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """q, l, u of the last QP solved (with :meth:`qp_matrices`: the whole QP, for checks)."""
+        return self._last_qp[0], self._last_qp[1], self._last_qp[2]
+
+    def last_qp_solution(self) -> FloatArray:
+        """OSQP's z = [ΔU; slacks] of the last QP solved."""
+        return self._last_qp[3]
+
     def qp_matrices(self) -> tuple[FloatArray, FloatArray]:
         """The dense P and A of the last QP sent to OSQP (for checks and the CVXPY comparison)."""
         p = np.zeros((self._nu + self._ns,) * 2)
@@ -458,14 +468,17 @@ class ObstacleMpc:
         # refactorise; the relinearisation pass catches a plan that moved much farther than that
         sel_m = np.einsum("pca,pa->pc", sel_n, lin) - sel_b
         near = sel_m < self.oc.activation_distance_m
-        if not np.any(near):
+        n_near = int(np.count_nonzero(near))
+        if n_near == 0:
             return block, lower.reshape(-1), 0
-        pts, slots = np.nonzero(near)
-        block[pts, slots, :nu] = np.matmul(sel_n[pts, slots][:, None, :], self._pos_gamma[pts])[:, 0, :]
+        used = sel_n.shape[1]
+        sel_n = sel_n * near[:, :, None]
+        block[:, :used, :nu] = np.matmul(sel_n, self._pos_gamma)
         # nᵀ (free + G ΔU) + s ≥ b  ⇔  nᵀ G ΔU + s ≥ b − nᵀ free
-        lower[pts, slots] = sel_b[pts, slots] - np.einsum("ta,ta->t", sel_n[pts, slots], free[pts])
+        lower[:, :used] = np.where(near, sel_b - np.matmul(sel_n, free[:, :, None])[:, :, 0], -_INF)
+        pts, slots = np.nonzero(near)
         block[pts, slots, nu + sel_t[pts, slots]] = 1.0
-        return block, lower.reshape(-1), int(pts.size)
+        return block, lower.reshape(-1), n_near
 
     def _sigmoid_model(self, lin: FloatArray, free: FloatArray, scene: _Scene):
         """Convex local model of (6.15) + (6.23) on the nodes: the ΔU block of P (None when no

@@ -189,19 +189,16 @@ class AgentState:
 
     def predict(self, sample_time_s: float, steps: int) -> tuple[FloatArray, FloatArray]:
         """Constant-velocity prediction (6.20)–(6.21), recursive over i [A-30]:
-        positions (steps+1, 3) and the position std-dev margins 3σ_oa(i) (steps+1,)."""
-        a = np.eye(6)
-        a[0:3, 3:6] = sample_time_s * np.eye(3)
-        x = np.concatenate([self.position, self.velocity])
-        c = self.covariance.copy()
-        pos = np.empty((steps + 1, 3))
-        sig = np.empty(steps + 1)
-        for i in range(steps + 1):
-            pos[i] = x[0:3]
-            sig[i] = three_sigma(c[0:3, 0:3])
-            x = a @ x
-            c = a @ c @ a.T
-        return pos, sig
+        positions (steps+1, 3) and the position std-dev margins 3σ_oa(i) (steps+1,).
+        The recursion C(i+1) = A C(i) Aᵀ has the closed form of A^i = [[I, i T_s I], [0, I]]:
+        C_pp(i) = C_pp + iT (C_pv + C_vp) + (iT)² C_vv, evaluated for all i at once."""
+        tau = sample_time_s * np.arange(steps + 1)
+        pos = self.position[None, :] + tau[:, None] * self.velocity[None, :]
+        c = self.covariance
+        cpp = (c[0:3, 0:3][None] + tau[:, None, None] * (c[0:3, 3:6] + c[3:6, 0:3])[None]
+               + (tau**2)[:, None, None] * c[3:6, 3:6][None])
+        lam = np.linalg.eigvalsh(cpp)[:, -1]
+        return pos, 3.0 * np.sqrt(np.maximum(lam, 0.0))
 
 
 def agent_radius(agent_margin_3sigma: float, agent_half_size_m: float, self_radius_m: float,

@@ -1,0 +1,424 @@
+"""``groundstation bench mpc``: the MPC local planner (SPEC chapter 5) in closed loop and its solve time.
+
+Closed loop. Per drone, every T_s = 0.1 s: Algorithm 3 updates Λ̂_c from the measured position
+(truth + 1 mm noise, OptiTrack-like), the MPC model is re-discretised when Λ̂_c moved by > 5 %,
+the drone publishes its state to the in-memory agent board and the obstacle MPC plans against the
+others' stamped states. Every 10 ms the velocity command u drives a reference model
+V̇_r = Λ_actual (u − V_r), Ṗ_r = V_r (the (6.1) model with Λ_actual = 0.5 I, (6.33)), whose state is
+the position SMC's reference (P_d, V_d, V̇_d); the SMC's thrust vector goes through the thrust map
+to RPYT setpoints for the simulated firmware (the chapter-5 path: onboard PID attitude), stepped
+in lockstep with the physics. So "Λ_actual" is the closed loop that the planner sees, which is
+what (6.1) models [A-36]; the SMC and the real drone dynamics sit in between.
+
+Solve time. Planner-only swaps on the (6.1) plant (N+1 drones crossing through the centre, so that
+the agents are near) with 0, 1 or 4 ellipsoids, timing every ``ObstacleMpc.solve`` call (Python
+included). The CVXPY comparison builds the very QP of each tick (P, q, A, l, u taken from the
+planner) as a user would write it in CVXPY and solves it with Clarabel.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import math
+import platform
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from control.command_conversion import thrust_vector_to_attitude_command
+from control.params import CRAZYFLIE_2_0, CRAZYFLIE_2_0_SIMULATED
+from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
+from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
+from drivers.crazyradio.sim_server import advance
+from drivers.crazyradio.sim_world import SimWorld, WorldConfig
+from groundstation.bench_control import _rpyt, hover_calibrated_map
+from planning.agent_board import AgentBoard
+from planning.linear_mpc import MpcConfig
+from planning.mpc_model import discretise
+from planning.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig
+from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, SF_CONSTRAINT, AgentState, Ellipsoid, agent_radius
+from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
+
+L = CRAZYFLIE_HALF_SIZE_M
+#: The thesis's obstacle (SPEC §5.7): centre [2, 2, 2] m, half-axes 8l, 8l, 10l.
+THESIS_ELLIPSOID = Ellipsoid((2.0, 2.0, 2.0), (8 * L, 8 * L, 10 * L))
+GOAL_TOLERANCE_M = 0.1
+POSITION_NOISE_M = 1e-3
+VELOCITY_NOISE_MPS = 5e-3
+
+
+@dataclass(frozen=True)
+class DroneTask:
+    """Start on the floor below ``start`` (x, y), hold ``start`` until ``depart_s``, then the goal."""
+
+    name: str
+    start: tuple[float, float, float]
+    goal: tuple[float, float, float]
+    depart_s: float = 0.0
+
+
+@dataclass
+class DroneFlight:
+    name: str
+    goal: np.ndarray
+    depart_s: float
+    times: list[float] = field(default_factory=list)
+    positions: list[np.ndarray] = field(default_factory=list)
+    solve_ms: list[float] = field(default_factory=list)
+    fallbacks: int = 0
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
+    soft_ticks: int = 0
+    lambda_final: tuple[float, float, float] = (math.nan,) * 3
+
+    def path(self) -> np.ndarray:
+        return np.asarray(self.positions)
+
+    def time_to_goal_s(self) -> float:
+        """First time after departure from which the drone stays within GOAL_TOLERANCE_M of its goal."""
+        d = np.linalg.norm(self.path() - self.goal, axis=1)
+        outside = np.flatnonzero(d >= GOAL_TOLERANCE_M)
+        if outside.size == 0:
+            return 0.0
+        last = outside[-1] + 1
+        if last >= len(self.times):
+            return math.inf
+        return self.times[last] - self.depart_s
+
+    def reached(self) -> bool:
+        return bool(np.linalg.norm(self.positions[-1] - self.goal) < GOAL_TOLERANCE_M)
+
+
+def ellipsoid_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
+    """Euclidean distance [m] from each point to the surface of ``e`` (negative inside: −(ρ − 1)·r_min
+    as an approximation there). Outside points: closest point y_i = a_i² p_i / (a_i² + t) in the
+    obstacle frame, t ≥ 0 solving Σ (a_i p_i / (a_i² + t))² = 1 (bisection)."""
+    p = (np.asarray(points, float) - e.centre) @ e.rotation          # obstacle frame
+    a2 = np.asarray(e.half_axes) ** 2
+    rho2 = np.sum(p * p / a2, axis=1)
+    out = np.empty(len(p))
+    inside = rho2 <= 1.0
+    out[inside] = -(1.0 - np.sqrt(rho2[inside])) * float(np.min(e.half_axes))
+    po = p[~inside]
+    if po.size:
+        lo = np.zeros(len(po))
+        hi = np.full(len(po), np.max(np.linalg.norm(po, axis=1)) * np.sqrt(a2.max()) + a2.max())
+        for _ in range(80):
+            mid = 0.5 * (lo + hi)
+            f = np.sum(a2 * po**2 / (a2 + mid[:, None]) ** 2, axis=1) - 1.0
+            lo = np.where(f > 0, mid, lo)
+            hi = np.where(f > 0, hi, mid)
+        y = a2 * po / (a2 + hi[:, None])
+        out[~inside] = np.linalg.norm(po - y, axis=1)
+    return out
+
+
+def _reference(target: np.ndarray, horizon: int) -> np.ndarray:
+    ref = np.zeros((horizon + 1, 6))
+    ref[:, 0:3] = target
+    return ref
+
+
+def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), duration_s: float = 20.0,
+        estimate_lambda: bool = True, lambda_actual: float = 0.5, lambda_mpc: float = 1.0,
+        seed: int = 3, mpc_config: MpcConfig | None = None,
+        obstacle_config: ObstacleMpcConfig | None = None) -> list[DroneFlight]:
+    """Fly ``tasks`` together in the lockstep simulator (module docstring). Returns one record per drone."""
+    n = len(tasks)
+    cfg = mpc_config or MpcConfig()
+    ocfg = obstacle_config or ObstacleMpcConfig()
+    rng = np.random.default_rng(seed)
+    vehicle = CRAZYFLIE_2_0_SIMULATED
+    starts = np.array([t.start for t in tasks], float)
+    floor = np.column_stack([starts[:, 0:2], np.zeros(n)])
+    world = SimWorld([vehicle] * n, WorldConfig(seed=seed), initial_positions=floor.tolist())
+    fws = [SimulatedCrazyflie(world, i, SimFirmwareConfig(battery_compensated=True)) for i in range(n)]
+    advance(world, fws, 700)                       # gyro calibration, pre-flight checks
+    for fw in fws:
+        fw.handle(_rpyt(0.0, 0.0, 0.0, 0))         # release the thrust lock
+    tmap = hover_calibrated_map(vehicle, True, 3.8)
+    smcs = [PositionSmc(CRAZYFLIE_2_0, PositionSmcGains.cascade()) for _ in range(n)]
+    mpcs = [ObstacleMpc(cfg, ocfg, (lambda_mpc,) * 3) for _ in range(n)]
+    ekfs = [TimeConstantEkf(floor[i], (lambda_mpc,) * 3,
+                            TimeConstantEkfConfig(sample_time_s=cfg.sample_time_s, position_variance=1e-4))
+            for i in range(n)]
+    board = AgentBoard()
+    a_r, b_r = discretise((lambda_actual,) * 3, 0.01)
+    shaper = [np.concatenate([floor[i], np.zeros(3)]) for i in range(n)]
+    commands = [np.zeros(3) for _ in range(n)]
+    flights = [DroneFlight(t.name, np.asarray(t.goal, float), t.depart_s) for t in tasks]
+    cov = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
+    r_d = L + 3 * POSITION_NOISE_M                 # (6.14)
+    ticks_per_mpc = round(cfg.sample_time_s / 0.01)
+    for k in range(round(duration_s * 100)):
+        t = k * 0.01
+        states = [world.state(i) for i in range(n)]
+        if k % ticks_per_mpc == 0:
+            measured = []
+            for i in range(n):
+                p = np.asarray(states[i].position) + rng.normal(0, POSITION_NOISE_M, 3)
+                v = np.asarray(states[i].velocity) + rng.normal(0, VELOCITY_NOISE_MPS, 3)
+                measured.append((p, v))
+                board.offer(AgentState(tasks[i].name, p, v, cov, t), t)
+            for i, task in enumerate(tasks):
+                p, v = measured[i]
+                if estimate_lambda:
+                    if k > 0:
+                        ekfs[i].predict(commands[i])
+                    ekfs[i].update_position(p)
+                    if lambda_changed_enough(mpcs[i].lambda_c, ekfs[i].lambda_c):
+                        mpcs[i].set_model(ekfs[i].lambda_c)
+                target = np.asarray(task.start if t < task.depart_s else task.goal, float)
+                preds = board.predictions(t, task.name, cfg.sample_time_s, cfg.horizon, r_d)
+                t0 = time.perf_counter()
+                sol = mpcs[i].solve(np.concatenate([p, v]), commands[i], _reference(target, cfg.horizon),
+                                    ellipsoids=ellipsoids, agents=preds, self_radius_m=r_d)
+                flights[i].solve_ms.append((time.perf_counter() - t0) * 1e3)
+                if sol.fallback:
+                    flights[i].fallbacks += 1
+                    key = sol.reason.split(" after ")[0][:80]
+                    flights[i].fallback_reasons[key] = flights[i].fallback_reasons.get(key, 0) + 1
+                flights[i].soft_ticks += int(sol.soft)
+                commands[i] = np.asarray(sol.command, float)
+        for i in range(n):
+            shaper[i] = a_r @ shaper[i] + b_r @ commands[i]
+            p_r, v_r = shaper[i][0:3], shaper[i][3:6]
+            ref = PositionReference(tuple(p_r), tuple(v_r), tuple(lambda_actual * (commands[i] - v_r)), 0.0)
+            s = states[i]
+            out = smcs[i].update(t, tuple(s.position), tuple(s.velocity), ref)
+            yaw = _yaw(s.quaternion)
+            cmd = thrust_vector_to_attitude_command(out.thrust_vector_n, 0.0, yaw, tmap,
+                                                    battery_voltage=fws[i].battery_voltage)
+            fws[i].handle(_rpyt(cmd.roll_deg, cmd.pitch_deg, cmd.yaw_rate_dps, cmd.thrust))
+        advance(world, fws, 10)
+        for i in range(n):
+            flights[i].times.append(t + 0.01)
+            flights[i].positions.append(np.asarray(world.state(i).position, float).copy())
+    for i in range(n):
+        flights[i].lambda_final = tuple(float(x) for x in (ekfs[i].lambda_c if estimate_lambda
+                                                           else mpcs[i].lambda_c))
+    return flights
+
+
+def _yaw(q: Sequence[float]) -> float:
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+# ----------------------------------------------------------------------------------- scenarios
+
+
+def obstacle_scenario(estimate_lambda: bool = True, lambda_mpc: float = 1.0, duration_s: float = 20.0,
+                      seed: int = 3, mpc_config: MpcConfig | None = None) -> dict:
+    """SPEC §5.7 scenario 1 in closed loop: origin → [3, 3, 3] past the thesis's ellipsoid."""
+    flight = fly([DroneTask("cf1", (0.0, 0.0, 0.0), (3.0, 3.0, 3.0))], [THESIS_ELLIPSOID], duration_s,
+                 estimate_lambda=estimate_lambda, lambda_mpc=lambda_mpc, seed=seed, mpc_config=mpc_config)[0]
+    dist = ellipsoid_distance(THESIS_ELLIPSOID, flight.path())
+    return {"reached": flight.reached(), "time_to_goal_s": round(flight.time_to_goal_s(), 2),
+            "min_clearance_m": round(float(dist.min()) - L, 4),
+            "lambda_c_final": [round(x, 4) for x in flight.lambda_final],
+            "fallbacks": flight.fallbacks, "soft_ticks": flight.soft_ticks,
+            "solve_ms_p50": round(float(np.median(flight.solve_ms)), 3),
+            "solve_ms_p99": round(float(np.percentile(flight.solve_ms, 99)), 3)}
+
+
+def swap_tasks(n: int, radius_m: float = 1.5, height_m: float = 1.0,
+               depart_s: float = 3.0) -> list[DroneTask]:
+    """``n`` drones on a circle round the origin, each to the opposite point; heights alternate by
+    ±5 cm and the circle is turned by 5° so the crossing is not perfectly symmetric."""
+    tasks = []
+    for j in range(n):
+        ang = 2 * math.pi * j / n + math.radians(5)
+        h = height_m + (0.05 if j % 2 else -0.05)
+        start = (radius_m * math.cos(ang), radius_m * math.sin(ang), h)
+        goal = (-start[0], -start[1], h)
+        tasks.append(DroneTask(f"cf{j + 1}", start, goal, depart_s))
+    return tasks
+
+
+def swap_scenario(n: int, duration_s: float = 30.0, seed: int = 4,
+                  mpc_config: MpcConfig | None = None) -> dict:
+    """Thesis §6.1.5 scenario 2 (results missing from the text): ``n`` drones swap across a
+    stationary ellipsoid at the centre, sharing their states through the agent board."""
+    obstacle = Ellipsoid((0.0, 0.0, 1.0), (8 * L, 8 * L, 10 * L))
+    tasks = swap_tasks(n)
+    flights = fly(tasks, [obstacle], duration_s, estimate_lambda=True, seed=seed, mpc_config=mpc_config)
+    paths = np.stack([f.path() for f in flights])                 # (n, T, 3)
+    r_min = agent_radius(3 * POSITION_NOISE_M, L, L + 3 * POSITION_NOISE_M, SF_CONSTRAINT)   # (6.18)
+    min_pair = math.inf
+    violations = 0
+    contacts = 0
+    depart = round(tasks[0].depart_s * 100)
+    for a in range(n):
+        for b in range(a + 1, n):
+            d = np.linalg.norm(paths[a, depart:] - paths[b, depart:], axis=1)
+            min_pair = min(min_pair, float(d.min()))
+            violations += int(d.min() < r_min)
+            contacts += int(d.min() < 2 * L)
+    clearance = min(float(ellipsoid_distance(obstacle, f.path()).min()) for f in flights) - L
+    solve = np.concatenate([f.solve_ms for f in flights])
+    return {"drones": n, "collisions": violations, "min_pair_distance_m": round(min_pair, 4),
+            "constraint_distance_m": round(r_min, 4), "frame_contacts": contacts,
+            "min_clearance_m": round(clearance, 4), "inside_ellipsoid": int(clearance < 0),
+            "all_reached": all(f.reached() for f in flights),
+            "time_to_goal_s": round(max(f.time_to_goal_s() for f in flights), 2),
+            "fallbacks": sum(f.fallbacks for f in flights), "soft_ticks": sum(f.soft_ticks for f in flights),
+            "solve_ms_p50": round(float(np.median(solve)), 3),
+            "solve_ms_p99": round(float(np.percentile(solve, 99)), 3)}
+
+
+# ----------------------------------------------------------------------------------- solve time
+
+
+def _timing_obstacles(count: int) -> list[Ellipsoid]:
+    """0, 1 or 4 ellipsoids round the crossing: the thesis's one at the centre plus three others."""
+    centre = Ellipsoid((0.0, 0.0, 1.0), (8 * L, 8 * L, 10 * L))
+    others = [Ellipsoid((0.9, 0.6, 1.0), (0.15, 0.15, 0.3)), Ellipsoid((-0.8, 0.7, 1.1), (0.2, 0.12, 0.25)),
+              Ellipsoid((0.2, -0.95, 0.9), (0.12, 0.2, 0.3))]
+    return [centre, *others][:count]
+
+
+def planner_timing(obstacles: int, agents: int, ticks: int = 80, cvxpy_ticks: int = 0,
+                   seed: int = 5, mpc_config: MpcConfig | None = None) -> dict:
+    """Planner-only swap on the (6.1) plant with ``agents`` + 1 drones; times every solve."""
+    cfg = mpc_config or MpcConfig()
+    n = agents + 1
+    tasks = swap_tasks(n, depart_s=0.0) if n > 1 else [DroneTask("cf1", (-1.5, -0.1, 1.0), (1.5, 0.1, 1.0))]
+    ells = _timing_obstacles(obstacles)
+    mpcs = [ObstacleMpc(cfg) for _ in range(n)]
+    a, b = discretise((1.0, 1.0, 1.0), cfg.sample_time_s)
+    xs = [np.concatenate([t.start, np.zeros(3)]) for t in tasks]
+    us = [np.zeros(3) for _ in range(n)]
+    cov = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
+    r_d = L + 3 * POSITION_NOISE_M
+    times, osqp_times = [], []
+    cvx: list[dict] = []
+    fallbacks = 0
+    rng = np.random.default_rng(seed)
+    for k in range(ticks):
+        states = [AgentState(t.name, x[0:3], x[3:6], cov, 0.0) for t, x in zip(tasks, xs, strict=True)]
+        for i, task in enumerate(tasks):
+            preds = [AgentPrediction.from_state(s, cfg.sample_time_s, cfg.horizon, r_d)
+                     for j, s in enumerate(states) if j != i]
+            t0 = time.perf_counter()
+            sol = mpcs[i].solve(xs[i], us[i], _reference(np.asarray(task.goal), cfg.horizon), ellipsoids=ells,
+                                agents=preds, self_radius_m=r_d)
+            times.append((time.perf_counter() - t0) * 1e3)
+            osqp_times.append(sol.solve_time_s * 1e3)
+            fallbacks += int(sol.fallback)
+            if i == 0 and k < cvxpy_ticks and not sol.fallback:
+                cvx.append(cvxpy_compare(mpcs[i], times[-1]))
+            us[i] = np.asarray(sol.command)
+        for i in range(n):
+            xs[i] = a @ xs[i] + b @ us[i]
+            xs[i][0:3] += rng.normal(0, POSITION_NOISE_M, 3)
+    t = np.asarray(times)
+    out = {"obstacles": obstacles, "agents": agents, "solves": len(times),
+           "p50": round(float(np.median(t)), 3), "p99": round(float(np.percentile(t, 99)), 3),
+           "max": round(float(t.max()), 3), "osqp_p50": round(float(np.median(osqp_times)), 3),
+           "fallbacks": fallbacks}
+    if cvx:
+        out["cvxpy"] = {"ticks": len(cvx),
+                        "build_solve_ms_p50": round(float(np.median([c["ms"] for c in cvx])), 3),
+                        "ours_ms_p50": round(float(np.median([c["ours_ms"] for c in cvx])), 3),
+                        "max_abs_diff_delta_u": float(max(c["diff"] for c in cvx)),
+                        "max_rel_objective_diff": float(max(c["obj_rel"] for c in cvx))}
+    return out
+
+
+def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
+    """Build and solve the tick's last QP through CVXPY (Clarabel) as a user would write it, and
+    compare its ΔU and objective with OSQP's; ``ours_ms`` is our whole tick (all passes)."""
+    import cvxpy as cp
+
+    p, a = mpc.qp_matrices()
+    q, lower, upper = mpc.last_qp_vectors()
+    t0 = time.perf_counter()
+    z = cp.Variable(p.shape[0])
+    lo = lower > -1e19
+    hi = upper < 1e19
+    cons = [a[lo] @ z >= lower[lo], a[hi] @ z <= upper[hi]]
+    prob = cp.Problem(cp.Minimize(0.5 * cp.quad_form(z, cp.psd_wrap(p)) + q @ z), cons)
+    prob.solve(solver=cp.CLARABEL)
+    ms = (time.perf_counter() - t0) * 1e3
+    z_ours = mpc.last_qp_solution()
+    nu = 3 * mpc.config.control_horizon
+    zc = np.asarray(z.value)
+
+    def objective(v: np.ndarray) -> float:
+        return float(0.5 * v @ p @ v + q @ v)
+
+    return {"ms": ms, "ours_ms": ours_ms, "diff": float(np.max(np.abs(zc[:nu] - z_ours[:nu]))),
+            "obj_rel": abs(objective(zc) - objective(z_ours)) / max(1.0, abs(objective(zc)))}
+
+
+# ----------------------------------------------------------------------------------- command
+
+
+def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
+    started = time.perf_counter()
+    results: dict = {"date": datetime.date.today().isoformat(), "machine": platform.processor() or
+                     platform.machine(), "cores": _cores()}
+    print("MPC local planner (SPEC ch. 5) — closed loop with the position SMC and the simulated drone")
+    dur = 14.0 if quick else 20.0
+    for key, est, lam in (("obstacle", True, 1.0), ("obstacle_without_estimation", False, 1.0),
+                          ("obstacle_nominal", False, 0.5)):
+        r = obstacle_scenario(estimate_lambda=est, lambda_mpc=lam, duration_s=dur)
+        results[key] = r
+        print(f"  {key:28s} reached {r['reached']!s:5s} time to goal {r['time_to_goal_s']:6.2f} s  "
+              f"min clearance {r['min_clearance_m']:+.3f} m  Λ̂_c {r['lambda_c_final']}  "
+              f"fallbacks {r['fallbacks']}")
+    for n, key in ((4, "swap4"), (8, "swap8")):
+        if quick and n == 8:
+            continue
+        r = swap_scenario(n, duration_s=30.0 if n == 4 else 40.0)
+        results[key] = r
+        print(f"  {key:28s} all reached {r['all_reached']!s:5s} collisions {r['collisions']} "
+              f"min pair {r['min_pair_distance_m']:.3f} m (constraint {r['constraint_distance_m']:.3f} m)  "
+              f"min clearance {r['min_clearance_m']:+.3f} m  time {r['time_to_goal_s']:.1f} s")
+    print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included)")
+    grid = {}
+    have_cvxpy = _have_cvxpy()
+    for obs in (0, 1, 4):
+        for ag in (1, 4, 8):
+            ticks = 30 if quick else 80
+            r = planner_timing(obs, ag, ticks=ticks, cvxpy_ticks=(30 if (obs, ag) == (4, 4) and have_cvxpy
+                                                                 else 0))
+            grid[f"{obs}_obstacles_{ag}_agents"] = r
+            print(f"  {obs} obstacles, {ag} agents: p50 {r['p50']:.2f}  p99 {r['p99']:.2f}  "
+                  f"max {r['max']:.2f}  "
+                  f"(OSQP alone p50 {r['osqp_p50']:.2f}; {r['solves']} solves, {r['fallbacks']} fallbacks)")
+    key44 = grid["4_obstacles_4_agents"]
+    results["solve_ms"] = {"p50": key44["p50"], "p99": key44["p99"], "targets": {"p50": 1.0, "p99": 3.0},
+                           "grid": grid}
+    if "cvxpy" in key44:
+        c = key44["cvxpy"]
+        results["cvxpy_speedup"] = round(c["build_solve_ms_p50"] / c["ours_ms_p50"], 1)
+        results["cvxpy"] = c
+        print(f"  CVXPY (Clarabel) build+solve p50 {c['build_solve_ms_p50']:.2f} ms vs ours "
+              f"{c['ours_ms_p50']:.2f} ms: ×{results['cvxpy_speedup']}; max |ΔU diff| "
+              f"{c['max_abs_diff_delta_u']:.1e}, objective rel. diff {c['max_rel_objective_diff']:.1e}")
+    else:
+        results["cvxpy_speedup"] = None
+        print("  CVXPY not installed: pip install -e '.[bench]' for the comparison")
+    results["wall_s"] = round(time.perf_counter() - started, 1)
+    if json_path:
+        Path(json_path).write_text(json.dumps(results, indent=2))
+        print(f"wrote {json_path}")
+    return 0
+
+
+def _have_cvxpy() -> bool:
+    try:
+        import cvxpy  # noqa: F401
+    except ImportError:
+        return False
+    return True
+
+
+def _cores() -> int:
+    import os
+    return os.cpu_count() or 1
