@@ -127,6 +127,11 @@ class LinearMpc:
         g = self.prediction.gamma[1:]                       # (H_p, 9, nu)
         h = np.einsum("iak,a,ial->kl", g, self._q_bar, g) + np.diag(self._r_bar)
         self._hessian = 2.0 * h
+        # flattened maps for the per-tick products (matrix-vector, not einsum)
+        self._phi_flat = self.prediction.phi[1:].reshape(-1, 9)             # (9 H_p, 9)
+        self._gq_flat = (g * self._q_bar[None, :, None]).reshape(-1, self._nu)
+        self._pred_phi = self.prediction.phi.reshape(-1, 9)
+        self._pred_gamma = self.prediction.gamma.reshape(-1, self._nu)
         vel_rows = g[:, 3:6, :].reshape(-1, self._nu)       # V(k+i), i = 1..H_p
         self._a_dense = np.vstack([np.eye(self._nu), self._s, vel_rows])
         if self._solver is None:
@@ -164,10 +169,9 @@ class LinearMpc:
             raise ValueError(f"reference must be (H_p+1, 6) = ({c.horizon + 1}, 6) [P; V], got {ref.shape}")
         r = np.zeros((c.horizon, 9))
         r[:, 0:6] = ref[1:]
-        phi = self.prediction.phi[1:]
-        free = np.einsum("iab,b->ia", phi, x0)              # Φ_i x0
+        free = (self._phi_flat @ x0).reshape(c.horizon, 9)  # Φ_i x0
         err = free - r
-        q = 2.0 * np.einsum("iak,a,ia->k", self.prediction.gamma[1:], self._q_bar, err)
+        q = 2.0 * (err.reshape(-1) @ self._gq_flat)          # 2 Σ_i Γ_iᵀ Q_s (Φ_i x0 − r_i)
         du = c.delta_u_max
         u_prev = np.tile(x0[6:9], c.control_horizon)
         v_free = free[:, 3:6].reshape(-1)

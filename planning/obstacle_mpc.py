@@ -221,6 +221,7 @@ class ObstacleMpc:
                 phi[k] = (powers[m] @ pred.phi[i][0:6] + sums[m] @ pred.phi[i + 1][6:9])[0:3]
                 gam[k] = (powers[m] @ pred.gamma[i][0:6] + sums[m] @ pred.gamma[i + 1][6:9])[0:3]
         self._pos_phi, self._pos_gamma = phi, gam
+        self._pos_phi_flat, self._pos_gamma_flat = phi.reshape(-1, 9), gam.reshape(-1, self._nu)
 
     def _setup(self) -> None:
         c = self.config
@@ -330,7 +331,7 @@ class ObstacleMpc:
                agents: Sequence[AgentPrediction], planes: Sequence[Plane], r_d: float) -> ObstacleSolution:
         c, oc = self.config, self.oc
         _, q_base, _, l_base, u_base = self.base.qp_terms(x0[0:6], x0[6:9], ref)
-        free = np.einsum("kab,b->ka", self._pos_phi, x0)
+        free = (self._pos_phi_flat @ x0).reshape(-1, 3)
         if self._last_points is not None:
             last = self._last_points
             lin = np.vstack([last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)])
@@ -375,15 +376,14 @@ class ObstacleMpc:
                                       passes=passes, solve_time_s=total_time)
             z = res.x
             self._last_qp = (q, lower, upper, z.copy())
-            new_lin = free + np.einsum("kab,b->ka", self._pos_gamma, z[:self._nu])
+            new_lin = free + (self._pos_gamma_flat @ z[:self._nu]).reshape(-1, 3)
             moved = float(np.max(np.linalg.norm(new_lin - lin, axis=1)))
             lin = new_lin
             if moved < oc.relinearise_tol_m:
                 break
         assert z is not None and res is not None
         du = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c).reshape(-1)
-        pred = self.base.prediction
-        predicted = np.einsum("iab,b->ia", pred.phi, x0) + np.einsum("iak,k->ia", pred.gamma, du)
+        predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ du).reshape(-1, 9)
         dmat = du.reshape(c.control_horizon, 3)
         slack = float(np.max(z[self._nu:], initial=0.0))
         result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, iterations, total_time,
@@ -456,7 +456,9 @@ class ObstacleMpc:
         margin = np.einsum("pca,pa->pc", normals, lin) - offsets
         n_c = margin.shape[1]
         if n_c > k:
-            pick = np.argpartition(margin, k - 1, axis=1)[:, :k]
+            # sorted by candidate so that a slot keeps its obstacle from tick to tick (the dual
+            # warm start then stays meaningful)
+            pick = np.sort(np.argpartition(margin, k - 1, axis=1)[:, :k], axis=1)
             sel_n = np.take_along_axis(normals, pick[:, :, None], axis=1)
             sel_b = np.take_along_axis(offsets, pick, axis=1)
             sel_t = scene.types[pick]

@@ -79,7 +79,7 @@ def test_unconstrained_solution_equals_the_closed_form_least_squares():
 
 
 def test_delta_u_bound_is_active_for_a_far_goal_and_respected():
-    cfg = MpcConfig(max_accel_mps2=2.0)
+    cfg = MpcConfig(max_accel_mps2=2.0, time_limit_s=1.0)
     mpc = LinearMpc(cfg)
     sol = mpc.solve(np.zeros(6), np.zeros(3), _goal_reference(cfg, (10.0, 0.0, 0.0)))
     assert sol.ok
@@ -134,15 +134,16 @@ def _closed_loop(mpc: LinearMpc, goal, lam_true, steps: int, warm: bool):
 
 
 def test_closed_loop_on_its_own_model_reaches_the_goal():
-    mpc = LinearMpc(MpcConfig())
+    mpc = LinearMpc(MpcConfig(time_limit_s=1.0))
     x, _ = _closed_loop(mpc, (3.0, 3.0, 3.0), (1.0, 1.0, 1.0), steps=150, warm=True)
     assert np.linalg.norm(x[0:3] - 3.0) < 0.05
     assert np.linalg.norm(x[3:6]) < 0.05
 
 
 def test_warm_start_reduces_iterations():
-    _, warm = _closed_loop(LinearMpc(MpcConfig()), (3.0, 3.0, 3.0), (1.0, 1.0, 1.0), 60, warm=True)
-    _, cold = _closed_loop(LinearMpc(MpcConfig()), (3.0, 3.0, 3.0), (1.0, 1.0, 1.0), 60, warm=False)
+    cfg = MpcConfig(time_limit_s=1.0)
+    _, warm = _closed_loop(LinearMpc(cfg), (3.0, 3.0, 3.0), (1.0, 1.0, 1.0), 60, warm=True)
+    _, cold = _closed_loop(LinearMpc(cfg), (3.0, 3.0, 3.0), (1.0, 1.0, 1.0), 60, warm=False)
     assert sum(warm[1:]) < sum(cold[1:])
 
 
