@@ -2,7 +2,7 @@
 
 Why condensed: the decision vector is only ΔU (3 H_u = 30 values by default) and the problem
 decouples per axis, so the Hessian is a 30×30 matrix with 300 structural non-zeros and the
-constraint matrix 3 H_u + 3 H_u + 3 H_p = 120 rows. The sparse (state-as-variable) form would
+constraint matrix at most 3 H_u + 3 H_u + 3 H_p = 120 rows. The sparse (state-as-variable) form would
 carry 9 (H_p+1) + 30 = 219 variables and the dynamics as equality rows; for horizons this short
 the condensed form is smaller to factorise and its warm start is just the shifted ΔU.
 
@@ -13,7 +13,8 @@ OSQP value update on a fixed pattern, never a new setup. Per tick only q, l and 
 Cost (6.7): Σ_{i=0}^{H_p} (r_i − X_pa(k+i|k))ᵀ Q_s (r_i − X_pa(k+i|k)) + Σ_j Δu_jᵀ R_Δ Δu_j, with
 r_i = [Tr_d(k+i); 0_3]. The i = 0 term does not depend on ΔU and is dropped.
 Constraints: |Δu_j| ≤ a_max T_s per axis ([A-35] default), u_min ≤ u(k+j) ≤ u_max for
-j = 0..H_u−1 (u is held after H_u), V_min ≤ V(k+i) ≤ V_max for i = 1..H_p (6.6).
+j = 0..H_u−1 (u is held after H_u), V_min ≤ V(k+i) ≤ V_max for i = 1..H_p (6.6), as rows only when
+u_max > V_max (otherwise implied: MpcConfig.velocity_rows_needed).
 """
 
 from __future__ import annotations
@@ -69,6 +70,15 @@ class MpcConfig:
             raise ValueError(f"Q_s must be 9 positive weights (X_pa = [P; V; u]), got {self.state_weights!r}")
         if r.shape != (3,) or not np.all(np.isfinite(r)) or np.any(r < 0):
             raise ValueError(f"R_Δ must be 3 weights >= 0, got {self.delta_u_weights!r}")
+
+    @property
+    def velocity_rows_needed(self) -> bool:
+        """The velocity bound (6.32) needs its own rows only when u_max > V_max: otherwise it is
+        implied, since the ZOH model (6.2) makes V(k+1) = e^{−λT} V(k) + (1 − e^{−λT}) u(k) a convex
+        combination of V(k) and u(k), so |u| ≤ u_max ≤ V_max keeps |V| ≤ V_max once it holds (a
+        measured |V(k)| above V_max then decays towards the bound instead of making the QP
+        infeasible). Leaving out 3 H_p dense rows makes each solve about a fifth cheaper."""
+        return self.max_command_mps > self.max_speed_mps
 
     @property
     def delta_u_max(self) -> float:
@@ -132,8 +142,10 @@ class LinearMpc:
         self._gq_flat = (g * self._q_bar[None, :, None]).reshape(-1, self._nu)
         self._pred_phi = self.prediction.phi.reshape(-1, 9)
         self._pred_gamma = self.prediction.gamma.reshape(-1, self._nu)
-        vel_rows = g[:, 3:6, :].reshape(-1, self._nu)       # V(k+i), i = 1..H_p
-        self._a_dense = np.vstack([np.eye(self._nu), self._s, vel_rows])
+        rows = [np.eye(self._nu), self._s]
+        if c.velocity_rows_needed:
+            rows.append(g[:, 3:6, :].reshape(-1, self._nu))  # V(k+i), i = 1..H_p
+        self._a_dense = np.vstack(rows)
         if self._solver is None:
             self._setup()
         else:
@@ -174,11 +186,13 @@ class LinearMpc:
         q = 2.0 * (err.reshape(-1) @ self._gq_flat)          # 2 Σ_i Γ_iᵀ Q_s (Φ_i x0 − r_i)
         du = c.delta_u_max
         u_prev = np.tile(x0[6:9], c.control_horizon)
-        v_free = free[:, 3:6].reshape(-1)
-        lower = np.concatenate([np.full(self._nu, -du), -c.max_command_mps - u_prev,
-                                -c.max_speed_mps - v_free])
-        upper = np.concatenate([np.full(self._nu, du), c.max_command_mps - u_prev,
-                                c.max_speed_mps - v_free])
+        lower = [np.full(self._nu, -du), -c.max_command_mps - u_prev]
+        upper = [np.full(self._nu, du), c.max_command_mps - u_prev]
+        if c.velocity_rows_needed:
+            v_free = free[:, 3:6].reshape(-1)
+            lower.append(-c.max_speed_mps - v_free)
+            upper.append(c.max_speed_mps - v_free)
+        lower, upper = np.concatenate(lower), np.concatenate(upper)
         return self._hessian, q, self._a_dense, lower, upper
 
     def solve(self, state: Sequence[float], previous_command: Sequence[float],
@@ -229,6 +243,8 @@ def clip_to_bounds(delta_u: FloatArray, previous_command: FloatArray, c: MpcConf
     """Δu (H_u, 3) clipped to |Δu| ≤ a_max T_s and to |u(k+j)| ≤ u_max along the sequence."""
     out = np.clip(delta_u, -c.delta_u_max, c.delta_u_max)
     u = np.asarray(previous_command, float).copy()
+    if np.all(np.abs(u + np.cumsum(out, axis=0)) <= c.max_command_mps):
+        return out                                  # the usual case: nothing to walk through
     for j in range(out.shape[0]):
         nxt = np.clip(u + out[j], -c.max_command_mps, c.max_command_mps)
         out[j] = nxt - u

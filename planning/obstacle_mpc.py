@@ -22,10 +22,21 @@ previous tick's prediction shifted by one sample, then the last pass's predictio
 
 Size. Each interpolated point gets ``slots_per_point`` constraint rows (default 3), filled with
 the nearest half-spaces (by distance of P̄ to the tangent plane) among all ellipsoids, agents and
-planes; unused rows are 0 ≥ −∞. So the KKT size is fixed and small whatever the scene (4 × 40
-rows instead of one per obstacle and point, 3 × 40: the refactorisation after each matrix update is what
-dominates the solve). A point nearer than that to more obstacles is a crowd the planner cannot
-resolve anyway; the next pass or tick picks up whatever it left out.
+planes, and only those within ``activation_distance_m`` (1 m) of P̄; unused rows are 0 ≥ −∞. The
+KKT pattern is therefore fixed and small whatever the scene (3 × 40 slot rows, not one per
+obstacle and point), because the refactorisation after each matrix update is, with the ADMM
+iterations, what the solve costs; in the open the matrix does not change at all. A point nearer
+than 1 m to more than three obstacles is left with the nearest three; the next pass or tick
+picks up the rest. A second pass runs only when the plan moved more than ``relinearise_tol_m``
+from its linearisation points (the half-spaces are conservative wherever they were taken, so
+the pass improves optimality, not safety). The sigmoid curvature is re-sent only with a matrix
+update or when it changed by more than a quarter.
+
+Per tick: update q, l, u (and Px/Ax values on the fixed pattern when they changed), warm-started
+from OSQP's previous primal and dual solution. OSQP's ``time_limit`` counts its update (the
+refactorisation) and the iterations; an iterate cut short by that limit or by ``max_iter`` is
+kept when it satisfies every row to ``iterate_tolerance`` (a feasible if not optimal plan), and
+the commands are clipped to their bounds in any case (ADMM meets bounds only to within eps).
 
 Fallback: when the QP fails (solver status, time limit without a usable iterate, non-finite
 output) or the input is unusable, the result is ``fallback`` with a ``reason``: brake to hover,
@@ -357,8 +368,16 @@ class ObstacleMpc:
             if self._last_ax is None or not np.array_equal(ax, self._last_ax):
                 update["Ax"] = ax
                 self._last_ax = ax
-            if self._last_px is None or not np.array_equal(px, self._last_px):
+            # the sigmoid curvature alone does not justify a refactorisation: it is sent with a
+            # matrix update that happens anyway, or when it changed by more than a quarter
+            if self._last_px is None or ("Ax" in update and not np.array_equal(px, self._last_px)):
                 update["Px"] = px
+            elif not np.array_equal(px, self._last_px):
+                change = float(np.max(np.abs(px - self._last_px)))
+                scale = float(np.max(np.abs(p_sig))) if p_sig is not None else 0.0
+                if change > 0.25 * scale:
+                    update["Px"] = px
+            if "Px" in update:
                 self._last_px = px
             self._solver.update(**update)
             res = self._solver.solve(raise_error=False)
