@@ -209,3 +209,32 @@ def test_bad_obstacle_configuration_is_rejected():
         ObstacleMpcConfig(slots_per_point=0)
     with pytest.raises(ValueError, match="sf_con"):
         ObstacleMpcConfig(safety_factor=2.0, cost_safety_factor=1.8)
+
+
+def test_ellipsoid_constraint_binds_only_where_the_free_plan_would_enter_it():
+    cfg = MpcConfig(time_limit_s=1.0, eps=1e-5, max_iter=4000)
+    x0 = np.array([0.0, 0.0, 1.0, 0.8, 0.0, 0.0])
+    u0 = np.array([0.8, 0.0, 0.0])
+    ref = np.zeros((21, 6))
+    ref[:, 0:3] = (3.0, 0.0, 1.0)
+    free = ObstacleMpc(cfg).solve(x0, u0, ref)
+    # off the path (2 m to the side): not active, the plan is the obstacle-free one
+    aside = Ellipsoid((1.5, 2.0, 1.0), (0.3, 0.3, 0.3))
+    off = ObstacleMpc(cfg).solve(x0, u0, ref, ellipsoids=[aside])
+    assert np.allclose(off.solution.delta_u, free.solution.delta_u, atol=1e-4)
+    # on the path: flying past it, the plan touches the inflated surface (φ = 1, active) and no
+    # slack opens once the linearisation has settled
+    ahead = Ellipsoid((1.5, 0.05, 1.0), (0.3, 0.3, 0.3))
+    mpc = ObstacleMpc(cfg, ObstacleMpcConfig(cost_weight=0.0))
+    a, b = discretise((1.0, 1.0, 1.0), 0.1)
+    x, u = x0.copy(), u0.copy()
+    touching, soft = [], []
+    for _ in range(40):
+        s = mpc.solve(x, u, ref, ellipsoids=[ahead])
+        touching.append(_phi(s.points, ahead, sf=1.6).min())
+        soft.append(s.soft)
+        u = s.command
+        x = a @ x + b @ u
+    assert not any(soft[3:])
+    assert min(touching[3:]) == pytest.approx(1.0, abs=0.03)
+    assert _phi(free.points, ahead, sf=1.6).min() < 0.5   # which the free plan would have crossed
