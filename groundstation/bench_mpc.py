@@ -307,7 +307,7 @@ def planner_timing(obstacles: int, agents: int, ticks: int = 80, cvxpy_ticks: in
             sol = mpcs[i].solve(xs[i], us[i], _reference(np.asarray(task.goal), cfg.horizon), ellipsoids=ells,
                                 agents=preds, self_radius_m=r_d)
             times.append((time.perf_counter() - t0) * 1e3)
-            osqp_times.append(sol.solve_time_s * 1e3)
+            osqp_times.append(sol.osqp_time_s * 1e3)
             fallbacks += int(sol.fallback)
             if i == 0 and k < cvxpy_ticks and not sol.fallback:
                 cvx.append(cvxpy_compare(mpcs[i], times[-1]))
@@ -319,13 +319,15 @@ def planner_timing(obstacles: int, agents: int, ticks: int = 80, cvxpy_ticks: in
     out = {"obstacles": obstacles, "agents": agents, "solves": len(times),
            "p50": round(float(np.median(t)), 3), "p99": round(float(np.percentile(t, 99)), 3),
            "max": round(float(t.max()), 3), "osqp_p50": round(float(np.median(osqp_times)), 3),
+           "osqp_p99": round(float(np.percentile(osqp_times, 99)), 3),
            "fallbacks": fallbacks}
     if cvx:
         out["cvxpy"] = {"ticks": len(cvx),
                         "build_solve_ms_p50": round(float(np.median([c["ms"] for c in cvx])), 3),
                         "ours_ms_p50": round(float(np.median([c["ours_ms"] for c in cvx])), 3),
                         "max_abs_diff_delta_u": float(max(c["diff"] for c in cvx)),
-                        "max_rel_objective_diff": float(max(c["obj_rel"] for c in cvx))}
+                        "max_rel_objective_diff": float(max(c["obj_rel"] for c in cvx)),
+                        "max_abs_diff_delta_u_osqp_tight": float(max(c["diff_tight"] for c in cvx))}
     return out
 
 
@@ -351,8 +353,18 @@ def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
     def objective(v: np.ndarray) -> float:
         return float(0.5 * v @ p @ v + q @ v)
 
+    # the same QP data through OSQP at a tight tolerance: shows the two problems are one and the
+    # same, and that the production difference is OSQP's eps = 1e-3
+    import osqp
+    import scipy.sparse as sp
+
+    tight = osqp.OSQP()
+    tight.setup(sp.csc_matrix(np.triu(p)), q, sp.csc_matrix(a), lower, upper, verbose=False, eps_abs=1e-9,
+                eps_rel=1e-9, max_iter=200000, polishing=True)
+    z_tight = tight.solve(raise_error=False).x
     return {"ms": ms, "ours_ms": ours_ms, "diff": float(np.max(np.abs(zc[:nu] - z_ours[:nu]))),
-            "obj_rel": abs(objective(zc) - objective(z_ours)) / max(1.0, abs(objective(zc)))}
+            "obj_rel": abs(objective(zc) - objective(z_ours)) / max(1.0, abs(objective(zc))),
+            "diff_tight": float(np.max(np.abs(zc[:nu] - z_tight[:nu])))}
 
 
 # ----------------------------------------------------------------------------------- command
@@ -390,17 +402,21 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
             grid[f"{obs}_obstacles_{ag}_agents"] = r
             print(f"  {obs} obstacles, {ag} agents: p50 {r['p50']:.2f}  p99 {r['p99']:.2f}  "
                   f"max {r['max']:.2f}  "
-                  f"(OSQP alone p50 {r['osqp_p50']:.2f}; {r['solves']} solves, {r['fallbacks']} fallbacks)")
+                  f"| OSQP update+solve p50 {r['osqp_p50']:.2f} p99 {r['osqp_p99']:.2f} "
+                  f"({r['solves']} solves, {r['fallbacks']} fallbacks)")
     key44 = grid["4_obstacles_4_agents"]
     results["solve_ms"] = {"p50": key44["p50"], "p99": key44["p99"], "targets": {"p50": 1.0, "p99": 3.0},
-                           "grid": grid}
+                           "what": "wall time of one planner tick (ObstacleMpc.solve, Python included)",
+                           "osqp_p50": key44["osqp_p50"], "osqp_p99": key44["osqp_p99"], "grid": grid}
     if "cvxpy" in key44:
         c = key44["cvxpy"]
         results["cvxpy_speedup"] = round(c["build_solve_ms_p50"] / c["ours_ms_p50"], 1)
         results["cvxpy"] = c
         print(f"  CVXPY (Clarabel) build+solve p50 {c['build_solve_ms_p50']:.2f} ms vs ours "
               f"{c['ours_ms_p50']:.2f} ms: ×{results['cvxpy_speedup']}; max |ΔU diff| "
-              f"{c['max_abs_diff_delta_u']:.1e}, objective rel. diff {c['max_rel_objective_diff']:.1e}")
+              f"{c['max_abs_diff_delta_u']:.1e} m/s (OSQP eps 1e-3; "
+              f"{c['max_abs_diff_delta_u_osqp_tight']:.1e} with OSQP at 1e-9 on the same QP), "
+              f"objective rel. diff {c['max_rel_objective_diff']:.1e}")
     else:
         results["cvxpy_speedup"] = None
         print("  CVXPY not installed: pip install -e '.[bench]' for the comparison")

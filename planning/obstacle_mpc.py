@@ -153,7 +153,7 @@ class ObstacleSolution:
     """One tick. ``solution`` as in LinearMpc (``ok`` False on fallback, its command and prediction
     then being the brake-to-hover ones); ``soft`` True when a slack opened (Algorithm 4 step 5);
     ``points`` (H_p N_c, 3) the predicted constraint points; ``max_slack`` [m]; ``passes`` QPs
-    solved; ``solve_time_s`` OSQP's time summed over them; ``reason`` why it fell back."""
+    solved; ``solve_time_s`` OSQP's iteration time summed over them; ``reason`` why it fell back."""
 
     solution: MpcSolution
     soft: bool
@@ -164,6 +164,8 @@ class ObstacleSolution:
     passes: int = 0
     solve_time_s: float = 0.0
     active_rows: int = field(default=0)
+    osqp_time_s: float = 0.0
+    """OSQP's run time: its updates (the refactorisations) and solves, summed over the passes."""
 
     @property
     def command(self) -> FloatArray:
@@ -351,7 +353,7 @@ class ObstacleMpc:
         scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, oc, self._npts,
                              self._nodes, len(ellipsoids), len(planes))
         upper = np.concatenate([u_base, np.full(self._n_slot + self._ns, _INF)])
-        total_time, iterations, passes = 0.0, 0, 0
+        total_time, run_time, iterations, passes = 0.0, 0.0, 0, 0
         res = None
         z = None
         for _ in range(oc.convexification_passes):
@@ -383,6 +385,7 @@ class ObstacleMpc:
             res = self._solver.solve(raise_error=False)
             passes += 1
             total_time += float(res.info.solve_time)
+            run_time += float(res.info.run_time)
             iterations += int(res.info.iter)
             good = (res.x is not None and np.all(np.isfinite(res.x))
                     and (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
@@ -392,7 +395,7 @@ class ObstacleMpc:
                 self._last_points = None
                 self._solver.warm_start(x=np.zeros(self._nu + self._ns), y=np.zeros(self._m))
                 return self._fallback(x0, f"OSQP status {res.info.status} after {iterations} iterations",
-                                      passes=passes, solve_time_s=total_time)
+                                      passes=passes, solve_time_s=total_time, osqp_time_s=run_time)
             z = res.x
             self._last_qp = (q, lower, upper, z.copy())
             new_lin = free + (self._pos_gamma_flat @ z[:self._nu]).reshape(-1, 3)
@@ -409,7 +412,7 @@ class ObstacleMpc:
                              str(res.info.status), objective=float(res.info.obj_val))
         self._last_points = lin
         return ObstacleSolution(result, slack > oc.soft_slack_tol_m, lin, slack, passes=passes,
-                                solve_time_s=total_time, active_rows=active)
+                                solve_time_s=total_time, active_rows=active, osqp_time_s=run_time)
 
     def _usable_iterate(self, res, lower: FloatArray, upper: FloatArray) -> bool:
         """An iterate cut short by the iteration or time limit is kept when it satisfies every row
@@ -522,8 +525,8 @@ class ObstacleMpc:
         return p, q
 
     # ---------------------------------------------------------------------------- fallback
-    def _fallback(self, x0: FloatArray, reason: str, passes: int = 0,
-                  solve_time_s: float = 0.0) -> ObstacleSolution:
+    def _fallback(self, x0: FloatArray, reason: str, passes: int = 0, solve_time_s: float = 0.0,
+                  osqp_time_s: float = 0.0) -> ObstacleSolution:
         """Brake to hover: u(k+j) ramps to 0 at the Δu limit; predicted on the (6.1) model."""
         c = self.config
         self._last_points = None
@@ -533,7 +536,7 @@ class ObstacleMpc:
             sol = MpcSolution(False, np.zeros((c.control_horizon, 3)), np.zeros(3), np.full((n, 9), np.nan),
                               0, solve_time_s, "fallback", reason)
             return ObstacleSolution(sol, False, np.full((self._npts, 3), np.nan), 0.0, True, reason, passes,
-                                    solve_time_s)
+                                    solve_time_s, osqp_time_s=osqp_time_s)
         u = np.clip(x0[6:9], -c.max_command_mps, c.max_command_mps)
         du_max = c.delta_u_max
         steps = np.zeros((c.control_horizon, 3))
@@ -546,7 +549,8 @@ class ObstacleMpc:
         predicted = np.einsum("iab,b->ia", pred.phi, x0) + np.einsum("iak,k->ia", pred.gamma, du)
         points = np.einsum("kab,b->ka", self._pos_phi, x0) + np.einsum("kab,b->ka", self._pos_gamma, du)
         sol = MpcSolution(False, steps, x0[6:9] + steps[0], predicted, 0, solve_time_s, "fallback", reason)
-        return ObstacleSolution(sol, False, points, 0.0, True, reason, passes, solve_time_s)
+        return ObstacleSolution(sol, False, points, 0.0, True, reason, passes, solve_time_s,
+                                osqp_time_s=osqp_time_s)
 
 
 @dataclass(frozen=True)
