@@ -394,6 +394,7 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
     print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included)")
     grid = {}
     have_cvxpy = _have_cvxpy()
+    steal0 = cpu_steal_ticks()
     for obs in (0, 1, 4):
         for ag in (1, 4, 8):
             ticks = 30 if quick else 80
@@ -404,10 +405,15 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
                   f"max {r['max']:.2f}  "
                   f"| OSQP update+solve p50 {r['osqp_p50']:.2f} p99 {r['osqp_p99']:.2f} "
                   f"({r['solves']} solves, {r['fallbacks']} fallbacks)")
+    steal = steal_percent(steal0, cpu_steal_ticks())
+    if steal is not None:
+        print(f"  CPU steal time during the timing runs: {steal} % (a virtual machine's hypervisor taking "
+              "the CPU; above a few % the p99 figures measure the host, not the planner)")
     key44 = grid["4_obstacles_4_agents"]
     results["solve_ms"] = {"p50": key44["p50"], "p99": key44["p99"], "targets": {"p50": 1.0, "p99": 3.0},
                            "what": "wall time of one planner tick (ObstacleMpc.solve, Python included)",
-                           "osqp_p50": key44["osqp_p50"], "osqp_p99": key44["osqp_p99"], "grid": grid}
+                           "osqp_p50": key44["osqp_p50"], "osqp_p99": key44["osqp_p99"],
+                           "cpu_steal_percent": steal, "grid": grid}
     if "cvxpy" in key44:
         c = key44["cvxpy"]
         results["cvxpy_speedup"] = round(c["build_solve_ms_p50"] / c["ours_ms_p50"], 1)
@@ -425,6 +431,23 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
         Path(json_path).write_text(json.dumps(results, indent=2))
         print(f"wrote {json_path}")
     return 0
+
+
+def cpu_steal_ticks() -> tuple[int, int] | None:
+    """(steal, total) jiffies from /proc/stat, None where there is no such file. On a virtual
+    machine the hypervisor's steal time lands in the tail latencies: the bench reports it."""
+    try:
+        fields = Path("/proc/stat").read_text().splitlines()[0].split()[1:]
+    except OSError:
+        return None
+    values = [int(v) for v in fields[:8]]
+    return values[7], sum(values)
+
+
+def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return round(100.0 * (after[0] - before[0]) / (after[1] - before[1]), 1)
 
 
 def _have_cvxpy() -> bool:

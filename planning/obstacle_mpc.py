@@ -72,7 +72,6 @@ from planning.obstacles import (
 FloatArray = np.ndarray
 _INF = 1e20
 _ELLIPSOID, _AGENT, _PLANE = 0, 1, 2
-OSQP_TUNING: dict = {}
 
 
 @dataclass(frozen=True)
@@ -97,8 +96,12 @@ class ObstacleMpcConfig:
     cost_steepness: float = 6.0
     soft_slack_tol_m: float = 1e-3
     iterate_tolerance: float = 5e-3
+    hard_max_iter: int = 100
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.hard_max_iter, int) and self.hard_max_iter >= 10):
+            raise ValueError("obstacle MPC hard_max_iter must be an integer >= 10, "
+                             f"got {self.hard_max_iter!r}")
         for name in ("substeps", "convexification_passes", "slots_per_point"):
             v = getattr(self, name)
             if not (isinstance(v, int) and 1 <= v <= 64):
@@ -186,18 +189,18 @@ class ObstacleMpc:
         self.oc = obstacle_config or ObstacleMpcConfig()
         c, oc = self.config, self.oc
         self._nu = 3 * c.control_horizon
-        self._ns = 3 * c.horizon
         self._npts = c.horizon * oc.substeps
         self._k = oc.slots_per_point
         self._nodes = np.arange(c.horizon) * oc.substeps + oc.substeps - 1   # point index of node i+1
         self._interval = np.arange(self._npts) // oc.substeps
         self._build_point_maps()
-        self._setup()
+        self._n_slot = self._npts * self._k
+        self._hard = _SlotQp(self, slacks=False)
+        self._soft = _SlotQp(self, slacks=True)
+        self._last_qp_owner: _SlotQp = self._hard
+        self._stay_soft = False
         self._last_points: FloatArray | None = None
-        self._last_ax: FloatArray | None = None
-        self._last_px: FloatArray | None = None
         self._static_key: tuple | None = None
-        self._last_qp: tuple = ()
         self._static: tuple = ()
 
     @property
@@ -208,8 +211,8 @@ class ObstacleMpc:
         """New Λ_c (6.2)–(6.5): re-discretise; the next solve sends the new matrix values."""
         self.base.set_model(lambda_c)
         self._build_point_maps()
-        self._refresh_templates()
-        self._last_ax = self._last_px = None
+        for qp in (self._hard, self._soft):
+            qp.refresh_templates()
 
     # ---------------------------------------------------------------------------- predictions
     def _build_point_maps(self) -> None:
@@ -235,71 +238,6 @@ class ObstacleMpc:
                 gam[k] = (powers[m] @ pred.gamma[i][0:6] + sums[m] @ pred.gamma[i + 1][6:9])[0:3]
         self._pos_phi, self._pos_gamma = phi, gam
         self._pos_phi_flat, self._pos_gamma_flat = phi.reshape(-1, 9), gam.reshape(-1, self._nu)
-
-    def _setup(self) -> None:
-        c = self.config
-        nu, ns, k = self._nu, self._ns, self._k
-        nz = nu + ns
-        base_a = self.base._a_dense
-        n_base = base_a.shape[0]
-        n_slot = self._npts * k
-        # structural pattern: base rows; slot rows = causal ΔU columns of the point + the three
-        # slack columns of its interval; slack rows = identity
-        mask = np.zeros((n_base + n_slot + ns, nz))
-        mask[:n_base, :nu] = base_a != 0.0
-        causal = np.any(self._pos_gamma != 0.0, axis=1)                  # (npts, nu)
-        for p in range(self._npts):
-            i = self._interval[p]
-            rows = slice(n_base + p * k, n_base + (p + 1) * k)
-            mask[rows, :nu] = causal[p]
-            for t in (_ELLIPSOID, _AGENT, _PLANE):
-                mask[rows, nu + t * c.horizon + i] = 1.0
-        mask[n_base + n_slot:, nu:] = np.eye(ns)
-        a_pat = sp.csc_matrix(mask)
-        a_pat.sort_indices()
-        self._a_rows, self._a_cols = csc_coordinates(a_pat)
-        self._a_pattern = a_pat
-        self._n_base, self._n_slot = n_base, n_slot
-        # P: the full upper triangle of the ΔU block (the sigmoid terms couple the axes) + slack diagonal
-        p_mask = np.zeros((nz, nz))
-        p_mask[:nu, :nu] = np.triu(np.ones((nu, nu)))
-        p_mask[nu:, nu:] = np.eye(ns)
-        p_pat = sp.csc_matrix(p_mask)
-        p_pat.sort_indices()
-        self._p_rows, self._p_cols = csc_coordinates(p_pat)
-        # Ax = template (base and slack rows) with the slot entries scattered in from the slot
-        # block B (n_slot, nu + 3) = [nᵀ G | one-hot type]; the same for Px and the ΔU block
-        in_slot = (self._a_rows >= n_base) & (self._a_rows < n_base + n_slot)
-        local = self._a_rows[in_slot] - n_base
-        col = self._a_cols[in_slot]
-        block_col = np.where(col < nu, col, nu + (col - nu) // c.horizon)
-        self._slot_pos = np.flatnonzero(in_slot)
-        self._slot_flat = local * (nu + 3) + block_col
-        self._du_pos = np.flatnonzero(self._p_cols < nu)
-        self._refresh_templates()
-        p = sp.csc_matrix((self._px_template, p_pat.indices, p_pat.indptr), shape=(nz, nz))
-        a = sp.csc_matrix((self._ax_template, a_pat.indices, a_pat.indptr),
-                          shape=(n_base + n_slot + ns, nz))
-        m = a.shape[0]
-        self._m = m
-        self._solver = osqp.OSQP()
-        self._solver.setup(p, np.zeros(nz), a, -np.full(m, _INF), np.full(m, _INF), verbose=False,
-                           eps_abs=c.eps, eps_rel=c.eps, max_iter=max(c.max_iter, 400), polishing=False,
-                           warm_starting=True, time_limit=c.time_limit_s, check_termination=5,
-                           **OSQP_TUNING)
-
-    def _refresh_templates(self) -> None:
-        """Matrix values that do not change from tick to tick (they change with Λ_c)."""
-        nu, ns = self._nu, self._ns
-        a = np.zeros((self._n_base + self._n_slot + ns, nu + ns))
-        a[:self._n_base, :nu] = self.base._a_dense
-        a[self._n_base + self._n_slot:, nu:] = np.eye(ns)
-        self._ax_template = a[self._a_rows, self._a_cols]
-        p = np.zeros((nu + ns, nu + ns))
-        p[:nu, :nu] = self.base._hessian
-        p[nu:, nu:] = 2.0 * self.oc.slack_weight * np.eye(ns)
-        self._px_template = p[self._p_rows, self._p_cols]
-        self._du_rows, self._du_cols = self._p_rows[self._du_pos], self._p_cols[self._du_pos]
 
     # ---------------------------------------------------------------------------- solve
     def solve(self, state: Sequence[float], previous_command: Sequence[float], reference: FloatArray,
@@ -352,81 +290,53 @@ class ObstacleMpc:
             lin = free.copy()
         scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, oc, self._npts,
                              self._nodes, len(ellipsoids), len(planes))
-        upper = np.concatenate([u_base, np.full(self._n_slot + self._ns, _INF)])
         total_time, run_time, iterations, passes = 0.0, 0.0, 0, 0
         res = None
         z = None
+        used = self._hard
         for _ in range(oc.convexification_passes):
             block, slot_lower, active = self._slot_rows(lin, free, scene)
             p_sig, q_sig = self._sigmoid_model(lin, free, scene)
-            q = np.concatenate([q_base + q_sig, np.full(self._ns, oc.slack_linear_weight)])
-            lower = np.concatenate([l_base, slot_lower, np.zeros(self._ns)])
-            ax = self._ax_template.copy()
-            ax[self._slot_pos] = block.reshape(-1)[self._slot_flat]
-            px = self._px_template.copy()
-            if p_sig is not None:
-                px[self._du_pos] += p_sig[self._du_rows, self._du_cols]
-            update: dict[str, FloatArray] = {"q": q, "l": lower, "u": upper}
-            if self._last_ax is None or not np.array_equal(ax, self._last_ax):
-                update["Ax"] = ax
-                self._last_ax = ax
-            # the sigmoid curvature alone does not justify a refactorisation: it is sent with a
-            # matrix update that happens anyway, or when it changed by more than a quarter
-            if self._last_px is None or ("Ax" in update and not np.array_equal(px, self._last_px)):
-                update["Px"] = px
-            elif not np.array_equal(px, self._last_px):
-                change = float(np.max(np.abs(px - self._last_px)))
-                scale = float(np.max(np.abs(p_sig))) if p_sig is not None else 0.0
-                if change > 0.25 * scale:
-                    update["Px"] = px
-            if "Px" in update:
-                self._last_px = px
-            self._solver.update(**update)
-            res = self._solver.solve(raise_error=False)
-            passes += 1
-            total_time += float(res.info.solve_time)
-            run_time += float(res.info.run_time)
-            iterations += int(res.info.iter)
-            good = (res.x is not None and np.all(np.isfinite(res.x))
-                    and (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
-                                                 osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
-                         or self._usable_iterate(res, lower, upper)))
+            # Algorithm 4: the hard problem first (no slacks: a third of the variables, half the
+            # ADMM iterations), the soft one (6.29)–(6.30) when it is infeasible or not solved in
+            # ``hard_max_iter`` iterations; after a soft tick with an open slack, soft directly
+            order = (self._soft,) if self._stay_soft else (self._hard, self._soft)
+            good = False
+            for qp in order:
+                res, good = qp.solve(block, slot_lower, p_sig, q_base + q_sig, l_base, u_base)
+                passes += 1
+                total_time += float(res.info.solve_time)
+                run_time += float(res.info.run_time)
+                iterations += int(res.info.iter)
+                if good:
+                    used = qp
+                    break
             if not good:
                 self._last_points = None
-                self._solver.warm_start(x=np.zeros(self._nu + self._ns), y=np.zeros(self._m))
+                self._stay_soft = False
+                for qp in order:
+                    qp.cold_start()
                 return self._fallback(x0, f"OSQP status {res.info.status} after {iterations} iterations",
                                       passes=passes, solve_time_s=total_time, osqp_time_s=run_time)
             z = res.x
-            self._last_qp = (q, lower, upper, z.copy())
             new_lin = free + (self._pos_gamma_flat @ z[:self._nu]).reshape(-1, 3)
             moved = float(np.max(np.linalg.norm(new_lin - lin, axis=1)))
             lin = new_lin
             if moved < oc.relinearise_tol_m:
                 break
         assert z is not None and res is not None
+        self._last_qp_owner = used
         du = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c).reshape(-1)
         predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ du).reshape(-1, 9)
         dmat = du.reshape(c.control_horizon, 3)
         slack = float(np.max(z[self._nu:], initial=0.0))
+        soft = slack > oc.soft_slack_tol_m
+        self._stay_soft = soft
         result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, iterations, total_time,
                              str(res.info.status), objective=float(res.info.obj_val))
         self._last_points = lin
-        return ObstacleSolution(result, slack > oc.soft_slack_tol_m, lin, slack, passes=passes,
+        return ObstacleSolution(result, soft, lin, slack, passes=passes,
                                 solve_time_s=total_time, active_rows=active, osqp_time_s=run_time)
-
-    def _usable_iterate(self, res, lower: FloatArray, upper: FloatArray) -> bool:
-        """An iterate cut short by the iteration or time limit is kept when it satisfies every row
-        within ``iterate_tolerance`` (m, m/s): with the slacks in the QP that means a plan that
-        keeps the (linearised) clearance, if not quite the optimal one."""
-        if res.info.status_val not in (osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-                                       osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
-            return False
-        assert self._last_ax is not None
-        a = sp.csc_matrix((self._last_ax, self._a_pattern.indices, self._a_pattern.indptr),
-                          shape=self._a_pattern.shape)
-        az = a @ res.x
-        tol = self.oc.iterate_tolerance
-        return bool(np.all(az >= lower - tol) and np.all(az <= upper + tol))
 
     def _static_scene(self, ellipsoids: Sequence[Ellipsoid], planes: Sequence[Plane], r_d: float):
         """Ellipsoid shape matrices and plane offsets, recomputed only when the lists change."""
@@ -450,20 +360,16 @@ class ObstacleMpc:
 
     def last_qp_vectors(self) -> tuple[FloatArray, FloatArray, FloatArray]:
         """q, l, u of the last QP solved (with :meth:`qp_matrices`: the whole QP, for checks)."""
-        return self._last_qp[0], self._last_qp[1], self._last_qp[2]
+        q, lower, upper, _ = self._last_qp_owner.last_qp
+        return q, lower, upper
 
     def last_qp_solution(self) -> FloatArray:
-        """OSQP's z = [ΔU; slacks] of the last QP solved."""
-        return self._last_qp[3]
+        """OSQP's z = [ΔU; slacks, if the soft problem was solved] of the last QP solved."""
+        return self._last_qp_owner.last_qp[3]
 
     def qp_matrices(self) -> tuple[FloatArray, FloatArray]:
-        """The dense P and A of the last QP sent to OSQP (for checks and the CVXPY comparison)."""
-        p = np.zeros((self._nu + self._ns,) * 2)
-        a = np.zeros((self._m, self._nu + self._ns))
-        assert self._last_px is not None and self._last_ax is not None
-        p[self._p_rows, self._p_cols] = self._last_px
-        a[self._a_rows, self._a_cols] = self._last_ax
-        return p + np.triu(p, 1).T, a
+        """The dense P and A of the last QP solved (for checks and the CVXPY comparison)."""
+        return self._last_qp_owner.matrices()
 
     # ---------------------------------------------------------------------------- terms
     def _slot_rows(self, lin: FloatArray, free: FloatArray, scene: _Scene):
@@ -551,6 +457,144 @@ class ObstacleMpc:
         sol = MpcSolution(False, steps, x0[6:9] + steps[0], predicted, 0, solve_time_s, "fallback", reason)
         return ObstacleSolution(sol, False, points, 0.0, True, reason, passes, solve_time_s,
                                 osqp_time_s=osqp_time_s)
+
+
+class _SlotQp:
+    """One OSQP instance of the planner's QP: the hard problem (ΔU only) or the soft one
+    (ΔU and the slacks of (6.29)). Fixed sparsity pattern, value updates only when they changed."""
+
+    def __init__(self, mpc: ObstacleMpc, slacks: bool) -> None:
+        self.mpc = mpc
+        c, oc = mpc.config, mpc.oc
+        nu, k = mpc._nu, mpc._k
+        ns = 3 * c.horizon if slacks else 0
+        self.nu, self.ns = nu, ns
+        nz = nu + ns
+        n_base = mpc.base._a_dense.shape[0]
+        n_slot = mpc._n_slot
+        self.n_base, self.n_slot = n_base, n_slot
+        # structural pattern: base rows; slot rows = causal ΔU columns of the point (+ the three
+        # slack columns of its interval); slack rows s >= 0 = identity
+        mask = np.zeros((n_base + n_slot + ns, nz))
+        mask[:n_base, :nu] = mpc.base._a_dense != 0.0
+        causal = np.any(mpc._pos_gamma != 0.0, axis=1)                 # (npts, nu)
+        for p in range(mpc._npts):
+            rows = slice(n_base + p * k, n_base + (p + 1) * k)
+            mask[rows, :nu] = causal[p]
+            if ns:
+                for t in (_ELLIPSOID, _AGENT, _PLANE):
+                    mask[rows, nu + t * c.horizon + mpc._interval[p]] = 1.0
+        mask[n_base + n_slot:, nu:] = np.eye(ns)
+        a_pat = sp.csc_matrix(mask)
+        a_pat.sort_indices()
+        self.a_pattern = a_pat
+        self.a_rows, self.a_cols = csc_coordinates(a_pat)
+        # P: the full upper triangle of the ΔU block (the sigmoid terms couple the axes) + slack diagonal
+        p_mask = np.zeros((nz, nz))
+        p_mask[:nu, :nu] = np.triu(np.ones((nu, nu)))
+        p_mask[nu:, nu:] = np.eye(ns)
+        p_pat = sp.csc_matrix(p_mask)
+        p_pat.sort_indices()
+        self.p_rows, self.p_cols = csc_coordinates(p_pat)
+        # Ax = template (base and slack rows) with the slot entries scattered in from the slot
+        # block B (n_slot, nu + 3) = [nᵀ G | one-hot slack type]; Px likewise for the ΔU block
+        in_slot = (self.a_rows >= n_base) & (self.a_rows < n_base + n_slot)
+        local = self.a_rows[in_slot] - n_base
+        col = self.a_cols[in_slot]
+        self.slot_pos = np.flatnonzero(in_slot)
+        self.slot_flat = local * (nu + 3) + np.where(col < nu, col, nu + (col - nu) // c.horizon)
+        self.du_pos = np.flatnonzero(self.p_cols < nu)
+        self.refresh_templates()
+        p = sp.csc_matrix((self.px_template, p_pat.indices, p_pat.indptr), shape=(nz, nz))
+        a = sp.csc_matrix((self.ax_template, a_pat.indices, a_pat.indptr), shape=mask.shape)
+        self.m = a.shape[0]
+        self.max_iter = oc.hard_max_iter if not slacks else max(c.max_iter, 400)
+        self.solver = osqp.OSQP()
+        self.solver.setup(p, np.zeros(nz), a, -np.full(self.m, _INF), np.full(self.m, _INF), verbose=False,
+                          eps_abs=c.eps, eps_rel=c.eps, max_iter=self.max_iter, polishing=False,
+                          warm_starting=True, time_limit=c.time_limit_s, check_termination=5)
+        self.last_ax: FloatArray | None = None
+        self.last_px: FloatArray | None = None
+        self.last_qp: tuple = ()
+        self.slack_q = np.full(ns, oc.slack_linear_weight)
+        self.upper_tail = np.full(n_slot + ns, _INF)
+        self.lower_tail = np.zeros(ns)
+
+    def refresh_templates(self) -> None:
+        """Matrix values that do not change from tick to tick (they change with Λ_c)."""
+        mpc, nu, ns = self.mpc, self.nu, self.ns
+        a = np.zeros((self.n_base + self.n_slot + ns, nu + ns))
+        a[:self.n_base, :nu] = mpc.base._a_dense
+        a[self.n_base + self.n_slot:, nu:] = np.eye(ns)
+        self.ax_template = a[self.a_rows, self.a_cols]
+        p = np.zeros((nu + ns, nu + ns))
+        p[:nu, :nu] = mpc.base._hessian
+        p[nu:, nu:] = 2.0 * mpc.oc.slack_weight * np.eye(ns)
+        self.px_template = p[self.p_rows, self.p_cols]
+        self.du_rows, self.du_cols = self.p_rows[self.du_pos], self.p_cols[self.du_pos]
+        self.last_ax = self.last_px = None
+
+    def solve(self, block: FloatArray, slot_lower: FloatArray, p_sig: FloatArray | None, q_du: FloatArray,
+              l_base: FloatArray, u_base: FloatArray):
+        """Send the tick's values and solve; returns (OSQP result, usable)."""
+        q = np.concatenate([q_du, self.slack_q]) if self.ns else q_du
+        lower = np.concatenate([l_base, slot_lower, self.lower_tail])
+        upper = np.concatenate([u_base, self.upper_tail])
+        ax = self.ax_template.copy()
+        ax[self.slot_pos] = block.reshape(-1)[self.slot_flat]
+        px = self.px_template.copy()
+        if p_sig is not None:
+            px[self.du_pos] += p_sig[self.du_rows, self.du_cols]
+        update: dict[str, FloatArray] = {"q": q, "l": lower, "u": upper}
+        if self.last_ax is None or not np.array_equal(ax, self.last_ax):
+            update["Ax"] = ax
+            self.last_ax = ax
+        # the sigmoid curvature alone does not justify a refactorisation: it is sent with a
+        # matrix update that happens anyway, or when it changed by more than a quarter
+        if self.last_px is None or ("Ax" in update and not np.array_equal(px, self.last_px)):
+            update["Px"] = px
+        elif not np.array_equal(px, self.last_px):
+            scale = float(np.max(np.abs(p_sig))) if p_sig is not None else 0.0
+            if float(np.max(np.abs(px - self.last_px))) > 0.25 * scale:
+                update["Px"] = px
+        if "Px" in update:
+            self.last_px = px
+        self.solver.update(**update)
+        res = self.solver.solve(raise_error=False)
+        good = (res.x is not None and bool(np.all(np.isfinite(res.x)))
+                and (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
+                                             osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+                     or self._usable_iterate(res, lower, upper)))
+        if good:
+            self.last_qp = (q, lower, upper, res.x.copy())
+        return res, good
+
+    def _usable_iterate(self, res, lower: FloatArray, upper: FloatArray) -> bool:
+        """An iterate cut short by the iteration or time limit is kept when it satisfies every row
+        within ``iterate_tolerance`` (m, m/s): a plan that keeps the (linearised) clearance, if
+        not quite the optimal one. The soft problem's iterate must also have its slacks closed
+        or it could trade clearance for speed."""
+        if res.info.status_val not in (osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+                                       osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
+            return False
+        assert self.last_ax is not None
+        a = sp.csc_matrix((self.last_ax, self.a_pattern.indices, self.a_pattern.indptr),
+                          shape=self.a_pattern.shape)
+        az = a @ res.x
+        tol = self.mpc.oc.iterate_tolerance
+        feasible = bool(np.all(az >= lower - tol) and np.all(az <= upper + tol))
+        return feasible and (self.ns == 0 or float(np.max(res.x[self.nu:])) <= self.mpc.oc.soft_slack_tol_m)
+
+    def cold_start(self) -> None:
+        self.solver.warm_start(x=np.zeros(self.nu + self.ns), y=np.zeros(self.m))
+
+    def matrices(self) -> tuple[FloatArray, FloatArray]:
+        p = np.zeros((self.nu + self.ns,) * 2)
+        a = np.zeros((self.m, self.nu + self.ns))
+        assert self.last_px is not None and self.last_ax is not None
+        p[self.p_rows, self.p_cols] = self.last_px
+        a[self.a_rows, self.a_cols] = self.last_ax
+        return p + np.triu(p, 1).T, a
 
 
 @dataclass(frozen=True)

@@ -160,14 +160,15 @@ def test_non_finite_solver_output_falls_back_to_braking(monkeypatch):
     """Fault injection: OSQP is replaced by a stub returning NaN (a real OSQP does not do that on
     demand); the planner must brake, not raise."""
     mpc = ObstacleMpc()
-    real = mpc._solver.solve
+    for qp in (mpc._hard, mpc._soft):              # the hard and the soft problem's OSQP instances
+        real = qp.solver.solve
 
-    def nan_solve(*args, **kwargs):
-        res = real(*args, **kwargs)
-        res.x[:] = np.nan
-        return res
+        def nan_solve(*args, _real=real, **kwargs):
+            res = _real(*args, **kwargs)
+            res.x[:] = np.nan
+            return res
 
-    monkeypatch.setattr(mpc._solver, "solve", nan_solve)
+        monkeypatch.setattr(qp.solver, "solve", nan_solve)
     sol = mpc.solve(np.array([0, 0, 1.0, 2.0, 0, 0]), np.array([2.0, 0.0, 0.0]), np.zeros((21, 6)))
     assert sol.fallback and "OSQP" in sol.reason
     assert np.all(np.isfinite(sol.command)) and sol.command[0] == pytest.approx(2.0 - mpc.config.delta_u_max)
