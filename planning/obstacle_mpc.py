@@ -12,13 +12,15 @@ previous tick's prediction shifted by one sample, then the last pass's predictio
 * **Sigmoid costs** (6.15) at the agents and (6.23) at the ellipsoids, on the nodes: the local
   model c(φ̄) + c′ gᵀδ + ½ max(c″, 0) (gᵀδ)² in δ = P − P̄, g = ∇φ(P̄); the negative-curvature part is
   dropped so that the QP stays convex.
-* **Slacks** (6.29): one per constraint type (ellipsoid, agent, plane) and interval, shared by all
-  points and obstacles of that type in the interval, s ≥ 0, cost Q s² (6.30) plus a linear ρ s.
-  The linear term makes the penalty exact: whenever the hard problem is feasible and ρ exceeds
-  its largest multiplier, the soft QP has the hard QP's solution with s = 0. So Algorithm 4's
-  "solve hard, if infeasible solve soft" is one QP per pass here, and OSQP never has to iterate
-  to an infeasibility certificate (which costs hundreds of iterations: the p99 killer).
-  ``soft`` reports whether any slack opened (> ``soft_slack_tol_m``).
+* **Hard, then soft** (Algorithm 4): each pass first solves the hard QP (ΔU only, at most
+  ``hard_max_iter`` ADMM iterations); when OSQP finds it infeasible or does not solve it, the
+  soft QP (6.29)–(6.30) with one slack per constraint type (ellipsoid, agent, plane) and interval,
+  shared by all points and obstacles of that type in the interval, s ≥ 0, cost Q s² plus a linear
+  ρ s. The linear term makes the penalty exact (for ρ above the largest multiplier the soft QP has
+  the hard solution with s = 0), so the soft QP also serves when the hard one only ran out of
+  iterations. After a tick whose slack opened (> ``soft_slack_tol_m``, reported as ``soft``) the
+  next tick goes to the soft QP directly, until a tick closes all slacks. The two QPs are two
+  OSQP instances: the hard one has a third of the variables and needs about half the iterations.
 
 Size. Each interpolated point gets ``slots_per_point`` constraint rows (default 3), filled with
 the nearest half-spaces (by distance of P̄ to the tangent plane) among all ellipsoids, agents and
@@ -33,7 +35,7 @@ the pass improves optimality, not safety). The sigmoid curvature is re-sent only
 update or when it changed by more than a quarter.
 
 Per tick: update q, l, u (and Px/Ax values on the fixed pattern when they changed), warm-started
-from OSQP's previous primal and dual solution. OSQP's ``time_limit`` counts its update (the
+from that instance's previous primal and dual solution. OSQP's ``time_limit`` counts its update (the
 refactorisation) and the iterations; an iterate cut short by that limit or by ``max_iter`` is
 kept when it satisfies every row to ``iterate_tolerance`` (a feasible if not optimal plan), and
 the commands are clipped to their bounds in any case (ADMM meets bounds only to within eps).
@@ -43,7 +45,8 @@ output) or the input is unusable, the result is ``fallback`` with a ``reason``: 
 u ramping to zero at the Δu limit, which on the (6.1) model stops as fast as the bounds allow.
 Never raises in :meth:`ObstacleMpc.solve`; configuration errors raise at construction.
 
-Variables z = [ΔU (3 H_u); s_ellipsoid (H_p); s_agent (H_p); s_plane (H_p)].
+Variables: z = ΔU (3 H_u) for the hard QP, z = [ΔU; s_ellipsoid (H_p); s_agent (H_p); s_plane (H_p)]
+for the soft one.
 """
 
 from __future__ import annotations
@@ -193,6 +196,11 @@ class ObstacleMpc:
         self._k = oc.slots_per_point
         self._nodes = np.arange(c.horizon) * oc.substeps + oc.substeps - 1   # point index of node i+1
         self._interval = np.arange(self._npts) // oc.substeps
+        # point p in interval i at fraction (m+1)/N_c: linear interpolation of the agents' nodes
+        frac = ((np.arange(self._npts) % oc.substeps) + 1) / oc.substeps
+        self._interpolation = np.zeros((self._npts, c.horizon + 1))
+        self._interpolation[np.arange(self._npts), self._interval] = 1.0 - frac
+        self._interpolation[np.arange(self._npts), self._interval + 1] += frac
         self._build_point_maps()
         self._n_slot = self._npts * self._k
         self._hard = _SlotQp(self, slacks=False)
@@ -288,8 +296,8 @@ class ObstacleMpc:
             lin = np.vstack([last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)])
         else:
             lin = free.copy()
-        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, oc, self._npts,
-                             self._nodes, len(ellipsoids), len(planes))
+        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, self._interpolation,
+                             self._npts, self._nodes, len(ellipsoids), len(planes))
         total_time, run_time, iterations, passes = 0.0, 0.0, 0, 0
         res = None
         z = None
@@ -419,7 +427,9 @@ class ObstacleMpc:
         pts = lin[self._nodes]
         z, grad = scene.cost_arguments(pts)                         # (nodes, C), (nodes, C, 3)
         _, d1, d2 = sigmoid_terms(z, self.oc.cost_weight, self.oc.cost_steepness)
-        node, cand = np.nonzero(np.abs(d1) > 1e-6)
+        # terms whose slope is under a thousandth of the steepest (Q κ / 4) push by nothing that
+        # matters against the tracking cost; leaving them out keeps P unchanged in the open
+        node, cand = np.nonzero(np.abs(d1) > 2.5e-4 * self.oc.cost_weight * self.oc.cost_steepness)
         if node.size == 0:
             return None, np.zeros(nu)
         g = grad[node, cand]                                        # (T, 3)
@@ -615,21 +625,18 @@ class _Scene:
     plane_offsets: FloatArray        # (Pl,)
 
     @classmethod
-    def build(cls, static: tuple, agents: Sequence[AgentPrediction], oc: ObstacleMpcConfig, npts: int,
+    def build(cls, static: tuple, agents: Sequence[AgentPrediction], interpolation: FloatArray, npts: int,
               nodes: FloatArray, n_e: int, n_p: int) -> _Scene:
+        """``interpolation`` (npts, H_p+1) maps values at the nodes k..k+H_p to the constraint points."""
         ell_c, ell_con, ell_cost, p_n, p_b = static
         n_a = len(agents)
-        # agent positions at the interpolated points: point p in interval i at fraction (m+1)/N_c
-        sub = oc.substeps
-        interval = np.arange(npts) // sub
-        frac = ((np.arange(npts) % sub) + 1) / sub
         if n_a:
             pos = np.stack([np.asarray(a.positions, float) for a in agents])        # (A, H_p+1, 3)
             rad = np.stack([np.asarray(a.constraint_radii, float) for a in agents])  # (A, H_p+1)
             crad = np.stack([np.asarray(a.cost_radii, float) for a in agents])
-            # the constraint radius already holds the self radius the agent was predicted with
-            a_c = (1 - frac)[None, :, None] * pos[:, interval] + frac[None, :, None] * pos[:, interval + 1]
-            a_r = (1 - frac)[None, :] * rad[:, interval] + frac[None, :] * rad[:, interval + 1]
+            # at the interpolated points (the constraint radius already holds the self radius)
+            a_c = np.matmul(interpolation, pos)
+            a_r = rad @ interpolation.T
             node_c, node_r = pos[:, 1:], crad[:, 1:]
         else:
             a_c, a_r = np.zeros((0, npts, 3)), np.zeros((0, npts))
