@@ -360,7 +360,7 @@ def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
 
     tight = osqp.OSQP()
     tight.setup(sp.csc_matrix(np.triu(p)), q, sp.csc_matrix(a), lower, upper, verbose=False, eps_abs=1e-9,
-                eps_rel=1e-9, max_iter=200000, polishing=True)
+                eps_rel=1e-9, max_iter=200000, polishing=False)
     z_tight = tight.solve(raise_error=False).x
     return {"ms": ms, "ours_ms": ours_ms, "diff": float(np.max(np.abs(zc[:nu] - z_ours[:nu]))),
             "obj_rel": abs(objective(zc) - objective(z_ours)) / max(1.0, abs(objective(zc))),
@@ -394,6 +394,8 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
     print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included)")
     grid = {}
     have_cvxpy = _have_cvxpy()
+    # one core, as the other benches: OSQP is single-threaded and a migration shows up as a tail
+    affinity = _pin_to_one_core()
     steal0 = cpu_steal_ticks()
     for obs in (0, 1, 4):
         for ag in (1, 4, 8):
@@ -406,6 +408,7 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
                   f"| OSQP update+solve p50 {r['osqp_p50']:.2f} p99 {r['osqp_p99']:.2f} "
                   f"({r['solves']} solves, {r['fallbacks']} fallbacks)")
     steal = steal_percent(steal0, cpu_steal_ticks())
+    _restore_affinity(affinity)
     if steal is not None:
         print(f"  CPU steal time during the timing runs: {steal} % (a virtual machine's hypervisor taking "
               "the CPU; above a few % the p99 figures measure the host, not the planner)")
@@ -448,6 +451,21 @@ def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None)
     if before is None or after is None or after[1] <= before[1]:
         return None
     return round(100.0 * (after[0] - before[0]) / (after[1] - before[1]), 1)
+
+
+def _pin_to_one_core() -> set[int] | None:
+    import os
+    if not hasattr(os, "sched_setaffinity"):
+        return None
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {max(before)})
+    return before
+
+
+def _restore_affinity(before: set[int] | None) -> None:
+    import os
+    if before is not None:
+        os.sched_setaffinity(0, before)
 
 
 def _have_cvxpy() -> bool:

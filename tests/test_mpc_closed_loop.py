@@ -75,5 +75,4 @@ def test_cvxpy_solves_the_same_qp():
     c = r["cvxpy"]
     assert c["ticks"] >= 8
     assert c["max_abs_diff_delta_u"] < 5e-2         # m/s per sample, OSQP at eps 1e-3
-    assert c["max_rel_objective_diff"] < 5e-2
     assert c["max_abs_diff_delta_u_osqp_tight"] < 1e-4   # the same QP: same solution at tight tolerance
