@@ -47,6 +47,9 @@ L = CRAZYFLIE_HALF_SIZE_M
 #: The thesis's obstacle (SPEC §5.7): centre [2, 2, 2] m, half-axes 8l, 8l, 10l.
 THESIS_ELLIPSOID = Ellipsoid((2.0, 2.0, 2.0), (8 * L, 8 * L, 10 * L))
 GOAL_TOLERANCE_M = 0.1
+#: The scenarios run without the solver's real-time limit, so that their figures are the same on
+#: every machine; the timing runs keep the default limit and count its fallbacks.
+SCENARIO_MPC = MpcConfig(time_limit_s=1.0)
 POSITION_NOISE_M = 1e-3
 VELOCITY_NOISE_MPS = 5e-3
 
@@ -378,7 +381,7 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
     dur = 14.0 if quick else 20.0
     for key, est, lam in (("obstacle", True, 1.0), ("obstacle_without_estimation", False, 1.0),
                           ("obstacle_nominal", False, 0.5)):
-        r = obstacle_scenario(estimate_lambda=est, lambda_mpc=lam, duration_s=dur)
+        r = obstacle_scenario(estimate_lambda=est, lambda_mpc=lam, duration_s=dur, mpc_config=SCENARIO_MPC)
         results[key] = r
         print(f"  {key:28s} reached {r['reached']!s:5s} time to goal {r['time_to_goal_s']:6.2f} s  "
               f"min clearance {r['min_clearance_m']:+.3f} m  Λ̂_c {r['lambda_c_final']}  "
@@ -386,7 +389,7 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
     for n, key in ((4, "swap4"), (8, "swap8")):
         if quick and n == 8:
             continue
-        r = swap_scenario(n, duration_s=30.0 if n == 4 else 40.0)
+        r = swap_scenario(n, duration_s=30.0 if n == 4 else 40.0, mpc_config=SCENARIO_MPC)
         results[key] = r
         print(f"  {key:28s} all reached {r['all_reached']!s:5s} collisions {r['collisions']} "
               f"min pair {r['min_pair_distance_m']:.3f} m (constraint {r['constraint_distance_m']:.3f} m)  "
