@@ -322,8 +322,10 @@ class ObstacleMpc:
             if not good:
                 self._last_points = None
                 self._stay_soft = False
-                for qp in order:
-                    qp.cold_start()
+                if res.x is None or not np.all(np.isfinite(res.x)):
+                    for qp in order:     # a poisoned iterate must not seed the next tick
+                        qp.cold_start()
+                # otherwise keep the iterate: it is the best warm start the next tick can have
                 return self._fallback(x0, f"OSQP status {res.info.status} after {iterations} iterations",
                                       passes=passes, solve_time_s=total_time, osqp_time_s=run_time)
             z = res.x
@@ -519,9 +521,14 @@ class _SlotQp:
         a = sp.csc_matrix((self.ax_template, a_pat.indices, a_pat.indptr), shape=mask.shape)
         self.m = a.shape[0]
         self.max_iter = oc.hard_max_iter if not slacks else max(c.max_iter, 400)
+        # the soft problem is the degraded mode: its plan need not be as exact as the clearance it
+        # restores, and its slack scaling makes ADMM slow, so it runs at a tenfold tolerance
+        # (measured: about half the iterations). Seeding it with the hard attempt's ΔU was tried
+        # and made it worse (400-iteration stalls): it keeps its own previous solution.
+        eps = c.eps if not slacks else min(10.0 * c.eps, 1e-2)
         self.solver = osqp.OSQP()
         self.solver.setup(p, np.zeros(nz), a, -np.full(self.m, _INF), np.full(self.m, _INF), verbose=False,
-                          eps_abs=c.eps, eps_rel=c.eps, max_iter=self.max_iter, polishing=False,
+                          eps_abs=eps, eps_rel=eps, max_iter=self.max_iter, polishing=False,
                           warm_starting=True, time_limit=c.time_limit_s, check_termination=5)
         self.last_ax: FloatArray | None = None
         self.last_px: FloatArray | None = None
