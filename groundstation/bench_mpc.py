@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import datetime
 import json
+import logging
 import math
 import platform
 import time
@@ -35,6 +36,7 @@ from control.position_smc import PositionReference, PositionSmc, PositionSmcGain
 from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
 from drivers.crazyradio.sim_server import advance
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
+from drivers.rate_limited_log import RateLimitedLog
 from groundstation.bench_control import _rpyt, hover_calibrated_map
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
@@ -43,6 +45,7 @@ from planning.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfi
 from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, SF_CONSTRAINT, AgentState, Ellipsoid, agent_radius
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
+_log = logging.getLogger(__name__)
 L = CRAZYFLIE_HALF_SIZE_M
 #: The thesis's obstacle (SPEC §5.7): centre [2, 2, 2] m, half-axes 8l, 8l, 10l.
 THESIS_ELLIPSOID = Ellipsoid((2.0, 2.0, 2.0), (8 * L, 8 * L, 10 * L))
@@ -156,6 +159,8 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
     cov = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
     r_d = L + 3 * POSITION_NOISE_M                 # (6.14)
     ticks_per_mpc = round(cfg.sample_time_s / 0.01)
+    # on the simulated clock, so that the log is the same on every run
+    fallback_log = RateLimitedLog(_log, period_s=1.0, clock=lambda: world.time)
     for k in range(round(duration_s * 100)):
         t = k * 0.01
         states = [world.state(i) for i in range(n)]
@@ -181,6 +186,8 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
                                     ellipsoids=ellipsoids, agents=preds, self_radius_m=r_d)
                 flights[i].solve_ms.append((time.perf_counter() - t0) * 1e3)
                 if sol.fallback:
+                    fallback_log.warn(f"fallback_{task.name}", f"{task.name} at t={t:.2f} s: planner "
+                                      f"brakes to hover: {sol.reason}")
                     flights[i].fallbacks += 1
                     key = sol.reason.split(" after ")[0][:80]
                     flights[i].fallback_reasons[key] = flights[i].fallback_reasons.get(key, 0) + 1
