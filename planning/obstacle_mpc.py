@@ -137,6 +137,23 @@ class AgentPrediction:
     constraint_radii: FloatArray
     cost_radii: FloatArray
 
+    def __post_init__(self) -> None:
+        # validated once here, at the edge, so that the planner's tick need not re-check each agent
+        pos = np.asarray(self.positions, dtype=float)
+        con = np.asarray(self.constraint_radii, dtype=float).reshape(-1)
+        cost = np.asarray(self.cost_radii, dtype=float).reshape(-1)
+        if pos.ndim != 2 or pos.shape[1] != 3 or con.shape != (pos.shape[0],) or cost.shape != con.shape:
+            raise ValueError("agent prediction needs positions (n, 3) and radii (n,), got "
+                             f"{pos.shape}, {con.shape}, {cost.shape}")
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(con)) and np.all(np.isfinite(cost))):
+            raise ValueError("agent prediction positions and radii must be finite")
+        if np.min(con) <= 0 or np.any(cost < con):
+            raise ValueError("agent prediction radii must be > 0 m with the cost radius at least the "
+                             "constraint radius (sf_cost >= sf_con)")
+        object.__setattr__(self, "positions", pos)
+        object.__setattr__(self, "constraint_radii", con)
+        object.__setattr__(self, "cost_radii", cost)
+
     @classmethod
     def from_state(cls, agent: AgentState, sample_time_s: float, horizon: int, self_radius_m: float,
                    sf_con: float = SF_CONSTRAINT, sf_cost: float = SF_COST,
@@ -276,11 +293,9 @@ class ObstacleMpc:
         r_d = oc.self_radius_m if self_radius_m is None else float(self_radius_m)
         if not (math.isfinite(r_d) and r_d >= 0):
             return self._fallback(x0, f"self radius must be a finite number >= 0 m, got {self_radius_m!r}")
-        for a in agents:
-            if (np.shape(a.positions) != (c.horizon + 1, 3) or not np.all(np.isfinite(a.positions))
-                    or not np.all(np.isfinite(a.constraint_radii)) or np.min(a.constraint_radii) <= 0):
-                return self._fallback(x0, f"agent prediction must be ({c.horizon + 1}, 3) finite positions "
-                                          "with positive radii")
+        if any(not isinstance(a, AgentPrediction) or a.positions.shape[0] != c.horizon + 1 for a in agents):
+            return self._fallback(x0, f"agents must be AgentPrediction over H_p+1 = {c.horizon + 1} steps "
+                                      "(AgentPrediction.from_state or AgentBoard.predictions)")
         try:
             return self._solve(x0, ref, ellipsoids, agents, planes, r_d)
         except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:   # never out of the loop
@@ -427,7 +442,11 @@ class ObstacleMpc:
         if scene.cost_count == 0 or self.oc.cost_weight == 0.0:
             return None, np.zeros(nu)
         pts = lin[self._nodes]
-        z, grad = scene.cost_arguments(pts)                         # (nodes, C), (nodes, C, 3)
+        if scene.work.get("lin") is lin:
+            ratio = (self.oc.safety_factor / self.oc.cost_safety_factor) ** 2
+            z, grad = scene.cost_from_work(self._nodes, ratio)
+        else:
+            z, grad = scene.cost_arguments(pts)                     # (nodes, C), (nodes, C, 3)
         _, d1, d2 = sigmoid_terms(z, self.oc.cost_weight, self.oc.cost_steepness)
         # terms whose slope is under a thousandth of the steepest (Q κ / 4) push by nothing that
         # matters against the tracking cost; leaving them out keeps P unchanged in the open
@@ -630,6 +649,7 @@ class _Scene:
     agent_cost_radii: FloatArray     # (A, H_p)
     plane_normals: FloatArray        # (Pl, 3)
     plane_offsets: FloatArray        # (Pl,)
+    work: dict = field(default_factory=dict)   # halfspaces' intermediates, reused by the cost
 
     @classmethod
     def build(cls, static: tuple, agents: Sequence[AgentPrediction], interpolation: FloatArray, npts: int,
@@ -655,6 +675,7 @@ class _Scene:
     def halfspaces(self, lin: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Tangent half-spaces of every candidate at every point: (npts, C, 3), (npts, C)."""
         parts_n, parts_b = [], []
+        self.work.clear()
         if self.ell_centres.shape[0]:
             d = lin[None] - self.ell_centres[:, None]                          # (E, npts, 3)
             grad = 2.0 * np.matmul(d, self.ell_con)                            # M symmetric
@@ -667,7 +688,9 @@ class _Scene:
                 parts_n.append(n.reshape(n_e, npts, 3))
                 parts_b.append(b.reshape(n_e, npts))
             else:
-                rho = np.sqrt(0.5 * np.einsum("epa,epa->ep", d, grad))
+                phi = 0.5 * np.einsum("epa,epa->ep", d, grad)
+                rho = np.sqrt(phi)
+                self.work.update(e_phi=phi, e_grad=grad)
                 parts_n.append(grad / g[:, :, None])
                 parts_b.append((2.0 * rho * (1.0 - rho) + np.einsum("epa,pa->ep", grad, lin)) / g)
         if self.agent_centres.shape[0]:
@@ -676,6 +699,7 @@ class _Scene:
             # at the centre: push upwards (the general routine's fallback direction)
             safe = dist > 1e-9
             n = np.where(safe[:, :, None], d / np.maximum(dist, 1e-9)[:, :, None], np.array([0.0, 0.0, 1.0]))
+            self.work.update(a_dist=dist, a_n=n)
             # tangent plane of the sphere at c + r n: nᵀ P ≥ nᵀ c + r
             parts_n.append(n)
             parts_b.append(np.einsum("kpx,kpx->kp", n, self.agent_centres) + self.agent_radii)
@@ -685,7 +709,25 @@ class _Scene:
             parts_b.append(np.broadcast_to(self.plane_offsets[:, None], shape))
         normals = np.concatenate(parts_n, axis=0).transpose(1, 0, 2)
         offsets = np.concatenate(parts_b, axis=0).T
+        if self.ell_centres.shape[0] == 0 or "e_phi" in self.work:
+            self.work["lin"] = lin          # the cost may reuse these at the same points
         return normals, offsets
+
+    def cost_from_work(self, nodes: FloatArray, ratio: float) -> tuple[FloatArray, FloatArray]:
+        """:meth:`cost_arguments` from :meth:`halfspaces`' intermediates at the node points: the
+        cost ellipsoid is the constraint one scaled by sf_cost / sf_con, so φ_cost = ratio φ_con
+        with ratio = (sf_con / sf_cost)²; an agent's distance is the same, its threshold differs."""
+        n_e = self.ell_centres.shape[0]
+        n_a = self.agent_node_centres.shape[0]
+        z = np.empty((len(nodes), n_e + n_a))
+        grad = np.empty((len(nodes), n_e + n_a, 3))
+        if n_e:
+            z[:, :n_e] = ratio * self.work["e_phi"][:, nodes].T - 1.0
+            grad[:, :n_e] = ratio * self.work["e_grad"][:, nodes].transpose(1, 0, 2)
+        if n_a:
+            z[:, n_e:] = self.work["a_dist"][:, nodes].T - self.agent_cost_radii.T
+            grad[:, n_e:] = self.work["a_n"][:, nodes].transpose(1, 0, 2)
+        return z, grad
 
     def cost_arguments(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
         """Sigmoid arguments z and their gradients ∂z/∂P at the nodes: z = φ_th − 1 (6.23) for the

@@ -239,3 +239,13 @@ def test_ellipsoid_constraint_binds_only_where_the_free_plan_would_enter_it():
     assert not any(soft[3:])
     assert min(touching[3:]) == pytest.approx(1.0, abs=0.03)
     assert _phi(free.points, ahead, sf=1.6).min() < 0.5   # which the free plan would have crossed
+
+
+def test_bad_agent_predictions_are_refused_at_the_edge_and_in_the_tick():
+    with pytest.raises(ValueError, match="finite"):
+        AgentPrediction(np.full((21, 3), np.nan), np.full(21, 0.2), np.full(21, 0.25))
+    with pytest.raises(ValueError, match="radii"):
+        AgentPrediction(np.zeros((21, 3)), np.zeros(21), np.zeros(21))
+    short = AgentPrediction(np.zeros((5, 3)), np.full(5, 0.2), np.full(5, 0.25))
+    sol = ObstacleMpc().solve(np.zeros(6), np.zeros(3), np.zeros((21, 6)), agents=[short])
+    assert sol.fallback and "H_p+1 = 21" in sol.reason
