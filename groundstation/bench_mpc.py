@@ -180,7 +180,8 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
                     if lambda_changed_enough(mpcs[i].lambda_c, ekfs[i].lambda_c):
                         mpcs[i].set_model(ekfs[i].lambda_c)
                 target = np.asarray(task.start if t < task.depart_s else task.goal, float)
-                preds = board.predictions(t, task.name, cfg.sample_time_s, cfg.horizon, r_d)
+                preds = board.predictions(t, task.name, cfg.sample_time_s, cfg.horizon, r_d,
+                                          ocfg.safety_factor, ocfg.cost_safety_factor)
                 t0 = time.perf_counter()
                 sol = mpcs[i].solve(np.concatenate([p, v]), commands[i], _reference(target, cfg.horizon),
                                     ellipsoids=ellipsoids, agents=preds, self_radius_m=r_d)

@@ -59,7 +59,13 @@ MIN_MESSAGE_BYTES = _HEADER.size + 1 + _BODY.size
 MAX_MESSAGE_BYTES = _HEADER.size + MAX_NAME_BYTES + _BODY.size
 
 #: Reasons counted in :attr:`AgentBoard.rejected`.
-REJECTION_REASONS = ("future", "stale", "out_of_order", "malformed")
+REJECTION_REASONS = ("future", "stale", "out_of_order", "malformed", "implausible")
+#: Plausibility bounds on a shared state: a lab is not 10 km wide, a Crazyflie does not fly at
+#: 100 m/s, and a position std of 100 m is no estimate. Finite values beyond them (a peer's bug)
+#: would overflow the prediction; they are refused on arrival.
+MAX_ABS_POSITION_M = 1e4
+MAX_ABS_VELOCITY_MPS = 1e2
+MAX_VARIANCE = 1e4
 
 
 class AgentMessageError(ValueError):
@@ -207,6 +213,13 @@ class AgentBoard:
         if age > c.max_age_s:
             return self._reject("stale", f"agent {state.name!r}: stamp {state.stamp_s:.3f} s is {age:.3f} s "
                                          f"old at {now:.3f} s, at most {c.max_age_s} s allowed")
+        p, v, cov = np.asarray(state.position), np.asarray(state.velocity), np.asarray(state.covariance)
+        if (np.max(np.abs(p)) > MAX_ABS_POSITION_M or np.max(np.abs(v)) > MAX_ABS_VELOCITY_MPS
+                or np.max(np.diag(cov)) > MAX_VARIANCE):
+            return self._reject("implausible", f"agent {state.name!r}: position {p.tolist()} m, velocity "
+                                               f"{v.tolist()} m/s or variance {np.max(np.diag(cov)):.3g} "
+                                               f"beyond |P| <= {MAX_ABS_POSITION_M:g} m, |V| <= "
+                                               f"{MAX_ABS_VELOCITY_MPS:g} m/s, variance <= {MAX_VARIANCE:g}")
         stored = self._states.get(state.name)
         if stored is not None and state.stamp_s <= stored.stamp_s:
             return self._reject("out_of_order", f"agent {state.name!r}: stamp {state.stamp_s:.3f} s is not "
@@ -244,9 +257,16 @@ class AgentBoard:
         name (the MPC's slot filling then does not depend on arrival order). A stamp slightly ahead
         of now (within ``max_future_s``) is used as is: AgentPrediction only predicts forward."""
         now = _check_now(now_s)
-        return [AgentPrediction.from_state(s, sample_time_s, horizon, self_radius_m, sf_con, sf_cost,
-                                           age_s=now - s.stamp_s)
-                for s in self.agents(now, exclude)]
+        out = []
+        for s in self.agents(now, exclude):
+            try:
+                out.append(AgentPrediction.from_state(s, sample_time_s, horizon, self_radius_m, sf_con,
+                                                      sf_cost, age_s=now - s.stamp_s))
+            except (ValueError, ArithmeticError) as exc:
+                # one peer's bad state must not take the other agents (or the loop) with it
+                del self._states[s.name]
+                self._reject("implausible", f"agent {s.name!r}: no usable prediction: {exc}")
+        return out
 
     def __len__(self) -> int:
         """Number of stored states, fresh or not yet expired."""

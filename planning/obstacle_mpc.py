@@ -16,11 +16,14 @@ previous tick's prediction shifted by one sample, then the last pass's predictio
   ``hard_max_iter`` ADMM iterations); when OSQP finds it infeasible or does not solve it, the
   soft QP (6.29)–(6.30) with one slack per constraint type (ellipsoid, agent, plane) and interval,
   shared by all points and obstacles of that type in the interval, s ≥ 0, cost Q s² plus a linear
-  ρ s. The linear term makes the penalty exact (for ρ above the largest multiplier the soft QP has
-  the hard solution with s = 0), so the soft QP also serves when the hard one only ran out of
-  iterations. After a tick whose slack opened (> ``soft_slack_tol_m``, reported as ``soft``) the
-  next tick goes to the soft QP directly, until a tick closes all slacks. The two QPs are two
-  OSQP instances: the hard one has a third of the variables and needs about half the iterations.
+  ρ s. The linear term makes the penalty exact once ρ exceeds the sum of the multipliers sharing a
+  slack; with ρ = 10³ that holds in open scenes but not at a wall with the goal behind it (measured
+  duals up to 1.8·10⁴), where a soft solve opens slacks of a few mm although the hard problem is
+  feasible. So the hard QP is tried first on every tick (OSQP detects infeasibility in about ten
+  iterations) and the soft one serves only when the hard one is infeasible or unsolved; within a
+  tick, once the hard one failed, the later passes go soft directly. ``soft`` reports an open slack
+  (> ``soft_slack_tol_m``). The two QPs are two OSQP instances: the hard one has a third of the
+  variables and needs about half the iterations.
 
 Size. Each interpolated point gets ``slots_per_point`` constraint rows (default 3), filled with
 the nearest half-spaces (by distance of P̄ to the tangent plane) among all ellipsoids, agents and
@@ -36,9 +39,10 @@ update or when it changed by more than a quarter.
 
 Per tick: update q, l, u (and Px/Ax values on the fixed pattern when they changed), warm-started
 from that instance's previous primal and dual solution. OSQP's ``time_limit`` counts its update (the
-refactorisation) and the iterations; an iterate cut short by that limit or by ``max_iter`` is
-kept when it satisfies every row to ``iterate_tolerance`` (a feasible if not optimal plan), and
-the commands are clipped to their bounds in any case (ADMM meets bounds only to within eps).
+refactorisation) and the iterations; an inaccurate solution, or an iterate cut short by that
+limit or by ``max_iter``, is kept only when it satisfies every row to ``iterate_tolerance`` (a
+feasible if not optimal plan), and the commands are clipped to their bounds in any case (ADMM
+meets bounds only to within eps). A previous command beyond |u| ≤ u_max is clipped to it first.
 
 Fallback: when the QP fails (solver status, time limit without a usable iterate, non-finite
 output) or the input is unusable, the result is ``fallback`` with a ``reason``: brake to hover,
@@ -73,7 +77,7 @@ from planning.obstacles import (
 )
 
 FloatArray = np.ndarray
-_INF = 1e20
+_INF = np.inf       # OSQP's wrapper clamps it to its own OSQP_INFTY
 _ELLIPSOID, _AGENT, _PLANE = 0, 1, 2
 
 
@@ -223,7 +227,6 @@ class ObstacleMpc:
         self._hard = _SlotQp(self, slacks=False)
         self._soft = _SlotQp(self, slacks=True)
         self._last_qp_owner: _SlotQp = self._hard
-        self._stay_soft = False
         self._last_points: FloatArray | None = None
         self._static_key: tuple | None = None
         self._static: tuple = ()
@@ -258,7 +261,7 @@ class ObstacleMpc:
         for i in range(c.horizon):
             for m in range(oc.substeps):
                 k = i * oc.substeps + m
-                # X_p(k+i+m/N) = A_f^m X_p(k+i) + S_m u(k+i), u(k+i) = X_pa(k+i+1)[6:9]
+                # X_p(k+i+(m+1)/N_c) = A_f^(m+1) X_p(k+i) + S_(m+1) u(k+i), u(k+i) = X_pa(k+i+1)[6:9]
                 phi[k] = (powers[m] @ pred.phi[i][0:6] + sums[m] @ pred.phi[i + 1][6:9])[0:3]
                 gam[k] = (powers[m] @ pred.gamma[i][0:6] + sums[m] @ pred.gamma[i + 1][6:9])[0:3]
         self._pos_phi, self._pos_gamma = phi, gam
@@ -272,34 +275,57 @@ class ObstacleMpc:
         ``previous_command`` u(k−1) [m/s]; ``reference`` (H_p+1, 6) [P_d; V_d] at k..k+H_p;
         ``self_radius_m`` r_d (6.14), default the config's. Never raises: bad input or solver
         trouble gives the brake-to-hover fallback with a reason."""
-        c, oc = self.config, self.oc
+        no_state = np.full(9, np.nan)
         try:
             x0 = np.concatenate([np.asarray(state, float).reshape(-1),
                                  np.asarray(previous_command, float).reshape(-1)])
         except (TypeError, ValueError) as exc:
-            return self._fallback(np.full(9, np.nan), f"state or previous command unusable: {exc}")
+            return self._fallback(no_state, f"state or previous command unusable: {exc}")
         if x0.shape != (9,) or not np.all(np.isfinite(x0)):
-            return self._fallback(x0, "state [P; V] and previous command must be 9 finite values, "
-                                      f"got {x0.tolist()}")
-        ref = np.asarray(reference, dtype=float)
+            return self._fallback(x0 if x0.shape == (9,) else no_state,
+                                  "state [P; V] and previous command must be 9 finite values, got "
+                                  f"{x0.tolist()}")
+        try:
+            return self._checked_solve(x0, reference, ellipsoids, agents, planes, self_radius_m)
+        except Exception as exc:   # the promise is absolute: nothing leaves the control loop
+            return self._fallback(x0, f"planner error: {type(exc).__name__}: {exc}")
+
+    def _checked_solve(self, x0: FloatArray, reference, ellipsoids, agents, planes,
+                       self_radius_m) -> ObstacleSolution:
+        c, oc = self.config, self.oc
+        # a previous command beyond the bound would make the Δu-limited QP infeasible: start from
+        # the bound (the command actually sent was clipped there anyway)
+        x0 = x0.copy()
+        x0[6:9] = np.clip(x0[6:9], -c.max_command_mps, c.max_command_mps)
+        try:
+            ref = np.asarray(reference, dtype=float)
+        except (TypeError, ValueError) as exc:
+            return self._fallback(x0, f"reference unusable: {exc}")
         if ref.shape != (c.horizon + 1, 6) or not np.all(np.isfinite(ref)):
             return self._fallback(x0, f"reference must be ({c.horizon + 1}, 6) finite values, got shape "
                                       f"{ref.shape}")
+        ellipsoids, agents, planes = tuple(ellipsoids or ()), tuple(agents or ()), tuple(planes or ())
+        kinds = ((ellipsoids, Ellipsoid, "ellipsoids"), (agents, AgentPrediction, "agents"),
+                 (planes, Plane, "planes"))
+        for items, kind, name in kinds:
+            bad = [type(x).__name__ for x in items if not isinstance(x, kind)]
+            if bad:
+                return self._fallback(x0, f"{name} must be {kind.__name__} objects, got {', '.join(bad)}")
         counts = (len(ellipsoids), len(agents), len(planes))
         limits = (oc.max_ellipsoids, oc.max_agents, oc.max_planes)
         if any(n > lim for n, lim in zip(counts, limits, strict=True)):
             return self._fallback(x0, f"at most {limits[0]} ellipsoids, {limits[1]} agents and {limits[2]} "
                                       f"planes, got {counts[0]}, {counts[1]}, {counts[2]}")
-        r_d = oc.self_radius_m if self_radius_m is None else float(self_radius_m)
+        try:
+            r_d = oc.self_radius_m if self_radius_m is None else float(self_radius_m)
+        except (TypeError, ValueError):
+            r_d = math.nan
         if not (math.isfinite(r_d) and r_d >= 0):
             return self._fallback(x0, f"self radius must be a finite number >= 0 m, got {self_radius_m!r}")
-        if any(not isinstance(a, AgentPrediction) or a.positions.shape[0] != c.horizon + 1 for a in agents):
+        if any(a.positions.shape[0] != c.horizon + 1 for a in agents):
             return self._fallback(x0, f"agents must be AgentPrediction over H_p+1 = {c.horizon + 1} steps "
                                       "(AgentPrediction.from_state or AgentBoard.predictions)")
-        try:
-            return self._solve(x0, ref, ellipsoids, agents, planes, r_d)
-        except (ValueError, ArithmeticError, np.linalg.LinAlgError) as exc:   # never out of the loop
-            return self._fallback(x0, f"planner error: {type(exc).__name__}: {exc}")
+        return self._solve(x0, ref, ellipsoids, agents, planes, r_d)
 
     def _solve(self, x0: FloatArray, ref: FloatArray, ellipsoids: Sequence[Ellipsoid],
                agents: Sequence[AgentPrediction], planes: Sequence[Plane], r_d: float) -> ObstacleSolution:
@@ -317,13 +343,14 @@ class ObstacleMpc:
         res = None
         z = None
         used = self._hard
+        hard_failed = False
         for _ in range(oc.convexification_passes):
             block, slot_lower, active = self._slot_rows(lin, free, scene)
             p_sig, q_sig = self._sigmoid_model(lin, free, scene)
             # Algorithm 4: the hard problem first (no slacks: a third of the variables, half the
             # ADMM iterations), the soft one (6.29)–(6.30) when it is infeasible or not solved in
-            # ``hard_max_iter`` iterations; after a soft tick with an open slack, soft directly
-            order = (self._soft,) if self._stay_soft else (self._hard, self._soft)
+            # ``hard_max_iter`` iterations; once the hard one failed, this tick stays soft
+            order = (self._soft,) if hard_failed else (self._hard, self._soft)
             good = False
             for qp in order:
                 res, good = qp.solve(block, slot_lower, p_sig, q_base + q_sig, l_base, u_base)
@@ -334,9 +361,9 @@ class ObstacleMpc:
                 if good:
                     used = qp
                     break
+                hard_failed = hard_failed or qp is self._hard
             if not good:
                 self._last_points = None
-                self._stay_soft = False
                 if res.x is None or not np.all(np.isfinite(res.x)):
                     for qp in order:     # a poisoned iterate must not seed the next tick
                         qp.cold_start()
@@ -356,7 +383,6 @@ class ObstacleMpc:
         dmat = du.reshape(c.control_horizon, 3)
         slack = float(np.max(z[self._nu:], initial=0.0))
         soft = slack > oc.soft_slack_tol_m
-        self._stay_soft = soft
         result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, iterations, total_time,
                              str(res.info.status), objective=float(res.info.obj_val))
         self._last_points = lin
@@ -598,19 +624,19 @@ class _SlotQp:
         self.solver.update(**update)
         res = self.solver.solve(raise_error=False)
         good = (res.x is not None and bool(np.all(np.isfinite(res.x)))
-                and (res.info.status_val in (osqp.SolverStatus.OSQP_SOLVED,
-                                             osqp.SolverStatus.OSQP_SOLVED_INACCURATE)
+                and (res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
                      or self._usable_iterate(res, lower, upper)))
         if good:
             self.last_qp = (q, lower, upper, res.x.copy())
         return res, good
 
     def _usable_iterate(self, res, lower: FloatArray, upper: FloatArray) -> bool:
-        """An iterate cut short by the iteration or time limit is kept when it satisfies every row
-        within ``iterate_tolerance`` (m, m/s): a plan that keeps the (linearised) clearance, if
-        not quite the optimal one. The soft problem's iterate must also have its slacks closed
-        or it could trade clearance for speed."""
-        if res.info.status_val not in (osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+        """An inaccurate solution, or an iterate cut short by the iteration or time limit, is kept
+        when it satisfies every row within ``iterate_tolerance`` (m, m/s): a plan that keeps the
+        (linearised) clearance, if not quite the optimal one. The soft problem's iterate must also
+        have its slacks closed, or it could trade clearance for speed."""
+        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+                                       osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
                                        osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
             return False
         assert self.last_ax is not None

@@ -190,7 +190,7 @@ def test_fresh_state_is_returned_and_excluded_by_its_own_name() -> None:
     assert board.accepted == 2
     assert [a.name for a in board.agents(10.1)] == ["cf1", "cf2"]       # sorted by name
     assert [a.name for a in board.agents(10.1, exclude="cf1")] == ["cf2"]
-    assert board.rejected == {"future": 0, "stale": 0, "out_of_order": 0, "malformed": 0}
+    assert board.rejected == {"future": 0, "stale": 0, "out_of_order": 0, "malformed": 0, "implausible": 0}
 
 
 def test_future_stamp_is_rejected() -> None:
@@ -307,3 +307,20 @@ def test_config_is_frozen() -> None:
     assert (c.max_age_s, c.max_future_s) == (0.3, 0.05)
     with pytest.raises(AttributeError):
         c.max_age_s = 1.0                                               # type: ignore[misc]
+
+
+def test_finite_but_absurd_states_are_refused_and_never_break_the_predictions():
+    """Found in review: a 1e308 position passed decoding and then made predictions() raise for
+    every agent. It is now refused on arrival, and a prediction that still fails drops only its agent."""
+    from planning.agent_board import AgentBoard, encode_agent_state
+    from planning.obstacles import AgentState
+
+    board = AgentBoard()
+    cov = np.eye(6) * 1e-4
+    good = AgentState("good", (1.0, 0.0, 1.0), (0.0, 0.0, 0.0), cov, 10.0)
+    huge = AgentState("huge", (1e308, 0.0, 1.0), (1e308, 0.0, 0.0), cov, 10.0)
+    assert board.offer(good, 10.0)
+    assert not board.offer_bytes(encode_agent_state(huge), 10.0)
+    assert board.rejected["implausible"] == 1 and "huge" in board.last_rejection
+    preds = board.predictions(10.0, None, 0.1, 20, 0.05)
+    assert len(preds) == 1 and np.allclose(preds[0].positions[0], (1.0, 0.0, 1.0))

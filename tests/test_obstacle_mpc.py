@@ -249,3 +249,36 @@ def test_bad_agent_predictions_are_refused_at_the_edge_and_in_the_tick():
     short = AgentPrediction(np.zeros((5, 3)), np.full(5, 0.2), np.full(5, 0.25))
     sol = ObstacleMpc().solve(np.zeros(6), np.zeros(3), np.zeros((21, 6)), agents=[short])
     assert sol.fallback and "H_p+1 = 21" in sol.reason
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"state": np.zeros(5)}, "9 finite values"),
+    ({"state": np.zeros(3)}, "9 finite values"),
+    ({"previous_command": np.zeros(2)}, "9 finite values"),
+    ({"previous_command": "fast"}, "unusable"),
+    ({"reference": [[0.0, 1.0], [2.0]]}, "reference"),
+    ({"reference": np.zeros((5, 6))}, "reference"),
+    ({"self_radius_m": "a"}, "self radius"),
+    ({"self_radius_m": [1, 2]}, "self radius"),
+    ({"ellipsoids": [object()]}, "ellipsoids must be Ellipsoid"),
+    ({"planes": [Ellipsoid((0, 0, 0), (1, 1, 1))]}, "planes must be Plane"),
+    ({"ellipsoids": None, "agents": None, "planes": None}, None),
+])
+def test_no_input_makes_the_tick_raise(kwargs, match):
+    """Found in review: each of these used to raise out of solve()."""
+    args = {"state": np.zeros(6), "previous_command": np.zeros(3), "reference": np.zeros((21, 6))}
+    args.update(kwargs)
+    sol = ObstacleMpc().solve(**args)
+    if match is None:
+        assert not sol.fallback                      # None means "no obstacles": a normal tick
+    else:
+        assert sol.fallback and match in sol.reason
+        assert np.all(np.isfinite(sol.command))
+
+
+def test_a_previous_command_beyond_the_bound_starts_from_the_bound():
+    mpc = ObstacleMpc(MpcConfig(time_limit_s=1.0))
+    ref = np.zeros((21, 6))
+    sol = mpc.solve(np.zeros(6), np.array([6.0, 0.0, 0.0]), ref)
+    assert sol.solution.ok and not sol.fallback
+    assert sol.command[0] <= mpc.config.max_command_mps + 1e-9
