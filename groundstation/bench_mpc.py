@@ -402,17 +402,29 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
         print(f"  {key:28s} all reached {r['all_reached']!s:5s} collisions {r['collisions']} "
               f"min pair {r['min_pair_distance_m']:.3f} m (constraint {r['constraint_distance_m']:.3f} m)  "
               f"min clearance {r['min_clearance_m']:+.3f} m  time {r['time_to_goal_s']:.1f} s")
-    print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included)")
+    print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included;"
+          " median of 3 timings of the same flight)")
     grid = {}
     have_cvxpy = _have_cvxpy()
     # one core, as the other benches: OSQP is single-threaded and a migration shows up as a tail
     affinity = _pin_to_one_core()
     steal0 = cpu_steal_ticks()
+    repeats = 1 if quick else 3
     for obs in (0, 1, 4):
         for ag in (1, 4, 8):
             ticks = 30 if quick else 80
-            r = planner_timing(obs, ag, ticks=ticks, cvxpy_ticks=(30 if (obs, ag) == (4, 4) and have_cvxpy
-                                                                 else 0))
+            # the same deterministic flight timed ``repeats`` times: the machine's speed drifts by
+            # tens of percent between runs, so each figure is the median over the repeats
+            runs = [planner_timing(obs, ag, ticks=ticks,
+                                   cvxpy_ticks=(30 if (obs, ag) == (4, 4) and have_cvxpy and k == 0 else 0))
+                    for k in range(repeats)]
+            r = dict(runs[0])
+            for key in ("p50", "p99", "max", "osqp_p50", "osqp_p99"):
+                r[key] = round(float(np.median([x[key] for x in runs])), 3)
+            r["fallbacks"] = sum(x["fallbacks"] for x in runs)
+            r["solves"] = sum(x["solves"] for x in runs)
+            r["runs_p50"] = [x["p50"] for x in runs]
+            r["runs_p99"] = [x["p99"] for x in runs]
             grid[f"{obs}_obstacles_{ag}_agents"] = r
             print(f"  {obs} obstacles, {ag} agents: p50 {r['p50']:.2f}  p99 {r['p99']:.2f}  "
                   f"max {r['max']:.2f}  "
