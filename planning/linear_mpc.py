@@ -109,8 +109,11 @@ class LinearMpc:
     """Obstacle-free MPC for one drone. Pure: no I/O, no clock (OSQP's own timer aside)."""
 
     def __init__(self, config: MpcConfig | None = None,
-                 lambda_c: Sequence[float] = (1.0, 1.0, 1.0)) -> None:
+                 lambda_c: Sequence[float] = (1.0, 1.0, 1.0), with_solver: bool = True) -> None:
+        """``with_solver`` False: the model and QP terms only (the obstacle MPC builds on them and
+        has OSQP instances of its own), no OSQP set-up here and no refactorisation on a new Λ_c."""
         self.config = config or MpcConfig()
+        self._with_solver = with_solver
         c = self.config
         self._nu = 3 * c.control_horizon
         self._q_bar = np.asarray(c.state_weights, dtype=float)
@@ -146,6 +149,8 @@ class LinearMpc:
         if c.velocity_rows_needed:
             rows.append(g[:, 3:6, :].reshape(-1, self._nu))  # V(k+i), i = 1..H_p
         self._a_dense = np.vstack(rows)
+        if not self._with_solver:
+            return
         if self._solver is None:
             self._setup()
         else:
@@ -206,8 +211,9 @@ class LinearMpc:
         ref = np.asarray(reference, dtype=float)
         if ref.shape != (c.horizon + 1, 6) or not np.all(np.isfinite(ref)):
             return self._failed(x0, f"reference not ({c.horizon + 1}, 6) finite values")
+        if self._solver is None:
+            return self._failed(x0, "this LinearMpc was built with with_solver=False: no QP to solve")
         _, q, _, lower, upper = self.qp_terms(state, previous_command, ref)
-        assert self._solver is not None
         self._solver.update(q=q, l=lower, u=upper)
         if self._cold:
             self._solver.warm_start(x=np.zeros(self._nu), y=np.zeros(self._a_dense.shape[0]))

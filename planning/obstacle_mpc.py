@@ -208,7 +208,7 @@ class ObstacleMpc:
 
     def __init__(self, config: MpcConfig | None = None, obstacle_config: ObstacleMpcConfig | None = None,
                  lambda_c: Sequence[float] = (1.0, 1.0, 1.0)) -> None:
-        self.base = LinearMpc(config, lambda_c)
+        self.base = LinearMpc(config, lambda_c, with_solver=False)
         self.config = self.base.config
         self.oc = obstacle_config or ObstacleMpcConfig()
         c, oc = self.config, self.oc

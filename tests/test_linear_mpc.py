@@ -166,3 +166,13 @@ def test_bad_inputs_give_a_failed_solution_not_an_exception():
 def test_bad_configuration_is_rejected(kwargs, match):
     with pytest.raises(ValueError, match=match):
         MpcConfig(**kwargs)
+
+
+def test_a_model_only_mpc_has_no_solver_and_says_so():
+    """The obstacle MPC builds on LinearMpc's model and QP terms without its OSQP instance."""
+    mpc = LinearMpc(with_solver=False)
+    mpc.set_model((0.5, 0.5, 0.5))                       # a value change with nothing to refactorise
+    sol = mpc.solve(np.zeros(6), np.zeros(3), np.zeros((21, 6)))
+    assert not sol.ok and "with_solver=False" in sol.reason
+    _, q, _, lower, upper = mpc.qp_terms(np.zeros(6), np.zeros(3), np.zeros((21, 6)))
+    assert np.all(lower <= upper) and q.shape == (30,)
