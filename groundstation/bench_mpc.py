@@ -223,10 +223,14 @@ def _yaw(q: Sequence[float]) -> float:
 
 
 def obstacle_scenario(estimate_lambda: bool = True, lambda_mpc: float = 1.0, duration_s: float = 20.0,
-                      seed: int = 3, mpc_config: MpcConfig | None = None) -> dict:
-    """SPEC §5.7 scenario 1 in closed loop: origin → [3, 3, 3] past the thesis's ellipsoid."""
+                      seed: int = 3, mpc_config: MpcConfig | None = None, recording=None,
+                      name: str = "obstacle") -> dict:
+    """SPEC §5.7 scenario 1 in closed loop: origin → [3, 3, 3] past the thesis's ellipsoid.
+    ``recording``: a groundstation.planner_view.PlannerRecording to draw the flight into."""
     flight = fly([DroneTask("cf1", (0.0, 0.0, 0.0), (3.0, 3.0, 3.0))], [THESIS_ELLIPSOID], duration_s,
                  estimate_lambda=estimate_lambda, lambda_mpc=lambda_mpc, seed=seed, mpc_config=mpc_config)[0]
+    if recording is not None:
+        recording.add_scenario(name, [flight], [THESIS_ELLIPSOID])
     dist = ellipsoid_distance(THESIS_ELLIPSOID, flight.path())
     return {"reached": flight.reached(), "time_to_goal_s": round(flight.time_to_goal_s(), 2),
             "min_clearance_m": round(float(dist.min()) - L, 4),
@@ -251,12 +255,14 @@ def swap_tasks(n: int, radius_m: float = 1.5, height_m: float = 1.0,
 
 
 def swap_scenario(n: int, duration_s: float = 30.0, seed: int = 4,
-                  mpc_config: MpcConfig | None = None) -> dict:
+                  mpc_config: MpcConfig | None = None, recording=None) -> dict:
     """Thesis §6.1.5 scenario 2 (results missing from the text): ``n`` drones swap across a
     stationary ellipsoid at the centre, sharing their states through the agent board."""
     obstacle = Ellipsoid((0.0, 0.0, 1.0), (8 * L, 8 * L, 10 * L))
     tasks = swap_tasks(n)
     flights = fly(tasks, [obstacle], duration_s, estimate_lambda=True, seed=seed, mpc_config=mpc_config)
+    if recording is not None:
+        recording.add_scenario(f"swap{n}", flights, [obstacle])
     paths = np.stack([f.path() for f in flights])                 # (n, T, 3)
     r_min = agent_radius(3 * POSITION_NOISE_M, L, L + 3 * POSITION_NOISE_M, SF_CONSTRAINT)   # (6.18)
     min_pair = math.inf
@@ -381,15 +387,21 @@ def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
 # ----------------------------------------------------------------------------------- command
 
 
-def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
+def run_bench_mpc(json_path: str | None, quick: bool = False, rrd_path: str | None = None) -> int:
     started = time.perf_counter()
+    recording = None
+    if rrd_path:
+        from groundstation.planner_view import PlannerRecording
+
+        recording = PlannerRecording(rrd_path)
     results: dict = {"date": datetime.date.today().isoformat(), "machine": platform.processor() or
                      platform.machine(), "cores": _cores()}
     print("MPC local planner (SPEC ch. 5) — closed loop with the position SMC and the simulated drone")
     dur = 14.0 if quick else 20.0
     for key, est, lam in (("obstacle", True, 1.0), ("obstacle_without_estimation", False, 1.0),
                           ("obstacle_nominal", False, 0.5)):
-        r = obstacle_scenario(estimate_lambda=est, lambda_mpc=lam, duration_s=dur, mpc_config=SCENARIO_MPC)
+        r = obstacle_scenario(estimate_lambda=est, lambda_mpc=lam, duration_s=dur, mpc_config=SCENARIO_MPC,
+                              recording=recording, name=key)
         results[key] = r
         print(f"  {key:28s} reached {r['reached']!s:5s} time to goal {r['time_to_goal_s']:6.2f} s  "
               f"min clearance {r['min_clearance_m']:+.3f} m  Λ̂_c {r['lambda_c_final']}  "
@@ -397,11 +409,15 @@ def run_bench_mpc(json_path: str | None, quick: bool = False) -> int:
     for n, key in ((4, "swap4"), (8, "swap8")):
         if quick and n == 8:
             continue
-        r = swap_scenario(n, duration_s=30.0 if n == 4 else 40.0, mpc_config=SCENARIO_MPC)
+        r = swap_scenario(n, duration_s=30.0 if n == 4 else 40.0, mpc_config=SCENARIO_MPC,
+                          recording=recording)
         results[key] = r
         print(f"  {key:28s} all reached {r['all_reached']!s:5s} collisions {r['collisions']} "
               f"min pair {r['min_pair_distance_m']:.3f} m (constraint {r['constraint_distance_m']:.3f} m)  "
               f"min clearance {r['min_clearance_m']:+.3f} m  time {r['time_to_goal_s']:.1f} s")
+    if recording is not None:
+        recording.close()
+        print(f"wrote {rrd_path} (open it with: rerun {rrd_path})")
     print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included;"
           " median of 3 timings of the same flight)")
     grid = {}

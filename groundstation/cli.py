@@ -154,6 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
                                             "and 8 drones, solve time per tick, CVXPY comparison")
     bmpc.add_argument("--quick", action="store_true", help="shorter runs, no 8-drone swap (a smoke test)")
     bmpc.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bmpc.add_argument("--rrd", metavar="PATH", help="also write the flights as a Rerun recording to PATH "
+                                                    "(open with: rerun PATH)")
     best = bench_sub.add_parser("estimation", help="the thesis's filter test (ESEKF, KF) and the "
                                                    "alternatives, in the lockstep simulator")
     best.add_argument("--seeds", type=int, default=4, help="number of seeds (default 4)")
@@ -203,7 +205,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "bench" and args.bench == "mpc":
             from groundstation.bench_mpc import run_bench_mpc
 
-            return run_bench_mpc(json_path=args.json, quick=args.quick)
+            return run_bench_mpc(json_path=args.json, quick=args.quick, rrd_path=args.rrd)
         if args.command == "bench" and args.bench == "estimation":
             from groundstation.bench_estimation import run_bench_estimation
 

@@ -76,3 +76,20 @@ def test_cvxpy_solves_the_same_qp():
     assert c["ticks"] >= 8
     assert c["max_abs_diff_delta_u"] < 5e-2         # m/s per sample, OSQP at eps 1e-3
     assert c["max_abs_diff_delta_u_osqp_tight"] < 1e-4   # the same QP: same solution at tight tolerance
+
+
+def test_flights_are_written_as_a_rerun_recording(tmp_path):
+    """`bench mpc --rrd` draws the flights for Rerun: the file is a Rerun recording (RRF2 header)
+    that grows with what was logged."""
+    from groundstation.bench_mpc import DroneTask, fly
+    from groundstation.planner_view import PlannerRecording
+
+    flights = fly([DroneTask("cf1", (0.0, 0.0, 0.0), (0.5, 0.0, 0.5))], [THESIS_ELLIPSOID], duration_s=2.0,
+                  mpc_config=NO_TIME_LIMIT)
+    empty, full = tmp_path / "empty.rrd", tmp_path / "flight.rrd"
+    with PlannerRecording(empty):
+        pass
+    with PlannerRecording(full) as rec:
+        rec.add_scenario("obstacle", flights, [THESIS_ELLIPSOID])
+    assert full.read_bytes()[:4] == b"RRF2"
+    assert full.stat().st_size > empty.stat().st_size + 1000
