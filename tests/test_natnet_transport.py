@@ -8,6 +8,7 @@ import math
 import socket
 import struct
 import threading
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -90,12 +91,18 @@ def test_round_trip_equals_truth_in_every_version_and_mode(version, multicast):
     assert names == {1: "cf1", 2: "cf2", 10: "pillar"}  # model definitions give names
     by_body = {b.body_id: b for b in poses}  # the last of each
     assert {p.name for p in poses} == {"cf1", "cf2", "pillar"}
-    assert 55 <= sum(1 for p in poses if p.body_id == 1) <= 80  # 120 Hz for about 0.6 s
+    # 120 Hz in Motive's own stamps; how many arrive in 0.6 s of wall time depends on the machine
+    ones = [p for p in poses if p.body_id == 1]
+    assert len(ones) >= 20
+    steps = np.diff([p.motive_time_s for p in ones])
+    assert np.median(steps) == pytest.approx(1 / 120.0, rel=1e-6)
     for body in [*TRUTH, OBSTACLE]:
         got = by_body[body.id]
         np.testing.assert_allclose(got.position, body.position, atol=1e-6)  # float32 on the wire
         assert quat.angle_between(got.quaternion, body.quaternion) < 1e-6
-        assert got.tracking_valid and got.latency_s is not None and 0.003 < got.latency_s < 0.05
+        # exposure to arrival: at least the simulated camera-to-send delay; the upper bound is a
+        # sanity bound only, a loaded machine delays the datagram
+        assert got.tracking_valid and got.latency_s is not None and 0.003 < got.latency_s < 1.0
     assert client.health().malformed == 0
 
 
@@ -344,3 +351,28 @@ def test_client_keeps_serving_good_frames_under_a_flood_of_garbage():
     np.testing.assert_allclose(pose.position, TRUTH[0].position, atol=1e-6)
     h = client.health()
     assert h.malformed + h.out_of_order + h.invalid_poses >= 1000  # counted, not crashed
+
+
+def test_a_pose_decoded_before_the_model_definitions_gets_its_name_when_handed_out():
+    """CI found this race: in unicast, after a bitstream switch, frames overtake the MODELDEF reply
+    during connect, so poses were queued with name None. The name is now filled in on delivery."""
+    from drivers.optitrack_natnet.client import MocapPose
+
+    client = NatNetClient(NatNetClientConfig())
+    early = MocapPose(body_id=1, name=None, position=(0.0, 0.0, 1.0), quaternion=(1.0, 0.0, 0.0, 0.0),
+                      tracking_valid=True, mean_error=0.0, frame_number=7, motive_time_s=None,
+                      receive_time=0.0, exposure_time=None, latency_s=None)
+    unknown = replace(early, body_id=99)
+    client._queue.extend([early, unknown])
+    client._names = {1: "cf1"}                        # the MODELDEF reply has arrived since
+
+    async def first_two():
+        got = []
+        async for p in client.poses():
+            got.append(p)
+            if len(got) == 2:
+                return got
+
+    got = run(first_two())
+    assert got[0].name == "cf1" and got[0].position == early.position
+    assert got[1].name is None                        # still unknown: stays None, not dropped

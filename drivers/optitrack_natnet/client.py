@@ -28,7 +28,7 @@ import socket
 import time
 from collections import deque
 from collections.abc import AsyncIterator, Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 from drivers.optitrack_natnet.axes import AxisConvention
 from drivers.optitrack_natnet.body_health import BodyHealth, BodyTracker
@@ -362,10 +362,15 @@ class NatNetClient:
         return pose if self.clock() - pose.receive_time <= limit else None
 
     async def poses(self) -> AsyncIterator[MocapPose]:
-        """Every valid pose as it arrives (a bounded queue: the oldest is dropped when full)."""
+        """Every valid pose as it arrives (a bounded queue: the oldest is dropped when full).
+        A pose decoded before the model definitions came in (frames can overtake the MODELDEF
+        reply during connect) gets its body's name here, when it is handed out, if known by then."""
         while True:
             while self._queue:
-                yield self._queue.popleft()
+                pose = self._queue.popleft()
+                if pose.name is None and pose.body_id in self._names:
+                    pose = replace(pose, name=self._names[pose.body_id])
+                yield pose
             self._ready.clear()
             await self._ready.wait()
 
