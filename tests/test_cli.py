@@ -73,29 +73,46 @@ def test_physics_demo_prints_a_summary():
 
 
 def test_serve_sim_serves_cflib_and_stops_after_its_duration():
+    import contextlib
+    import queue
     import socket
+    import threading
+    import time
+
+    from drivers.crazyradio.link import CrazyflieLink, LinkConfig
 
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.bind(("127.0.0.1", 0))
     port = sock.getsockname()[1]
     sock.close()
+    # a duration long enough for cflib to connect on a loaded machine; the server is waited for by
+    # its "Ctrl-C to stop." line, not by sleeping
     proc = subprocess.Popen([sys.executable, "-m", "groundstation", "serve-sim", "--drones", "2",
-                             "--base-port", str(port), "--duration", "3", "--status-period", "1",
+                             "--base-port", str(port), "--duration", "8", "--status-period", "1",
                              "--natnet-port", str(port + 5)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    lines: queue.Queue[str] = queue.Queue()
+    reader = threading.Thread(target=lambda: [lines.put(line) for line in proc.stdout], daemon=True)
+    reader.start()
+    seen: list[str] = []
     try:
-        import time
-
-        from drivers.crazyradio.link import CrazyflieLink, LinkConfig
-
-        time.sleep(1.0)
+        deadline = time.monotonic() + 60.0
+        while not any("Ctrl-C to stop" in line for line in seen):
+            assert time.monotonic() < deadline and proc.poll() is None, "serve-sim did not start"
+            with contextlib.suppress(queue.Empty):
+                seen.append(lines.get(timeout=0.5))
         link = CrazyflieLink(f"udp://127.0.0.1:{port + 1}", LinkConfig(cache_dir=""))
         link.connect()
         assert link.get_param("stabilizer.controller") == "1"
         link.close()
-        out, err = proc.communicate(timeout=20)
+        proc.wait(timeout=60)
+        err = proc.stderr.read()
     finally:
         proc.kill()
+    reader.join(timeout=10)                           # stdout is at EOF: the reader has it all
+    while not lines.empty():
+        seen.append(lines.get())
+    out = "".join(seen)
     assert proc.returncode == 0, err
     assert f"udp://127.0.0.1:{port}" in out and f"udp://127.0.0.1:{port + 1}" in out
     assert "cf2" in out and "stopped after" in out
