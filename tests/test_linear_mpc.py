@@ -148,7 +148,7 @@ def test_warm_start_reduces_iterations():
 
 
 def test_bad_inputs_give_a_failed_solution_not_an_exception():
-    mpc = LinearMpc()
+    mpc = LinearMpc(MpcConfig(time_limit_s=1.0))   # the time limit is not under test
     ref = _goal_reference(mpc.config, (1.0, 0.0, 1.0))
     bad = mpc.solve([0, 0, np.nan, 0, 0, 0], np.zeros(3), ref)
     assert not bad.ok and "finite" in bad.reason and np.all(bad.command == 0)

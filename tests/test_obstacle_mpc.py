@@ -268,7 +268,7 @@ def test_no_input_makes_the_tick_raise(kwargs, match):
     """Found in review: each of these used to raise out of solve()."""
     args = {"state": np.zeros(6), "previous_command": np.zeros(3), "reference": np.zeros((21, 6))}
     args.update(kwargs)
-    sol = ObstacleMpc().solve(**args)
+    sol = ObstacleMpc(MpcConfig(time_limit_s=1.0)).solve(**args)   # speed is not under test
     if match is None:
         assert not sol.fallback                      # None means "no obstacles": a normal tick
     else:
