@@ -30,6 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
+from control import quaternion as quat
 from control.command_conversion import thrust_vector_to_attitude_command
 from control.params import CRAZYFLIE_2_0, CRAZYFLIE_2_0_SIMULATED
 from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
@@ -38,6 +39,7 @@ from drivers.crazyradio.sim_server import advance
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
 from drivers.rate_limited_log import RateLimitedLog
 from groundstation.bench_control import _rpyt, hover_calibrated_map
+from groundstation.bench_sim import one_core
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
@@ -55,6 +57,9 @@ GOAL_TOLERANCE_M = 0.1
 SCENARIO_MPC = MpcConfig(time_limit_s=1.0)
 POSITION_NOISE_M = 1e-3
 VELOCITY_NOISE_MPS = 5e-3
+#: The covariance every drone shares with its state, and its own sphere r_d = l + 3σ (6.14).
+SHARED_COVARIANCE = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
+SELF_RADIUS_M = L + 3 * POSITION_NOISE_M
 
 
 @dataclass(frozen=True)
@@ -156,8 +161,7 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
     shaper = [np.concatenate([floor[i], np.zeros(3)]) for i in range(n)]
     commands = [np.zeros(3) for _ in range(n)]
     flights = [DroneFlight(t.name, np.asarray(t.goal, float), t.depart_s) for t in tasks]
-    cov = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
-    r_d = L + 3 * POSITION_NOISE_M                 # (6.14)
+    cov, r_d = SHARED_COVARIANCE, SELF_RADIUS_M
     ticks_per_mpc = round(cfg.sample_time_s / 0.01)
     # on the simulated clock, so that the log is the same on every run
     fallback_log = RateLimitedLog(_log, period_s=1.0, clock=lambda: world.time)
@@ -200,7 +204,7 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
             ref = PositionReference(tuple(p_r), tuple(v_r), tuple(lambda_actual * (commands[i] - v_r)), 0.0)
             s = states[i]
             out = smcs[i].update(t, tuple(s.position), tuple(s.velocity), ref)
-            yaw = _yaw(s.quaternion)
+            yaw = quat.to_euler_zyx(s.quaternion)[2]
             cmd = thrust_vector_to_attitude_command(out.thrust_vector_n, 0.0, yaw, tmap,
                                                     battery_voltage=fws[i].battery_voltage)
             fws[i].handle(_rpyt(cmd.roll_deg, cmd.pitch_deg, cmd.yaw_rate_dps, cmd.thrust))
@@ -212,11 +216,6 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
         flights[i].lambda_final = tuple(float(x) for x in (ekfs[i].lambda_c if estimate_lambda
                                                            else mpcs[i].lambda_c))
     return flights
-
-
-def _yaw(q: Sequence[float]) -> float:
-    w, x, y, z = q
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 # ----------------------------------------------------------------------------------- scenarios
@@ -264,7 +263,7 @@ def swap_scenario(n: int, duration_s: float = 30.0, seed: int = 4,
     if recording is not None:
         recording.add_scenario(f"swap{n}", flights, [obstacle])
     paths = np.stack([f.path() for f in flights])                 # (n, T, 3)
-    r_min = agent_radius(3 * POSITION_NOISE_M, L, L + 3 * POSITION_NOISE_M, SF_CONSTRAINT)   # (6.18)
+    r_min = agent_radius(3 * POSITION_NOISE_M, L, SELF_RADIUS_M, SF_CONSTRAINT)   # (6.18)
     min_pair = math.inf
     violations = 0
     contacts = 0
@@ -309,8 +308,7 @@ def planner_timing(obstacles: int, agents: int, ticks: int = 80, cvxpy_ticks: in
     a, b = discretise((1.0, 1.0, 1.0), cfg.sample_time_s)
     xs = [np.concatenate([t.start, np.zeros(3)]) for t in tasks]
     us = [np.zeros(3) for _ in range(n)]
-    cov = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
-    r_d = L + 3 * POSITION_NOISE_M
+    cov, r_d = SHARED_COVARIANCE, SELF_RADIUS_M
     times, osqp_times = [], []
     cvx: list[dict] = []
     fallbacks = 0
@@ -387,6 +385,33 @@ def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
 # ----------------------------------------------------------------------------------- command
 
 
+def timing_grid(quick: bool, have_cvxpy: bool) -> dict:
+    """The solve-time grid: 0/1/4 ellipsoids × 1/4/8 agents, each cell printed as it is measured."""
+    grid: dict = {}
+    repeats = 1 if quick else 3
+    for obs in (0, 1, 4):
+        for ag in (1, 4, 8):
+            ticks = 30 if quick else 80
+            # the same deterministic flight timed ``repeats`` times: the machine's speed drifts by
+            # tens of percent between runs, so each figure is the median over the repeats
+            runs = [planner_timing(obs, ag, ticks=ticks,
+                                   cvxpy_ticks=(30 if (obs, ag) == (4, 4) and have_cvxpy and k == 0 else 0))
+                    for k in range(repeats)]
+            r = dict(runs[0])
+            for key in ("p50", "p99", "max", "osqp_p50", "osqp_p99"):
+                r[key] = round(float(np.median([x[key] for x in runs])), 3)
+            r["fallbacks"] = sum(x["fallbacks"] for x in runs)
+            r["solves"] = sum(x["solves"] for x in runs)
+            r["runs_p50"] = [x["p50"] for x in runs]
+            r["runs_p99"] = [x["p99"] for x in runs]
+            grid[f"{obs}_obstacles_{ag}_agents"] = r
+            print(f"  {obs} obstacles, {ag} agents: p50 {r['p50']:.2f}  p99 {r['p99']:.2f}  "
+                  f"max {r['max']:.2f}  "
+                  f"| OSQP update+solve p50 {r['osqp_p50']:.2f} p99 {r['osqp_p99']:.2f} "
+                  f"({r['solves']} solves, {r['fallbacks']} fallbacks)")
+    return grid
+
+
 def run_bench_mpc(json_path: str | None, quick: bool = False, rrd_path: str | None = None) -> int:
     started = time.perf_counter()
     recording = None
@@ -420,34 +445,12 @@ def run_bench_mpc(json_path: str | None, quick: bool = False, rrd_path: str | No
         print(f"wrote {rrd_path} (open it with: rerun {rrd_path})")
     print("Solve time per tick [ms] (planner-only swaps; wall time of ObstacleMpc.solve, Python included;"
           " median of 3 timings of the same flight)")
-    grid = {}
     have_cvxpy = _have_cvxpy()
     # one core, as the other benches: OSQP is single-threaded and a migration shows up as a tail
-    affinity = _pin_to_one_core()
-    steal0 = cpu_steal_ticks()
-    repeats = 1 if quick else 3
-    for obs in (0, 1, 4):
-        for ag in (1, 4, 8):
-            ticks = 30 if quick else 80
-            # the same deterministic flight timed ``repeats`` times: the machine's speed drifts by
-            # tens of percent between runs, so each figure is the median over the repeats
-            runs = [planner_timing(obs, ag, ticks=ticks,
-                                   cvxpy_ticks=(30 if (obs, ag) == (4, 4) and have_cvxpy and k == 0 else 0))
-                    for k in range(repeats)]
-            r = dict(runs[0])
-            for key in ("p50", "p99", "max", "osqp_p50", "osqp_p99"):
-                r[key] = round(float(np.median([x[key] for x in runs])), 3)
-            r["fallbacks"] = sum(x["fallbacks"] for x in runs)
-            r["solves"] = sum(x["solves"] for x in runs)
-            r["runs_p50"] = [x["p50"] for x in runs]
-            r["runs_p99"] = [x["p99"] for x in runs]
-            grid[f"{obs}_obstacles_{ag}_agents"] = r
-            print(f"  {obs} obstacles, {ag} agents: p50 {r['p50']:.2f}  p99 {r['p99']:.2f}  "
-                  f"max {r['max']:.2f}  "
-                  f"| OSQP update+solve p50 {r['osqp_p50']:.2f} p99 {r['osqp_p99']:.2f} "
-                  f"({r['solves']} solves, {r['fallbacks']} fallbacks)")
-    steal = steal_percent(steal0, cpu_steal_ticks())
-    _restore_affinity(affinity)
+    with one_core():
+        steal0 = cpu_steal_ticks()
+        grid = timing_grid(quick, have_cvxpy)
+        steal = steal_percent(steal0, cpu_steal_ticks())
     if steal is not None:
         print(f"  CPU steal time during the timing runs: {steal} % (a virtual machine's hypervisor taking "
               "the CPU; above a few % the p99 figures measure the host, not the planner)")
@@ -490,21 +493,6 @@ def steal_percent(before: tuple[int, int] | None, after: tuple[int, int] | None)
     if before is None or after is None or after[1] <= before[1]:
         return None
     return round(100.0 * (after[0] - before[0]) / (after[1] - before[1]), 1)
-
-
-def _pin_to_one_core() -> set[int] | None:
-    import os
-    if not hasattr(os, "sched_setaffinity"):
-        return None
-    before = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, {max(before)})
-    return before
-
-
-def _restore_affinity(before: set[int] | None) -> None:
-    import os
-    if before is not None:
-        os.sched_setaffinity(0, before)
 
 
 def _have_cvxpy() -> bool:

@@ -68,26 +68,15 @@ class HalfSpace:
 
 
 def _linearise(centre: FloatArray, m: FloatArray, p_bar: FloatArray, fallback_dir: FloatArray) -> HalfSpace:
-    d = p_bar - centre
-    grad = 2.0 * m @ d
-    phi = float(d @ m @ d)
-    g = float(np.linalg.norm(grad))
-    if g < 1e-9:
-        # at the centre the gradient vanishes: use the tangent plane where ``fallback_dir`` leaves it
-        u = fallback_dir / max(float(np.linalg.norm(fallback_dir)), 1e-12)
-        t = 1.0 / math.sqrt(float(u @ m @ u))
-        surface = centre + t * u
-        grad = 2.0 * m @ (surface - centre)
-        g = float(np.linalg.norm(grad))
-        return HalfSpace(grad / g, float(grad @ surface) / g)
-    rho = math.sqrt(phi)
-    # ∇ρᵀ (P − P̄) + ρ ≥ 1 with ∇ρ = ∇φ / (2ρ)  ⇔  ∇φᵀ P ≥ 2ρ (1 − ρ) + ∇φᵀ P̄
-    return HalfSpace(grad / g, (2.0 * rho * (1.0 - rho) + float(grad @ p_bar)) / g)
+    """One point of :func:`linearise_many` as a :class:`HalfSpace`."""
+    normals, offsets = linearise_many(centre, m, np.asarray(p_bar, float).reshape(1, 3), fallback_dir)
+    return HalfSpace(normals[0], float(offsets[0]))
 
 
 def linearise_many(centres: FloatArray, m: FloatArray, points: FloatArray,
                    fallback_dir: Sequence[float] = (0.0, 0.0, 1.0)) -> tuple[FloatArray, FloatArray]:
-    """Vectorised :func:`_linearise` for many points at once (the MPC's hot path).
+    """Tangent half-spaces of "outside" at many points at once (the MPC's hot path), with
+    ∇ρᵀ (P − P̄) + ρ ≥ 1, ∇ρ = ∇φ / (2ρ)  ⇔  ∇φᵀ P ≥ 2ρ (1 − ρ) + ∇φᵀ P̄ (module docstring).
 
     ``centres`` (n, 3) or (3,), ``m`` (3, 3) shared or (n, 3, 3), ``points`` (n, 3) [m].
     Returns unit normals (n, 3) and offsets (n,) of the tangent half-spaces nᵀ P ≥ b; the margin
@@ -252,9 +241,5 @@ def geofence(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...
 
 def sigmoid_cost(phi: float, weight: float = 2.0, steepness: float = 6.0) -> tuple[float, float, float]:
     """Q / (1 + exp(κ(φ − 1))) ((6.15), (6.23)) and its first and second derivatives in φ."""
-    z = steepness * (phi - 1.0)
-    s = 0.5 * (1.0 - math.tanh(0.5 * z))        # 1/(1+e^z) without overflow
-    value = weight * s
-    d1 = -weight * steepness * s * (1.0 - s)
-    d2 = weight * steepness**2 * s * (1.0 - s) * (1.0 - 2.0 * s)
-    return value, d1, d2
+    value, d1, d2 = sigmoid_terms(np.asarray(phi - 1.0), weight, steepness)
+    return float(value), float(d1), float(d2)
