@@ -149,6 +149,18 @@ class LinearMpc:
         if c.velocity_rows_needed:
             rows.append(g[:, 3:6, :].reshape(-1, self._nu))  # V(k+i), i = 1..H_p
         self._a_dense = np.vstack(rows)
+        # the tick's vectors as affine maps of x0 and the reference (two products each, see qp_vectors)
+        self._q_x0 = 2.0 * self._phi_flat.T @ self._gq_flat                       # (9, nu)
+        self._q_ref = 2.0 * (g * self._q_bar[None, :, None])[:, 0:6, :].reshape(-1, self._nu)
+        bound_map = [np.zeros((self._nu, 9)), np.tile(np.eye(3, 9, 6), (c.control_horizon, 1))]
+        lower = [np.full(self._nu, -c.delta_u_max), np.full(self._nu, -c.max_command_mps)]
+        upper = [np.full(self._nu, c.delta_u_max), np.full(self._nu, c.max_command_mps)]
+        if c.velocity_rows_needed:
+            bound_map.append(self.prediction.phi[1:, 3:6, :].reshape(-1, 9))
+            lower.append(np.full(3 * c.horizon, -c.max_speed_mps))
+            upper.append(np.full(3 * c.horizon, c.max_speed_mps))
+        self._bound_map = np.vstack(bound_map)
+        self._lower_const, self._upper_const = np.concatenate(lower), np.concatenate(upper)
         if not self._with_solver:
             return
         if self._solver is None:
@@ -184,21 +196,16 @@ class LinearMpc:
         ref = np.asarray(reference, dtype=float)
         if ref.shape != (c.horizon + 1, 6):
             raise ValueError(f"reference must be (H_p+1, 6) = ({c.horizon + 1}, 6) [P; V], got {ref.shape}")
-        r = np.zeros((c.horizon, 9))
-        r[:, 0:6] = ref[1:]
-        free = (self._phi_flat @ x0).reshape(c.horizon, 9)  # Φ_i x0
-        err = free - r
-        q = 2.0 * (err.reshape(-1) @ self._gq_flat)          # 2 Σ_i Γ_iᵀ Q_s (Φ_i x0 − r_i)
-        du = c.delta_u_max
-        u_prev = np.tile(x0[6:9], c.control_horizon)
-        lower = [np.full(self._nu, -du), -c.max_command_mps - u_prev]
-        upper = [np.full(self._nu, du), c.max_command_mps - u_prev]
-        if c.velocity_rows_needed:
-            v_free = free[:, 3:6].reshape(-1)
-            lower.append(-c.max_speed_mps - v_free)
-            upper.append(c.max_speed_mps - v_free)
-        lower, upper = np.concatenate(lower), np.concatenate(upper)
+        q, lower, upper = self.qp_vectors(x0, ref)
         return self._hessian, q, self._a_dense, lower, upper
+
+    def qp_vectors(self, x0: FloatArray, reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """q, l, u for x0 = [P; V; u(k−1)] (9,) and a checked ``reference`` (H_p+1, 6): affine in
+        both, so two matrix products each. q = 2 Σ_i Γ_iᵀ Q_s (Φ_i x0 − r_i) (6.6); the bounds are
+        |Δu| ≤ a_max T_s, |u(k−1) + S_j ΔU| ≤ u_max and, when needed, |V| ≤ V_max."""
+        q = x0 @ self._q_x0 - reference[1:].reshape(-1) @ self._q_ref
+        moved = self._bound_map @ x0
+        return q, self._lower_const - moved, self._upper_const - moved
 
     def solve(self, state: Sequence[float], previous_command: Sequence[float],
               reference: FloatArray) -> MpcSolution:
@@ -247,9 +254,9 @@ class LinearMpc:
 
 def clip_to_bounds(delta_u: FloatArray, previous_command: FloatArray, c: MpcConfig) -> FloatArray:
     """Δu (H_u, 3) clipped to |Δu| ≤ a_max T_s and to |u(k+j)| ≤ u_max along the sequence."""
-    out = np.clip(delta_u, -c.delta_u_max, c.delta_u_max)
+    out = np.minimum(np.maximum(delta_u, -c.delta_u_max), c.delta_u_max)
     u = np.asarray(previous_command, float).copy()
-    if np.all(np.abs(u + np.cumsum(out, axis=0)) <= c.max_command_mps):
+    if np.abs(u + np.cumsum(out, axis=0)).max() <= c.max_command_mps:
         return out                                  # the usual case: nothing to walk through
     for j in range(out.shape[0]):
         nxt = np.clip(u + out[j], -c.max_command_mps, c.max_command_mps)

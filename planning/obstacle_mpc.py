@@ -72,12 +72,12 @@ from planning.obstacles import (
     Ellipsoid,
     Plane,
     agent_radius,
-    linearise_many,
-    sigmoid_terms,
 )
 
 FloatArray = np.ndarray
-_INF = np.inf       # OSQP's wrapper clamps it to its own OSQP_INFTY
+_INF = 1e30         # OSQP_INFTY: what OSQP reads as no bound
+_FAR = 1e6          # the lower bound of an unused slot row: an inequality that never binds, so
+                    # that OSQP's row type (and its ρ, whose change means a refactorisation) stays
 _ELLIPSOID, _AGENT, _PLANE = 0, 1, 2
 
 
@@ -140,6 +140,7 @@ class AgentPrediction:
     positions: FloatArray
     constraint_radii: FloatArray
     cost_radii: FloatArray
+    table: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         # validated once here, at the edge, so that the planner's tick need not re-check each agent
@@ -157,6 +158,8 @@ class AgentPrediction:
         object.__setattr__(self, "positions", pos)
         object.__setattr__(self, "constraint_radii", con)
         object.__setattr__(self, "cost_radii", cost)
+        # [position, constraint radius, cost radius] per step: one array for the planner's tick
+        object.__setattr__(self, "table", np.column_stack((pos, con, cost)))
 
     @classmethod
     def from_state(cls, agent: AgentState, sample_time_s: float, horizon: int, self_radius_m: float,
@@ -216,6 +219,7 @@ class ObstacleMpc:
         self._npts = c.horizon * oc.substeps
         self._k = oc.slots_per_point
         self._nodes = np.arange(c.horizon) * oc.substeps + oc.substeps - 1   # point index of node i+1
+        self._node_slice = slice(oc.substeps - 1, None, oc.substeps)       # the same, as a view
         self._interval = np.arange(self._npts) // oc.substeps
         # point p in interval i at fraction (m+1)/N_c: linear interpolation of the agents' nodes
         frac = ((np.arange(self._npts) % oc.substeps) + 1) / oc.substeps
@@ -229,7 +233,10 @@ class ObstacleMpc:
         self._last_qp_owner: _SlotQp = self._hard
         self._last_points: FloatArray | None = None
         self._static_key: tuple | None = None
-        self._static: tuple = ()
+        self._static: _Static | None = None
+        self._point_index = np.arange(self._npts)[None, :]
+        self._zero_block = np.zeros((self._npts, self._k, self._nu))
+        self._far_lower = np.full(self._n_slot, -_FAR)
 
     @property
     def lambda_c(self) -> FloatArray:
@@ -265,6 +272,7 @@ class ObstacleMpc:
                 phi[k] = (powers[m] @ pred.phi[i][0:6] + sums[m] @ pred.phi[i + 1][6:9])[0:3]
                 gam[k] = (powers[m] @ pred.gamma[i][0:6] + sums[m] @ pred.gamma[i + 1][6:9])[0:3]
         self._pos_phi, self._pos_gamma = phi, gam
+        self._node_gamma = np.ascontiguousarray(gam[oc.substeps - 1::oc.substeps])   # (H_p, 3, nu)
         self._pos_phi_flat, self._pos_gamma_flat = phi.reshape(-1, 9), gam.reshape(-1, self._nu)
 
     # ---------------------------------------------------------------------------- solve
@@ -275,14 +283,13 @@ class ObstacleMpc:
         ``previous_command`` u(k−1) [m/s]; ``reference`` (H_p+1, 6) [P_d; V_d] at k..k+H_p;
         ``self_radius_m`` r_d (6.14), default the config's. Never raises: bad input or solver
         trouble gives the brake-to-hover fallback with a reason."""
-        no_state = np.full(9, np.nan)
         try:
             x0 = np.concatenate([np.asarray(state, float).reshape(-1),
                                  np.asarray(previous_command, float).reshape(-1)])
         except (TypeError, ValueError) as exc:
-            return self._fallback(no_state, f"state or previous command unusable: {exc}")
-        if x0.shape != (9,) or not np.all(np.isfinite(x0)):
-            return self._fallback(x0 if x0.shape == (9,) else no_state,
+            return self._fallback(np.full(9, np.nan), f"state or previous command unusable: {exc}")
+        if x0.shape != (9,) or not np.isfinite(x0).all():
+            return self._fallback(x0 if x0.shape == (9,) else np.full(9, np.nan),
                                   "state [P; V] and previous command must be 9 finite values, got "
                                   f"{x0.tolist()}")
         try:
@@ -296,12 +303,12 @@ class ObstacleMpc:
         # a previous command beyond the bound would make the Δu-limited QP infeasible: start from
         # the bound (the command actually sent was clipped there anyway)
         x0 = x0.copy()
-        x0[6:9] = np.clip(x0[6:9], -c.max_command_mps, c.max_command_mps)
+        x0[6:9] = np.minimum(np.maximum(x0[6:9], -c.max_command_mps), c.max_command_mps)
         try:
             ref = np.asarray(reference, dtype=float)
         except (TypeError, ValueError) as exc:
             return self._fallback(x0, f"reference unusable: {exc}")
-        if ref.shape != (c.horizon + 1, 6) or not np.all(np.isfinite(ref)):
+        if ref.shape != (c.horizon + 1, 6) or not np.isfinite(ref).all():
             return self._fallback(x0, f"reference must be ({c.horizon + 1}, 6) finite values, got shape "
                                       f"{ref.shape}")
         ellipsoids, agents, planes = tuple(ellipsoids or ()), tuple(agents or ()), tuple(planes or ())
@@ -330,34 +337,34 @@ class ObstacleMpc:
     def _solve(self, x0: FloatArray, ref: FloatArray, ellipsoids: Sequence[Ellipsoid],
                agents: Sequence[AgentPrediction], planes: Sequence[Plane], r_d: float) -> ObstacleSolution:
         c, oc = self.config, self.oc
-        _, q_base, _, l_base, u_base = self.base.qp_terms(x0[0:6], x0[6:9], ref)
+        q_base, l_base, u_base = self.base.qp_vectors(x0, ref)
         free = (self._pos_phi_flat @ x0).reshape(-1, 3)
         if self._last_points is not None:
             last = self._last_points
-            lin = np.vstack([last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)])
+            lin = np.concatenate((last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)))
         else:
-            lin = free.copy()
-        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, self._interpolation,
-                             self._npts, self._nodes, len(ellipsoids), len(planes))
+            lin = free
+        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, self._interpolation)
         total_time, run_time, iterations, passes = 0.0, 0.0, 0, 0
         res = None
         z = None
         used = self._hard
         hard_failed = False
         for _ in range(oc.convexification_passes):
-            block, slot_lower, active = self._slot_rows(lin, free, scene)
+            slots = self._slot_rows(lin, free, scene)
             p_sig, q_sig = self._sigmoid_model(lin, free, scene)
             # Algorithm 4: the hard problem first (no slacks: a third of the variables, half the
             # ADMM iterations), the soft one (6.29)–(6.30) when it is infeasible or not solved in
             # ``hard_max_iter`` iterations; once the hard one failed, this tick stays soft
             order = (self._soft,) if hard_failed else (self._hard, self._soft)
             good = False
+            q_du = q_base + q_sig if q_sig is not None else q_base
             for qp in order:
-                res, good = qp.solve(block, slot_lower, p_sig, q_base + q_sig, l_base, u_base)
+                res, good = qp.solve(slots, p_sig, q_du, l_base, u_base)
                 passes += 1
-                total_time += float(res.info.solve_time)
-                run_time += float(res.info.run_time)
-                iterations += int(res.info.iter)
+                total_time += res.solve_time
+                run_time += res.run_time
+                iterations += res.iterations
                 if good:
                     used = qp
                     break
@@ -368,29 +375,29 @@ class ObstacleMpc:
                     for qp in order:     # a poisoned iterate must not seed the next tick
                         qp.cold_start()
                 # otherwise keep the iterate: it is the best warm start the next tick can have
-                return self._fallback(x0, f"OSQP status {res.info.status} after {iterations} iterations",
+                return self._fallback(x0, f"OSQP status {res.status} after {iterations} iterations",
                                       passes=passes, solve_time_s=total_time, osqp_time_s=run_time)
             z = res.x
             new_lin = free + (self._pos_gamma_flat @ z[:self._nu]).reshape(-1, 3)
-            moved = float(np.max(np.linalg.norm(new_lin - lin, axis=1)))
+            step = new_lin - lin
+            moved = float(np.einsum("pa,pa->p", step, step).max())
             lin = new_lin
-            if moved < oc.relinearise_tol_m:
+            if moved < oc.relinearise_tol_m**2:
                 break
         assert z is not None and res is not None
         self._last_qp_owner = used
-        du = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c).reshape(-1)
-        predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ du).reshape(-1, 9)
-        dmat = du.reshape(c.control_horizon, 3)
-        slack = float(np.max(z[self._nu:], initial=0.0))
+        dmat = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c)
+        predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ dmat.reshape(-1)).reshape(-1, 9)
+        slack = float(z[self._nu:].max()) if used.ns else 0.0
         soft = slack > oc.soft_slack_tol_m
         result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, iterations, total_time,
-                             str(res.info.status), objective=float(res.info.obj_val))
+                             res.status, objective=res.objective)
         self._last_points = lin
-        return ObstacleSolution(result, soft, lin, slack, passes=passes,
-                                solve_time_s=total_time, active_rows=active, osqp_time_s=run_time)
+        return ObstacleSolution(result, soft, lin, max(slack, 0.0), passes=passes,
+                                solve_time_s=total_time, active_rows=slots.active, osqp_time_s=run_time)
 
-    def _static_scene(self, ellipsoids: Sequence[Ellipsoid], planes: Sequence[Plane], r_d: float):
-        """Ellipsoid shape matrices and plane offsets, recomputed only when the lists change."""
+    def _static_scene(self, ellipsoids: Sequence[Ellipsoid], planes: Sequence[Plane], r_d: float) -> _Static:
+        """The ellipsoids and planes as arrays, rebuilt only when the lists change."""
         key = self._static_key
         if (key is not None and key[0] == r_d and len(key[1]) == len(ellipsoids)
                 and len(key[2]) == len(planes)
@@ -401,11 +408,15 @@ class ObstacleMpc:
         n_e, n_p = len(ellipsoids), len(planes)
         ell_c = np.array([e.centre for e in ellipsoids], float).reshape(n_e, 3)
         ell_con = np.array([e.shape_matrix(r_d, oc.safety_factor) for e in ellipsoids]).reshape(n_e, 3, 3)
-        ell_cost = np.array([e.shape_matrix(r_d, oc.cost_safety_factor)
-                             for e in ellipsoids]).reshape(n_e, 3, 3)
         p_n = np.array([p.normal for p in planes], float).reshape(n_p, 3)
         p_b = np.array([float(np.asarray(p.normal) @ np.asarray(p.point)) + r_d for p in planes]).reshape(n_p)
-        self._static = (ell_c, ell_con, ell_cost, p_n, p_b)
+        npts, nodes = self._npts, len(self._nodes)
+        self._static = _Static(
+            n_e, n_p, np.ascontiguousarray(np.broadcast_to(ell_c[:, None], (n_e, npts, 3))),
+            ell_con, np.linalg.inv(ell_con) if n_e else np.zeros((0, 3, 3)), p_n, p_b,
+            # the cost ellipsoid is the constraint one scaled by sf_cost / sf_con: φ_cost = ratio φ_con
+            (oc.safety_factor / oc.cost_safety_factor) ** 2, np.full((n_e, nodes), -1.0),
+            np.zeros((n_e, nodes)))
         self._static_key = (r_d, tuple(ellipsoids), tuple(planes))
         return self._static
 
@@ -423,69 +434,76 @@ class ObstacleMpc:
         return self._last_qp_owner.matrices()
 
     # ---------------------------------------------------------------------------- terms
-    def _slot_rows(self, lin: FloatArray, free: FloatArray, scene: _Scene):
-        """The ``slots_per_point`` nearest tangent half-spaces at every point, as the slot block
-        [nᵀ G | one-hot slack type] (n_slot, nu + 3) and its lower bounds b − nᵀ free."""
+    def _slot_rows(self, lin: FloatArray, free: FloatArray, scene: _Scene) -> _Slots:
+        """The ``slots_per_point`` nearest tangent half-spaces at every point: their rows nᵀ G
+        (npts, k, nu), lower bounds b − nᵀ free (npts k,) and slack types, zero rows and a far
+        lower bound where a slot is unused (so that OSQP's row types, hence its ρ, never change)."""
         k, nu = self._k, self._nu
-        block = np.zeros((self._npts, k, nu + 3))
-        lower = np.full((self._npts, k), -_INF)
         if scene.count == 0:
-            return block, lower.reshape(-1), 0
-        normals, offsets = scene.halfspaces(lin)                    # (npts, C, 3), (npts, C)
-        margin = np.einsum("pca,pa->pc", normals, lin) - offsets
-        n_c = margin.shape[1]
+            return _Slots(self._zero_block, self._far_lower, None, None, 0)
+        normals, margin = scene.halfspaces(lin)                     # (C, npts, 3), (C, npts)
+        n_c = margin.shape[0]
         if n_c > k:
             # sorted by candidate so that a slot keeps its obstacle from tick to tick (the dual
             # warm start then stays meaningful)
-            pick = np.sort(np.argpartition(margin, k - 1, axis=1)[:, :k], axis=1)
-            sel_n = np.take_along_axis(normals, pick[:, :, None], axis=1)
-            sel_b = np.take_along_axis(offsets, pick, axis=1)
+            pick = np.sort(np.argpartition(margin, k - 1, axis=0)[:k], axis=0)        # (k, npts)
+            sel_m = margin[pick, self._point_index]
+            sel_n = normals[pick, self._point_index]
             sel_t = scene.types[pick]
         else:
-            sel_n, sel_b = normals, offsets
-            sel_t = np.broadcast_to(scene.types, (self._npts, n_c))
-        # half-spaces farther than the activation distance from P̄ stay out (zero rows, l = −∞):
-        # the matrix then does not change while the drone flies in the open, so OSQP need not
+            sel_m, sel_n = margin, normals
+            sel_t = np.broadcast_to(scene.types[:, None], margin.shape)
+        # half-spaces farther than the activation distance from P̄ stay out (zero rows): the
+        # matrix then does not change while the drone flies in the open, so OSQP need not
         # refactorise; the relinearisation pass catches a plan that moved much farther than that
-        sel_m = np.einsum("pca,pa->pc", sel_n, lin) - sel_b
         near = sel_m < self.oc.activation_distance_m
         n_near = int(np.count_nonzero(near))
         if n_near == 0:
-            return block, lower.reshape(-1), 0
-        used = sel_n.shape[1]
+            return _Slots(self._zero_block, self._far_lower, None, None, 0)
         sel_n = sel_n * near[:, :, None]
-        block[:, :used, :nu] = np.matmul(sel_n, self._pos_gamma)
-        # nᵀ (free + G ΔU) + s ≥ b  ⇔  nᵀ G ΔU + s ≥ b − nᵀ free
-        lower[:, :used] = np.where(near, sel_b - np.matmul(sel_n, free[:, :, None])[:, :, 0], -_INF)
-        pts, slots = np.nonzero(near)
-        block[pts, slots, nu + sel_t[pts, slots]] = 1.0
-        return block, lower.reshape(-1), n_near
+        # nᵀ (free + G ΔU) + s ≥ b  ⇔  nᵀ G ΔU + s ≥ b − nᵀ free = nᵀ (P̄ − free) − margin
+        low = np.where(near, np.einsum("spa,pa->sp", sel_n, lin - free) - sel_m, -_FAR)
+        rows = np.matmul(sel_n.transpose(1, 0, 2), self._pos_gamma)                   # (npts, used, nu)
+        used = sel_n.shape[0]
+        if used < k:
+            block = np.zeros((self._npts, k, nu))
+            block[:, :used] = rows
+            lower = np.full((self._npts, k), -_FAR)
+            lower[:, :used] = low.T
+            near_full = np.zeros((self._npts, k), dtype=bool)
+            near_full[:, :used] = near.T
+            types = np.zeros((self._npts, k), dtype=int)
+            types[:, :used] = sel_t.T
+            return _Slots(block, lower.reshape(-1), near_full, types, n_near)
+        return _Slots(rows, low.T.reshape(-1), near.T, sel_t.T, n_near)
 
     def _sigmoid_model(self, lin: FloatArray, free: FloatArray, scene: _Scene):
         """Convex local model of (6.15) + (6.23) on the nodes: the ΔU block of P (None when no
-        term is live) and q. Per term c′ a + c″⁺ (gᵀe₀) a in q and c″⁺ a aᵀ in P, a = Gᵀ g."""
-        nu = self._nu
-        if scene.cost_count == 0 or self.oc.cost_weight == 0.0:
-            return None, np.zeros(nu)
-        pts = lin[self._nodes]
-        if scene.work.get("lin") is lin:
-            ratio = (self.oc.safety_factor / self.oc.cost_safety_factor) ** 2
-            z, grad = scene.cost_from_work(self._nodes, ratio)
-        else:
-            z, grad = scene.cost_arguments(pts)                     # (nodes, C), (nodes, C, 3)
-        _, d1, d2 = sigmoid_terms(z, self.oc.cost_weight, self.oc.cost_steepness)
+        term is live) and q (None likewise). Per term c′ a + c″⁺ (gᵀe₀) a in q and c″⁺ a aᵀ in P,
+        a = Gᵀ g, from :meth:`_Scene.halfspaces`' intermediates at the node points."""
+        if scene.n_round == 0 or self.oc.cost_weight == 0.0:
+            return None, None
+        z, grad = scene.cost_arguments(self._node_slice)            # (R, H_p), (R, H_p, 3)
+        oc = self.oc
+        # with t = tanh(κ z / 2): s = (1 − t) / 2 is Q's share, c′ = −(Q κ / 4)(1 − t²) and
+        # c″ = (Q κ² / 4) t (1 − t²) (the derivatives of sigmoid_terms, in t)
+        t = np.tanh((0.5 * oc.cost_steepness) * z)
+        u = 1.0 - t * t
         # terms whose slope is under a thousandth of the steepest (Q κ / 4) push by nothing that
         # matters against the tracking cost; leaving them out keeps P unchanged in the open
-        node, cand = np.nonzero(np.abs(d1) > 2.5e-4 * self.oc.cost_weight * self.oc.cost_steepness)
-        if node.size == 0:
-            return None, np.zeros(nu)
-        g = grad[node, cand]                                        # (T, 3)
-        a = np.matmul(g[:, None, :], self._pos_gamma[self._nodes[node]])[:, 0, :]   # (T, nu)
-        e0 = np.einsum("ta,ta->t", g, free[self._nodes[node]] - pts[node])
-        h = np.maximum(d2[node, cand], 0.0)
-        q = (d1[node, cand] + h * e0) @ a
-        p = (a * h[:, None]).T @ a
-        return p, q
+        live = u > 1e-3
+        if not live.any():
+            return None, None
+        u = np.where(live, u, 0.0)
+        d1 = (-0.25 * oc.cost_weight * oc.cost_steepness) * u
+        h = np.maximum((0.25 * oc.cost_weight * oc.cost_steepness**2) * t * u, 0.0)      # c″⁺
+        # all (candidate, node) terms at once, the dead ones with zero weights: a fixed-size product
+        # is cheaper here than gathering the live ones
+        a = np.matmul(grad[:, :, None, :], self._node_gamma)[:, :, 0, :].reshape(-1, self._nu)   # (R H_p, nu)
+        ns = self._node_slice
+        e0 = np.einsum("rna,na->rn", grad, free[ns] - lin[ns])
+        h = h.reshape(-1)
+        return a.T @ (a * h[:, None]), (d1 + h.reshape(d1.shape) * e0).reshape(-1) @ a
 
     # ---------------------------------------------------------------------------- fallback
     def _fallback(self, x0: FloatArray, reason: str, passes: int = 0, solve_time_s: float = 0.0,
@@ -514,6 +532,73 @@ class ObstacleMpc:
         sol = MpcSolution(False, steps, x0[6:9] + steps[0], predicted, 0, solve_time_s, "fallback", reason)
         return ObstacleSolution(sol, False, points, 0.0, True, reason, passes, solve_time_s,
                                 osqp_time_s=osqp_time_s)
+
+
+class _Osqp:
+    """A thin handle on one OSQP 1.x solver for the planner's hot path. The Python wrapper's
+    ``update`` looks up OSQP_INFTY through importlib on every call and ``solve`` copies every info
+    field into a namespace (measured together: about 0.1 ms of a 1 ms tick); this calls the
+    extension object the wrapper holds when it is there (osqp 1.x), bounds already clamped, and
+    reads only the fields the planner uses. Anything else goes through the public API."""
+
+    def __init__(self, p: sp.csc_matrix, a: sp.csc_matrix, lower: FloatArray, upper: FloatArray,
+                 **settings) -> None:
+        self.public = osqp.OSQP()
+        self.public.setup(p, np.zeros(p.shape[0]), a, lower, upper, **settings)
+        self._ext = getattr(self.public, "_solver", None)
+        if not all(hasattr(self._ext, n) for n in ("update_data_vec", "update_data_mat", "solve", "info",
+                                                    "solution")):
+            self._ext = None
+
+    def update(self, q: FloatArray, lower: FloatArray, upper: FloatArray, px: FloatArray | None,
+               ax: FloatArray | None) -> None:
+        if self._ext is None:
+            kwargs = {"q": q, "l": lower, "u": upper}
+            if px is not None:
+                kwargs["Px"] = px
+            if ax is not None:
+                kwargs["Ax"] = ax
+            self.public.update(**kwargs)
+            return
+        self._ext.update_data_vec(q=q, l=lower, u=upper)
+        if px is not None or ax is not None:
+            self._ext.update_data_mat(P_x=px, P_i=None, A_x=ax, A_i=None)
+
+    def solve(self) -> _QpResult:
+        if self._ext is None:
+            res = self.public.solve(raise_error=False)
+            info, x = res.info, res.x
+        else:
+            self._ext.solve()
+            info, x = self._ext.info, self._ext.solution.x
+        return _QpResult(None if x is None else np.array(x), info.status_val, str(info.status),
+                         int(info.iter), float(info.solve_time), float(info.run_time), float(info.obj_val))
+
+    def warm_start(self, x: FloatArray, y: FloatArray) -> None:
+        self.public.warm_start(x=x, y=y)
+
+
+@dataclass(frozen=True)
+class _QpResult:
+    x: FloatArray | None
+    status_val: int
+    status: str
+    iterations: int
+    solve_time: float
+    run_time: float
+    objective: float
+
+
+@dataclass(frozen=True)
+class _Slots:
+    """The slot rows of one pass: ΔU coefficients (npts, k, nu), lower bounds (npts k,), which
+    slots hold a half-space and of which type (npts, k) (None when none does), and their count."""
+
+    block: FloatArray
+    lower: FloatArray
+    near: FloatArray | None
+    types: FloatArray | None
+    active: int
 
 
 class _SlotQp:
@@ -553,13 +638,17 @@ class _SlotQp:
         p_pat = sp.csc_matrix(p_mask)
         p_pat.sort_indices()
         self.p_rows, self.p_cols = csc_coordinates(p_pat)
-        # Ax = template (base and slack rows) with the slot entries scattered in from the slot
-        # block B (n_slot, nu + 3) = [nᵀ G | one-hot slack type]; Px likewise for the ΔU block
+        # Ax = template (base and slack rows) with the slot entries scattered in: the ΔU ones from
+        # the slot block (npts, k, nu), the slack ones (soft QP) from the slots' one-hot types
         in_slot = (self.a_rows >= n_base) & (self.a_rows < n_base + n_slot)
         local = self.a_rows[in_slot] - n_base
         col = self.a_cols[in_slot]
-        self.slot_pos = np.flatnonzero(in_slot)
-        self.slot_flat = local * (nu + 3) + np.where(col < nu, col, nu + (col - nu) // c.horizon)
+        is_du = col < nu
+        self.slot_du_pos = np.flatnonzero(in_slot)[is_du]
+        self.slot_du_flat = local[is_du] * nu + col[is_du]
+        self.slot_s_pos = np.flatnonzero(in_slot)[~is_du]
+        self.slot_s_row = local[~is_du]
+        self.slot_s_type = (col[~is_du] - nu) // c.horizon
         self.du_pos = np.flatnonzero(self.p_cols < nu)
         self.refresh_templates()
         p = sp.csc_matrix((self.px_template, p_pat.indices, p_pat.indptr), shape=(nz, nz))
@@ -571,16 +660,22 @@ class _SlotQp:
         # (measured: about half the iterations). Seeding it with the hard attempt's ΔU was tried
         # and made it worse (400-iteration stalls): it keeps its own previous solution.
         eps = c.eps if not slacks else min(10.0 * c.eps, 1e-2)
-        self.solver = osqp.OSQP()
-        self.solver.setup(p, np.zeros(nz), a, -np.full(self.m, _INF), np.full(self.m, _INF), verbose=False,
-                          eps_abs=eps, eps_rel=eps, max_iter=self.max_iter, polishing=False,
-                          warm_starting=True, time_limit=c.time_limit_s, check_termination=5)
+        # Ruiz scaling is redone by OSQP on every matrix update (measured 0.23 of 0.40 ms per
+        # update); the hard QP's rows are all metres or m/s of order one, so it runs unscaled
+        # (iterations measured the same or fewer); the soft one's slack weights need the scaling
+        self.lower_tail = np.zeros(ns)
+        self.upper_tail = np.full(n_slot + ns, _INF)
+        lower0 = np.concatenate((np.full(n_base, -_INF), np.full(n_slot, -_FAR), self.lower_tail))
+        self.solver = _Osqp(p, a, lower0, np.full(self.m, _INF), verbose=False, eps_abs=eps, eps_rel=eps,
+                            max_iter=self.max_iter, polishing=False, warm_starting=True,
+                            time_limit=c.time_limit_s, check_termination=5, scaling=10 if slacks else 0)
+        self.last_block: FloatArray | None = None
+        self.last_near: FloatArray | None = None
+        self.last_types: FloatArray | None = None
         self.last_ax: FloatArray | None = None
         self.last_px: FloatArray | None = None
         self.last_qp: tuple = ()
         self.slack_q = np.full(ns, oc.slack_linear_weight)
-        self.upper_tail = np.full(n_slot + ns, _INF)
-        self.lower_tail = np.zeros(ns)
 
     def refresh_templates(self) -> None:
         """Matrix values that do not change from tick to tick (they change with Λ_c)."""
@@ -594,52 +689,64 @@ class _SlotQp:
         p[nu:, nu:] = 2.0 * mpc.oc.slack_weight * np.eye(ns)
         self.px_template = p[self.p_rows, self.p_cols]
         self.du_rows, self.du_cols = self.p_rows[self.du_pos], self.p_cols[self.du_pos]
-        self.last_ax = self.last_px = None
+        self.last_ax = self.last_px = self.last_block = None
 
-    def solve(self, block: FloatArray, slot_lower: FloatArray, p_sig: FloatArray | None, q_du: FloatArray,
-              l_base: FloatArray, u_base: FloatArray):
-        """Send the tick's values and solve; returns (OSQP result, usable)."""
-        q = np.concatenate([q_du, self.slack_q]) if self.ns else q_du
-        lower = np.concatenate([l_base, slot_lower, self.lower_tail])
-        upper = np.concatenate([u_base, self.upper_tail])
-        ax = self.ax_template.copy()
-        ax[self.slot_pos] = block.reshape(-1)[self.slot_flat]
-        px = self.px_template.copy()
+    def solve(self, slots: _Slots, p_sig: FloatArray | None, q_du: FloatArray, l_base: FloatArray,
+              u_base: FloatArray) -> tuple[_QpResult, bool]:
+        """Send the tick's values and solve; returns (result, usable)."""
+        q = np.concatenate((q_du, self.slack_q)) if self.ns else q_du
+        lower = np.concatenate((l_base, slots.lower, self.lower_tail))
+        upper = np.concatenate((u_base, self.upper_tail))
+        ax = None
+        # the slack columns follow the ΔU ones (a slot's type is fixed while its row is unchanged)
+        changed = self.last_block is None or (slots.block is not self.last_block
+                                               and not np.array_equal(slots.block, self.last_block))
+        if self.ns and not changed and slots.near is not None:
+            changed = not (np.array_equal(slots.near, self.last_near) and np.array_equal(slots.types,
+                                                                                         self.last_types))
+        if changed:
+            ax = self.ax_template.copy()
+            ax[self.slot_du_pos] = slots.block.reshape(-1)[self.slot_du_flat]
+            if self.ns and slots.near is not None:
+                near = slots.near.reshape(-1)[self.slot_s_row]
+                ax[self.slot_s_pos] = near & (slots.types.reshape(-1)[self.slot_s_row] == self.slot_s_type)
+            self.last_block, self.last_ax = slots.block, ax
+            self.last_near, self.last_types = slots.near, slots.types
         if p_sig is not None:
+            px = self.px_template.copy()
             px[self.du_pos] += p_sig[self.du_rows, self.du_cols]
-        update: dict[str, FloatArray] = {"q": q, "l": lower, "u": upper}
-        if self.last_ax is None or not np.array_equal(ax, self.last_ax):
-            update["Ax"] = ax
-            self.last_ax = ax
+        else:
+            px = self.px_template      # never written to: last_px may hold it
+        send_px = None
         # the sigmoid curvature alone does not justify a refactorisation: it is sent with a
         # matrix update that happens anyway, or when it changed by more than a quarter
-        if self.last_px is None or ("Ax" in update and not np.array_equal(px, self.last_px)):
-            update["Px"] = px
-        elif not np.array_equal(px, self.last_px):
+        if self.last_px is None or (ax is not None and not np.array_equal(px, self.last_px)):
+            send_px = px
+        elif p_sig is not None or not np.array_equal(px, self.last_px):
             scale = float(np.max(np.abs(p_sig))) if p_sig is not None else 0.0
             if float(np.max(np.abs(px - self.last_px))) > 0.25 * scale:
-                update["Px"] = px
-        if "Px" in update:
+                send_px = px
+        if send_px is not None:
             self.last_px = px
-        self.solver.update(**update)
-        res = self.solver.solve(raise_error=False)
-        good = (res.x is not None and bool(np.all(np.isfinite(res.x)))
-                and (res.info.status_val == osqp.SolverStatus.OSQP_SOLVED
+        self.solver.update(q, lower, upper, send_px, ax)
+        res = self.solver.solve()
+        good = (res.x is not None and bool(np.isfinite(res.x).all())
+                and (res.status_val == osqp.SolverStatus.OSQP_SOLVED
                      or self._usable_iterate(res, lower, upper)))
         if good:
-            self.last_qp = (q, lower, upper, res.x.copy())
+            self.last_qp = (q, lower, upper, res.x)
         return res, good
 
-    def _usable_iterate(self, res, lower: FloatArray, upper: FloatArray) -> bool:
+    def _usable_iterate(self, res: _QpResult, lower: FloatArray, upper: FloatArray) -> bool:
         """An inaccurate solution, or an iterate cut short by the iteration or time limit, is kept
         when it satisfies every row within ``iterate_tolerance`` (m, m/s): a plan that keeps the
         (linearised) clearance, if not quite the optimal one. The soft problem's iterate must also
         have its slacks closed, or it could trade clearance for speed."""
-        if res.info.status_val not in (osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-                                       osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-                                       osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
+        if res.status_val not in (osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+                                  osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
+                                  osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
             return False
-        assert self.last_ax is not None
+        assert self.last_ax is not None and res.x is not None
         a = sp.csc_matrix((self.last_ax, self.a_pattern.indices, self.a_pattern.indptr),
                           shape=self.a_pattern.shape)
         az = a @ res.x
@@ -660,116 +767,131 @@ class _SlotQp:
 
 
 @dataclass(frozen=True)
-class _Scene:
-    """The obstacles of one tick as arrays: candidates for the half-space slots and cost terms."""
+class _Static:
+    """The tick-independent part of a scene: E ellipsoids and Pl planes as arrays."""
 
-    types: FloatArray               # (C,) int type per candidate
-    count: int
-    cost_count: int
-    ell_centres: FloatArray          # (E, 3)
+    n_e: int
+    n_p: int
+    ell_centres: FloatArray          # (E, npts, 3), repeated per point
     ell_con: FloatArray              # (E, 3, 3) constraint shape matrices (6.26)
-    ell_cost: FloatArray             # (E, 3, 3) cost shape matrices (6.24)
-    agent_centres: FloatArray        # (A, npts, 3) interpolated agent positions
-    agent_radii: FloatArray          # (A, npts) interpolated constraint radii
-    agent_node_centres: FloatArray   # (A, H_p, 3) at the nodes i = 1..H_p
-    agent_cost_radii: FloatArray     # (A, H_p)
+    ell_con_inv: FloatArray          # (E, 3, 3) their inverses (the support at a centre point)
     plane_normals: FloatArray        # (Pl, 3)
     plane_offsets: FloatArray        # (Pl,)
+    cost_ratio: float                # (sf_con / sf_cost)²
+    ell_cost_offset: FloatArray      # (E, H_p) −1
+    ell_cost_beta: FloatArray        # (E, H_p) 0
+
+
+_TYPES: dict[tuple[int, int, int], FloatArray] = {}
+
+
+def _candidate_types(n_e: int, n_a: int, n_p: int) -> FloatArray:
+    """The type of each candidate, ellipsoids then agents then planes (cached per count)."""
+    key = (n_e, n_a, n_p)
+    types = _TYPES.get(key)
+    if types is None:
+        types = _TYPES[key] = np.array([_ELLIPSOID] * n_e + [_AGENT] * n_a + [_PLANE] * n_p, dtype=int)
+        types.setflags(write=False)
+    return types
+
+
+@dataclass(frozen=True)
+class _Scene:
+    """The obstacles of one tick as arrays: R = E + A "round" candidates (ellipsoids, then agents
+    as spheres, M = I / r²) and Pl planes, for the half-space slots and the sigmoid costs."""
+
+    static: _Static
+    n_round: int
+    count: int
+    types: FloatArray               # (C,) int type per candidate, C = R + Pl
+    centres: FloatArray              # (R, npts, 3) (agents interpolated to the points)
+    agent_inv_r2: FloatArray         # (A, npts) 1 / r_omin² at the points (6.18)
+    cost_beta: FloatArray            # (R, H_p) z = α φ + β ρ + γ: ellipsoids α = ratio, β = 0,
+    cost_gamma: FloatArray           # γ = −1 (6.23); agents α = 0, β = r_omin, γ = −r_th (6.15)
     work: dict = field(default_factory=dict)   # halfspaces' intermediates, reused by the cost
 
     @classmethod
-    def build(cls, static: tuple, agents: Sequence[AgentPrediction], interpolation: FloatArray, npts: int,
-              nodes: FloatArray, n_e: int, n_p: int) -> _Scene:
+    def build(cls, static: _Static, agents: Sequence[AgentPrediction], interpolation: FloatArray) -> _Scene:
         """``interpolation`` (npts, H_p+1) maps values at the nodes k..k+H_p to the constraint points."""
-        ell_c, ell_con, ell_cost, p_n, p_b = static
-        n_a = len(agents)
+        n_e, n_p, n_a = static.n_e, static.n_p, len(agents)
+        n_r = n_e + n_a
+        types = _candidate_types(n_e, n_a, n_p)
         if n_a:
-            pos = np.stack([np.asarray(a.positions, float) for a in agents])        # (A, H_p+1, 3)
-            rad = np.stack([np.asarray(a.constraint_radii, float) for a in agents])  # (A, H_p+1)
-            crad = np.stack([np.asarray(a.cost_radii, float) for a in agents])
-            # at the interpolated points (the constraint radius already holds the self radius)
-            a_c = np.matmul(interpolation, pos)
-            a_r = rad @ interpolation.T
-            node_c, node_r = pos[:, 1:], crad[:, 1:]
-        else:
-            a_c, a_r = np.zeros((0, npts, 3)), np.zeros((0, npts))
-            node_c, node_r = np.zeros((0, len(nodes), 3)), np.zeros((0, len(nodes)))
-        types = np.array([_ELLIPSOID] * n_e + [_AGENT] * n_a + [_PLANE] * n_p, dtype=int)
-        return cls(types, n_e + n_a + n_p, n_e + n_a, ell_c, ell_con, ell_cost, a_c, a_r, node_c, node_r,
-                   p_n, p_b)
+            table = np.array([a.table for a in agents])                   # (A, H_p+1, 5)
+            at_points = np.matmul(interpolation, table)                  # (A, npts, 5)
+            centres = np.concatenate((static.ell_centres, at_points[:, :, 0:3])) if n_e else \
+                at_points[:, :, 0:3]
+            # at the nodes the interpolation is the table itself; the constraint radius already
+            # holds the self radius
+            return cls(static, n_r, n_r + n_p, types, centres, at_points[:, :, 3] ** -2.0,
+                       np.concatenate((static.ell_cost_beta, table[:, 1:, 3])),
+                       np.concatenate((static.ell_cost_offset, -table[:, 1:, 4])))
+        return cls(static, n_r, n_r + n_p, types, static.ell_centres, np.zeros((0, interpolation.shape[0])),
+                   static.ell_cost_beta, static.ell_cost_offset)
 
     def halfspaces(self, lin: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Tangent half-spaces of every candidate at every point: (npts, C, 3), (npts, C)."""
-        parts_n, parts_b = [], []
-        self.work.clear()
-        if self.ell_centres.shape[0]:
-            d = lin[None] - self.ell_centres[:, None]                          # (E, npts, 3)
-            grad = 2.0 * np.matmul(d, self.ell_con)                            # M symmetric
-            g = np.linalg.norm(grad, axis=2)
-            if np.any(g < 1e-9):
-                # a point at an ellipsoid's centre: the general routine has the fallback direction
-                n_e, npts = g.shape
-                n, b = linearise_many(np.repeat(self.ell_centres, npts, axis=0),
-                                      np.repeat(self.ell_con, npts, axis=0), np.tile(lin, (n_e, 1)))
-                parts_n.append(n.reshape(n_e, npts, 3))
-                parts_b.append(b.reshape(n_e, npts))
+        """Tangent half-spaces nᵀ P ≥ b of every candidate at every point P̄ = ``lin`` (npts, 3):
+        unit normals (C, npts, 3) and margins nᵀ P̄ − b (C, npts) [m], positive outside.
+
+        Round candidates (planning/obstacles.py): with d = P̄ − c, g = ∇φ = 2 M d, ρ = √φ, the tangent
+        plane at the surface point c + d / ρ has n = g / |g| and margin 2ρ(ρ − 1) / |g| (for a sphere
+        |d| − r). A point at a centre (g = 0) takes the surface point straight above it."""
+        st = self.static
+        n_e, n_r = st.n_e, self.n_round
+        parts_n, parts_m = [], []
+        if n_r:
+            d = lin[None] - self.centres                                      # (R, npts, 3)
+            md = np.empty_like(d)
+            if n_e:
+                md[:n_e] = np.matmul(d[:n_e], st.ell_con)                     # M symmetric
+            if n_r > n_e:
+                md[n_e:] = d[n_e:] * self.agent_inv_r2[:, :, None]
+            phi = np.einsum("rpa,rpa->rp", d, md)
+            rho = np.sqrt(phi)
+            g = 2.0 * md
+            gn = np.sqrt(np.einsum("rpa,rpa->rp", g, g))
+            self.work.update(phi=phi, rho=rho, g=g, gn=gn)
+            if gn.min() < 1e-9:
+                normals, margin = self._at_centre(gn < 1e-9, g, gn, phi, rho)
             else:
-                phi = 0.5 * np.einsum("epa,epa->ep", d, grad)
-                rho = np.sqrt(phi)
-                self.work.update(e_phi=phi, e_grad=grad)
-                parts_n.append(grad / g[:, :, None])
-                parts_b.append((2.0 * rho * (1.0 - rho) + np.einsum("epa,pa->ep", grad, lin)) / g)
-        if self.agent_centres.shape[0]:
-            d = lin[None] - self.agent_centres                                 # (A, npts, 3)
-            dist = np.linalg.norm(d, axis=2)
-            # at the centre: push upwards (the general routine's fallback direction)
-            safe = dist > 1e-9
-            n = np.where(safe[:, :, None], d / np.maximum(dist, 1e-9)[:, :, None], np.array([0.0, 0.0, 1.0]))
-            self.work.update(a_dist=dist, a_n=n)
-            # tangent plane of the sphere at c + r n: nᵀ P ≥ nᵀ c + r
-            parts_n.append(n)
-            parts_b.append(np.einsum("kpx,kpx->kp", n, self.agent_centres) + self.agent_radii)
-        if self.plane_normals.shape[0]:
-            shape = (self.plane_normals.shape[0], lin.shape[0])
-            parts_n.append(np.broadcast_to(self.plane_normals[:, None], (*shape, 3)))
-            parts_b.append(np.broadcast_to(self.plane_offsets[:, None], shape))
-        normals = np.concatenate(parts_n, axis=0).transpose(1, 0, 2)
-        offsets = np.concatenate(parts_b, axis=0).T
-        if self.ell_centres.shape[0] == 0 or "e_phi" in self.work:
-            self.work["lin"] = lin          # the cost may reuse these at the same points
-        return normals, offsets
+                normals = g / gn[:, :, None]
+                margin = 2.0 * rho * (rho - 1.0) / gn
+            parts_n.append(normals)
+            parts_m.append(margin)
+        if st.n_p:
+            parts_n.append(np.broadcast_to(st.plane_normals[:, None], (st.n_p, lin.shape[0], 3)))
+            parts_m.append(st.plane_normals @ lin.T - st.plane_offsets[:, None])
+        if len(parts_n) == 1:
+            return parts_n[0], parts_m[0]
+        return np.concatenate(parts_n), np.concatenate(parts_m)
 
-    def cost_from_work(self, nodes: FloatArray, ratio: float) -> tuple[FloatArray, FloatArray]:
-        """:meth:`cost_arguments` from :meth:`halfspaces`' intermediates at the node points: the
-        cost ellipsoid is the constraint one scaled by sf_cost / sf_con, so φ_cost = ratio φ_con
-        with ratio = (sf_con / sf_cost)²; an agent's distance is the same, its threshold differs."""
-        n_e = self.ell_centres.shape[0]
-        n_a = self.agent_node_centres.shape[0]
-        z = np.empty((len(nodes), n_e + n_a))
-        grad = np.empty((len(nodes), n_e + n_a, 3))
-        if n_e:
-            z[:, :n_e] = ratio * self.work["e_phi"][:, nodes].T - 1.0
-            grad[:, :n_e] = ratio * self.work["e_grad"][:, nodes].transpose(1, 0, 2)
-        if n_a:
-            z[:, n_e:] = self.work["a_dist"][:, nodes].T - self.agent_cost_radii.T
-            grad[:, n_e:] = self.work["a_n"][:, nodes].transpose(1, 0, 2)
-        return z, grad
+    def _at_centre(self, bad: FloatArray, g: FloatArray, gn: FloatArray, phi: FloatArray,
+                   rho: FloatArray) -> tuple[FloatArray, FloatArray]:
+        """Normals and margins where a point sits at a centre: n = e_z, margin = −h(e_z), h the
+        support of the inflated ellipsoid (√(e_zᵀ M⁻¹ e_z)) or the sphere's radius."""
+        n_e = self.static.n_e
+        safe = np.where(bad, 1.0, gn)
+        normals = np.where(bad[:, :, None], np.array([0.0, 0.0, 1.0]), g / safe[:, :, None])
+        margin = 2.0 * rho * (rho - 1.0) / safe
+        support = np.empty(bad.shape)
+        support[:n_e] = np.sqrt(self.static.ell_con_inv[:, 2, 2])[:, None]
+        support[n_e:] = 1.0 / np.sqrt(self.agent_inv_r2)
+        return normals, np.where(bad, -support, margin)
 
-    def cost_arguments(self, pts: FloatArray) -> tuple[FloatArray, FloatArray]:
-        """Sigmoid arguments z and their gradients ∂z/∂P at the nodes: z = φ_th − 1 (6.23) for the
-        ellipsoids, z = d − r_th (6.15) for the agents. (nodes, E + A), (nodes, E + A, 3)."""
-        n_e = self.ell_centres.shape[0]
-        n_a = self.agent_node_centres.shape[0]
-        z = np.empty((pts.shape[0], n_e + n_a))
-        grad = np.empty((pts.shape[0], n_e + n_a, 3))
+    def cost_arguments(self, nodes: slice) -> tuple[FloatArray, FloatArray]:
+        """Sigmoid arguments z and their gradients ∂z/∂P at the nodes, from :meth:`halfspaces`'
+        intermediates: z = ratio φ − 1 (6.23) and gradient ratio g for the ellipsoids (the cost
+        ellipsoid is the constraint one scaled by sf_cost / sf_con), z = d − r_th (6.15), d = ρ r,
+        and gradient n for the agents. (R, H_p), (R, H_p, 3)."""
+        st = self.static
+        n_e = st.n_e
+        w = self.work
+        rho, g = w["rho"][:, nodes], w["g"][:, nodes]
+        z = self.cost_beta * rho + self.cost_gamma
+        grad = np.empty_like(g)
         if n_e:
-            d = pts[:, None, :] - self.ell_centres[None]                      # (n, E, 3)
-            md = np.einsum("eab,neb->nea", self.ell_cost, d)
-            z[:, :n_e] = np.einsum("nea,nea->ne", d, md) - 1.0
-            grad[:, :n_e] = 2.0 * md
-        if n_a:
-            d = pts[:, None, :] - self.agent_node_centres.transpose(1, 0, 2)   # (n, A, 3)
-            dist = np.maximum(np.linalg.norm(d, axis=2), 1e-6)
-            z[:, n_e:] = dist - self.agent_cost_radii.T
-            grad[:, n_e:] = d / dist[:, :, None]
+            z[:n_e] += st.cost_ratio * w["phi"][:n_e, nodes]
+            grad[:n_e] = st.cost_ratio * g[:n_e]
+        if self.n_round > n_e:
+            grad[n_e:] = g[n_e:] / np.maximum(w["gn"][n_e:, nodes], 1e-12)[:, :, None]
         return z, grad
