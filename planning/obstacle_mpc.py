@@ -25,24 +25,27 @@ previous tick's prediction shifted by one sample, then the last pass's predictio
   (> ``soft_slack_tol_m``). The two QPs are two OSQP instances: the hard one has a third of the
   variables and needs about half the iterations.
 
-Size. Each interpolated point gets ``slots_per_point`` constraint rows (default 3), filled with
-the nearest half-spaces (by distance of P̄ to the tangent plane) among all ellipsoids, agents and
-planes, and only those within ``activation_distance_m`` (1 m) of P̄; unused rows are 0 ≥ −∞. The
-KKT pattern is therefore fixed and small whatever the scene (3 × 40 slot rows, not one per
-obstacle and point), because the refactorisation after each matrix update is, with the ADMM
-iterations, what the solve costs; in the open the matrix does not change at all. A point nearer
-than 1 m to more than three obstacles is left with the nearest three; the next pass or tick
-picks up the rest. A second pass runs only when the plan moved more than ``relinearise_tol_m``
-from its linearisation points (the half-spaces are conservative wherever they were taken, so
-the pass improves optimality, not safety). The sigmoid curvature is re-sent only with a matrix
-update or when it changed by more than a quarter.
+Size. Each interpolated point gets ``slots_per_point`` constraint rows (default 3), filled with the
+nearest half-spaces (by distance of P̄ to the tangent plane) among all ellipsoids, agents and
+planes, and only those within ``activation_distance_m`` (1 m) of P̄; unused rows are 0 ≥ −10⁶
+(finite, so that OSQP's row types, hence its ρ, never change). The KKT pattern is therefore fixed
+and small whatever the scene (3 × 40 slot rows, not one per obstacle and point), because the
+refactorisation after each matrix update is, with the ADMM iterations, what the solve costs; in the
+open the matrix does not change at all. A point nearer than 1 m to more than three obstacles is
+left with the nearest three; the next pass or tick picks up the rest. A second pass runs only when
+the plan moved more than ``relinearise_tol_m`` from its linearisation points (the half-spaces are
+conservative wherever they were taken, so the pass improves optimality, not safety). The sigmoid
+curvature is re-sent only with a matrix update or when it changed by more than a quarter.
 
 Per tick: update q, l, u (and Px/Ax values on the fixed pattern when they changed), warm-started
-from that instance's previous primal and dual solution. OSQP's ``time_limit`` counts its update (the
-refactorisation) and the iterations; an inaccurate solution, or an iterate cut short by that
-limit or by ``max_iter``, is kept only when it satisfies every row to ``iterate_tolerance`` (a
-feasible if not optimal plan), and the commands are clipped to their bounds in any case (ADMM
-meets bounds only to within eps). A previous command beyond |u| ≤ u_max is clipped to it first.
+from that instance's previous primal and dual solution. The hard QP runs without OSQP's Ruiz
+scaling, which OSQP redoes on every matrix update (more than half of the update's cost; its rows
+are metres and m/s of order one, and its iterations stayed the same); the soft QP keeps it. OSQP's
+``time_limit`` counts its update (the refactorisation) and the iterations; an inaccurate solution,
+or an iterate cut short by that limit or by ``max_iter``, is kept only when it satisfies every row
+to ``iterate_tolerance`` (a feasible if not optimal plan), and the commands are clipped to their
+bounds in any case (ADMM meets bounds only to within eps). A previous command beyond |u| ≤ u_max is
+clipped to it first.
 
 Fallback: when the QP fails (solver status, time limit without a usable iterate, non-finite
 output) or the input is unusable, the result is ``fallback`` with a ``reason``: brake to hover,
