@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/groundstation physics-demo
+	$(VENV)/bin/groundstation sim --fast
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .

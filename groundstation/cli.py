@@ -17,7 +17,6 @@ from groundstation import __version__
 
 #: Subcommands that exist in the interface but are not built yet, with what they will do.
 NOT_BUILT: dict[str, str] = {
-    "sim": "fly the simulated scenario through the full pipeline (ground station service)",
     "fly": "fly real Crazyflies with OptiTrack (ground station service)",
     "replay": "replay an MCAP flight log through the pipeline",
 }
@@ -79,6 +78,20 @@ def build_parser() -> argparse.ArgumentParser:
     for name, what in NOT_BUILT.items():
         p = sub.add_parser(name, help=f"{what} [not built yet]", add_help=True)
         p.add_argument("rest", nargs=argparse.REMAINDER, help=argparse.SUPPRESS)
+
+    sim = sub.add_parser("sim", help="fly a simulated scenario through the full pipeline and print the "
+                                     "summary (--fast: lockstep, in process)")
+    sim.add_argument("--config", metavar="FILE", help="configuration TOML (default configs/sim.toml)")
+    sim.add_argument("--scenario", metavar="NAME|FILE",
+                     help="hover, helix, obstacle, swap4, robustness (configs/scenarios/) or a TOML file")
+    sim.add_argument("--drones", type=int, default=None, help="fly N copies of the first drone")
+    sim.add_argument("--duration", type=positive_seconds, default=None,
+                     help="simulated seconds at most (default: the scenario's; ends when all landed)")
+    sim.add_argument("--fast", action="store_true", help="lockstep in process, as fast as possible")
+    sim.add_argument("--rrd", metavar="PATH", help="save the Rerun recording here (default: the config's)")
+    sim.add_argument("--no-rerun", action="store_true", help="no Rerun output at all")
+    sim.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
+    sim.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
 
     serve = sub.add_parser("serve-sim", help="serve simulated Crazyflies over UDP (cflib udp:// "
                                              "URIs) until Ctrl-C")
@@ -177,6 +190,12 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"groundstation {args.command}: not built yet ({NOT_BUILT[args.command]}). "
                   "Nothing was run.", file=sys.stderr)
             return 2
+        if args.command == "sim":
+            from groundstation.sim_command import run_sim
+
+            return run_sim(config=args.config, scenario=args.scenario, drones=args.drones,
+                           duration=args.duration, fast=args.fast, rrd=args.rrd,
+                           summary_json=args.summary_json, seed=args.seed, no_rerun=args.no_rerun)
         if args.command == "serve-sim":
             from groundstation.serve_sim import run_serve_sim
 

@@ -50,8 +50,16 @@ class MpcConfig:
     eps: float = 1e-3
     max_iter: int = 200
     time_limit_s: float = 4e-3
+    input_reference: str = "zero"
+    """The reference of u in (6.7): ``"zero"`` as the thesis writes it (Q_s's lower block then
+    penalises the input's magnitude), or ``"velocity"``: u's reference is the reference velocity
+    V_d, the input that holds (6.1) at V_d in steady state, so that a moving reference is tracked
+    without the lag the zero reference pulls in (the ground station's choice)."""
 
     def __post_init__(self) -> None:
+        if self.input_reference not in ("zero", "velocity"):
+            raise ValueError("MPC input_reference must be 'zero' or 'velocity', got "
+                             f"{self.input_reference!r}")
         def positive(name: str, v: float) -> None:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
                 raise ValueError(f"MPC {name} must be a positive finite number, got {v!r}")
@@ -151,7 +159,12 @@ class LinearMpc:
         self._a_dense = np.vstack(rows)
         # the tick's vectors as affine maps of x0 and the reference (two products each, see qp_vectors)
         self._q_x0 = 2.0 * self._phi_flat.T @ self._gq_flat                       # (9, nu)
-        self._q_ref = 2.0 * (g * self._q_bar[None, :, None])[:, 0:6, :].reshape(-1, self._nu)
+        gq = g * self._q_bar[None, :, None]                                        # (H_p, 9, nu)
+        self._q_ref = 2.0 * gq[:, 0:6, :].reshape(-1, self._nu)
+        if c.input_reference == "velocity":
+            # r_i = [P_d; V_d; V_d]: the u rows take the reference velocity too
+            u_rows = np.pad(gq[:, 6:9, :], ((0, 0), (3, 0), (0, 0)))        # under V_d's columns
+            self._q_ref = self._q_ref + 2.0 * u_rows.reshape(-1, self._nu)
         bound_map = [np.zeros((self._nu, 9)), np.tile(np.eye(3, 9, 6), (c.control_horizon, 1))]
         lower = [np.full(self._nu, -c.delta_u_max), np.full(self._nu, -c.max_command_mps)]
         upper = [np.full(self._nu, c.delta_u_max), np.full(self._nu, c.max_command_mps)]

@@ -1,0 +1,589 @@
+"""The ground station's configuration: a TOML file validated into typed, frozen objects.
+
+Every error names the file, the key (``drones[1].trajectory.radius_m``) and what was expected,
+and is raised before anything connects or flies. Unknown keys are errors (a typo must not
+silently leave a default in place). Defaults live here and only here.
+
+Layout of a file (configs/sim.toml is the annotated default, configs/lab.example.toml the one for
+real hardware)::
+
+    [station]   control_rate_hz, planner_rate_hz, extpose_rate_hz
+    [mocap]     server, interface, multicast, multicast_group, command_port, up_axis, version,
+                expected_rate_hz
+    [safety]    geofence_lower/upper [m], mocap_timeout_s, descent_speed_mps, low_battery_v, ...
+    [mission]   takeoff_height_m, takeoff_speed_mps, landing_speed_mps, hover_before_s, ...
+    [planner]   response_lambda [1/s] (Λ of (6.1)), estimate_lambda (Algorithm 3)
+    [[drones]]  name, uri, rigid_body, start, estimator, trajectory = {kind = ...}, thrust_map
+    [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
+    [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
+    [sim]       duration_s, seed, mocap_noise_m, [[sim.faults]] (simulation only)
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from planning.obstacles import Ellipsoid
+
+TRAJECTORY_KINDS = ("hover", "helix", "figure8", "waypoints")
+ESTIMATORS = ("kf",)
+RERUN_OUTPUTS = ("none", "save", "spawn", "connect", "serve")
+FAULT_KINDS = (
+    "mocap_dropout",
+    "radio_silence",
+    "packet_loss",
+    "battery_sag",
+    "wind",
+    "emergency_stop",
+    "land",
+)
+
+
+class ConfigError(ValueError):
+    """A configuration that cannot be flown; the message names the file and the key."""
+
+
+# ------------------------------------------------------------------------------- readers
+class _Table:
+    """One TOML table being read: hands out typed values and remembers which keys were used."""
+
+    def __init__(self, data: Mapping[str, Any], where: str, source: str) -> None:
+        if not isinstance(data, Mapping):
+            raise ConfigError(f"{source}: {where or 'the file'} must be a table, got {type(data).__name__}")
+        self.data, self.where, self.source = data, where, source
+        self.used: set[str] = set()
+
+    def _key(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def fail(self, key: str, message: str) -> ConfigError:
+        return ConfigError(f"{self.source}: {self._key(key)}: {message}")
+
+    def has(self, key: str) -> bool:
+        return key in self.data
+
+    def raw(self, key: str, default: Any = None) -> Any:
+        self.used.add(key)
+        return self.data.get(key, default)
+
+    def number(
+        self,
+        key: str,
+        default: float,
+        *,
+        low: float = -math.inf,
+        high: float = math.inf,
+        low_open: bool = False,
+    ) -> float:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise self.fail(key, f"expected a finite number, got {v!r}")
+        v = float(v)
+        if v < low or v > high or (low_open and v == low):
+            bound = f"> {low}" if low_open else f">= {low}"
+            raise self.fail(key, f"expected a number {bound} and <= {high}, got {v}")
+        return v
+
+    def integer(self, key: str, default: int, *, low: int = 0, high: int = 2**31) -> int:
+        v = self.raw(key, default)
+        if isinstance(v, bool) or not isinstance(v, int) or not low <= v <= high:
+            raise self.fail(key, f"expected an integer in {low}..{high}, got {v!r}")
+        return v
+
+    def boolean(self, key: str, default: bool) -> bool:
+        v = self.raw(key, default)
+        if not isinstance(v, bool):
+            raise self.fail(key, f"expected true or false, got {v!r}")
+        return v
+
+    def string(self, key: str, default: str | None, *, choices: Sequence[str] | None = None) -> str:
+        v = self.raw(key, default)
+        if v is None:
+            raise self.fail(key, "is required")
+        if not isinstance(v, str):
+            raise self.fail(key, f"expected a string, got {v!r}")
+        if choices is not None and v not in choices:
+            raise self.fail(key, f"expected one of {', '.join(choices)}, got {v!r}")
+        return v
+
+    def vec3(self, key: str, default: Sequence[float] | None) -> tuple[float, float, float]:
+        v = self.raw(key, default)
+        if v is None:
+            raise self.fail(key, "is required (three numbers [x, y, z])")
+        if (
+            not isinstance(v, list | tuple)
+            or len(v) != 3
+            or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+        ):
+            raise self.fail(key, f"expected three finite numbers [x, y, z], got {v!r}")
+        return (float(v[0]), float(v[1]), float(v[2]))
+
+    def table(self, key: str) -> _Table:
+        v = self.raw(key, {})
+        if not isinstance(v, Mapping):
+            raise self.fail(key, f"expected a table, got {v!r}")
+        return _Table(v, self._key(key), self.source)
+
+    def tables(self, key: str) -> list[_Table]:
+        v = self.raw(key, [])
+        if not isinstance(v, list) or not all(isinstance(x, Mapping) for x in v):
+            raise self.fail(key, f"expected an array of tables ([[{key}]]), got {v!r}")
+        return [_Table(x, f"{self._key(key)}[{i}]", self.source) for i, x in enumerate(v)]
+
+    def done(self) -> None:
+        unknown = sorted(set(self.data) - self.used)
+        if unknown:
+            raise ConfigError(
+                f"{self.source}: unknown key{'s' if len(unknown) > 1 else ''} "
+                f"{', '.join(self._key(k) for k in unknown)}"
+            )
+
+
+# ------------------------------------------------------------------------------- the objects
+@dataclass(frozen=True)
+class StationConfig:
+    control_rate_hz: float = 100.0
+    """The per-drone control loop (estimator, SMC, setpoint) [Hz]."""
+    planner_rate_hz: float = 10.0
+    """The MPC's 1 / T_s [Hz]; a divisor of the control rate (SPEC §5.6 leaves T_s open, [A-35])."""
+    extpose_rate_hz: float = 50.0
+    """How often the mocap pose goes to the drone as ``send_extpose`` [Hz] (0: never)."""
+
+
+@dataclass(frozen=True)
+class MocapConfig:
+    server: str = "127.0.0.1"
+    interface: str = "127.0.0.1"
+    multicast: bool = False
+    multicast_group: str = "239.255.42.99"
+    command_port: int = 1510
+    up_axis: str = "z"
+    version: str | None = None
+    expected_rate_hz: float = 120.0
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    geofence_lower: tuple[float, float, float] = (-2.0, -2.0, 0.0)
+    geofence_upper: tuple[float, float, float] = (2.0, 2.0, 2.5)
+    """The box every drone must stay in [m, world]: its walls and ceiling are planner planes (6.27)."""
+    mocap_timeout_s: float = 0.25
+    """No fresh pose for this long in flight: level attitude and a controlled descent."""
+    descent_speed_mps: float = 0.3
+    """The blind descent's speed [m/s] (open loop on the thrust map)."""
+    hold_s: float = 2.0
+    """How long a failsafe hold lasts before the landing."""
+    low_battery_v: float = 3.2
+    """Below this (for ``low_battery_s``) a flying drone lands [V]."""
+    low_battery_s: float = 1.0
+    ready_battery_v: float = 3.6
+    """A drone below this is not ready to take off [V]."""
+    planner_fallback_s: float = 1.0
+    """The planner braking to hover for this long makes the drone land."""
+    max_tilt_deg: float = 25.0
+    landed_zero_thrust_s: float = 2.5
+    """Zero thrust kept after landing, past the firmware's 2 s flying window, before notify-stop."""
+
+
+@dataclass(frozen=True)
+class MissionConfig:
+    takeoff_height_m: float = 1.0
+    takeoff_speed_mps: float = 0.4
+    landing_speed_mps: float = 0.3
+    hover_before_s: float = 1.0
+    """Hover at the take-off height before the trajectory starts."""
+    transfer_speed_mps: float = 0.4
+    """Speed of the minimum-jerk moves between take-off point, trajectory and landing point."""
+    autostart: bool = True
+    """Take off as soon as the drone is ready (simulation and scripted flights); False: wait for the
+    API's takeoff command."""
+
+
+@dataclass(frozen=True)
+class PlannerConfig:
+    response_lambda: tuple[float, float, float] = (1.0, 1.0, 1.0)
+    """Λ of the (6.1) velocity response that the SMC's reference model imposes [1/s]."""
+    initial_lambda: tuple[float, float, float] | None = None
+    """The MPC's initial Λ_c (default: ``response_lambda``); the thesis scenario starts at I."""
+    estimate_lambda: bool = False
+    """Estimate Λ_c online with Algorithm 3 and re-discretise the MPC when it moved by > 5 %."""
+    max_speed_mps: float = 1.0
+    """|u| bound of the MPC [m/s] (u_max = V_max)."""
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    kind: str = "hover"
+    position: tuple[float, float, float] | None = None
+    """hover: where (default: above the start at the take-off height)."""
+    centre: tuple[float, float, float] = (0.0, 0.0, 1.0)
+    radius_m: float = 0.5
+    frequency_hz: float = 0.1
+    climb_mps: float = 0.0
+    half_length_m: float = 1.0
+    half_width_m: float = 0.5
+    period_s: float = 12.0
+    points: tuple[tuple[float, float, float], ...] = ()
+    max_speed_mps: float = 0.5
+    dwell_s: float = 0.0
+    duration_s: float = 10.0
+    """How long the trajectory (or the hover) is flown [s]."""
+
+
+@dataclass(frozen=True)
+class DroneConfig:
+    name: str
+    uri: str
+    rigid_body: str | int
+    start: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Where the drone stands before take-off [m] (the simulator puts it there; in the lab the check
+    compares it with mocap)."""
+    estimator: str = "kf"
+    trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
+    payload_grams: float = 0.0
+    """Simulation only: extra mass carried (the robustness scenario)."""
+
+
+@dataclass(frozen=True)
+class OutputsConfig:
+    rerun: str = "save"
+    rrd_path: str = "runs/latest.rrd"
+    rerun_url: str = "rerun+http://127.0.0.1:9876/proxy"
+    summary_json: str | None = None
+
+
+@dataclass(frozen=True)
+class FaultConfig:
+    kind: str
+    start_s: float
+    duration_s: float = math.inf
+    drone: str | None = None
+    """None: every drone."""
+    value: float = 0.0
+    """packet_loss: the loss ratio; battery_sag: the voltage [V]."""
+    vector: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """wind: the force [N, world]."""
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    duration_s: float = 40.0
+    seed: int = 1
+    mocap_noise_m: float = 5e-4
+    faults: tuple[FaultConfig, ...] = ()
+
+
+@dataclass(frozen=True)
+class Config:
+    station: StationConfig
+    mocap: MocapConfig
+    safety: SafetyConfig
+    mission: MissionConfig
+    planner: PlannerConfig
+    drones: tuple[DroneConfig, ...]
+    obstacles: tuple[Ellipsoid, ...]
+    outputs: OutputsConfig
+    sim: SimConfig
+    source: str = "<defaults>"
+    name: str = ""
+
+    def drone(self, name: str) -> DroneConfig:
+        for d in self.drones:
+            if d.name == name:
+                return d
+        raise KeyError(name)
+
+
+# ------------------------------------------------------------------------------- parsing
+def load_config(path: str | Path) -> Config:
+    """Read and validate a configuration file; raises :class:`ConfigError` naming file and key."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read the configuration: {exc.strerror or exc}") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return parse_config(data, str(p), name=p.stem)
+
+
+def parse_config(data: Mapping[str, Any], source: str = "<config>", name: str = "") -> Config:
+    root = _Table(data, "", source)
+    station = _station(root.table("station"))
+    mocap = _mocap(root.table("mocap"))
+    safety = _safety(root.table("safety"))
+    mission = _mission(root.table("mission"))
+    planner = _planner(root.table("planner"))
+    drones = tuple(_drone(t) for t in root.tables("drones"))
+    obstacles = tuple(_obstacle(t) for t in root.tables("obstacles"))
+    outputs = _outputs(root.table("outputs"))
+    sim = _sim(root.table("sim"), {d.name for d in drones})
+    root.done()
+    cfg = Config(station, mocap, safety, mission, planner, drones, obstacles, outputs, sim, source, name)
+    _cross_checks(cfg)
+    return cfg
+
+
+def _station(t: _Table) -> StationConfig:
+    c = StationConfig(
+        t.number("control_rate_hz", 100.0, low=10.0, high=500.0),
+        t.number("planner_rate_hz", 10.0, low=1.0, high=100.0),
+        t.number("extpose_rate_hz", 50.0, low=0.0, high=500.0),
+    )
+    t.done()
+    ratio = c.control_rate_hz / c.planner_rate_hz
+    if abs(ratio - round(ratio)) > 1e-9:
+        raise t.fail(
+            "planner_rate_hz",
+            f"must divide the control rate {c.control_rate_hz} Hz, got {c.planner_rate_hz} Hz",
+        )
+    return c
+
+
+def _mocap(t: _Table) -> MocapConfig:
+    version = t.raw("version", None)
+    if version is not None and version not in ("3.0", "3.1", "4.0", "4.1"):
+        raise t.fail("version", f"expected one of 3.0, 3.1, 4.0, 4.1, got {version!r}")
+    c = MocapConfig(
+        t.string("server", "127.0.0.1"),
+        t.string("interface", "127.0.0.1"),
+        t.boolean("multicast", False),
+        t.string("multicast_group", "239.255.42.99"),
+        t.integer("command_port", 1510, low=1, high=65535),
+        t.string("up_axis", "z", choices=("y", "z")),
+        version,
+        t.number("expected_rate_hz", 120.0, low=1.0, high=1000.0),
+    )
+    t.done()
+    return c
+
+
+def _safety(t: _Table) -> SafetyConfig:
+    lo, hi = t.vec3("geofence_lower", (-2.0, -2.0, 0.0)), t.vec3("geofence_upper", (2.0, 2.0, 2.5))
+    if any(h - low < 0.5 for low, h in zip(lo, hi, strict=True)):
+        raise t.fail(
+            "geofence_upper",
+            f"must exceed geofence_lower by at least 0.5 m on every axis, got "
+            f"lower {list(lo)}, upper {list(hi)}",
+        )
+    c = SafetyConfig(
+        lo,
+        hi,
+        t.number("mocap_timeout_s", 0.25, low=0.02, high=5.0),
+        t.number("descent_speed_mps", 0.3, low=0.05, high=1.0),
+        t.number("hold_s", 2.0, low=0.0, high=60.0),
+        t.number("low_battery_v", 3.2, low=2.5, high=4.2),
+        t.number("low_battery_s", 1.0, low=0.0, high=30.0),
+        t.number("ready_battery_v", 3.6, low=2.5, high=4.3),
+        t.number("planner_fallback_s", 1.0, low=0.1, high=30.0),
+        t.number("max_tilt_deg", 25.0, low=5.0, high=45.0),
+        t.number("landed_zero_thrust_s", 2.5, low=2.1, high=30.0),
+    )
+    t.done()
+    if c.ready_battery_v < c.low_battery_v:
+        raise t.fail(
+            "ready_battery_v",
+            f"must be at least low_battery_v ({c.low_battery_v} V), got {c.ready_battery_v} V",
+        )
+    return c
+
+
+def _mission(t: _Table) -> MissionConfig:
+    c = MissionConfig(
+        t.number("takeoff_height_m", 1.0, low=0.2, high=5.0),
+        t.number("takeoff_speed_mps", 0.4, low=0.05, high=2.0),
+        t.number("landing_speed_mps", 0.3, low=0.05, high=1.0),
+        t.number("hover_before_s", 1.0, low=0.0, high=60.0),
+        t.number("transfer_speed_mps", 0.4, low=0.05, high=2.0),
+        t.boolean("autostart", True),
+    )
+    t.done()
+    return c
+
+
+def _planner(t: _Table) -> PlannerConfig:
+    lam = t.vec3("response_lambda", (1.0, 1.0, 1.0))
+    init = t.vec3("initial_lambda", None) if t.has("initial_lambda") else None
+    for key, value in (("response_lambda", lam), ("initial_lambda", init)):
+        if value is not None and not all(0.05 <= x <= 20.0 for x in value):
+            raise t.fail(key, f"expected three time constants in 0.05..20 1/s, got {list(value)}")
+    c = PlannerConfig(
+        lam, init, t.boolean("estimate_lambda", False), t.number("max_speed_mps", 1.0, low=0.1, high=5.0)
+    )
+    t.done()
+    return c
+
+
+def _trajectory(t: _Table) -> TrajectoryConfig:
+    kind = t.string("kind", "hover", choices=TRAJECTORY_KINDS)
+    points: tuple[tuple[float, float, float], ...] = ()
+    if kind == "waypoints":
+        raw = t.raw("points", None)
+        if not isinstance(raw, list) or not raw:
+            raise t.fail("points", f"waypoints need a non-empty list of [x, y, z] points, got {raw!r}")
+        pts = _Table({f"points[{i}]": p for i, p in enumerate(raw)}, t.where, t.source)
+        points = tuple(pts.vec3(f"points[{i}]", None) for i in range(len(raw)))
+    position = t.vec3("position", None) if t.has("position") else None
+    c = TrajectoryConfig(
+        kind,
+        position,
+        t.vec3("centre", (0.0, 0.0, 1.0)),
+        t.number("radius_m", 0.5, low=0.0, high=10.0, low_open=True),
+        t.number("frequency_hz", 0.1, low=0.0, high=2.0, low_open=True),
+        t.number("climb_mps", 0.0, low=-1.0, high=1.0),
+        t.number("half_length_m", 1.0, low=0.0, high=10.0, low_open=True),
+        t.number("half_width_m", 0.5, low=0.0, high=10.0, low_open=True),
+        t.number("period_s", 12.0, low=1.0, high=600.0),
+        points,
+        t.number("max_speed_mps", 0.5, low=0.05, high=3.0),
+        t.number("dwell_s", 0.0, low=0.0, high=60.0),
+        t.number("duration_s", 10.0, low=0.0, high=3600.0),
+    )
+    t.done()
+    return c
+
+
+def _drone(t: _Table) -> DroneConfig:
+    name = t.string("name", None)
+    if not name or not name.replace("_", "").replace("-", "").isalnum():
+        raise t.fail("name", f"expected a short name of letters, digits, '-' or '_', got {name!r}")
+    uri = t.string("uri", None)
+    if not uri.startswith(("radio://", "udp://", "usb://", "sim://")):
+        raise t.fail(
+            "uri",
+            f"expected a cflib URI (radio://0/80/2M/E7E7E7E701, udp://127.0.0.1:19850) "
+            f"or sim://, got {uri!r}",
+        )
+    body = t.raw("rigid_body", name)
+    if isinstance(body, bool) or not isinstance(body, str | int) or body == "":
+        raise t.fail("rigid_body", f"expected Motive's rigid-body name or streaming id, got {body!r}")
+    traj = _trajectory(t.table("trajectory"))
+    c = DroneConfig(
+        name,
+        uri,
+        body,
+        t.vec3("start", (0.0, 0.0, 0.0)),
+        t.string("estimator", "kf", choices=ESTIMATORS),
+        traj,
+        t.number("payload_grams", 0.0, low=0.0, high=15.0),
+    )
+    t.done()
+    return c
+
+
+def _obstacle(t: _Table) -> Ellipsoid:
+    centre, axes = t.vec3("centre", None), t.vec3("half_axes", None)
+    t.done()
+    try:
+        return Ellipsoid(centre, axes)
+    except ValueError as exc:
+        raise t.fail("half_axes", str(exc)) from None
+
+
+def _outputs(t: _Table) -> OutputsConfig:
+    summary = t.raw("summary_json", None)
+    if summary is not None and not isinstance(summary, str):
+        raise t.fail("summary_json", f"expected a path, got {summary!r}")
+    c = OutputsConfig(
+        t.string("rerun", "save", choices=RERUN_OUTPUTS),
+        t.string("rrd_path", "runs/latest.rrd"),
+        t.string("rerun_url", "rerun+http://127.0.0.1:9876/proxy"),
+        summary,
+    )
+    t.done()
+    return c
+
+
+def _sim(t: _Table, names: set[str]) -> SimConfig:
+    faults = []
+    for f in t.tables("faults"):
+        kind = f.string("kind", None, choices=FAULT_KINDS)
+        drone = f.raw("drone", None)
+        if drone is not None and drone not in names:
+            raise f.fail("drone", f"no drone named {drone!r} (drones: {', '.join(sorted(names))})")
+        duration = f.raw("duration_s", None)
+        fault = FaultConfig(
+            kind,
+            f.number("start_s", 0.0, low=0.0),
+            math.inf if duration is None else f.number("duration_s", 0.0, low=0.0),
+            drone,
+            f.number("value", 0.0, low=0.0, high=5.0),
+            f.vec3("vector", (0.0, 0.0, 0.0)),
+        )
+        if kind == "packet_loss" and not 0.0 < fault.value < 1.0:
+            raise f.fail("value", f"packet_loss needs a loss ratio in (0, 1), got {fault.value}")
+        if kind == "battery_sag" and not 2.5 <= fault.value <= 4.3:
+            raise f.fail("value", f"battery_sag needs the sagged voltage in 2.5..4.3 V, got {fault.value}")
+        f.done()
+        faults.append(fault)
+    c = SimConfig(
+        t.number("duration_s", 40.0, low=1.0, high=7200.0),
+        t.integer("seed", 1),
+        t.number("mocap_noise_m", 5e-4, low=0.0, high=0.05),
+        tuple(faults),
+    )
+    t.done()
+    return c
+
+
+def _cross_checks(cfg: Config) -> None:
+    src = cfg.source
+    if not cfg.drones:
+        raise ConfigError(f"{src}: no drones: add at least one [[drones]] table")
+    seen_names: dict[str, int] = {}
+    seen_bodies: dict[str | int, str] = {}
+    seen_uris: dict[str, str] = {}
+    lo, hi = cfg.safety.geofence_lower, cfg.safety.geofence_upper
+    for i, d in enumerate(cfg.drones):
+        if d.name in seen_names:
+            raise ConfigError(f"{src}: drones[{i}].name: {d.name!r} is already drones[{seen_names[d.name]}]")
+        seen_names[d.name] = i
+        if d.rigid_body in seen_bodies:
+            raise ConfigError(
+                f"{src}: drones[{i}].rigid_body: {d.rigid_body!r} is already mapped to drone "
+                f"{seen_bodies[d.rigid_body]!r} (one rigid body per drone)"
+            )
+        seen_bodies[d.rigid_body] = d.name
+        if not d.uri.startswith("sim://"):
+            if d.uri in seen_uris:
+                raise ConfigError(f"{src}: drones[{i}].uri: {d.uri!r} is already drone {seen_uris[d.uri]!r}")
+            seen_uris[d.uri] = d.name
+        margin = 0.15
+        if not all(lo[k] + margin <= d.start[k] <= hi[k] - margin for k in range(2)):
+            raise ConfigError(
+                f"{src}: drones[{i}].start: {list(d.start)} is not inside the geofence "
+                f"(x, y within {margin} m of [{lo[0]}, {hi[0]}] × [{lo[1]}, {hi[1]}])"
+            )
+        height = d.start[2] + cfg.mission.takeoff_height_m
+        if height > hi[2] - margin:
+            raise ConfigError(
+                f"{src}: mission.takeoff_height_m: {drone_label(d)} would climb to {height:.2f} m, "
+                f"above the geofence ceiling {hi[2]} m less {margin} m"
+            )
+    # a scenario that asks for more drones than the geofence holds
+    area = (hi[0] - lo[0]) * (hi[1] - lo[1])
+    if len(cfg.drones) * 0.3**2 > area:
+        raise ConfigError(
+            f"{src}: {len(cfg.drones)} drones need at least {len(cfg.drones) * 0.09:.1f} m² of "
+            f"floor (0.3 m × 0.3 m each); the geofence has {area:.1f} m²"
+        )
+    starts = [(d.name, d.start) for d in cfg.drones]
+    for a in range(len(starts)):
+        for b in range(a + 1, len(starts)):
+            (na, pa), (nb, pb) = starts[a], starts[b]
+            if math.dist(pa[:2], pb[:2]) < 0.3:
+                raise ConfigError(
+                    f"{src}: drones {na!r} and {nb!r} start {math.dist(pa[:2], pb[:2]):.2f} m "
+                    "apart; at least 0.3 m is needed"
+                )
+
+
+def drone_label(d: DroneConfig) -> str:
+    return f"drone {d.name!r}"

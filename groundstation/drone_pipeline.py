@@ -1,0 +1,532 @@
+"""One drone's pipeline, the same object in every mode (lab, real-time simulation, lockstep, replay).
+
+Per control tick (``tick(t)``, 100 Hz by default), with the newest mocap pose and telemetry handed
+in before it:
+
+1. the position KF (Algorithm 2) predicts with the last command and, on a new pose, updates (5.4);
+2. the flight state machine (groundstation/flight_state.py) steps on the tick's health;
+3. on every ``control_rate / planner_rate``-th tick (staggered per drone, so that N drones do not
+   all plan on the same tick) the obstacle MPC (Algorithm 4) plans from the estimate against the
+   obstacles, the geofence walls and ceiling (6.27) and the other drones on the agent board, after
+   Algorithm 3 refreshed Λ̂_c when enabled;
+4. its velocity command u drives the reference model V̇_r = Λ (u − V_r), Ṗ_r = V_r ((6.1), [A-34]),
+   whose state is the position SMC's reference (P_d, V_d, V̇_d);
+5. the position SMC (3.48)–(3.59) gives the world thrust vector, the command conversion the roll,
+   pitch, yaw rate and thrust command through the thrust map (battery-compensated);
+6. out goes an :class:`~drivers.crazyradio.messages.RpytSetpoint` (validated: never NaN, never out
+   of range), the extpose at its rate, and the flags for notify-stop and emergency stop.
+
+Pure: no sockets, no threads, no wall clock; ``t`` [s] is the caller's clock (monotonic or
+simulated). Nothing raises out of :meth:`DronePipeline.tick`: an exception inside is counted, logged
+rate-limited, and the tick sends the level descent command of the mocap-lost failsafe instead.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from control import quaternion as quat
+from control.command_conversion import thrust_vector_to_attitude_command
+from control.params import CRAZYFLIE_2_0, CrazyflieParams
+from control.position_kf import PositionKf, PositionKfNoise
+from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
+from control.thrust_map import ThrustMap
+from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
+from drivers.rate_limited_log import RateLimitedLog
+from groundstation.config import Config, DroneConfig
+from groundstation.flight_state import FLYING, FlightState, FlightStateMachine, HealthSample, Transition
+from groundstation.mission import MissionTimeline, Reference, build_timeline, landing_reference
+from planning.agent_board import AgentBoard
+from planning.linear_mpc import MpcConfig
+from planning.mpc_model import discretise
+from planning.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
+from planning.obstacles import AgentState, Plane, geofence, self_radius
+from planning.reference_trajectories import Hover
+from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
+
+_log = logging.getLogger(__name__)
+GRAVITY = 9.81
+ESTIMATOR_READY_UPDATES = 20
+"""Mocap updates the KF needs before the drone counts as ready (0.2 s at 100 Hz)."""
+LANDED_HEIGHT_M = 0.06
+DESCENT_ACCEL_MPS2 = 0.8
+KF_ACCEL_PROCESS_STD = 2.0
+"""[m/s²]: the KF's model (5.2) predicts the acceleration from the *commanded* thrust and attitude,
+which in flight differs from the achieved one by up to ~1–2 m/s² (thrust-map error, motor lag, an
+unknown payload); at the filter's default 0.3 the 0.5 mm mocap then looks like outliers (measured:
+50 rejections in a row on every payload take-off and touchdown)."""
+KF_RESET_WINDOW_S = 5.0
+KF_MAX_RESETS = 3
+"""More re-initialisations than this within the window: the estimator is unhealthy (failsafe)."""
+
+
+@dataclass(frozen=True)
+class PoseSample:
+    """A mocap pose in the pipeline's clock: world frame, z up [m], q = [w, x, y, z] body → world."""
+
+    t: float
+    position: tuple[float, float, float]
+    quaternion: tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class TelemetrySample:
+    t: float
+    battery_v: float
+
+
+@dataclass(frozen=True)
+class TickOutput:
+    """What one tick sends and what the view and the summary want to know about it."""
+
+    t: float
+    state: FlightState
+    setpoint: RpytSetpoint | None
+    """None: send nothing this tick (disconnected, link lost, after notify-stop, emergency)."""
+    extpose: ExternalPose | None = None
+    notify_stop: bool = False
+    emergency_stop: bool = False
+    transitions: tuple[Transition, ...] = ()
+    reference: tuple[float, float, float] | None = None
+    estimate: tuple[float, float, float] | None = None
+    velocity: tuple[float, float, float] | None = None
+    thrust_n: float = 0.0
+    sliding: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    plan: ObstacleSolution | None = None
+    """The planner's solution when it ran on this tick."""
+    error: str = ""
+
+
+@dataclass
+class PipelineCounters:
+    ticks: int = 0
+    poses: int = 0
+    poses_rejected: int = 0
+    plans: int = 0
+    plan_fallbacks: int = 0
+    tick_errors: int = 0
+    estimator_resets: int = 0
+    setpoints: int = 0
+    extposes: int = 0
+    fallback_reasons: dict[str, int] = field(default_factory=dict)
+
+
+class DronePipeline:
+    """Estimator → MPC → position SMC → command conversion for one drone (module docstring)."""
+
+    def __init__(
+        self,
+        config: Config,
+        drone: DroneConfig,
+        index: int,
+        thrust_map: ThrustMap,
+        board: AgentBoard,
+        *,
+        params: CrazyflieParams = CRAZYFLIE_2_0,
+        planner_time_limit_s: float = 4e-3,
+    ) -> None:
+        self.config, self.drone, self.index = config, drone, index
+        self.name = drone.name
+        self.params = params
+        self.thrust_map = thrust_map
+        self.board = board
+        st, pl = config.station, config.planner
+        self.dt = 1.0 / st.control_rate_hz
+        self.ts = 1.0 / st.planner_rate_hz
+        self.plan_every = round(st.control_rate_hz / st.planner_rate_hz)
+        self.plan_offset = index % self.plan_every
+        self.extpose_every = round(st.control_rate_hz / st.extpose_rate_hz) if st.extpose_rate_hz > 0 else 0
+        self.response_lambda = np.asarray(pl.response_lambda, float)
+        initial = pl.initial_lambda or pl.response_lambda
+        self.mpc_config = MpcConfig(
+            sample_time_s=self.ts,
+            max_speed_mps=pl.max_speed_mps,
+            max_command_mps=pl.max_speed_mps,
+            time_limit_s=planner_time_limit_s,
+            input_reference="velocity",
+        )
+        self.obstacle_config = ObstacleMpcConfig()
+        self.mpc = ObstacleMpc(self.mpc_config, self.obstacle_config, initial)
+        self.lambda_ekf: TimeConstantEkf | None = None
+        self.kf = PositionKf(params.total_mass, PositionKfNoise(accel_process_std=KF_ACCEL_PROCESS_STD))
+        self.smc = PositionSmc(params, PositionSmcGains.cascade())
+        self.fsm = FlightStateMachine(drone.name, config.safety, config.mission.autostart)
+        self.timeline: MissionTimeline = build_timeline(drone, config.mission)
+        self.obstacles = config.obstacles
+        lo, hi = config.safety.geofence_lower, config.safety.geofence_upper
+        # walls and ceiling: the floor is where take-off starts and landing ends
+        self.planes: tuple[Plane, ...] = tuple(
+            p for p in geofence(lo, hi) if not (p.normal[2] > 0.5 and p.point[2] <= lo[2] + 1e-9)
+        )
+        self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
+        self.shaper_a, self.shaper_b = discretise(self.response_lambda, self.dt)
+        self.counters = PipelineCounters()
+        self._log = RateLimitedLog(_log, period_s=2.0, clock=lambda: self._t)
+        self._t = 0.0
+        self._tick_index = 0
+        # state of the loop
+        self.pose: PoseSample | None = None
+        self._pose_fresh = False
+        self.telemetry: TelemetrySample | None = None
+        self.link_up = False
+        self._kf_updates = 0
+        self._kf_resets: list[float] = []
+        self._last_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._command_u = np.zeros(3)
+        self._shaper = np.zeros(6)
+        self._last_cmd = (0.0, 0.0, params.total_mass * GRAVITY)  # roll, pitch [rad], thrust [N] for the KF
+        self._flight_t0: float | None = None  # when the take-off began
+        self._reference: Reference | None = None
+        self._reference_t0 = 0.0
+        self._fallback_since: float | None = None
+        self._descent_t0 = 0.0
+        self._notify_stopped = False
+        self._emergency_sent = False
+        self._last_plan: ObstacleSolution | None = None
+
+    # --------------------------------------------------------------------------------- inputs
+    def on_pose(self, pose: PoseSample) -> None:
+        """The newest mocap pose (checked: finite, a unit quaternion, inside 50 m)."""
+        p, q = pose.position, pose.quaternion
+        ok = (
+            len(p) == 3
+            and len(q) == 4
+            and all(math.isfinite(v) for v in (*p, *q, pose.t))
+            and max(abs(v) for v in p) < 50.0
+            and abs(math.fsum(v * v for v in q) - 1.0) < 0.05
+        )
+        if not ok:
+            self.counters.poses_rejected += 1
+            self._log.warn(
+                "bad_pose", f"{self.name}: pose rejected (not finite, not unit or not in a lab): {pose!r}"
+            )
+            return
+        if self.pose is not None and pose.t <= self.pose.t:
+            self.counters.poses_rejected += 1
+            return
+        self.pose = pose
+        self._pose_fresh = True
+        self.counters.poses += 1
+
+    def on_telemetry(self, sample: TelemetrySample) -> None:
+        if math.isfinite(sample.battery_v) and 0.0 < sample.battery_v < 6.0:
+            self.telemetry = sample
+
+    def set_link(self, up: bool) -> None:
+        self.link_up = bool(up)
+
+    def request(self, command: str) -> None:
+        self.fsm.request(command)
+
+    @property
+    def state(self) -> FlightState:
+        return self.fsm.state
+
+    # --------------------------------------------------------------------------------- the tick
+    def tick(self, t: float) -> TickOutput:
+        """One control tick at ``t`` [s]. Never raises (module docstring)."""
+        self._t = t
+        self.counters.ticks += 1
+        try:
+            out = self._tick(t)
+        except Exception as exc:  # the loop must survive anything; the drone gets the safe command
+            self.counters.tick_errors += 1
+            self._log.warn(
+                "tick_error",
+                f"{self.name}: tick failed, level descent command sent: {type(exc).__name__}: {exc}",
+                level=logging.ERROR,
+            )
+            out = TickOutput(t, self.fsm.state, self._safe_setpoint(), error=f"{type(exc).__name__}: {exc}")
+        self._tick_index += 1
+        if out.setpoint is not None:
+            self.counters.setpoints += 1
+        return out
+
+    def _tick(self, t: float) -> TickOutput:
+        est = self._estimate(t)
+        health = self._health(t, est)
+        transitions = tuple(self.fsm.step(health))
+        for tr in transitions:
+            self._on_transition(tr, est)
+        state = self.fsm.state
+        extpose = self._extpose()
+        if state is FlightState.EMERGENCY:
+            first = not self._emergency_sent
+            self._emergency_sent = True
+            return TickOutput(t, state, None, emergency_stop=first, transitions=transitions)
+        if state in (FlightState.DISCONNECTED, FlightState.LINK_LOST):
+            return TickOutput(t, state, None, transitions=transitions)
+        if state in (FlightState.CONNECTED, FlightState.READY, FlightState.LANDED):
+            notify = self.fsm.notify_stop_due(t)
+            if self.fsm.notify_sent and not notify:
+                return TickOutput(t, state, None, extpose, transitions=transitions)
+            # on the floor: the floor's reaction holds the weight, so the KF's model (5.2) is told
+            # "level, thrust = m g" (with 0 N it would predict a free fall into the floor)
+            self._last_cmd = (0.0, 0.0, self.params.total_mass * GRAVITY)
+            return TickOutput(
+                t,
+                state,
+                ZERO_SETPOINT,
+                extpose,
+                notify_stop=notify,
+                transitions=transitions,
+                estimate=est[0] if est else None,
+            )
+        if state is FlightState.DESCENT:
+            return TickOutput(
+                t,
+                state,
+                self._descent_setpoint(t),
+                extpose,
+                transitions=transitions,
+                estimate=est[0] if est else None,
+            )
+        return self._closed_loop(t, est, extpose, transitions)
+
+    # --------------------------------------------------------------------------------- estimation
+    def _estimate(self, t: float) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
+        kf = self.kf
+        if self.pose is not None and self._kf_updates == 0 and self._pose_fresh:
+            kf.initialize(t, self.pose.position)
+            self._kf_updates = 1
+            self._pose_fresh = False
+        elif self._kf_updates:
+            roll, pitch, thrust = self._last_cmd
+            kf.predict(t, roll, pitch, thrust)
+            if self._pose_fresh and self.pose is not None:
+                yaw = quat.to_euler_zyx(np.asarray(self.pose.quaternion))[2]
+                if kf.update(t, self.pose.position, yaw):
+                    self._kf_updates += 1
+                self._pose_fresh = False
+        if not self._kf_updates:
+            return None
+        s = kf.state()
+        if not s.healthy and self.pose is not None and t - self.pose.t <= self.config.safety.mocap_timeout_s:
+            # the KF refuses fresh, plausible mocap (a touchdown its free-flight model (5.2) cannot
+            # explain, a bump): restart it from the pose; only a filter that keeps failing is unhealthy
+            self._kf_resets = [r for r in self._kf_resets if t - r < KF_RESET_WINDOW_S] + [t]
+            self.counters.estimator_resets += 1
+            touchdown = self.pose.position[2] - self.drone.start[2] < 0.15
+            self._log.warn("kf_reset", f"{self.name}: position KF re-initialised from mocap ({s.reason})",
+                           level=logging.INFO if touchdown else logging.WARNING)
+            kf.initialize(t, self.pose.position, self._last_velocity)
+            s = kf.state()
+        if not s.healthy:
+            return None
+        self._last_velocity = s.velocity
+        return s.position, s.velocity
+
+    def _health(self, t: float, est) -> HealthSample:
+        mocap_age = t - self.pose.t if self.pose is not None else math.inf
+        kf_state = self.kf.state() if self._kf_updates else None
+        healthy = (
+            kf_state is not None
+            and kf_state.healthy
+            and len([r for r in self._kf_resets if t - r < KF_RESET_WINDOW_S]) <= KF_MAX_RESETS
+        )
+        height = (est[0][2] - self.drone.start[2]) if est else None
+        inside = True
+        if est:
+            p = np.asarray(est[0])
+            inside = bool(np.all(p >= self.fence_lo - 0.05) and np.all(p <= self.fence_hi + 0.05))
+        flight_t = t - self._flight_t0 if self._flight_t0 is not None else -1.0
+        takeoff_done = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
+        mission_done = self._flight_t0 is not None and flight_t >= self.timeline.end_s
+        landing_done = (
+            self.fsm.state is FlightState.LANDING
+            and est is not None
+            and est[0][2] - self.drone.start[2] < LANDED_HEIGHT_M
+            and self._reference is not None
+            # the drone touches down a little before the descent's reference does
+            and self._reference(t - self._reference_t0).position[2] - self.drone.start[2] < 0.1
+        )
+        fallback_s = t - self._fallback_since if self._fallback_since is not None else 0.0
+        return HealthSample(
+            t,
+            self.link_up,
+            mocap_age,
+            healthy and self._kf_updates >= ESTIMATOR_READY_UPDATES,
+            healthy or self._kf_updates == 0,
+            self.telemetry.battery_v if self.telemetry else None,
+            height,
+            inside,
+            fallback_s,
+            takeoff_done,
+            mission_done,
+            landing_done,
+        )
+
+    # --------------------------------------------------------------------------------- transitions
+    def _on_transition(self, tr: Transition, est) -> None:
+        self._log.warn(
+            f"state_{tr.new.value}",
+            f"{self.name}: {tr.old.value} → {tr.new.value}: {tr.reason}",
+            level=logging.WARNING if tr.failsafe else logging.INFO,
+        )
+        p = np.asarray(est[0]) if est else np.asarray(self.drone.start, float)
+        v = np.asarray(est[1]) if est else np.zeros(3)
+        if tr.new is FlightState.TAKEOFF:
+            self._flight_t0 = tr.t
+            self._reference, self._reference_t0 = self.timeline, tr.t
+            self._shaper = np.concatenate([p, np.zeros(3)])
+            self._command_u = np.zeros(3)
+            self.smc = PositionSmc(self.params, PositionSmcGains.cascade())
+            if self.config.planner.estimate_lambda:
+                self.lambda_ekf = TimeConstantEkf(
+                    p, self.mpc.lambda_c, TimeConstantEkfConfig(sample_time_s=self.ts, position_variance=1e-4)
+                )
+        elif tr.new is FlightState.HOLD:
+            target = np.clip(p, self.fence_lo + 0.1, self.fence_hi - 0.1)
+            self._reference, self._reference_t0 = Hover(tuple(target)), tr.t
+            if tr.old not in FLYING:  # back from link_lost: restart the loop from the estimate
+                self._shaper = np.concatenate([p, v])
+                self._command_u = np.zeros(3)
+        elif tr.new is FlightState.LANDING:
+            floor = self.drone.start[2]
+            speed = self.config.mission.landing_speed_mps
+            start = tuple(np.clip(p, self.fence_lo, self.fence_hi))
+            self._reference = landing_reference(start, floor, speed)  # type: ignore[arg-type]
+            self._reference_t0 = tr.t
+        elif tr.new is FlightState.DESCENT:
+            self._descent_t0 = tr.t
+
+    # --------------------------------------------------------------------------------- flying
+    def _closed_loop(self, t: float, est, extpose, transitions) -> TickOutput:
+        state = self.fsm.state
+        if est is None or self._reference is None:
+            return TickOutput(t, state, self._safe_setpoint(), extpose, transitions=transitions)
+        p, v = np.asarray(est[0]), np.asarray(est[1])
+        plan = None
+        if (self._tick_index - self.plan_offset) % self.plan_every == 0:
+            plan = self._plan(t, p, v)
+        # (6.1) reference model driven by u, integrated exactly over one control period
+        self._shaper = self.shaper_a @ self._shaper + self.shaper_b @ self._command_u
+        p_r, v_r = self._shaper[0:3], self._shaper[3:6]
+        a_r = self.response_lambda * (self._command_u - v_r)
+        ref = PositionReference(tuple(p_r), tuple(v_r), tuple(a_r), 0.0)
+        out = self.smc.update(t, tuple(p), tuple(v), ref)
+        yaw = quat.to_euler_zyx(np.asarray(self.pose.quaternion))[2] if self.pose is not None else 0.0
+        battery = self.telemetry.battery_v if self.telemetry else None
+        cmd = thrust_vector_to_attitude_command(
+            out.thrust_vector_n,
+            0.0,
+            yaw,
+            self.thrust_map,
+            battery_voltage=battery,
+            max_tilt_deg=self.config.safety.max_tilt_deg,
+        )
+        sp = RpytSetpoint(float(cmd.roll_deg), float(cmd.pitch_deg), float(cmd.yaw_rate_dps), int(cmd.thrust))
+        self._last_cmd = (math.radians(cmd.roll_deg), math.radians(cmd.pitch_deg), float(out.thrust_n))
+        ref_now = self._reference(t - self._reference_t0).position
+        return TickOutput(
+            t,
+            state,
+            sp,
+            extpose,
+            transitions=transitions,
+            reference=tuple(ref_now),
+            estimate=tuple(p),
+            velocity=tuple(v),
+            thrust_n=float(out.thrust_n),
+            sliding=tuple(float(x) for x in out.sliding),
+            plan=plan,
+        )
+
+    def _plan(self, t: float, p: np.ndarray, v: np.ndarray) -> ObstacleSolution:
+        c = self.mpc_config
+        cov = self.kf.state().covariance[0:3, 0:3]
+        r_d = self_radius(cov)
+        self.board.offer(AgentState(self.name, p, v, self._shared_covariance(), t), t)
+        if self.lambda_ekf is not None:
+            if self.counters.plans > 0:
+                self.lambda_ekf.predict(self._command_u)
+            self.lambda_ekf.update_position(p)
+            if lambda_changed_enough(self.mpc.lambda_c, self.lambda_ekf.lambda_c):
+                self.mpc.set_model(self.lambda_ekf.lambda_c)
+        window = np.empty((c.horizon + 1, 6))
+        assert self._reference is not None
+        for i in range(c.horizon + 1):
+            r = self._reference(t - self._reference_t0 + i * c.sample_time_s)
+            window[i, 0:3] = r.position
+            window[i, 3:6] = r.velocity
+        agents = self.board.predictions(
+            t,
+            self.name,
+            c.sample_time_s,
+            c.horizon,
+            r_d,
+            self.obstacle_config.safety_factor,
+            self.obstacle_config.cost_safety_factor,
+        )
+        sol = self.mpc.solve(
+            np.concatenate([p, v]),
+            self._command_u,
+            window,
+            ellipsoids=self.obstacles,
+            agents=agents,
+            planes=self.planes,
+            self_radius_m=r_d,
+        )
+        self.counters.plans += 1
+        if sol.fallback:
+            self.counters.plan_fallbacks += 1
+            key = sol.reason.split(" after ")[0][:80]
+            self.counters.fallback_reasons[key] = self.counters.fallback_reasons.get(key, 0) + 1
+            self._log.warn("plan_fallback", f"{self.name}: planner brakes to hover: {sol.reason}")
+            if self._fallback_since is None:
+                self._fallback_since = t
+        else:
+            self._fallback_since = None
+        self._command_u = np.asarray(sol.command, float)
+        self._last_plan = sol
+        return sol
+
+    def _shared_covariance(self) -> np.ndarray:
+        return self.kf.state().covariance[np.ix_([0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5])]
+
+    # --------------------------------------------------------------------------------- open loop
+    def _hover_command(self, factor: float) -> int:
+        battery = self.telemetry.battery_v if self.telemetry else None
+        thrust = factor * self.params.total_mass * GRAVITY
+        return int(min(max(self.thrust_map.command_for_thrust(thrust, battery), 0), 60000))
+
+    def _descent_setpoint(self, t: float) -> RpytSetpoint:
+        """Level attitude; thrust below hover for v_d / a_d seconds (accelerate down to v_d), then at
+        hover (the descent speed kept, drag slowing it slightly)."""
+        accel_time = self.config.safety.descent_speed_mps / DESCENT_ACCEL_MPS2
+        factor = 1.0 - DESCENT_ACCEL_MPS2 / GRAVITY if t - self._descent_t0 < accel_time else 0.99
+        self._last_cmd = (0.0, 0.0, factor * self.params.total_mass * GRAVITY)
+        return RpytSetpoint(0.0, 0.0, 0.0, self._hover_command(factor))
+
+    def _safe_setpoint(self) -> RpytSetpoint:
+        """The command sent when the tick cannot compute one: level, a slow descent's thrust."""
+        if self.fsm.state in FLYING:
+            return RpytSetpoint(0.0, 0.0, 0.0, self._hover_command(0.97))
+        return ZERO_SETPOINT
+
+    def _extpose(self) -> ExternalPose | None:
+        if not self.extpose_every or self.pose is None or self._tick_index % self.extpose_every:
+            return None
+        if self._t - self.pose.t > self.config.safety.mocap_timeout_s:
+            return None
+        try:
+            pose = ExternalPose(self.pose.position, self.pose.quaternion)
+        except ValueError:
+            return None
+        self.counters.extposes += 1
+        return pose
+
+
+def world_truth_pose(
+    t: float, position: Sequence[float], quaternion: Sequence[float], noise_m: float, rng: np.random.Generator
+) -> PoseSample:
+    """A simulated mocap pose: the truth plus white position noise [m] (the lockstep back end)."""
+    p = np.asarray(position, float) + (rng.normal(0.0, noise_m, 3) if noise_m > 0 else 0.0)
+    q = np.asarray(quaternion, float)
+    q = q / np.linalg.norm(q)
+    return PoseSample(t, (float(p[0]), float(p[1]), float(p[2])), tuple(float(x) for x in q))  # type: ignore[arg-type]

@@ -1,0 +1,323 @@
+"""``sim --fast``: the pipelines against the simulated back end in process, in lockstep virtual time.
+
+The simulated firmware of each drone receives the very CRTP datagrams cflib would send
+(drivers/crazyradio/command_packets.py) and the pipelines get mocap poses from the physics world
+(truth + white noise, at Motive's configured rate), so this mode runs the same pipeline code on the
+same bytes as the real-time simulation over sockets, without sockets or a wall clock: 1 ms physics
+steps, the firmware's 500 Hz loops inside them, a control tick every 10 ms.
+
+Faults a scenario can schedule (``[[sim.faults]]``): ``mocap_dropout`` (no poses), ``radio_silence``
+(nothing reaches the drone and no telemetry comes back; the station notices after
+``LINK_LOSS_DETECT_S``, as cflib's link-lost event does after 0.25–0.8 s, and sees the link again
+``LINK_BACK_S`` after the silence ends), ``packet_loss`` (each datagram to the drone lost with
+probability ``value``), ``battery_sag`` (the battery held at ``value`` V), ``wind`` (a constant force
+``vector`` [N, world]), and the commands ``emergency_stop`` and ``land`` at ``start_s``.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from control.disturbances import ConstantWrench
+from control.params import CRAZYFLIE_2_0_SIMULATED
+from drivers.crazyradio.command_packets import (
+    emergency_stop_packet,
+    extpose_packet,
+    notify_stop_packet,
+    setpoint_packet,
+)
+from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
+from drivers.crazyradio.sim_server import advance
+from drivers.crazyradio.sim_world import SimWorld, WorldConfig
+from groundstation.config import Config, FaultConfig
+from groundstation.drone_pipeline import DronePipeline, TelemetrySample, TickOutput, world_truth_pose
+from groundstation.flight_state import FLYING, FlightState, Transition
+from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
+from planning.agent_board import AgentBoard
+
+LINK_LOSS_DETECT_S = 0.5
+LINK_BACK_S = 0.2
+TELEMETRY_PERIOD_S = 0.1
+BOOT_S = 0.7
+"""Firmware time before the first tick: gyro calibration and pre-flight checks."""
+SIM_BATTERY_V = 3.8
+_THRUST_MAP_CACHE: dict[float, object] = {}
+
+
+def simulated_thrust_map(battery_v: float = SIM_BATTERY_V):
+    """The thrust map of the simulated vehicle, refitted from one simulated hover as a lab would
+    from a logged hover (groundstation/bench_control.py); computed once per process."""
+    from groundstation.bench_control import hover_calibrated_map
+
+    if battery_v not in _THRUST_MAP_CACHE:
+        _THRUST_MAP_CACHE[battery_v] = hover_calibrated_map(CRAZYFLIE_2_0_SIMULATED, True, battery_v)
+    return _THRUST_MAP_CACHE[battery_v]
+
+
+@dataclass(frozen=True)
+class StepView:
+    """What an observer (the Rerun view, a test) gets after every control tick."""
+
+    t: float
+    positions: np.ndarray
+    quaternions: np.ndarray
+    outputs: tuple[TickOutput, ...]
+    battery_v: tuple[float, ...]
+    link_up: tuple[bool, ...]
+
+
+class LockstepSimulation:
+    """The configured drones, one world, one agent board, one loop (module docstring)."""
+
+    def __init__(
+        self,
+        config: Config,
+        scenario: str = "",
+        *,
+        planner_time_limit_s: float = 1.0,
+        observer: Callable[[StepView], None] | None = None,
+    ) -> None:
+        self.config = config
+        self.scenario = scenario or config.name or "sim"
+        self.observer = observer
+        n = len(config.drones)
+        self.n = n
+        sim = config.sim
+        self.rng = np.random.default_rng(sim.seed)
+        vehicles = [
+            CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams)
+            if d.payload_grams
+            else CRAZYFLIE_2_0_SIMULATED
+            for d in config.drones
+        ]
+        wind = [
+            ConstantWrench(
+                drones=self._drone_indices(f),
+                start=BOOT_S + f.start_s,
+                stop=BOOT_S + f.start_s + f.duration_s,
+                force=f.vector,
+            )
+            for f in sim.faults
+            if f.kind == "wind"
+        ]
+        self.world = SimWorld(
+            vehicles,
+            WorldConfig(seed=sim.seed),
+            disturbances=wind,
+            initial_positions=[list(d.start) for d in config.drones],
+        )
+        self.firmwares = [
+            SimulatedCrazyflie(self.world, i, SimFirmwareConfig(battery_compensated=True)) for i in range(n)
+        ]
+        for fw in self.firmwares:
+            fw.set_battery_voltage_override(None)
+        self.board = AgentBoard()
+        tmap = simulated_thrust_map()
+        # the station's model of the vehicle is the nominal one: payloads are unknown to it
+        self.pipelines = [
+            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s)
+            for i, d in enumerate(config.drones)
+        ]
+        self.records = [DroneRecord(d.name) for d in config.drones]
+        self.clearance = ClearanceTracker(self.records, config.obstacles)
+        self.events: list[Transition] = []
+        self.interrupts = 0
+        self._handled_interrupts = 0
+        self._silence_since: list[float | None] = [None] * n
+        self._silence_end: list[float | None] = [None] * n
+        self._commands_done: set[int] = set()
+        self.t = 0.0
+
+    def _drone_indices(self, f: FaultConfig) -> tuple[int, ...]:
+        if f.drone is None:
+            return ()
+        return (next(i for i, d in enumerate(self.config.drones) if d.name == f.drone),)
+
+    def _active(self, kind: str, i: int, t: float) -> FaultConfig | None:
+        name = self.config.drones[i].name
+        for f in self.config.sim.faults:
+            if (
+                f.kind == kind
+                and (f.drone is None or f.drone == name)
+                and f.start_s <= t < f.start_s + f.duration_s
+            ):
+                return f
+        return None
+
+    # ----------------------------------------------------------------------------------- running
+    def run(
+        self, duration_s: float | None = None, progress: Callable[[float, float], None] | None = None
+    ) -> dict:
+        """Fly for ``duration_s`` of simulated time (default ``[sim] duration_s``), ending early once
+        every drone has landed (and sent notify-stop) or stopped; returns the summary dict."""
+        duration = self.config.sim.duration_s if duration_s is None else duration_s
+        dt = 1.0 / self.config.station.control_rate_hz
+        steps_per_tick = round(dt / self.world.dt)
+        advance(self.world, self.firmwares, round(BOOT_S / self.world.dt))
+        for p in self.pipelines:
+            p.set_link(True)
+        mocap_period = 1.0 / self.config.mocap.expected_rate_hz
+        next_pose = [0.0] * self.n
+        next_telemetry = 0.0
+        done_since: float | None = None
+        k = 0
+        total_ticks = round(duration / dt)
+        for k in range(total_ticks):
+            t = k * dt
+            self.t = t
+            self._apply_interrupts()
+            self._scheduled_commands(t)
+            positions, quats = self.world.poses()
+            for i, p in enumerate(self.pipelines):
+                self._battery_fault(i, t)
+                silent = self._update_link(i, t)
+                if t >= next_pose[i]:
+                    next_pose[i] += mocap_period * max(1, math.floor((t - next_pose[i]) / mocap_period) + 1)
+                    if self._active("mocap_dropout", i, t) is None:
+                        p.on_pose(
+                            world_truth_pose(
+                                t, positions[i], quats[i], self.config.sim.mocap_noise_m, self.rng
+                            )
+                        )
+                        self.records[i].poses += 1
+                if t >= next_telemetry and not silent:
+                    p.on_telemetry(TelemetrySample(t, self.firmwares[i].battery_voltage))
+            if t >= next_telemetry:
+                next_telemetry += TELEMETRY_PERIOD_S
+            outputs = []
+            for i, p in enumerate(self.pipelines):
+                t0 = time.perf_counter()
+                out = p.tick(t)
+                elapsed = time.perf_counter() - t0
+                rec = self.records[i]
+                rec.tick_s.append(elapsed)
+                if elapsed > dt:
+                    rec.deadline_misses += 1
+                self._deliver(i, t, out)
+                self.events.extend(out.transitions)
+                if out.state is FlightState.MISSION and out.reference is not None:
+                    rec.errors.append(float(np.linalg.norm(positions[i] - np.asarray(out.reference))))
+                outputs.append(out)
+            airborne = [
+                positions[i][2] > self.config.drones[i].start[2] + 0.05 or self.pipelines[i].state in FLYING
+                for i in range(self.n)
+            ]
+            self.clearance.update(positions, airborne)
+            if self.observer is not None:
+                self.observer(
+                    StepView(
+                        t,
+                        positions.copy(),
+                        quats.copy(),
+                        tuple(outputs),
+                        tuple(fw.battery_voltage for fw in self.firmwares),
+                        tuple(p.link_up for p in self.pipelines),
+                    )
+                )
+            if progress is not None and k % 100 == 0:
+                progress(t, duration)
+            advance(self.world, self.firmwares, steps_per_tick)
+            if self._all_done():
+                done_since = t if done_since is None else done_since
+                if t - done_since > 0.5:
+                    break
+            else:
+                done_since = None
+        flown = (k + 1) * dt
+        for i, p in enumerate(self.pipelines):
+            rec = self.records[i]
+            rec.final_state = p.state.value
+            rec.failsafes = list(p.fsm.failsafes)
+            rec.time_in_state = dict(p.fsm.time_in_state)
+            rec.planner_fallbacks = p.counters.plan_fallbacks
+        return build_summary(
+            self.scenario, "lockstep", flown, self.records, self.clearance.collisions, self.events
+        )
+
+    def _all_done(self) -> bool:
+        for p in self.pipelines:
+            s = p.state
+            if s is FlightState.EMERGENCY:
+                continue
+            if s is FlightState.LANDED and p.fsm.notify_sent:
+                continue
+            return False
+        return True
+
+    # ----------------------------------------------------------------------------------- faults
+    def _update_link(self, i: int, t: float) -> bool:
+        """Radio silence now? Also moves the station's view of the link (detection delays)."""
+        silent = self._active("radio_silence", i, t) is not None
+        p = self.pipelines[i]
+        if silent:
+            self._silence_end[i] = None
+            if self._silence_since[i] is None:
+                self._silence_since[i] = t
+            if p.link_up and t - self._silence_since[i] >= LINK_LOSS_DETECT_S:
+                p.set_link(False)
+        else:
+            if self._silence_since[i] is not None:
+                self._silence_since[i] = None
+                self._silence_end[i] = t
+            end = self._silence_end[i]
+            if not p.link_up and end is not None and t - end >= LINK_BACK_S:
+                p.set_link(True)
+                self._silence_end[i] = None
+        return silent
+
+    def _battery_fault(self, i: int, t: float) -> None:
+        f = self._active("battery_sag", i, t)
+        fw = self.firmwares[i]
+        want = f.value if f is not None else None
+        if getattr(fw, "_voltage_override", None) != want:
+            fw.set_battery_voltage_override(want)
+
+    def _scheduled_commands(self, t: float) -> None:
+        for j, f in enumerate(self.config.sim.faults):
+            if f.kind in ("emergency_stop", "land") and j not in self._commands_done and t >= f.start_s:
+                self._commands_done.add(j)
+                for i, p in enumerate(self.pipelines):
+                    if f.drone is None or f.drone == self.config.drones[i].name:
+                        p.request(f.kind)
+
+    def interrupt(self) -> None:
+        """Ctrl-C: the first lands every flying drone, the second lands at once, the third cuts motors."""
+        self.interrupts += 1
+
+    def _apply_interrupts(self) -> None:
+        while self._handled_interrupts < self.interrupts:
+            self._handled_interrupts += 1
+            command = {1: "land", 2: "land_now"}.get(self._handled_interrupts, "emergency_stop")
+            for p in self.pipelines:
+                p.request(command)
+
+    def _deliver(self, i: int, t: float, out: TickOutput) -> None:
+        if self._active("radio_silence", i, t) is not None:
+            if out.setpoint is not None:
+                self.records[i].setpoints_lost += 1
+            return
+        loss = self._active("packet_loss", i, t)
+        fw = self.firmwares[i]
+
+        def send(packet: bytes, count: bool = False) -> None:
+            if loss is not None and self.rng.random() < loss.value:
+                if count:
+                    self.records[i].setpoints_lost += 1
+                return
+            if count:
+                self.records[i].setpoints_sent += 1
+            fw.handle(packet)
+
+        if out.setpoint is not None:
+            send(setpoint_packet(out.setpoint), count=True)
+        if out.extpose is not None:
+            send(extpose_packet(out.extpose))
+        if out.notify_stop:
+            send(notify_stop_packet())
+        if out.emergency_stop:
+            fw.handle(emergency_stop_packet())  # sent until acknowledged in the lab; here once, reliably

@@ -1,0 +1,224 @@
+"""What a run leaves behind for a person and for a script: the per-drone summary table and its JSON.
+
+JSON (``--summary-json PATH``), documented in the README::
+
+    {"scenario": str, "mode": "lockstep" | "realtime", "duration_s": float, "collisions": int,
+     "drones": {NAME: {"rmse_m", "max_error_m", "min_clearance_obstacle_m", "min_clearance_drone_m",
+                       "final_state", "failsafes": [..], "time_in_state_s": {state: s},
+                       "tick_p50_ms", "tick_p99_ms", "tick_max_ms", "deadline_misses",
+                       "mocap_rate_hz", "radio_loss", "planner_fallbacks", "setpoints"}},
+     "events": [{"t", "drone", "from", "to", "reason", "failsafe"}]}
+
+Tracking error is |position − reference| over the mission phase [m] (the simulated truth in
+simulation, the mocap pose on hardware). Clearance to an obstacle is the distance from the
+drone's centre to the ellipsoid's surface less the drone's half size l; to another drone, the
+centre distance less 2 l. A collision is a contact event: a clearance going negative (counted once
+per contact, per pair).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from groundstation.flight_state import Transition
+from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, Ellipsoid
+
+
+def ellipsoid_surface_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
+    """Euclidean distance [m] from each point to the surface of ``e`` (negative inside, approximated
+    by −(1 − ρ)·r_min there). Outside: the closest point y_i = a_i² p_i / (a_i² + t) in the obstacle
+    frame with t ≥ 0 solving Σ (a_i p_i / (a_i² + t))² = 1, found by bisection."""
+    p = (np.atleast_2d(np.asarray(points, float)) - e.centre) @ e.rotation
+    a2 = np.asarray(e.half_axes) ** 2
+    rho2 = np.sum(p * p / a2, axis=1)
+    out = np.empty(len(p))
+    inside = rho2 <= 1.0
+    out[inside] = -(1.0 - np.sqrt(rho2[inside])) * float(np.min(e.half_axes))
+    po = p[~inside]
+    if po.size:
+        lo = np.zeros(len(po))
+        hi = np.full(len(po), np.max(np.linalg.norm(po, axis=1)) * np.sqrt(a2.max()) + a2.max())
+        for _ in range(60):
+            mid = 0.5 * (lo + hi)
+            f = np.sum(a2 * po**2 / (a2 + mid[:, None]) ** 2, axis=1) - 1.0
+            lo = np.where(f > 0, mid, lo)
+            hi = np.where(f > 0, hi, mid)
+        y = a2 * po / (a2 + hi[:, None])
+        out[~inside] = np.linalg.norm(po - y, axis=1)
+    return out
+
+
+@dataclass
+class DroneRecord:
+    """Accumulated per tick by the runner."""
+
+    name: str
+    errors: list[float] = field(default_factory=list)
+    tick_s: list[float] = field(default_factory=list)
+    min_clearance_obstacle: float = math.inf
+    min_clearance_drone: float = math.inf
+    deadline_misses: int = 0
+    poses: int = 0
+    setpoints_sent: int = 0
+    setpoints_lost: int = 0
+    final_state: str = ""
+    failsafes: list[str] = field(default_factory=list)
+    time_in_state: dict[str, float] = field(default_factory=dict)
+    planner_fallbacks: int = 0
+    contacts_obstacle: int = 0
+    _touching: set = field(default_factory=set)
+
+    def summary(self, duration_s: float) -> dict:
+        e = np.asarray(self.errors)
+        t = np.asarray(self.tick_s) * 1e3
+        sent = self.setpoints_sent + self.setpoints_lost
+        return {
+            "rmse_m": round(float(np.sqrt(np.mean(e**2))), 4) if e.size else None,
+            "max_error_m": round(float(e.max()), 4) if e.size else None,
+            "min_clearance_obstacle_m": _finite(self.min_clearance_obstacle),
+            "min_clearance_drone_m": _finite(self.min_clearance_drone),
+            "final_state": self.final_state,
+            "failsafes": list(self.failsafes),
+            "time_in_state_s": {k: round(v, 2) for k, v in self.time_in_state.items()},
+            "tick_p50_ms": round(float(np.median(t)), 3) if t.size else None,
+            "tick_p99_ms": round(float(np.percentile(t, 99)), 3) if t.size else None,
+            "tick_max_ms": round(float(t.max()), 3) if t.size else None,
+            "deadline_misses": self.deadline_misses,
+            "mocap_rate_hz": round(self.poses / duration_s, 1) if duration_s > 0 else 0.0,
+            "radio_loss": round(self.setpoints_lost / sent, 4) if sent else 0.0,
+            "planner_fallbacks": self.planner_fallbacks,
+            "setpoints": self.setpoints_sent,
+        }
+
+
+def _finite(x: float) -> float | None:
+    return round(float(x), 4) if math.isfinite(x) else None
+
+
+class ClearanceTracker:
+    """Minimum clearances and contact events from the drones' positions each tick."""
+
+    def __init__(
+        self,
+        records: Sequence[DroneRecord],
+        obstacles: Sequence[Ellipsoid],
+        half_size_m: float = CRAZYFLIE_HALF_SIZE_M,
+    ) -> None:
+        self.records = list(records)
+        self.obstacles = tuple(obstacles)
+        self.l = half_size_m
+        self.collisions = 0
+        self._pairs_touching: set[tuple[int, int]] = set()
+
+    def update(self, positions: np.ndarray, airborne: Sequence[bool]) -> None:
+        n = len(self.records)
+        for i, rec in enumerate(self.records):
+            if not airborne[i]:
+                continue
+            for j, e in enumerate(self.obstacles):
+                c = float(ellipsoid_surface_distance(e, positions[i : i + 1])[0]) - self.l
+                rec.min_clearance_obstacle = min(rec.min_clearance_obstacle, c)
+                key = ("o", j)
+                if c < 0 and key not in rec._touching:
+                    rec._touching.add(key)
+                    rec.contacts_obstacle += 1
+                    self.collisions += 1
+                elif c >= 0:
+                    rec._touching.discard(key)
+        for i in range(n):
+            for j in range(i + 1, n):
+                if not (airborne[i] or airborne[j]):
+                    continue
+                c = float(np.linalg.norm(positions[i] - positions[j])) - 2 * self.l
+                self.records[i].min_clearance_drone = min(self.records[i].min_clearance_drone, c)
+                self.records[j].min_clearance_drone = min(self.records[j].min_clearance_drone, c)
+                if c < 0 and (i, j) not in self._pairs_touching:
+                    self._pairs_touching.add((i, j))
+                    self.collisions += 1
+                elif c >= 0:
+                    self._pairs_touching.discard((i, j))
+
+
+def build_summary(
+    scenario: str,
+    mode: str,
+    duration_s: float,
+    records: Sequence[DroneRecord],
+    collisions: int,
+    events: Sequence[Transition],
+) -> dict:
+    return {
+        "scenario": scenario,
+        "mode": mode,
+        "duration_s": round(duration_s, 3),
+        "collisions": collisions,
+        "drones": {r.name: r.summary(duration_s) for r in records},
+        "events": [
+            {
+                "t": round(e.t, 3),
+                "drone": e.drone,
+                "from": e.old.value,
+                "to": e.new.value,
+                "reason": e.reason,
+                "failsafe": e.failsafe,
+            }
+            for e in events
+        ],
+    }
+
+
+def format_table(summary: dict) -> str:
+    """The summary as the table printed at the end of a run."""
+    cols = [
+        ("drone", 8),
+        ("final", 10),
+        ("RMSE m", 8),
+        ("max err m", 9),
+        ("clr obst m", 10),
+        ("clr drone m", 11),
+        ("tick p50/p99 ms", 15),
+        ("misses", 6),
+        ("mocap Hz", 8),
+        ("radio loss", 10),
+        ("failsafes", 0),
+    ]
+    head = "  ".join(f"{c:<{w}}" if w else c for c, w in cols)
+    lines = [
+        f"{summary['scenario']} ({summary['mode']}, {summary['duration_s']:.1f} s, "
+        f"collisions {summary['collisions']})",
+        head,
+        "-" * len(head),
+    ]
+
+    def num(x, fmt="{:.3f}"):
+        return "—" if x is None else fmt.format(x)
+
+    for name, d in summary["drones"].items():
+        row = [
+            name,
+            d["final_state"],
+            num(d["rmse_m"]),
+            num(d["max_error_m"]),
+            num(d["min_clearance_obstacle_m"]),
+            num(d["min_clearance_drone_m"]),
+            f"{num(d['tick_p50_ms'], '{:.2f}')}/{num(d['tick_p99_ms'], '{:.2f}')}",
+            str(d["deadline_misses"]),
+            num(d["mocap_rate_hz"], "{:.0f}"),
+            num(d["radio_loss"], "{:.1%}"),
+            ", ".join(d["failsafes"]) or "none",
+        ]
+        lines.append("  ".join(f"{v:<{w}}" if w else v for v, (_, w) in zip(row, cols, strict=True)))
+    return "\n".join(lines)
+
+
+def write_summary(summary: dict, path: str | Path) -> None:
+    p = Path(path)
+    if p.parent and not p.parent.exists():
+        p.parent.mkdir(parents=True, exist_ok=True)
+    p.write_text(json.dumps(summary, indent=2))

@@ -1,0 +1,165 @@
+"""``groundstation sim``: fly a simulated scenario through the full pipeline and print the summary.
+
+``--fast`` runs the lockstep back end in process (groundstation/lockstep_sim.py): the same
+pipeline, the same CRTP bytes to the simulated firmware, virtual time. The real-time mode over
+loopback sockets (cflib ``udp://`` and NatNet datagrams) is not built yet and says so.
+
+Scenarios are TOML files in ``configs/scenarios/`` (``hover``, ``helix``, ``obstacle``, ``swap4``,
+``robustness``) or any path; ``--config`` takes a full configuration instead (default
+``configs/sim.toml``). ``--drones N`` copies the first drone N times on a grid inside the geofence,
+each flying its trajectory shifted by its start offset.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import signal
+import sys
+import time
+from pathlib import Path
+
+from groundstation.config import Config, ConfigError, DroneConfig, load_config
+from groundstation.run_summary import format_table, write_summary
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+CONFIG_DIR = REPO_ROOT / "configs"
+SCENARIO_DIR = CONFIG_DIR / "scenarios"
+
+
+def scenario_names() -> list[str]:
+    return sorted(p.stem for p in SCENARIO_DIR.glob("*.toml")) if SCENARIO_DIR.is_dir() else []
+
+
+def resolve_config(config: str | None, scenario: str | None) -> tuple[Config, str]:
+    """The configuration to fly and the scenario's name; ConfigError with a clear message."""
+    if config and scenario:
+        raise ConfigError("give --config or --scenario, not both (a scenario file is a full configuration)")
+    if scenario:
+        path = Path(scenario)
+        if not path.suffix and not path.exists():
+            path = SCENARIO_DIR / f"{scenario}.toml"
+            if not path.exists():
+                raise ConfigError(
+                    f"no scenario named {scenario!r}; shipped: {', '.join(scenario_names()) or 'none'} "
+                    "(or give a TOML file)"
+                )
+        return load_config(path), path.stem
+    path = Path(config) if config else CONFIG_DIR / "sim.toml"
+    return load_config(path), path.stem
+
+
+def with_drone_count(cfg: Config, n: int) -> Config:
+    """``n`` copies of the first drone on a grid 0.8 m apart, centred in the geofence."""
+    if n < 1 or n > 20:
+        raise ConfigError(f"--drones must be within 1..20, got {n}")
+    first = cfg.drones[0]
+    cols = math.ceil(math.sqrt(n))
+    spacing = 0.8
+    lo, hi = cfg.safety.geofence_lower, cfg.safety.geofence_upper
+    cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
+    rows = math.ceil(n / cols)
+    drones = []
+    for k in range(n):
+        r, c = divmod(k, cols)
+        start = (cx + (c - (cols - 1) / 2) * spacing, cy + (r - (rows - 1) / 2) * spacing, first.start[2])
+        dx, dy = start[0] - first.start[0], start[1] - first.start[1]
+        traj = first.trajectory
+        shift = dataclasses.replace(
+            traj,
+            centre=(traj.centre[0] + dx, traj.centre[1] + dy, traj.centre[2]),
+            position=None
+            if traj.position is None
+            else (traj.position[0] + dx, traj.position[1] + dy, traj.position[2]),
+            points=tuple((p[0] + dx, p[1] + dy, p[2]) for p in traj.points),
+        )
+        uri = f"udp://127.0.0.1:{19850 + k}" if first.uri.startswith("udp://") else f"{first.uri}-{k}"
+        drones.append(
+            DroneConfig(f"cf{k + 1}", uri, f"cf{k + 1}", start, first.estimator, shift, first.payload_grams)
+        )
+    from groundstation.config import _cross_checks
+
+    out = dataclasses.replace(cfg, drones=tuple(drones))
+    _cross_checks(out)
+    return out
+
+
+def run_sim(
+    config: str | None = None,
+    scenario: str | None = None,
+    drones: int | None = None,
+    duration: float | None = None,
+    fast: bool = False,
+    rrd: str | None = None,
+    summary_json: str | None = None,
+    seed: int | None = None,
+    no_rerun: bool = False,
+) -> int:
+    try:
+        cfg, name = resolve_config(config, scenario)
+        if drones is not None:
+            cfg = with_drone_count(cfg, drones)
+        if seed is not None:
+            cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, seed=seed))
+    except ConfigError as exc:
+        print(f"groundstation sim: {exc}", file=sys.stderr)
+        return 2
+    if not fast:
+        print(
+            "groundstation sim: the real-time mode over loopback sockets (cflib udp:// and NatNet) is "
+            "not built yet; run with --fast for the lockstep simulation (same pipeline, same CRTP "
+            "bytes, virtual time). Nothing was flown.",
+            file=sys.stderr,
+        )
+        return 2
+    from groundstation.lockstep_sim import LockstepSimulation
+
+    view = None
+    out = cfg.outputs
+    rrd_path = rrd or (out.rrd_path if out.rerun == "save" else None)
+    if not no_rerun and (rrd or out.rerun != "none"):
+        from groundstation.rerun_view import RunView
+
+        view = RunView(cfg, "save" if rrd else out.rerun, rrd_path, out.rerun_url)
+    duration_s = duration if duration is not None else cfg.sim.duration_s
+    print(
+        f"groundstation sim --fast: scenario {name!r}, {len(cfg.drones)} drone(s), up to {duration_s:.0f} s "
+        f"of simulated time (Ctrl-C lands every drone; again lands at once; a third cuts the motors)",
+        file=sys.stderr,
+    )
+    sim = LockstepSimulation(cfg, name, observer=view.observe if view else None)
+    started = time.perf_counter()
+    tty = sys.stderr.isatty()
+
+    def progress(t: float, total: float) -> None:
+        if tty:
+            done = min(t / total, 1.0)
+            bar = "#" * int(30 * done)
+            states = " ".join(f"{p.name}:{p.state.value}" for p in sim.pipelines[:6])
+            print(f"\r  [{bar:<30}] {t:6.1f}/{total:.0f} s  {states}   ", end="", file=sys.stderr, flush=True)
+
+    def on_sigint(signum, frame) -> None:
+        sim.interrupt()
+        what = {1: "landing every drone", 2: "landing at once"}.get(sim.interrupts, "cutting the motors")
+        print(f"\n  Ctrl-C ({sim.interrupts}): {what}", file=sys.stderr)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        summary = sim.run(duration_s, progress)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if view is not None:
+            view.close()
+    if tty:
+        print(file=sys.stderr)
+    wall = time.perf_counter() - started
+    print(format_table(summary))
+    flown = summary["duration_s"]
+    print(f"\n{flown:.1f} s simulated in {wall:.1f} s ({flown / wall:.1f}x real time)")
+    if view is not None and rrd_path:
+        print(f"Rerun recording: {rrd_path} (open it with: rerun {rrd_path})")
+    target = summary_json or out.summary_json
+    if target:
+        write_summary(summary, target)
+        print(f"summary JSON: {target}")
+    return 0
