@@ -49,6 +49,19 @@ class ConfigError(ValueError):
 
 
 # ------------------------------------------------------------------------------- readers
+def _finite_number(v: Any) -> bool:
+    """A TOML int or float usable as a float (TOML integers are unbounded: 10**400 is not)."""
+    if isinstance(v, bool) or not isinstance(v, int | float):
+        return False
+    if isinstance(v, int):
+        return abs(v) < 1e300
+    return math.isfinite(v)
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 60 else text[:57] + "..."
+
 class _Table:
     """One TOML table being read: hands out typed values and remembers which keys were used."""
 
@@ -81,8 +94,8 @@ class _Table:
         low_open: bool = False,
     ) -> float:
         v = self.raw(key, default)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise self.fail(key, f"expected a finite number, got {v!r}")
+        if not _finite_number(v):
+            raise self.fail(key, f"expected a finite number, got {_short(v)}")
         v = float(v)
         if v < low or v > high or (low_open and v == low):
             bound = f"> {low}" if low_open else f">= {low}"
@@ -307,6 +320,8 @@ def load_config(path: str | Path) -> Config:
         text = p.read_text(encoding="utf-8")
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read the configuration: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{p}: not UTF-8 text (byte {exc.start}): save the file as UTF-8") from None
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -547,8 +562,8 @@ def _cross_checks(cfg: Config) -> None:
         seen_names[d.name] = i
         if d.rigid_body in seen_bodies:
             raise ConfigError(
-                f"{src}: drones[{i}].rigid_body: {d.rigid_body!r} is already mapped to drone "
-                f"{seen_bodies[d.rigid_body]!r} (one rigid body per drone)"
+                f"{src}: drones[{i}].rigid_body: drone {d.name!r} uses {d.rigid_body!r}, already "
+                f"mapped to drone {seen_bodies[d.rigid_body]!r} (one rigid body per drone)"
             )
         seen_bodies[d.rigid_body] = d.name
         if not d.uri.startswith("sim://"):
@@ -560,6 +575,11 @@ def _cross_checks(cfg: Config) -> None:
             raise ConfigError(
                 f"{src}: drones[{i}].start: {list(d.start)} is not inside the geofence "
                 f"(x, y within {margin} m of [{lo[0]}, {hi[0]}] × [{lo[1]}, {hi[1]}])"
+            )
+        if not lo[2] - 0.05 <= d.start[2] <= lo[2] + 1.0:
+            raise ConfigError(
+                f"{src}: drones[{i}].start: z = {d.start[2]} m; a drone starts on the floor or a "
+                f"platform at most 1 m above it (geofence floor z = {lo[2]} m)"
             )
         height = d.start[2] + cfg.mission.takeoff_height_m
         if height > hi[2] - margin:

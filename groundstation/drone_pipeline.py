@@ -60,6 +60,8 @@ KF_ACCEL_PROCESS_STD = 2.0
 which in flight differs from the achieved one by up to ~1–2 m/s² (thrust-map error, motor lag, an
 unknown payload); at the filter's default 0.3 the 0.5 mm mocap then looks like outliers (measured:
 50 rejections in a row on every payload take-off and touchdown)."""
+MISSION_ARRIVAL_M = 0.15
+MISSION_OVERRUN_S = 15.0
 KF_RESET_WINDOW_S = 5.0
 KF_MAX_RESETS = 3
 """More re-initialisations than this within the window: the estimator is unhealthy (failsafe)."""
@@ -336,7 +338,13 @@ class DronePipeline:
             inside = bool(np.all(p >= self.fence_lo - 0.05) and np.all(p <= self.fence_hi + 0.05))
         flight_t = t - self._flight_t0 if self._flight_t0 is not None else -1.0
         takeoff_done = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
-        mission_done = self._flight_t0 is not None and flight_t >= self.timeline.end_s
+        mission_done = False
+        if self._flight_t0 is not None and flight_t >= self.timeline.end_s:
+            # done when the drone is at the trajectory's last point (an avoidance detour delays it),
+            # or when it has overrun the timeline by MISSION_OVERRUN_S
+            last = np.asarray(self.timeline(self.timeline.end_s).position)
+            near = est is not None and float(np.linalg.norm(np.asarray(est[0]) - last)) < MISSION_ARRIVAL_M
+            mission_done = near or flight_t >= self.timeline.end_s + MISSION_OVERRUN_S
         landing_done = (
             self.fsm.state is FlightState.LANDING
             and est is not None

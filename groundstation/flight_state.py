@@ -190,7 +190,10 @@ class FlightStateMachine:
         return f"battery {h.battery_v} V below {self.safety.ready_battery_v} V"
 
     def _track_battery(self, h: HealthSample) -> None:
-        if h.battery_v is not None and h.battery_v < self.safety.low_battery_v:
+        # a missing reading (telemetry gap) neither starts nor resets the low-battery timer
+        if h.battery_v is None:
+            return
+        if h.battery_v < self.safety.low_battery_v:
             if self._low_battery_since is None:
                 self._low_battery_since = h.t
         else:
@@ -202,7 +205,9 @@ class FlightStateMachine:
             if s is not FlightState.EMERGENCY:
                 self._go(h, FlightState.EMERGENCY, "emergency stop requested", out, "emergency_stop")
         elif cmd == "takeoff":
-            if s is FlightState.READY:
+            # readiness is re-checked on this very sample: a request queued while ready must not
+            # launch a drone whose estimator or battery just stopped being ready
+            if s is FlightState.READY and self._ready(h):
                 self._go(h, FlightState.TAKEOFF, "take-off requested", out)
         elif cmd in ("land", "land_now"):
             if s in (FlightState.TAKEOFF, FlightState.MISSION, FlightState.HOLD):
@@ -215,13 +220,16 @@ class FlightStateMachine:
         sf = self.safety
         if s is FlightState.LINK_LOST:
             if h.link_up:
-                airborne = (
-                    h.height_m is not None and h.height_m > 0.15 and h.mocap_age_s <= sf.mocap_timeout_s
-                )
-                if airborne:
+                on_floor = h.height_m is not None and h.height_m <= 0.15
+                if on_floor:
+                    self._go(h, FlightState.LANDED, "radio link back, on the floor", out, "link_back")
+                elif h.mocap_age_s <= sf.mocap_timeout_s:
                     self._hold(h, "radio link back, airborne", out, "link_back")
                 else:
-                    self._go(h, FlightState.LANDED, "radio link back, on the floor", out, "link_back")
+                    # airborne, or not known to be on the floor, and blind: never "landed" (zero
+                    # thrust) on a guess; the level descent ends on the floor either way
+                    msg = "radio link back, mocap stale: level attitude, controlled descent"
+                    self._descent(h, msg, out, "link_back")
             return
         if not h.link_up:
             self._go(

@@ -1,0 +1,417 @@
+"""The TOML configuration (groundstation/config.py): shipped files load, bad files are refused with
+a message naming the file and the key, and an almost-empty file gets the documented defaults."""
+
+from __future__ import annotations
+
+import math
+import re
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.config import (
+    Config,
+    ConfigError,
+    MissionConfig,
+    MocapConfig,
+    OutputsConfig,
+    PlannerConfig,
+    SafetyConfig,
+    SimConfig,
+    StationConfig,
+    TrajectoryConfig,
+    load_config,
+    parse_config,
+)
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = sorted([ROOT / "configs" / "sim.toml", ROOT / "configs" / "lab.example.toml",
+                  *(ROOT / "configs" / "scenarios").glob("*.toml")])
+
+ONE_DRONE = '[[drones]]\nname = "cf1"\nuri = "udp://127.0.0.1:19850"\n'
+
+
+def write(tmp_path: Path, text: str, name: str = "bad.toml") -> Path:
+    path = tmp_path / name
+    path.write_text(text, encoding="utf-8")
+    return path
+
+
+def refused(tmp_path: Path, text: str, *needles: str) -> str:
+    """Load ``text`` from a file; it must raise ConfigError naming the file and every needle."""
+    path = write(tmp_path, text)
+    with pytest.raises(ConfigError) as info:
+        load_config(path)
+    message = str(info.value)
+    assert str(path) in message, message
+    for needle in needles:
+        assert needle in message, f"{needle!r} not in {message!r}"
+    return message
+
+
+def drone(name: str, start: tuple[float, float, float] = (0.0, 0.0, 0.0), **extra: str) -> str:
+    lines = [
+        "[[drones]]",
+        f'name = "{name}"',
+        'uri = "sim://"',
+        f"start = [{start[0]}, {start[1]}, {start[2]}]",
+    ]
+    lines += [f"{k} = {v}" for k, v in extra.items()]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------------ shipped files
+def test_the_shipped_file_list_is_not_empty():
+    names = {p.name for p in SHIPPED}
+    assert {"sim.toml", "obstacle.toml", "swap4.toml", "hover.toml"} <= names
+
+
+@pytest.mark.parametrize("path", SHIPPED, ids=lambda p: p.relative_to(ROOT).as_posix())
+def test_every_shipped_config_loads(path: Path):
+    cfg = load_config(path)
+    assert isinstance(cfg, Config)
+    assert cfg.source == str(path)
+    assert cfg.name == path.stem
+    assert len(cfg.drones) >= 1
+    lo, hi = cfg.safety.geofence_lower, cfg.safety.geofence_upper
+    for d in cfg.drones:
+        assert cfg.drone(d.name) is d
+        assert all(lo[k] <= d.start[k] <= hi[k] for k in range(3))
+
+
+def test_obstacle_scenario():
+    cfg = load_config(ROOT / "configs" / "scenarios" / "obstacle.toml")
+    assert [d.name for d in cfg.drones] == ["cf1"]
+    assert len(cfg.obstacles) == 1
+    np.testing.assert_allclose(cfg.obstacles[0].centre, [2.0, 2.0, 2.0])
+    np.testing.assert_allclose(cfg.obstacles[0].half_axes, [0.368, 0.368, 0.46])
+    assert cfg.planner.estimate_lambda is True
+    assert cfg.planner.response_lambda == (0.5, 0.5, 0.5)
+    assert cfg.planner.initial_lambda == (1.0, 1.0, 1.0)
+    assert cfg.drones[0].trajectory.kind == "hover"
+    assert cfg.drones[0].trajectory.position == (3.0, 3.0, 3.0)
+    assert cfg.safety.geofence_upper == (3.6, 3.6, 3.7)
+    assert cfg.mission.transfer_speed_mps == 0.8
+
+
+def test_swap4_scenario():
+    cfg = load_config(ROOT / "configs" / "scenarios" / "swap4.toml")
+    assert [d.name for d in cfg.drones] == ["cf1", "cf2", "cf3", "cf4"]
+    assert [d.uri for d in cfg.drones] == [f"udp://127.0.0.1:{p}" for p in range(19850, 19854)]
+    # rigid bodies default to the drone's name
+    assert [d.rigid_body for d in cfg.drones] == ["cf1", "cf2", "cf3", "cf4"]
+    assert len(cfg.obstacles) == 1
+    np.testing.assert_allclose(cfg.obstacles[0].centre, [0.0, 0.0, 1.0])
+    # each drone flies to the start of the one opposite it
+    for d in cfg.drones:
+        target = d.trajectory.position
+        assert target is not None
+        np.testing.assert_allclose(target[:2], [-d.start[0], -d.start[1]])
+
+
+def test_robustness_scenario_has_its_payload_and_battery_sag():
+    cfg = load_config(ROOT / "configs" / "scenarios" / "robustness.toml")
+    assert cfg.drones[0].payload_grams == 6.0
+    (fault,) = cfg.sim.faults
+    assert fault.kind == "battery_sag"
+    assert fault.start_s == 12.0 and fault.value == 3.1
+    assert fault.duration_s == math.inf and fault.drone is None
+    assert fault.value < cfg.safety.low_battery_v  # the point of the scenario: it must land
+
+
+def test_sim_toml_documents_the_defaults():
+    """configs/sim.toml says its values are the defaults: it must agree with an almost-empty file."""
+    annotated = load_config(ROOT / "configs" / "sim.toml")
+    bare = parse_config({"drones": [{"name": "cf1", "uri": "sim://"}]})
+    for section in ("station", "mocap", "safety", "mission", "planner", "outputs", "sim"):
+        assert getattr(annotated, section) == getattr(bare, section), section
+
+
+# ------------------------------------------------------------------------------ defaults
+def test_an_almost_empty_config_gets_the_documented_defaults(tmp_path: Path):
+    cfg = load_config(write(tmp_path, ONE_DRONE, "tiny.toml"))
+    assert cfg.name == "tiny"
+    assert cfg.station.control_rate_hz == 100.0
+    assert cfg.station.planner_rate_hz == 10.0
+    assert cfg.station.extpose_rate_hz == 50.0
+    assert cfg.safety.geofence_lower == (-2.0, -2.0, 0.0)
+    assert cfg.safety.geofence_upper == (2.0, 2.0, 2.5)
+    assert cfg.safety.mocap_timeout_s == 0.25
+    assert cfg.safety.low_battery_v == 3.2 and cfg.safety.ready_battery_v == 3.6
+    assert cfg.safety.landed_zero_thrust_s == 2.5
+    assert cfg.mission.takeoff_height_m == 1.0
+    assert cfg.mission.autostart is True
+    assert cfg.planner.response_lambda == (1.0, 1.0, 1.0)
+    assert cfg.planner.initial_lambda is None
+    assert cfg.planner.estimate_lambda is False
+    assert cfg.mocap.up_axis == "z" and cfg.mocap.command_port == 1510 and cfg.mocap.version is None
+    assert cfg.outputs.rerun == "save" and cfg.outputs.summary_json is None
+    assert cfg.sim.faults == () and cfg.sim.seed == 1
+    assert cfg.obstacles == ()
+    (d,) = cfg.drones
+    assert d.name == "cf1" and d.uri == "udp://127.0.0.1:19850"
+    assert d.rigid_body == "cf1"
+    assert d.start == (0.0, 0.0, 0.0)
+    assert d.estimator == "kf"
+    assert d.payload_grams == 0.0
+    assert d.trajectory == TrajectoryConfig()
+    assert d.trajectory.kind == "hover" and d.trajectory.position is None
+
+
+def test_parser_defaults_equal_the_dataclass_defaults():
+    """The parser repeats every default: it must not drift from the dataclasses'."""
+    cfg = parse_config({"drones": [{"name": "cf1", "uri": "sim://"}]})
+    assert cfg.station == StationConfig()
+    assert cfg.mocap == MocapConfig()
+    assert cfg.safety == SafetyConfig()
+    assert cfg.mission == MissionConfig()
+    assert cfg.planner == PlannerConfig()
+    assert cfg.outputs == OutputsConfig()
+    assert cfg.sim == SimConfig()
+
+
+def test_values_given_override_the_defaults(tmp_path: Path):
+    text = (
+        "[station]\ncontrol_rate_hz = 200\nplanner_rate_hz = 20\n"
+        "[mission]\nautostart = false\ntakeoff_height_m = 0.5\n"
+        + ONE_DRONE
+        + 'rigid_body = 7\ntrajectory = { kind = "waypoints", points = [[0, 0, 1], [1, 0, 1]] }\n'
+    )
+    cfg = load_config(write(tmp_path, text, "ok.toml"))
+    assert cfg.station.control_rate_hz == 200.0 and cfg.station.planner_rate_hz == 20.0
+    assert cfg.mission.autostart is False and cfg.mission.takeoff_height_m == 0.5
+    assert cfg.drones[0].rigid_body == 7
+    assert cfg.drones[0].trajectory.points == ((0.0, 0.0, 1.0), (1.0, 0.0, 1.0))
+
+
+# ------------------------------------------------------------------------------ refused inputs
+def test_unknown_top_level_key(tmp_path: Path):
+    message = refused(tmp_path, ONE_DRONE + "[statoin]\ncontrol_rate_hz = 100\n", "unknown key", "statoin")
+    assert "station." not in message
+
+
+def test_unknown_nested_key_is_named_with_its_path(tmp_path: Path):
+    refused(tmp_path, ONE_DRONE + "colour = 1\n", "unknown key", "drones[0].colour")
+
+
+def test_unknown_keys_in_a_section_and_a_trajectory(tmp_path: Path):
+    refused(tmp_path, "[safety]\nmocap_timeout = 0.3\n" + ONE_DRONE, "safety.mocap_timeout")
+    refused(
+        tmp_path,
+        ONE_DRONE + 'trajectory = { kind = "helix", radius = 0.2 }\n',
+        "drones[0].trajectory.radius",
+    )
+
+
+def test_wrong_type(tmp_path: Path):
+    refused(
+        tmp_path,
+        '[station]\ncontrol_rate_hz = "fast"\n' + ONE_DRONE,
+        "station.control_rate_hz",
+        "expected a finite number",
+        "'fast'",
+    )
+
+
+def test_a_boolean_is_not_a_number(tmp_path: Path):
+    refused(tmp_path, "[safety]\nhold_s = true\n" + ONE_DRONE, "safety.hold_s", "expected a finite number")
+
+
+def test_out_of_range(tmp_path: Path):
+    refused(tmp_path, "[safety]\nmocap_timeout_s = -1\n" + ONE_DRONE, "safety.mocap_timeout_s", "-1")
+
+
+def test_planner_rate_must_divide_the_control_rate(tmp_path: Path):
+    refused(
+        tmp_path,
+        "[station]\ncontrol_rate_hz = 100\nplanner_rate_hz = 30\n" + ONE_DRONE,
+        "station.planner_rate_hz",
+        "must divide the control rate",
+    )
+
+
+def test_planner_rate_above_the_control_rate_is_refused(tmp_path: Path):
+    refused(
+        tmp_path,
+        "[station]\ncontrol_rate_hz = 20\nplanner_rate_hz = 40\n" + ONE_DRONE,
+        "station.planner_rate_hz",
+    )
+
+
+def test_two_drones_on_one_rigid_body(tmp_path: Path):
+    text = drone("alpha", rigid_body='"body"') + drone("bravo", (1.0, 0.0, 0.0), rigid_body='"body"')
+    refused(tmp_path, text, "drones[1].rigid_body", "'body'", "'alpha'")
+
+
+def test_a_drone_named_like_another_drones_rigid_body(tmp_path: Path):
+    # the first drone's rigid body defaults to its name
+    text = drone("cf2") + drone("cf9", (1.0, 0.0, 0.0), rigid_body='"cf2"')
+    refused(tmp_path, text, "drones[1].rigid_body", "'cf2'")
+
+
+def test_duplicate_drone_names(tmp_path: Path):
+    text = drone("cf1") + drone("cf1", (1.0, 0.0, 0.0))
+    refused(tmp_path, text, "drones[1].name", "'cf1'", "drones[0]")
+
+
+def test_two_drones_on_one_radio_uri(tmp_path: Path):
+    text = (
+        '[[drones]]\nname = "a"\nuri = "radio://0/80/2M/E7E7E7E701"\n'
+        '[[drones]]\nname = "b"\nuri = "radio://0/80/2M/E7E7E7E701"\nstart = [1, 0, 0]\n'
+    )
+    refused(tmp_path, text, "drones[1].uri", "'a'")
+
+
+@pytest.mark.parametrize("uri", ["http://127.0.0.1", "E7E7E7E701", ""])
+def test_bad_uri(tmp_path: Path, uri: str):
+    refused(tmp_path, f'[[drones]]\nname = "cf1"\nuri = "{uri}"\n', "drones[0].uri", "expected a cflib URI")
+
+
+@pytest.mark.parametrize("name", ["", "cf 1", "cf.1"])
+def test_bad_drone_name(tmp_path: Path, name: str):
+    refused(tmp_path, f'[[drones]]\nname = "{name}"\nuri = "sim://"\n', "drones[0].name")
+
+
+def test_missing_uri(tmp_path: Path):
+    refused(tmp_path, '[[drones]]\nname = "cf1"\n', "drones[0].uri", "is required")
+
+
+@pytest.mark.parametrize("start", [(2.5, 0.0, 0.0), (0.0, -1.9, 0.0)])
+def test_start_outside_the_geofence(tmp_path: Path, start: tuple[float, float, float]):
+    refused(tmp_path, drone("cf1", start), "drones[0].start", "not inside the geofence")
+
+
+def test_takeoff_height_above_the_ceiling(tmp_path: Path):
+    message = refused(
+        tmp_path,
+        "[mission]\ntakeoff_height_m = 2.4\n" + drone("cf1"),
+        "mission.takeoff_height_m",
+        "'cf1'",
+        "ceiling",
+    )
+    assert "2.40 m" in message
+
+
+def test_takeoff_height_counts_from_the_start(tmp_path: Path):
+    # 1 m take-off from a 0.9 m platform would reach 1.9 m, above a 2 m ceiling less its 0.15 m margin
+    low_ceiling = "[safety]\ngeofence_upper = [2.0, 2.0, 2.0]\n"
+    refused(tmp_path, low_ceiling + drone("cf1", (0.0, 0.0, 0.9)), "mission.takeoff_height_m", "1.90 m")
+
+
+def test_a_start_below_the_floor_or_high_above_it_is_refused(tmp_path: Path):
+    refused(tmp_path, drone("cf1", (0.0, 0.0, -1.0)), "drones[0].start", "z = -1.0 m")
+    refused(tmp_path, drone("cf1", (0.0, 0.0, 1.5)), "drones[0].start", "z = 1.5 m")
+
+
+def test_more_drones_than_the_floor_holds(tmp_path: Path):
+    # 0.6 m x 0.6 m = 0.36 m² has no room for five 0.3 m x 0.3 m footprints (0.45 m²)
+    fence = "[safety]\ngeofence_lower = [-0.3, -0.3, 0.0]\ngeofence_upper = [0.3, 0.3, 2.5]\n"
+    five = fence + "".join(drone(f"d{i}") for i in range(5))
+    refused(tmp_path, five, "5 drones", "floor", "0.3 m × 0.3 m")
+
+
+def test_two_drones_starting_too_close(tmp_path: Path):
+    text = drone("cf1", (0.0, 0.0, 0.0)) + drone("cf2", (0.1, 0.0, 0.0))
+    refused(tmp_path, text, "'cf1'", "'cf2'", "0.10 m apart")
+
+
+def test_two_drones_0_3_m_apart_are_accepted(tmp_path: Path):
+    cfg = load_config(write(tmp_path, drone("cf1") + drone("cf2", (0.0, 0.3, 0.0)), "ok.toml"))
+    assert [d.name for d in cfg.drones] == ["cf1", "cf2"]
+
+
+def test_a_fault_naming_an_unknown_drone(tmp_path: Path):
+    text = ONE_DRONE + '[[sim.faults]]\nkind = "mocap_dropout"\nstart_s = 1.0\ndrone = "cf9"\n'
+    refused(tmp_path, text, "sim.faults[0].drone", "'cf9'", "cf1")
+
+
+def test_an_unknown_fault_kind(tmp_path: Path):
+    refused(tmp_path, ONE_DRONE + '[[sim.faults]]\nkind = "lightning"\n', "sim.faults[0].kind", "'lightning'")
+
+
+@pytest.mark.parametrize("value", ["0.0", "1.0", "1.5"])
+def test_packet_loss_must_be_a_ratio_in_the_open_interval(tmp_path: Path, value: str):
+    text = ONE_DRONE + f'[[sim.faults]]\nkind = "packet_loss"\nstart_s = 1.0\nvalue = {value}\n'
+    refused(tmp_path, text, "sim.faults[0].value", "packet_loss")
+
+
+def test_packet_loss_inside_the_interval_is_accepted(tmp_path: Path):
+    text = ONE_DRONE + '[[sim.faults]]\nkind = "packet_loss"\nstart_s = 1.0\nduration_s = 2.0\nvalue = 0.3\n'
+    (fault,) = load_config(write(tmp_path, text, "ok.toml")).sim.faults
+    assert (fault.kind, fault.start_s, fault.duration_s, fault.value) == ("packet_loss", 1.0, 2.0, 0.3)
+
+
+def test_invalid_toml_syntax(tmp_path: Path):
+    refused(tmp_path, ONE_DRONE + "[station\ncontrol_rate_hz = 100\n", "not valid TOML")
+
+
+def test_a_missing_file_names_the_path(tmp_path: Path):
+    path = tmp_path / "nowhere" / "missing.toml"
+    with pytest.raises(ConfigError, match=re.escape(str(path))) as info:
+        load_config(path)
+    assert "cannot read" in str(info.value)
+
+
+def test_no_drones_at_all(tmp_path: Path):
+    refused(tmp_path, "[station]\ncontrol_rate_hz = 100\n", "no drones", "[[drones]]")
+
+
+def test_an_empty_file_has_no_drones(tmp_path: Path):
+    refused(tmp_path, "", "no drones")
+
+
+@pytest.mark.parametrize(
+    "upper",
+    ["[2.0, 2.0, 0.0]", "[-2.0, 2.0, 2.5]", "[2.0, -1.7, 2.5]"],
+    ids=["z-equal", "x-equal", "y-too-small"],
+)
+def test_geofence_upper_must_exceed_lower(tmp_path: Path, upper: str):
+    text = f"[safety]\ngeofence_lower = [-2.0, -2.0, 0.0]\ngeofence_upper = {upper}\n" + ONE_DRONE
+    refused(tmp_path, text, "safety.geofence_upper", "geofence_lower")
+
+
+def test_geofence_corner_must_be_three_numbers(tmp_path: Path):
+    refused(tmp_path, "[safety]\ngeofence_lower = [0, 0]\n" + ONE_DRONE, "safety.geofence_lower", "three")
+
+
+def test_ready_battery_below_the_landing_threshold(tmp_path: Path):
+    text = "[safety]\nlow_battery_v = 3.5\nready_battery_v = 3.4\n" + ONE_DRONE
+    refused(tmp_path, text, "safety.ready_battery_v", "low_battery_v")
+
+
+def test_a_non_positive_obstacle_axis(tmp_path: Path):
+    text = ONE_DRONE + "[[obstacles]]\ncentre = [1, 1, 1]\nhalf_axes = [0.3, 0.0, 0.3]\n"
+    refused(tmp_path, text, "obstacles[0].half_axes")
+
+
+def test_waypoints_need_points(tmp_path: Path):
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "waypoints" }\n', "drones[0].trajectory.points")
+
+
+def test_a_bad_waypoint_is_named_by_its_index(tmp_path: Path):
+    text = ONE_DRONE + 'trajectory = { kind = "waypoints", points = [[0, 0, 1], [1, 1]] }\n'
+    refused(tmp_path, text, "drones[0].trajectory.points[1]")
+
+
+def test_a_section_that_is_not_a_table(tmp_path: Path):
+    refused(tmp_path, "station = 5\n" + ONE_DRONE, "station", "expected a table")
+
+
+def test_parse_config_names_its_source():
+    with pytest.raises(ConfigError, match=r"^lab\.toml: station\.control_rate_hz"):
+        data = {"station": {"control_rate_hz": 5}, "drones": [{"name": "a", "uri": "sim://"}]}
+        parse_config(data, "lab.toml")
+
+
+# ------------------------------------------------------------------------------ found in review (fixed)
+def test_a_file_that_is_not_utf8_is_a_config_error(tmp_path: Path):
+    path = tmp_path / "latin1.toml"
+    path.write_bytes(ONE_DRONE.encode() + "# höhe\n".encode("latin-1"))
+    with pytest.raises(ConfigError, match=re.escape(str(path))):
+        load_config(path)
+
+
+def test_an_integer_too_large_for_a_float_is_a_config_error(tmp_path: Path):
+    text = "[station]\ncontrol_rate_hz = " + "9" * 400 + "\n" + ONE_DRONE
+    refused(tmp_path, text, "station.control_rate_hz")

@@ -1,0 +1,206 @@
+"""End-to-end flights through the whole pipeline in the lockstep back end (`sim --fast`).
+
+Each flight runs the real pipeline (position KF, obstacle MPC on OSQP, position SMC, command
+conversion) against the simulated firmware, which receives the very CRTP bytes cflib would send,
+and the physics world; each asserts on the run summary and on the Rerun recording read back with
+``rerun.chunk.RrdReader``. The same flights over loopback sockets (real-time mode) are not built yet.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from rerun.chunk import RrdReader
+
+from drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_TILT_COMMAND_DEG
+from groundstation.config import parse_config
+from groundstation.lockstep_sim import LockstepSimulation
+from groundstation.rerun_view import RunView
+
+
+def _config(drones, *, faults=(), obstacles=(), duration=30.0, mission=None, safety=None, planner=None):
+    data = {"drones": list(drones), "sim": {"duration_s": duration, "seed": 3, "faults": list(faults)},
+            "mission": {"takeoff_height_m": 0.8, "hover_before_s": 0.5, **(mission or {})},
+            "obstacles": list(obstacles)}
+    if safety:
+        data["safety"] = safety
+    if planner:
+        data["planner"] = planner
+    return parse_config(data, "<test>", name="test")
+
+
+def _drone(name="cf1", start=(0.0, 0.0, 0.0), **trajectory):
+    traj = {"kind": "hover", "duration_s": 3.0, **trajectory}
+    return {"name": name, "uri": f"sim://{name}", "start": list(start), "trajectory": traj}
+
+
+class _Watch:
+    """Observer: the setpoints sent and the firmwares' states over the run."""
+
+    def __init__(self, sim: LockstepSimulation, view: RunView | None) -> None:
+        self.sim, self.view = sim, view
+        self.setpoints: list[tuple[float, str, tuple]] = []
+        self.samples: list[tuple[float, np.ndarray, tuple[str, ...], tuple[str, ...]]] = []
+
+    def __call__(self, step) -> None:
+        for o, p in zip(step.outputs, self.sim.pipelines, strict=True):
+            if o.setpoint is not None:
+                s = o.setpoint
+                self.setpoints.append((step.t, p.name, (s.roll_deg, s.pitch_deg, s.yaw_rate_dps, s.thrust)))
+        self.samples.append((step.t, step.positions.copy(), tuple(o.state.value for o in step.outputs),
+                             tuple(fw.supervisor.state.name for fw in self.sim.firmwares)))
+        if self.view is not None:
+            self.view.observe(step)
+
+
+def _fly(cfg, tmp_path):
+    view = RunView(cfg, "save", tmp_path / "run.rrd")
+    sim = LockstepSimulation(cfg, "test")
+    watch = _Watch(sim, view)
+    sim.observer = watch
+    try:
+        summary = sim.run()
+    finally:
+        view.close()
+    return summary, sim, watch, tmp_path / "run.rrd"
+
+
+def _log_texts(path) -> list[str]:
+    texts: list[str] = []
+    for chunk in RrdReader(str(path)).stream().filter(content="/log").to_chunks():
+        batch = chunk.to_record_batch()
+        for row in batch.column("TextLog:text").to_pylist():
+            texts.extend(row)
+    return texts
+
+
+def _series(path, entity: str) -> np.ndarray:
+    """(t [s], value) rows of a Scalars entity from the recording."""
+    rows = []
+    for chunk in RrdReader(str(path)).stream().filter(content=entity).to_chunks():
+        b = chunk.to_record_batch()
+        times = b.column("sim_time").to_pylist()
+        values = b.column("Scalars:scalars").to_pylist()
+        rows.extend((t.total_seconds() if hasattr(t, "total_seconds") else t / 1e9, v[0])
+                    for t, v in zip(times, values, strict=True))
+    return np.asarray(sorted(rows))
+
+
+def _assert_setpoints_valid(watch: _Watch) -> None:
+    for _, _, (roll, pitch, yaw_rate, thrust) in watch.setpoints:
+        assert all(math.isfinite(v) for v in (roll, pitch, yaw_rate))
+        assert abs(roll) <= MAX_TILT_COMMAND_DEG and abs(pitch) <= MAX_TILT_COMMAND_DEG
+        assert isinstance(thrust, int) and 0 <= thrust <= MAX_THRUST_COMMAND
+
+
+def test_one_drone_takeoff_helix_land(tmp_path):
+    cfg = _config([_drone(kind="helix", centre=[0.0, 0.0, 0.8], radius_m=0.2, frequency_hz=0.2,
+                          climb_mps=0.0, duration_s=6.0)])
+    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["final_state"] == "landed" and d["failsafes"] == []
+    assert summary["collisions"] == 0
+    assert d["rmse_m"] < 0.12 and d["max_error_m"] < 0.2
+    assert d["time_in_state_s"]["mission"] > 6.0
+    assert sim.firmwares[0].supervisor.state.name != "CRASHED"
+    # it flew: the helix's height, then back on the floor
+    heights = np.array([s[1][0][2] for s in watch.samples])
+    assert heights.max() > 0.7 and heights[-1] < 0.05
+    _assert_setpoints_valid(watch)
+    texts = _log_texts(rrd)
+    assert any("ready → takeoff" in x for x in texts) and any("landing → landed" in x for x in texts)
+    err = _series(rrd, "/cf1/plots/error")
+    assert len(err) > 100 and np.sqrt(np.mean(err[:, 1] ** 2)) < 0.25
+
+
+def test_three_drones_cross_an_obstacle_without_collision(tmp_path):
+    # three drones on a circle fly to the opposite side through the ellipsoid at the centre
+    r = 1.2
+    drones = []
+    for k in range(3):
+        a = 2 * math.pi * k / 3
+        start = (r * math.cos(a), r * math.sin(a), 0.0)
+        goal = [-r * math.cos(a), -r * math.sin(a), 0.8]
+        drones.append(_drone(f"cf{k + 1}", start, position=goal, duration_s=2.0))
+    cfg = _config(drones, obstacles=[{"centre": [0.0, 0.0, 0.8], "half_axes": [0.3, 0.3, 0.4]}],
+                  mission={"transfer_speed_mps": 0.6}, duration=40.0)
+    summary, _, watch, rrd = _fly(cfg, tmp_path)
+    assert summary["collisions"] == 0
+    for name in ("cf1", "cf2", "cf3"):
+        d = summary["drones"][name]
+        assert d["final_state"] == "landed", (name, d)
+        assert d["min_clearance_obstacle_m"] > 0.0 and d["min_clearance_drone_m"] > 0.0
+    # each reached the far side
+    final = watch.samples[-1][1]
+    for k in range(3):
+        a = 2 * math.pi * k / 3
+        assert np.linalg.norm(final[k][:2] - np.array([-r * math.cos(a), -r * math.sin(a)])) < 0.15
+    _assert_setpoints_valid(watch)
+    texts = _log_texts(rrd)
+    assert sum("landing → landed" in x for x in texts) == 3
+
+
+def test_emergency_stop_cuts_the_motors_and_nothing_is_sent_after(tmp_path):
+    cfg = _config([_drone(duration_s=8.0)], faults=[{"kind": "emergency_stop", "start_s": 5.0}], duration=8.0)
+    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["final_state"] == "emergency" and d["failsafes"] == ["emergency_stop"]
+    assert sim.firmwares[0].supervisor.locked
+    assert np.all(np.asarray(sim.world.motor_duty) == 0.0)
+    assert max(t for t, _, _ in watch.setpoints) < 5.0 + 0.011     # not one setpoint after the stop
+    assert any("emergency stop requested" in x for x in _log_texts(rrd))
+
+
+def test_mocap_dropout_descends_level_then_holds_and_lands(tmp_path):
+    # the mission starts at about 3 s (take-off 0.8 m, 0.5 s hover); mocap disappears for 1.2 s
+    dropout = {"kind": "mocap_dropout", "start_s": 5.0, "duration_s": 1.2}
+    cfg = _config([_drone(duration_s=6.0)], faults=[dropout])
+    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][:2] == ["mocap_lost", "mocap_back"]
+    assert d["final_state"] == "landed"
+    descent = [t for t, _, states, _ in watch.samples if states[0] == "descent"]
+    # lost 0.25 s after the last pose, back with the first pose after the dropout
+    assert 5.2 <= descent[0] <= 5.3 and 6.15 <= descent[-1] <= 6.21
+    # level while descending: every setpoint of the descent has zero roll and pitch
+    in_descent = [sp for t, _, sp in watch.setpoints if descent[0] <= t <= descent[-1]]
+    assert in_descent and all(sp[0] == 0.0 and sp[1] == 0.0 for sp in in_descent)
+    z = {round(t, 2): pos[0][2] for t, pos, _, _ in watch.samples}
+    assert z[round(descent[-1], 2)] < z[round(descent[0], 2)] - 0.03      # it went down
+    assert z[round(descent[-1], 2)] > 0.3                                  # but did not fall
+    assert sim.firmwares[0].supervisor.state.name != "CRASHED"
+    texts = _log_texts(rrd)
+    assert any("mocap lost" in x for x in texts) and any("mocap back" in x for x in texts)
+
+
+def test_radio_silence_leaves_the_drone_to_the_firmware_watchdog(tmp_path):
+    silence = {"kind": "radio_silence", "start_s": 5.0, "duration_s": 3.0}
+    cfg = _config([_drone(duration_s=6.0)], faults=[silence], duration=20.0)
+    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][:2] == ["link_lost", "link_back"]
+    assert d["final_state"] == "landed"
+    # the station sent setpoints into the silence until it noticed (0.5 s at 100 Hz), then stopped
+    assert 45 <= sim.records[0].setpoints_lost <= 55 and d["radio_loss"] > 0.0
+    level_out = [t for t, _, _, fw in watch.samples if fw[0] == "WARNING_LEVEL_OUT"]
+    locked = [t for t, _, _, fw in watch.samples if fw[0] == "LOCKED"]
+    # the firmware's watchdog: level after 0.5 s of silence, motors locked after 2 s (shared/reference)
+    assert level_out and 5.4 <= level_out[0] <= 5.8
+    assert locked and 6.9 <= locked[0] <= 7.3
+    assert sim.firmwares[0].supervisor.locked
+    assert any("radio link lost" in x for x in _log_texts(rrd))
+
+
+def test_low_battery_lands(tmp_path):
+    cfg = _config([_drone(duration_s=20.0)], faults=[{"kind": "battery_sag", "start_s": 6.0, "value": 3.1}])
+    summary, _, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"] == ["battery_low"]
+    assert d["final_state"] == "landed"
+    landing = next(t for t, _, states, _ in watch.samples if states[0] == "landing")
+    assert 6.9 <= landing <= 7.3      # 1 s below 3.2 V (low_battery_s), telemetry at 10 Hz
+    battery = _series(rrd, "/cf1/health/battery_v")
+    assert battery[-1, 1] == pytest.approx(3.1, abs=0.01)
+    assert any("battery low" in x for x in _log_texts(rrd))
