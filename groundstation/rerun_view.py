@@ -14,6 +14,7 @@ Outputs: ``save`` (a ``.rrd`` file, the headless default), ``spawn`` (a local vi
 from __future__ import annotations
 
 import logging
+import math
 import queue
 import threading
 from collections.abc import Sequence
@@ -30,8 +31,11 @@ from planning.obstacles import CRAZYFLIE_HALF_SIZE_M
 
 _log = logging.getLogger(__name__)
 LOG_EVERY_TICKS = 2
-"""Log every second control tick (50 Hz): smooth to scrub, a tenth of the file of 100 Hz logging
-with every series."""
+"""Time series at every second control tick (50 Hz), sent in batches of columns."""
+SPATIAL_EVERY_TICKS = 10
+"""The 3-D scene (poses, trails, references) at 10 Hz: enough to scrub through a flight."""
+FLUSH_ROWS = 2000
+"""Send the batched time series every this many rows (about 1 s of a 1-drone run)."""
 _COLOURS = [
     (31, 119, 180),
     (255, 127, 14),
@@ -89,6 +93,8 @@ class RunView:
             raise ValueError(f"rerun output must be save, spawn, connect or serve, got {output!r}")
         self.dropped = 0
         self.logged = 0
+        self._columns: dict[str, tuple[list, list]] = {}
+        self._pending_rows = 0
         self._queue: queue.Queue = queue.Queue(maxsize=queue_size)
         self._static()
         self._thread = threading.Thread(target=self._run, name="rerun-view", daemon=True)
@@ -187,66 +193,104 @@ class RunView:
             try:
                 if isinstance(item, tuple) and item[0] == "loop":
                     _, t, ms = item
-                    self.rec.set_time("sim_time", duration=t)
                     for n, v in zip(self.names, ms, strict=False):
-                        self.rec.log(f"/loop/{n}", rr.Scalars([v]))
-                    continue
-                self._log_frame(item, trails)
-                self.logged += 1
+                        self._scalar(f"/loop/{n}", t, v)
+                else:
+                    self._log_frame(item, trails)
+                    self.logged += 1
+                if self._pending_rows >= FLUSH_ROWS:
+                    self._flush_scalars()
             except Exception as exc:  # the view must never take the run down
                 _log.warning("rerun view: %s: %s", type(exc).__name__, exc)
+        try:
+            self._flush_scalars()
+        except Exception as exc:
+            _log.warning("rerun view: %s: %s", type(exc).__name__, exc)
+
+    # time series go out as columns, one call per entity per batch: the per-call cost of
+    # ``log`` (about 20 µs of Python each) for ~30 series × 50 Hz × N drones would otherwise hold
+    # the interpreter lock for a good part of every control period
+    def _scalar(self, entity: str, t: float, value: float) -> None:
+        column = self._columns.get(entity)
+        if column is None:
+            column = self._columns[entity] = ([], [])
+        column[0].append(t)
+        column[1].append(value)
+        self._pending_rows += 1
+
+    def _flush_scalars(self) -> None:
+        for entity, (times, values) in self._columns.items():
+            if times:
+                self.rec.send_columns(
+                    entity,
+                    indexes=[rr.TimeColumn("sim_time", duration=np.asarray(times))],
+                    columns=rr.Scalars.columns(scalars=np.asarray(values, dtype=float)),
+                )
+                times.clear()
+                values.clear()
+        self._pending_rows = 0
 
     def _log_frame(self, f: _Frame, trails: dict[str, list]) -> None:
         rec = self.rec
-        rec.set_time("sim_time", duration=f.t)
+        k = round(f.t * self.config.station.control_rate_hz)
+        spatial = k % SPATIAL_EVERY_TICKS == 0
+        if spatial:
+            rec.set_time("sim_time", duration=f.t)
         for i, n in enumerate(self.names):
             state, ref, _est, vel, thrust, sp, sliding, plan, battery, link, transitions = f.rows[i]
             p, q = f.positions[i], f.quaternions[i]
             colour = _COLOURS[i % len(_COLOURS)]
-            rec.log(
-                f"/world/{n}",
-                rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])),
-            )
-            rec.log(
-                f"/world/{n}/body",
-                rr.Points3D(
-                    [[0.0, 0.0, 0.0]], radii=CRAZYFLIE_HALF_SIZE_M, colors=[colour], labels=[f"{n} {state}"]
-                ),
-            )
-            rec.log(
-                f"/world/{n}/axes",
-                rr.Arrows3D(vectors=np.eye(3) * 0.1, colors=[(255, 0, 0), (0, 255, 0), (0, 0, 255)]),
-            )
-            trail = trails[n]
-            trail.append(p.copy())
-            if len(trail) > 500:
-                del trail[: len(trail) - 500]
-            if len(trail) > 1:
+            if spatial:
                 rec.log(
-                    f"/world/trails/{n}", rr.LineStrips3D([np.asarray(trail)], colors=[colour], radii=0.003)
+                    f"/world/{n}",
+                    rr.Transform3D(translation=p, quaternion=rr.Quaternion(xyzw=[q[1], q[2], q[3], q[0]])),
                 )
-            if ref is not None:
-                rec.log(f"/world/references/{n}", rr.Points3D([ref], radii=0.012, colors=[(160, 160, 160)]))
-            if plan is not None:
-                rec.log(f"/world/plans/{n}", rr.LineStrips3D([plan], colors=[colour], radii=0.004))
-            for axis, k in (("x", 0), ("y", 1), ("z", 2)):
-                rec.log(f"/{n}/plots/position/{axis}", rr.Scalars([float(p[k])]))
+                rec.log(
+                    f"/world/{n}/body",
+                    rr.Points3D(
+                        [[0.0, 0.0, 0.0]],
+                        radii=CRAZYFLIE_HALF_SIZE_M,
+                        colors=[colour],
+                        labels=[f"{n} {state}"],
+                    ),
+                )
+                trail = trails[n]
+                trail.append(p.copy())
+                if len(trail) > 300:
+                    del trail[: len(trail) - 300]
+                if len(trail) > 1:
+                    rec.log(
+                        f"/world/trails/{n}",
+                        rr.LineStrips3D([np.asarray(trail)], colors=[colour], radii=0.003),
+                    )
                 if ref is not None:
-                    rec.log(f"/{n}/plots/reference/{axis}", rr.Scalars([float(ref[k])]))
+                    rec.log(
+                        f"/world/references/{n}", rr.Points3D([ref], radii=0.012, colors=[(160, 160, 160)])
+                    )
+            if plan is not None:
+                rec.set_time("sim_time", duration=f.t)
+                rec.log(f"/world/plans/{n}", rr.LineStrips3D([plan], colors=[colour], radii=0.004))
+            t = f.t
+            for axis, j in (("x", 0), ("y", 1), ("z", 2)):
+                self._scalar(f"/{n}/plots/position/{axis}", t, float(p[j]))
+                if ref is not None:
+                    self._scalar(f"/{n}/plots/reference/{axis}", t, float(ref[j]))
                 if vel is not None:
-                    rec.log(f"/{n}/plots/velocity/{axis}", rr.Scalars([float(vel[k])]))
-                rec.log(f"/{n}/plots/sliding/{axis}", rr.Scalars([float(sliding[k])]))
+                    self._scalar(f"/{n}/plots/velocity/{axis}", t, float(vel[j]))
+                self._scalar(f"/{n}/plots/sliding/{axis}", t, float(sliding[j]))
             if ref is not None:
-                rec.log(f"/{n}/plots/error", rr.Scalars([float(np.linalg.norm(np.asarray(ref) - p))]))
-            rec.log(f"/{n}/plots/thrust_n", rr.Scalars([float(thrust)]))
+                self._scalar(f"/{n}/plots/error", t, float(np.linalg.norm(np.asarray(ref) - p)))
+            self._scalar(f"/{n}/plots/thrust_n", t, float(thrust))
             if sp is not None:
-                rec.log(f"/{n}/plots/roll_cmd_deg", rr.Scalars([float(sp[0])]))
-                rec.log(f"/{n}/plots/pitch_cmd_deg", rr.Scalars([float(sp[1])]))
-                rec.log(f"/{n}/plots/pwm", rr.Scalars([float(sp[2])]))
-            rec.log(f"/{n}/health/battery_v", rr.Scalars([float(battery)]))
-            rec.log(f"/{n}/health/link_up", rr.Scalars([1.0 if link else 0.0]))
+                self._scalar(f"/{n}/plots/roll_cmd_deg", t, float(sp[0]))
+                self._scalar(f"/{n}/plots/pitch_cmd_deg", t, float(sp[1]))
+                self._scalar(f"/{n}/plots/pwm", t, float(sp[2]))
+            if math.isfinite(battery):
+                self._scalar(f"/{n}/health/battery_v", t, float(battery))
+            self._scalar(f"/{n}/health/link_up", t, 1.0 if link else 0.0)
             for tr in transitions:
                 level = rr.TextLogLevel.WARN if tr.failsafe else rr.TextLogLevel.INFO
+                rec.set_time("sim_time", duration=tr.t)
                 rec.log(
                     "/log",
                     rr.TextLog(

@@ -1,8 +1,9 @@
 """``groundstation sim``: fly a simulated scenario through the full pipeline and print the summary.
 
-``--fast`` runs the lockstep back end in process (groundstation/lockstep_sim.py): the same
-pipeline, the same CRTP bytes to the simulated firmware, virtual time. The real-time mode over
-loopback sockets (cflib ``udp://`` and NatNet datagrams) is not built yet and says so.
+Without ``--fast`` it starts the simulated back end on 127.0.0.1 (the firmwares on UDP, the
+simulated Motive on NatNet) and flies it in real time through stock cflib links and the NatNet
+client (groundstation/realtime_service.py). ``--fast`` runs the lockstep back end in process
+(groundstation/lockstep_sim.py): the same pipeline, the same CRTP bytes, virtual time.
 
 Scenarios are TOML files in ``configs/scenarios/`` (``hover``, ``helix``, ``obstacle``, ``swap4``,
 ``robustness``) or any path; ``--config`` takes a full configuration instead (default
@@ -104,14 +105,6 @@ def run_sim(
     except ConfigError as exc:
         print(f"groundstation sim: {exc}", file=sys.stderr)
         return 2
-    if not fast:
-        print(
-            "groundstation sim: the real-time mode over loopback sockets (cflib udp:// and NatNet) is "
-            "not built yet; run with --fast for the lockstep simulation (same pipeline, same CRTP "
-            "bytes, virtual time). Nothing was flown.",
-            file=sys.stderr,
-        )
-        return 2
     from groundstation.lockstep_sim import LockstepSimulation
 
     view = None
@@ -123,11 +116,15 @@ def run_sim(
         view = RunView(cfg, "save" if rrd else out.rerun, rrd_path, out.rerun_url)
     duration_s = duration if duration is not None else cfg.sim.duration_s
     print(
-        f"groundstation sim --fast: scenario {name!r}, {len(cfg.drones)} drone(s), up to {duration_s:.0f} s "
+        f"groundstation sim{' --fast' if fast else ' (real time, loopback sockets)'}: scenario {name!r}, "
+        f"{len(cfg.drones)} drone(s), up to {duration_s:.0f} s "
         f"of simulated time (Ctrl-C lands every drone; again lands at once; a third cuts the motors)",
         file=sys.stderr,
     )
-    sim = LockstepSimulation(cfg, name, observer=view.observe if view else None)
+    observer = view.observe if view else None
+    if not fast:
+        return _run_realtime(cfg, name, duration_s, view, observer, summary_json)
+    sim = LockstepSimulation(cfg, name, observer=observer)
     started = time.perf_counter()
     tty = sys.stderr.isatty()
 
@@ -159,6 +156,47 @@ def run_sim(
     if view is not None and rrd_path:
         print(f"Rerun recording: {rrd_path} (open it with: rerun {rrd_path})")
     target = summary_json or out.summary_json
+    if target:
+        write_summary(summary, target)
+        print(f"summary JSON: {target}")
+    return 0
+
+
+def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
+    """Real time against the simulated back end on 127.0.0.1: stock cflib over UDP, NatNet datagrams."""
+    from groundstation.realtime_service import run_realtime_sim
+
+    holder = {}
+
+    def hook(station) -> None:
+        holder["station"] = station
+
+    def on_sigint(signum, frame) -> None:
+        st = holder.get("station")
+        if st is not None:
+            st.interrupt()
+            what = {1: "landing every drone", 2: "landing at once"}.get(st.interrupts, "cutting the motors")
+            print(f"\n  Ctrl-C ({st.interrupts}): {what}", file=sys.stderr)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    started = time.perf_counter()
+    try:
+        summary = run_realtime_sim(cfg, name, duration_s, observer=observer, station_hook=hook)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if view is not None:
+            view.close()
+    print(format_table(summary))
+    loop = summary.get("loop", {})
+    lat = summary.get("mocap_to_setpoint_ms", {})
+    print(
+        f"\nloop lateness p50 {loop.get('lateness_p50_ms')} ms, p99 {loop.get('lateness_p99_ms')} ms, "
+        f"deadline misses {loop.get('deadline_misses')}; mocap pose to setpoint p50 {lat.get('p50')} ms "
+        f"({time.perf_counter() - started:.1f} s wall)"
+    )
+    if view is not None and view.path:
+        print(f"Rerun recording: {view.path} (open it with: rerun {view.path})")
+    target = summary_json or cfg.outputs.summary_json
     if target:
         write_summary(summary, target)
         print(f"summary JSON: {target}")

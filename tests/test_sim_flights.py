@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 import pytest
-from rerun.chunk import RrdReader
+from rrd_read import log_texts, scalar_series
 
 from drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_TILT_COMMAND_DEG
 from groundstation.config import parse_config
@@ -67,27 +67,6 @@ def _fly(cfg, tmp_path):
     return summary, sim, watch, tmp_path / "run.rrd"
 
 
-def _log_texts(path) -> list[str]:
-    texts: list[str] = []
-    for chunk in RrdReader(str(path)).stream().filter(content="/log").to_chunks():
-        batch = chunk.to_record_batch()
-        for row in batch.column("TextLog:text").to_pylist():
-            texts.extend(row)
-    return texts
-
-
-def _series(path, entity: str) -> np.ndarray:
-    """(t [s], value) rows of a Scalars entity from the recording."""
-    rows = []
-    for chunk in RrdReader(str(path)).stream().filter(content=entity).to_chunks():
-        b = chunk.to_record_batch()
-        times = b.column("sim_time").to_pylist()
-        values = b.column("Scalars:scalars").to_pylist()
-        rows.extend((t.total_seconds() if hasattr(t, "total_seconds") else t / 1e9, v[0])
-                    for t, v in zip(times, values, strict=True))
-    return np.asarray(sorted(rows))
-
-
 def _assert_setpoints_valid(watch: _Watch) -> None:
     for _, _, (roll, pitch, yaw_rate, thrust) in watch.setpoints:
         assert all(math.isfinite(v) for v in (roll, pitch, yaw_rate))
@@ -109,9 +88,9 @@ def test_one_drone_takeoff_helix_land(tmp_path):
     heights = np.array([s[1][0][2] for s in watch.samples])
     assert heights.max() > 0.7 and heights[-1] < 0.05
     _assert_setpoints_valid(watch)
-    texts = _log_texts(rrd)
+    texts = log_texts(rrd)
     assert any("ready → takeoff" in x for x in texts) and any("landing → landed" in x for x in texts)
-    err = _series(rrd, "/cf1/plots/error")
+    err = scalar_series(rrd, "/cf1/plots/error")
     assert len(err) > 100 and np.sqrt(np.mean(err[:, 1] ** 2)) < 0.25
 
 
@@ -138,7 +117,7 @@ def test_three_drones_cross_an_obstacle_without_collision(tmp_path):
         a = 2 * math.pi * k / 3
         assert np.linalg.norm(final[k][:2] - np.array([-r * math.cos(a), -r * math.sin(a)])) < 0.15
     _assert_setpoints_valid(watch)
-    texts = _log_texts(rrd)
+    texts = log_texts(rrd)
     assert sum("landing → landed" in x for x in texts) == 3
 
 
@@ -150,7 +129,7 @@ def test_emergency_stop_cuts_the_motors_and_nothing_is_sent_after(tmp_path):
     assert sim.firmwares[0].supervisor.locked
     assert np.all(np.asarray(sim.world.motor_duty) == 0.0)
     assert max(t for t, _, _ in watch.setpoints) < 5.0 + 0.011     # not one setpoint after the stop
-    assert any("emergency stop requested" in x for x in _log_texts(rrd))
+    assert any("emergency stop requested" in x for x in log_texts(rrd))
 
 
 def test_mocap_dropout_descends_level_then_holds_and_lands(tmp_path):
@@ -171,7 +150,7 @@ def test_mocap_dropout_descends_level_then_holds_and_lands(tmp_path):
     assert z[round(descent[-1], 2)] < z[round(descent[0], 2)] - 0.03      # it went down
     assert z[round(descent[-1], 2)] > 0.3                                  # but did not fall
     assert sim.firmwares[0].supervisor.state.name != "CRASHED"
-    texts = _log_texts(rrd)
+    texts = log_texts(rrd)
     assert any("mocap lost" in x for x in texts) and any("mocap back" in x for x in texts)
 
 
@@ -190,7 +169,7 @@ def test_radio_silence_leaves_the_drone_to_the_firmware_watchdog(tmp_path):
     assert level_out and 5.4 <= level_out[0] <= 5.8
     assert locked and 6.9 <= locked[0] <= 7.3
     assert sim.firmwares[0].supervisor.locked
-    assert any("radio link lost" in x for x in _log_texts(rrd))
+    assert any("radio link lost" in x for x in log_texts(rrd))
 
 
 def test_low_battery_lands(tmp_path):
@@ -201,6 +180,6 @@ def test_low_battery_lands(tmp_path):
     assert d["final_state"] == "landed"
     landing = next(t for t, _, states, _ in watch.samples if states[0] == "landing")
     assert 6.9 <= landing <= 7.3      # 1 s below 3.2 V (low_battery_s), telemetry at 10 Hz
-    battery = _series(rrd, "/cf1/health/battery_v")
+    battery = scalar_series(rrd, "/cf1/health/battery_v")
     assert battery[-1, 1] == pytest.approx(3.1, abs=0.01)
-    assert any("battery low" in x for x in _log_texts(rrd))
+    assert any("battery low" in x for x in log_texts(rrd))

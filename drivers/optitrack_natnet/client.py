@@ -164,7 +164,8 @@ class _Protocol(asyncio.DatagramProtocol):
 
 
 class NatNetClient:
-    """Connect with ``await client.connect()``; poses via ``latest()``, ``poses()`` or ``on_pose``."""
+    """Connect with ``await client.connect()``; poses via ``latest()``, and either ``poses()`` or
+    ``on_pose`` (with a callback set, poses go to it and are not queued for ``poses()``)."""
 
     def __init__(self, config: NatNetClientConfig | None = None,
                  on_pose: Callable[[MocapPose], None] | None = None,
@@ -526,11 +527,14 @@ class NatNetClient:
             if pose is None:
                 continue
             self._latest[rb.id] = pose
-            if len(self._queue) == self._queue.maxlen:
-                self.log.warn("queue", "NatNet: pose queue full, dropping the oldest")
-            self._queue.append(pose)
-            self._ready.set()
-            if self.on_pose is not None:
+            if self.on_pose is None:
+                # the poses() queue is for consumers that iterate; with a callback nobody would
+                # drain it (it would only fill and warn)
+                if len(self._queue) == self._queue.maxlen:
+                    self.log.warn("queue", "NatNet: pose queue full, dropping the oldest")
+                self._queue.append(pose)
+                self._ready.set()
+            else:
                 try:
                     self.on_pose(pose)
                 except Exception:  # a consumer's bug must not stop the stream

@@ -1,0 +1,403 @@
+"""``groundstation sim`` (real time): the pipelines against the simulated back end over loopback sockets.
+
+The simulated back end is the one ``serve-sim`` runs, started in this process on 127.0.0.1: the
+simulated Crazyflie firmwares answer CRTP on UDP (cflib's ``udp://`` link, one port per drone, paced
+by the wall clock) and the simulated Motive streams NatNet frames of the same physics world. The
+station side is what flies the lab: stock cflib links (drivers/crazyradio, one thread each) and the
+asyncio NatNet client, so nothing in the control path knows it is a simulation.
+
+The loop is asyncio on the monotonic clock, drift-free: tick k is due at start + k·period, and each
+tick records its lateness and its compute time; a tick that starts after the next one was due is a
+deadline miss. The Rerun view gets copies through its bounded queue (never blocks the loop).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from control.params import CRAZYFLIE_2_0_SIMULATED
+from drivers.crazyradio.async_link import AsyncCrazyflieLink
+from drivers.crazyradio.link import LinkConfig
+from drivers.crazyradio.messages import AttitudeTelemetry, LinkEvent
+from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
+from drivers.crazyradio.sim_server import SimServer
+from drivers.crazyradio.sim_world import SimWorld, WorldConfig
+from drivers.optitrack_natnet.client import MocapPose, NatNetClient, NatNetClientConfig
+from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, SimulatedMotive
+from groundstation.config import Config
+from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.flight_state import FLYING, FlightState, Transition
+from groundstation.lockstep_sim import StepView, simulated_thrust_map
+from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
+from planning.agent_board import AgentBoard
+
+_log = logging.getLogger(__name__)
+
+
+def free_udp_port(count: int = 1) -> int:
+    """A base port with ``count`` consecutive free UDP ports on 127.0.0.1 (probed, then released)."""
+    for _ in range(50):
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+            s.bind(("127.0.0.1", 0))
+            base = s.getsockname()[1]
+        if base + count >= 65535:
+            continue
+        socks = []
+        try:
+            for k in range(count):
+                t = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(t)
+                t.bind(("127.0.0.1", base + k))
+            return base
+        except OSError:
+            continue
+        finally:
+            for t in socks:
+                t.close()
+    raise OSError(f"no {count} consecutive free UDP ports on 127.0.0.1")
+
+
+@dataclass
+class SimulatedBackEnd:
+    """The simulated firmwares on UDP and the simulated Motive, both fed by one world."""
+
+    config: Config
+    base_port: int
+    natnet_port: int
+    world: SimWorld = field(init=False)
+    server: SimServer = field(init=False)
+    motive: SimulatedMotive = field(init=False)
+
+    def __post_init__(self) -> None:
+        cfg = self.config
+        vehicles = [
+            CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams)
+            if d.payload_grams
+            else CRAZYFLIE_2_0_SIMULATED
+            for d in cfg.drones
+        ]
+        self.world = SimWorld(
+            vehicles, WorldConfig(seed=cfg.sim.seed), initial_positions=[list(d.start) for d in cfg.drones]
+        )
+        firmwares = [
+            SimulatedCrazyflie(self.world, i, SimFirmwareConfig(battery_compensated=True))
+            for i in range(len(cfg.drones))
+        ]
+        self.firmwares = firmwares
+        self.server = SimServer(self.world, firmwares, base_port=self.base_port, seed=cfg.sim.seed)
+        names = [str(d.rigid_body) for d in cfg.drones]
+
+        def poses() -> list[MotiveBody]:
+            with self.server.lock:
+                positions, quaternions = self.world.poses()
+            return [
+                MotiveBody(i + 1, names[i], tuple(positions[i]), tuple(quaternions[i]))
+                for i in range(len(names))
+            ]
+
+        rate = (
+            cfg.mocap.expected_rate_hz
+            if cfg.mocap.expected_rate_hz in (100.0, 120.0, 240.0, 360.0)
+            else 120.0
+        )
+        self.motive = SimulatedMotive(
+            poses,
+            MotiveConfig(
+                rate_hz=rate, up_axis=cfg.mocap.up_axis, command_port=self.natnet_port, seed=cfg.sim.seed
+            ),
+        )
+
+    @property
+    def uris(self) -> list[str]:
+        return list(self.server.uris)
+
+    def start(self) -> None:
+        self.server.start()
+        self.motive.start()
+
+    def stop(self) -> None:
+        self.motive.stop()
+        self.server.stop()
+
+
+@dataclass
+class LoopStats:
+    lateness_s: list[float] = field(default_factory=list)
+    misses: int = 0
+
+
+class RealtimeStation:
+    """The 100 Hz service loop over real sockets (module docstring)."""
+
+    def __init__(
+        self,
+        config: Config,
+        uris: list[str],
+        natnet_port: int,
+        scenario: str = "",
+        *,
+        observer: Callable[[StepView], None] | None = None,
+        planner_time_limit_s: float = 4e-3,
+    ) -> None:
+        self.config = config
+        self.scenario = scenario or config.name or "sim"
+        self.uris = uris
+        self.natnet_port = natnet_port
+        self.observer = observer
+        self.board = AgentBoard()
+        tmap = simulated_thrust_map()
+        self.pipelines = [
+            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s)
+            for i, d in enumerate(config.drones)
+        ]
+        self.records = [DroneRecord(d.name) for d in config.drones]
+        self.clearance = ClearanceTracker(self.records, config.obstacles)
+        self.events: list[Transition] = []
+        self.stats = LoopStats()
+        self.interrupts = 0
+        self._handled = 0
+        self._t0 = 0.0
+        self._by_body = {str(d.rigid_body): i for i, d in enumerate(config.drones)}
+        self.links: list[AsyncCrazyflieLink] = []
+        self.mocap: NatNetClient | None = None
+        self.latencies_s: list[float] = []
+
+    def interrupt(self) -> None:
+        self.interrupts += 1
+
+    def _on_pose(self, pose: MocapPose) -> None:
+        i = self._by_body.get(str(pose.name)) if pose.name is not None else None
+        if i is None or not pose.tracking_valid:
+            return
+        self.pipelines[i].on_pose(PoseSample(pose.receive_time - self._t0, pose.position, pose.quaternion))
+        self.records[i].poses += 1
+
+    async def run(self, duration_s: float, progress: Callable[[float, float], None] | None = None) -> dict:
+        cfg = self.config
+        self._t0 = time.monotonic()
+        self.mocap = NatNetClient(
+            NatNetClientConfig(
+                server="127.0.0.1",
+                command_port=self.natnet_port,
+                up_axis=cfg.mocap.up_axis,
+                interface="127.0.0.1",
+            ),
+            on_pose=self._on_pose,
+        )
+        await self.mocap.connect()
+        self.links = [AsyncCrazyflieLink(uri, LinkConfig(motor_period_ms=100)) for uri in self.uris]
+        await asyncio.gather(*(link.connect() for link in self.links))
+        for link, p in zip(self.links, self.pipelines, strict=True):
+            link.unlock_thrust()
+            p.set_link(True)
+        try:
+            return await self._loop(duration_s, progress)
+        finally:
+            for link in self.links:
+                try:
+                    await asyncio.wait_for(link.close(), 5.0)
+                except Exception as exc:  # closing must not hide the run's result
+                    _log.warning("closing %s: %s", link.uri, exc)
+            await self.mocap.close()
+
+    async def _loop(self, duration_s: float, progress) -> dict:
+        period = 1.0 / self.config.station.control_rate_hz
+        start = time.monotonic()
+        k = 0
+        done_since = None
+        while True:
+            due = start + k * period
+            now = time.monotonic()
+            if now < due:
+                await asyncio.sleep(due - now)
+                now = time.monotonic()
+            lateness = now - due
+            self.stats.lateness_s.append(lateness)
+            if lateness > period:
+                self.stats.misses += 1
+            t = now - self._t0
+            if now - start >= duration_s:
+                break
+            self._apply_interrupts()
+            outputs = []
+            for i, (p, link) in enumerate(zip(self.pipelines, self.links, strict=True)):
+                for msg in link.latest_nowait():
+                    if isinstance(msg, AttitudeTelemetry):
+                        p.on_telemetry(TelemetrySample(t, msg.battery_voltage))
+                    elif isinstance(msg, LinkEvent):
+                        if msg.kind in ("link_lost", "disconnected", "connection_failed"):
+                            p.set_link(False)
+                        elif msg.kind in ("connected", "reconnected"):
+                            p.set_link(True)
+                c0 = time.perf_counter()
+                out = p.tick(t)
+                self._send(link, out, i)
+                elapsed = time.perf_counter() - c0
+                rec = self.records[i]
+                rec.tick_s.append(elapsed)
+                if lateness + elapsed > period:
+                    rec.deadline_misses += 1
+                if out.state is FlightState.MISSION and out.reference is not None and p.pose is not None:
+                    rec.errors.append(
+                        float(np.linalg.norm(np.asarray(p.pose.position) - np.asarray(out.reference)))
+                    )
+                if p.pose is not None and out.setpoint is not None:
+                    self.latencies_s.append(time.monotonic() - self._t0 - p.pose.t)
+                self.events.extend(out.transitions)
+                outputs.append(out)
+            positions = np.array(
+                [
+                    p.pose.position if p.pose else d.start
+                    for p, d in zip(self.pipelines, self.config.drones, strict=True)
+                ]
+            )
+            quats = np.array([p.pose.quaternion if p.pose else (1.0, 0.0, 0.0, 0.0) for p in self.pipelines])
+            airborne = [p.state in FLYING for p in self.pipelines]
+            self.clearance.update(positions, airborne)
+            if self.observer is not None:
+                self.observer(
+                    StepView(
+                        t,
+                        positions,
+                        quats,
+                        tuple(outputs),
+                        tuple(p.telemetry.battery_v if p.telemetry else math.nan for p in self.pipelines),
+                        tuple(p.link_up for p in self.pipelines),
+                    )
+                )
+            if progress is not None and k % 100 == 0:
+                progress(t, duration_s)
+            if all(
+                p.state is FlightState.EMERGENCY or (p.state is FlightState.LANDED and p.fsm.notify_sent)
+                for p in self.pipelines
+            ):
+                done_since = t if done_since is None else done_since
+                if t - done_since > 0.5:
+                    break
+            else:
+                done_since = None
+            k += 1
+        flown = time.monotonic() - start
+        for i, p in enumerate(self.pipelines):
+            rec = self.records[i]
+            rec.final_state = p.state.value
+            rec.failsafes = list(p.fsm.failsafes)
+            rec.time_in_state = dict(p.fsm.time_in_state)
+            rec.planner_fallbacks = p.counters.plan_fallbacks
+        summary = build_summary(
+            self.scenario, "realtime", flown, self.records, self.clearance.collisions, self.events
+        )
+        late = np.asarray(self.stats.lateness_s) * 1e3
+        summary["loop"] = {
+            "lateness_p50_ms": round(float(np.median(late)), 3),
+            "lateness_p99_ms": round(float(np.percentile(late, 99)), 3),
+            "deadline_misses": self.stats.misses,
+        }
+        return summary
+
+    def _send(self, link: AsyncCrazyflieLink, out, i: int) -> None:
+        try:
+            if out.setpoint is not None and link.link.is_connected:
+                link.send_setpoint(out.setpoint)
+                self.records[i].setpoints_sent += 1
+            elif out.setpoint is not None:
+                self.records[i].setpoints_lost += 1
+            if out.extpose is not None and link.link.is_connected:
+                link.send_extpose(out.extpose)
+            if out.notify_stop and link.link.is_connected:
+                link.link.notify_setpoint_stop()
+            if out.emergency_stop:
+                link.emergency_stop()
+        except Exception as exc:  # a link error must not stop the other drones' ticks
+            self.records[i].setpoints_lost += 1
+            _log.warning("%s: send failed: %s", link.uri, exc)
+
+    def _apply_interrupts(self) -> None:
+        while self._handled < self.interrupts:
+            self._handled += 1
+            command = {1: "land", 2: "land_now"}.get(self._handled, "emergency_stop")
+            for p in self.pipelines:
+                p.request(command)
+
+
+def _backend_process(config: Config, base_port: int, natnet_port: int, ready, stop, errors) -> None:
+    """The simulated back end's own process: its physics and firmware threads must not compete with
+    the station's loop for one interpreter lock (measured in one process: loop lateness p99 84 ms,
+    mocap lost every few seconds)."""
+    try:
+        backend = SimulatedBackEnd(config, base_port, natnet_port)
+        backend.start()
+    except Exception as exc:
+        errors.put(f"{type(exc).__name__}: {exc}")
+        ready.set()
+        return
+    ready.set()
+    try:
+        while not stop.wait(0.2):
+            if backend.server.error is not None:
+                errors.put(f"simulator stopped: {backend.server.error}")
+                break
+    finally:
+        backend.stop()
+
+
+def run_realtime_sim(
+    config: Config,
+    scenario: str,
+    duration_s: float,
+    observer=None,
+    progress=None,
+    station_hook: Callable[[RealtimeStation], None] | None = None,
+) -> dict:
+    """Start the simulated back end (its own process) on free loopback ports, fly, stop it."""
+    import dataclasses
+    import multiprocessing as mp
+
+    base = free_udp_port(len(config.drones))
+    natnet = free_udp_port(2)
+    uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(config.drones))]
+    ctx = mp.get_context("spawn")
+    ready, stop, errors = ctx.Event(), ctx.Event(), ctx.Queue()
+    proc = ctx.Process(
+        target=_backend_process,
+        args=(config, base, natnet, ready, stop, errors),
+        name="simulated-back-end",
+        daemon=True,
+    )
+    proc.start()
+    if not ready.wait(60.0):
+        proc.terminate()
+        raise RuntimeError("the simulated back end did not start within 60 s")
+    if not errors.empty():
+        proc.join(5.0)
+        raise RuntimeError(f"the simulated back end failed: {errors.get()}")
+    # the station addresses the drones by the back end's URIs (the config's are for serve-sim)
+    config = dataclasses.replace(
+        config, drones=tuple(dataclasses.replace(d, uri=u) for d, u in zip(config.drones, uris, strict=True))
+    )
+    station = RealtimeStation(config, uris, natnet, scenario, observer=observer)
+    if station_hook is not None:
+        station_hook(station)
+    try:
+        summary = asyncio.run(station.run(duration_s, progress))
+    finally:
+        stop.set()
+        proc.join(10.0)
+        if proc.is_alive():
+            proc.terminate()
+    if station.latencies_s:
+        lat = np.asarray(station.latencies_s) * 1e3
+        summary["mocap_to_setpoint_ms"] = {
+            "p50": round(float(np.median(lat)), 3),
+            "p99": round(float(np.percentile(lat, 99)), 3),
+        }
+    summary["backend"] = {"error": None if errors.empty() else errors.get()}
+    return summary
