@@ -17,7 +17,7 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: $(STAMP)
-	$(VENV)/bin/groundstation sim --fast
+	$(VENV)/bin/groundstation sim
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
