@@ -17,7 +17,6 @@ from groundstation import __version__
 
 #: Subcommands that exist in the interface but are not built yet, with what they will do.
 NOT_BUILT: dict[str, str] = {
-    "fly": "fly real Crazyflies with OptiTrack (ground station service)",
     "replay": "replay an MCAP flight log through the pipeline",
 }
 
@@ -92,6 +91,18 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-rerun", action="store_true", help="no Rerun output at all")
     sim.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
     sim.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+
+    fly = sub.add_parser("fly", help="fly real Crazyflies with OptiTrack (Crazyradio + NatNet)")
+    fly.add_argument("--config", metavar="FILE", required=True, help="the lab's configuration (see "
+                     "configs/lab.example.toml)")
+    fly.add_argument("--duration", type=positive_seconds, default=600.0,
+                     help="longest session in seconds (default 600; Ctrl-C lands earlier)")
+    fly.add_argument("--rrd", metavar="PATH", help="save the Rerun recording here")
+    fly.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
+
+    keygen = sub.add_parser("keygen", help="CurveZMQ keys for the API (needed to bind it beyond loopback)")
+    keygen.add_argument("directory", help="where to write server.key(_secret), client keys and clients/")
+    keygen.add_argument("--clients", type=int, default=1, help="how many client key pairs (default 1)")
 
     serve = sub.add_parser("serve-sim", help="serve simulated Crazyflies over UDP (cflib udp:// "
                                              "URIs) until Ctrl-C")
@@ -196,6 +207,20 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_sim(config=args.config, scenario=args.scenario, drones=args.drones,
                            duration=args.duration, fast=args.fast, rrd=args.rrd,
                            summary_json=args.summary_json, seed=args.seed, no_rerun=args.no_rerun)
+        if args.command == "fly":
+            from groundstation.sim_command import run_fly_command
+
+            return run_fly_command(args.config, args.duration, args.rrd, args.summary_json)
+        if args.command == "keygen":
+            from groundstation.station_api import generate_keys
+
+            if not 1 <= args.clients <= 100:
+                parser.error(f"--clients must be within 1..100, got {args.clients}")
+            for path in generate_keys(args.directory, args.clients):
+                print(path)
+            print(f"Set [api] keys_dir = \"{args.directory}\" in the station's configuration; give each "
+                  "client its clientN.key_secret and server.key.")
+            return 0
         if args.command == "serve-sim":
             from groundstation.serve_sim import run_serve_sim
 

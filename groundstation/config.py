@@ -62,6 +62,7 @@ def _short(v: Any) -> str:
     text = repr(v)
     return text if len(text) <= 60 else text[:57] + "..."
 
+
 class _Table:
     """One TOML table being read: hands out typed values and remembers which keys were used."""
 
@@ -271,6 +272,17 @@ class OutputsConfig:
 
 
 @dataclass(frozen=True)
+class ApiConfig:
+    """The ZeroMQ API (groundstation/station_api.py): commands on a ROUTER, states and events on a PUB."""
+
+    enabled: bool = True
+    command_endpoint: str = "tcp://127.0.0.1:7770"
+    publish_endpoint: str = "tcp://127.0.0.1:7771"
+    keys_dir: str | None = None
+    """CurveZMQ keys (groundstation keygen DIR): required to bind anything but loopback."""
+
+
+@dataclass(frozen=True)
 class FaultConfig:
     kind: str
     start_s: float
@@ -302,6 +314,7 @@ class Config:
     obstacles: tuple[Ellipsoid, ...]
     outputs: OutputsConfig
     sim: SimConfig
+    api: ApiConfig = field(default_factory=ApiConfig)
     source: str = "<defaults>"
     name: str = ""
 
@@ -340,8 +353,9 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", name: str = 
     obstacles = tuple(_obstacle(t) for t in root.tables("obstacles"))
     outputs = _outputs(root.table("outputs"))
     sim = _sim(root.table("sim"), {d.name for d in drones})
+    api = _api(root.table("api"))
     root.done()
-    cfg = Config(station, mocap, safety, mission, planner, drones, obstacles, outputs, sim, source, name)
+    cfg = Config(station, mocap, safety, mission, planner, drones, obstacles, outputs, sim, api, source, name)
     _cross_checks(cfg)
     return cfg
 
@@ -513,6 +527,26 @@ def _outputs(t: _Table) -> OutputsConfig:
         summary,
     )
     t.done()
+    return c
+
+
+def _api(t: _Table) -> ApiConfig:
+    keys = t.raw("keys_dir", None)
+    if keys is not None and not isinstance(keys, str):
+        raise t.fail("keys_dir", f"expected a directory path, got {keys!r}")
+    c = ApiConfig(
+        t.boolean("enabled", True),
+        t.string("command_endpoint", "tcp://127.0.0.1:7770"),
+        t.string("publish_endpoint", "tcp://127.0.0.1:7771"),
+        keys,
+    )
+    t.done()
+    for key in ("command_endpoint", "publish_endpoint"):
+        ep = getattr(c, key)
+        if not ep.startswith(("tcp://", "ipc://")):
+            raise t.fail(key, f"expected a ZeroMQ endpoint such as tcp://127.0.0.1:7770, got {ep!r}")
+    if c.command_endpoint == c.publish_endpoint and not c.command_endpoint.endswith(":*"):
+        raise t.fail("publish_endpoint", "must differ from command_endpoint")
     return c
 
 

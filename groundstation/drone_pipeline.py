@@ -38,9 +38,15 @@ from control.position_smc import PositionReference, PositionSmc, PositionSmcGain
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
 from drivers.rate_limited_log import RateLimitedLog
-from groundstation.config import Config, DroneConfig
+from groundstation.config import Config, DroneConfig, TrajectoryConfig
 from groundstation.flight_state import FLYING, FlightState, FlightStateMachine, HealthSample, Transition
-from groundstation.mission import MissionTimeline, Reference, build_timeline, landing_reference
+from groundstation.mission import (
+    MissionTimeline,
+    Reference,
+    build_timeline,
+    commanded_timeline,
+    landing_reference,
+)
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
@@ -190,6 +196,9 @@ class DronePipeline:
         self._notify_stopped = False
         self._emergency_sent = False
         self._last_plan: ObstacleSolution | None = None
+        self._pending_commands: list[tuple[str, object]] = []
+        self._commanded_mission = False
+        """True once the API gave a goto or a trajectory: the drone then flies until told to land."""
 
     # --------------------------------------------------------------------------------- inputs
     def on_pose(self, pose: PoseSample) -> None:
@@ -225,6 +234,35 @@ class DronePipeline:
     def request(self, command: str) -> None:
         self.fsm.request(command)
 
+    def goto(self, target: tuple[float, float, float], speed_mps: float = 0.5) -> None:
+        """Fly to ``target`` [m] from the current reference point and hover there until told otherwise
+        (the mission no longer ends by itself). Only in the mission state; ValueError otherwise."""
+        self._commanded("goto", (target, speed_mps))
+
+    def set_trajectory(self, trajectory: TrajectoryConfig) -> None:
+        """Replace the mission's trajectory: a move to its first point, the trajectory, then hover."""
+        self._commanded("trajectory", trajectory)
+
+    def _commanded(self, kind: str, payload) -> None:
+        if self.fsm.state is not FlightState.MISSION:
+            raise ValueError(f"{self.name} is {self.fsm.state.value}: {kind} needs the mission state")
+        self._pending_commands.append((kind, payload))
+
+    def _apply_commands(self, t: float) -> None:
+        while self._pending_commands:
+            kind, payload = self._pending_commands.pop(0)
+            if self.fsm.state is not FlightState.MISSION or self._reference is None:
+                continue
+            current = tuple(float(x) for x in self._reference(t - self._reference_t0).position)
+            if kind == "goto":
+                target, speed = payload
+                timeline = commanded_timeline(current, None, target, speed)  # type: ignore[arg-type]
+            else:
+                timeline = commanded_timeline(current, payload, None,  # type: ignore[arg-type]
+                                              self.config.mission.transfer_speed_mps)
+            self._reference, self._reference_t0 = timeline, t
+            self._commanded_mission = True
+
     @property
     def state(self) -> FlightState:
         return self.fsm.state
@@ -250,6 +288,7 @@ class DronePipeline:
         return out
 
     def _tick(self, t: float) -> TickOutput:
+        self._apply_commands(t)
         est = self._estimate(t)
         health = self._health(t, est)
         transitions = tuple(self.fsm.step(health))
@@ -339,7 +378,7 @@ class DronePipeline:
         flight_t = t - self._flight_t0 if self._flight_t0 is not None else -1.0
         takeoff_done = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
         mission_done = False
-        if self._flight_t0 is not None and flight_t >= self.timeline.end_s:
+        if self._flight_t0 is not None and flight_t >= self.timeline.end_s and not self._commanded_mission:
             # done when the drone is at the trajectory's last point (an avoidance detour delays it),
             # or when it has overrun the timeline by MISSION_OVERRUN_S
             last = np.asarray(self.timeline(self.timeline.end_s).position)

@@ -101,3 +101,32 @@ def landing_reference(above: tuple[float, float, float], floor_z_m: float, speed
         return Hover((above[0], above[1], floor_z_m))
     seg = landing(above, floor_z_m, speed_mps)
     return seg
+
+
+def commanded_timeline(
+    current: tuple[float, float, float],
+    traj: TrajectoryConfig | None,
+    target: tuple[float, float, float] | None,
+    speed_mps: float,
+) -> MissionTimeline:
+    """A new mission from the drone's current reference point: a minimum-jerk move to ``target``
+    (goto) or to the first point of ``traj`` and then ``traj`` (set_trajectory), then hover there."""
+    pieces: list[tuple[float, Reference]] = []
+    if traj is not None:
+        ref, duration = trajectory_for(traj, current)
+        first = ref(0.0).position
+    else:
+        assert target is not None
+        ref, duration, first = Hover(target), 0.0, target
+    t = 0.0
+    if math.dist(current, first) > 1e-3:
+        move = MinimumJerkSegment(current, first, speed_mps)
+        pieces.append((0.0, move))
+        t = move.duration_s
+    else:
+        pieces.append((0.0, Hover(current)))
+    start = t
+    pieces.append((t, ref))
+    t += duration
+    pieces.append((t, Hover(ref(duration).position)))
+    return MissionTimeline(tuple(pieces), 0.0, start, t)

@@ -146,6 +146,7 @@ class RealtimeStation:
         *,
         observer: Callable[[StepView], None] | None = None,
         planner_time_limit_s: float = 4e-3,
+        thrust_map=None,
     ) -> None:
         self.config = config
         self.scenario = scenario or config.name or "sim"
@@ -153,7 +154,7 @@ class RealtimeStation:
         self.natnet_port = natnet_port
         self.observer = observer
         self.board = AgentBoard()
-        tmap = simulated_thrust_map()
+        tmap = thrust_map if thrust_map is not None else simulated_thrust_map()
         self.pipelines = [
             DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s)
             for i, d in enumerate(config.drones)
@@ -169,9 +170,24 @@ class RealtimeStation:
         self.links: list[AsyncCrazyflieLink] = []
         self.mocap: NatNetClient | None = None
         self.latencies_s: list[float] = []
+        self.api = None
+        self.publisher = None
 
     def interrupt(self) -> None:
         self.interrupts += 1
+
+    def _start_api(self) -> None:
+        cfg = self.config.api
+        if not cfg.enabled:
+            return
+        from groundstation.station_api import CurveKeys, StatePublisher, StationApi, StationCommands
+
+        keys = CurveKeys.load(cfg.keys_dir) if cfg.keys_dir else None
+        self.api = StationApi(
+            StationCommands(self.pipelines, self.config), cfg.command_endpoint, cfg.publish_endpoint, keys
+        )
+        self.publisher = StatePublisher(self.api, self.config.station.control_rate_hz)
+        _log.info("API: commands on %s, states on %s", self.api.command_endpoint, self.api.publish_endpoint)
 
     def _on_pose(self, pose: MocapPose) -> None:
         i = self._by_body.get(str(pose.name)) if pose.name is not None else None
@@ -183,16 +199,21 @@ class RealtimeStation:
     async def run(self, duration_s: float, progress: Callable[[float, float], None] | None = None) -> dict:
         cfg = self.config
         self._t0 = time.monotonic()
+        m = cfg.mocap
         self.mocap = NatNetClient(
             NatNetClientConfig(
-                server="127.0.0.1",
+                server=m.server,
                 command_port=self.natnet_port,
-                up_axis=cfg.mocap.up_axis,
-                interface="127.0.0.1",
+                multicast=m.multicast,
+                multicast_group=m.multicast_group if m.multicast else None,
+                interface=m.interface,
+                up_axis=m.up_axis,
+                version=m.version,
             ),
             on_pose=self._on_pose,
         )
         await self.mocap.connect()
+        self._start_api()
         self.links = [AsyncCrazyflieLink(uri, LinkConfig(motor_period_ms=100)) for uri in self.uris]
         await asyncio.gather(*(link.connect() for link in self.links))
         for link, p in zip(self.links, self.pipelines, strict=True):
@@ -207,6 +228,8 @@ class RealtimeStation:
                 except Exception as exc:  # closing must not hide the run's result
                     _log.warning("closing %s: %s", link.uri, exc)
             await self.mocap.close()
+            if self.api is not None:
+                self.api.close()
 
     async def _loop(self, duration_s: float, progress) -> dict:
         period = 1.0 / self.config.station.control_rate_hz
@@ -227,6 +250,8 @@ class RealtimeStation:
             if now - start >= duration_s:
                 break
             self._apply_interrupts()
+            if self.api is not None:
+                self.api.poll()
             outputs = []
             for i, (p, link) in enumerate(zip(self.pipelines, self.links, strict=True)):
                 for msg in link.latest_nowait():
@@ -260,6 +285,8 @@ class RealtimeStation:
                 ]
             )
             quats = np.array([p.pose.quaternion if p.pose else (1.0, 0.0, 0.0, 0.0) for p in self.pipelines])
+            if self.publisher is not None:
+                self.publisher(t, self.pipelines, outputs)
             airborne = [p.state in FLYING for p in self.pipelines]
             self.clearance.update(positions, airborne)
             if self.observer is not None:
@@ -383,6 +410,10 @@ def run_realtime_sim(
     config = dataclasses.replace(
         config, drones=tuple(dataclasses.replace(d, uri=u) for d, u in zip(config.drones, uris, strict=True))
     )
+    local_mocap = dataclasses.replace(
+        config.mocap, server="127.0.0.1", interface="127.0.0.1", multicast=False
+    )
+    config = dataclasses.replace(config, mocap=local_mocap)
     station = RealtimeStation(config, uris, natnet, scenario, observer=observer)
     if station_hook is not None:
         station_hook(station)
@@ -401,3 +432,30 @@ def run_realtime_sim(
         }
     summary["backend"] = {"error": None if errors.empty() else errors.get()}
     return summary
+
+
+def run_fly(
+    config: Config,
+    name: str,
+    duration_s: float,
+    observer=None,
+    progress=None,
+    station_hook: Callable[[RealtimeStation], None] | None = None,
+) -> dict:
+    """Real Crazyflies and Motive, as configured: the same station as the simulation's."""
+    from control.params import CRAZYFLIE_2_0
+    from control.thrust_map import PolynomialThrustMap
+
+    # the thesis's fitted polynomial (2.3) with the battery correction: a real Crazyflie 2.0's map
+    tmap = PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map, voltage_correction=True)
+    station = RealtimeStation(
+        config,
+        [d.uri for d in config.drones],
+        config.mocap.command_port,
+        name,
+        observer=observer,
+        thrust_map=tmap,
+    )
+    if station_hook is not None:
+        station_hook(station)
+    return asyncio.run(station.run(duration_s, progress))

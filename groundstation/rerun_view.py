@@ -80,7 +80,16 @@ class RunView:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(str(self.path), default_blueprint=self.blueprint())
         elif output == "spawn":
-            self.rec.spawn(default_blueprint=self.blueprint())
+            import shutil
+
+            if shutil.which("rerun") is None:
+                # no viewer binary on PATH (a headless machine): keep the recording instead
+                self.path = self.path or Path("runs/latest.rrd")
+                _log.warning("no Rerun viewer to spawn (rerun not on PATH); saving %s instead", self.path)
+                self.path.parent.mkdir(parents=True, exist_ok=True)
+                self.rec.save(str(self.path), default_blueprint=self.blueprint())
+            else:
+                self.rec.spawn(default_blueprint=self.blueprint())
         elif output == "connect":
             self.rec.connect_grpc(
                 url or "rerun+http://127.0.0.1:9876/proxy", default_blueprint=self.blueprint()

@@ -201,3 +201,58 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
         write_summary(summary, target)
         print(f"summary JSON: {target}")
     return 0
+
+
+def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summary_json: str | None) -> int:
+    """``groundstation fly``: the lab. Connects to Motive and every drone first; a drone or Motive
+    that does not answer stops the session with a clear message before anything flies."""
+    try:
+        cfg = load_config(config_path)
+    except ConfigError as exc:
+        print(f"groundstation fly: {exc}", file=sys.stderr)
+        return 2
+    bad = [d.name for d in cfg.drones if d.uri.startswith("sim://")]
+    if bad:
+        print(
+            f"groundstation fly: drones {', '.join(bad)} have sim:// URIs; fly needs radio:// (or udp://) "
+            "URIs",
+            file=sys.stderr,
+        )
+        return 2
+    from groundstation.realtime_service import run_fly
+
+    view = None
+    out = cfg.outputs
+    if rrd or out.rerun != "none":
+        from groundstation.rerun_view import RunView
+
+        view = RunView(cfg, "save" if rrd else out.rerun, rrd or out.rrd_path, out.rerun_url)
+    holder: dict = {}
+
+    def on_sigint(signum, frame) -> None:
+        st = holder.get("station")
+        if st is not None:
+            st.interrupt()
+            what = {1: "landing every drone", 2: "landing at once"}.get(st.interrupts, "cutting the motors")
+            print(f"\n  Ctrl-C ({st.interrupts}): {what}", file=sys.stderr)
+
+    previous = signal.signal(signal.SIGINT, on_sigint)
+    try:
+        summary = run_fly(
+            cfg,
+            Path(config_path).stem,
+            duration_s,
+            observer=view.observe if view else None,
+            station_hook=lambda st: holder.__setitem__("station", st),
+        )
+    except (OSError, RuntimeError, TimeoutError) as exc:
+        print(f"groundstation fly: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        if view is not None:
+            view.close()
+    print(format_table(summary))
+    if summary_json or out.summary_json:
+        write_summary(summary, summary_json or out.summary_json)
+    return 0

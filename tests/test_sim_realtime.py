@@ -24,6 +24,7 @@ def _config(faults=()):
                     "trajectory": {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2,
                                    "frequency_hz": 0.2, "climb_mps": 0.0, "duration_s": 5.0}}],
         "sim": {"duration_s": 40.0, "faults": list(faults)},
+        "api": {"command_endpoint": "tcp://127.0.0.1:*", "publish_endpoint": "tcp://127.0.0.1:*"},
     }, "<test>", name="realtime")
 
 

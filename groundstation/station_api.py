@@ -1,0 +1,430 @@
+"""The station's ZeroMQ API: a ROUTER socket for commands and a PUB socket for states and events.
+
+Commands (JSON object per message, at most ``MAX_REQUEST_BYTES``)::
+
+    {"id": <anything, echoed>, "cmd": "status" | "takeoff" | "land" | "hold" | "emergency_stop"
+            | "goto" | "set_trajectory" | "add_obstacle" | "remove_obstacle",
+     "drone": "cf1" | null (all drones; required for goto and set_trajectory), ...arguments}
+
+    goto            {"position": [x, y, z] m, "speed_mps": 0.5 (optional)}
+    set_trajectory  {"trajectory": {"kind": "helix", ...}}   (the keys of a [[drones]] trajectory)
+    add_obstacle    {"name": "box", "centre": [x, y, z], "half_axes": [a, b, c]}
+    remove_obstacle {"name": "box"}
+
+Replies: ``{"id": .., "ok": true, "result": {...}}`` or ``{"id": .., "ok": false, "error": "..."}``;
+the error names the field and what was expected. Malformed JSON, unknown commands and oversized
+messages get an error reply too (oversized ones are dropped by ZeroMQ's ``MAXMSGSIZE`` and
+counted). The loop polls the socket without blocking, at most ``MAX_REQUESTS_PER_TICK`` per tick.
+
+Published (topic, then JSON): ``state.<drone>`` at ``STATE_RATE_HZ`` with
+``{"t", "drone", "state", "position", "reference", "battery_v", "link_up"}``, and ``event.<drone>``
+on every state change ``{"t", "drone", "from", "to", "reason", "failsafe"}``.
+
+Security: bound to 127.0.0.1 by default. Binding to any other interface requires CurveZMQ keys
+(``groundstation keygen DIR``); then only clients holding a key listed in ``DIR/clients`` connect,
+everyone else is refused by the ZAP handler.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ipaddress
+import json
+import logging
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import zmq
+
+from drivers.rate_limited_log import RateLimitedLog
+
+_log = logging.getLogger(__name__)
+DEFAULT_COMMAND_ENDPOINT = "tcp://127.0.0.1:7770"
+DEFAULT_PUBLISH_ENDPOINT = "tcp://127.0.0.1:7771"
+MAX_REQUEST_BYTES = 64 * 1024
+MAX_REQUESTS_PER_TICK = 16
+STATE_RATE_HZ = 10.0
+COMMANDS = (
+    "status",
+    "takeoff",
+    "land",
+    "hold",
+    "emergency_stop",
+    "goto",
+    "set_trajectory",
+    "add_obstacle",
+    "remove_obstacle",
+)
+
+
+class ApiError(ValueError):
+    """A request that cannot be carried out; the message goes back to the client."""
+
+
+def _is_loopback(endpoint: str) -> bool:
+    if not endpoint.startswith("tcp://"):
+        return endpoint.startswith(("ipc://", "inproc://"))
+    host = endpoint[len("tcp://") :].rsplit(":", 1)[0].strip("[]")
+    if host == "localhost":
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@dataclass(frozen=True)
+class CurveKeys:
+    """The server's key pair and the directory of allowed clients' public keys (zmq.auth layout)."""
+
+    server_public: bytes
+    server_secret: bytes
+    clients_dir: Path
+
+    @classmethod
+    def load(cls, directory: str | Path) -> CurveKeys:
+        import zmq.auth
+
+        d = Path(directory)
+        secret = d / "server.key_secret"
+        if not secret.exists():
+            raise ApiError(f"{secret} not found: create keys with `groundstation keygen {d}`")
+        public, private = zmq.auth.load_certificate(str(secret))
+        if private is None:
+            raise ApiError(f"{secret} holds no secret key")
+        clients = d / "clients"
+        if not clients.is_dir() or not any(clients.glob("*.key")):
+            raise ApiError(f"{clients} holds no client public keys: copy them there (groundstation keygen)")
+        return cls(public, private, clients)
+
+
+def generate_keys(directory: str | Path, clients: int = 1) -> list[Path]:
+    """Server and client key pairs for CurveZMQ: ``server.key(_secret)``, ``client<N>.key(_secret)``
+    and the public client keys copied into ``clients/`` (the allow list)."""
+    import shutil
+
+    import zmq.auth
+
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    (d / "clients").mkdir(exist_ok=True)
+    made = [Path(p) for p in zmq.auth.create_certificates(str(d), "server")]
+    for k in range(1, clients + 1):
+        public, secret = (Path(p) for p in zmq.auth.create_certificates(str(d), f"client{k}"))
+        shutil.copy(public, d / "clients" / public.name)
+        made += [public, secret]
+    return made
+
+
+class StationApi:
+    """The two sockets and the request handling; :meth:`poll` once per loop tick (never blocks)."""
+
+    def __init__(
+        self,
+        handler: Callable[[dict], dict],
+        command_endpoint: str = DEFAULT_COMMAND_ENDPOINT,
+        publish_endpoint: str = DEFAULT_PUBLISH_ENDPOINT,
+        keys: CurveKeys | None = None,
+        context: zmq.Context | None = None,
+    ) -> None:
+        for ep in (command_endpoint, publish_endpoint):
+            if not _is_loopback(ep) and keys is None:
+                raise ApiError(
+                    f"binding the API to {ep} (not loopback) needs CurveZMQ keys: "
+                    "groundstation keygen DIR, then --api-keys DIR"
+                )
+        self.handler = handler
+        self.ctx = context or zmq.Context.instance()
+        self._auth = None
+        self.router = self.ctx.socket(zmq.ROUTER)
+        self.pub = self.ctx.socket(zmq.PUB)
+        for s in (self.router, self.pub):
+            s.setsockopt(zmq.LINGER, 0)
+        self.router.setsockopt(zmq.MAXMSGSIZE, MAX_REQUEST_BYTES)
+        self.router.setsockopt(zmq.RCVHWM, 1000)
+        self.router.setsockopt(zmq.SNDHWM, 1000)
+        self.pub.setsockopt(zmq.SNDHWM, 1000)
+        if keys is not None:
+            from zmq.auth.thread import ThreadAuthenticator
+
+            self._auth = ThreadAuthenticator(self.ctx)
+            self._auth.start()
+            self._auth.configure_curve(domain="*", location=str(keys.clients_dir))
+            for s in (self.router, self.pub):
+                s.curve_server = True
+                s.curve_publickey = keys.server_public
+                s.curve_secretkey = keys.server_secret
+        try:
+            self.router.bind(command_endpoint)
+            self.pub.bind(publish_endpoint)
+        except zmq.ZMQError as exc:
+            self.close()
+            raise ApiError(f"cannot bind the API ({command_endpoint}, {publish_endpoint}): {exc}") from None
+        self.command_endpoint = self.router.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.publish_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
+        self.requests = 0
+        self.errors = 0
+        self.log = RateLimitedLog(_log, period_s=5.0)
+
+    def poll(self, max_requests: int = MAX_REQUESTS_PER_TICK) -> int:
+        """Answer up to ``max_requests`` waiting requests; returns how many. Never blocks, never raises."""
+        done = 0
+        while done < max_requests:
+            try:
+                frames = self.router.recv_multipart(zmq.NOBLOCK)
+            except zmq.Again:
+                break
+            except zmq.ZMQError as exc:
+                self.errors += 1
+                self.log.warn("recv", f"API receive error: {exc}")
+                break
+            done += 1
+            self.requests += 1
+            if len(frames) < 2:
+                continue
+            identity, body = frames[0], frames[-1]
+            reply = self._answer(body)
+            try:
+                self.router.send_multipart([identity, *frames[1:-1], json.dumps(reply).encode()], zmq.NOBLOCK)
+            except zmq.ZMQError as exc:
+                self.errors += 1
+                self.log.warn("send", f"API reply not sent: {exc}")
+        return done
+
+    def _answer(self, body: bytes) -> dict:
+        request_id = None
+        try:
+            try:
+                request = json.loads(body.decode("utf-8"))
+            except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+                raise ApiError(f"request is not JSON text: {exc}") from None
+            if not isinstance(request, dict):
+                raise ApiError(f"request must be a JSON object, got {type(request).__name__}")
+            request_id = request.get("id")
+            if isinstance(request_id, dict | list) or (isinstance(request_id, str) and len(request_id) > 200):
+                request_id = None
+                raise ApiError("id must be a number or a short string")
+            result = self.handler(request)
+            return {"id": request_id, "ok": True, "result": result}
+        except ApiError as exc:
+            self.errors += 1
+            return {"id": request_id, "ok": False, "error": str(exc)}
+        except Exception as exc:  # a handler bug must not reach the loop
+            self.errors += 1
+            self.log.warn("handler", f"API handler failed: {type(exc).__name__}: {exc}", level=logging.ERROR)
+            return {"id": request_id, "ok": False, "error": f"internal error: {type(exc).__name__}"}
+
+    def publish(self, topic: str, message: dict) -> None:
+        # no subscriber or a full queue: drop, never block
+        with contextlib.suppress(zmq.ZMQError):
+            self.pub.send_multipart([topic.encode(), json.dumps(message).encode()], zmq.NOBLOCK)
+
+    def close(self) -> None:
+        for s in (self.router, self.pub):
+            s.close(0)
+        if self._auth is not None:
+            self._auth.stop()
+
+
+class StationClient:
+    """A small client: ``StationClient().request("takeoff", drone="cf1")`` → the reply dict."""
+
+    def __init__(
+        self,
+        endpoint: str = DEFAULT_COMMAND_ENDPOINT,
+        timeout_s: float = 2.0,
+        keys_dir: str | Path | None = None,
+        client_name: str = "client1",
+        context: zmq.Context | None = None,
+    ) -> None:
+        self.ctx = context or zmq.Context.instance()
+        self.sock = self.ctx.socket(zmq.DEALER)
+        self.sock.setsockopt(zmq.LINGER, 0)
+        if keys_dir is not None:
+            from zmq.auth import load_certificate
+
+            d = Path(keys_dir)
+            public, secret = load_certificate(str(d / f"{client_name}.key_secret"))
+            server_public, _ = load_certificate(str(d / "server.key"))
+            self.sock.curve_publickey, self.sock.curve_secretkey = public, secret
+            self.sock.curve_serverkey = server_public
+        self.sock.connect(endpoint)
+        self.timeout_ms = int(timeout_s * 1000)
+        self._next_id = 0
+
+    def request(self, cmd: str, **args: Any) -> dict:
+        self._next_id += 1
+        self.send_raw(json.dumps({"id": self._next_id, "cmd": cmd, **args}).encode())
+        return self.receive()
+
+    def send_raw(self, body: bytes) -> None:
+        self.sock.send_multipart([b"", body])
+
+    def receive(self) -> dict:
+        if not self.sock.poll(self.timeout_ms):
+            raise TimeoutError(f"no reply from the station within {self.timeout_ms} ms")
+        frames = self.sock.recv_multipart()
+        return json.loads(frames[-1])
+
+    def close(self) -> None:
+        self.sock.close(0)
+
+
+# ---------------------------------------------------------------------------------------- commands
+def _vec3(request: dict, key: str) -> tuple[float, float, float]:
+    v = request.get(key)
+    if (
+        not isinstance(v, list)
+        or len(v) != 3
+        or not all(
+            isinstance(x, int | float)
+            and not isinstance(x, bool)
+            and math.isfinite(float(x))
+            and abs(float(x)) < 1e6
+            for x in v
+        )
+    ):
+        raise ApiError(f"{key} must be three finite numbers [x, y, z], got {str(v)[:80]}")
+    return (float(v[0]), float(v[1]), float(v[2]))
+
+
+class StationCommands:
+    """What the API's requests do to the pipelines (shared by the real-time and lockstep loops)."""
+
+    def __init__(self, pipelines: Sequence, config) -> None:
+        self.pipelines = list(pipelines)
+        self.config = config
+        self.by_name = {p.name: p for p in self.pipelines}
+        self.obstacles: dict[str, Any] = {f"config{k}": e for k, e in enumerate(config.obstacles)}
+
+    def _targets(self, request: dict, required: bool = False) -> list:
+        name = request.get("drone")
+        if name is None:
+            if required:
+                raise ApiError("drone is required for this command")
+            return self.pipelines
+        if not isinstance(name, str) or name not in self.by_name:
+            raise ApiError(f"unknown drone {str(name)[:40]!r}; drones: {', '.join(self.by_name)}")
+        return [self.by_name[name]]
+
+    def __call__(self, request: dict) -> dict:
+        cmd = request.get("cmd")
+        if cmd not in COMMANDS:
+            raise ApiError(f"unknown cmd {str(cmd)[:40]!r}; expected one of {', '.join(COMMANDS)}")
+        if cmd == "status":
+            return {
+                "drones": {p.name: self.status(p) for p in self._targets(request)},
+                "obstacles": sorted(self.obstacles),
+            }
+        if cmd in ("takeoff", "land", "hold", "emergency_stop"):
+            targets = self._targets(request)
+            for p in targets:
+                p.request(cmd)
+            return {"queued": [p.name for p in targets]}
+        if cmd == "goto":
+            target = _vec3(request, "position")
+            speed = request.get("speed_mps", 0.5)
+            if isinstance(speed, bool) or not isinstance(speed, int | float) or not 0.05 <= speed <= 2.0:
+                raise ApiError(f"speed_mps must be a number in 0.05..2 m/s, got {str(speed)[:40]}")
+            self._inside(target, "position")
+            (p,) = self._targets(request, required=True)
+            try:
+                p.goto(target, float(speed))
+            except ValueError as exc:
+                raise ApiError(str(exc)) from None
+            return {"drone": p.name, "position": list(target)}
+        if cmd == "set_trajectory":
+            from groundstation.config import ConfigError, _Table, _trajectory
+
+            (p,) = self._targets(request, required=True)
+            try:
+                traj = _trajectory(_Table(request.get("trajectory"), "trajectory", "request"))
+            except ConfigError as exc:
+                raise ApiError(str(exc).removeprefix("request: ")) from None
+            try:
+                p.set_trajectory(traj)
+            except ValueError as exc:
+                raise ApiError(str(exc)) from None
+            return {"drone": p.name, "kind": traj.kind}
+        if cmd == "add_obstacle":
+            from planning.obstacles import Ellipsoid
+
+            name = request.get("name")
+            if not isinstance(name, str) or not 0 < len(name) <= 40:
+                raise ApiError("name must be a string of 1..40 characters")
+            try:
+                e = Ellipsoid(_vec3(request, "centre"), _vec3(request, "half_axes"))
+            except ValueError as exc:
+                raise ApiError(str(exc)) from None
+            if len(self.obstacles) >= 4 and name not in self.obstacles:
+                raise ApiError("at most 4 obstacles (the planner's ellipsoid slots)")
+            self.obstacles[name] = e
+            self._push_obstacles()
+            return {"obstacles": sorted(self.obstacles)}
+        name = request.get("name")
+        if name not in self.obstacles:
+            raise ApiError(
+                f"no obstacle named {str(name)[:40]!r}; obstacles: {', '.join(sorted(self.obstacles))}"
+            )
+        del self.obstacles[name]
+        self._push_obstacles()
+        return {"obstacles": sorted(self.obstacles)}
+
+    def _inside(self, p: tuple[float, float, float], key: str) -> None:
+        lo, hi = self.config.safety.geofence_lower, self.config.safety.geofence_upper
+        if not all(lo[k] + 0.1 <= p[k] <= hi[k] - 0.1 for k in range(3)):
+            raise ApiError(f"{key} {list(p)} is outside the geofence (0.1 m inside {list(lo)}..{list(hi)})")
+
+    def _push_obstacles(self) -> None:
+        obstacles = tuple(self.obstacles.values())
+        for p in self.pipelines:
+            p.obstacles = obstacles
+
+    @staticmethod
+    def status(p) -> dict:
+        return {
+            "state": p.state.value,
+            "position": list(p.pose.position) if p.pose else None,
+            "battery_v": p.telemetry.battery_v if p.telemetry else None,
+            "link_up": p.link_up,
+            "failsafes": list(p.fsm.failsafes),
+        }
+
+
+class StatePublisher:
+    """Publishes each drone's state at ``STATE_RATE_HZ`` and every transition as it happens."""
+
+    def __init__(self, api: StationApi, control_rate_hz: float) -> None:
+        self.api = api
+        self.every = max(1, round(control_rate_hz / STATE_RATE_HZ))
+        self.k = 0
+
+    def __call__(self, t: float, pipelines: Sequence, outputs: Sequence) -> None:
+        for o in outputs:
+            for tr in o.transitions:
+                self.api.publish(
+                    f"event.{tr.drone}",
+                    {
+                        "t": tr.t,
+                        "drone": tr.drone,
+                        "from": tr.old.value,
+                        "to": tr.new.value,
+                        "reason": tr.reason,
+                        "failsafe": tr.failsafe,
+                    },
+                )
+        if self.k % self.every == 0:
+            for p, o in zip(pipelines, outputs, strict=True):
+                self.api.publish(
+                    f"state.{p.name}",
+                    {
+                        "t": t,
+                        "drone": p.name,
+                        **StationCommands.status(p),
+                        "reference": list(o.reference) if o.reference else None,
+                    },
+                )
+        self.k += 1
