@@ -41,6 +41,8 @@ from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summa
 from planning.agent_board import AgentBoard
 
 LINK_LOSS_DETECT_S = 0.5
+DONE_GRACE_S = 1.5
+"""The run goes on this long after every drone has landed or stopped (to see it settle)."""
 LINK_BACK_S = 0.2
 TELEMETRY_PERIOD_S = 0.1
 BOOT_S = 0.7
@@ -224,7 +226,7 @@ class LockstepSimulation:
             advance(self.world, self.firmwares, steps_per_tick)
             if self._all_done():
                 done_since = t if done_since is None else done_since
-                if t - done_since > 0.5:
+                if t - done_since > DONE_GRACE_S:
                     break
             else:
                 done_since = None

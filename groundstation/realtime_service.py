@@ -35,7 +35,7 @@ from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, Simula
 from groundstation.config import Config
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
 from groundstation.flight_state import FLYING, FlightState, Transition
-from groundstation.lockstep_sim import StepView, simulated_thrust_map
+from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
 
@@ -121,6 +121,7 @@ class SimulatedBackEnd:
 
     def start(self) -> None:
         self.server.start()
+        self.motive_started_at = time.monotonic()
         self.motive.start()
 
     def stop(self) -> None:
@@ -172,6 +173,8 @@ class RealtimeStation:
         self.latencies_s: list[float] = []
         self.api = None
         self.publisher = None
+        self.on_clock_start: Callable[[float], None] | None = None
+        self._commands_done: set[int] = set()
 
     def interrupt(self) -> None:
         self.interrupts += 1
@@ -234,6 +237,8 @@ class RealtimeStation:
     async def _loop(self, duration_s: float, progress) -> dict:
         period = 1.0 / self.config.station.control_rate_hz
         start = time.monotonic()
+        if self.on_clock_start is not None:
+            self.on_clock_start(self._t0)  # the back end's faults run on this clock
         k = 0
         done_since = None
         while True:
@@ -250,6 +255,7 @@ class RealtimeStation:
             if now - start >= duration_s:
                 break
             self._apply_interrupts()
+            self._scheduled_commands(t)
             if self.api is not None:
                 self.api.poll()
             outputs = []
@@ -307,7 +313,7 @@ class RealtimeStation:
                 for p in self.pipelines
             ):
                 done_since = t if done_since is None else done_since
-                if t - done_since > 0.5:
+                if t - done_since > DONE_GRACE_S:
                     break
             else:
                 done_since = None
@@ -347,6 +353,14 @@ class RealtimeStation:
             self.records[i].setpoints_lost += 1
             _log.warning("%s: send failed: %s", link.uri, exc)
 
+    def _scheduled_commands(self, t: float) -> None:
+        for j, f in enumerate(self.config.sim.faults):
+            if f.kind in ("emergency_stop", "land") and j not in self._commands_done and t >= f.start_s:
+                self._commands_done.add(j)
+                for p in self.pipelines:
+                    if f.drone is None or f.drone == p.name:
+                        p.request(f.kind)
+
     def _apply_interrupts(self) -> None:
         while self._handled < self.interrupts:
             self._handled += 1
@@ -355,10 +369,13 @@ class RealtimeStation:
                 p.request(command)
 
 
-def _backend_process(config: Config, base_port: int, natnet_port: int, ready, stop, errors) -> None:
+def _backend_process(
+    config: Config, base_port: int, natnet_port: int, ready, stop, errors, clock_start
+) -> None:
     """The simulated back end's own process: its physics and firmware threads must not compete with
     the station's loop for one interpreter lock (measured in one process: loop lateness p99 84 ms,
-    mocap lost every few seconds)."""
+    mocap lost every few seconds). It also injects the scenario's faults on the station's clock
+    (``clock_start`` delivers the station's t = 0 on the shared monotonic clock)."""
     try:
         backend = SimulatedBackEnd(config, base_port, natnet_port)
         backend.start()
@@ -367,13 +384,75 @@ def _backend_process(config: Config, base_port: int, natnet_port: int, ready, st
         ready.set()
         return
     ready.set()
+    faults = _FaultInjector(config, backend)
+    t0 = None
     try:
-        while not stop.wait(0.2):
+        while not stop.wait(0.005):
             if backend.server.error is not None:
                 errors.put(f"simulator stopped: {backend.server.error}")
                 break
+            if t0 is None and not clock_start.empty():
+                t0 = clock_start.get()
+            if t0 is not None:
+                faults.apply(time.monotonic() - t0, t0)
     finally:
         backend.stop()
+
+
+class _FaultInjector:
+    """The scenario's back-end faults in real time: radio silence and packet loss on the UDP links,
+    battery sag in the firmware, mocap dropout in the simulated Motive (``wind`` is lockstep only)."""
+
+    def __init__(self, config: Config, backend: SimulatedBackEnd) -> None:
+        from drivers.crazyradio.sim_server import LinkFaults
+
+        self.config, self.backend = config, backend
+        self.link_faults = LinkFaults
+        self.names = [d.name for d in config.drones]
+        self._link_state: list[tuple] = [(False, 0.0)] * len(self.names)
+        self._battery: list[float | None] = [None] * len(self.names)
+        self._mocap_set = False
+
+    def _active(self, kind: str, i: int, t: float):
+        for f in self.config.sim.faults:
+            if (
+                f.kind == kind
+                and (f.drone is None or f.drone == self.names[i])
+                and f.start_s <= t < f.start_s + f.duration_s
+            ):
+                return f
+        return None
+
+    def apply(self, t: float, t0: float) -> None:
+        from drivers.optitrack_natnet.sim_motive import MocapEvent
+
+        b = self.backend
+        if not self._mocap_set:
+            # the simulated Motive counts seconds since its own start: translate the station's times
+            offset = t0 - b.motive_started_at
+            b.motive.builder.events = tuple(
+                MocapEvent(
+                    offset + f.start_s,
+                    offset + f.start_s + min(f.duration_s, 1e6),
+                    "missing",
+                    None if f.drone is None else self.names.index(f.drone) + 1,
+                )
+                for f in self.config.sim.faults
+                if f.kind == "mocap_dropout"
+            )
+            self._mocap_set = True
+        for i in range(len(self.names)):
+            loss = self._active("packet_loss", i, t)
+            state = (self._active("radio_silence", i, t) is not None, loss.value if loss else 0.0)
+            if state != self._link_state[i]:
+                b.server.set_faults(i, self.link_faults(loss=state[1], silent=state[0]))
+                self._link_state[i] = state
+            sag = self._active("battery_sag", i, t)
+            want = sag.value if sag else None
+            if want != self._battery[i]:
+                with b.server.lock:
+                    b.firmwares[i].set_battery_voltage_override(want)
+                self._battery[i] = want
 
 
 def run_realtime_sim(
@@ -392,10 +471,10 @@ def run_realtime_sim(
     natnet = free_udp_port(2)
     uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(config.drones))]
     ctx = mp.get_context("spawn")
-    ready, stop, errors = ctx.Event(), ctx.Event(), ctx.Queue()
+    ready, stop, errors, clock_start = ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
     proc = ctx.Process(
         target=_backend_process,
-        args=(config, base, natnet, ready, stop, errors),
+        args=(config, base, natnet, ready, stop, errors, clock_start),
         name="simulated-back-end",
         daemon=True,
     )
@@ -415,6 +494,7 @@ def run_realtime_sim(
     )
     config = dataclasses.replace(config, mocap=local_mocap)
     station = RealtimeStation(config, uris, natnet, scenario, observer=observer)
+    station.on_clock_start = clock_start.put
     if station_hook is not None:
         station_hook(station)
     try:

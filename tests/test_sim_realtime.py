@@ -16,13 +16,16 @@ from groundstation.config import parse_config
 from groundstation.realtime_service import run_realtime_sim
 from groundstation.rerun_view import RunView
 
+HELIX = {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2, "frequency_hz": 0.2,
+         "climb_mps": 0.0, "duration_s": 5.0}
 
-def _config(faults=()):
+
+def _config(faults=(), trajectory=None, drones=None, obstacles=()):
     return parse_config({
         "mission": {"takeoff_height_m": 0.7, "hover_before_s": 0.5},
-        "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
-                    "trajectory": {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2,
-                                   "frequency_hz": 0.2, "climb_mps": 0.0, "duration_s": 5.0}}],
+        "drones": drones or [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
+                              "trajectory": trajectory or HELIX}],
+        "obstacles": list(obstacles),
         "sim": {"duration_s": 40.0, "faults": list(faults)},
         "api": {"command_endpoint": "tcp://127.0.0.1:*", "publish_endpoint": "tcp://127.0.0.1:*"},
     }, "<test>", name="realtime")
@@ -49,3 +52,65 @@ def test_one_drone_takeoff_helix_land_over_loopback_sockets(tmp_path):
     z = scalar_series(rrd, "/cf1/plots/position/z")[:, 1]
     assert z.max() > 0.6 and z[-1] < 0.1        # it flew, and it is back on the floor
     assert np.isfinite(z).all()
+
+
+def _fly(tmp_path, cfg, duration=40.0):
+    rrd = tmp_path / "rt.rrd"
+    view = RunView(cfg, "save", rrd)
+    try:
+        summary = run_realtime_sim(cfg, "realtime", duration, observer=view.observe)
+    finally:
+        view.close()
+    assert summary["backend"]["error"] is None
+    return summary, rrd
+
+
+HOVER = {"kind": "hover", "duration_s": 6.0}
+
+
+def test_emergency_stop_over_loopback(tmp_path):
+    summary, rrd = _fly(tmp_path, _config([{"kind": "emergency_stop", "start_s": 5.0}], HOVER), 12.0)
+    d = summary["drones"]["cf1"]
+    assert d["final_state"] == "emergency" and d["failsafes"] == ["emergency_stop"]
+    z = scalar_series(rrd, "/cf1/plots/position/z")
+    stop = next(e["t"] for e in summary["events"] if e["to"] == "emergency")
+    after = z[z[:, 0] > stop + 1.0, 1]
+    assert after.size and after.max() < 0.1          # motors cut: it fell and stays on the floor
+    assert any("emergency stop requested" in x for x in log_texts(rrd))
+
+
+def test_mocap_dropout_over_loopback_descends_then_holds(tmp_path):
+    dropout = {"kind": "mocap_dropout", "start_s": 6.0, "duration_s": 1.0}
+    summary, rrd = _fly(tmp_path, _config([dropout], HOVER))
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][:2] == ["mocap_lost", "mocap_back"] and d["final_state"] == "landed"
+    lost = next(e["t"] for e in summary["events"] if e["failsafe"] == "mocap_lost")
+    back = next(e["t"] for e in summary["events"] if e["failsafe"] == "mocap_back")
+    # Motive stops sending the body at 6.0 s; the station declares it lost 0.25 s later
+    assert 6.15 <= lost <= 6.5 and 6.9 <= back <= 7.3
+    texts = log_texts(rrd)
+    assert any("mocap lost" in x for x in texts) and any("mocap back" in x for x in texts)
+
+
+def test_radio_silence_over_loopback_is_seen_by_cflib_and_the_firmware_locks(tmp_path):
+    silence = {"kind": "radio_silence", "start_s": 6.0, "duration_s": 4.0}
+    summary, rrd = _fly(tmp_path, _config([silence], HOVER), 25.0)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][0] == "link_lost"
+    lost = next(e["t"] for e in summary["events"] if e["failsafe"] == "link_lost")
+    # cflib's link-lost event after its 0.5 s of silence (drivers/crazyradio LinkConfig)
+    assert 6.3 <= lost <= 7.2
+    z = scalar_series(rrd, "/cf1/plots/position/z")
+    # the firmware's watchdog: levels out at 0.5 s, locks the motors at 2 s: the drone comes down
+    assert z[(z[:, 0] > 9.0) & (z[:, 0] < 10.0), 1].max() < 0.1
+    assert any("radio link lost" in x for x in log_texts(rrd))
+
+
+def test_low_battery_over_loopback_lands(tmp_path):
+    sag = {"kind": "battery_sag", "start_s": 6.0, "value": 3.1}
+    summary, rrd = _fly(tmp_path, _config([sag], {"kind": "hover", "duration_s": 20.0}))
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"] == ["battery_low"] and d["final_state"] == "landed"
+    landing = next(e["t"] for e in summary["events"] if e["to"] == "landing")
+    assert 6.9 <= landing <= 7.6           # 1 s below 3.2 V, telemetry at 100 Hz over the link
+    assert any("battery low" in x for x in log_texts(rrd))
