@@ -479,9 +479,15 @@ def run_realtime_sim(
         daemon=True,
     )
     proc.start()
-    if not ready.wait(60.0):
-        proc.terminate()
-        raise RuntimeError("the simulated back end did not start within 60 s")
+    deadline = time.monotonic() + 60.0
+    while not ready.wait(0.2):
+        if not proc.is_alive():
+            raise RuntimeError(f"the simulated back end exited (code {proc.exitcode}) before it started; a "
+                               "script that calls this needs an `if __name__ == \"__main__\":` guard "
+                               "(multiprocessing spawn)")
+        if time.monotonic() > deadline:
+            proc.terminate()
+            raise RuntimeError("the simulated back end did not start within 60 s")
     if not errors.empty():
         proc.join(5.0)
         raise RuntimeError(f"the simulated back end failed: {errors.get()}")
