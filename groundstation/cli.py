@@ -184,6 +184,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "alternatives, in the lockstep simulator")
     best.add_argument("--seeds", type=int, default=4, help="number of seeds (default 4)")
     best.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bloop = bench_sub.add_parser("loop", help="the service loop: per-drone tick for 1/4/10 drones, real-time "
+                                              "lateness and mocap-to-setpoint latency over loopback")
+    bloop.add_argument("--quick", action="store_true", help="shorter flights, 1 and 4 drones")
+    bloop.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -256,6 +260,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if not 1 <= args.seeds <= 50:
                 parser.error(f"--seeds must be within 1..50, got {args.seeds}")
             return run_bench_estimation(json_path=args.json, seeds=args.seeds)
+        if args.command == "bench" and args.bench == "loop":
+            from groundstation.bench_loop import run_bench_loop
+
+            return run_bench_loop(json_path=args.json, quick=args.quick)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 

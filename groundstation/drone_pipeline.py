@@ -510,6 +510,10 @@ class DronePipeline:
             self.obstacle_config.safety_factor,
             self.obstacle_config.cost_safety_factor,
         )
+        limit = self.obstacle_config.max_agents
+        if len(agents) > limit:
+            # the planner has slots for the nearest few; the others are farther than these
+            agents = sorted(agents, key=lambda a: float(np.sum((a.positions[0] - p) ** 2)))[:limit]
         sol = self.mpc.solve(
             np.concatenate([p, v]),
             self._command_u,
