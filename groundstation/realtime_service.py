@@ -462,8 +462,10 @@ def run_realtime_sim(
     observer=None,
     progress=None,
     station_hook: Callable[[RealtimeStation], None] | None = None,
+    planner_time_limit_s: float = 4e-3,
 ) -> dict:
-    """Start the simulated back end (its own process) on free loopback ports, fly, stop it."""
+    """Start the simulated back end (its own process) on free loopback ports, fly, stop it.
+    ``planner_time_limit_s``: OSQP's real-time limit (a test that compares runs lifts it)."""
     import dataclasses
     import multiprocessing as mp
 
@@ -482,9 +484,11 @@ def run_realtime_sim(
     deadline = time.monotonic() + 60.0
     while not ready.wait(0.2):
         if not proc.is_alive():
-            raise RuntimeError(f"the simulated back end exited (code {proc.exitcode}) before it started; a "
-                               "script that calls this needs an `if __name__ == \"__main__\":` guard "
-                               "(multiprocessing spawn)")
+            raise RuntimeError(
+                f"the simulated back end exited (code {proc.exitcode}) before it started; a "
+                'script that calls this needs an `if __name__ == "__main__":` guard '
+                "(multiprocessing spawn)"
+            )
         if time.monotonic() > deadline:
             proc.terminate()
             raise RuntimeError("the simulated back end did not start within 60 s")
@@ -499,7 +503,9 @@ def run_realtime_sim(
         config.mocap, server="127.0.0.1", interface="127.0.0.1", multicast=False
     )
     config = dataclasses.replace(config, mocap=local_mocap)
-    station = RealtimeStation(config, uris, natnet, scenario, observer=observer)
+    station = RealtimeStation(
+        config, uris, natnet, scenario, observer=observer, planner_time_limit_s=planner_time_limit_s
+    )
     station.on_clock_start = clock_start.put
     if station_hook is not None:
         station_hook(station)

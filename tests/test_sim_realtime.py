@@ -114,3 +114,49 @@ def test_low_battery_over_loopback_lands(tmp_path):
     landing = next(e["t"] for e in summary["events"] if e["to"] == "landing")
     assert 6.9 <= landing <= 7.6           # 1 s below 3.2 V, telemetry at 100 Hz over the link
     assert any("battery low" in x for x in log_texts(rrd))
+
+
+def test_the_real_time_pipeline_computes_exactly_what_the_same_inputs_give_in_lockstep():
+    """Record every input the real-time pipeline got (poses, telemetry, link, tick times, in order)
+    and feed them to a fresh pipeline outside any loop: the setpoints must be bit-identical."""
+    from groundstation.drone_pipeline import DronePipeline
+    from groundstation.lockstep_sim import simulated_thrust_map
+    from planning.agent_board import AgentBoard
+
+    calls: list[tuple] = []
+    sent: list = []
+
+    def hook(station) -> None:
+        p = station.pipelines[0]
+        for name in ("on_pose", "on_telemetry", "set_link", "request"):
+            original = getattr(p, name)
+
+            def recorder(*args, _name=name, _original=original):
+                calls.append((_name, args))
+                return _original(*args)
+
+            setattr(p, name, recorder)
+        tick = p.tick
+
+        def recording_tick(t):
+            calls.append(("tick", (t,)))
+            out = tick(t)
+            sent.append(out.setpoint)
+            return out
+
+        p.tick = recording_tick
+
+    cfg = _config(trajectory={"kind": "hover", "duration_s": 3.0})
+    summary = run_realtime_sim(cfg, "realtime", 25.0, station_hook=hook, planner_time_limit_s=1.0)
+    assert summary["drones"]["cf1"]["final_state"] == "landed"
+    replay = DronePipeline(cfg, cfg.drones[0], 0, simulated_thrust_map(), AgentBoard(),
+                           planner_time_limit_s=1.0)
+    again = []
+    for name, args in calls:
+        if name == "tick":
+            again.append(replay.tick(*args).setpoint)
+        else:
+            getattr(replay, name)(*args)
+    flying = [s for s in sent if s is not None and s.thrust > 0]
+    assert len(flying) > 1000                       # it really flew on these inputs
+    assert again == sent                            # every setpoint, bit for bit
