@@ -27,9 +27,11 @@ from groundstation.config import parse_config
 from groundstation.sim_command import with_drone_count
 
 
-def _base_config(duration_s: float):
+def _base_config(duration_s: float, tick_on_mocap: bool = False):
     return parse_config(
         {
+            "station": {"tick_on_mocap": tick_on_mocap},
+            "mocap": {"expected_rate_hz": 100.0 if tick_on_mocap else 120.0},
             "mission": {"takeoff_height_m": 0.8, "hover_before_s": 0.5},
             "drones": [
                 {
@@ -72,10 +74,10 @@ def lockstep_tick_times(n: int, hover_s: float) -> dict:
     }
 
 
-def realtime_loop(hover_s: float) -> dict:
+def realtime_loop(hover_s: float, tick_on_mocap: bool = False) -> dict:
     from groundstation.realtime_service import run_realtime_sim
 
-    cfg = _base_config(hover_s)
+    cfg = _base_config(hover_s, tick_on_mocap)
     summary = run_realtime_sim(cfg, "bench-loop", 60.0)
     d = summary["drones"]["cf1"]
     return {
@@ -88,6 +90,16 @@ def realtime_loop(hover_s: float) -> dict:
         "mocap_rate_hz": d["mocap_rate_hz"],
         "radio_loss": d["radio_loss"],
     }
+
+
+def _print_realtime(rt: dict) -> None:
+    lat = rt["latency_ms"] or {"p50": float("nan"), "p99": float("nan")}
+    print(
+        f"    lateness p50 {rt['lateness_p50_ms']:.3f} ms p99 {rt['lateness_p99_ms']:.3f} ms, "
+        "deadline misses "
+        f"{rt['deadline_misses']} in {rt['duration_s']:.0f} s; mocap datagram to setpoint p50 "
+        f"{lat['p50']:.2f} ms p99 {lat['p99']:.2f} ms; mocap {rt['mocap_rate_hz']} Hz, {rt['final_state']}"
+    )
 
 
 def run_bench_loop(json_path: str | None, quick: bool = False) -> int:
@@ -111,15 +123,15 @@ def run_bench_loop(json_path: str | None, quick: bool = False) -> int:
             f"{r['loop_ticks_over_period']} of {r['ticks'] // n} ticks over 10 ms; {r['final_states']}"
         )
     print("bench loop: real time over loopback sockets, 1 drone (back end in its own process)")
+    print("  clock-driven 100 Hz loop, Motive at 120 Hz:")
     rt = realtime_loop(hover)
     out["realtime"] = rt
-    out["latency_ms"] = rt["latency_ms"]
-    print(
-        f"  lateness p50 {rt['lateness_p50_ms']:.3f} ms p99 {rt['lateness_p99_ms']:.3f} ms, deadline misses "
-        f"{rt['deadline_misses']} in {rt['duration_s']:.0f} s; mocap pose age at setpoint p50 "
-        f"{rt['latency_ms']['p50']:.2f} ms p99 {rt['latency_ms']['p99']:.2f} ms; "
-        f"mocap {rt['mocap_rate_hz']} Hz"
-    )
+    _print_realtime(rt)
+    print("  ticks on Motive's frames (station.tick_on_mocap), Motive at 100 Hz:")
+    sync = realtime_loop(hover, tick_on_mocap=True)
+    out["realtime_frame_synchronous"] = sync
+    _print_realtime(sync)
+    out["latency_ms"] = sync["latency_ms"]
     out["wall_s"] = round(time.perf_counter() - started, 1)
     if json_path:
         Path(json_path).write_text(json.dumps(out, indent=2))

@@ -167,6 +167,9 @@ class StationConfig:
     """The MPC's 1 / T_s [Hz]; a divisor of the control rate (SPEC §5.6 leaves T_s open, [A-35])."""
     extpose_rate_hz: float = 50.0
     """How often the mocap pose goes to the drone as ``send_extpose`` [Hz] (0: never)."""
+    tick_on_mocap: bool = False
+    """Real time: run each tick when Motive's frame arrives (the clock only as a fallback), so a
+    pose is used the moment it lands; needs Motive at the control rate (mocap.expected_rate_hz)."""
 
 
 @dataclass(frozen=True)
@@ -365,6 +368,7 @@ def _station(t: _Table) -> StationConfig:
         t.number("control_rate_hz", 100.0, low=10.0, high=500.0),
         t.number("planner_rate_hz", 10.0, low=1.0, high=100.0),
         t.number("extpose_rate_hz", 50.0, low=0.0, high=500.0),
+        t.boolean("tick_on_mocap", False),
     )
     t.done()
     ratio = c.control_rate_hz / c.planner_rate_hz
@@ -584,6 +588,12 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
 
 def _cross_checks(cfg: Config) -> None:
     src = cfg.source
+    if cfg.station.tick_on_mocap and cfg.mocap.expected_rate_hz != cfg.station.control_rate_hz:
+        raise ConfigError(
+            f"{src}: station.tick_on_mocap: needs Motive at the control rate "
+            f"({cfg.station.control_rate_hz} Hz), but mocap.expected_rate_hz is "
+            f"{cfg.mocap.expected_rate_hz} Hz"
+        )
     if not cfg.drones:
         raise ConfigError(f"{src}: no drones: add at least one [[drones]] table")
     seen_names: dict[str, int] = {}

@@ -14,6 +14,7 @@ deadline miss. The Rerun view gets copies through its bounded queue (never block
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import logging
 import math
 import socket
@@ -174,6 +175,7 @@ class RealtimeStation:
         self.api = None
         self.publisher = None
         self.on_clock_start: Callable[[float], None] | None = None
+        self._frame: asyncio.Event | None = None
         self._commands_done: set[int] = set()
 
     def interrupt(self) -> None:
@@ -198,6 +200,8 @@ class RealtimeStation:
             return
         self.pipelines[i].on_pose(PoseSample(pose.receive_time - self._t0, pose.position, pose.quaternion))
         self.records[i].poses += 1
+        if self._frame is not None:
+            self._frame.set()
 
     async def run(self, duration_s: float, progress: Callable[[float, float], None] | None = None) -> dict:
         cfg = self.config
@@ -241,13 +245,27 @@ class RealtimeStation:
             self.on_clock_start(self._t0)  # the back end's faults run on this clock
         k = 0
         done_since = None
+        frame_sync = self.config.station.tick_on_mocap
+        if frame_sync:
+            self._frame = asyncio.Event()
+        due = start
         while True:
-            due = start + k * period
             now = time.monotonic()
-            if now < due:
-                await asyncio.sleep(due - now)
+            if frame_sync:
+                # tick when Motive's frame lands; the clock (half a period late) only as a fallback
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(self._frame.wait(), timeout=max(0.0, due + 0.5 * period - now))
+                got_frame = self._frame.is_set()
+                self._frame.clear()
                 now = time.monotonic()
-            lateness = now - due
+                lateness = 0.0 if got_frame else max(0.0, now - due - 0.5 * period)
+                due = now + period if got_frame else due + period
+            else:
+                due = start + k * period
+                if now < due:
+                    await asyncio.sleep(due - now)
+                    now = time.monotonic()
+                lateness = now - due
             self.stats.lateness_s.append(lateness)
             if lateness > period:
                 self.stats.misses += 1

@@ -415,3 +415,12 @@ def test_a_file_that_is_not_utf8_is_a_config_error(tmp_path: Path):
 def test_an_integer_too_large_for_a_float_is_a_config_error(tmp_path: Path):
     text = "[station]\ncontrol_rate_hz = " + "9" * 400 + "\n" + ONE_DRONE
     refused(tmp_path, text, "station.control_rate_hz")
+
+
+def test_tick_on_mocap_needs_motive_at_the_control_rate(tmp_path: Path):
+    text = "[station]\ntick_on_mocap = true\n[mocap]\nexpected_rate_hz = 120.0\n" + ONE_DRONE
+    refused(tmp_path, text, "station.tick_on_mocap", "120.0 Hz")
+    ok = "[station]\ntick_on_mocap = true\n[mocap]\nexpected_rate_hz = 100.0\n" + ONE_DRONE
+    path = tmp_path / "ok.toml"
+    path.write_text(ok)
+    assert load_config(path).station.tick_on_mocap is True
