@@ -41,6 +41,8 @@ from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summa
 from planning.agent_board import AgentBoard
 
 _log = logging.getLogger(__name__)
+RIGID_BODY_TIMEOUT_S = 3.0
+"""How long Motive gets to describe and stream every configured rigid body before the run stops."""
 
 
 def free_udp_port(count: int = 1) -> int:
@@ -181,6 +183,33 @@ class RealtimeStation:
     def interrupt(self) -> None:
         self.interrupts += 1
 
+    async def _check_rigid_bodies(self, timeout_s: float = RIGID_BODY_TIMEOUT_S) -> None:
+        """Every configured rigid body must be in Motive's model list and streaming before anything
+        connects to a drone; a missing one stops the run with a clear message."""
+        assert self.mocap is not None
+        wanted = {str(d.rigid_body): d.name for d in self.config.drones}
+        deadline = time.monotonic() + timeout_s
+        while True:
+            names = self.mocap.body_names
+            known = set(names.values()) | {str(i) for i in names}
+            seen = {
+                str(self.pipelines[i].drone.rigid_body)
+                for i in range(len(self.pipelines))
+                if self.pipelines[i].pose is not None
+            }
+            missing = [b for b in wanted if b not in known or b not in seen]
+            if not missing:
+                return
+            if time.monotonic() > deadline:
+                listed = ", ".join(sorted(names.values())) or "none"
+                raise RuntimeError(
+                    "rigid bod"
+                    + ("ies " if len(missing) > 1 else "y ")
+                    + ", ".join(f"{b!r} (drone {wanted[b]!r})" for b in missing)
+                    + f" not streamed by Motive within {timeout_s:.0f} s; Motive streams: {listed}"
+                )
+            await asyncio.sleep(0.05)
+
     def _start_api(self) -> None:
         cfg = self.config.api
         if not cfg.enabled:
@@ -196,6 +225,8 @@ class RealtimeStation:
 
     def _on_pose(self, pose: MocapPose) -> None:
         i = self._by_body.get(str(pose.name)) if pose.name is not None else None
+        if i is None:
+            i = self._by_body.get(str(pose.body_id))  # a rigid body configured by streaming id
         if i is None or not pose.tracking_valid:
             return
         self.pipelines[i].on_pose(PoseSample(pose.receive_time - self._t0, pose.position, pose.quaternion))
@@ -219,14 +250,15 @@ class RealtimeStation:
             ),
             on_pose=self._on_pose,
         )
-        await self.mocap.connect()
-        self._start_api()
-        self.links = [AsyncCrazyflieLink(uri, LinkConfig(motor_period_ms=100)) for uri in self.uris]
-        await asyncio.gather(*(link.connect() for link in self.links))
-        for link, p in zip(self.links, self.pipelines, strict=True):
-            link.unlock_thrust()
-            p.set_link(True)
         try:
+            await self.mocap.connect()
+            await self._check_rigid_bodies()
+            self._start_api()
+            self.links = [AsyncCrazyflieLink(uri, LinkConfig(motor_period_ms=100)) for uri in self.uris]
+            await asyncio.gather(*(link.connect() for link in self.links))
+            for link, p in zip(self.links, self.pipelines, strict=True):
+                link.unlock_thrust()
+                p.set_link(True)
             return await self._loop(duration_s, progress)
         finally:
             for link in self.links:

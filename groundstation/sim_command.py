@@ -182,6 +182,9 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
     started = time.perf_counter()
     try:
         summary = run_realtime_sim(cfg, name, duration_s, observer=observer, station_hook=hook)
+    except (OSError, RuntimeError, TimeoutError) as exc:
+        print(f"groundstation sim: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return 1
     finally:
         signal.signal(signal.SIGINT, previous)
         if view is not None:

@@ -160,3 +160,26 @@ def test_the_real_time_pipeline_computes_exactly_what_the_same_inputs_give_in_lo
     flying = [s for s in sent if s is not None and s.thrust > 0]
     assert len(flying) > 1000                       # it really flew on these inputs
     assert again == sent                            # every setpoint, bit for bit
+
+
+def test_a_rigid_body_that_never_appears_stops_the_run_before_any_drone_is_contacted():
+    import asyncio
+    import dataclasses
+
+    import pytest
+
+    from groundstation.realtime_service import RealtimeStation, SimulatedBackEnd, free_udp_port
+
+    cfg = _config(trajectory=HOVER)
+    base, natnet = free_udp_port(1), free_udp_port(2)
+    backend = SimulatedBackEnd(cfg, base, natnet)          # streams rigid body "cf1"
+    ghost = dataclasses.replace(cfg, drones=(dataclasses.replace(cfg.drones[0], rigid_body="ghost"),))
+    station = RealtimeStation(ghost, [f"udp://127.0.0.1:{base}"], natnet, "ghost")
+    backend.start()
+    try:
+        message = r"rigid body 'ghost' \(drone 'cf1'\) not streamed .* streams: cf1"
+        with pytest.raises(RuntimeError, match=message):
+            asyncio.run(station.run(5.0))
+    finally:
+        backend.stop()
+    assert station.links == []                               # no drone was ever connected

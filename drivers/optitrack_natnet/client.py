@@ -352,6 +352,11 @@ class NatNetClient:
             return body
         return self._ids.get(body)
 
+    @property
+    def body_names(self) -> dict[int, str]:
+        """Rigid bodies Motive described (MODELDEF): streaming id → name (empty before the reply)."""
+        return dict(self._names)
+
     def latest(self, body: str | int, max_age_s: float | None = None) -> MocapPose | None:
         """The newest valid, tracked pose of ``body`` if it is at most ``max_age_s`` old (default
         ``stale_after_s``); None otherwise (unknown body, lost tracking, silent server)."""
