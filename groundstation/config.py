@@ -32,6 +32,8 @@ from planning.obstacles import Ellipsoid
 
 TRAJECTORY_KINDS = ("hover", "helix", "figure8", "waypoints")
 ESTIMATORS = ("kf",)
+MAX_OBSTACLES = 4
+"""The obstacle MPC's ellipsoid slots (planning/obstacle_mpc.py, ObstacleMpcConfig.max_ellipsoids)."""
 RERUN_OUTPUTS = ("none", "save", "spawn", "connect", "serve")
 FAULT_KINDS = (
     "mocap_dropout",
@@ -596,6 +598,9 @@ def _cross_checks(cfg: Config) -> None:
         )
     if not cfg.drones:
         raise ConfigError(f"{src}: no drones: add at least one [[drones]] table")
+    if len(cfg.obstacles) > MAX_OBSTACLES:
+        raise ConfigError(f"{src}: obstacles: {len(cfg.obstacles)} ellipsoids, the planner takes at most "
+                          f"{MAX_OBSTACLES} (its fixed QP has slots for that many)")
     seen_names: dict[str, int] = {}
     seen_bodies: dict[str | int, str] = {}
     seen_uris: dict[str, str] = {}

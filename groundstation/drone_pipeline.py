@@ -66,6 +66,8 @@ KF_ACCEL_PROCESS_STD = 2.0
 which in flight differs from the achieved one by up to ~1–2 m/s² (thrust-map error, motor lag, an
 unknown payload); at the filter's default 0.3 the 0.5 mm mocap then looks like outliers (measured:
 50 rejections in a row on every payload take-off and touchdown)."""
+LANDING_PULL_PER_S = 1.0
+"""Gain [1/s] of the planner-free landing (the planner braking): u = V_ref + k (P_ref − P_r)."""
 MISSION_ARRIVAL_M = 0.15
 MISSION_OVERRUN_S = 15.0
 KF_RESET_WINDOW_S = 5.0
@@ -451,6 +453,14 @@ class DronePipeline:
         plan = None
         if (self._tick_index - self.plan_offset) % self.plan_every == 0:
             plan = self._plan(t, p, v)
+        if self._fallback_since is not None and state is FlightState.LANDING:
+            # the planner keeps braking: land without it, the reference model driven straight by
+            # the landing reference (its velocity plus a pull towards it), so a broken planner can
+            # never keep a drone in the air
+            r = self._reference(t - self._reference_t0)
+            pull = np.asarray(r.velocity) + LANDING_PULL_PER_S * (np.asarray(r.position) - self._shaper[0:3])
+            limit = self.mpc_config.max_command_mps
+            self._command_u = np.clip(pull, -limit, limit)
         # (6.1) reference model driven by u, integrated exactly over one control period
         self._shaper = self.shaper_a @ self._shaper + self.shaper_b @ self._command_u
         p_r, v_r = self._shaper[0:3], self._shaper[3:6]

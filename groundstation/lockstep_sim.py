@@ -71,6 +71,10 @@ class StepView:
     outputs: tuple[TickOutput, ...]
     battery_v: tuple[float, ...]
     link_up: tuple[bool, ...]
+    tick_ms: tuple[float, ...] = ()
+    """Each pipeline's compute time on this tick [ms]."""
+    mocap_age_s: tuple[float, ...] = ()
+    """Age of each drone's newest pose at this tick [s] (inf before the first)."""
 
 
 class LockstepSimulation:
@@ -219,6 +223,8 @@ class LockstepSimulation:
                         tuple(outputs),
                         tuple(fw.battery_voltage for fw in self.firmwares),
                         tuple(p.link_up for p in self.pipelines),
+                        tuple(r.tick_s[-1] * 1e3 if r.tick_s else 0.0 for r in self.records),
+                        tuple(t - p.pose.t if p.pose else math.inf for p in self.pipelines),
                     )
                 )
             if progress is not None and k % 100 == 0:

@@ -354,6 +354,8 @@ class RealtimeStation:
                         tuple(outputs),
                         tuple(p.telemetry.battery_v if p.telemetry else math.nan for p in self.pipelines),
                         tuple(p.link_up for p in self.pipelines),
+                        tuple(r.tick_s[-1] * 1e3 if r.tick_s else 0.0 for r in self.records),
+                        tuple(t - p.pose.t if p.pose else math.inf for p in self.pipelines),
                     )
                 )
             if progress is not None and k % 100 == 0:

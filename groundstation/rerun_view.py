@@ -17,7 +17,6 @@ import logging
 import math
 import queue
 import threading
-from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -25,6 +24,7 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
+from control import quaternion as quat
 from groundstation.config import Config
 from groundstation.lockstep_sim import StepView
 from planning.obstacles import CRAZYFLIE_HALF_SIZE_M
@@ -179,17 +179,13 @@ class RunView:
                 view.battery_v[i],
                 view.link_up[i],
                 tuple(o.transitions),
+                view.tick_ms[i] if view.tick_ms else None,
+                view.mocap_age_s[i] if view.mocap_age_s else None,
             )
             for i, o in enumerate(view.outputs)
         )
         try:
             self._queue.put_nowait(_Frame(view.t, view.positions.copy(), view.quaternions.copy(), rows))
-        except queue.Full:
-            self.dropped += 1
-
-    def log_loop(self, t: float, tick_ms: Sequence[float]) -> None:
-        try:
-            self._queue.put_nowait(("loop", t, tuple(tick_ms)))
         except queue.Full:
             self.dropped += 1
 
@@ -200,13 +196,8 @@ class RunView:
             if item is None:
                 break
             try:
-                if isinstance(item, tuple) and item[0] == "loop":
-                    _, t, ms = item
-                    for n, v in zip(self.names, ms, strict=False):
-                        self._scalar(f"/loop/{n}", t, v)
-                else:
-                    self._log_frame(item, trails)
-                    self.logged += 1
+                self._log_frame(item, trails)
+                self.logged += 1
                 if self._pending_rows >= FLUSH_ROWS:
                     self._flush_scalars()
             except Exception as exc:  # the view must never take the run down
@@ -246,7 +237,9 @@ class RunView:
         if spatial:
             rec.set_time("sim_time", duration=f.t)
         for i, n in enumerate(self.names):
-            state, ref, _est, vel, thrust, sp, sliding, plan, battery, link, transitions = f.rows[i]
+            state, ref, _est, vel, thrust, sp, sliding, plan, battery, link, transitions, tick_ms, age = (
+                f.rows[i]
+            )
             p, q = f.positions[i], f.quaternions[i]
             colour = _COLOURS[i % len(_COLOURS)]
             if spatial:
@@ -297,6 +290,14 @@ class RunView:
             if math.isfinite(battery):
                 self._scalar(f"/{n}/health/battery_v", t, float(battery))
             self._scalar(f"/{n}/health/link_up", t, 1.0 if link else 0.0)
+            if age is not None and math.isfinite(age):
+                self._scalar(f"/{n}/health/mocap_age_ms", t, 1e3 * float(age))
+            if tick_ms is not None:
+                self._scalar(f"/loop/{n}/tick_ms", t, float(tick_ms))
+            # measured roll and pitch (ZYX Euler of the pose) beside the commanded ones
+            roll, pitch, _ = quat.to_euler_zyx(np.asarray(q))
+            self._scalar(f"/{n}/plots/roll_deg", t, math.degrees(float(roll)))
+            self._scalar(f"/{n}/plots/pitch_deg", t, math.degrees(float(pitch)))
             for tr in transitions:
                 level = rr.TextLogLevel.WARN if tr.failsafe else rr.TextLogLevel.INFO
                 rec.set_time("sim_time", duration=tr.t)

@@ -424,3 +424,9 @@ def test_tick_on_mocap_needs_motive_at_the_control_rate(tmp_path: Path):
     path = tmp_path / "ok.toml"
     path.write_text(ok)
     assert load_config(path).station.tick_on_mocap is True
+
+
+def test_more_obstacles_than_the_planner_takes_are_refused(tmp_path: Path):
+    one = "[[obstacles]]\ncentre = [{k}.0, 1.0, 1.0]\nhalf_axes = [0.1, 0.1, 0.1]\n"
+    five = "".join(one.format(k=k) for k in range(5))
+    refused(tmp_path, five + ONE_DRONE, "obstacles", "at most 4")

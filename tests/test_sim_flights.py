@@ -92,6 +92,11 @@ def test_one_drone_takeoff_helix_land(tmp_path):
     assert any("ready → takeoff" in x for x in texts) and any("landing → landed" in x for x in texts)
     err = scalar_series(rrd, "/cf1/plots/error")
     assert len(err) > 100 and np.sqrt(np.mean(err[:, 1] ** 2)) < 0.25
+    # measured attitude beside the commanded one, and the loop's timing, are in the recording
+    roll, roll_cmd = scalar_series(rrd, "/cf1/plots/roll_deg"), scalar_series(rrd, "/cf1/plots/roll_cmd_deg")
+    assert len(roll) > 100 and np.abs(roll[:, 1]).max() < 25.0 and len(roll_cmd) > 100
+    tick = scalar_series(rrd, "/loop/cf1/tick_ms")
+    assert len(tick) > 100 and np.all(tick[:, 1] > 0.0)
 
 
 def test_three_drones_cross_an_obstacle_without_collision(tmp_path):
@@ -183,3 +188,51 @@ def test_low_battery_lands(tmp_path):
     battery = scalar_series(rrd, "/cf1/health/battery_v")
     assert battery[-1, 1] == pytest.approx(3.1, abs=0.01)
     assert any("battery low" in x for x in log_texts(rrd))
+
+
+def test_a_geofence_breach_brakes_and_lands(tmp_path):
+    # a 0.2 N gust (7 m/s² on 27 g, more than the 25° tilt limit can hold) pushes the drone through
+    # the wall 0.5 m away
+    gust = {"kind": "wind", "start_s": 4.0, "duration_s": 2.5, "vector": [0.2, 0.0, 0.0]}
+    cfg = _config([_drone(start=(0.5, 0.0, 0.0), duration_s=8.0)], faults=[gust],
+                  safety={"geofence_lower": [-1.0, -1.0, 0.0], "geofence_upper": [1.0, 1.0, 2.0]})
+    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][0] == "geofence" and d["final_state"] == "landed"
+    breach = next(e for e in summary["events"] if e["failsafe"] == "geofence")
+    assert breach["from"] == "mission" and breach["to"] == "hold" and 4.0 < breach["t"] < 6.5
+    x = np.array([pos[0][0] for _, pos, _, _ in watch.samples])
+    assert x.max() > 1.0                                    # it really was outside
+    assert sim.firmwares[0].supervisor.state.name != "CRASHED"
+    assert any("geofence breach" in t for t in log_texts(rrd))
+
+
+def test_a_planner_that_keeps_failing_lands_the_drone_without_it(tmp_path):
+    """Fault injection: from 5 s the real planner's own brake-to-hover fallback is returned every tick
+    (a stand-in for a solver that fails; OSQP cannot be made to fail on demand)."""
+    cfg = _config([_drone(duration_s=20.0)])
+    view = RunView(cfg, "save", tmp_path / "run.rrd")
+    sim = LockstepSimulation(cfg, "test")
+    mpc = sim.pipelines[0].mpc
+    solve = mpc.solve
+
+    def failing(state, previous, reference, **kw):
+        if sim.t >= 5.0:
+            x0 = np.concatenate([np.asarray(state, float), np.asarray(previous, float)])
+            return mpc._fallback(x0, "injected solver failure")
+        return solve(state, previous, reference, **kw)
+
+    mpc.solve = failing
+    watch = _Watch(sim, view)
+    sim.observer = watch
+    try:
+        summary = sim.run()
+    finally:
+        view.close()
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"] == ["planner_fallback"] and d["final_state"] == "landed"
+    landing = next(e for e in summary["events"] if e["failsafe"] == "planner_fallback")
+    assert 5.9 <= landing["t"] <= 6.3                        # planner_fallback_s = 1 s after the first
+    assert d["planner_fallbacks"] > 10
+    z = np.array([pos[0][2] for _, pos, _, _ in watch.samples])
+    assert z[-1] < 0.05                                      # down, although the planner never recovered
