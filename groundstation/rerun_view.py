@@ -111,7 +111,37 @@ class RunView:
 
     # ------------------------------------------------------------------------------ layout
     def blueprint(self) -> rrb.Blueprint:
-        series = [rrb.TimeSeriesView(origin=f"/{n}/plots", name=f"{n}") for n in self.names[:4]]
+        def drone_tab(n: str) -> rrb.Vertical:
+            plots = f"/{n}/plots"
+            return rrb.Vertical(
+                rrb.TimeSeriesView(
+                    name=f"{n} position vs reference [m]",
+                    origin=plots,
+                    contents=[f"+ {plots}/position/**", f"+ {plots}/reference/**"],
+                ),
+                rrb.TimeSeriesView(
+                    name=f"{n} roll, pitch: measured and commanded [deg]",
+                    origin=plots,
+                    contents=[
+                        f"+ {plots}/roll_deg",
+                        f"+ {plots}/pitch_deg",
+                        f"+ {plots}/roll_cmd_deg",
+                        f"+ {plots}/pitch_cmd_deg",
+                    ],
+                ),
+                rrb.TimeSeriesView(
+                    name=f"{n} tracking error [m], sliding variables",
+                    origin=plots,
+                    contents=[f"+ {plots}/error", f"+ {plots}/sliding/**"],
+                ),
+                rrb.TimeSeriesView(
+                    name=f"{n} thrust command (PWM)", origin=plots, contents=[f"+ {plots}/pwm"]
+                ),
+                rrb.TimeSeriesView(name=f"{n} battery, link, mocap age", origin=f"/{n}/health"),
+                name=n,
+            )
+
+        tabs = [drone_tab(n) for n in self.names[:8]]
         return rrb.Blueprint(
             rrb.Horizontal(
                 rrb.Vertical(
@@ -119,7 +149,11 @@ class RunView:
                     rrb.TextLogView(origin="/log", name="events"),
                     row_shares=[3, 1],
                 ),
-                rrb.Vertical(*series, rrb.TimeSeriesView(origin="/loop", name="loop timing")),
+                rrb.Vertical(
+                    rrb.Tabs(*tabs),
+                    rrb.TimeSeriesView(origin="/loop", name="loop: tick compute [ms]"),
+                    row_shares=[4, 1],
+                ),
                 column_shares=[3, 2],
             ),
             collapse_panels=True,
