@@ -199,6 +199,7 @@ class DronePipeline:
         self._emergency_sent = False
         self._last_plan: ObstacleSolution | None = None
         self._pending_commands: list[tuple[str, object]] = []
+        self._near_planes: tuple[Plane, ...] = ()
         self._commanded_mission = False
         """True once the API gave a goto or a trajectory: the drone then flies until told to land."""
 
@@ -260,8 +261,12 @@ class DronePipeline:
                 target, speed = payload
                 timeline = commanded_timeline(current, None, target, speed)  # type: ignore[arg-type]
             else:
-                timeline = commanded_timeline(current, payload, None,  # type: ignore[arg-type]
-                                              self.config.mission.transfer_speed_mps)
+                timeline = commanded_timeline(
+                    current,
+                    payload,
+                    None,  # type: ignore[arg-type]
+                    self.config.mission.transfer_speed_mps,
+                )
             self._reference, self._reference_t0 = timeline, t
             self._commanded_mission = True
 
@@ -355,8 +360,11 @@ class DronePipeline:
             self._kf_resets = [r for r in self._kf_resets if t - r < KF_RESET_WINDOW_S] + [t]
             self.counters.estimator_resets += 1
             touchdown = self.pose.position[2] - self.drone.start[2] < 0.15
-            self._log.warn("kf_reset", f"{self.name}: position KF re-initialised from mocap ({s.reason})",
-                           level=logging.INFO if touchdown else logging.WARNING)
+            self._log.warn(
+                "kf_reset",
+                f"{self.name}: position KF re-initialised from mocap ({s.reason})",
+                level=logging.INFO if touchdown else logging.WARNING,
+            )
             kf.initialize(t, self.pose.position, self._last_velocity)
             s = kf.state()
         if not s.healthy:
@@ -497,7 +505,9 @@ class DronePipeline:
     def _plan(self, t: float, p: np.ndarray, v: np.ndarray) -> ObstacleSolution:
         c = self.mpc_config
         cov = self.kf.state().covariance[0:3, 0:3]
-        r_d = self_radius(cov)
+        # rounded up to the millimetre: as safe, and the planner's cached obstacle arrays (keyed on
+        # r_d) survive from tick to tick instead of being rebuilt for a micrometre's change
+        r_d = math.ceil(self_radius(cov) * 1000.0) / 1000.0
         self.board.offer(AgentState(self.name, p, v, self._shared_covariance(), t), t)
         if self.lambda_ekf is not None:
             if self.counters.plans > 0:
@@ -524,13 +534,14 @@ class DronePipeline:
         if len(agents) > limit:
             # the planner has slots for the nearest few; the others are farther than these
             agents = sorted(agents, key=lambda a: float(np.sum((a.positions[0] - p) ** 2)))[:limit]
+        ellipsoids, agents, planes = self._within_reach(p, v, r_d, agents)
         sol = self.mpc.solve(
             np.concatenate([p, v]),
             self._command_u,
             window,
-            ellipsoids=self.obstacles,
+            ellipsoids=ellipsoids,
             agents=agents,
-            planes=self.planes,
+            planes=planes,
             self_radius_m=r_d,
         )
         self.counters.plans += 1
@@ -546,6 +557,38 @@ class DronePipeline:
         self._command_u = np.asarray(sol.command, float)
         self._last_plan = sol
         return sol
+
+    def _within_reach(self, p: np.ndarray, v: np.ndarray, r_d: float, agents: list):
+        """The obstacles, other drones and planes that can matter to this plan: within the distance
+        the plan can cover over the horizon (max(|V|, u_max) H_p T_s) plus the constraint's
+        activation distance, or, for the sigmoid costs, where they are still live (2.8× the inflated
+        size: z < 1.4, beyond which the cost's slope is under the planner's threshold). The others
+        would only give zero rows and dead terms, at a price per candidate on every tick."""
+        c, oc = self.mpc_config, self.obstacle_config
+        reach = max(float(np.linalg.norm(v)), c.max_command_mps) * c.horizon * c.sample_time_s
+        near = reach + oc.activation_distance_m
+        ellipsoids = tuple(
+            e
+            for e in self.obstacles
+            if float(np.linalg.norm(p - e.centre))
+            - 2.8 * oc.cost_safety_factor * (float(np.max(e.half_axes)) + r_d)
+            < near
+        )
+        planes = self._planes_near(p, near + r_d)
+        kept = [
+            a
+            for a in agents
+            if float(np.min(np.linalg.norm(a.positions - p, axis=1) - 1.6 * a.cost_radii)) < near
+        ]
+        return ellipsoids, kept, planes
+
+    def _planes_near(self, p: np.ndarray, distance: float) -> tuple[Plane, ...]:
+        near = tuple(pl for pl in self.planes if float(np.dot(pl.normal, p - pl.point)) < distance)
+        # the same tuple object while the set is unchanged: the planner keeps its cached arrays
+        old = self._near_planes
+        if len(near) != len(old) or any(a is not b for a, b in zip(near, old, strict=True)):
+            self._near_planes = near
+        return self._near_planes
 
     def _shared_covariance(self) -> np.ndarray:
         return self.kf.state().covariance[np.ix_([0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5])]

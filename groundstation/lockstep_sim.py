@@ -243,6 +243,7 @@ class LockstepSimulation:
             rec.failsafes = list(p.fsm.failsafes)
             rec.time_in_state = dict(p.fsm.time_in_state)
             rec.planner_fallbacks = p.counters.plan_fallbacks
+            rec.tick_errors = p.counters.tick_errors
         return build_summary(
             self.scenario, "lockstep", flown, self.records, self.clearance.collisions, self.events
         )

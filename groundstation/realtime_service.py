@@ -377,6 +377,7 @@ class RealtimeStation:
             rec.failsafes = list(p.fsm.failsafes)
             rec.time_in_state = dict(p.fsm.time_in_state)
             rec.planner_fallbacks = p.counters.plan_fallbacks
+            rec.tick_errors = p.counters.tick_errors
         summary = build_summary(
             self.scenario, "realtime", flown, self.records, self.clearance.collisions, self.events
         )

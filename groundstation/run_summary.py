@@ -6,7 +6,7 @@ JSON (``--summary-json PATH``), documented in the README::
      "drones": {NAME: {"rmse_m", "max_error_m", "min_clearance_obstacle_m", "min_clearance_drone_m",
                        "final_state", "failsafes": [..], "time_in_state_s": {state: s},
                        "tick_p50_ms", "tick_p99_ms", "tick_max_ms", "deadline_misses",
-                       "mocap_rate_hz", "radio_loss", "planner_fallbacks", "setpoints"}},
+                       "mocap_rate_hz", "radio_loss", "planner_fallbacks", "tick_errors", "setpoints"}},
      "events": [{"t", "drone", "from", "to", "reason", "failsafe"}]}
 
 Tracking error is |position − reference| over the mission phase [m] (the simulated truth in
@@ -71,6 +71,7 @@ class DroneRecord:
     failsafes: list[str] = field(default_factory=list)
     time_in_state: dict[str, float] = field(default_factory=dict)
     planner_fallbacks: int = 0
+    tick_errors: int = 0
     contacts_obstacle: int = 0
     _touching: set = field(default_factory=set)
 
@@ -93,6 +94,7 @@ class DroneRecord:
             "mocap_rate_hz": round(self.poses / duration_s, 1) if duration_s > 0 else 0.0,
             "radio_loss": round(self.setpoints_lost / sent, 4) if sent else 0.0,
             "planner_fallbacks": self.planner_fallbacks,
+            "tick_errors": self.tick_errors,
             "setpoints": self.setpoints_sent,
         }
 

@@ -64,6 +64,8 @@ def _fly(cfg, tmp_path):
         summary = sim.run()
     finally:
         view.close()
+    # a tick that raised would have sent the safe command instead: none may have
+    assert all(d["tick_errors"] == 0 for d in summary["drones"].values()), summary["drones"]
     return summary, sim, watch, tmp_path / "run.rrd"
 
 

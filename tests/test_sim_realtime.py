@@ -62,6 +62,7 @@ def _fly(tmp_path, cfg, duration=40.0):
     finally:
         view.close()
     assert summary["backend"]["error"] is None
+    assert all(d["tick_errors"] == 0 for d in summary["drones"].values()), summary["drones"]
     return summary, rrd
 
 
