@@ -54,7 +54,9 @@ def lockstep_tick_times(n: int, hover_s: float) -> dict:
     from groundstation.lockstep_sim import LockstepSimulation
 
     cfg = with_drone_count(_base_config(hover_s), n)
-    sim = LockstepSimulation(cfg, f"bench{n}")
+    # the real-time service's OSQP limit (4 ms), not the lockstep default (1 s, for reproducible
+    # scenario results): the loop's worst case is what the service would see
+    sim = LockstepSimulation(cfg, f"bench{n}", planner_time_limit_s=4e-3)
     summary = sim.run()
     ticks = np.concatenate([np.asarray(r.tick_s) for r in sim.records]) * 1e3
     period_ms = 1e3 / cfg.station.control_rate_hz
