@@ -238,3 +238,34 @@ def test_a_planner_that_keeps_failing_lands_the_drone_without_it(tmp_path):
     assert d["planner_fallbacks"] > 10
     z = np.array([pos[0][2] for _, pos, _, _ in watch.samples])
     assert z[-1] < 0.05                                      # down, although the planner never recovered
+
+
+@pytest.mark.parametrize("presses, final, failsafes", [
+    (1, "landed", []),
+    (3, "emergency", ["emergency_stop"]),
+])
+def test_ctrl_c_lands_and_a_third_press_cuts_the_motors(tmp_path, presses, final, failsafes):
+    """What the CLI's SIGINT handler calls (LockstepSimulation.interrupt), pressed during the mission."""
+    cfg = _config([_drone(duration_s=20.0)], duration=25.0)
+    sim = LockstepSimulation(cfg, "test")
+    pressed: list[float] = []
+
+    def observe(step) -> None:
+        mission = step.outputs[0].state.value == "mission" and step.t > 5.0
+        if (pressed or mission) and len(pressed) < presses:      # presses on consecutive ticks
+            sim.interrupt()
+            pressed.append(step.t)
+
+    sim.observer = observe
+    summary = sim.run()
+    d = summary["drones"]["cf1"]
+    assert len(pressed) == presses
+    assert d["final_state"] == final and d["failsafes"] == failsafes
+    first = next(e for e in summary["events"] if e["from"] == "mission")
+    assert first["t"] <= pressed[0] + 0.011                       # acted on at the next tick
+    assert first["to"] == "landing"
+    if presses == 3:
+        stop = next(e for e in summary["events"] if e["to"] == "emergency")
+        assert stop["t"] <= pressed[2] + 0.011 and sim.firmwares[0].supervisor.locked
+    # the mission (20 s of hover) did not run to its end
+    assert summary["duration_s"] < 20.0
