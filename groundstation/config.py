@@ -588,6 +588,17 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
     return c
 
 
+def validate(cfg: Config) -> None:
+    """The checks across keys (drones against each other and the geofence); ConfigError if any fails.
+    For a configuration built or changed in code (``dataclasses.replace``), as parsing runs them."""
+    _cross_checks(cfg)
+
+
+def parse_trajectory(data: Any, where: str = "trajectory", source: str = "request") -> TrajectoryConfig:
+    """A ``trajectory`` table (as in ``[[drones]]``) from any mapping, e.g. an API request."""
+    return _trajectory(_Table(data, where, source))
+
+
 def _cross_checks(cfg: Config) -> None:
     src = cfg.source
     if cfg.station.tick_on_mocap and cfg.mocap.expected_rate_hz != cfg.station.control_rate_hz:

@@ -78,10 +78,10 @@ def with_drone_count(cfg: Config, n: int) -> Config:
         drones.append(
             DroneConfig(f"cf{k + 1}", uri, f"cf{k + 1}", start, first.estimator, shift, first.payload_grams)
         )
-    from groundstation.config import _cross_checks
+    from groundstation.config import validate
 
     out = dataclasses.replace(cfg, drones=tuple(drones))
-    _cross_checks(out)
+    validate(out)
     return out
 
 

@@ -337,11 +337,11 @@ class StationCommands:
                 raise ApiError(str(exc)) from None
             return {"drone": p.name, "position": list(target)}
         if cmd == "set_trajectory":
-            from groundstation.config import ConfigError, _Table, _trajectory
+            from groundstation.config import ConfigError, parse_trajectory
 
             (p,) = self._targets(request, required=True)
             try:
-                traj = _trajectory(_Table(request.get("trajectory"), "trajectory", "request"))
+                traj = parse_trajectory(request.get("trajectory"))
             except ConfigError as exc:
                 raise ApiError(str(exc).removeprefix("request: ")) from None
             try:
