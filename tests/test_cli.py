@@ -156,3 +156,21 @@ def test_mocap_monitor_without_a_server_fails_clearly():
     s.close()
     out = run_cli("mocap-monitor", "--port", str(port), "--duration", "1")
     assert out.returncode == 1 and "no serverinfo reply" in out.stderr and "Traceback" not in out.stderr
+
+
+def test_sim_fast_writes_the_summary_json(tmp_path, capsys):
+    out = tmp_path / "summary.json"
+    code = main(["sim", "--fast", "--scenario", "hover", "--drones", "2", "--duration", "3",
+                 "--no-rerun", "--summary-json", str(out)])
+    assert code == 0
+    summary = json.loads(out.read_text())
+    assert summary["scenario"] == "hover" and summary["mode"] == "lockstep"
+    assert set(summary["drones"]) == {"cf1", "cf2"} and summary["duration_s"] == 3.0
+    assert summary["drones"]["cf1"]["final_state"] in ("takeoff", "mission")   # 3 s: still climbing
+    assert "hover (lockstep" in capsys.readouterr().out                        # the table was printed
+
+
+def test_sim_with_an_unknown_scenario_names_the_shipped_ones(capsys):
+    assert main(["sim", "--fast", "--scenario", "loop-the-loop"]) == 2
+    err = capsys.readouterr().err
+    assert "no scenario named 'loop-the-loop'" in err and "swap4" in err and "helix" in err
