@@ -41,6 +41,7 @@ FAULT_KINDS = (
     "packet_loss",
     "battery_sag",
     "wind",
+    "mocap_glitch",
     "emergency_stop",
     "land",
 )
@@ -297,7 +298,7 @@ class FaultConfig:
     value: float = 0.0
     """packet_loss: the loss ratio; battery_sag: the voltage [V]."""
     vector: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    """wind: the force [N, world]."""
+    """wind: the force [N, world]; mocap_glitch: the offset [m] of the bad poses."""
 
 
 @dataclass(frozen=True)

@@ -6,12 +6,13 @@ The simulated firmware of each drone receives the very CRTP datagrams cflib woul
 same bytes as the real-time simulation over sockets, without sockets or a wall clock: 1 ms physics
 steps, the firmware's 500 Hz loops inside them, a control tick every 10 ms.
 
-Faults a scenario can schedule (``[[sim.faults]]``): ``mocap_dropout`` (no poses), ``radio_silence``
+Faults a scenario can schedule (``[[sim.faults]]``): ``mocap_dropout`` (no poses), ``mocap_glitch``
+(the body reported ``vector`` [m] away, 0.6 s on, 0.6 s off: a marker swap), ``radio_silence``
 (nothing reaches the drone and no telemetry comes back; the station notices after
 ``LINK_LOSS_DETECT_S``, as cflib's link-lost event does after 0.25–0.8 s, and sees the link again
 ``LINK_BACK_S`` after the silence ends), ``packet_loss`` (each datagram to the drone lost with
-probability ``value``), ``battery_sag`` (the battery held at ``value`` V), ``wind`` (a constant force
-``vector`` [N, world]), and the commands ``emergency_stop`` and ``land`` at ``start_s``.
+probability ``value``), ``battery_sag`` (the battery held at ``value`` V), ``wind`` (a constant
+force ``vector`` [N, world]), and the commands ``emergency_stop`` and ``land`` at ``start_s``.
 """
 
 from __future__ import annotations
@@ -41,6 +42,8 @@ from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summa
 from planning.agent_board import AgentBoard
 
 LINK_LOSS_DETECT_S = 0.5
+GLITCH_PERIOD_S = 0.6
+"""A mocap_glitch alternates this long with the wrong pose, then this long with the right one."""
 DONE_GRACE_S = 1.5
 """The run goes on this long after every drone has landed or stopped (to see it settle)."""
 LINK_BACK_S = 0.2
@@ -185,10 +188,13 @@ class LockstepSimulation:
                 if t >= next_pose[i]:
                     next_pose[i] += mocap_period * max(1, math.floor((t - next_pose[i]) / mocap_period) + 1)
                     if self._active("mocap_dropout", i, t) is None:
+                        position = positions[i]
+                        glitch = self._active("mocap_glitch", i, t)
+                        if glitch is not None and int((t - glitch.start_s) / GLITCH_PERIOD_S) % 2 == 0:
+                            # a marker swap: the body is reported ``vector`` away, on and off
+                            position = position + np.asarray(glitch.vector)
                         p.on_pose(
-                            world_truth_pose(
-                                t, positions[i], quats[i], self.config.sim.mocap_noise_m, self.rng
-                            )
+                            world_truth_pose(t, position, quats[i], self.config.sim.mocap_noise_m, self.rng)
                         )
                         self.records[i].poses += 1
                 if t >= next_telemetry and not silent:

@@ -269,3 +269,29 @@ def test_ctrl_c_lands_and_a_third_press_cuts_the_motors(tmp_path, presses, final
         assert stop["t"] <= pressed[2] + 0.011 and sim.firmwares[0].supervisor.locked
     # the mission (20 s of hover) did not run to its end
     assert summary["duration_s"] < 20.0
+
+
+def test_a_mocap_glitch_makes_the_estimator_unhealthy_and_the_drone_descends_level(tmp_path):
+    # marker swaps: the body reported 0.6 m away for 0.6 s, then right for 0.6 s, for 4 s; the KF
+    # keeps refusing and restarting, more than 3 times in 5 s, so it is declared unhealthy
+    glitch = {"kind": "mocap_glitch", "start_s": 5.0, "duration_s": 4.0, "vector": [0.0, 0.6, 0.0]}
+    summary, sim, watch, rrd = _fly(_config([_drone(duration_s=10.0)], faults=[glitch]), tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][0] == "estimator_unhealthy" and d["final_state"] == "landed"
+    event = next(e for e in summary["events"] if e["failsafe"] == "estimator_unhealthy")
+    assert event["to"] == "descent" and 5.0 < event["t"] < 9.0
+    in_descent = [sp for t, _, sp in watch.setpoints if t > event["t"] and watch_state(watch, t) == "descent"]
+    assert in_descent and all(sp[0] == 0.0 and sp[1] == 0.0 for sp in in_descent)   # level
+    # the KF's first restart lands on a swapped pose, so the drone does move (about the swap's
+    # 0.6 m) before the estimator is declared unhealthy: it stays inside the geofence, and no further
+    y = np.array([pos[0][1] for _, pos, _, _ in watch.samples])
+    assert np.abs(y).max() < 0.6 + 0.2
+    assert sim.firmwares[0].supervisor.state.name != "CRASHED"
+    assert any("estimator unhealthy" in x for x in log_texts(rrd))
+
+
+def watch_state(watch: _Watch, t: float) -> str:
+    for ts, _, states, _ in watch.samples:
+        if abs(ts - t) < 1e-9:
+            return states[0]
+    return ""
