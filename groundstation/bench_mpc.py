@@ -44,7 +44,14 @@ from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
 from planning.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig
-from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, SF_CONSTRAINT, AgentState, Ellipsoid, agent_radius
+from planning.obstacles import (
+    CRAZYFLIE_HALF_SIZE_M,
+    SF_CONSTRAINT,
+    AgentState,
+    Ellipsoid,
+    agent_radius,
+    ellipsoid_distance,
+)
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
 _log = logging.getLogger(__name__)
@@ -101,30 +108,6 @@ class DroneFlight:
 
     def reached(self) -> bool:
         return bool(np.linalg.norm(self.positions[-1] - self.goal) < GOAL_TOLERANCE_M)
-
-
-def ellipsoid_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
-    """Euclidean distance [m] from each point to the surface of ``e`` (negative inside: −(ρ − 1)·r_min
-    as an approximation there). Outside points: closest point y_i = a_i² p_i / (a_i² + t) in the
-    obstacle frame, t ≥ 0 solving Σ (a_i p_i / (a_i² + t))² = 1 (bisection)."""
-    p = (np.asarray(points, float) - e.centre) @ e.rotation          # obstacle frame
-    a2 = np.asarray(e.half_axes) ** 2
-    rho2 = np.sum(p * p / a2, axis=1)
-    out = np.empty(len(p))
-    inside = rho2 <= 1.0
-    out[inside] = -(1.0 - np.sqrt(rho2[inside])) * float(np.min(e.half_axes))
-    po = p[~inside]
-    if po.size:
-        lo = np.zeros(len(po))
-        hi = np.full(len(po), np.max(np.linalg.norm(po, axis=1)) * np.sqrt(a2.max()) + a2.max())
-        for _ in range(80):
-            mid = 0.5 * (lo + hi)
-            f = np.sum(a2 * po**2 / (a2 + mid[:, None]) ** 2, axis=1) - 1.0
-            lo = np.where(f > 0, mid, lo)
-            hi = np.where(f > 0, hi, mid)
-        y = a2 * po / (a2 + hi[:, None])
-        out[~inside] = np.linalg.norm(po - y, axis=1)
-    return out
 
 
 def _reference(target: np.ndarray, horizon: int) -> np.ndarray:

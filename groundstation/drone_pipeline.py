@@ -33,7 +33,7 @@ import numpy as np
 from control import quaternion as quat
 from control.command_conversion import thrust_vector_to_attitude_command
 from control.params import CRAZYFLIE_2_0, CrazyflieParams
-from control.position_kf import PositionKf, PositionKfNoise
+from control.position_kf import PositionKf, PositionKfNoise, PositionKfState
 from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
@@ -167,6 +167,7 @@ class DronePipeline:
         self.smc = PositionSmc(params, PositionSmcGains.cascade())
         self.fsm = FlightStateMachine(drone.name, config.safety, config.mission.autostart)
         self.timeline: MissionTimeline = build_timeline(drone, config.mission)
+        self._mission_end_point = np.asarray(self.timeline(self.timeline.end_s).position)
         self.obstacles = config.obstacles
         lo, hi = config.safety.geofence_lower, config.safety.geofence_upper
         # walls and ceiling: the floor is where take-off starts and landing ends
@@ -186,6 +187,9 @@ class DronePipeline:
         self.link_up = False
         self._kf_updates = 0
         self._kf_resets: list[float] = []
+        self._kf_state: PositionKfState | None = None
+        self._yaw_pose: PoseSample | None = None
+        self._yaw = 0.0
         self._last_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._command_u = np.zeros(3)
         self._shaper = np.zeros(6)
@@ -347,11 +351,11 @@ class DronePipeline:
             roll, pitch, thrust = self._last_cmd
             kf.predict(t, roll, pitch, thrust)
             if self._pose_fresh and self.pose is not None:
-                yaw = quat.to_euler_zyx(np.asarray(self.pose.quaternion))[2]
-                if kf.update(t, self.pose.position, yaw):
+                if kf.update(t, self.pose.position, self._pose_yaw()):
                     self._kf_updates += 1
                 self._pose_fresh = False
         if not self._kf_updates:
+            self._kf_state = None
             return None
         s = kf.state()
         if not s.healthy and self.pose is not None and t - self.pose.t <= self.config.safety.mocap_timeout_s:
@@ -367,14 +371,22 @@ class DronePipeline:
             )
             kf.initialize(t, self.pose.position, self._last_velocity)
             s = kf.state()
+        self._kf_state = s          # this tick's snapshot, for the health check and the planner
         if not s.healthy:
             return None
         self._last_velocity = s.velocity
         return s.position, s.velocity
 
+    def _pose_yaw(self) -> float:
+        """Yaw [rad] of the newest pose, computed once per pose (the KF and the command both use it)."""
+        if self._yaw_pose is not self.pose:
+            self._yaw_pose = self.pose
+            self._yaw = float(quat.to_euler_zyx(np.asarray(self.pose.quaternion))[2])
+        return self._yaw
+
     def _health(self, t: float, est) -> HealthSample:
         mocap_age = t - self.pose.t if self.pose is not None else math.inf
-        kf_state = self.kf.state() if self._kf_updates else None
+        kf_state = self._kf_state
         healthy = (
             kf_state is not None
             and kf_state.healthy
@@ -391,7 +403,7 @@ class DronePipeline:
         if self._flight_t0 is not None and flight_t >= self.timeline.end_s and not self._commanded_mission:
             # done when the drone is at the trajectory's last point (an avoidance detour delays it),
             # or when it has overrun the timeline by MISSION_OVERRUN_S
-            last = np.asarray(self.timeline(self.timeline.end_s).position)
+            last = self._mission_end_point
             near = est is not None and float(np.linalg.norm(np.asarray(est[0]) - last)) < MISSION_ARRIVAL_M
             mission_done = near or flight_t >= self.timeline.end_s + MISSION_OVERRUN_S
         landing_done = (
@@ -475,7 +487,7 @@ class DronePipeline:
         a_r = self.response_lambda * (self._command_u - v_r)
         ref = PositionReference(tuple(p_r), tuple(v_r), tuple(a_r), 0.0)
         out = self.smc.update(t, tuple(p), tuple(v), ref)
-        yaw = quat.to_euler_zyx(np.asarray(self.pose.quaternion))[2] if self.pose is not None else 0.0
+        yaw = self._pose_yaw() if self.pose is not None else 0.0
         battery = self.telemetry.battery_v if self.telemetry else None
         cmd = thrust_vector_to_attitude_command(
             out.thrust_vector_n,
@@ -504,7 +516,7 @@ class DronePipeline:
 
     def _plan(self, t: float, p: np.ndarray, v: np.ndarray) -> ObstacleSolution:
         c = self.mpc_config
-        cov = self.kf.state().covariance[0:3, 0:3]
+        cov = self._kf_state.covariance[0:3, 0:3]
         # rounded up to the millimetre: as safe, and the planner's cached obstacle arrays (keyed on
         # r_d) survive from tick to tick instead of being rebuilt for a micrometre's change
         r_d = math.ceil(self_radius(cov) * 1000.0) / 1000.0
@@ -591,7 +603,7 @@ class DronePipeline:
         return self._near_planes
 
     def _shared_covariance(self) -> np.ndarray:
-        return self.kf.state().covariance[np.ix_([0, 1, 2, 3, 4, 5], [0, 1, 2, 3, 4, 5])]
+        return self._kf_state.covariance[0:6, 0:6]
 
     # --------------------------------------------------------------------------------- open loop
     def _hover_command(self, factor: float) -> int:

@@ -38,6 +38,7 @@ from drivers.crazyradio.sim_world import SimWorld, WorldConfig
 from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, TelemetrySample, TickOutput, world_truth_pose
 from groundstation.flight_state import FLYING, FlightState, Transition
+from groundstation.operator_commands import OperatorCommands
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
 
@@ -62,6 +63,13 @@ def simulated_thrust_map(battery_v: float = SIM_BATTERY_V):
     if battery_v not in _THRUST_MAP_CACHE:
         _THRUST_MAP_CACHE[battery_v] = hover_calibrated_map(CRAZYFLIE_2_0_SIMULATED, True, battery_v)
     return _THRUST_MAP_CACHE[battery_v]
+
+
+def simulated_vehicles(config: Config) -> list:
+    """The true plant of each simulated drone: the simulated Crazyflie 2.0 with its payload, if any
+    (the station's own model stays the nominal vehicle: a payload is unknown to it)."""
+    return [CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams) if d.payload_grams
+            else CRAZYFLIE_2_0_SIMULATED for d in config.drones]
 
 
 @dataclass(frozen=True)
@@ -98,12 +106,7 @@ class LockstepSimulation:
         self.n = n
         sim = config.sim
         self.rng = np.random.default_rng(sim.seed)
-        vehicles = [
-            CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams)
-            if d.payload_grams
-            else CRAZYFLIE_2_0_SIMULATED
-            for d in config.drones
-        ]
+        vehicles = simulated_vehicles(config)
         wind = [
             ConstantWrench(
                 drones=self._drone_indices(f),
@@ -135,11 +138,9 @@ class LockstepSimulation:
         self.records = [DroneRecord(d.name) for d in config.drones]
         self.clearance = ClearanceTracker(self.records, config.obstacles)
         self.events: list[Transition] = []
-        self.interrupts = 0
-        self._handled_interrupts = 0
+        self.operator = OperatorCommands(self.pipelines, sim.faults)
         self._silence_since: list[float | None] = [None] * n
         self._silence_end: list[float | None] = [None] * n
-        self._commands_done: set[int] = set()
         self.t = 0.0
 
     def _drone_indices(self, f: FaultConfig) -> tuple[int, ...]:
@@ -179,8 +180,7 @@ class LockstepSimulation:
         for k in range(total_ticks):
             t = k * dt
             self.t = t
-            self._apply_interrupts()
-            self._scheduled_commands(t)
+            self.operator.apply(t)
             positions, quats = self.world.poses()
             for i, p in enumerate(self.pipelines):
                 self._battery_fault(i, t)
@@ -243,13 +243,8 @@ class LockstepSimulation:
             else:
                 done_since = None
         flown = (k + 1) * dt
-        for i, p in enumerate(self.pipelines):
-            rec = self.records[i]
-            rec.final_state = p.state.value
-            rec.failsafes = list(p.fsm.failsafes)
-            rec.time_in_state = dict(p.fsm.time_in_state)
-            rec.planner_fallbacks = p.counters.plan_fallbacks
-            rec.tick_errors = p.counters.tick_errors
+        for rec, p in zip(self.records, self.pipelines, strict=True):
+            rec.finish(p)
         return build_summary(
             self.scenario, "lockstep", flown, self.records, self.clearance.collisions, self.events
         )
@@ -292,24 +287,13 @@ class LockstepSimulation:
         if getattr(fw, "_voltage_override", None) != want:
             fw.set_battery_voltage_override(want)
 
-    def _scheduled_commands(self, t: float) -> None:
-        for j, f in enumerate(self.config.sim.faults):
-            if f.kind in ("emergency_stop", "land") and j not in self._commands_done and t >= f.start_s:
-                self._commands_done.add(j)
-                for i, p in enumerate(self.pipelines):
-                    if f.drone is None or f.drone == self.config.drones[i].name:
-                        p.request(f.kind)
-
     def interrupt(self) -> None:
         """Ctrl-C: the first lands every flying drone, the second lands at once, the third cuts motors."""
-        self.interrupts += 1
+        self.operator.interrupt()
 
-    def _apply_interrupts(self) -> None:
-        while self._handled_interrupts < self.interrupts:
-            self._handled_interrupts += 1
-            command = {1: "land", 2: "land_now"}.get(self._handled_interrupts, "emergency_stop")
-            for p in self.pipelines:
-                p.request(command)
+    @property
+    def interrupts(self) -> int:
+        return self.operator.interrupts
 
     def _deliver(self, i: int, t: float, out: TickOutput) -> None:
         if self._active("radio_silence", i, t) is not None:

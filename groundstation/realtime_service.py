@@ -24,7 +24,6 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from control.params import CRAZYFLIE_2_0_SIMULATED
 from drivers.crazyradio.async_link import AsyncCrazyflieLink
 from drivers.crazyradio.link import LinkConfig
 from drivers.crazyradio.messages import AttitudeTelemetry, LinkEvent
@@ -36,7 +35,8 @@ from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, Simula
 from groundstation.config import Config
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
 from groundstation.flight_state import FLYING, FlightState, Transition
-from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map
+from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
+from groundstation.operator_commands import OperatorCommands
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
 
@@ -81,12 +81,7 @@ class SimulatedBackEnd:
 
     def __post_init__(self) -> None:
         cfg = self.config
-        vehicles = [
-            CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams)
-            if d.payload_grams
-            else CRAZYFLIE_2_0_SIMULATED
-            for d in cfg.drones
-        ]
+        vehicles = simulated_vehicles(cfg)
         self.world = SimWorld(
             vehicles, WorldConfig(seed=cfg.sim.seed), initial_positions=[list(d.start) for d in cfg.drones]
         )
@@ -167,8 +162,7 @@ class RealtimeStation:
         self.clearance = ClearanceTracker(self.records, config.obstacles)
         self.events: list[Transition] = []
         self.stats = LoopStats()
-        self.interrupts = 0
-        self._handled = 0
+        self.operator = OperatorCommands(self.pipelines, config.sim.faults)
         self._t0 = 0.0
         self._by_body = {str(d.rigid_body): i for i, d in enumerate(config.drones)}
         self.links: list[AsyncCrazyflieLink] = []
@@ -178,10 +172,13 @@ class RealtimeStation:
         self.publisher = None
         self.on_clock_start: Callable[[float], None] | None = None
         self._frame: asyncio.Event | None = None
-        self._commands_done: set[int] = set()
 
     def interrupt(self) -> None:
-        self.interrupts += 1
+        self.operator.interrupt()
+
+    @property
+    def interrupts(self) -> int:
+        return self.operator.interrupts
 
     async def _check_rigid_bodies(self, timeout_s: float = RIGID_BODY_TIMEOUT_S) -> None:
         """Every configured rigid body must be in Motive's model list and streaming before anything
@@ -304,8 +301,7 @@ class RealtimeStation:
             t = now - self._t0
             if now - start >= duration_s:
                 break
-            self._apply_interrupts()
-            self._scheduled_commands(t)
+            self.operator.apply(t)
             if self.api is not None:
                 self.api.poll()
             outputs = []
@@ -371,13 +367,8 @@ class RealtimeStation:
                 done_since = None
             k += 1
         flown = time.monotonic() - start
-        for i, p in enumerate(self.pipelines):
-            rec = self.records[i]
-            rec.final_state = p.state.value
-            rec.failsafes = list(p.fsm.failsafes)
-            rec.time_in_state = dict(p.fsm.time_in_state)
-            rec.planner_fallbacks = p.counters.plan_fallbacks
-            rec.tick_errors = p.counters.tick_errors
+        for rec, p in zip(self.records, self.pipelines, strict=True):
+            rec.finish(p)
         summary = build_summary(
             self.scenario, "realtime", flown, self.records, self.clearance.collisions, self.events
         )
@@ -406,20 +397,6 @@ class RealtimeStation:
             self.records[i].setpoints_lost += 1
             _log.warning("%s: send failed: %s", link.uri, exc)
 
-    def _scheduled_commands(self, t: float) -> None:
-        for j, f in enumerate(self.config.sim.faults):
-            if f.kind in ("emergency_stop", "land") and j not in self._commands_done and t >= f.start_s:
-                self._commands_done.add(j)
-                for p in self.pipelines:
-                    if f.drone is None or f.drone == p.name:
-                        p.request(f.kind)
-
-    def _apply_interrupts(self) -> None:
-        while self._handled < self.interrupts:
-            self._handled += 1
-            command = {1: "land", 2: "land_now"}.get(self._handled, "emergency_stop")
-            for p in self.pipelines:
-                p.request(command)
 
 
 def _backend_process(

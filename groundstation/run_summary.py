@@ -27,31 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from groundstation.flight_state import Transition
-from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, Ellipsoid
-
-
-def ellipsoid_surface_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
-    """Euclidean distance [m] from each point to the surface of ``e`` (negative inside, approximated
-    by −(1 − ρ)·r_min there). Outside: the closest point y_i = a_i² p_i / (a_i² + t) in the obstacle
-    frame with t ≥ 0 solving Σ (a_i p_i / (a_i² + t))² = 1, found by bisection."""
-    p = (np.atleast_2d(np.asarray(points, float)) - e.centre) @ e.rotation
-    a2 = np.asarray(e.half_axes) ** 2
-    rho2 = np.sum(p * p / a2, axis=1)
-    out = np.empty(len(p))
-    inside = rho2 <= 1.0
-    out[inside] = -(1.0 - np.sqrt(rho2[inside])) * float(np.min(e.half_axes))
-    po = p[~inside]
-    if po.size:
-        lo = np.zeros(len(po))
-        hi = np.full(len(po), np.max(np.linalg.norm(po, axis=1)) * np.sqrt(a2.max()) + a2.max())
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            f = np.sum(a2 * po**2 / (a2 + mid[:, None]) ** 2, axis=1) - 1.0
-            lo = np.where(f > 0, mid, lo)
-            hi = np.where(f > 0, hi, mid)
-        y = a2 * po / (a2 + hi[:, None])
-        out[~inside] = np.linalg.norm(po - y, axis=1)
-    return out
+from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, Ellipsoid, ellipsoid_distance
 
 
 @dataclass
@@ -74,6 +50,14 @@ class DroneRecord:
     tick_errors: int = 0
     contacts_obstacle: int = 0
     _touching: set = field(default_factory=set)
+
+    def finish(self, pipeline) -> None:
+        """Take the end-of-run state from a drone's pipeline (its state machine and counters)."""
+        self.final_state = pipeline.state.value
+        self.failsafes = list(pipeline.fsm.failsafes)
+        self.time_in_state = dict(pipeline.fsm.time_in_state)
+        self.planner_fallbacks = pipeline.counters.plan_fallbacks
+        self.tick_errors = pipeline.counters.tick_errors
 
     def summary(self, duration_s: float) -> dict:
         e = np.asarray(self.errors)
@@ -114,6 +98,7 @@ class ClearanceTracker:
     ) -> None:
         self.records = list(records)
         self.obstacles = tuple(obstacles)
+        self._reach = [float(np.max(e.half_axes)) for e in self.obstacles]
         self.l = half_size_m
         self.collisions = 0
         self._pairs_touching: set[tuple[int, int]] = set()
@@ -124,7 +109,14 @@ class ClearanceTracker:
             if not airborne[i]:
                 continue
             for j, e in enumerate(self.obstacles):
-                c = float(ellipsoid_surface_distance(e, positions[i : i + 1])[0]) - self.l
+                # |p − c| − a_max bounds the distance to the surface from below: far from the
+                # obstacle that bound can neither lower the minimum nor be a contact, and the exact
+                # distance (a bisection) is not needed on every tick
+                bound = float(np.linalg.norm(positions[i] - e.centre)) - self._reach[j] - self.l
+                if bound > 0.0 and bound > rec.min_clearance_obstacle:
+                    rec._touching.discard(("o", j))
+                    continue
+                c = float(ellipsoid_distance(e, positions[i : i + 1])[0]) - self.l
                 rec.min_clearance_obstacle = min(rec.min_clearance_obstacle, c)
                 key = ("o", j)
                 if c < 0 and key not in rec._touching:

@@ -85,6 +85,20 @@ def with_drone_count(cfg: Config, n: int) -> Config:
     return out
 
 
+def _ctrl_c(target):
+    """A SIGINT handler that passes each Ctrl-C to the running loop (``target()``, None until it
+    exists) and says what that press does."""
+
+    def on_sigint(signum, frame) -> None:
+        loop = target()
+        if loop is not None:
+            loop.interrupt()
+            what = {1: "landing every drone", 2: "landing at once"}.get(loop.interrupts, "cutting the motors")
+            print(f"\n  Ctrl-C ({loop.interrupts}): {what}", file=sys.stderr)
+
+    return on_sigint
+
+
 def run_sim(
     config: str | None = None,
     scenario: str | None = None,
@@ -135,12 +149,7 @@ def run_sim(
             states = " ".join(f"{p.name}:{p.state.value}" for p in sim.pipelines[:6])
             print(f"\r  [{bar:<30}] {t:6.1f}/{total:.0f} s  {states}   ", end="", file=sys.stderr, flush=True)
 
-    def on_sigint(signum, frame) -> None:
-        sim.interrupt()
-        what = {1: "landing every drone", 2: "landing at once"}.get(sim.interrupts, "cutting the motors")
-        print(f"\n  Ctrl-C ({sim.interrupts}): {what}", file=sys.stderr)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: sim))
     try:
         summary = sim.run(duration_s, progress)
     finally:
@@ -171,14 +180,7 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
     def hook(station) -> None:
         holder["station"] = station
 
-    def on_sigint(signum, frame) -> None:
-        st = holder.get("station")
-        if st is not None:
-            st.interrupt()
-            what = {1: "landing every drone", 2: "landing at once"}.get(st.interrupts, "cutting the motors")
-            print(f"\n  Ctrl-C ({st.interrupts}): {what}", file=sys.stderr)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: holder.get("station")))
     started = time.perf_counter()
     try:
         summary = run_realtime_sim(cfg, name, duration_s, observer=observer, station_hook=hook)
@@ -232,14 +234,7 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
         view = RunView(cfg, "save" if rrd else out.rerun, rrd or out.rrd_path, out.rerun_url)
     holder: dict = {}
 
-    def on_sigint(signum, frame) -> None:
-        st = holder.get("station")
-        if st is not None:
-            st.interrupt()
-            what = {1: "landing every drone", 2: "landing at once"}.get(st.interrupts, "cutting the motors")
-            print(f"\n  Ctrl-C ({st.interrupts}): {what}", file=sys.stderr)
-
-    previous = signal.signal(signal.SIGINT, on_sigint)
+    previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: holder.get("station")))
     try:
         summary = run_fly(
             cfg,
