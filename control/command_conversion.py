@@ -119,7 +119,7 @@ def thrust_vector_to_attitude_command(
         raise ValueError(f"thrust_vector_world_n must have shape (3,), got {t_world.shape}")
     version = str(getattr(thrust_map, "version", ""))
 
-    bad = [name for name, ok in (("thrust vector", bool(np.all(np.isfinite(t_world)))),
+    bad = [name for name, ok in (("thrust vector", bool(np.isfinite(t_world).all())),
                                  ("desired yaw", _finite(desired_yaw_rad)),
                                  ("current yaw", _finite(current_yaw_rad))) if not ok]
     if bad:

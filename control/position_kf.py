@@ -179,6 +179,7 @@ class PositionKf:
         self.roll_sign = float(roll_sign)
         self.pitch_sign = float(pitch_sign)
         self.g = float(gravity)
+        self._model_cache: tuple | None = None
         self.gate_chi2 = float(gate_chi2)
         self.max_gap_s = float(max_gap_s)
         self.max_consecutive_rejects = int(max_consecutive_rejects)
@@ -227,13 +228,13 @@ class PositionKf:
         v = np.asarray(velocity, dtype=float).reshape(-1)
         if p.shape != (3,) or v.shape != (3,):
             raise ValueError("position and velocity must have 3 entries")
-        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        if not (math.isfinite(t) and np.isfinite(p).all() and np.isfinite(v).all()):
             raise ValueError("initialize: non-finite time, position or velocity")
         if covariance is None:
             P = self.default_covariance()
         else:
             P = np.array(covariance, dtype=float)
-            if P.shape != (N_STATE, N_STATE) or not np.all(np.isfinite(P)):
+            if P.shape != (N_STATE, N_STATE) or not np.isfinite(P).all():
                 raise ValueError("covariance must be a finite 12x12 matrix")
             P = 0.5 * (P + P.T)
             if np.min(np.linalg.eigvalsh(P)) < 0.0:
@@ -317,15 +318,27 @@ class PositionKf:
             return None
         return Ts
 
+    def _model_for(self, Ts: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """:meth:`model` for ``Ts``, kept while ``Ts`` and the parameters stay the same (the step
+        is the tick or the mocap period nearly always: rebuilding three matrices per call was a
+        fifth of the filter's time)."""
+        key = (Ts, self.g, self.mass, self.pitch_sign, self.roll_sign, self.noise)
+        if self._model_cache is None or self._model_cache[0] != key:
+            matrices = self.model(Ts)
+            for m in matrices:
+                m.setflags(write=False)
+            self._model_cache = (key, matrices)
+        return self._model_cache[1]
+
     def _propagate(self, Ts: float, u: tuple[float, float, float]) -> bool:
         if Ts == 0.0:
             return True
-        A, B, Q = self.model(Ts)
+        A, B, Q = self._model_for(Ts)
         uk = np.array([u[0], u[1], u[2], self.g])
         x = A @ self._x + B @ uk  # X̂(k+1|k) from X̂(k|k) (SPEC fix of Algorithm 2)
         P = A @ self._P @ A.T + Q
         P = 0.5 * (P + P.T)
-        if not (np.all(np.isfinite(x)) and np.all(np.isfinite(P))):
+        if not (np.isfinite(x).all() and np.isfinite(P).all()):
             self._refuse("predict: numerical failure")
             return False
         self._x, self._P = x, P
@@ -361,7 +374,7 @@ class PositionKf:
         if p.shape != (3,):
             self._refuse("update: position must have 3 entries")
             return False
-        if not (np.all(np.isfinite(p)) and math.isfinite(yaw_rad)):
+        if not (np.isfinite(p).all() and math.isfinite(yaw_rad)):
             self._refuse("update: non-finite measurement")
             return False
         Ts = self._check_time(t, "update")
@@ -399,7 +412,7 @@ class PositionKf:
         IKH = np.eye(N_STATE) - K @ H
         P_new = IKH @ self._P @ IKH.T + K @ R @ K.T  # Joseph form
         P_new = 0.5 * (P_new + P_new.T)
-        if not (np.all(np.isfinite(x_new)) and np.all(np.isfinite(P_new))):
+        if not (np.isfinite(x_new).all() and np.isfinite(P_new).all()):
             self._x, self._P = x_pred, P_pred
             self._refuse("update: numerical failure")
             return False

@@ -278,7 +278,7 @@ def apply_thrust_limits(raw: FloatArray, limits: PositionLimits) -> tuple[FloatA
     n = float(np.linalg.norm(out))
     if n > limits.max_thrust_n:
         out *= limits.max_thrust_n / n
-    saturated = bool(np.any(np.abs(out - raw) > _LIMIT_TOL))
+    saturated = bool((np.abs(out - raw) > _LIMIT_TOL).any())
     return out, saturated
 
 
@@ -319,7 +319,7 @@ def check_inputs(t: object, t_prev: float | None, position: object, velocity: ob
             return f"{name} is not numeric: {value!r}", ()
         if a.shape != (3,):
             return f"{name} must have shape (3,), got {a.shape}", ()
-        if not np.all(np.isfinite(a)):
+        if not np.isfinite(a).all():
             return f"non-finite {name} {a.tolist()}", ()
         arrays.append(a)
     yaw = ref.yaw_rad
@@ -430,7 +430,7 @@ class PositionSmc:
         u = -beta * sat(s / self._eps)                                            # (3.59)
         accel = (self._gz - self.nominal.gamma1 * v + ad - self._lp * ve - self._li * pe + u)  # (3.54)
         raw = self.nominal.total_mass * accel            # k̄_l T_Gm = m̄ ᾱ₁ T_Gm [N]
-        if not (np.all(np.isfinite(raw)) and np.all(np.isfinite(pi_new))):
+        if not (np.isfinite(raw).all() and np.isfinite(pi_new).all()):
             return self._fallback(t, f"non-finite command {raw.tolist()} (integral {pi_new.tolist()})")
         limited, saturated = apply_thrust_limits(raw, self.limits)
         self._pi = pi_new

@@ -96,7 +96,7 @@ def inverse(q: ArrayLike) -> FloatArray:
     """``q⁻¹ = q* / |q|²`` for any non-zero quaternion."""
     q = _as_quat(q)
     n2 = np.sum(q * q, axis=-1, keepdims=True)
-    if np.any(n2 == 0.0):
+    if (n2 == 0.0).any():
         raise ValueError("the zero quaternion has no inverse")
     return conjugate(q) / n2
 
@@ -105,7 +105,7 @@ def normalize(q: ArrayLike) -> FloatArray:
     """Scale ``q`` to unit norm. Raises on a zero or non-finite quaternion."""
     q = _as_quat(q)
     n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if not np.all(np.isfinite(n)) or np.any(n == 0.0):
+    if not np.isfinite(n).all() or (n == 0.0).any():
         raise ValueError("cannot normalise a zero or non-finite quaternion")
     return q / n
 
@@ -188,7 +188,7 @@ def log(q: ArrayLike) -> FloatArray:
     """Quaternion logarithm ``log q = [ln|q|, atan2(|qv|, q0) qv/|qv|]`` (principal branch)."""
     q = _as_quat(q)
     n = np.linalg.norm(q, axis=-1, keepdims=True)
-    if np.any(n == 0.0):
+    if (n == 0.0).any():
         raise ValueError("the zero quaternion has no logarithm")
     qv = q[..., 1:]
     a = np.linalg.norm(qv, axis=-1, keepdims=True)
@@ -241,7 +241,7 @@ def from_axis_angle(axis: ArrayLike, angle_rad: ArrayLike) -> FloatArray:
     """Unit quaternion of a rotation by ``angle_rad`` about ``axis`` (normalised here)."""
     axis = _as_vec3(axis, "axis")
     n = np.linalg.norm(axis, axis=-1, keepdims=True)
-    if np.any(n == 0.0):
+    if (n == 0.0).any():
         raise ValueError("rotation axis must be non-zero")
     half = 0.5 * np.asarray(angle_rad, dtype=np.float64)[..., None]
     return np.concatenate((np.cos(half), np.sin(half) * axis / n), axis=-1)
@@ -292,12 +292,12 @@ def shortest_arc(a: ArrayLike, b: ArrayLike, antiparallel_axis: ArrayLike = (1.0
     b = _as_vec3(b)
     na = np.linalg.norm(a, axis=-1, keepdims=True)
     nb = np.linalg.norm(b, axis=-1, keepdims=True)
-    if np.any(na == 0.0) or np.any(nb == 0.0):
+    if (na == 0.0).any() or (nb == 0.0).any():
         raise ValueError("shortest_arc needs non-zero vectors")
     qs = np.concatenate((na * nb + np.sum(a * b, axis=-1, keepdims=True), np.cross(a, b)), axis=-1)
     qn = np.linalg.norm(qs, axis=-1, keepdims=True)
     degenerate = qn <= 1e-12 * (na * nb)
-    if np.any(degenerate):
+    if degenerate.any():
         ua = a / na
         axis = np.broadcast_to(np.asarray(antiparallel_axis, dtype=np.float64), ua.shape)
         perp = axis - np.sum(axis * ua, axis=-1, keepdims=True) * ua

@@ -3,7 +3,10 @@
 * **Per-tick compute per drone** for 1, 4 and 10 drones, in lockstep: the wall time of one
   ``DronePipeline.tick`` (estimator, state machine, the planner on its tick, SMC, conversion), over a
   take-off, hover and landing of every drone on a grid; p50/p99 include the ticks that run the MPC
-  (one in ten per drone). The lockstep physics and firmware are not counted.
+  (one in ten per drone). The planners run in their worker process as in the real-time service
+  (groundstation/planner_worker.py): a tick submits a plan or applies the one it submitted on the
+  previous tick, waiting for it if it is not there yet. The lockstep physics and firmware are not
+  counted. Ten drones fly a full minute (the deadline-miss target is stated over 60 s).
 * **Real time over loopback sockets** (the simulated back end in its own process, cflib and
   NatNet as in the lab) for 1 drone: loop lateness, deadline misses, and the age of the newest
   mocap pose when its setpoint leaves (arrival of the NatNet datagram to the setpoint handed to
@@ -42,7 +45,7 @@ def _base_config(duration_s: float, tick_on_mocap: bool = False):
                 }
             ],
             "safety": {"geofence_lower": [-2.5, -2.5, 0.0], "geofence_upper": [2.5, 2.5, 2.5]},
-            "sim": {"duration_s": 60.0},
+            "sim": {"duration_s": max(60.0, duration_s + 20.0)},
             "api": {"command_endpoint": "tcp://127.0.0.1:*", "publish_endpoint": "tcp://127.0.0.1:*"},
         },
         "<bench loop>",
@@ -56,7 +59,8 @@ def lockstep_tick_times(n: int, hover_s: float) -> dict:
     cfg = with_drone_count(_base_config(hover_s), n)
     # the real-time service's OSQP limit (4 ms), not the lockstep default (1 s, for reproducible
     # scenario results): the loop's worst case is what the service would see
-    sim = LockstepSimulation(cfg, f"bench{n}", planner_time_limit_s=4e-3)
+    # and the planners in their worker process, as in the real-time service
+    sim = LockstepSimulation(cfg, f"bench{n}", planner_time_limit_s=4e-3, planner_process=True)
     summary = sim.run()
     ticks = np.concatenate([np.asarray(r.tick_s) for r in sim.records]) * 1e3
     period_ms = 1e3 / cfg.station.control_rate_hz
@@ -71,6 +75,7 @@ def lockstep_tick_times(n: int, hover_s: float) -> dict:
         "loop_tick_p50_ms": round(float(np.median(per_tick)), 3),
         "loop_tick_p99_ms": round(float(np.percentile(per_tick, 99)), 3),
         "loop_ticks_over_period": int(np.count_nonzero(per_tick > period_ms)),
+        "flight_s": round(per_tick.size * period_ms / 1e3, 1),
         "final_states": sorted({d["final_state"] for d in summary["drones"].values()}),
         "collisions": summary["collisions"],
     }
@@ -115,14 +120,16 @@ def run_bench_loop(json_path: str | None, quick: bool = False) -> int:
     }
     print("bench loop: per-drone pipeline tick in lockstep (take-off, hover, landing of every drone)")
     for n in (1, 4) if quick else (1, 4, 10):
-        r = lockstep_tick_times(n, hover)
+        # ten drones over a full minute: the deadline-miss target is stated over 60 s
+        r = lockstep_tick_times(n, 55.0 if n == 10 and not quick else hover)
         out["tick_ms"][str(n)] = r
         out["deadline_misses"][str(n)] = r["loop_ticks_over_period"]
         print(
             f"  {n:2d} drones: per drone p50 {r['p50']:.3f} ms  p99 {r['p99']:.3f} ms  "
             f"max {r['max']:.2f} ms | "
             f"all drones per tick p50 {r['loop_tick_p50_ms']:.2f} ms p99 {r['loop_tick_p99_ms']:.2f} ms, "
-            f"{r['loop_ticks_over_period']} of {r['ticks'] // n} ticks over 10 ms; {r['final_states']}"
+            f"{r['loop_ticks_over_period']} of {r['ticks'] // n} ticks over 10 ms in {r['flight_s']:.0f} s; "
+            f"{r['final_states']}"
         )
     print("bench loop: real time over loopback sockets, 1 drone (back end in its own process)")
     print("  clock-driven 100 Hz loop, Motive at 120 Hz:")

@@ -173,6 +173,9 @@ class StationConfig:
     tick_on_mocap: bool = False
     """Real time: run each tick when Motive's frame arrives (the clock only as a fallback), so a
     pose is used the moment it lands; needs Motive at the control rate (mocap.expected_rate_hz)."""
+    planner_process: bool = True
+    """Real time: the MPC planners run in a worker process, on the second core, so that ten drones'
+    plans do not share the loop's core (``sim --fast`` plans inline; both give the same plans)."""
 
 
 @dataclass(frozen=True)
@@ -372,6 +375,7 @@ def _station(t: _Table) -> StationConfig:
         t.number("planner_rate_hz", 10.0, low=1.0, high=100.0),
         t.number("extpose_rate_hz", 50.0, low=0.0, high=500.0),
         t.boolean("tick_on_mocap", False),
+        t.boolean("planner_process", True),
     )
     t.done()
     ratio = c.control_rate_hz / c.planner_rate_hz

@@ -47,6 +47,7 @@ from groundstation.mission import (
     commanded_timeline,
     landing_reference,
 )
+from groundstation.planner_worker import InlinePlanner, PlannerProcess, PlanRequest
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
@@ -139,6 +140,7 @@ class DronePipeline:
         *,
         params: CrazyflieParams = CRAZYFLIE_2_0,
         planner_time_limit_s: float = 4e-3,
+        planner: InlinePlanner | PlannerProcess | None = None,
     ) -> None:
         self.config, self.drone, self.index = config, drone, index
         self.name = drone.name
@@ -162,6 +164,12 @@ class DronePipeline:
         )
         self.obstacle_config = ObstacleMpcConfig()
         self.mpc = ObstacleMpc(self.mpc_config, self.obstacle_config, initial)
+        self.planner = planner if planner is not None else InlinePlanner()
+        self.planner.register(self.name, self.mpc)
+        self._scene: tuple | None = None
+        self._plan_sequence = 0
+        self._pending_plan: tuple[PlanRequest, int] | None = None
+        """The plan request submitted and not yet applied, with its tick index."""
         self.lambda_ekf: TimeConstantEkf | None = None
         self.kf = PositionKf(params.total_mass, PositionKfNoise(accel_process_std=KF_ACCEL_PROCESS_STD))
         self.smc = PositionSmc(params, PositionSmcGains.cascade())
@@ -396,7 +404,7 @@ class DronePipeline:
         inside = True
         if est:
             p = np.asarray(est[0])
-            inside = bool(np.all(p >= self.fence_lo - 0.05) and np.all(p <= self.fence_hi + 0.05))
+            inside = bool((p >= self.fence_lo - 0.05).all() and (p <= self.fence_hi + 0.05).all())
         flight_t = t - self._flight_t0 if self._flight_t0 is not None else -1.0
         takeoff_done = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
         mission_done = False
@@ -470,9 +478,10 @@ class DronePipeline:
         if est is None or self._reference is None:
             return TickOutput(t, state, self._safe_setpoint(), extpose, transitions=transitions)
         p, v = np.asarray(est[0]), np.asarray(est[1])
-        plan = None
+        # plan at k, apply at k+1 (groundstation/planner_worker.py): the same in every mode
+        plan = self._apply_pending_plan(t)
         if (self._tick_index - self.plan_offset) % self.plan_every == 0:
-            plan = self._plan(t, p, v)
+            self._submit_plan(t, p, v)
         if self._fallback_since is not None and state is FlightState.LANDING:
             # the planner keeps braking: land without it, the reference model driven straight by
             # the landing reference (its velocity plus a pull towards it), so a broken planner can
@@ -514,7 +523,8 @@ class DronePipeline:
             plan=plan,
         )
 
-    def _plan(self, t: float, p: np.ndarray, v: np.ndarray) -> ObstacleSolution:
+    def _submit_plan(self, t: float, p: np.ndarray, v: np.ndarray) -> None:
+        """Algorithm 4's inputs at ``t`` (state, u(k−1), reference window, scene) to the planner."""
         c = self.mpc_config
         cov = self._kf_state.covariance[0:3, 0:3]
         # rounded up to the millimetre: as safe, and the planner's cached obstacle arrays (keyed on
@@ -541,21 +551,51 @@ class DronePipeline:
             r_d,
             self.obstacle_config.safety_factor,
             self.obstacle_config.cost_safety_factor,
-        )
-        limit = self.obstacle_config.max_agents
-        if len(agents) > limit:
             # the planner has slots for the nearest few; the others are farther than these
-            agents = sorted(agents, key=lambda a: float(np.sum((a.positions[0] - p) ** 2)))[:limit]
-        ellipsoids, agents, planes = self._within_reach(p, v, r_d, agents)
-        sol = self.mpc.solve(
-            np.concatenate([p, v]),
-            self._command_u,
-            window,
-            ellipsoids=ellipsoids,
-            agents=agents,
-            planes=planes,
-            self_radius_m=r_d,
+            nearest_to=p,
+            limit=self.obstacle_config.max_agents,
         )
+        ellipsoids, agents, planes = self._within_reach(p, v, r_d, agents)
+        scene = (self.obstacles, self.planes)
+        if self._scene is None or self._scene[0] is not scene[0] or self._scene[1] is not scene[1]:
+            self._scene = scene
+            self.planner.set_scene(self.name, *scene)
+        e_ids = {id(e): i for i, e in enumerate(scene[0])}
+        p_ids = {id(q): i for i, q in enumerate(scene[1])}
+        self._plan_sequence += 1
+        req = PlanRequest(
+            self.name,
+            self._plan_sequence,
+            np.concatenate([p, v]),
+            self._command_u.copy(),
+            window,
+            tuple(e_ids[id(e)] for e in ellipsoids),
+            tuple(p_ids[id(q)] for q in planes),
+            tuple(agents),
+            r_d,
+            tuple(float(x) for x in self.mpc.lambda_c),
+        )
+        if not self.planner.submit(req) and self.planner.process:
+            self._log.warn("planner_inline", f"{self.name}: planner worker gone "
+                           f"({self.planner.dead_reason}): planning inline", level=logging.ERROR)
+            self.planner = InlinePlanner()
+            self.planner.register(self.name, self.mpc)
+            self.planner.set_scene(self.name, *scene)
+            self.planner.submit(req)
+        self._pending_plan = (req, self._tick_index)
+
+    def _apply_pending_plan(self, t: float) -> ObstacleSolution | None:
+        """The plan submitted on the previous tick, applied now; one older than that (the drone left
+        the closed loop in between) is dropped."""
+        pending, self._pending_plan = self._pending_plan, None
+        if pending is None:
+            return None
+        req, tick = pending
+        if tick != self._tick_index - 1:
+            return None
+        sol = self.planner.collect(self.name, req.sequence)
+        if isinstance(sol, str):
+            sol = self.mpc.brake_to_hover(req.state, req.previous_command, sol)
         self.counters.plans += 1
         if sol.fallback:
             self.counters.plan_fallbacks += 1

@@ -39,6 +39,7 @@ from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, TelemetrySample, TickOutput, world_truth_pose
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.operator_commands import OperatorCommands
+from groundstation.planner_worker import InlinePlanner, PlannerProcess
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
 
@@ -98,7 +99,10 @@ class LockstepSimulation:
         *,
         planner_time_limit_s: float = 1.0,
         observer: Callable[[StepView], None] | None = None,
+        planner_process: bool = False,
     ) -> None:
+        """``planner_process``: plan in a worker process as the real-time service does (the same
+        plans; ``bench loop`` measures the loop that way), rather than inline."""
         self.config = config
         self.scenario = scenario or config.name or "sim"
         self.observer = observer
@@ -130,9 +134,12 @@ class LockstepSimulation:
             fw.set_battery_voltage_override(None)
         self.board = AgentBoard()
         tmap = simulated_thrust_map()
+        # lockstep has no real-time budget: the worker's reply is awaited however long it takes
+        self.planner = PlannerProcess(timeout_s=60.0) if planner_process else InlinePlanner()
         # the station's model of the vehicle is the nominal one: payloads are unknown to it
         self.pipelines = [
-            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s)
+            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,
+                          planner=self.planner)
             for i, d in enumerate(config.drones)
         ]
         self.records = [DroneRecord(d.name) for d in config.drones]
@@ -165,6 +172,12 @@ class LockstepSimulation:
     ) -> dict:
         """Fly for ``duration_s`` of simulated time (default ``[sim] duration_s``), ending early once
         every drone has landed (and sent notify-stop) or stopped; returns the summary dict."""
+        try:
+            return self._run(duration_s, progress)
+        finally:
+            self.planner.close()
+
+    def _run(self, duration_s: float | None, progress: Callable[[float, float], None] | None) -> dict:
         duration = self.config.sim.duration_s if duration_s is None else duration_s
         dt = 1.0 / self.config.station.control_rate_hz
         steps_per_tick = round(dt / self.world.dt)

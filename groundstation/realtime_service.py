@@ -37,6 +37,7 @@ from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySam
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
 from groundstation.operator_commands import OperatorCommands
+from groundstation.planner_worker import InlinePlanner, PlannerProcess
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
 
@@ -154,8 +155,12 @@ class RealtimeStation:
         self.observer = observer
         self.board = AgentBoard()
         tmap = thrust_map if thrust_map is not None else simulated_thrust_map()
+        # one control period to answer, on top of the tick since the submit (planner_worker.py)
+        self.planner = (PlannerProcess(timeout_s=1.0 / config.station.control_rate_hz)
+                        if config.station.planner_process else InlinePlanner())
         self.pipelines = [
-            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s)
+            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,
+                          planner=self.planner)
             for i, d in enumerate(config.drones)
         ]
         self.records = [DroneRecord(d.name) for d in config.drones]
@@ -266,6 +271,7 @@ class RealtimeStation:
             await self.mocap.close()
             if self.api is not None:
                 self.api.close()
+            self.planner.close()
 
     async def _loop(self, duration_s: float, progress) -> dict:
         period = 1.0 / self.config.station.control_rate_hz

@@ -38,7 +38,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning.obstacle_mpc import AgentPrediction
+from planning.obstacle_mpc import AgentPrediction, predict_agents
 from planning.obstacles import SF_CONSTRAINT, SF_COST, AgentState
 
 MAGIC = b"CFAG"
@@ -251,21 +251,49 @@ class AgentBoard:
 
     def predictions(self, now_s: float, exclude: str | None, sample_time_s: float, horizon: int,
                     self_radius_m: float, sf_con: float = SF_CONSTRAINT,
-                    sf_cost: float = SF_COST) -> list[AgentPrediction]:
+                    sf_cost: float = SF_COST, nearest_to: np.ndarray | None = None,
+                    limit: int | None = None) -> list[AgentPrediction]:
         """The fresh agents' constant-velocity predictions over ``horizon`` samples of
         ``sample_time_s`` [s], index 0 brought forward to ``now_s`` by each message's age, sorted by
         name (the MPC's slot filling then does not depend on arrival order). A stamp slightly ahead
-        of now (within ``max_future_s``) is used as is: AgentPrediction only predicts forward."""
+        of now (within ``max_future_s``) is used as is: AgentPrediction only predicts forward.
+
+        With ``nearest_to`` (a position [m]) and ``limit``, only the ``limit`` agents nearest to it
+        now are predicted, nearest first: a planner has slots for so many, and predicting the
+        others would be work thrown away."""
         now = _check_now(now_s)
+        states = self.agents(now, exclude)
+        if nearest_to is not None and limit is not None and len(states) > limit:
+            here = np.asarray(nearest_to, float)
+
+            def distance2(s: AgentState) -> float:
+                age = max(now - s.stamp_s, 0.0)
+                return float(np.sum((s.position + age * s.velocity - here) ** 2))
+
+            states = sorted(states, key=distance2)[:limit]
+        ages = [now - s.stamp_s for s in states]
+        try:
+            preds = predict_agents(states, ages, sample_time_s, horizon, self_radius_m, sf_con, sf_cost)
+            errors = ["not finite over the horizon"] * len(states)
+        except (ValueError, ArithmeticError):
+            # the batch failed as a whole (a LAPACK error on a non-finite matrix): one by one, so
+            # that one peer's bad state does not take the other agents (or the loop) with it
+            preds, errors = [], []
+            for s, age in zip(states, ages, strict=True):
+                try:
+                    preds.append(AgentPrediction.from_state(s, sample_time_s, horizon, self_radius_m,
+                                                            sf_con, sf_cost, age_s=age))
+                    errors.append("")
+                except (ValueError, ArithmeticError) as exc:
+                    preds.append(None)
+                    errors.append(str(exc))
         out = []
-        for s in self.agents(now, exclude):
-            try:
-                out.append(AgentPrediction.from_state(s, sample_time_s, horizon, self_radius_m, sf_con,
-                                                      sf_cost, age_s=now - s.stamp_s))
-            except (ValueError, ArithmeticError) as exc:
-                # one peer's bad state must not take the other agents (or the loop) with it
+        for s, pred, error in zip(states, preds, errors, strict=True):
+            if pred is None:
                 del self._states[s.name]
-                self._reject("implausible", f"agent {s.name!r}: no usable prediction: {exc}")
+                self._reject("implausible", f"agent {s.name!r}: no usable prediction: {error}")
+            else:
+                out.append(pred)
         return out
 
     def __len__(self) -> int:

@@ -165,20 +165,56 @@ class AgentPrediction:
         object.__setattr__(self, "table", np.column_stack((pos, con, cost)))
 
     @classmethod
+    def _checked(cls, positions: FloatArray, constraint_radii: FloatArray,
+                 cost_radii: FloatArray) -> AgentPrediction:
+        """An instance from arrays already checked as :meth:`__post_init__` would (shapes, finite,
+        radii): :func:`predict_agents`, which checks all agents at once."""
+        self = object.__new__(cls)
+        object.__setattr__(self, "positions", positions)
+        object.__setattr__(self, "constraint_radii", constraint_radii)
+        object.__setattr__(self, "cost_radii", cost_radii)
+        object.__setattr__(self, "table", np.column_stack((positions, constraint_radii, cost_radii)))
+        return self
+
+    @classmethod
     def from_state(cls, agent: AgentState, sample_time_s: float, horizon: int, self_radius_m: float,
                    sf_con: float = SF_CONSTRAINT, sf_cost: float = SF_COST,
                    age_s: float = 0.0) -> AgentPrediction:
         """Constant-velocity prediction (6.20)–(6.21) from ``agent``, first brought forward by
         ``age_s`` (the message's age) so that index 0 is now."""
-        if age_s > 0.0:
-            a = np.eye(6)
-            a[0:3, 3:6] = age_s * np.eye(3)
-            agent = AgentState(agent.name, a[0:3] @ np.concatenate([agent.position, agent.velocity]),
-                               agent.velocity, a @ agent.covariance @ a.T, agent.stamp_s + age_s,
-                               agent.half_size_m)
-        pos, sig3 = agent.predict(sample_time_s, horizon)
+        pos, sig3 = agent.predict(sample_time_s, horizon, max(float(age_s), 0.0))
         return cls(pos, agent_radius(sig3, agent.half_size_m, self_radius_m, sf_con),
                    agent_radius(sig3, agent.half_size_m, self_radius_m, sf_cost))
+
+
+def predict_agents(agents: Sequence[AgentState], ages_s: Sequence[float], sample_time_s: float,
+                   horizon: int, self_radius_m: float, sf_con: float = SF_CONSTRAINT,
+                   sf_cost: float = SF_COST) -> list[AgentPrediction | None]:
+    """:meth:`AgentPrediction.from_state` for many agents at once (one numpy chain instead of one
+    per agent: the per-agent calls were a third of a plan with eight neighbours). Each state is
+    brought forward by its age (clipped at 0). An agent whose prediction is not finite gets None
+    (the caller drops and counts it); the others are checked as the constructor would."""
+    k = len(agents)
+    if k == 0:
+        return []
+    ages = np.maximum(np.asarray(ages_s, float).reshape(k), 0.0)
+    p0 = np.array([a.position for a in agents], float)
+    v0 = np.array([a.velocity for a in agents], float)
+    c = np.array([a.covariance for a in agents], float)
+    half = np.array([a.half_size_m for a in agents], float)
+    tau = ages[:, None] + sample_time_s * np.arange(horizon + 1)[None, :]            # (k, H+1)
+    pos = p0[:, None, :] + tau[:, :, None] * v0[:, None, :]                            # (k, H+1, 3)
+    cpp = (c[:, None, 0:3, 0:3] + tau[:, :, None, None] * (c[:, 0:3, 3:6] + c[:, 3:6, 0:3])[:, None]
+           + (tau**2)[:, :, None, None] * c[:, None, 3:6, 3:6])                          # (6.21)
+    sig3 = 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cpp)[..., -1], 0.0))            # (k, H+1)
+    base = half[:, None] + sig3 + self_radius_m
+    con, cost = sf_con * base, sf_cost * base                                          # (6.18), (6.16)
+    ok = (np.isfinite(pos).all(axis=(1, 2)) & np.isfinite(base).all(axis=1)
+          & (con.min(axis=1) > 0.0) & (cost >= con).all(axis=1))
+    out: list[AgentPrediction | None] = []
+    for i in range(k):
+        out.append(AgentPrediction._checked(pos[i], con[i], cost[i]) if ok[i] else None)
+    return out
 
 
 @dataclass(frozen=True)
@@ -509,6 +545,14 @@ class ObstacleMpc:
         return a.T @ (a * h[:, None]), (d1 + h.reshape(d1.shape) * e0).reshape(-1) @ a
 
     # ---------------------------------------------------------------------------- fallback
+    def brake_to_hover(self, state: Sequence[float], previous_command: Sequence[float],
+                       reason: str) -> ObstacleSolution:
+        """The fallback plan (brake to hover from u(k−1)) for ``state`` [P; V], with ``reason``: for
+        a caller whose plan never came (a late or stopped planner worker)."""
+        x0 = np.concatenate([np.asarray(state, float).reshape(-1),
+                             np.asarray(previous_command, float).reshape(-1)])
+        return self._fallback(x0 if x0.shape == (9,) else np.full(9, np.nan), reason)
+
     def _fallback(self, x0: FloatArray, reason: str, passes: int = 0, solve_time_s: float = 0.0,
                   osqp_time_s: float = 0.0) -> ObstacleSolution:
         """Brake to hover: u(k+j) ramps to 0 at the Δu limit; predicted on the (6.1) model."""

@@ -176,12 +176,15 @@ class AgentState:
         if not (math.isfinite(self.half_size_m) and self.half_size_m > 0):
             raise ValueError(f"agent {self.name!r} half size must be > 0 m, got {self.half_size_m!r}")
 
-    def predict(self, sample_time_s: float, steps: int) -> tuple[FloatArray, FloatArray]:
+    def predict(self, sample_time_s: float, steps: int,
+                offset_s: float = 0.0) -> tuple[FloatArray, FloatArray]:
         """Constant-velocity prediction (6.20)–(6.21), recursive over i [A-30]:
-        positions (steps+1, 3) and the position std-dev margins 3σ_oa(i) (steps+1,).
+        positions (steps+1, 3) and the position std-dev margins 3σ_oa(i) (steps+1,) at
+        ``offset_s`` + i T_s after the stamp.
         The recursion C(i+1) = A C(i) Aᵀ has the closed form of A^i = [[I, i T_s I], [0, I]]:
-        C_pp(i) = C_pp + iT (C_pv + C_vp) + (iT)² C_vv, evaluated for all i at once."""
-        tau = sample_time_s * np.arange(steps + 1)
+        C_pp(i) = C_pp + iT (C_pv + C_vp) + (iT)² C_vv, evaluated for all i at once; bringing the
+        state forward by ``offset_s`` first is the same closed form at τ = offset + iT."""
+        tau = offset_s + sample_time_s * np.arange(steps + 1)
         pos = self.position[None, :] + tau[:, None] * self.velocity[None, :]
         c = self.covariance
         cpp = (c[0:3, 0:3][None] + tau[:, None, None] * (c[0:3, 3:6] + c[3:6, 0:3])[None]
