@@ -659,6 +659,7 @@ def _cross_checks(cfg: Config) -> None:
             f"{src}: {len(cfg.drones)} drones need at least {len(cfg.drones) * 0.09:.1f} m² of "
             f"floor (0.3 m × 0.3 m each); the geofence has {area:.1f} m²"
         )
+    _check_missions(cfg)
     starts = [(d.name, d.start) for d in cfg.drones]
     for a in range(len(starts)):
         for b in range(a + 1, len(starts)):
@@ -672,3 +673,27 @@ def _cross_checks(cfg: Config) -> None:
 
 def drone_label(d: DroneConfig) -> str:
     return f"drone {d.name!r}"
+
+
+def _check_missions(cfg: Config) -> None:
+    """Each drone's mission reference (take-off, trajectory, as the pipeline builds it) inside the
+    geofence's walls and ceiling with the drone's size to spare, its goal outside every obstacle
+    (inflated as the planner's hard constraint is), and no two obstacles overlapping
+    (planning/scene_check.py): a mistake in the scenario is an error now, not a geofence failsafe
+    in the air."""
+    from groundstation.mission import build_timeline  # mission imports this module
+    from planning.obstacles import flight_planes
+    from planning.scene_check import SceneError, check_scene, sample_reference
+
+    planes = flight_planes(cfg.safety.geofence_lower, cfg.safety.geofence_upper)
+    for i, d in enumerate(cfg.drones):
+        timeline = build_timeline(d, cfg.mission)
+        samples = sample_reference(timeline, timeline.end_s, 0.05)
+        try:
+            # the path may cross an obstacle (the planner goes round it); its goal may not
+            check_scene(samples, (), planes)
+            check_scene(samples[-1:], cfg.obstacles, ())
+        except SceneError as exc:
+            problems = "; ".join(exc.problems)
+            raise ConfigError(f"{cfg.source}: drones[{i}].trajectory: {drone_label(d)}: the mission "
+                              f"cannot be flown as written: {problems}") from None

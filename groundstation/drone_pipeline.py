@@ -52,7 +52,7 @@ from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
 from planning.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
-from planning.obstacles import AgentState, Plane, geofence, self_radius
+from planning.obstacles import AgentState, Plane, flight_planes, self_radius
 from planning.reference_trajectories import Hover
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
@@ -178,10 +178,7 @@ class DronePipeline:
         self._mission_end_point = np.asarray(self.timeline(self.timeline.end_s).position)
         self.obstacles = config.obstacles
         lo, hi = config.safety.geofence_lower, config.safety.geofence_upper
-        # walls and ceiling: the floor is where take-off starts and landing ends
-        self.planes: tuple[Plane, ...] = tuple(
-            p for p in geofence(lo, hi) if not (p.normal[2] > 0.5 and p.point[2] <= lo[2] + 1e-9)
-        )
+        self.planes: tuple[Plane, ...] = flight_planes(lo, hi)
         self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
         self.shaper_a, self.shaper_b = discretise(self.response_lambda, self.dt)
         self.counters = PipelineCounters()

@@ -258,6 +258,7 @@ class LockstepSimulation:
         flown = (k + 1) * dt
         for rec, p in zip(self.records, self.pipelines, strict=True):
             rec.finish(p)
+        self.clearance.flush()
         return build_summary(
             self.scenario, "lockstep", flown, self.records, self.clearance.collisions, self.events
         )

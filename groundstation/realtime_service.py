@@ -17,6 +17,7 @@ import asyncio
 import contextlib
 import logging
 import math
+import queue
 import socket
 import time
 from collections.abc import Callable
@@ -375,6 +376,7 @@ class RealtimeStation:
         flown = time.monotonic() - start
         for rec, p in zip(self.records, self.pipelines, strict=True):
             rec.finish(p)
+        self.clearance.flush()
         summary = build_summary(
             self.scenario, "realtime", flown, self.records, self.clearance.collisions, self.events
         )
@@ -406,7 +408,7 @@ class RealtimeStation:
 
 
 def _backend_process(
-    config: Config, base_port: int, natnet_port: int, ready, stop, errors, clock_start
+    config: Config, base_port: int, natnet_port: int, ready, stop, errors, clock_start, report=None
 ) -> None:
     """The simulated back end's own process: its physics and firmware threads must not compete with
     the station's loop for one interpreter lock (measured in one process: loop lateness p99 84 ms,
@@ -422,6 +424,7 @@ def _backend_process(
     ready.set()
     faults = _FaultInjector(config, backend)
     t0 = None
+    wall0, cpu0 = time.monotonic(), time.process_time()
     try:
         while not stop.wait(0.005):
             if backend.server.error is not None:
@@ -433,6 +436,16 @@ def _backend_process(
                 faults.apply(time.monotonic() - t0, t0)
     finally:
         backend.stop()
+        if report is not None:
+            st = backend.server.pacer.stats
+            wall = max(time.monotonic() - wall0, 1e-9)
+            # whether the simulator kept real time: a lagging world is a slower plant to the station
+            report.put({
+                "wall_s": round(wall, 2),
+                "cpu_fraction": round((time.process_time() - cpu0) / wall, 3),
+                "max_lag_ms": round(st.max_lag_s * 1e3, 2),
+                "skipped_s": round(st.skipped_s, 3),
+            })
 
 
 class _FaultInjector:
@@ -510,9 +523,10 @@ def run_realtime_sim(
     uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(config.drones))]
     ctx = mp.get_context("spawn")
     ready, stop, errors, clock_start = ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
+    report = ctx.Queue()
     proc = ctx.Process(
         target=_backend_process,
-        args=(config, base, natnet, ready, stop, errors, clock_start),
+        args=(config, base, natnet, ready, stop, errors, clock_start, report),
         name="simulated-back-end",
         daemon=True,
     )
@@ -559,6 +573,8 @@ def run_realtime_sim(
             "p99": round(float(np.percentile(lat, 99)), 3),
         }
     summary["backend"] = {"error": None if errors.empty() else errors.get()}
+    with contextlib.suppress(queue.Empty):
+        summary["backend"].update(report.get(timeout=2.0))
     return summary
 
 

@@ -88,54 +88,92 @@ def _finite(x: float) -> float | None:
 
 
 class ClearanceTracker:
-    """Minimum clearances and contact events from the drones' positions each tick."""
+    """Minimum clearances and contact events from the drones' positions each tick.
+
+    :meth:`update` only buffers the tick (the control loop calls it); every ``flush_every`` ticks,
+    and when :attr:`collisions` or a record's clearance is read after :meth:`flush`, the buffered
+    ticks are measured at once, vectorised (the exact distance to an ellipsoid is an iteration:
+    once per point per tick it cost the real-time loop milliseconds near an obstacle)."""
 
     def __init__(
         self,
         records: Sequence[DroneRecord],
         obstacles: Sequence[Ellipsoid],
         half_size_m: float = CRAZYFLIE_HALF_SIZE_M,
+        flush_every: int = 100,
     ) -> None:
         self.records = list(records)
         self.obstacles = tuple(obstacles)
         self._reach = [float(np.max(e.half_axes)) for e in self.obstacles]
         self.l = half_size_m
-        self.collisions = 0
+        self.flush_every = int(flush_every)
+        self._collisions = 0
         self._pairs_touching: set[tuple[int, int]] = set()
+        self._positions: list[np.ndarray] = []
+        self._airborne: list[np.ndarray] = []
+
+    @property
+    def collisions(self) -> int:
+        """Contact events so far (a drone touching an obstacle or another drone), all ticks measured."""
+        self.flush()
+        return self._collisions
 
     def update(self, positions: np.ndarray, airborne: Sequence[bool]) -> None:
+        self._positions.append(np.array(positions, float, copy=True))
+        self._airborne.append(np.array(airborne, bool))
+        if len(self._positions) >= self.flush_every:
+            self.flush()
+
+    @staticmethod
+    def _new_contacts(clearance: np.ndarray, touching: bool) -> tuple[int, bool]:
+        """Contacts that begin in ``clearance`` (in tick order) given whether the first tick
+        continues one; and whether the last tick is in contact."""
+        neg = clearance < 0.0
+        before = np.concatenate(([touching], neg[:-1]))
+        return int(np.count_nonzero(neg & ~before)), bool(neg[-1])
+
+    def flush(self) -> None:
+        """Measure the buffered ticks."""
+        if not self._positions:
+            return
+        pos = np.stack(self._positions)            # (T, n, 3)
+        air = np.stack(self._airborne)             # (T, n)
+        self._positions, self._airborne = [], []
         n = len(self.records)
         for i, rec in enumerate(self.records):
-            if not airborne[i]:
+            pts = pos[air[:, i], i]
+            if not len(pts):
                 continue
             for j, e in enumerate(self.obstacles):
-                # |p − c| − a_max bounds the distance to the surface from below: far from the
-                # obstacle that bound can neither lower the minimum nor be a contact, and the exact
-                # distance (a bisection) is not needed on every tick
-                bound = float(np.linalg.norm(positions[i] - e.centre)) - self._reach[j] - self.l
-                if bound > 0.0 and bound > rec.min_clearance_obstacle:
-                    rec._touching.discard(("o", j))
-                    continue
-                c = float(ellipsoid_distance(e, positions[i : i + 1])[0]) - self.l
-                rec.min_clearance_obstacle = min(rec.min_clearance_obstacle, c)
+                # |p − c| − a_max bounds the distance to the surface from below: where that bound
+                # is positive and above the minimum so far, the exact distance is not needed
+                c = np.linalg.norm(pts - e.centre, axis=1) - self._reach[j] - self.l
+                exact = ~((c > 0.0) & (c > rec.min_clearance_obstacle))
+                if exact.any():
+                    c[exact] = ellipsoid_distance(e, pts[exact]) - self.l
+                rec.min_clearance_obstacle = min(rec.min_clearance_obstacle, float(c.min()))
                 key = ("o", j)
-                if c < 0 and key not in rec._touching:
+                new, now = self._new_contacts(c, key in rec._touching)
+                rec.contacts_obstacle += new
+                self._collisions += new
+                if now:
                     rec._touching.add(key)
-                    rec.contacts_obstacle += 1
-                    self.collisions += 1
-                elif c >= 0:
+                else:
                     rec._touching.discard(key)
         for i in range(n):
             for j in range(i + 1, n):
-                if not (airborne[i] or airborne[j]):
+                rows = air[:, i] | air[:, j]
+                if not rows.any():
                     continue
-                c = float(np.linalg.norm(positions[i] - positions[j])) - 2 * self.l
-                self.records[i].min_clearance_drone = min(self.records[i].min_clearance_drone, c)
-                self.records[j].min_clearance_drone = min(self.records[j].min_clearance_drone, c)
-                if c < 0 and (i, j) not in self._pairs_touching:
+                c = np.linalg.norm(pos[rows, i] - pos[rows, j], axis=1) - 2 * self.l
+                low = float(c.min())
+                self.records[i].min_clearance_drone = min(self.records[i].min_clearance_drone, low)
+                self.records[j].min_clearance_drone = min(self.records[j].min_clearance_drone, low)
+                new, now = self._new_contacts(c, (i, j) in self._pairs_touching)
+                self._collisions += new
+                if now:
                     self._pairs_touching.add((i, j))
-                    self.collisions += 1
-                elif c >= 0:
+                else:
                     self._pairs_touching.discard((i, j))
 
 

@@ -50,6 +50,21 @@ def resolve_config(config: str | None, scenario: str | None) -> tuple[Config, st
     return load_config(path), path.stem
 
 
+BACKEND_LAG_WARN_MS = 100.0
+"""A simulated world this far behind the wall clock is a slower plant than the station models."""
+
+
+def backend_lag_warning(backend: dict) -> str:
+    """A warning when the simulated back end could not keep real time (a busy machine), else ''."""
+    lag, skipped = backend.get("max_lag_ms", 0.0), backend.get("skipped_s", 0.0)
+    if lag <= BACKEND_LAG_WARN_MS and skipped <= 0.0:
+        return ""
+    return (f"WARNING: the simulated back end fell behind real time by up to {lag:.0f} ms "
+            f"({skipped:.2f} s of simulated time skipped; it used {backend.get('cpu_fraction', 0):.0%} "
+            "of a core): this machine is too busy for this many simulated drones, so the failsafes "
+            "and figures of this run say more about the machine than about the station")
+
+
 def with_drone_count(cfg: Config, n: int) -> Config:
     """``n`` copies of the first drone on a grid 0.8 m apart, centred in the geofence."""
     if n < 1 or n > 20:
@@ -81,7 +96,11 @@ def with_drone_count(cfg: Config, n: int) -> Config:
     from groundstation.config import validate
 
     out = dataclasses.replace(cfg, drones=tuple(drones))
-    validate(out)
+    try:
+        validate(out)
+    except ConfigError as exc:
+        raise ConfigError(f"{exc} (--drones {n} flies copies of the first drone on a grid "
+                          f"{spacing} m apart, each trajectory shifted with its start)") from None
     return out
 
 
@@ -199,6 +218,9 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
         f"deadline misses {loop.get('deadline_misses')}; mocap pose to setpoint p50 {lat.get('p50')} ms "
         f"({time.perf_counter() - started:.1f} s wall)"
     )
+    warning = backend_lag_warning(summary.get("backend", {}))
+    if warning:
+        print(warning)
     if view is not None and view.path:
         print(f"Rerun recording: {view.path} (open it with: rerun {view.path})")
     target = summary_json or cfg.outputs.summary_json

@@ -242,6 +242,13 @@ def geofence(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...
     return tuple(planes)
 
 
+def flight_planes(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...]:
+    """The geofence's walls and ceiling as planner planes (6.27): the floor is left out, since
+    take-off starts and landing ends on it."""
+    return tuple(p for p in geofence(lower, upper)
+                 if not (p.normal[2] > 0.5 and p.point[2] <= float(lower[2]) + 1e-9))
+
+
 def sigmoid_cost(phi: float, weight: float = 2.0, steepness: float = 6.0) -> tuple[float, float, float]:
     """Q / (1 + exp(κ(φ − 1))) ((6.15), (6.23)) and its first and second derivatives in φ."""
     value, d1, d2 = sigmoid_terms(np.asarray(phi - 1.0), weight, steepness)
@@ -251,7 +258,12 @@ def sigmoid_cost(phi: float, weight: float = 2.0, steepness: float = 6.0) -> tup
 def ellipsoid_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
     """Euclidean distance [m] from each point to the surface of ``e`` (negative inside: −(ρ − 1)·r_min
     as an approximation there). Outside points: closest point y_i = a_i² p_i / (a_i² + t) in the
-    obstacle frame, t ≥ 0 solving Σ (a_i p_i / (a_i² + t))² = 1 (bisection)."""
+    obstacle frame, t ≥ 0 the root of f(t) = Σ (a_i p_i / (a_i² + t))² − 1.
+
+    f is convex and decreasing on t ≥ 0, so Newton's method started left of the root climbs to it
+    without overshooting; it starts at t₀ = max(0, a_min |p| − a_max²), where f ≥ 0 (the root of
+    the lower bound a_min² |p|² / (a_max² + t)² − 1 of f). A few iterations reach double precision
+    where a bisection took eighty."""
     p = (np.asarray(points, float) - e.centre) @ e.rotation          # obstacle frame
     a2 = np.asarray(e.half_axes) ** 2
     rho2 = np.sum(p * p / a2, axis=1)
@@ -260,13 +272,16 @@ def ellipsoid_distance(e: Ellipsoid, points: np.ndarray) -> np.ndarray:
     out[inside] = -(1.0 - np.sqrt(rho2[inside])) * float(np.min(e.half_axes))
     po = p[~inside]
     if po.size:
-        lo = np.zeros(len(po))
-        hi = np.full(len(po), np.max(np.linalg.norm(po, axis=1)) * np.sqrt(a2.max()) + a2.max())
-        for _ in range(80):
-            mid = 0.5 * (lo + hi)
-            f = np.sum(a2 * po**2 / (a2 + mid[:, None]) ** 2, axis=1) - 1.0
-            lo = np.where(f > 0, mid, lo)
-            hi = np.where(f > 0, hi, mid)
-        y = a2 * po / (a2 + hi[:, None])
+        a2p2 = a2 * po**2
+        t = np.maximum(np.sqrt(a2.min()) * np.linalg.norm(po, axis=1) - a2.max(), 0.0)
+        for _ in range(100):
+            d = a2 + t[:, None]
+            f = np.sum(a2p2 / d**2, axis=1) - 1.0
+            df = -2.0 * np.sum(a2p2 / d**3, axis=1)
+            step = -f / df
+            t = t + np.maximum(step, 0.0)          # f ≥ 0 left of the root: never a step back
+            if float(np.max(step / (1.0 + t))) < 1e-15:
+                break
+        y = a2 * po / (a2 + t[:, None])
         out[~inside] = np.linalg.norm(po - y, axis=1)
     return out

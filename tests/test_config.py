@@ -430,3 +430,29 @@ def test_more_obstacles_than_the_planner_takes_are_refused(tmp_path: Path):
     one = "[[obstacles]]\ncentre = [{k}.0, 1.0, 1.0]\nhalf_axes = [0.1, 0.1, 0.1]\n"
     five = "".join(one.format(k=k) for k in range(5))
     refused(tmp_path, five + ONE_DRONE, "obstacles", "at most 4")
+
+
+# ------------------------------------------------------------------------------ the mission itself
+
+
+def test_a_trajectory_that_leaves_the_geofence_is_refused_before_anything_flies(tmp_path: Path):
+    text = drone("cf1", trajectory='{ kind = "hover", position = [2.5, 0.0, 1.0], duration_s = 2.0 }')
+    refused(tmp_path, text, "drones[0].trajectory", "'cf1'", "goal", "outside plane")
+
+
+def test_a_goal_inside_an_obstacle_is_refused_but_a_path_through_one_is_not(tmp_path: Path):
+    obstacle = "[[obstacles]]\ncentre = [1.0, 0.0, 1.0]\nhalf_axes = [0.3, 0.3, 0.4]\n"
+    inside = drone("cf1", trajectory='{ kind = "hover", position = [1.0, 0.0, 1.0], duration_s = 2.0 }')
+    refused(tmp_path, inside + obstacle, "drones[0].trajectory", "inside ellipsoid 0")
+    # the straight line to (1.8, 0, 1) crosses the ellipsoid: the planner's job, not an error
+    through = drone("cf1", trajectory='{ kind = "hover", position = [1.8, 0.0, 1.0], duration_s = 2.0 }')
+    cfg = load_config(write(tmp_path, through + obstacle, "ok.toml"))
+    assert cfg.drones[0].trajectory.position == (1.8, 0.0, 1.0)
+
+
+def test_drones_copies_whose_shifted_trajectory_leaves_the_geofence_say_why(tmp_path: Path):
+    from groundstation.sim_command import with_drone_count
+
+    cfg = load_config(ROOT / "configs" / "scenarios" / "swap4.toml")
+    with pytest.raises(ConfigError, match=r"outside plane .*\(--drones 1 flies copies of the first drone"):
+        with_drone_count(cfg, 1)

@@ -15,6 +15,7 @@ from rrd_read import log_texts, scalar_series
 from groundstation.config import parse_config
 from groundstation.realtime_service import run_realtime_sim
 from groundstation.rerun_view import RunView
+from groundstation.sim_command import backend_lag_warning
 
 HELIX = {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2, "frequency_hz": 0.2,
          "climb_mps": 0.0, "duration_s": 5.0}
@@ -52,6 +53,44 @@ def test_one_drone_takeoff_helix_land_over_loopback_sockets(tmp_path):
     z = scalar_series(rrd, "/cf1/plots/position/z")[:, 1]
     assert z.max() > 0.6 and z[-1] < 0.1        # it flew, and it is back on the floor
     assert np.isfinite(z).all()
+
+
+def test_three_drones_cross_an_obstacle_over_loopback_without_collision(tmp_path):
+    import math
+
+    # three drones on a circle fly to the opposite side through the ellipsoid at the centre, each
+    # over its own cflib udp:// link, all three bodies in one NatNet stream
+    r, drones = 1.2, []
+    for k in range(3):
+        a = 2 * math.pi * k / 3
+        drones.append({"name": f"cf{k + 1}", "uri": f"udp://127.0.0.1:{19850 + k}",
+                       "start": [r * math.cos(a), r * math.sin(a), 0.0],
+                       "trajectory": {"kind": "hover", "duration_s": 2.0,
+                                      "position": [-r * math.cos(a), -r * math.sin(a), 0.8]}})
+    cfg = _config(drones=drones, obstacles=[{"centre": [0.0, 0.0, 0.8], "half_axes": [0.3, 0.3, 0.4]}])
+    summary, rrd = _fly(tmp_path, cfg, 45.0)
+    assert summary["collisions"] == 0
+    backend = summary["backend"]
+    if backend_lag_warning(backend):
+        # a machine too busy to simulate three drones in real time (measured: two busy loops on 2
+        # cores put the world 0.7 s behind): the failsafes must still have brought all three down
+        # without contact; the mission itself cannot be judged
+        for name, d in summary["drones"].items():
+            assert d["final_state"] == "landed", (name, d, backend)
+            assert set(d["failsafes"]) <= {"mocap_lost", "mocap_back", "estimator_unhealthy",
+                                           "planner_fallback"}, (name, d)
+        return
+    for k, (name, d) in enumerate(summary["drones"].items()):
+        assert d["final_state"] == "landed" and d["failsafes"] == [], (name, d, backend)
+        assert d["min_clearance_obstacle_m"] > 0.0 and d["min_clearance_drone_m"] > 0.0
+        assert 100.0 <= d["mocap_rate_hz"] <= 125.0 and d["radio_loss"] < 0.02
+        # it really crossed: it ended on the far side of the obstacle from where it started
+        a = 2 * math.pi * k / 3
+        x = scalar_series(rrd, f"/{name}/plots/position/x")[:, 1]
+        y = scalar_series(rrd, f"/{name}/plots/position/y")[:, 1]
+        assert x[-1] * math.cos(a) + y[-1] * math.sin(a) < -0.9
+    texts = log_texts(rrd)
+    assert sum("landing → landed" in x for x in texts) == 3
 
 
 def _fly(tmp_path, cfg, duration=40.0):
