@@ -189,6 +189,9 @@ class PositionKf:
         self.H[0:3, IX_POS] = np.eye(3)
         self.H[3, 8] = 1.0
         self.R = np.diag([noise.mocap_position_std_m**2] * 3 + [noise.mocap_yaw_std_rad**2])
+        # H selects states 0, 1, 2 (position) and 8 (yaw drift): products with H are index picks
+        self._meas_idx = np.array([0, 1, 2, 8])
+        self._eye = np.eye(N_STATE)
 
         self._x = np.zeros(N_STATE)
         self._P = np.eye(N_STATE)
@@ -380,15 +383,17 @@ class PositionKf:
         Ts = self._check_time(t, "update")
         if Ts is None:
             return False
-        x_pred, P_pred = self._x.copy(), self._P.copy()
+        # _propagate and the update below build new arrays, never write into these: kept for a rollback
+        x_pred, P_pred = self._x, self._P
         if not self._propagate(Ts, self._u):
             return False
 
-        H, R = self.H, self.R
+        R, idx = self.R, self._meas_idx
         y = np.concatenate([p, [yaw_rad]])
-        innov = y - H @ self._x
+        innov = y - self._x[idx]                      # y − H x̂
         innov[3] = wrap_angle(float(innov[3]))
-        S = H @ self._P @ H.T + R
+        PHt = self._P[:, idx]                         # C Hᵀ
+        S = PHt[idx, :] + R                           # H C Hᵀ + R
         try:
             S_inv = np.linalg.inv(S)
         except np.linalg.LinAlgError:
@@ -407,9 +412,10 @@ class PositionKf:
                 self._set_ok(msg)
             return False
 
-        K = self._P @ H.T @ S_inv  # K = C Hᵀ S⁻¹ (SPEC fix of Algorithm 2)
+        K = PHt @ S_inv  # K = C Hᵀ S⁻¹ (SPEC fix of Algorithm 2)
         x_new = self._x + K @ innov  # the state update missing in Algorithm 2
-        IKH = np.eye(N_STATE) - K @ H
+        IKH = self._eye.copy()
+        IKH[:, idx] -= K                              # I − K H
         P_new = IKH @ self._P @ IKH.T + K @ R @ K.T  # Joseph form
         P_new = 0.5 * (P_new + P_new.T)
         if not (np.isfinite(x_new).all() and np.isfinite(P_new).all()):

@@ -164,7 +164,7 @@ class DronePipeline:
         )
         self.obstacle_config = ObstacleMpcConfig()
         self.mpc = ObstacleMpc(self.mpc_config, self.obstacle_config, initial)
-        self.planner = planner if planner is not None else InlinePlanner()
+        self.planner = planner if planner is not None else InlinePlanner(board)
         self.planner.register(self.name, self.mpc)
         self._scene: tuple | None = None
         self._plan_sequence = 0
@@ -208,7 +208,6 @@ class DronePipeline:
         self._emergency_sent = False
         self._last_plan: ObstacleSolution | None = None
         self._pending_commands: list[tuple[str, object]] = []
-        self._near_planes: tuple[Plane, ...] = ()
         self._commanded_mission = False
         """True once the API gave a goto or a trajectory: the drone then flies until told to land."""
 
@@ -540,42 +539,25 @@ class DronePipeline:
             r = self._reference(t - self._reference_t0 + i * c.sample_time_s)
             window[i, 0:3] = r.position
             window[i, 3:6] = r.velocity
-        agents = self.board.predictions(
-            t,
-            self.name,
-            c.sample_time_s,
-            c.horizon,
-            r_d,
-            self.obstacle_config.safety_factor,
-            self.obstacle_config.cost_safety_factor,
-            # the planner has slots for the nearest few; the others are farther than these
-            nearest_to=p,
-            limit=self.obstacle_config.max_agents,
-        )
-        ellipsoids, agents, planes = self._within_reach(p, v, r_d, agents)
         scene = (self.obstacles, self.planes)
         if self._scene is None or self._scene[0] is not scene[0] or self._scene[1] is not scene[1]:
             self._scene = scene
             self.planner.set_scene(self.name, *scene)
-        e_ids = {id(e): i for i, e in enumerate(scene[0])}
-        p_ids = {id(q): i for i, q in enumerate(scene[1])}
         self._plan_sequence += 1
         req = PlanRequest(
             self.name,
             self._plan_sequence,
+            t,
             np.concatenate([p, v]),
             self._command_u.copy(),
             window,
-            tuple(e_ids[id(e)] for e in ellipsoids),
-            tuple(p_ids[id(q)] for q in planes),
-            tuple(agents),
             r_d,
             tuple(float(x) for x in self.mpc.lambda_c),
         )
         if not self.planner.submit(req) and self.planner.process:
             self._log.warn("planner_inline", f"{self.name}: planner worker gone "
                            f"({self.planner.dead_reason}): planning inline", level=logging.ERROR)
-            self.planner = InlinePlanner()
+            self.planner = InlinePlanner(self.board)
             self.planner.register(self.name, self.mpc)
             self.planner.set_scene(self.name, *scene)
             self.planner.submit(req)
@@ -606,38 +588,6 @@ class DronePipeline:
         self._command_u = np.asarray(sol.command, float)
         self._last_plan = sol
         return sol
-
-    def _within_reach(self, p: np.ndarray, v: np.ndarray, r_d: float, agents: list):
-        """The obstacles, other drones and planes that can matter to this plan: within the distance
-        the plan can cover over the horizon (max(|V|, u_max) H_p T_s) plus the constraint's
-        activation distance, or, for the sigmoid costs, where they are still live (2.8× the inflated
-        size: z < 1.4, beyond which the cost's slope is under the planner's threshold). The others
-        would only give zero rows and dead terms, at a price per candidate on every tick."""
-        c, oc = self.mpc_config, self.obstacle_config
-        reach = max(float(np.linalg.norm(v)), c.max_command_mps) * c.horizon * c.sample_time_s
-        near = reach + oc.activation_distance_m
-        ellipsoids = tuple(
-            e
-            for e in self.obstacles
-            if float(np.linalg.norm(p - e.centre))
-            - 2.8 * oc.cost_safety_factor * (float(np.max(e.half_axes)) + r_d)
-            < near
-        )
-        planes = self._planes_near(p, near + r_d)
-        kept = [
-            a
-            for a in agents
-            if float(np.min(np.linalg.norm(a.positions - p, axis=1) - 1.6 * a.cost_radii)) < near
-        ]
-        return ellipsoids, kept, planes
-
-    def _planes_near(self, p: np.ndarray, distance: float) -> tuple[Plane, ...]:
-        near = tuple(pl for pl in self.planes if float(np.dot(pl.normal, p - pl.point)) < distance)
-        # the same tuple object while the set is unchanged: the planner keeps its cached arrays
-        old = self._near_planes
-        if len(near) != len(old) or any(a is not b for a, b in zip(near, old, strict=True)):
-            self._near_planes = near
-        return self._near_planes
 
     def _shared_covariance(self) -> np.ndarray:
         return self._kf_state.covariance[0:6, 0:6]

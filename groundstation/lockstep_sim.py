@@ -135,7 +135,8 @@ class LockstepSimulation:
         self.board = AgentBoard()
         tmap = simulated_thrust_map()
         # lockstep has no real-time budget: the worker's reply is awaited however long it takes
-        self.planner = PlannerProcess(timeout_s=60.0) if planner_process else InlinePlanner()
+        self.planner = (PlannerProcess(self.board, timeout_s=60.0) if planner_process
+                        else InlinePlanner(self.board))
         # the station's model of the vehicle is the nominal one: payloads are unknown to it
         self.pipelines = [
             DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,

@@ -9,8 +9,12 @@ per control tick, staggered) do not share the loop's core with their estimators 
 
 The worker keeps one :class:`~planning.obstacle_mpc.ObstacleMpc` per drone, built from the same
 configuration as the pipeline's own and fed the same sequence of requests, so its warm starts and
-model match. Obstacles and geofence planes travel once per change (the planner caches their arrays
-while the same objects come back); each request names the ones within reach by index.
+model match, and its own :class:`~planning.agent_board.AgentBoard`, fed every state the station's
+board accepts in the order it accepts them (one pipe, first in first out), so that the other
+drones' predictions it computes for a plan are the ones the station's board would give. The
+agents' predictions and the choice of what is within reach (:func:`within_reach`) happen in the
+planner, on the worker's core. Obstacles and geofence planes travel once per change (the planner
+caches their arrays while the same objects come back).
 
 Failure is always a plan the pipeline can use: a reply that does not come within
 ``timeout_s`` gives a brake-to-hover fallback with the reason (and the late reply is dropped); a
@@ -19,6 +23,7 @@ worker that dies is reported once and the pipelines plan inline from then on.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import multiprocessing
 import time
@@ -26,8 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planning.obstacle_mpc import ObstacleMpc, ObstacleSolution
-from planning.obstacles import Ellipsoid, Plane
+from planning.agent_board import AgentBoard, AgentBoardConfig
+from planning.linear_mpc import MpcConfig
+from planning.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
+from planning.obstacles import AgentState, Ellipsoid, Plane
 
 _log = logging.getLogger(__name__)
 
@@ -37,53 +44,93 @@ STARTUP_TIMEOUT_S = 60.0
 
 @dataclass(frozen=True)
 class PlanRequest:
-    """One plan: :meth:`ObstacleMpc.solve`'s arguments, with the scene by index.
+    """One plan of Algorithm 4 at time ``t`` [s] (the agent board's clock).
 
     ``state`` [P; V] [m, m/s] and ``previous_command`` u(k−1) [m/s], world frame; ``reference``
-    (H_p+1, 6); ``ellipsoid_ids``/``plane_ids`` index the drone's scene (:meth:`set_scene`);
-    ``lambda_c`` the model the plan must use (6.2); ``sequence`` numbers the drone's requests."""
+    (H_p+1, 6) [P_d; V_d]; ``self_radius_m`` r_d (6.14); ``lambda_c`` the model the plan must use
+    (6.2); ``sequence`` numbers the drone's requests."""
 
     drone: str
     sequence: int
+    t: float
     state: np.ndarray
     previous_command: np.ndarray
     reference: np.ndarray
-    ellipsoid_ids: tuple[int, ...]
-    plane_ids: tuple[int, ...]
-    agents: tuple
     self_radius_m: float
     lambda_c: tuple[float, float, float]
 
 
-def _solve(mpc: ObstacleMpc, scene: tuple[tuple[Ellipsoid, ...], tuple[Plane, ...]],
-           req: PlanRequest) -> ObstacleSolution:
-    if tuple(float(x) for x in mpc.lambda_c) != req.lambda_c:
-        mpc.set_model(req.lambda_c)
-    ellipsoids, planes = scene
-    return mpc.solve(req.state, req.previous_command, req.reference,
-                     ellipsoids=tuple(ellipsoids[i] for i in req.ellipsoid_ids),
-                     agents=req.agents, planes=tuple(planes[i] for i in req.plane_ids),
-                     self_radius_m=req.self_radius_m)
+def within_reach(p: np.ndarray, v: np.ndarray, r_d: float, agents: list[AgentPrediction],
+                 obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...], mpc_config: MpcConfig,
+                 obstacle_config: ObstacleMpcConfig):
+    """The obstacles, other drones and planes that can matter to a plan from ``p``, ``v``: within
+    the distance the plan can cover over the horizon (max(|V|, u_max) H_p T_s) plus the
+    constraint's activation distance, or, for the sigmoid costs, where they are still live (2.8×
+    the inflated size: z < 1.4, beyond which the cost's slope is under the planner's threshold).
+    The others would only give zero rows and dead terms, at a price per candidate on every tick."""
+    c, oc = mpc_config, obstacle_config
+    reach = max(float(np.linalg.norm(v)), c.max_command_mps) * c.horizon * c.sample_time_s
+    near = reach + oc.activation_distance_m
+    ellipsoids = tuple(
+        e for e in obstacles
+        if float(np.linalg.norm(p - e.centre))
+        - 2.8 * oc.cost_safety_factor * (float(np.max(e.half_axes)) + r_d) < near
+    )
+    near_planes = tuple(pl for pl in planes if float(np.dot(pl.normal, p - pl.point)) < near + r_d)
+    kept = [a for a in agents
+            if float(np.min(np.linalg.norm(a.positions - p, axis=1) - 1.6 * a.cost_radii)) < near]
+    return ellipsoids, kept, near_planes
+
+
+class _DronePlanner:
+    """One drone's planner and scene, inline or in the worker."""
+
+    def __init__(self, mpc: ObstacleMpc) -> None:
+        self.mpc = mpc
+        self.obstacles: tuple[Ellipsoid, ...] = ()
+        self.planes: tuple[Plane, ...] = ()
+        self._near_planes: tuple[Plane, ...] = ()
+
+    def solve(self, board: AgentBoard, req: PlanRequest) -> ObstacleSolution:
+        mpc, c, oc = self.mpc, self.mpc.config, self.mpc.oc
+        if tuple(float(x) for x in mpc.lambda_c) != req.lambda_c:
+            mpc.set_model(req.lambda_c)
+        p, v = req.state[0:3], req.state[3:6]
+        agents = board.predictions(req.t, req.drone, c.sample_time_s, c.horizon, req.self_radius_m,
+                                   oc.safety_factor, oc.cost_safety_factor,
+                                   # the planner has slots for the nearest few; the others are farther
+                                   nearest_to=p, limit=oc.max_agents)
+        ellipsoids, agents, planes = within_reach(p, v, req.self_radius_m, agents, self.obstacles,
+                                                  self.planes, c, oc)
+        # the same tuple object while the set is unchanged: the planner keeps its cached arrays
+        old = self._near_planes
+        if len(planes) != len(old) or any(a is not b for a, b in zip(planes, old, strict=True)):
+            self._near_planes = planes
+        return mpc.solve(req.state, req.previous_command, req.reference, ellipsoids=ellipsoids,
+                         agents=agents, planes=self._near_planes, self_radius_m=req.self_radius_m)
 
 
 class InlinePlanner:
-    """Plans in the caller's thread with the pipeline's own planner object (lockstep, 1 drone)."""
+    """Plans in the caller's thread with the pipeline's own planner object and the station's board
+    (lockstep, or ``station.planner_process = false``)."""
 
     process = False
 
-    def __init__(self) -> None:
-        self._mpcs: dict[str, ObstacleMpc] = {}
-        self._scenes: dict[str, tuple] = {}
+    def __init__(self, board: AgentBoard) -> None:
+        self.board = board
+        self._drones: dict[str, _DronePlanner] = {}
         self._results: dict[str, tuple[int, ObstacleSolution]] = {}
 
     def register(self, name: str, mpc: ObstacleMpc) -> None:
-        self._mpcs[name] = mpc
+        self._drones[name] = _DronePlanner(mpc)
 
-    def set_scene(self, name: str, ellipsoids: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
-        self._scenes[name] = (ellipsoids, planes)
+    def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
+        d = self._drones[name]
+        d.obstacles, d.planes = obstacles, planes
 
-    def submit(self, req: PlanRequest) -> None:
-        self._results[req.drone] = (req.sequence, _solve(self._mpcs[req.drone], self._scenes[req.drone], req))
+    def submit(self, req: PlanRequest) -> bool:
+        self._results[req.drone] = (req.sequence, self._drones[req.drone].solve(self.board, req))
+        return True
 
     def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
         seq, sol = self._results.pop(name, (-1, None))
@@ -93,12 +140,12 @@ class InlinePlanner:
         self._results.clear()
 
 
-def _worker_main(conn) -> None:
-    """The worker's loop: ("add", name, config, obstacle config, Λ_c), ("scene", name, ellipsoids,
-    planes), ("plan", request) answered with ("plan", name, sequence, solution) or ("error", name,
-    sequence, text), ("stop",)."""
-    mpcs: dict[str, ObstacleMpc] = {}
-    scenes: dict[str, tuple] = {}
+def _worker_main(conn, board_config: AgentBoardConfig) -> None:
+    """The worker's loop: ("add", name, config, obstacle config, Λ_c), ("scene", name, obstacles,
+    planes), ("agent", state, now) (the station's board accepted it), ("plan", request) answered
+    with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("stop",)."""
+    drones: dict[str, _DronePlanner] = {}
+    board = AgentBoard(board_config)
     conn.send(("ready",))
     while True:
         try:
@@ -109,15 +156,17 @@ def _worker_main(conn) -> None:
         if kind == "stop":
             return
         try:
-            if kind == "add":
-                _, name, config, obstacle_config, lambda_c = msg
-                mpcs[name] = ObstacleMpc(config, obstacle_config, lambda_c)
-            elif kind == "scene":
-                _, name, ellipsoids, planes = msg
-                scenes[name] = (ellipsoids, planes)
+            if kind == "agent":
+                board.offer(msg[1], msg[2])
             elif kind == "plan":
                 req: PlanRequest = msg[1]
-                conn.send(("plan", req.drone, req.sequence, _solve(mpcs[req.drone], scenes[req.drone], req)))
+                conn.send(("plan", req.drone, req.sequence, drones[req.drone].solve(board, req)))
+            elif kind == "add":
+                _, name, config, obstacle_config, lambda_c = msg
+                drones[name] = _DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
+            elif kind == "scene":
+                _, name, obstacles, planes = msg
+                drones[name].obstacles, drones[name].planes = obstacles, planes
         except Exception as exc:   # a bad message must not end the worker (the loop falls back)
             if kind == "plan":
                 conn.send(("error", msg[1].drone, msg[1].sequence, f"{type(exc).__name__}: {exc}"))
@@ -132,11 +181,13 @@ class PlannerProcess:
 
     process = True
 
-    def __init__(self, timeout_s: float = 0.01) -> None:
+    def __init__(self, board: AgentBoard, timeout_s: float = 0.01) -> None:
+        self.board = board
         self.timeout_s = float(timeout_s)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_worker_main, args=(child,), name="planner-worker", daemon=True)
+        self._proc = ctx.Process(target=_worker_main, args=(child, board.config), name="planner-worker",
+                                 daemon=True)
         self._proc.start()
         child.close()
         if not self._conn.poll(STARTUP_TIMEOUT_S):
@@ -148,6 +199,13 @@ class PlannerProcess:
         """Plans that missed ``timeout_s`` (a brake-to-hover fallback each)."""
         self.dead_reason = ""
         self._replies: dict[str, tuple] = {}
+        # the worker's board mirrors this one: every state accepted from now on, and those held now
+        for state in list(board._states.values()):
+            self._send(("agent", state, state.stamp_s))
+        board.listeners.append(self._on_agent)
+
+    def _on_agent(self, state: AgentState, now_s: float) -> None:
+        self._send(("agent", state, now_s))
 
     def _send(self, msg: tuple) -> bool:
         if not self.alive:
@@ -168,8 +226,8 @@ class PlannerProcess:
     def register(self, name: str, mpc: ObstacleMpc) -> None:
         self._send(("add", name, mpc.config, mpc.oc, tuple(float(x) for x in mpc.lambda_c)))
 
-    def set_scene(self, name: str, ellipsoids: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
-        self._send(("scene", name, ellipsoids, planes))
+    def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
+        self._send(("scene", name, obstacles, planes))
 
     def submit(self, req: PlanRequest) -> bool:
         """False if the worker is gone (the caller then plans inline)."""
@@ -199,6 +257,8 @@ class PlannerProcess:
             # else: a late reply to an older request of this drone: dropped
 
     def close(self) -> None:
+        with contextlib.suppress(ValueError):
+            self.board.listeners.remove(self._on_agent)
         if getattr(self, "alive", False):
             self._send(("stop",))
         self.alive = False

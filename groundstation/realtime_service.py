@@ -157,8 +157,8 @@ class RealtimeStation:
         self.board = AgentBoard()
         tmap = thrust_map if thrust_map is not None else simulated_thrust_map()
         # one control period to answer, on top of the tick since the submit (planner_worker.py)
-        self.planner = (PlannerProcess(timeout_s=1.0 / config.station.control_rate_hz)
-                        if config.station.planner_process else InlinePlanner())
+        self.planner = (PlannerProcess(self.board, timeout_s=1.0 / config.station.control_rate_hz)
+                        if config.station.planner_process else InlinePlanner(self.board))
         self.pipelines = [
             DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,
                           planner=self.planner)

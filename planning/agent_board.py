@@ -182,6 +182,9 @@ class AgentBoard:
 
     def __init__(self, config: AgentBoardConfig | None = None) -> None:
         self.config = config or AgentBoardConfig()
+        self.listeners: list = []
+        """Called as ``listener(state, now_s)`` for every accepted state (a planner worker's copy
+        of the board is fed this way)."""
         self._states: dict[str, AgentState] = {}
         self.accepted = 0
         self.expired = 0
@@ -226,6 +229,8 @@ class AgentBoard:
                                                 f"newer than the stored {stored.stamp_s:.3f} s")
         self._states[state.name] = state
         self.accepted += 1
+        for listener in self.listeners:
+            listener(state, now)
         return True
 
     def offer_bytes(self, data: bytes, now_s: float) -> bool:

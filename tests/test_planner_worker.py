@@ -10,6 +10,7 @@ import numpy as np
 from groundstation.config import parse_config
 from groundstation.lockstep_sim import LockstepSimulation
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, PlanRequest
+from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig, predict_agents
 from planning.obstacles import AgentState, Ellipsoid, geofence
@@ -20,41 +21,44 @@ OBSTACLE = Ellipsoid((0.6, 0.0, 0.8), (0.2, 0.2, 0.3))
 PLANES = tuple(geofence((-2.0, -2.0, 0.0), (2.0, 2.0, 2.5)))
 
 
-def _requests(n: int) -> list[PlanRequest]:
-    """A drone flying +x towards the obstacle with another drone ahead; Λ_c changes half-way."""
+def _requests(n: int) -> list[tuple[PlanRequest, AgentState]]:
+    """A drone flying +x towards the obstacle with another drone coming the other way (its state
+    offered to the board before each plan); Λ_c changes half-way."""
     out = []
-    other = AgentState("cf2", (1.4, 0.1, 0.8), (-0.3, 0.0, 0.0), np.eye(6) * 1e-4, 0.0)
     for k in range(n):
+        t = 0.1 * k
+        other = AgentState("cf2", (1.6 - 0.3 * t, 0.1, 0.8), (-0.3, 0.0, 0.0), np.eye(6) * 1e-4, t - 0.02)
         p = np.array([0.05 * k, 0.0, 0.8])
         v = np.array([0.5, 0.0, 0.0])
         ref = np.zeros((CFG.horizon + 1, 6))
         ref[:, 0] = 1.5
         ref[:, 2] = 0.8
-        agents = tuple(p for p in predict_agents([other], [0.1 * k], 0.1, CFG.horizon, 0.1) if p)
         lam = (0.5, 0.5, 0.5) if k < n // 2 else (0.6, 0.55, 0.5)
-        out.append(PlanRequest("cf1", k + 1, np.concatenate([p, v]), np.array([0.4, 0.0, 0.0]), ref,
-                               (0,), tuple(range(len(PLANES))), agents, 0.1, lam))
+        out.append((PlanRequest("cf1", k + 1, t, np.concatenate([p, v]), np.array([0.4, 0.0, 0.0]), ref,
+                                0.1, lam), other))
     return out
 
 
-def _plans(planner, requests):
-    planner.register("cf1", ObstacleMpc(CFG, ObstacleMpcConfig(), (0.5, 0.5, 0.5)))
-    planner.set_scene("cf1", (OBSTACLE,), PLANES)
-    out = []
-    for req in requests:
-        planner.submit(req)
-        out.append(planner.collect("cf1", req.sequence))
-    return out
+def _plans(make_planner, requests):
+    board = AgentBoard()
+    planner = make_planner(board)
+    try:
+        planner.register("cf1", ObstacleMpc(CFG, ObstacleMpcConfig(), (0.5, 0.5, 0.5)))
+        planner.set_scene("cf1", (OBSTACLE,), PLANES)
+        out = []
+        for req, other in requests:
+            assert board.offer(other, req.t)      # the station's board; the worker's copy follows
+            planner.submit(req)
+            out.append(planner.collect("cf1", req.sequence))
+        return out
+    finally:
+        planner.close()
 
 
 def test_the_worker_process_plans_exactly_what_the_inline_planner_plans():
     requests = _requests(12)
-    inline = _plans(InlinePlanner(), requests)
-    worker = PlannerProcess(timeout_s=30.0)
-    try:
-        remote = _plans(worker, requests)
-    finally:
-        worker.close()
+    inline = _plans(InlinePlanner, requests)
+    remote = _plans(lambda board: PlannerProcess(board, timeout_s=30.0), requests)
     assert all(not isinstance(s, str) for s in remote), remote
     assert not any(s.fallback for s in inline)
     assert any(abs(s.command[1]) > 1e-3 for s in inline)      # the obstacle and agent bend the plan
@@ -64,16 +68,16 @@ def test_the_worker_process_plans_exactly_what_the_inline_planner_plans():
 
 def test_a_late_reply_is_a_reason_and_is_dropped_when_it_comes():
     requests = _requests(2)
-    worker = PlannerProcess(timeout_s=0.0)
+    worker = PlannerProcess(AgentBoard(), timeout_s=0.0)
     try:
         worker.register("cf1", ObstacleMpc(CFG, ObstacleMpcConfig(), (0.5, 0.5, 0.5)))
         worker.set_scene("cf1", (OBSTACLE,), PLANES)
-        worker.submit(requests[0])
+        worker.submit(requests[0][0])
         # asked at once, with no time to wait: a plan takes OSQP's iterations at the least
         late = worker.collect("cf1", 1)
         assert isinstance(late, str) and "late" in late and worker.late == 1
         worker.timeout_s = 30.0
-        worker.submit(requests[1])
+        worker.submit(requests[1][0])
         sol = worker.collect("cf1", 2)                     # the reply to 1 arrives first: dropped
         assert not isinstance(sol, str) and not sol.fallback
     finally:
