@@ -16,9 +16,8 @@ from control.params import ParameterError
 from groundstation import __version__
 
 #: Subcommands that exist in the interface but are not built yet, with what they will do.
-NOT_BUILT: dict[str, str] = {
-    "replay": "replay an MCAP flight log through the pipeline",
-}
+NOT_BUILT: dict[str, str] = {}
+"""Subcommands announced but not built yet (none now)."""
 
 
 def positive_seconds(text: str) -> float:
@@ -91,6 +90,8 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--no-rerun", action="store_true", help="no Rerun output at all")
     sim.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
     sim.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
+    sim.add_argument("--record", metavar="PATH", help="the flight log (MCAP; default runs/<date-time>.mcap)")
+    sim.add_argument("--no-record", action="store_true", help="no flight log")
 
     fly = sub.add_parser("fly", help="fly real Crazyflies with OptiTrack (Crazyradio + NatNet)")
     fly.add_argument("--config", metavar="FILE", required=True, help="the lab's configuration (see "
@@ -99,6 +100,19 @@ def build_parser() -> argparse.ArgumentParser:
                      help="longest session in seconds (default 600; Ctrl-C lands earlier)")
     fly.add_argument("--rrd", metavar="PATH", help="save the Rerun recording here")
     fly.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
+    fly.add_argument("--record", metavar="PATH", help="the flight log (MCAP; default runs/<date-time>.mcap)")
+    fly.add_argument("--no-record", action="store_true", help="no flight log")
+
+    rp = sub.add_parser("replay", help="replay a flight log (MCAP) through the pipeline and compare the "
+                                       "commands; --info lists it, --export writes CSV")
+    rp.add_argument("log", metavar="LOG.mcap", help="a flight log written by sim or fly")
+    rp.add_argument("--config", metavar="FILE", help="replay with this configuration instead of the "
+                    "recorded one (same drones; e.g. retuned gains)")
+    rp.add_argument("--info", action="store_true", help="list channels, durations, message counts and gaps")
+    rp.add_argument("--export", metavar="DIR", help="write one CSV per channel into DIR")
+    rp.add_argument("--realtime", action="store_true", help="replay at 1x instead of as fast as possible")
+    rp.add_argument("--rrd", metavar="PATH", help="write recorded and recomputed setpoints to a Rerun file")
+    rp.add_argument("--summary-json", metavar="PATH", help="write the comparison as JSON")
 
     keygen = sub.add_parser("keygen", help="CurveZMQ keys for the API (needed to bind it beyond loopback)")
     keygen.add_argument("directory", help="where to write server.key(_secret), client keys and clients/")
@@ -188,6 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
                                               "lateness and mocap-to-setpoint latency over loopback")
     bloop.add_argument("--quick", action="store_true", help="shorter flights, 1 and 4 drones")
     bloop.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    brep = bench_sub.add_parser("replay", help="flight-log replay throughput (a one-drone flight, "
+                                               "recorded and replayed)")
+    brep.add_argument("--seconds", type=positive_seconds, default=60.0, help="flight length (default 60)")
+    brep.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -210,11 +228,18 @@ def main(argv: Sequence[str] | None = None) -> int:
 
             return run_sim(config=args.config, scenario=args.scenario, drones=args.drones,
                            duration=args.duration, fast=args.fast, rrd=args.rrd,
-                           summary_json=args.summary_json, seed=args.seed, no_rerun=args.no_rerun)
+                           summary_json=args.summary_json, seed=args.seed, no_rerun=args.no_rerun,
+                           record=args.record, no_record=args.no_record)
         if args.command == "fly":
             from groundstation.sim_command import run_fly_command
 
-            return run_fly_command(args.config, args.duration, args.rrd, args.summary_json)
+            return run_fly_command(args.config, args.duration, args.rrd, args.summary_json,
+                                   record=args.record, no_record=args.no_record)
+        if args.command == "replay":
+            from replay.replay_command import run_replay
+
+            return run_replay(args.log, config=args.config, info_only=args.info, export=args.export,
+                              realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json)
         if args.command == "keygen":
             from groundstation.station_api import generate_keys
 
@@ -264,6 +289,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.bench_loop import run_bench_loop
 
             return run_bench_loop(json_path=args.json, quick=args.quick)
+        if args.command == "bench" and args.bench == "replay":
+            from groundstation.bench_replay import run_bench_replay
+
+            return run_bench_replay(seconds=args.seconds, json_path=args.json)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 

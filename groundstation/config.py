@@ -21,6 +21,7 @@ real hardware)::
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import tomllib
 from collections.abc import Mapping, Sequence
@@ -697,3 +698,31 @@ def _check_missions(cfg: Config) -> None:
             problems = "; ".join(exc.problems)
             raise ConfigError(f"{cfg.source}: drones[{i}].trajectory: {drone_label(d)}: the mission "
                               f"cannot be flown as written: {problems}") from None
+
+
+def config_to_data(cfg: Config) -> dict[str, Any]:
+    """``cfg`` as the TOML-shaped data :func:`parse_config` reads back into an equal configuration
+    (the flight log stores it so that a replay flies the recorded configuration). None and
+    infinite values are left out: they are the parser's defaults for keys a file does not give."""
+
+    def value(v: Any) -> Any:
+        if isinstance(v, Ellipsoid):
+            return {"centre": [float(x) for x in v.centre], "half_axes": [float(x) for x in v.half_axes]}
+        if dataclasses.is_dataclass(v):
+            out = {}
+            for f in dataclasses.fields(v):
+                x = getattr(v, f.name)
+                if x is None or (isinstance(x, float) and math.isinf(x)) or (x == () and f.default == ()):
+                    continue
+                out[f.name] = value(x)
+            return out
+        if isinstance(v, tuple | list):
+            return [value(x) for x in v]
+        return v
+
+    data = {}
+    for f in dataclasses.fields(cfg):
+        if f.name in ("source", "name"):
+            continue
+        data[f.name] = value(getattr(cfg, f.name))
+    return data

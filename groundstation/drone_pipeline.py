@@ -25,12 +25,11 @@ from __future__ import annotations
 
 import logging
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from control import quaternion as quat
 from control.command_conversion import thrust_vector_to_attitude_command
 from control.params import CRAZYFLIE_2_0, CrazyflieParams
 from control.position_kf import PositionKf, PositionKfNoise, PositionKfState
@@ -38,7 +37,7 @@ from control.position_smc import PositionReference, PositionSmc, PositionSmcGain
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
 from drivers.rate_limited_log import RateLimitedLog
-from groundstation.config import Config, DroneConfig, TrajectoryConfig
+from groundstation.config import Config, DroneConfig, TrajectoryConfig, config_to_data
 from groundstation.flight_state import FLYING, FlightState, FlightStateMachine, HealthSample, Transition
 from groundstation.mission import (
     MissionTimeline,
@@ -52,7 +51,7 @@ from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
 from planning.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
-from planning.obstacles import AgentState, Plane, flight_planes, self_radius
+from planning.obstacles import AgentState, Ellipsoid, Plane, flight_planes, self_radius
 from planning.reference_trajectories import Hover
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
@@ -208,12 +207,18 @@ class DronePipeline:
         self._emergency_sent = False
         self._last_plan: ObstacleSolution | None = None
         self._pending_commands: list[tuple[str, object]] = []
+        self.recorder: Callable[[str, str, dict], None] | None = None
+        """Called with (drone, kind, fields) for every input, before it is used (replay/recorder.py):
+        a flight log holds exactly what the pipeline saw, in order."""
         self._commanded_mission = False
         """True once the API gave a goto or a trajectory: the drone then flies until told to land."""
 
     # --------------------------------------------------------------------------------- inputs
     def on_pose(self, pose: PoseSample) -> None:
         """The newest mocap pose (checked: finite, a unit quaternion, inside 50 m)."""
+        if self.recorder is not None:
+            self.recorder(self.name, "pose", {"t": pose.t, "position": pose.position,
+                                              "quaternion": pose.quaternion})
         p, q = pose.position, pose.quaternion
         ok = (
             len(p) == 3
@@ -236,14 +241,28 @@ class DronePipeline:
         self.counters.poses += 1
 
     def on_telemetry(self, sample: TelemetrySample) -> None:
+        if self.recorder is not None:
+            self.recorder(self.name, "telemetry", {"t": sample.t, "battery_v": sample.battery_v})
         if math.isfinite(sample.battery_v) and 0.0 < sample.battery_v < 6.0:
             self.telemetry = sample
 
     def set_link(self, up: bool) -> None:
+        if self.recorder is not None:
+            self.recorder(self.name, "link", {"up": bool(up)})
         self.link_up = bool(up)
 
     def request(self, command: str) -> None:
+        if self.recorder is not None:
+            self.recorder(self.name, "request", {"command": command})
         self.fsm.request(command)
+
+    def set_obstacles(self, obstacles: tuple[Ellipsoid, ...]) -> None:
+        """Replace the obstacles the planner avoids (from the next plan on)."""
+        if self.recorder is not None:
+            self.recorder(self.name, "obstacles", {"obstacles": [
+                {"centre": [float(x) for x in e.centre], "half_axes": [float(x) for x in e.half_axes]}
+                for e in obstacles]})
+        self.obstacles = tuple(obstacles)
 
     def goto(self, target: tuple[float, float, float], speed_mps: float = 0.5) -> None:
         """Fly to ``target`` [m] from the current reference point and hover there until told otherwise
@@ -257,6 +276,10 @@ class DronePipeline:
     def _commanded(self, kind: str, payload) -> None:
         if self.fsm.state is not FlightState.MISSION:
             raise ValueError(f"{self.name} is {self.fsm.state.value}: {kind} needs the mission state")
+        if self.recorder is not None:
+            data = ({"target": list(payload[0]), "speed_mps": payload[1]} if kind == "goto"
+                    else {"trajectory": config_to_data(payload)})
+            self.recorder(self.name, kind, data)
         self._pending_commands.append((kind, payload))
 
     def _apply_commands(self, t: float) -> None:
@@ -285,6 +308,8 @@ class DronePipeline:
     # --------------------------------------------------------------------------------- the tick
     def tick(self, t: float) -> TickOutput:
         """One control tick at ``t`` [s]. Never raises (module docstring)."""
+        if self.recorder is not None:
+            self.recorder(self.name, "tick", {"t": t})
         self._t = t
         self.counters.ticks += 1
         try:
@@ -385,7 +410,9 @@ class DronePipeline:
         """Yaw [rad] of the newest pose, computed once per pose (the KF and the command both use it)."""
         if self._yaw_pose is not self.pose:
             self._yaw_pose = self.pose
-            self._yaw = float(quat.to_euler_zyx(np.asarray(self.pose.quaternion))[2])
+            w, x, y, z = self.pose.quaternion
+            # the ZYX yaw of q = [w, x, y, z] (control/quaternion.py to_euler_zyx), for one pose
+            self._yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
         return self._yaw
 
     def _health(self, t: float, est) -> HealthSample:

@@ -144,6 +144,7 @@ class LockstepSimulation:
             for i, d in enumerate(config.drones)
         ]
         self.records = [DroneRecord(d.name) for d in config.drones]
+        self.recorder = None
         self.clearance = ClearanceTracker(self.records, config.obstacles)
         self.events: list[Transition] = []
         self.operator = OperatorCommands(self.pipelines, sim.faults)
@@ -226,6 +227,10 @@ class LockstepSimulation:
                     rec.deadline_misses += 1
                 self._deliver(i, t, out)
                 self.events.extend(out.transitions)
+                if self.recorder is not None:
+                    self.recorder.output(p.name, out)
+                    for tr in out.transitions:
+                        self.recorder.event(tr)
                 if out.state is FlightState.MISSION and out.reference is not None:
                     rec.errors.append(float(np.linalg.norm(positions[i] - np.asarray(out.reference))))
                 outputs.append(out)

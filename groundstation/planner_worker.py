@@ -190,10 +190,16 @@ class PlannerProcess:
                                  daemon=True)
         self._proc.start()
         child.close()
-        if not self._conn.poll(STARTUP_TIMEOUT_S):
-            self.close()
-            raise RuntimeError(f"planner worker did not start within {STARTUP_TIMEOUT_S:g} s")
-        self._conn.recv()
+        try:
+            if not self._conn.poll(STARTUP_TIMEOUT_S):
+                raise RuntimeError(f"planner worker did not start within {STARTUP_TIMEOUT_S:g} s")
+            self._conn.recv()
+        except (EOFError, OSError, RuntimeError) as exc:
+            self._proc.join(timeout=5.0)
+            self._conn.close()
+            raise RuntimeError(
+                f"planner worker exited (code {self._proc.exitcode}) before it started ({exc!r}); a script "
+                'that flies needs an `if __name__ == "__main__":` guard (multiprocessing spawn)') from None
         self.alive = True
         self.late = 0
         """Plans that missed ``timeout_s`` (a brake-to-hover fallback each)."""

@@ -165,6 +165,7 @@ class RealtimeStation:
             for i, d in enumerate(config.drones)
         ]
         self.records = [DroneRecord(d.name) for d in config.drones]
+        self.recorder = None
         self.clearance = ClearanceTracker(self.records, config.obstacles)
         self.events: list[Transition] = []
         self.stats = LoopStats()
@@ -336,6 +337,10 @@ class RealtimeStation:
                 if p.pose is not None and out.setpoint is not None:
                     self.latencies_s.append(time.monotonic() - self._t0 - p.pose.t)
                 self.events.extend(out.transitions)
+                if self.recorder is not None:
+                    self.recorder.output(p.name, out)
+                    for tr in out.transitions:
+                        self.recorder.event(tr)
                 outputs.append(out)
             positions = np.array(
                 [

@@ -22,6 +22,7 @@ from pathlib import Path
 
 from groundstation.config import Config, ConfigError, DroneConfig, load_config
 from groundstation.run_summary import format_table, write_summary
+from replay.recorder import default_log_path
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 CONFIG_DIR = REPO_ROOT / "configs"
@@ -128,6 +129,8 @@ def run_sim(
     summary_json: str | None = None,
     seed: int | None = None,
     no_rerun: bool = False,
+    record: str | None = None,
+    no_record: bool = False,
 ) -> int:
     try:
         cfg, name = resolve_config(config, scenario)
@@ -155,9 +158,11 @@ def run_sim(
         file=sys.stderr,
     )
     observer = view.observe if view else None
+    log_path = None if no_record else (record or str(default_log_path()))
     if not fast:
-        return _run_realtime(cfg, name, duration_s, view, observer, summary_json)
+        return _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path)
     sim = LockstepSimulation(cfg, name, observer=observer)
+    recorder = _start_recording(log_path, cfg, "lockstep", name, sim, 1.0)
     started = time.perf_counter()
     tty = sys.stderr.isatty()
 
@@ -175,6 +180,7 @@ def run_sim(
         signal.signal(signal.SIGINT, previous)
         if view is not None:
             view.close()
+        _stop_recording(recorder)
     if tty:
         print(file=sys.stderr)
     wall = time.perf_counter() - started
@@ -190,7 +196,36 @@ def run_sim(
     return 0
 
 
-def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
+def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_time_limit_s: float):
+    """The flight recorder on ``loop``'s pipelines (replay/recorder.py), or None; a log that cannot
+    be opened is a warning, not a reason not to fly."""
+    if path is None:
+        return None
+    from replay.recorder import FlightRecorder, attach, run_info
+
+    try:
+        recorder = FlightRecorder(path, run_info(cfg, mode, name, loop.pipelines[0].thrust_map,
+                                                 planner_time_limit_s))
+    except OSError as exc:
+        print(f"groundstation: WARNING: no flight log ({path}: {exc}); flying without one", file=sys.stderr)
+        return None
+    attach(recorder, loop)
+    return recorder
+
+
+def _stop_recording(recorder) -> None:
+    if recorder is None:
+        return
+    recorder.close()
+    note = f" ({recorder.dropped} messages dropped)" if recorder.dropped else ""
+    if recorder.failed:
+        print(f"flight log: {recorder.path} STOPPED EARLY: {recorder.failed}{note}", file=sys.stderr)
+    else:
+        print(f"flight log: {recorder.path} ({recorder.written} messages{note}; "
+              f"replay it with: groundstation replay {recorder.path})")
+
+
+def _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path=None) -> int:
     """Real time against the simulated back end on 127.0.0.1: stock cflib over UDP, NatNet datagrams."""
     from groundstation.realtime_service import run_realtime_sim
 
@@ -198,6 +233,7 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
 
     def hook(station) -> None:
         holder["station"] = station
+        holder["recorder"] = _start_recording(log_path, cfg, "realtime", name, station, 4e-3)
 
     previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: holder.get("station")))
     started = time.perf_counter()
@@ -210,6 +246,7 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
         signal.signal(signal.SIGINT, previous)
         if view is not None:
             view.close()
+        _stop_recording(holder.get("recorder"))
     print(format_table(summary))
     loop = summary.get("loop", {})
     lat = summary.get("mocap_to_setpoint_ms", {})
@@ -230,7 +267,8 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json) -> int:
     return 0
 
 
-def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summary_json: str | None) -> int:
+def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summary_json: str | None,
+                    record: str | None = None, no_record: bool = False) -> int:
     """``groundstation fly``: the lab. Connects to Motive and every drone first; a drone or Motive
     that does not answer stops the session with a clear message before anything flies."""
     try:
@@ -255,6 +293,11 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
 
         view = RunView(cfg, "save" if rrd else out.rerun, rrd or out.rrd_path, out.rerun_url)
     holder: dict = {}
+    log_path = None if no_record else (record or str(default_log_path()))
+
+    def hook(station) -> None:
+        holder["station"] = station
+        holder["recorder"] = _start_recording(log_path, cfg, "fly", Path(config_path).stem, station, 4e-3)
 
     previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: holder.get("station")))
     try:
@@ -263,7 +306,7 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
             Path(config_path).stem,
             duration_s,
             observer=view.observe if view else None,
-            station_hook=lambda st: holder.__setitem__("station", st),
+            station_hook=hook,
         )
     except (OSError, RuntimeError, TimeoutError) as exc:
         print(f"groundstation fly: cannot start: {type(exc).__name__}: {exc}", file=sys.stderr)
@@ -272,6 +315,7 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
         signal.signal(signal.SIGINT, previous)
         if view is not None:
             view.close()
+        _stop_recording(holder.get("recorder"))
     print(format_table(summary))
     if summary_json or out.summary_json:
         write_summary(summary, summary_json or out.summary_json)

@@ -381,7 +381,7 @@ class StationCommands:
     def _push_obstacles(self) -> None:
         obstacles = tuple(self.obstacles.values())
         for p in self.pipelines:
-            p.obstacles = obstacles
+            p.set_obstacles(obstacles)
 
     @staticmethod
     def status(p) -> dict:

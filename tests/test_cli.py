@@ -6,7 +6,7 @@ import sys
 
 import pytest
 
-from groundstation.cli import NOT_BUILT, main
+from groundstation.cli import main
 
 
 def run_cli(*args: str) -> subprocess.CompletedProcess:
@@ -17,15 +17,15 @@ def run_cli(*args: str) -> subprocess.CompletedProcess:
 def test_help_lists_every_subcommand():
     out = run_cli("--help")
     assert out.returncode == 0
-    for name in (*NOT_BUILT, "bench", "physics-demo", "serve-sim"):
+    for name in ("sim", "fly", "replay", "keygen", "bench", "physics-demo", "serve-sim", "mocap-monitor"):
         assert name in out.stdout
 
 
-@pytest.mark.parametrize("name", sorted(NOT_BUILT))
-def test_unbuilt_subcommands_say_so_and_exit_2(name, capsys):
-    assert main([name]) == 2
-    err = capsys.readouterr().err
-    assert "not built yet" in err and "Nothing was run" in err
+def test_replay_of_a_file_that_is_not_a_log_is_a_clear_error(tmp_path):
+    bad = tmp_path / "x.mcap"
+    bad.write_text("not mcap")
+    out = run_cli("replay", str(bad))
+    assert out.returncode == 2 and "not an MCAP file" in out.stderr and "Traceback" not in out.stderr
 
 
 def test_unknown_subcommand_is_a_clear_error_without_traceback():

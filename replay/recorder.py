@@ -1,0 +1,250 @@
+"""The flight recorder: every pipeline input and output, events and loop timing, to MCAP.
+
+The control loop only puts a tuple into a bounded queue (about a microsecond); a writer thread
+encodes JSON and writes MCAP (replay/log_schema.py) with small zstd chunks, flushed every
+``flush_period_s`` (0.5 s), so that a crash, a power cut or ``kill -9`` loses at most the last
+flush period of the flight. A full queue drops (counted, and noted in the log); a disk that
+fills up (any OSError) stops the recording with a warning and the flight goes on.
+"""
+
+from __future__ import annotations
+
+import datetime
+import json
+import logging
+import math
+import queue
+import threading
+import time
+from pathlib import Path
+
+from mcap.writer import CompressionType, Writer
+
+from replay.log_schema import (
+    EVENTS,
+    INPUTS,
+    LOOP,
+    PROFILE,
+    RECORDER,
+    RUN_INFO,
+    SCHEMA_VERSION,
+    pose_topic,
+    schema_bytes,
+    schema_for,
+    setpoint_topic,
+)
+
+_log = logging.getLogger(__name__)
+
+CHUNK_BYTES = 64 * 1024
+FLUSH_PERIOD_S = 0.5
+QUEUE_LIMIT = 200_000
+"""About 5 minutes of ten drones' messages: a writer that falls that far behind is broken."""
+
+
+def default_log_path(now: datetime.datetime | None = None) -> Path:
+    """``runs/<date-time>.mcap`` (local time, to the second)."""
+    now = now or datetime.datetime.now()
+    return Path("runs") / f"{now:%Y-%m-%d_%H-%M-%S}.mcap"
+
+
+def _finite_or_none(x: float | None) -> float | None:
+    return None if x is None or not math.isfinite(x) else float(x)
+
+
+def tick_output_fields(out) -> dict:
+    """A :class:`groundstation.drone_pipeline.TickOutput` as its log message."""
+    sp = out.setpoint
+    ep = out.extpose
+    plan = out.plan
+    return {
+        "t": out.t,
+        "state": out.state.value,
+        "setpoint": None if sp is None else [sp.roll_deg, sp.pitch_deg, sp.yaw_rate_dps, sp.thrust],
+        "extpose": None if ep is None else [*ep.position, ep.quaternion[1], ep.quaternion[2],
+                                            ep.quaternion[3], ep.quaternion[0]],
+        "emergency_stop": out.emergency_stop,
+        "notify_stop": out.notify_stop,
+        "estimate": None if out.estimate is None else list(out.estimate),
+        "reference": None if out.reference is None else list(out.reference),
+        "thrust_n": _finite_or_none(out.thrust_n),
+        "plan": None if plan is None else {
+            "command": [float(x) for x in plan.command], "fallback": bool(plan.fallback),
+            "soft": bool(plan.soft), "reason": plan.reason},
+        "error": out.error or None,
+    }
+
+
+class FlightRecorder:
+    """Writes one flight to ``path`` (module docstring). ``run_info`` is the ``/run_info`` message."""
+
+    def __init__(self, path: str | Path, run_info: dict, *, flush_period_s: float = FLUSH_PERIOD_S,
+                 queue_limit: int = QUEUE_LIMIT, stream=None) -> None:
+        """``stream``: a binary file object to write instead of opening ``path`` (a test's disk)."""
+        self.path = Path(path)
+        if stream is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            stream = open(self.path, "wb")   # noqa: SIM115 (owned by the writer thread until close)
+        self._file = stream
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library=f"groundstation {run_info.get('package_version', '')}")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._queue: queue.Queue = queue.Queue(maxsize=queue_limit)
+        self.flush_period_s = flush_period_s
+        self.dropped = 0
+        self.written = 0
+        self.failed = ""
+        """Why the recording stopped early (a full disk), or ''."""
+        self._seq = 0
+        self._closed = False
+        self._write(RUN_INFO, {"schema_version": SCHEMA_VERSION, **run_info}, time.time_ns())
+        self._writer.flush()
+        self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
+        self._thread.start()
+
+    # ------------------------------------------------------------------ the control path's side
+    def _put(self, item: tuple) -> None:
+        if self._closed or self.failed:
+            return
+        try:
+            self._queue.put_nowait(item)
+        except queue.Full:
+            self.dropped += 1
+
+    def input(self, drone: str, kind: str, fields: dict) -> None:
+        """One pipeline input (DronePipeline.recorder)."""
+        self._put(("in", drone, kind, fields, time.time_ns()))
+
+    def output(self, drone: str, out) -> None:
+        """One tick's output."""
+        self._put(("out", drone, out, time.time_ns()))
+
+    def event(self, transition) -> None:
+        self._put(("event", transition, time.time_ns()))
+
+    def loop_timing(self, t: float, tick_ms: dict, lateness_ms: float | None) -> None:
+        self._put(("loop", {"t": t, "tick_ms": tick_ms, "lateness_ms": lateness_ms}, time.time_ns()))
+
+    # ------------------------------------------------------------------ the writer thread
+    def _channel(self, topic: str) -> int:
+        cid = self._channels.get(topic)
+        if cid is None:
+            name = schema_for(topic)
+            sid = self._schemas.get(name)
+            if sid is None:
+                sid = self._writer.register_schema(name, "jsonschema", schema_bytes(name))
+                self._schemas[name] = sid
+            cid = self._writer.register_channel(topic, "json", sid)
+            self._channels[topic] = cid
+        return cid
+
+    def _write(self, topic: str, message: dict, wall_ns: int) -> None:
+        data = json.dumps(message, allow_nan=False, separators=(",", ":")).encode()
+        self._writer.add_message(self._channel(topic), wall_ns, data, wall_ns)
+        self.written += 1
+
+    def _encode(self, item: tuple) -> None:
+        kind = item[0]
+        if kind == "in":
+            _, drone, what, fields, wall = item
+            self._write(INPUTS, {"seq": self._seq, "drone": drone, "kind": what, **fields}, wall)
+            self._seq += 1
+            if what == "pose":
+                w, x, y, z = fields["quaternion"]
+                px, py, pz = fields["position"]
+                sec = math.floor(fields["t"])
+                self._write(pose_topic(drone), {
+                    "timestamp": {"sec": sec, "nsec": int((fields["t"] - sec) * 1e9)},
+                    "frame_id": "world",
+                    "pose": {"position": {"x": px, "y": py, "z": pz},
+                             "orientation": {"x": x, "y": y, "z": z, "w": w}},
+                }, wall)
+        elif kind == "out":
+            _, drone, out, wall = item
+            self._write(setpoint_topic(drone), tick_output_fields(out), wall)
+        elif kind == "event":
+            _, tr, wall = item
+            self._write(EVENTS, {"t": tr.t, "drone": tr.drone, "from": tr.old.value, "to": tr.new.value,
+                                 "reason": tr.reason, "failsafe": tr.failsafe}, wall)
+        elif kind == "loop":
+            self._write(LOOP, item[1], item[2])
+
+    def _run(self) -> None:
+        next_flush = time.monotonic() + self.flush_period_s
+        while True:
+            timeout = max(next_flush - time.monotonic(), 0.0)
+            try:
+                item = self._queue.get(timeout=timeout)
+            except queue.Empty:
+                item = None
+            try:
+                if item == ("stop",):
+                    self._writer.flush()
+                    return
+                if item is not None:
+                    try:
+                        self._encode(item)
+                    except (TypeError, ValueError) as exc:   # one bad value must not end the log
+                        self.dropped += 1
+                        _log.warning("flight recorder: message dropped: %s", exc)
+                if time.monotonic() >= next_flush:
+                    self._writer.flush()
+                    next_flush = time.monotonic() + self.flush_period_s
+            except OSError as exc:
+                self.failed = f"{type(exc).__name__}: {exc}"
+                _log.warning("flight recorder stopped (%s): the flight goes on without a log", self.failed)
+                return
+
+    def close(self) -> None:
+        """Write what is queued, the recorder's note and the MCAP summary; close the file."""
+        if self._closed:
+            return
+        self._closed = True
+        if not self.failed:
+            self._queue.put(("stop",))
+        self._thread.join(timeout=30.0)
+        try:
+            if not self.failed:
+                if self.dropped:
+                    self._write(RECORDER, {"dropped": self.dropped,
+                                           "note": "queue full: messages dropped"}, time.time_ns())
+                self._writer.finish()
+        except OSError as exc:
+            self.failed = self.failed or f"{type(exc).__name__}: {exc}"
+        finally:
+            self._file.close()
+
+
+def attach(recorder: FlightRecorder, loop) -> None:
+    """Record ``loop``'s pipelines (a LockstepSimulation or RealtimeStation): their inputs as they
+    get them, their outputs and transitions after each tick."""
+    loop.recorder = recorder
+    for p in loop.pipelines:
+        p.recorder = recorder.input
+
+
+def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s: float,
+             natnet_version: str | None = None) -> dict:
+    """The ``/run_info`` message for a run of ``config``."""
+    import importlib.metadata
+
+    from groundstation import __version__
+    from groundstation.config import config_to_data
+
+    try:
+        cflib_version = importlib.metadata.version("cflib")
+    except importlib.metadata.PackageNotFoundError:
+        cflib_version = None
+    return {
+        "package_version": __version__,
+        "cflib_version": cflib_version,
+        "natnet_version": natnet_version or config.mocap.version,
+        "firmware_protocol": None,
+        "mode": mode,
+        "scenario": scenario,
+        "started_utc": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
+        "planner_time_limit_s": planner_time_limit_s,
+        "config": config_to_data(config),
+        "thrust_map": thrust_map.to_dict(),
+    }

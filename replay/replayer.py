@@ -1,0 +1,251 @@
+"""``groundstation replay``: a flight log's inputs through the same pipelines, and what changed.
+
+The recorded configuration (or another, e.g. with retuned gains) builds the pipelines exactly as
+the run did (same drones, same thrust map, one agent board, planners inline: the same plans as
+the run's worker, groundstation/planner_worker.py); the recorded inputs are fed in their recorded
+order, and each tick's setpoint is compared with the recorded one. With the recording's own
+configuration a simulated flight replays bit for bit (a real-time run whose OSQP solves hit their
+time limit may differ on those plans: the limit is wall-clock).
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import math
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from control.thrust_map import thrust_map_from_dict
+from groundstation.config import Config, parse_config, parse_trajectory
+from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.planner_worker import InlinePlanner, PlannerProcess
+from planning.agent_board import AgentBoard
+from planning.obstacles import Ellipsoid
+from replay.flight_log import FlightLog
+from replay.log_schema import INPUTS
+
+FIELDS = ("roll_deg", "pitch_deg", "yaw_rate_dps", "thrust")
+
+
+@dataclasses.dataclass
+class ReplayResult:
+    """How the recomputed setpoints compare with the recorded ones. ``max_command_diff`` is the
+    largest absolute difference over every compared field (degrees, deg/s or thrust counts; 0:
+    identical); a tick where one side sent nothing and the other something counts in
+    ``mismatched_ticks`` and makes the difference infinite."""
+
+    messages: int
+    duration_s: float
+    ticks: int = 0
+    compared: int = 0
+    mismatched_ticks: int = 0
+    max_diff: dict[str, float] = dataclasses.field(default_factory=lambda: {f: 0.0 for f in FIELDS})
+    recomputed: dict[str, list] = dataclasses.field(default_factory=dict)
+    wall_s: float = 0.0
+
+    @property
+    def max_command_diff(self) -> float:
+        return math.inf if self.mismatched_ticks else max(self.max_diff.values())
+
+    def summary(self) -> dict:
+        return {"max_command_diff": None if math.isinf(self.max_command_diff) else self.max_command_diff,
+                "max_diff": self.max_diff, "mismatched_ticks": self.mismatched_ticks,
+                "messages": self.messages, "duration_s": round(self.duration_s, 3), "ticks": self.ticks,
+                "compared_ticks": self.compared, "wall_s": round(self.wall_s, 3),
+                "speed_x": round(self.duration_s / self.wall_s, 1) if self.wall_s > 0 else None}
+
+
+def recorded_config(log: FlightLog) -> Config:
+    return parse_config(log.run_info["config"], f"{log.path} (recorded configuration)",
+                        name=log.run_info.get("scenario", ""))
+
+
+def build_pipelines(config: Config, log: FlightLog, planner_process: bool = False) -> list[DronePipeline]:
+    """The run's pipelines. ``planner_process``: the planners in a worker process (the same plans
+    as inline). Off by default: a replay runs its ticks back to back, so the tick after a submit
+    waits for the plan anyway, and one drone replays slower that way (measured 9.7x against 16.6x
+    real time)."""
+    tmap = thrust_map_from_dict(log.run_info["thrust_map"])
+    board = AgentBoard()
+    # no real-time budget here: the worker's reply is awaited however long a plan takes
+    planner = PlannerProcess(board, timeout_s=60.0) if planner_process else InlinePlanner(board)
+    limit = float(log.run_info.get("planner_time_limit_s", 1.0))
+    return [DronePipeline(config, d, i, tmap, board, planner_time_limit_s=limit, planner=planner)
+            for i, d in enumerate(config.drones)]
+
+
+def _apply(p: DronePipeline, m: dict):
+    kind = m["kind"]
+    if kind == "tick":
+        return p.tick(float(m["t"]))
+    if kind == "pose":
+        p.on_pose(PoseSample(float(m["t"]), tuple(m["position"]), tuple(m["quaternion"])))
+    elif kind == "telemetry":
+        p.on_telemetry(TelemetrySample(float(m["t"]), float(m["battery_v"])))
+    elif kind == "link":
+        p.set_link(bool(m["up"]))
+    elif kind == "request":
+        p.request(str(m["command"]))
+    elif kind == "goto":
+        p.goto(tuple(m["target"]), float(m["speed_mps"]))
+    elif kind == "trajectory":
+        p.set_trajectory(parse_trajectory(m["trajectory"], "trajectory", str(INPUTS)))
+    elif kind == "obstacles":
+        p.set_obstacles(tuple(Ellipsoid(o["centre"], o["half_axes"]) for o in m["obstacles"]))
+    return None
+
+
+def replay(log: FlightLog, config: Config | None = None, *, realtime: bool = False,
+           progress: Callable[[float], None] | None = None, planner_process: bool = False) -> ReplayResult:
+    """Feed ``log``'s inputs through fresh pipelines (module docstring)."""
+    config = config or recorded_config(log)
+    names = [d.name for d in config.drones]
+    recorded_names = [d["name"] for d in log.run_info["config"].get("drones", [])]
+    if names != recorded_names:
+        raise ValueError(f"the configuration's drones {names} are not the recorded ones {recorded_names}: "
+                         "a replay needs the same drones in the same order")
+    started = time.perf_counter()
+    pipelines = build_pipelines(config, log, planner_process)
+    try:
+        return _replay(log, pipelines, names, realtime, progress, started)
+    finally:
+        pipelines[0].planner.close()
+
+
+def _replay(log: FlightLog, pipelines: list[DronePipeline], names: list[str], realtime: bool,
+            progress: Callable[[float], None] | None, started: float) -> ReplayResult:
+    by_name = {p.name: p for p in pipelines}
+    recorded = {n: log.outputs(n) for n in names}
+    index = dict.fromkeys(names, 0)
+    ticks = [m for m in log.inputs if m.get("kind") == "tick"]
+    t_end = float(ticks[-1]["t"]) if ticks else 0.0
+    result = ReplayResult(messages=log.message_count, duration_s=t_end,
+                          recomputed={n: [] for n in names})
+    total = len(log.inputs)
+    for k, m in enumerate(log.inputs):
+        p = by_name.get(m.get("drone"))
+        if p is None:
+            continue
+        if realtime and m.get("kind") == "tick":
+            # 1x: wait until the wall clock reaches the tick's time since the replay began
+            delay = float(m["t"]) - (time.perf_counter() - started)
+            if delay > 0:
+                time.sleep(delay)
+        out = _apply(p, m)
+        if out is None:
+            continue
+        result.ticks += 1
+        mine = None if out.setpoint is None else (out.setpoint.roll_deg, out.setpoint.pitch_deg,
+                                                  out.setpoint.yaw_rate_dps, out.setpoint.thrust)
+        result.recomputed[p.name].append((out.t, mine))
+        i = index[p.name]
+        index[p.name] += 1
+        if i >= len(recorded[p.name]):
+            continue                              # the log ended before this tick's output
+        theirs = recorded[p.name][i].get("setpoint")
+        result.compared += 1
+        if (mine is None) != (theirs is None):
+            result.mismatched_ticks += 1
+        elif mine is not None:
+            for f, a, b in zip(FIELDS, mine, theirs, strict=True):
+                d = abs(float(a) - float(b))
+                if d > result.max_diff[f]:
+                    result.max_diff[f] = d
+        if progress is not None and k % 2000 == 0:
+            progress(k / total)
+    result.wall_s = time.perf_counter() - started
+    if progress is not None:
+        progress(1.0)
+    return result
+
+
+def progress_bar(fraction: float) -> None:
+    width = 30
+    filled = round(fraction * width)
+    sys.stderr.write(f"\rreplay [{'#' * filled}{'.' * (width - filled)}] {fraction:4.0%}")
+    if fraction >= 1.0:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def info(log: FlightLog) -> str:
+    """``replay --info``: the channels with counts, durations and the largest gap."""
+    ri = log.run_info
+    lines = [f"{log.path}: {ri.get('mode')} run of '{ri.get('scenario')}', groundstation "
+             f"{ri.get('package_version')}, schema v{ri.get('schema_version')}, started "
+             f"{ri.get('started_utc')}; {'complete' if log.complete else 'RECOVERED'}",
+             f"{'channel':28s} {'schema':34s} {'messages':>9s} {'duration s':>11s} {'max gap s':>10s}"]
+    for topic in sorted(log.channels):
+        c = log.channels[topic]
+        span = (c.last_ns - c.first_ns) / 1e9 if c.first_ns is not None and c.last_ns is not None else 0.0
+        lines.append(f"{topic:28s} {c.schema:34s} {c.messages:9d} {span:11.2f} {c.max_gap_ns / 1e9:10.3f}")
+    lines += [f"note: {n}" for n in log.notes]
+    return "\n".join(lines)
+
+
+def _flatten(prefix: str, value, out: dict) -> None:
+    if isinstance(value, dict):
+        for k, v in value.items():
+            _flatten(f"{prefix}.{k}" if prefix else k, v, out)
+    elif isinstance(value, list) and all(not isinstance(v, dict | list) for v in value):
+        for i, v in enumerate(value):
+            out[f"{prefix}[{i}]"] = v
+    else:
+        out[prefix] = value if not isinstance(value, list) else repr(value)
+
+
+def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
+    """One CSV per channel (``/cf1/setpoint`` → ``cf1_setpoint.csv``), JSON fields flattened
+    (``setpoint[0]``, ``pose.position.x``), the MCAP log time in ``log_time_ns``."""
+    d = Path(directory)
+    d.mkdir(parents=True, exist_ok=True)
+    written = []
+    topics = {topic: log.decoded(topic) for topic in log.messages}
+    topics[INPUTS] = [(0, m) for m in log.inputs]
+    topics["/run_info"] = [(0, log.run_info)]
+    for topic, rows in sorted(topics.items()):
+        flat = []
+        for log_ns, m in rows:
+            row: dict = {"log_time_ns": log_ns}
+            _flatten("", m, row)
+            flat.append(row)
+        columns: list[str] = []
+        for row in flat:
+            for k in row:
+                if k not in columns:
+                    columns.append(k)
+        path = d / (topic.strip("/").replace("/", "_") + ".csv")
+        with open(path, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=columns)
+            w.writeheader()
+            w.writerows(flat)
+        written.append(path)
+    return written
+
+
+def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path) -> None:
+    """A Rerun recording with the recorded and the recomputed setpoints side by side, per drone, on
+    the ``sim_time`` timeline (the pipeline clock): ``/cf1/recorded/thrust`` next to
+    ``/cf1/replayed/thrust``."""
+    import numpy as np
+    import rerun as rr
+
+    rec = rr.RecordingStream("groundstation-replay")
+    rec.save(str(path))
+    for name, rows in result.recomputed.items():
+        for side, data in (("recorded", [(m["t"], m.get("setpoint")) for m in log.outputs(name)]),
+                           ("replayed", rows)):
+            pts = [(t, sp) for t, sp in data if sp is not None]
+            if not pts:
+                continue
+            times = np.array([t for t, _ in pts])
+            values = np.array([sp for _, sp in pts], float)
+            for j, f in enumerate(FIELDS):
+                rec.send_columns(f"/{name}/{side}/{f}",
+                                 indexes=[rr.TimeColumn("sim_time", duration=times)],
+                                 columns=rr.Scalars.columns(scalars=values[:, j]))
+    rec.flush()
+    rec.disconnect()

@@ -1,0 +1,283 @@
+"""Flight logs (replay/): record a simulated flight to MCAP, replay it through the pipeline, and the
+logs that are cut short, damaged or not ours."""
+
+from __future__ import annotations
+
+import csv
+import errno
+import io
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from mcap.reader import make_reader
+from mcap.writer import Writer
+
+from groundstation.config import parse_config
+from groundstation.lockstep_sim import LockstepSimulation
+from replay.flight_log import FlightLogError, read_flight_log
+from replay.recorder import FlightRecorder, attach, run_info
+from replay.replayer import export_csv, replay
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _config(response_lambda=(1.0, 1.0, 1.0)):
+    return parse_config({
+        "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0],
+                    "trajectory": {"kind": "helix", "centre": [0.0, 0.0, 0.8], "radius_m": 0.2,
+                                   "frequency_hz": 0.2, "duration_s": 4.0}}],
+        "mission": {"takeoff_height_m": 0.8, "hover_before_s": 0.5},
+        "planner": {"response_lambda": list(response_lambda)},
+        "sim": {"duration_s": 20.0, "seed": 5},
+    }, "<test>", name="log-test")
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory):
+    """One recorded lockstep flight (take-off, helix, landing) and its summary."""
+    path = tmp_path_factory.mktemp("log") / "flight.mcap"
+    cfg = _config()
+    sim = LockstepSimulation(cfg, "log-test")
+    recorder = FlightRecorder(path, run_info(cfg, "lockstep", "log-test", sim.pipelines[0].thrust_map, 1.0))
+    attach(recorder, sim)
+    summary = sim.run()
+    recorder.close()
+    assert summary["drones"]["cf1"]["final_state"] == "landed"
+    return path, summary, recorder
+
+
+def test_a_recorded_flight_replays_to_identical_commands(flight):
+    path, _, recorder = flight
+    assert recorder.dropped == 0 and not recorder.failed
+    log = read_flight_log(path)
+    assert log.complete and not log.notes
+    result = replay(log)
+    assert result.compared == len(log.outputs("cf1")) == result.ticks > 1500
+    assert result.mismatched_ticks == 0 and result.max_command_diff == 0.0
+    s = result.summary()
+    assert s["max_command_diff"] == 0 and s["messages"] == log.message_count and s["duration_s"] > 15.0
+    flying = [m for m in log.outputs("cf1") if m["setpoint"] and m["setpoint"][3] > 0]
+    assert len(flying) > 1000                       # it really flew
+
+
+def test_retuned_response_gives_other_commands_and_says_how_far(flight):
+    path, _, _ = flight
+    log = read_flight_log(path)
+    result = replay(log, _config(response_lambda=(2.0, 2.0, 2.0)))
+    assert result.max_command_diff > 0.5            # degrees or thrust counts: a real change
+    assert result.max_diff["thrust"] > 10 and result.max_diff["roll_deg"] > 0.01
+    # side by side in Rerun: the recorded and the recomputed thrust differ where the report says
+    from rrd_read import scalar_series
+
+    from replay.replayer import write_comparison_rrd
+
+    rrd = path.with_name("compare.rrd")
+    write_comparison_rrd(log, result, rrd)
+    recorded = scalar_series(rrd, "/cf1/recorded/thrust")
+    replayed = scalar_series(rrd, "/cf1/replayed/thrust")
+    assert len(recorded) == len(replayed) > 1000
+    assert abs(np.max(np.abs(recorded[:, 1] - replayed[:, 1])) - result.max_diff["thrust"]) < 1e-6
+
+
+def test_the_log_is_valid_mcap_with_documented_schemas(flight):
+    path, _, _ = flight
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        names = {s.name for s in summary.schemas.values()}
+        count = sum(1 for _ in reader.iter_messages())
+    assert count == summary.statistics.message_count > 3000
+    assert {"groundstation.RunInfo.v1", "groundstation.PipelineInput.v1", "groundstation.TickOutput.v1",
+            "foxglove.PoseInFrame"} <= names
+    doc = (ROOT / "docs" / "FLIGHT_LOG.md").read_text()
+    for name in names:
+        assert name in doc, f"{name} is not documented in docs/FLIGHT_LOG.md"
+
+
+def test_export_writes_one_csv_per_channel_with_the_recorded_values(flight, tmp_path):
+    path, _, _ = flight
+    log = read_flight_log(path)
+    files = {f.name for f in export_csv(log, tmp_path)}
+    assert {"cf1_setpoint.csv", "cf1_pose.csv", "inputs.csv", "events.csv", "run_info.csv"} <= files
+    with open(tmp_path / "cf1_setpoint.csv") as f:
+        rows = list(csv.DictReader(f))
+    outputs = log.outputs("cf1")
+    assert len(rows) == len(outputs)
+    for row, m in zip(rows, outputs, strict=True):
+        assert float(row["t"]) == m["t"]
+        if m["setpoint"] is not None:
+            assert int(row["setpoint[3]"]) == m["setpoint"][3]
+            assert float(row["setpoint[0]"]) == m["setpoint"][0]
+    with open(tmp_path / "cf1_pose.csv") as f:
+        poses = list(csv.DictReader(f))
+    assert "pose.position.z" in poses[0] and max(float(r["pose.position.z"]) for r in poses) > 0.7
+
+
+def test_a_truncated_log_reads_and_replays_what_was_recovered(flight, tmp_path):
+    path, _, _ = flight
+    data = path.read_bytes()
+    cut = tmp_path / "cut.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    log = read_flight_log(cut)
+    full = read_flight_log(path)
+    assert not log.complete and any("ends early" in n for n in log.notes)
+    assert 0.3 * len(full.inputs) < len(log.inputs) < len(full.inputs)
+    result = replay(log)
+    assert result.compared > 500 and result.max_command_diff == 0.0
+
+
+def test_a_damaged_chunk_is_reported_with_the_part_before_it(flight, tmp_path):
+    path, _, _ = flight
+    data = bytearray(path.read_bytes())
+    middle = len(data) // 2
+    data[middle:middle + 64] = bytes(64)                # zeros over a chunk's compressed bytes
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    log = read_flight_log(bad)
+    assert not log.complete and log.notes
+    assert 0 < len(log.inputs) < len(read_flight_log(path).inputs)
+
+
+def test_files_that_are_not_our_flight_logs_are_refused_by_name(tmp_path):
+    text = tmp_path / "notes.mcap"
+    text.write_text("hello")
+    with pytest.raises(FlightLogError, match="not an MCAP file"):
+        read_flight_log(text)
+    other = tmp_path / "other.mcap"
+    with open(other, "wb") as f:
+        w = Writer(f)
+        w.start(profile="ros2", library="someone else")
+        sid = w.register_schema("std_msgs/String", "jsonschema", b"{}")
+        cid = w.register_channel("/chatter", "json", sid)
+        w.add_message(cid, 1, b'{"data": "hi"}', 1)
+        w.finish()
+    with pytest.raises(FlightLogError, match=r"not a ground-station flight log.*/chatter"):
+        read_flight_log(other)
+
+
+def _log_with(tmp_path, run_info_msg, topics=("/inputs",)) -> Path:
+    p = tmp_path / "custom.mcap"
+    with open(p, "wb") as f:
+        w = Writer(f)
+        w.start(profile="groundstation", library="test")
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        cid = w.register_channel("/run_info", "json", sid)
+        w.add_message(cid, 1, json.dumps(run_info_msg).encode(), 1)
+        for topic in topics:
+            c = w.register_channel(topic, "json", sid)
+            w.add_message(c, 2, b'{"seq": 0, "drone": "cf1", "kind": "tick", "t": 0.0}', 2)
+        w.finish()
+    return p
+
+
+def test_a_newer_schema_version_and_a_missing_channel_are_named(flight, tmp_path):
+    info = read_flight_log(flight[0]).run_info
+    newer = _log_with(tmp_path, {**info, "schema_version": 99})
+    with pytest.raises(FlightLogError, match="schema version 99 is newer"):
+        read_flight_log(newer)
+    no_inputs = _log_with(tmp_path, info, topics=("/cf1/setpoint",))
+    with pytest.raises(FlightLogError, match="no /inputs channel"):
+        read_flight_log(no_inputs)
+
+
+def test_kill_9_of_a_running_sim_leaves_a_log_readable_to_within_a_second(tmp_path):
+    log_path = tmp_path / "killed.mcap"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "groundstation", "sim", "--fast", "--scenario", "hover",
+                             "--duration", "600", "--no-rerun", "--record", str(log_path)],
+                            cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    try:
+        # wait (bounded) until the flight is well under way: the log has grown past its first flushes
+        deadline = time.monotonic() + 120.0
+        while time.monotonic() < deadline and (not log_path.exists() or log_path.stat().st_size < 60_000):
+            time.sleep(0.2)
+        assert log_path.exists() and log_path.stat().st_size >= 60_000, "the sim never wrote its log"
+        time.sleep(2.0)
+        killed_ns = time.time_ns()
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=10)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    log = read_flight_log(log_path)
+    assert not log.complete
+    lost_s = (killed_ns - log.last_log_ns) / 1e9
+    assert lost_s <= 1.0, f"the log ends {lost_s:.2f} s before the kill"
+    assert len(log.inputs) > 1000
+    result = replay(log)
+    assert result.compared > 300 and result.max_command_diff == 0.0
+
+
+class _DiskThatFills(io.RawIOBase):
+    """A file on a disk with ``room`` bytes left: then every write fails with ENOSPC, as a full
+    disk's does (a full disk cannot be made here without privileges)."""
+
+    def __init__(self, room: int) -> None:
+        self.data = bytearray()
+        self.room = room
+
+    def writable(self) -> bool:
+        return True
+
+    def tell(self) -> int:
+        return len(self.data)
+
+    def write(self, b) -> int:
+        if len(self.data) + len(b) > self.room:
+            raise OSError(errno.ENOSPC, "No space left on device")
+        self.data += b
+        return len(b)
+
+
+def test_a_disk_that_fills_up_stops_the_log_with_a_warning_and_the_flight_goes_on(tmp_path, caplog):
+    cfg = _config()
+    sim = LockstepSimulation(cfg, "log-test")
+    disk = _DiskThatFills(room=40_000)
+    recorder = FlightRecorder(tmp_path / "full.mcap", run_info(cfg, "lockstep", "log-test",
+                                                              sim.pipelines[0].thrust_map, 1.0),
+                              stream=disk, flush_period_s=0.05)
+    attach(recorder, sim)
+    summary = sim.run()
+    recorder.close()
+    assert summary["drones"]["cf1"]["final_state"] == "landed"      # the flight went on
+    assert summary["drones"]["cf1"]["tick_errors"] == 0
+    assert "No space left" in recorder.failed
+    assert any("flight recorder stopped" in r.message for r in caplog.records)
+    # what reached the disk before it filled is a readable, recovered log
+    (tmp_path / "full.mcap").write_bytes(bytes(disk.data))
+    log = read_flight_log(tmp_path / "full.mcap")
+    assert not log.complete and len(log.inputs) > 100
+
+
+def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path):
+    from groundstation.realtime_service import run_realtime_sim
+
+    cfg = parse_config({
+        "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
+                    "trajectory": {"kind": "hover", "duration_s": 3.0}}],
+        "mission": {"takeoff_height_m": 0.7, "hover_before_s": 0.5},
+        "api": {"command_endpoint": "tcp://127.0.0.1:*", "publish_endpoint": "tcp://127.0.0.1:*"},
+    }, "<test>", name="rt-log")
+    path = tmp_path / "rt.mcap"
+    holder = {}
+
+    def hook(station):
+        info = run_info(cfg, "realtime", "rt-log", station.pipelines[0].thrust_map, 1.0)
+        holder["rec"] = FlightRecorder(path, info)
+        attach(holder["rec"], station)
+
+    # OSQP's wall-clock limit lifted, so that no plan depends on how fast this machine was
+    summary = run_realtime_sim(cfg, "rt-log", 25.0, station_hook=hook, planner_time_limit_s=1.0)
+    holder["rec"].close()
+    assert summary["drones"]["cf1"]["final_state"] == "landed"
+    log = read_flight_log(path)
+    assert log.run_info["mode"] == "realtime" and log.complete
+    result = replay(log)
+    assert result.compared > 1000 and result.mismatched_ticks == 0 and result.max_command_diff == 0.0
