@@ -435,13 +435,14 @@ class PositionKf:
 
     def state(self) -> PositionKfState:
         """A frozen snapshot of the estimate, its 12x12 covariance and the health flag."""
-        P = self._P.copy()
+        # shared, not copied: the filter replaces its covariance array on every step and never
+        # writes into one it has handed out (read-only, so nobody else can either)
+        P = self._P
         P.setflags(write=False)
         x = self._x
 
         def t3(sl: slice) -> tuple[float, float, float]:
-            a, b, c = (float(v) for v in x[sl])
-            return (a, b, c)
+            return tuple(x[sl].tolist())  # type: ignore[return-value]
 
         return PositionKfState(
             time=self._t,

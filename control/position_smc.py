@@ -303,6 +303,17 @@ def is_finite_real(x: object) -> bool:
 def check_inputs(t: object, t_prev: float | None, position: object, velocity: object,
                  ref: object, limits: PositionLimits) -> tuple[str, tuple[FloatArray, ...]]:
     """Validate one controller input. Returns (reason, ()) if bad, else ("", (p, v, pd, vd, ad))."""
+    if isinstance(ref, PositionReference) and isinstance(t, float) and t_prev is not None and t >= t_prev:
+        # the common case in one numpy call: five 3-vectors of finite numbers and a finite yaw
+        try:
+            a = np.array((position, velocity, ref.position, ref.velocity, ref.acceleration),
+                         dtype=np.float64)
+        except (TypeError, ValueError):
+            a = None
+        if (a is not None and a.shape == (5, 3) and math.isfinite(float(a.sum()))
+                and is_finite_real(ref.yaw_rad) and math.isfinite(t)
+                and float(np.linalg.norm(a[2] - a[0])) <= limits.max_reference_distance_m):
+            return "", (a[0], a[1], a[2], a[3], a[4])
     if not is_finite_real(t):
         return f"non-finite or non-numeric time t={t!r}", ()
     if t_prev is not None and float(t) < t_prev:  # type: ignore[arg-type]

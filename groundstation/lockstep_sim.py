@@ -234,6 +234,9 @@ class LockstepSimulation:
                 if out.state is FlightState.MISSION and out.reference is not None:
                     rec.errors.append(float(np.linalg.norm(positions[i] - np.asarray(out.reference))))
                 outputs.append(out)
+            if self.recorder is not None:
+                ms = {r.name: round(r.tick_s[-1] * 1e3, 4) for r in self.records}
+                self.recorder.loop_timing(t, ms, None)
             airborne = [
                 positions[i][2] > self.config.drones[i].start[2] + 0.05 or self.pipelines[i].state in FLYING
                 for i in range(self.n)

@@ -254,6 +254,9 @@ class RealtimeStation:
             ),
             on_pose=self._on_pose,
         )
+        if self.recorder is not None:
+            t0, recorder = self._t0, self.recorder
+            self.mocap.on_datagram = lambda data, now, ch: recorder.natnet_datagram(data, now - t0, ch)
         try:
             await self.mocap.connect()
             await self._check_rigid_bodies()
@@ -342,6 +345,9 @@ class RealtimeStation:
                     for tr in out.transitions:
                         self.recorder.event(tr)
                 outputs.append(out)
+            if self.recorder is not None:
+                self.recorder.loop_timing(t, {r.name: round(r.tick_s[-1] * 1e3, 4) for r in self.records},
+                                          round(lateness * 1e3, 4))
             positions = np.array(
                 [
                     p.pose.position if p.pose else d.start

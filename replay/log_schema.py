@@ -23,6 +23,9 @@ INPUTS = "/inputs"
 EVENTS = "/events"
 LOOP = "/loop"
 RECORDER = "/recorder"
+NATNET_RAW = "/natnet/raw"
+"""Raw NatNet datagrams (real time only): message_encoding "" (bytes as received), no schema;
+``publish_time`` is the receive time on the pipeline clock [ns], ``log_time`` the wall clock."""
 
 
 def setpoint_topic(drone: str) -> str:

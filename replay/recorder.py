@@ -24,6 +24,7 @@ from replay.log_schema import (
     EVENTS,
     INPUTS,
     LOOP,
+    NATNET_RAW,
     PROFILE,
     RECORDER,
     RUN_INFO,
@@ -126,6 +127,11 @@ class FlightRecorder:
     def loop_timing(self, t: float, tick_ms: dict, lateness_ms: float | None) -> None:
         self._put(("loop", {"t": t, "tick_ms": tick_ms, "lateness_ms": lateness_ms}, time.time_ns()))
 
+    def natnet_datagram(self, data: bytes, received_s: float, channel: str) -> None:
+        """A raw NatNet datagram as received (``received_s`` on the pipeline clock)."""
+        if channel == "data" or channel == "command":
+            self._put(("raw", bytes(data), received_s, time.time_ns()))
+
     # ------------------------------------------------------------------ the writer thread
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
@@ -169,6 +175,13 @@ class FlightRecorder:
                                  "reason": tr.reason, "failsafe": tr.failsafe}, wall)
         elif kind == "loop":
             self._write(LOOP, item[1], item[2])
+        elif kind == "raw":
+            _, data, received_s, wall = item
+            cid = self._channels.get(NATNET_RAW)
+            if cid is None:
+                cid = self._channels[NATNET_RAW] = self._writer.register_channel(NATNET_RAW, "", 0)
+            self._writer.add_message(cid, wall, data, max(int(received_s * 1e9), 0))
+            self.written += 1
 
     def _run(self) -> None:
         next_flush = time.monotonic() + self.flush_period_s

@@ -279,5 +279,11 @@ def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path
     assert summary["drones"]["cf1"]["final_state"] == "landed"
     log = read_flight_log(path)
     assert log.run_info["mode"] == "realtime" and log.complete
+    # the raw NatNet datagrams as received (at Motive's 120 Hz), and the loop's timing per tick
+    raw = log.channels["/natnet/raw"]
+    poses = log.channels["/cf1/pose"]
+    assert raw.messages >= poses.messages > 1500
+    loop = log.decoded("/loop")
+    assert len(loop) == len(log.outputs("cf1")) and all("cf1" in m["tick_ms"] for _, m in loop)
     result = replay(log)
     assert result.compared > 1000 and result.mismatched_ticks == 0 and result.max_command_diff == 0.0

@@ -172,6 +172,9 @@ class NatNetClient:
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config or NatNetClientConfig()
         self.on_pose = on_pose
+        self.on_datagram: Callable[[bytes, float, str], None] | None = None
+        """A tap on every datagram as it arrives: (bytes, receive time on ``clock``, channel), before
+        any decoding (a flight recorder's raw log). It must not raise."""
         self.clock = clock
         self.axes = AxisConvention(self.config.up_axis)
         self.log = RateLimitedLog(log, clock=clock)
@@ -401,6 +404,8 @@ class NatNetClient:
 
     def _datagram(self, data: bytes, addr: tuple[str, int], channel: str) -> None:
         now = self.clock()
+        if self.on_datagram is not None:
+            self.on_datagram(data, now, channel)
         if len(data) >= 2 and int.from_bytes(data[:2], "little") == MessageId.FRAMEOFDATA:
             self._frame_datagram(data, now)
             return
