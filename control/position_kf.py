@@ -191,6 +191,7 @@ class PositionKf:
         self.R = np.diag([noise.mocap_position_std_m**2] * 3 + [noise.mocap_yaw_std_rad**2])
         # H selects states 0, 1, 2 (position) and 8 (yaw drift): products with H are index picks
         self._meas_idx = np.array([0, 1, 2, 8])
+        self._r_diag = np.diag(self.R).copy()
         self._eye = np.eye(N_STATE)
 
         self._x = np.zeros(N_STATE)
@@ -337,11 +338,12 @@ class PositionKf:
         if Ts == 0.0:
             return True
         A, B, Q = self._model_for(Ts)
-        uk = np.array([u[0], u[1], u[2], self.g])
-        x = A @ self._x + B @ uk  # X̂(k+1|k) from X̂(k|k) (SPEC fix of Algorithm 2)
+        x = A @ self._x + B @ (u[0], u[1], u[2], self.g)  # X̂(k+1|k) from X̂(k|k) (SPEC fix of Algorithm 2)
         P = A @ self._P @ A.T + Q
-        P = 0.5 * (P + P.T)
-        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+        P += P.T
+        P *= 0.5
+        # one sum for both: NaN or inf anywhere makes it non-finite
+        if not math.isfinite(float(x.sum() + P.sum())):
             self._refuse("predict: numerical failure")
             return False
         self._x, self._P = x, P
@@ -389,8 +391,7 @@ class PositionKf:
             return False
 
         R, idx = self.R, self._meas_idx
-        y = np.concatenate([p, [yaw_rad]])
-        innov = y - self._x[idx]                      # y − H x̂
+        innov = np.array((p[0], p[1], p[2], yaw_rad)) - self._x[idx]   # y − H x̂
         innov[3] = wrap_angle(float(innov[3]))
         PHt = self._P[:, idx]                         # C Hᵀ
         S = PHt[idx, :] + R                           # H C Hᵀ + R
@@ -416,9 +417,10 @@ class PositionKf:
         x_new = self._x + K @ innov  # the state update missing in Algorithm 2
         IKH = self._eye.copy()
         IKH[:, idx] -= K                              # I − K H
-        P_new = IKH @ self._P @ IKH.T + K @ R @ K.T  # Joseph form
-        P_new = 0.5 * (P_new + P_new.T)
-        if not (np.isfinite(x_new).all() and np.isfinite(P_new).all()):
+        P_new = IKH @ self._P @ IKH.T + (K * self._r_diag) @ K.T  # Joseph form (R diagonal)
+        P_new += P_new.T
+        P_new *= 0.5
+        if not math.isfinite(float(x_new.sum() + P_new.sum())):
             self._x, self._P = x_pred, P_pred
             self._refuse("update: numerical failure")
             return False
