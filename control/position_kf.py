@@ -430,6 +430,11 @@ class PositionKf:
         self._set_ok("")
         return True
 
+    @property
+    def time(self) -> float:
+        """The filter's time [s]: its last predict or update (NaN before initialisation)."""
+        return self._t
+
     # ------------------------------------------------------------------ outputs
     def compensated_attitude_command(self, roll_cmd_rad: float, pitch_cmd_rad: float) -> tuple[float, float]:
         """(φ_r − φ̂_b, θ_r − θ̂_b): the command that makes the true attitude the desired one (SPEC §4.3)."""

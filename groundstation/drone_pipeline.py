@@ -71,6 +71,9 @@ LANDING_PULL_PER_S = 1.0
 MISSION_ARRIVAL_M = 0.15
 MISSION_OVERRUN_S = 15.0
 KF_RESET_WINDOW_S = 5.0
+KF_DEAD_RECKON_AFTER_S = 0.03
+"""With no pose for this long the filter predicts to the tick's time (a dropout); before that it
+waits at the last pose's time, so that a late pose can still be used at its own time."""
 KF_MAX_RESETS = 3
 """More re-initialisations than this within the window: the estimator is unhealthy (failsafe)."""
 
@@ -123,6 +126,7 @@ class PipelineCounters:
     estimator_resets: int = 0
     setpoints: int = 0
     extposes: int = 0
+    poses_late_for_kf: int = 0
     fallback_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -378,11 +382,21 @@ class DronePipeline:
             self._pose_fresh = False
         elif self._kf_updates:
             roll, pitch, thrust = self._last_cmd
-            kf.predict(t, roll, pitch, thrust)
-            if self._pose_fresh and self.pose is not None:
-                if kf.update(t, self.pose.position, self._pose_yaw()):
-                    self._kf_updates += 1
+            pose = self.pose
+            if self._pose_fresh and pose is not None:
                 self._pose_fresh = False
+                # the measurement at its own time (its arrival on the station clock), not the
+                # tick's: in real time a pose is 0-10 ms old when the tick runs, and at 1 m/s that
+                # age alone put the innovation 5-10 sigma out, so the filter rejected good poses.
+                # A pose older than the filter (it arrived after a dead-reckoning step) is skipped.
+                if pose.t >= kf.time:
+                    kf.predict(pose.t, roll, pitch, thrust)
+                    if kf.update(pose.t, pose.position, self._pose_yaw()):
+                        self._kf_updates += 1
+                else:
+                    self.counters.poses_late_for_kf += 1
+            elif t - kf.time > KF_DEAD_RECKON_AFTER_S:
+                kf.predict(t, roll, pitch, thrust)   # no pose for a while: dead-reckon to now
         if not self._kf_updates:
             self._kf_state = None
             return None
@@ -404,6 +418,11 @@ class DronePipeline:
         if not s.healthy:
             return None
         self._last_velocity = s.velocity
+        dt = t - s.time
+        if dt > 0.0:
+            # the estimate is at the last pose's time: brought forward to the tick at its velocity
+            p, v = s.position, s.velocity
+            return (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt), v
         return s.position, s.velocity
 
     def _pose_yaw(self) -> float:
