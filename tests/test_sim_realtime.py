@@ -76,12 +76,13 @@ def test_three_drones_cross_an_obstacle_over_loopback_without_collision(tmp_path
     backend = summary["backend"]
     if backend_lag_warning(backend):
         # a machine too busy to simulate three drones in real time (measured: two busy loops on 2
-        # cores put the world 0.7 s behind): the failsafes must still have brought all three down
+        # cores put the world 0.7 s behind; a lagging world is a slower plant, so a drone can
+        # overshoot into the geofence): the failsafes must still have brought all three down
         # without contact; the mission itself cannot be judged
         for name, d in summary["drones"].items():
             assert d["final_state"] == "landed", (name, d, backend)
             assert set(d["failsafes"]) <= {"mocap_lost", "mocap_back", "estimator_unhealthy",
-                                           "planner_fallback"}, (name, d)
+                                           "planner_fallback", "geofence"}, (name, d)
         return
     for k, (name, d) in enumerate(summary["drones"].items()):
         assert d["final_state"] == "landed" and d["failsafes"] == [], (name, d, backend)
