@@ -19,6 +19,9 @@ scipy's ``Rotation`` and Rerun are scalar-LAST; convert only where they are call
 
 from __future__ import annotations
 
+import math
+from collections.abc import Sequence
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -277,6 +280,13 @@ def to_euler_zyx(q: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
 def yaw_of(q: ArrayLike) -> FloatArray:
     """ZYX yaw [rad] of unit ``q``."""
     return to_euler_zyx(q)[2]
+
+
+def yaw_of_unit(q: Sequence[float]) -> float:
+    """ZYX yaw [rad] of one unit ``q`` = (w, x, y, z), in plain floats: :func:`yaw_of` without numpy's
+    per-call cost, for a pose at a time (the control loop, the mocap monitor)."""
+    w, x, y, z = q
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
 def shortest_arc(a: ArrayLike, b: ArrayLike, antiparallel_axis: ArrayLike = (1.0, 0.0, 0.0)) -> FloatArray:

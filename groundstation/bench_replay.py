@@ -20,7 +20,7 @@ from groundstation.config import parse_config
 def run_bench_replay(seconds: float = 60.0, json_path: str | None = None) -> int:
     from groundstation.lockstep_sim import LockstepSimulation
     from replay.flight_log import read_flight_log
-    from replay.recorder import FlightRecorder, attach, run_info
+    from replay.recorder import record_loop
     from replay.replayer import replay
 
     helix_s = max(seconds - 12.0, 1.0)
@@ -35,9 +35,7 @@ def run_bench_replay(seconds: float = 60.0, json_path: str | None = None) -> int
         path = Path(tmp) / "flight.mcap"
         print(f"bench replay: recording a {seconds:.0f} s one-drone lockstep flight ...")
         sim = LockstepSimulation(cfg, "bench-replay")
-        info = run_info(cfg, "lockstep", "bench-replay", sim.pipelines[0].thrust_map, 1.0)
-        recorder = FlightRecorder(path, info)
-        attach(recorder, sim)
+        recorder = record_loop(path, cfg, "lockstep", "bench-replay", sim, 1.0)
         summary = sim.run(seconds)
         recorder.close()
         size = path.stat().st_size

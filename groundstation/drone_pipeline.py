@@ -34,6 +34,7 @@ from control.command_conversion import thrust_vector_to_attitude_command
 from control.params import CRAZYFLIE_2_0, CrazyflieParams
 from control.position_kf import PositionKf, PositionKfNoise, PositionKfState
 from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
+from control.quaternion import yaw_of_unit
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
 from drivers.rate_limited_log import RateLimitedLog
@@ -429,9 +430,7 @@ class DronePipeline:
         """Yaw [rad] of the newest pose, computed once per pose (the KF and the command both use it)."""
         if self._yaw_pose is not self.pose:
             self._yaw_pose = self.pose
-            w, x, y, z = self.pose.quaternion
-            # the ZYX yaw of q = [w, x, y, z] (control/quaternion.py to_euler_zyx), for one pose
-            self._yaw = math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+            self._yaw = yaw_of_unit(self.pose.quaternion)
         return self._yaw
 
     def _health(self, t: float, est) -> HealthSample:

@@ -13,12 +13,12 @@ import math
 import sys
 import time
 
+from control.quaternion import yaw_of_unit
 from drivers.optitrack_natnet.client import MocapError, NatNetClient, NatNetClientConfig
 
 
 def _yaw_deg(q: tuple[float, float, float, float]) -> float:
-    w, x, y, z = q
-    return math.degrees(math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z)))
+    return math.degrees(yaw_of_unit(q))
 
 
 def snapshot(client: NatNetClient, t: float) -> dict:

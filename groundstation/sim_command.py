@@ -201,16 +201,13 @@ def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_
     be opened is a warning, not a reason not to fly."""
     if path is None:
         return None
-    from replay.recorder import FlightRecorder, attach, run_info
+    from replay.recorder import record_loop
 
     try:
-        recorder = FlightRecorder(path, run_info(cfg, mode, name, loop.pipelines[0].thrust_map,
-                                                 planner_time_limit_s))
+        return record_loop(path, cfg, mode, name, loop, planner_time_limit_s)
     except OSError as exc:
         print(f"groundstation: WARNING: no flight log ({path}: {exc}); flying without one", file=sys.stderr)
         return None
-    attach(recorder, loop)
-    return recorder
 
 
 def _stop_recording(recorder) -> None:

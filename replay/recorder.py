@@ -261,3 +261,13 @@ def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s:
         "config": config_to_data(config),
         "thrust_map": thrust_map.to_dict(),
     }
+
+
+def record_loop(path: str | Path, config, mode: str, scenario: str, loop,
+                planner_time_limit_s: float) -> FlightRecorder:
+    """A recorder on ``path`` for ``loop`` (a LockstepSimulation or RealtimeStation of ``config``),
+    attached: the one way the commands and the bench start a flight log."""
+    recorder = FlightRecorder(path, run_info(config, mode, scenario, loop.pipelines[0].thrust_map,
+                                             planner_time_limit_s))
+    attach(recorder, loop)
+    return recorder

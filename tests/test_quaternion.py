@@ -188,3 +188,14 @@ def test_skew_is_the_cross_product_matrix():
     a = RNG.standard_normal((10, 3))
     b = RNG.standard_normal((10, 3))
     np.testing.assert_allclose(np.einsum("nij,nj->ni", quat.skew(a), b), np.cross(a, b), atol=1e-14)
+
+
+def test_yaw_of_unit_equals_the_vectorised_yaw():
+    import numpy as np
+
+    from control.quaternion import yaw_of, yaw_of_unit
+
+    rng = np.random.default_rng(7)
+    for q in rng.normal(size=(200, 4)):
+        q = q / np.linalg.norm(q)
+        assert abs(yaw_of_unit(tuple(q)) - float(yaw_of(q))) < 1e-12
