@@ -148,7 +148,10 @@ class RealtimeStation:
         observer: Callable[[StepView], None] | None = None,
         planner_time_limit_s: float = 4e-3,
         thrust_map=None,
+        planner: InlinePlanner | PlannerProcess | None = None,
     ) -> None:
+        """``planner``: a planner already started on this station's board (``planner.board``);
+        default: one started here as ``station.planner_process`` says."""
         self.config = config
         self.scenario = scenario or config.name or "sim"
         self.uris = uris
@@ -157,8 +160,12 @@ class RealtimeStation:
         self.board = AgentBoard()
         tmap = thrust_map if thrust_map is not None else simulated_thrust_map()
         # one control period to answer, on top of the tick since the submit (planner_worker.py)
-        self.planner = (PlannerProcess(self.board, timeout_s=1.0 / config.station.control_rate_hz)
-                        if config.station.planner_process else InlinePlanner(self.board))
+        if planner is not None:
+            self.board = planner.board
+            self.planner = planner
+        else:
+            self.planner = (PlannerProcess(self.board, timeout_s=1.0 / config.station.control_rate_hz)
+                            if config.station.planner_process else InlinePlanner(self.board))
         self.pipelines = [
             DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,
                           planner=self.planner)
@@ -526,6 +533,22 @@ def run_realtime_sim(
 ) -> dict:
     """Start the simulated back end (its own process) on free loopback ports, fly, stop it.
     ``planner_time_limit_s``: OSQP's real-time limit (a test that compares runs lifts it)."""
+    # the planner worker and the thrust map's calibration hover first: their CPU (imports,
+    # compiling, a simulated hover) must not be taken from a back end whose world already runs in
+    # real time (measured: 267 ms behind, and mocap-lost failsafes, in a clean-clone run)
+    simulated_thrust_map()
+    board = AgentBoard()
+    planner = (PlannerProcess(board, timeout_s=1.0 / config.station.control_rate_hz)
+               if config.station.planner_process else InlinePlanner(board))
+    try:
+        return _run_realtime_sim(config, scenario, duration_s, observer, progress, station_hook,
+                                 planner_time_limit_s, planner)
+    finally:
+        planner.close()
+
+
+def _run_realtime_sim(config, scenario, duration_s, observer, progress, station_hook,
+                      planner_time_limit_s, planner) -> dict:
     import dataclasses
     import multiprocessing as mp
 
@@ -565,7 +588,8 @@ def run_realtime_sim(
     )
     config = dataclasses.replace(config, mocap=local_mocap)
     station = RealtimeStation(
-        config, uris, natnet, scenario, observer=observer, planner_time_limit_s=planner_time_limit_s
+        config, uris, natnet, scenario, observer=observer, planner_time_limit_s=planner_time_limit_s,
+        planner=planner,
     )
     station.on_clock_start = clock_start.put
     if station_hook is not None:
