@@ -92,6 +92,25 @@ def _check_limit(name: str, value: float, upper: float, *, allow_zero: bool = Fa
     return float(value)
 
 
+_LIMITS_SEEN: dict[tuple[float, float, float], tuple[float, float, float]] = {}
+
+
+def _checked_limits(max_tilt_deg: float, max_yaw_rate_dps: float,
+                    yaw_rate_gain: float) -> tuple[float, float, float]:
+    """The three limits checked (:func:`_check_limit`), remembered for float values: a pipeline
+    passes the same ones on every tick."""
+    key = (max_tilt_deg, max_yaw_rate_dps, yaw_rate_gain)
+    checked = _LIMITS_SEEN.get(key) if all(type(x) is float for x in key) else None
+    if checked is None:
+        checked = (_check_limit("max_tilt_deg", max_tilt_deg, CFLIB_MAX_TILT_DEG),
+                   _check_limit("max_yaw_rate_dps", max_yaw_rate_dps, CFLIB_MAX_YAW_RATE_DPS,
+                                allow_zero=True),
+                   _check_limit("yaw_rate_gain", yaw_rate_gain, math.inf, allow_zero=True))
+        if all(type(x) is float for x in key) and len(_LIMITS_SEEN) < 64:
+            _LIMITS_SEEN[key] = checked
+    return checked
+
+
 def _finite(x: object) -> bool:
     try:
         return math.isfinite(float(x))  # type: ignore[arg-type]
@@ -111,15 +130,16 @@ def thrust_vector_to_attitude_command(
     to ``±max_yaw_rate_dps``. ``max_tilt_deg`` ≤ 60 and ``max_yaw_rate_dps`` ≤ 720 (the driver's
     limits); bad limits or a thrust vector not of shape (3,) raise :class:`ValueError`.
     """
-    max_tilt = _check_limit("max_tilt_deg", max_tilt_deg, CFLIB_MAX_TILT_DEG)
-    max_rate = _check_limit("max_yaw_rate_dps", max_yaw_rate_dps, CFLIB_MAX_YAW_RATE_DPS, allow_zero=True)
-    gain = _check_limit("yaw_rate_gain", yaw_rate_gain, math.inf, allow_zero=True)
-    t_world = np.asarray(thrust_vector_world_n, dtype=np.float64)
-    if t_world.shape != (3,):
-        raise ValueError(f"thrust_vector_world_n must have shape (3,), got {t_world.shape}")
+    max_tilt, max_rate, gain = _checked_limits(max_tilt_deg, max_yaw_rate_dps, yaw_rate_gain)
+    t_world = thrust_vector_world_n
+    if not (type(t_world) is tuple and len(t_world) == 3 and all(type(x) is float for x in t_world)):
+        t_world = np.asarray(thrust_vector_world_n, dtype=np.float64)
+        if t_world.shape != (3,):
+            raise ValueError(f"thrust_vector_world_n must have shape (3,), got {t_world.shape}")
+        t_world = tuple(t_world.tolist())
     version = str(getattr(thrust_map, "version", ""))
 
-    bad = [name for name, ok in (("thrust vector", bool(np.isfinite(t_world).all())),
+    bad = [name for name, ok in (("thrust vector", math.isfinite(t_world[0] + t_world[1] + t_world[2])),
                                  ("desired yaw", _finite(desired_yaw_rad)),
                                  ("current yaw", _finite(current_yaw_rad))) if not ok]
     if bad:

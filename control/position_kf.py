@@ -75,6 +75,10 @@ IX_ATT_BIAS = slice(6, 9)
 IX_GYRO_BIAS = slice(9, 12)
 
 
+# the off-diagonal entries of a row-major 4x4 matrix
+_OFF_DIAGONAL_4 = tuple(i for i in range(16) if i % 5)
+
+
 @dataclass(frozen=True)
 class PositionKfNoise:
     """Noise levels of Σ_kf (5.3) and R_kf (5.4); the thesis gives none (Appendices K and M absent).
@@ -337,11 +341,13 @@ class PositionKf:
     def _propagate(self, Ts: float, u: tuple[float, float, float]) -> bool:
         if Ts == 0.0:
             return True
-        A, B, Q = self._model_for(Ts)
+        # the model for Ts rounded to the nanosecond: a difference of two tick times varies in its
+        # last bits (0.01 vs 0.010000000000000009), which defeated the cache on nearly every step
+        A, B, Q = self._model_for(round(Ts, 9) or Ts)
         x = A @ self._x + B @ (u[0], u[1], u[2], self.g)  # X̂(k+1|k) from X̂(k|k) (SPEC fix of Algorithm 2)
+        # not symmetrised here: the update does it; between updates (at most max_gap_s of
+        # prediction) the rounding asymmetry stays near 1e-16 relative
         P = A @ self._P @ A.T + Q
-        P += P.T
-        P *= 0.5
         # one sum for both: NaN or inf anywhere makes it non-finite
         if not math.isfinite(float(x.sum() + P.sum())):
             self._refuse("predict: numerical failure")
@@ -375,11 +381,18 @@ class PositionKf:
 
         Returns True if the measurement was used; False if refused (bad input) or gated out.
         """
-        p = np.asarray(position, dtype=float).reshape(-1)
-        if p.shape != (3,):
-            self._refuse("update: position must have 3 entries")
-            return False
-        if not (np.isfinite(p).all() and math.isfinite(yaw_rad)):
+        if type(position) is tuple and len(position) == 3:
+            p = position      # the pipeline's case: no array needed
+        else:
+            p = np.asarray(position, dtype=float).reshape(-1)
+            if p.shape != (3,):
+                self._refuse("update: position must have 3 entries")
+                return False
+        try:
+            finite = math.isfinite(float(p[0]) + float(p[1]) + float(p[2]) + float(yaw_rad))
+        except (TypeError, ValueError):
+            finite = False
+        if not finite:
             self._refuse("update: non-finite measurement")
             return False
         Ts = self._check_time(t, "update")
@@ -391,17 +404,32 @@ class PositionKf:
             return False
 
         R, idx = self.R, self._meas_idx
-        innov = np.array((p[0], p[1], p[2], yaw_rad)) - self._x[idx]   # y − H x̂
-        innov[3] = wrap_angle(float(innov[3]))
+        xs = self._x.take(idx).tolist()
+        innov = np.array((float(p[0]) - xs[0], float(p[1]) - xs[1], float(p[2]) - xs[2],
+                          wrap_angle(float(yaw_rad) - xs[3])))   # y − H x̂
         PHt = self._P[:, idx]                         # C Hᵀ
         S = PHt[idx, :] + R                           # H C Hᵀ + R
-        try:
-            S_inv = np.linalg.inv(S)
-        except np.linalg.LinAlgError:
-            self._x, self._P = x_pred, P_pred
-            self._refuse("update: singular innovation covariance")
-            return False
-        nis = float(innov @ S_inv @ innov)
+        s = S.ravel().tolist()
+        if not any(s[i] for i in _OFF_DIAGONAL_4):
+            # the model (5.2)/(5.3) never couples the measured states with each other (x, y, z and
+            # the yaw drift sit in separate blocks of C), so S is diagonal: invert it as such
+            if not (s[0] > 0.0 and s[5] > 0.0 and s[10] > 0.0 and s[15] > 0.0):
+                self._x, self._P = x_pred, P_pred
+                self._refuse("update: singular innovation covariance")
+                return False
+            inv_diag = (1.0 / s[0], 1.0 / s[5], 1.0 / s[10], 1.0 / s[15])
+            S_inv = np.diag(inv_diag)
+            y = innov.tolist()
+            nis = y[0] * y[0] * inv_diag[0] + y[1] * y[1] * inv_diag[1] + y[2] * y[2] * inv_diag[2] \
+                + y[3] * y[3] * inv_diag[3]
+        else:
+            try:
+                S_inv = np.linalg.inv(S)
+            except np.linalg.LinAlgError:
+                self._x, self._P = x_pred, P_pred
+                self._refuse("update: singular innovation covariance")
+                return False
+            nis = float(innov @ S_inv @ innov)
         self.last_nis = nis
         self._t = float(t)
         if not math.isfinite(nis) or nis > self.gate_chi2:

@@ -282,6 +282,23 @@ def apply_thrust_limits(raw: FloatArray, limits: PositionLimits) -> tuple[FloatA
     return out, saturated
 
 
+def _limit_thrust(raw: Sequence[float], limits: PositionLimits) -> tuple[Vec3, bool]:
+    """:func:`apply_thrust_limits` on floats (the same steps), for the per-axis controller."""
+    x, y, z = raw
+    z = min(max(z, limits.min_thrust_n), limits.max_thrust_n)
+    h = math.hypot(x, y)
+    h_max = math.tan(limits.max_tilt_rad) * z
+    if h > h_max:
+        k = h_max / h if h > 0.0 else 0.0
+        x, y = x * k, y * k
+    n = math.sqrt(x * x + y * y + z * z)
+    if n > limits.max_thrust_n:
+        k = limits.max_thrust_n / n
+        x, y, z = x * k, y * k, z * k
+    saturated = abs(x - raw[0]) > _LIMIT_TOL or abs(y - raw[1]) > _LIMIT_TOL or abs(z - raw[2]) > _LIMIT_TOL
+    return (x, y, z), saturated
+
+
 def conditional_integration_step(error_prev: FloatArray, dt: float, saturation_error: FloatArray,
                                  anti_windup: bool) -> FloatArray:
     """Increment of the integral state over ``dt`` (forward Euler of (3.48) with the previous error).
@@ -343,6 +360,25 @@ def check_inputs(t: object, t_prev: float | None, position: object, velocity: ob
     return "", tuple(arrays)
 
 
+def _valid_rows(t: object, t_prev: float | None, position: object, velocity: object, ref: object,
+                limits: PositionLimits) -> list[list[float]] | None:
+    """The five input 3-vectors as float lists when the input is valid (what :func:`check_inputs`
+    accepts), else None; without numpy, for the 100 Hz path."""
+    if not (type(t) is float and t_prev is not None and t >= t_prev and type(ref) is PositionReference):
+        return None
+    try:
+        rows = [[float(a), float(b), float(c)]
+                for a, b, c in (position, velocity, ref.position, ref.velocity, ref.acceleration)]
+    except (TypeError, ValueError):
+        return None
+    if not (math.isfinite(sum(map(sum, rows)) + t) and is_finite_real(ref.yaw_rad)):
+        return None
+    p, pd = rows[0], rows[2]
+    if math.dist(p, pd) > limits.max_reference_distance_m:
+        return None
+    return rows
+
+
 def fallback_thrust(nominal: CrazyflieParams, limits: PositionLimits) -> Vec3:
     """The level, hover-or-less thrust of the safe fallback: (0, 0, 0.9 m̄ g) within the limits."""
     tz = FALLBACK_WEIGHT_FRACTION * nominal.weight
@@ -382,41 +418,50 @@ class PositionSmc:
         self.switching = switching
         self.bounds = UncertaintyBounds() if bounds is None else bounds
         self.anti_windup = bool(anti_windup)
-        self._lp = np.array(gains.lambda_p)
-        self._li = np.array(gains.lambda_i)
-        self._b0 = np.array(gains.beta0)
-        self._eps = np.array(gains.epsilon)
+        # per-axis floats: the controller runs on 3-vectors at 100 Hz per drone, where a numpy
+        # call costs more than the arithmetic it does (the loop's budget, issue 9's replay speed)
+        self._lp = tuple(float(x) for x in gains.lambda_p)
+        self._li = tuple(float(x) for x in gains.lambda_i)
+        self._b0 = tuple(float(x) for x in gains.beta0)
+        self._eps = tuple(float(x) for x in gains.epsilon)
         self._a_pmax = self.bounds.a_pmax
         self._r_pmax = self.bounds.r_pmax(nominal)
-        self._gz = np.array([0.0, 0.0, nominal.gravity])
+        self._gz = (0.0, 0.0, float(nominal.gravity))
+        self._gamma1 = float(nominal.gamma1)
+        self._mass = float(nominal.total_mass)
         self.reset()
 
     def reset(self) -> None:
         """Zero the integral state and forget the previous sample."""
-        self._pi = np.zeros(3)
+        self._pi: Vec3 = (0.0, 0.0, 0.0)
         self._t_prev: float | None = None
-        self._pe_prev: FloatArray | None = None
-        self._sat_err_prev = np.zeros(3)
+        self._pe_prev: Vec3 | None = None
+        self._sat_err_prev: Vec3 = (0.0, 0.0, 0.0)
 
     @property
     def integral(self) -> Vec3:
         """The integral state P_GI (3.48) [m·s]."""
-        return _tuple3(self._pi)
+        return self._pi
 
-    def switching_gain(self, velocity: FloatArray, pe: FloatArray, ve: FloatArray,
-                       accel_ref: FloatArray) -> FloatArray:
+    def switching_gain(self, velocity: Sequence[float], pe: Sequence[float], ve: Sequence[float],
+                       accel_ref: Sequence[float]) -> FloatArray:
         """β_p per axis: β₀, or ρ_p/(1 - a_pmax) + β₀ with ρ_p of (3.63) in the (3.61) form [A-15]."""
+        return np.array(self._beta(tuple(velocity), tuple(pe), tuple(ve), tuple(accel_ref)))
+
+    def _beta(self, v: Sequence[float], pe: Sequence[float], ve: Sequence[float],
+              ad: Sequence[float]) -> Vec3:
         if self.switching == "beta0":
-            return self._b0.copy()
-        rho = (self._a_pmax * np.abs(self._gz + accel_ref - self._lp * ve - self._li * pe)
-               + self._r_pmax * np.abs(velocity) + self.bounds.disturbance_accel_bound)
-        return rho / (1.0 - self._a_pmax) + self._b0
+            return self._b0
+        a, r, bound, k = self._a_pmax, self._r_pmax, self.bounds.disturbance_accel_bound, 1.0 - self._a_pmax
+        lp, li, gz, b0 = self._lp, self._li, self._gz, self._b0
+        return tuple((a * abs(gz[i] + ad[i] - lp[i] * ve[i] - li[i] * pe[i]) + r * abs(v[i]) + bound) / k
+                     + b0[i] for i in range(3))  # type: ignore[return-value]
 
     def _fallback(self, t: object, reason: str) -> PositionSmcOutput:
         if is_finite_real(t):
             self._t_prev = float(t)  # type: ignore[arg-type]  # re-base the clock; nothing is integrated across the gap
         self._pe_prev = None
-        self._sat_err_prev = np.zeros(3)
+        self._sat_err_prev = (0.0, 0.0, 0.0)
         tv = fallback_thrust(self.nominal, self.limits)
         return PositionSmcOutput(thrust_vector_n=tv, thrust_n=tv[2], sliding=(0.0, 0.0, 0.0),
                                  integral=self.integral, beta=(0.0, 0.0, 0.0), saturated=False,
@@ -425,29 +470,43 @@ class PositionSmc:
     def update(self, t: float, position: Sequence[float], velocity: Sequence[float],
                ref: PositionReference) -> PositionSmcOutput:
         """One control step at time ``t`` [s]; returns the limited world thrust vector [N]."""
-        reason, arrays = check_inputs(t, self._t_prev, position, velocity, ref, self.limits)
-        if reason:
-            return self._fallback(t, reason)
-        p, v, pd, vd, ad = arrays
-        pe = p - pd
-        ve = v - vd
-        # (3.48), forward Euler over the held interval, conditional integration if enabled.
+        rows = _valid_rows(t, self._t_prev, position, velocity, ref, self.limits)
+        if rows is None:   # not the common, valid case: the full check names what is wrong
+            reason, arrays = check_inputs(t, self._t_prev, position, velocity, ref, self.limits)
+            if reason:
+                return self._fallback(t, reason)
+            rows = [x.tolist() for x in arrays]
+        p, v, pd, vd, ad = rows
+        lp, li, eps, gz = self._lp, self._li, self._eps, self._gz
+        pe = (p[0] - pd[0], p[1] - pd[1], p[2] - pd[2])
+        ve = (v[0] - vd[0], v[1] - vd[1], v[2] - vd[2])
+        # (3.48), forward Euler over the held interval, conditional integration if enabled: with
+        # anti-windup, an axis whose increment would deepen the previous saturation is frozen (the
+        # integral LOWERS the command, so the step deepens it when error·(raw − limited) < 0)
         pi_new = self._pi
         if self._t_prev is not None and self._pe_prev is not None:
-            pi_new = self._pi + conditional_integration_step(self._pe_prev, float(t) - self._t_prev,
-                                                             self._sat_err_prev, self.anti_windup)
-        s = ve + self._lp * pe + self._li * pi_new                               # (3.49)
-        beta = self.switching_gain(v, pe, ve, ad)                                 # (3.63), (3.65)
-        u = -beta * sat(s / self._eps)                                            # (3.59)
-        accel = (self._gz - self.nominal.gamma1 * v + ad - self._lp * ve - self._li * pe + u)  # (3.54)
-        raw = self.nominal.total_mass * accel            # k̄_l T_Gm = m̄ ᾱ₁ T_Gm [N] [A-10]
-        if not (np.isfinite(raw).all() and np.isfinite(pi_new).all()):
-            return self._fallback(t, f"non-finite command {raw.tolist()} (integral {pi_new.tolist()})")
-        limited, saturated = apply_thrust_limits(raw, self.limits)
-        self._pi = pi_new
+            dt = float(t) - self._t_prev
+            e_prev, sat_err = self._pe_prev, self._sat_err_prev
+            pi_new = tuple(
+                self._pi[i] + (0.0 if self.anti_windup and abs(sat_err[i]) > _LIMIT_TOL
+                               and e_prev[i] * sat_err[i] < 0.0 else e_prev[i] * dt)
+                for i in range(3))
+        s = tuple(ve[i] + lp[i] * pe[i] + li[i] * pi_new[i] for i in range(3))             # (3.49)
+        beta = self._beta(v, pe, ve, ad)                                                    # (3.63), (3.65)
+        g1, m = self._gamma1, self._mass
+        raw = []
+        for i in range(3):
+            u = -beta[i] * min(max(s[i] / eps[i], -1.0), 1.0)                                # (3.59)
+            accel = gz[i] - g1 * v[i] + ad[i] - lp[i] * ve[i] - li[i] * pe[i] + u          # (3.54)
+            raw.append(m * accel)                      # k̄_l T_Gm = m̄ ᾱ₁ T_Gm [N] [A-10]
+        if not math.isfinite(sum(raw) + sum(pi_new)):
+            return self._fallback(t, f"non-finite command {raw} (integral {list(pi_new)})")
+        limited, saturated = _limit_thrust(raw, self.limits)
+        self._pi = pi_new  # type: ignore[assignment]
         self._t_prev = float(t)
         self._pe_prev = pe
-        self._sat_err_prev = raw - limited
-        return PositionSmcOutput(thrust_vector_n=_tuple3(limited), thrust_n=float(np.linalg.norm(limited)),
-                                 sliding=_tuple3(s), integral=_tuple3(pi_new), beta=_tuple3(beta),
+        self._sat_err_prev = (raw[0] - limited[0], raw[1] - limited[1], raw[2] - limited[2])
+        return PositionSmcOutput(thrust_vector_n=limited,
+                                 thrust_n=math.sqrt(limited[0] ** 2 + limited[1] ** 2 + limited[2] ** 2),
+                                 sliding=s, integral=pi_new, beta=beta,  # type: ignore[arg-type]
                                  saturated=saturated, safe_fallback=False)

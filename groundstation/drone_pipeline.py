@@ -158,6 +158,7 @@ class DronePipeline:
         self.plan_offset = index % self.plan_every
         self.extpose_every = round(st.control_rate_hz / st.extpose_rate_hz) if st.extpose_rate_hz > 0 else 0
         self.response_lambda = np.asarray(pl.response_lambda, float)
+        self._lambda_r = tuple(float(x) for x in pl.response_lambda)
         initial = pl.initial_lambda or pl.response_lambda
         self.mpc_config = MpcConfig(
             sample_time_s=self.ts,
@@ -179,11 +180,14 @@ class DronePipeline:
         self.smc = PositionSmc(params, PositionSmcGains.cascade())
         self.fsm = FlightStateMachine(drone.name, config.safety, config.mission.autostart)
         self.timeline: MissionTimeline = build_timeline(drone, config.mission)
-        self._mission_end_point = np.asarray(self.timeline(self.timeline.end_s).position)
+        self._mission_end_point = tuple(float(x) for x in self.timeline(self.timeline.end_s).position)
         self.obstacles = config.obstacles
         lo, hi = config.safety.geofence_lower, config.safety.geofence_upper
         self.planes: tuple[Plane, ...] = flight_planes(lo, hi)
         self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
+        # the health check's bounds as floats (5 cm of slack: the estimate's noise at the walls)
+        self._inside_lo = tuple(float(x) - 0.05 for x in lo)
+        self._inside_hi = tuple(float(x) + 0.05 for x in hi)
         self.shaper_a, self.shaper_b = discretise(self.response_lambda, self.dt)
         self.counters = PipelineCounters()
         self._log = RateLimitedLog(_log, period_s=2.0, clock=lambda: self._t)
@@ -215,6 +219,7 @@ class DronePipeline:
         self.recorder: Callable[[str, str, dict], None] | None = None
         """Called with (drone, kind, fields) for every input, before it is used (replay/recorder.py):
         a flight log holds exactly what the pipeline saw, in order."""
+        self._window_memo: tuple[object, dict[float, tuple]] = (None, {})
         self._commanded_mission = False
         """True once the API gave a goto or a trajectory: the drone then flies until told to land."""
 
@@ -444,8 +449,8 @@ class DronePipeline:
         height = (est[0][2] - self.drone.start[2]) if est else None
         inside = True
         if est:
-            p = np.asarray(est[0])
-            inside = bool((p >= self.fence_lo - 0.05).all() and (p <= self.fence_hi + 0.05).all())
+            p, lo, hi = est[0], self._inside_lo, self._inside_hi
+            inside = lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
         flight_t = t - self._flight_t0 if self._flight_t0 is not None else -1.0
         takeoff_done = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
         mission_done = False
@@ -453,7 +458,7 @@ class DronePipeline:
             # done when the drone is at the trajectory's last point (an avoidance detour delays it),
             # or when it has overrun the timeline by MISSION_OVERRUN_S
             last = self._mission_end_point
-            near = est is not None and float(np.linalg.norm(np.asarray(est[0]) - last)) < MISSION_ARRIVAL_M
+            near = est is not None and math.dist(est[0], last) < MISSION_ARRIVAL_M
             mission_done = near or flight_t >= self.timeline.end_s + MISSION_OVERRUN_S
         landing_done = (
             self.fsm.state is FlightState.LANDING
@@ -518,11 +523,11 @@ class DronePipeline:
         state = self.fsm.state
         if est is None or self._reference is None:
             return TickOutput(t, state, self._safe_setpoint(), extpose, transitions=transitions)
-        p, v = np.asarray(est[0]), np.asarray(est[1])
+        p, v = est
         # plan at k, apply at k+1 (groundstation/planner_worker.py): the same in every mode
         plan = self._apply_pending_plan(t)
         if (self._tick_index - self.plan_offset) % self.plan_every == 0:
-            self._submit_plan(t, p, v)
+            self._submit_plan(t, np.asarray(p, float), np.asarray(v, float))
         if self._fallback_since is not None and state is FlightState.LANDING:
             # the planner keeps braking: land without it, the reference model driven straight by
             # the landing reference (its velocity plus a pull towards it), so a broken planner can
@@ -533,10 +538,12 @@ class DronePipeline:
             self._command_u = np.clip(pull, -limit, limit)
         # (6.1) reference model driven by u, integrated exactly over one control period
         self._shaper = self.shaper_a @ self._shaper + self.shaper_b @ self._command_u
-        p_r, v_r = self._shaper[0:3], self._shaper[3:6]
-        a_r = self.response_lambda * (self._command_u - v_r)
-        ref = PositionReference(tuple(p_r), tuple(v_r), tuple(a_r), 0.0)
-        out = self.smc.update(t, tuple(p), tuple(v), ref)
+        shaped = self._shaper.tolist()
+        p_r, v_r, u = shaped[0:3], shaped[3:6], self._command_u.tolist()
+        lam = self._lambda_r
+        a_r = (lam[0] * (u[0] - v_r[0]), lam[1] * (u[1] - v_r[1]), lam[2] * (u[2] - v_r[2]))
+        ref = PositionReference(tuple(p_r), tuple(v_r), a_r, 0.0)
+        out = self.smc.update(t, p, v, ref)
         yaw = self._pose_yaw() if self.pose is not None else 0.0
         battery = self.telemetry.battery_v if self.telemetry else None
         cmd = thrust_vector_to_attitude_command(
@@ -560,7 +567,7 @@ class DronePipeline:
             estimate=tuple(p),
             velocity=tuple(v),
             thrust_n=float(out.thrust_n),
-            sliding=tuple(float(x) for x in out.sliding),
+            sliding=out.sliding,
             plan=plan,
         )
 
@@ -578,12 +585,8 @@ class DronePipeline:
             self.lambda_ekf.update_position(p)
             if lambda_changed_enough(self.mpc.lambda_c, self.lambda_ekf.lambda_c):
                 self.mpc.set_model(self.lambda_ekf.lambda_c)
-        window = np.empty((c.horizon + 1, 6))
         assert self._reference is not None
-        for i in range(c.horizon + 1):
-            r = self._reference(t - self._reference_t0 + i * c.sample_time_s)
-            window[i, 0:3] = r.position
-            window[i, 3:6] = r.velocity
+        window = self._reference_window(t - self._reference_t0, c.sample_time_s, c.horizon + 1)
         scene = (self.obstacles, self.planes)
         if self._scene is None or self._scene[0] is not scene[0] or self._scene[1] is not scene[1]:
             self._scene = scene
@@ -607,6 +610,30 @@ class DronePipeline:
             self.planner.set_scene(self.name, *scene)
             self.planner.submit(req)
         self._pending_plan = (req, self._tick_index)
+
+    def _reference_window(self, t0: float, ts: float, n: int) -> np.ndarray:
+        """The reference's (position, velocity) at ``t0 + i ts``, i < n [s since the reference began].
+
+        Consecutive plans' windows overlap in all but one sample, so samples are kept, keyed on
+        their time to the nanosecond (and the reference object): a plan evaluates one new sample
+        where it evaluated n."""
+        reference = self._reference
+        assert reference is not None
+        if self._window_memo[0] is not reference:
+            self._window_memo = (reference, {})
+        memo = self._window_memo[1]
+        rows, keep = [], {}
+        for i in range(n):
+            tau = t0 + i * ts
+            key = round(tau, 9)
+            row = memo.get(key)
+            if row is None:
+                r = reference(tau)
+                row = (*r.position, *r.velocity)
+            keep[key] = row
+            rows.append(row)
+        self._window_memo = (reference, keep)
+        return np.array(rows, dtype=float)
 
     def _apply_pending_plan(self, t: float) -> ObstacleSolution | None:
         """The plan submitted on the previous tick, applied now; one older than that (the drone left

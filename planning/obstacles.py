@@ -167,7 +167,9 @@ class AgentState:
         object.__setattr__(self, "position", _vec3(f"agent {self.name!r} position", self.position))
         object.__setattr__(self, "velocity", _vec3(f"agent {self.name!r} velocity", self.velocity))
         c = np.asarray(self.covariance, float)
-        if c.shape != (6, 6) or not np.all(np.isfinite(c)) or not np.allclose(c, c.T, atol=1e-9) \
+        # allclose's test (atol 1e-9, rtol 1e-5) written out: allclose itself took a third of this
+        if c.shape != (6, 6) or not math.isfinite(float(c.sum())) \
+                or not (np.abs(c - c.T) <= 1e-9 + 1e-5 * np.abs(c.T)).all() \
                 or np.linalg.eigvalsh(c).min() < -1e-9:
             raise ValueError(f"agent {self.name!r} covariance must be a symmetric PSD 6×6 matrix")
         object.__setattr__(self, "covariance", c)

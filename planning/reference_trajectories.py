@@ -103,8 +103,9 @@ class MinimumJerkSegment:
                              f"the speed limit {vmax} m/s and acceleration limit {amax} m/s² allow")
 
     def __call__(self, t: float) -> PositionReference:
-        a = np.asarray(self.start)
-        d = np.asarray(self.end) - a
+        a = self.start
+        b = self.end
+        d = (b[0] - a[0], b[1] - a[1], b[2] - a[2])  # floats, not numpy: evaluated ~20 times a plan
         T = self.duration_s
         tau = min(max(t / T, 0.0), 1.0)
         s = tau**3 * (10.0 - 15.0 * tau + 6.0 * tau * tau)
@@ -113,7 +114,9 @@ class MinimumJerkSegment:
             dds = 60.0 * tau * (1.0 - 3.0 * tau + 2.0 * tau * tau) / (T * T)
         else:
             ds = dds = 0.0
-        return PositionReference(tuple(a + s * d), tuple(ds * d), tuple(dds * d), self.yaw_rad)
+        return PositionReference((a[0] + s * d[0], a[1] + s * d[1], a[2] + s * d[2]),
+                                 (ds * d[0], ds * d[1], ds * d[2]), (dds * d[0], dds * d[1], dds * d[2]),
+                                 self.yaw_rad)
 
 
 @dataclass(frozen=True)

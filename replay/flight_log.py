@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -77,10 +78,32 @@ class FlightLog:
     def outputs(self, drone: str) -> list[dict]:
         return [m for _, m in self.decoded(f"/{drone}/setpoint")]
 
+    def setpoints(self, drone: str) -> list[list | None]:
+        """The ``setpoint`` field of each of ``drone``'s outputs (what a replay compares), in order.
+
+        Parsed from each message's ``"setpoint":`` member alone, as the recorder writes it (compact
+        JSON): decoding whole messages was a tenth of a replay's time. A message where that member
+        is not found so is decoded whole; an undecodable one is skipped (as in :meth:`decoded`)."""
+        cached = self._decoded.get(f"/{drone}/setpoint")
+        if cached is not None:
+            return [m.get("setpoint") for _, m in cached]
+        out: list[list | None] = []
+        for _, raw in self.messages.get(f"/{drone}/setpoint", []):
+            match = _SETPOINT_MEMBER.search(raw, 0, 200)
+            try:
+                out.append(json.loads(match.group(1)) if match else json.loads(raw).get("setpoint"))
+            except (ValueError, AttributeError):
+                continue
+        return out
+
     @property
     def last_log_ns(self) -> int | None:
         ends = [c.last_ns for c in self.channels.values() if c.last_ns is not None]
         return max(ends) if ends else None
+
+
+# the recorder's compact JSON: {"t":..,"state":"..","setpoint":[r,p,y,thrust] or null,...}
+_SETPOINT_MEMBER = re.compile(rb'^\{"t":[^,]*,"state":"[a-z_]*","setpoint":(null|\[[^\]]*\])')
 
 
 def read_flight_log(path: str | Path) -> FlightLog:

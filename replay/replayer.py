@@ -118,7 +118,7 @@ def replay(log: FlightLog, config: Config | None = None, *, realtime: bool = Fal
 def _replay(log: FlightLog, pipelines: list[DronePipeline], names: list[str], realtime: bool,
             progress: Callable[[float], None] | None, started: float) -> ReplayResult:
     by_name = {p.name: p for p in pipelines}
-    recorded = {n: log.outputs(n) for n in names}
+    recorded = {n: log.setpoints(n) for n in names}
     index = dict.fromkeys(names, 0)
     ticks = [m for m in log.inputs if m.get("kind") == "tick"]
     t_end = float(ticks[-1]["t"]) if ticks else 0.0
@@ -145,7 +145,7 @@ def _replay(log: FlightLog, pipelines: list[DronePipeline], names: list[str], re
         index[p.name] += 1
         if i >= len(recorded[p.name]):
             continue                              # the log ended before this tick's output
-        theirs = recorded[p.name][i].get("setpoint")
+        theirs = recorded[p.name][i]
         result.compared += 1
         if (mine is None) != (theirs is None):
             result.mismatched_ticks += 1
