@@ -102,6 +102,17 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
     fly.add_argument("--record", metavar="PATH", help="the flight log (MCAP; default runs/<date-time>.mcap)")
     fly.add_argument("--no-record", action="store_true", help="no flight log")
+    fly.add_argument("--force", metavar="REASON", help="take off even if the preflight check says no-go; "
+                     "the reason goes into the flight log")
+
+    chk = sub.add_parser("check", help="preflight go/no-go: radio, firmware, battery, estimator, rigid "
+                                       "bodies, up axis, yaw, geofence, clock sync (no motor spins)")
+    chk.add_argument("--config", metavar="FILE", required=True, help="the lab's configuration")
+    chk.add_argument("--sim", action="store_true", help="check a simulated back end of the configuration "
+                     "(simulated Crazyflies on UDP, simulated Motive) instead of the lab")
+    chk.add_argument("--window", type=positive_seconds, default=3.0,
+                     help="how long to listen before judging [s] (default 3)")
+    chk.add_argument("--json", metavar="PATH", help="also write the table as JSON to PATH")
 
     rp = sub.add_parser("replay", help="replay a flight log (MCAP) through the pipeline and compare the "
                                        "commands; --info lists it, --export writes CSV")
@@ -206,6 +217,10 @@ def build_parser() -> argparse.ArgumentParser:
                                                "recorded and replayed)")
     brep.add_argument("--seconds", type=positive_seconds, default=60.0, help="flight length (default 60)")
     brep.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bfault = bench_sub.add_parser("faults", help="the fault campaign: every failsafe x magnitudes x flight "
+                                                 "phases, and combinations, in the lockstep simulator")
+    bfault.add_argument("--quick", action="store_true", help="a handful of cases")
+    bfault.add_argument("--json", metavar="PATH", help="also write the cases as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -234,7 +249,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.sim_command import run_fly_command
 
             return run_fly_command(args.config, args.duration, args.rrd, args.summary_json,
-                                   record=args.record, no_record=args.no_record)
+                                   record=args.record, no_record=args.no_record, force=args.force)
+        if args.command == "check":
+            from groundstation.preflight_check import run_check_command
+
+            return run_check_command(args.config, sim=args.sim, window_s=args.window, json_path=args.json)
         if args.command == "replay":
             from replay.replay_command import run_replay
 
@@ -293,6 +312,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.bench_replay import run_bench_replay
 
             return run_bench_replay(seconds=args.seconds, json_path=args.json)
+        if args.command == "bench" and args.bench == "faults":
+            from groundstation.bench_faults import run_bench_faults
+
+            return run_bench_faults(json_path=args.json, quick=args.quick)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 

@@ -72,6 +72,8 @@ LANDING_PULL_PER_S = 1.0
 MISSION_ARRIVAL_M = 0.15
 MISSION_OVERRUN_S = 15.0
 KF_RESET_WINDOW_S = 5.0
+GEOFENCE_SLACK_M = 0.05
+"""The geofence check's allowance [m] for the estimate's noise (a drone on a floor at the lower bound)."""
 KF_DEAD_RECKON_AFTER_S = 0.03
 """With no pose for this long the filter predicts to the tick's time (a dropout); before that it
 waits at the last pose's time, so that a late pose can still be used at its own time."""
@@ -185,9 +187,9 @@ class DronePipeline:
         lo, hi = config.safety.geofence_lower, config.safety.geofence_upper
         self.planes: tuple[Plane, ...] = flight_planes(lo, hi)
         self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
-        # the health check's bounds as floats (5 cm of slack: the estimate's noise at the walls)
-        self._inside_lo = tuple(float(x) - 0.05 for x in lo)
-        self._inside_hi = tuple(float(x) + 0.05 for x in hi)
+        # the health check's bounds as floats, with the slack for the estimate's noise at the walls
+        self._inside_lo = tuple(float(x) - GEOFENCE_SLACK_M for x in lo)
+        self._inside_hi = tuple(float(x) + GEOFENCE_SLACK_M for x in hi)
         self.shaper_a, self.shaper_b = discretise(self.response_lambda, self.dt)
         self.counters = PipelineCounters()
         self._log = RateLimitedLog(_log, period_s=2.0, clock=lambda: self._t)

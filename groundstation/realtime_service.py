@@ -43,6 +43,8 @@ from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summa
 from planning.agent_board import AgentBoard
 
 _log = logging.getLogger(__name__)
+SESSION_END_LANDING_S = 60.0
+"""When the session's duration is up, drones still flying get this long to land before the links close."""
 RIGID_BODY_TIMEOUT_S = 3.0
 """How long Motive gets to describe and stream every configured rigid body before the run stops."""
 
@@ -291,6 +293,7 @@ class RealtimeStation:
         if self.on_clock_start is not None:
             self.on_clock_start(self._t0)  # the back end's faults run on this clock
         k = 0
+        time_up = False
         done_since = None
         frame_sync = self.config.station.tick_on_mocap
         if frame_sync:
@@ -318,7 +321,17 @@ class RealtimeStation:
                 self.stats.misses += 1
             t = now - self._t0
             if now - start >= duration_s:
-                break
+                # the session's time is up: a drone still in the air lands first (closing its link
+                # would send a zero setpoint, and the firmware's watchdog stops its motors: it drops)
+                airborne = [p for p in self.pipelines if p.fsm.state in FLYING]
+                if not airborne or now - start >= duration_s + SESSION_END_LANDING_S:
+                    break
+                if not time_up:
+                    time_up = True
+                    _log.warning("session time (%.0f s) is up: landing %s first", duration_s,
+                                 ", ".join(p.name for p in airborne))
+                    for p in airborne:
+                        p.request("land")
             self.operator.apply(t)
             if self.api is not None:
                 self.api.poll()

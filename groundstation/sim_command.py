@@ -196,7 +196,8 @@ def run_sim(
     return 0
 
 
-def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_time_limit_s: float):
+def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_time_limit_s: float,
+                     extra: dict | None = None):
     """The flight recorder on ``loop``'s pipelines (replay/recorder.py), or None; a log that cannot
     be opened is a warning, not a reason not to fly."""
     if path is None:
@@ -204,7 +205,7 @@ def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_
     from replay.recorder import record_loop
 
     try:
-        return record_loop(path, cfg, mode, name, loop, planner_time_limit_s)
+        return record_loop(path, cfg, mode, name, loop, planner_time_limit_s, extra)
     except OSError as exc:
         print(f"groundstation: WARNING: no flight log ({path}: {exc}); flying without one", file=sys.stderr)
         return None
@@ -265,9 +266,11 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path=
 
 
 def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summary_json: str | None,
-                    record: str | None = None, no_record: bool = False) -> int:
-    """``groundstation fly``: the lab. Connects to Motive and every drone first; a drone or Motive
-    that does not answer stops the session with a clear message before anything flies."""
+                    record: str | None = None, no_record: bool = False, force: str | None = None) -> int:
+    """``groundstation fly``: the lab. Runs ``groundstation check`` first and refuses to take off on
+    a no-go unless ``force`` gives a reason (printed, and kept in the flight log's ``/run_info``
+    with the whole check); then connects to Motive and every drone; a drone or Motive that does not
+    answer stops the session with a clear message before anything flies."""
     try:
         cfg = load_config(config_path)
     except ConfigError as exc:
@@ -281,8 +284,25 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
             file=sys.stderr,
         )
         return 2
+    import asyncio
+
+    from groundstation.preflight_check import run_checks
     from groundstation.realtime_service import run_fly
 
+    if force is not None and not force.strip():
+        print("groundstation fly: --force needs a reason (it goes into the flight log)", file=sys.stderr)
+        return 2
+    print("preflight check (groundstation check) ...")
+    report = asyncio.run(run_checks(cfg))
+    print(report.table())
+    if not report.go and force is None:
+        print("groundstation fly: refusing to take off on a no-go. Fix what the table shows, or pass "
+              "--force REASON to fly anyway.", file=sys.stderr)
+        return 1
+    if not report.go:
+        print(f"groundstation fly: WARNING: flying on a no-go, forced: {force}", file=sys.stderr)
+    extra = {"preflight": report.to_dict(), "forced": force if not report.go else None,
+             "firmware_protocol": report.protocol_versions}
     view = None
     out = cfg.outputs
     if rrd or out.rerun != "none":
@@ -294,7 +314,8 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
 
     def hook(station) -> None:
         holder["station"] = station
-        holder["recorder"] = _start_recording(log_path, cfg, "fly", Path(config_path).stem, station, 4e-3)
+        holder["recorder"] = _start_recording(log_path, cfg, "fly", Path(config_path).stem, station, 4e-3,
+                                              extra)
 
     previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: holder.get("station")))
     try:

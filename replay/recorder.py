@@ -264,10 +264,12 @@ def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s:
 
 
 def record_loop(path: str | Path, config, mode: str, scenario: str, loop,
-                planner_time_limit_s: float) -> FlightRecorder:
+                planner_time_limit_s: float, extra: dict | None = None) -> FlightRecorder:
     """A recorder on ``path`` for ``loop`` (a LockstepSimulation or RealtimeStation of ``config``),
-    attached: the one way the commands and the bench start a flight log."""
-    recorder = FlightRecorder(path, run_info(config, mode, scenario, loop.pipelines[0].thrust_map,
-                                             planner_time_limit_s))
+    attached: the one way the commands and the bench start a flight log. ``extra``: more
+    ``/run_info`` members (``fly``'s preflight check, the firmware protocol versions it read)."""
+    info = run_info(config, mode, scenario, loop.pipelines[0].thrust_map, planner_time_limit_s)
+    info.update(extra or {})
+    recorder = FlightRecorder(path, info)
     attach(recorder, loop)
     return recorder

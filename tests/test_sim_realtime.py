@@ -230,3 +230,14 @@ def test_a_rigid_body_that_never_appears_stops_the_run_before_any_drone_is_conta
     finally:
         backend.stop()
     assert station.links == []                               # no drone was ever connected
+
+
+def test_a_session_whose_time_runs_out_mid_flight_lands_the_drone_before_closing_the_link():
+    # a 20 s hover in a 9 s session: the link must not close (a zero setpoint, motors stopped by the
+    # firmware's watchdog) while the drone is in the air
+    summary = run_realtime_sim(_config(trajectory={"kind": "hover", "duration_s": 20.0}), "realtime", 9.0)
+    d = summary["drones"]["cf1"]
+    assert d["final_state"] == "landed", summary["events"]
+    landing = next(e for e in summary["events"] if e["to"] == "landing")
+    assert landing["t"] >= 9.0 and summary["collisions"] == 0
+    assert d["failsafes"] == []

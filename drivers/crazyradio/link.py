@@ -207,6 +207,19 @@ class CrazyflieLink:
         self._emit(LinkEvent(self.uri, self.clock(), "reconnected"))
 
     @property
+    def protocol_version(self) -> int | None:
+        """The CRTP protocol version the firmware reported while connecting (cflib's platform
+        service asks for it), or None before that or if it did not answer."""
+        cf = self._cf
+        if cf is None or not self._connected.is_set():
+            return None
+        try:
+            version = int(cf.platform.get_protocol_version())
+        except (AttributeError, TypeError, ValueError):
+            return None
+        return version if version >= 0 else None
+
+    @property
     def is_connected(self) -> bool:
         return self._connected.is_set() and not self._lost
 

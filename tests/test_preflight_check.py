@@ -1,0 +1,139 @@
+"""``groundstation check`` against the simulated back end over loopback (stock cflib on UDP, real
+NatNet datagrams): go when the lab is as configured, no-go naming the drone and the check for a
+missing rigid body, a Y-up mismatch, a low battery and a dead link."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import socket
+
+import pytest
+
+from groundstation.config import parse_config
+from groundstation.preflight_check import check_simulated, run_checks
+
+WINDOW_S = 1.5   # the command listens 3 s; half as long is enough for rates and loss here
+
+
+def _config(drones: list[dict], up_axis: str = "z"):
+    return parse_config({
+        "mocap": {"up_axis": up_axis},
+        "drones": [{"uri": f"sim://{d['name']}", **d} for d in drones],
+    }, "<test>", name="check-test")
+
+
+def _by(report, subject: str) -> dict:
+    return {r.item: r for r in report.rows if r.subject == subject}
+
+
+def test_a_simulated_lab_as_configured_is_go():
+    cfg = _config([{"name": "cf1", "start": [0.4, -0.3, 0.0]}])
+    report = check_simulated(cfg, window_s=WINDOW_S)
+    assert report.go, report.table()
+    rows = _by(report, "cf1")
+    assert set(rows) == {"radio link", "firmware protocol", "battery", "onboard estimator", "rigid body",
+                         "up axis", "geofence", "on the floor at its start", "yaw: mocap vs onboard"}
+    assert "CRTP protocol 12" in rows["firmware protocol"].value
+    assert "complementary" in rows["onboard estimator"].value
+    assert {r.item for r in report.rows if r.subject == "motive"} == {"NatNet stream", "clock sync"}
+    assert json.loads(json.dumps(report.to_dict()))["go"] is True
+    assert report.table().splitlines()[-1].startswith("GO")
+
+
+def test_missing_rigid_body_low_battery_and_dead_link_are_each_no_go_for_that_drone_only():
+    streamed = _config([{"name": "a", "start": [-0.6, 0.5, 0.0]},
+                        {"name": "b", "start": [0.0, 0.5, 0.0]},
+                        {"name": "c", "start": [0.6, 0.5, 0.0]}])
+    # the station's configuration names a rigid body Motive does not stream for drone a
+    expected = _config([{"name": "a", "start": [-0.6, 0.5, 0.0], "rigid_body": "ghost"},
+                        {"name": "b", "start": [0.0, 0.5, 0.0]},
+                        {"name": "c", "start": [0.6, 0.5, 0.0]}])
+    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
+
+    backend = SimulatedBackEnd(streamed, free_udp_port(3), free_udp_port(1))
+    backend.firmwares[1].set_battery_voltage_override(3.4)   # drone b: below ready_battery_v 3.6 V
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        dead_port = s.getsockname()[1]                         # drone c: nobody answers here
+    uris = [*backend.uris[:2], f"udp://127.0.0.1:{dead_port}"]
+    backend.start()
+    try:
+        report = asyncio.run(run_checks(expected, uris, backend.natnet_port, window_s=WINDOW_S,
+                                        connect_timeout_s=1.5))
+    finally:
+        backend.stop()
+    assert not report.go
+    failed = {(r.subject, r.item) for r in report.no_go}
+    # a: no rigid body, hence no pose-based checks
+    assert ("a", "rigid body") in failed
+    assert "ghost" in {r.subject: r for r in report.no_go if r.item == "rigid body"}["a"].need
+    assert "not among Motive's rigid bodies" in _by(report, "a")["rigid body"].value
+    assert _by(report, "a")["radio link"].go and _by(report, "a")["battery"].go
+    # b: only the battery
+    b = _by(report, "b")
+    assert not b["battery"].go and "3.40 V" in b["battery"].value
+    assert [item for item, r in b.items() if not r.go] == ["battery"]
+    # c: the link, with the reason; its mocap checks still pass
+    c = _by(report, "c")
+    assert not c["radio link"].go
+    assert "connection failed" in c["radio link"].value or "no complete answer" in c["radio link"].value
+    assert c["rigid body"].go and c["on the floor at its start"].go
+    assert report.table().splitlines()[-1].startswith("NO-GO")
+
+
+def test_motive_streaming_y_up_against_a_z_up_configuration_is_no_go():
+    drone = {"name": "cf1", "start": [0.5, 0.4, 0.0]}
+    report = check_simulated(_config([drone], up_axis="z"), window_s=WINDOW_S,
+                             backend_config=_config([drone], up_axis="y"))
+    rows = _by(report, "cf1")
+    assert not report.go
+    assert not rows["up axis"].go and "Motive streams Y up" in rows["up axis"].value
+    assert not rows["on the floor at its start"].go
+    assert rows["radio link"].go and rows["rigid body"].go
+
+
+@pytest.mark.parametrize("up_axis", ["y"])
+def test_the_same_y_up_stream_with_a_y_up_configuration_is_go(up_axis):
+    drone = {"name": "cf1", "start": [0.5, 0.4, 0.0]}
+    report = check_simulated(_config([drone], up_axis=up_axis), window_s=WINDOW_S)
+    assert report.go, report.table()
+    assert "y up puts it at (0.50, 0.40" in _by(report, "cf1")["up axis"].value
+
+
+def _lab_file(tmp_path, backend, drones: list[dict]):
+    """A lab configuration file whose drones and Motive are the simulated back end's."""
+    lines = ["[mocap]", 'server = "127.0.0.1"', 'up_axis = "z"', f"command_port = {backend.natnet_port}",
+             "[outputs]", 'rerun = "none"']
+    for d, uri in zip(drones, backend.uris, strict=True):
+        lines += ["[[drones]]", f'name = "{d["name"]}"', f'uri = "{uri}"', f"start = {d['start']}"]
+    path = tmp_path / "lab.toml"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def test_fly_refuses_to_take_off_on_a_no_go_and_a_forced_flight_logs_the_reason(tmp_path, capsys):
+    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
+    from groundstation.sim_command import run_fly_command
+    from replay.flight_log import read_flight_log
+
+    drones = [{"name": "cf1", "start": [0.3, 0.2, 0.0]}]
+    backend = SimulatedBackEnd(_config(drones), free_udp_port(1), free_udp_port(1))
+    backend.firmwares[0].set_battery_voltage_override(3.4)    # below ready_battery_v: no-go
+    backend.start()
+    try:
+        lab = _lab_file(tmp_path, backend, drones)
+        log = tmp_path / "forced.mcap"
+        assert run_fly_command(str(lab), 2.0, None, None, record=str(tmp_path / "refused.mcap")) == 1
+        err = capsys.readouterr().err
+        assert "refusing to take off" in err and "--force" in err
+        assert not (tmp_path / "refused.mcap").exists()          # nothing connected, nothing flew
+        assert run_fly_command(str(lab), 2.0, None, None, record=str(log), force="bench test, props off") == 0
+        assert "flying on a no-go, forced: bench test, props off" in capsys.readouterr().err
+    finally:
+        backend.stop()
+    info = read_flight_log(log).run_info
+    assert info["forced"] == "bench test, props off"
+    assert info["preflight"]["go"] is False
+    assert [r["item"] for r in info["preflight"]["rows"] if not r["go"]] == ["battery"]
+    assert info["firmware_protocol"] == {"cf1": 12}
