@@ -221,6 +221,11 @@ def build_parser() -> argparse.ArgumentParser:
                                                  "phases, and combinations, in the lockstep simulator")
     bfault.add_argument("--quick", action="store_true", help="a handful of cases")
     bfault.add_argument("--json", metavar="PATH", help="also write the cases as JSON to PATH")
+    batk = bench_sub.add_parser("attack", help="a real-time flight while a loopback peer floods NatNet and "
+                                               "the API with malformed input, against the same flight clean")
+    batk.add_argument("--seconds", type=positive_seconds, default=15.0, help="helix length and attack "
+                      "length (default 15)")
+    batk.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -316,6 +321,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.bench_faults import run_bench_faults
 
             return run_bench_faults(json_path=args.json, quick=args.quick)
+        if args.command == "bench" and args.bench == "attack":
+            from groundstation.bench_attack import run_bench_attack
+
+            return run_bench_attack(json_path=args.json, seconds=args.seconds)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 

@@ -307,7 +307,8 @@ def test_rogue_server_bad_frames_are_counted_never_presented():
     assert h.malformed == 5
     assert h.version_mismatch >= 1
     assert h.invalid_poses == 2 and h.duplicate_ids == 1 and h.out_of_order == 1
-    assert h.frames == 5  # 10, 15, 16, 17, 18
+    # 15 and 16 carry a tracked body that cannot be Motive's: dropped whole, numbering untouched
+    assert h.frames == 3 and client.corrupt_frames == 2  # 10, 17, 18
     last = client._latest[1]
     assert last.frame_number == 18
     np.testing.assert_allclose(last.position, (0.1, 0.2, 1.0), atol=1e-6)  # y-up converted
@@ -376,3 +377,47 @@ def test_a_pose_decoded_before_the_model_definitions_gets_its_name_when_handed_o
     got = run(first_two())
     assert got[0].name == "cf1" and got[0].position == early.position
     assert got[1].name is None                        # still unknown: stays None, not dropped
+
+
+def test_one_frame_numbered_far_away_cannot_stall_the_stream_and_a_restart_is_followed():
+    rogue = RogueServer("4.1")
+    far = RigidBody(1, (5.0, 5.0, 5.0), (0.0, 0.0, 0.0, 1.0), 0.0, 1)   # a plausible but foreign pose
+    rogue.frames = [
+        frame(5000, [GOOD]), frame(5001, [GOOD]),
+        frame(2_000_000_000, [far]),                 # one frame far ahead: held, not followed
+        frame(5002, [GOOD]), frame(5003, [GOOD]),
+        frame(3, [far]),                             # a big step back alone: held
+        frame(5004, [GOOD]),
+        frame(7, [GOOD]), frame(8, [GOOD]),          # Motive restarted: 7, then 8 confirms it
+    ]
+    try:
+        async def main():
+            async with NatNetClient(NatNetClientConfig(command_port=rogue.port)) as client:
+                await asyncio.sleep(1.5)
+                return client
+        client = run(main())
+    finally:
+        rogue.stop()
+    assert client.frame_number_jumps == 3 and client.frame_number_resets == 1
+    assert client.health().frames == 6            # 5000-5004 but the foreign ones, and 8
+    last = client._latest[1]
+    assert last.frame_number == 8
+    np.testing.assert_allclose(last.position, (0.1, 0.2, 1.0), atol=1e-6)   # never the foreign pose
+
+
+def test_motives_stream_held_back_by_a_foreign_frame_numbered_just_ahead_recovers_in_three_frames():
+    rogue = RogueServer("4.1")
+    near = RigidBody(1, (5.0, 5.0, 5.0), (0.0, 0.0, 0.0, 1.0), 0.0, 1)
+    rogue.frames = [frame(100, [GOOD]), frame(101, [GOOD]), frame(150, [near]),   # 49 ahead: taken
+                    frame(102, [GOOD]), frame(103, [GOOD]), frame(104, [GOOD]), frame(105, [GOOD])]
+    try:
+        async def main():
+            async with NatNetClient(NatNetClientConfig(command_port=rogue.port)) as client:
+                await asyncio.sleep(1.5)
+                return client
+        client = run(main())
+    finally:
+        rogue.stop()
+    assert client.out_of_order == 2 and client.frame_number_resets == 1   # 102, 103 held; 104 resyncs
+    assert client._latest[1].frame_number == 105
+    np.testing.assert_allclose(client._latest[1].position, (0.1, 0.2, 1.0), atol=1e-6)

@@ -61,6 +61,13 @@ log = logging.getLogger(__name__)
 _SUPPORTED = ((3, 0), (3, 1), (4, 0), (4, 1))
 #: A frame number this far behind the last one is a new numbering (restart), not a late frame.
 _RESYNC_FRAMES = 1000
+_MAX_FRAME_JUMP = 100
+"""A frame number further ahead of the last is a discontinuity (confirmed by the next frame: after
+a real gap of more than 100 frames, 0.8 s at 120 Hz, one frame is lost), not dropped frames."""
+_CONFIRM_BEHIND = 3
+"""This many consecutive frames in sequence behind the stream's number are the stream itself."""
+_CONFIRM_FRAMES = 10
+"""After a discontinuity, the next frame must be at most this far ahead for the new numbering to hold."""
 
 
 class MocapError(RuntimeError):
@@ -204,6 +211,13 @@ class NatNetClient:
         self.version_mismatch = 0
         self.skipped_during_switch = 0
         self.frame_number_resets = 0
+        self.frame_number_jumps = 0
+        """Frames dropped because their number broke the stream's numbering (unconfirmed)."""
+        self.corrupt_frames = 0
+        """Frames dropped whole because a tracked body in them was NaN, out of the lab or not unit."""
+        self._frame_candidate: int | None = None
+        self._behind_run = 0
+        self._behind_last = -2
         self.before_server_info = 0
         self._switching_from: NatNetVersion | None = None
         self._consecutive_bad = 0
@@ -349,6 +363,13 @@ class NatNetClient:
         for body_id, tracker in self._trackers.items():
             tracker.name = self._names.get(body_id)
 
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """(host, port) of the socket Motive's unicast frames and replies arrive on, while connected."""
+        if self._command is None:
+            return None
+        return self._command.get_extra_info("sockname")[:2]
+
     def body_id(self, body: str | int) -> int | None:
         """Resolve a rigid body by streaming id or by its name in Motive."""
         if isinstance(body, int):
@@ -466,19 +487,38 @@ class NatNetClient:
             self._switching_from = None
         if frame.tracked_models_changed and self._command is not None:
             self._send(encode_request_modeldef())  # Motive's list of models changed
+        bad = self._corrupt_body(frame)
+        if bad is not None:
+            # Motive never streams a tracked body with a NaN, out-of-lab or non-unit pose: the frame
+            # is corrupt (or not Motive's), and its number must not move the stream's numbering
+            self.corrupt_frames += 1
+            self.invalid_poses += 1
+            self.log.warn("corrupt-frame", f"NatNet: frame {frame.frame_number} dropped: {bad}")
+            return
         last = self._last_frame_number
-        if last is not None and frame.frame_number <= last:
-            if last - frame.frame_number < _RESYNC_FRAMES:
-                self.out_of_order += 1
-                return
-            # A big step back: Motive restarted, or the previous number was corrupt. Follow the
-            # stream instead of discarding it for ever.
-            self.frame_number_resets += 1
-            self.log.warn("frame-reset", f"NatNet: frame number went back from {last} to "
-                                         f"{frame.frame_number}; following the new numbering")
-            for tracker in self._trackers.values():
-                tracker.last_frame = None
-        self._last_frame_number = frame.frame_number
+        n = frame.frame_number
+        if last is not None and not last < n <= last + _MAX_FRAME_JUMP:
+            if n <= last and last - n < _RESYNC_FRAMES:
+                # behind the stream: a late duplicate, unless frames keep coming in sequence behind
+                # it, which is Motive's stream held back by one foreign frame numbered ahead of it
+                run = self._behind_run + 1 if n == self._behind_last + 1 else 1
+                self._behind_run, self._behind_last = run, n
+                if run < _CONFIRM_BEHIND:
+                    self.out_of_order += 1
+                    return
+                self._follow_new_numbering(last, n)
+            else:
+                # A discontinuity: Motive restarted (a big step back), or a corrupt or foreign frame
+                # (a big step either way). The new numbering is followed once the next frame
+                # continues it: one frame alone could otherwise hold Motive's own stream back.
+                candidate, self._frame_candidate = self._frame_candidate, n
+                if candidate is None or not candidate < n <= candidate + _CONFIRM_FRAMES:
+                    self.frame_number_jumps += 1
+                    return
+                self._follow_new_numbering(last, n)
+        self._frame_candidate = None
+        self._behind_run = 0
+        self._last_frame_number = n
         self._last_frame_time = now
         self.frames += 1
         self._frame(frame, now)
@@ -503,6 +543,27 @@ class NatNetClient:
                           level=logging.ERROR)
             return
         self.log.warn("malformed-frame", f"NatNet: malformed frame dropped: {exc}")
+
+    def _follow_new_numbering(self, last: int, n: int) -> None:
+        self.frame_number_resets += 1
+        self.log.warn("frame-reset", f"NatNet: frame number went from {last} to {n}; following the new "
+                                     "numbering")
+        for tracker in self._trackers.values():
+            tracker.last_frame = None
+
+    def _corrupt_body(self, frame: FrameOfData) -> str | None:
+        """Why a tracked rigid body of ``frame`` cannot be Motive's, or None."""
+        cfg = self.config
+        for rb in frame.rigid_bodies:
+            if rb.tracking_valid is False:
+                continue
+            p, q = rb.position, rb.quaternion_xyzw
+            if not all(math.isfinite(v) for v in (*p, *q)) or max(abs(v) for v in p) > cfg.max_abs_position_m:
+                return f"rigid body {rb.id} has a non-finite or out-of-lab pose {p} {q}"
+            norm = math.sqrt(sum(c * c for c in q))
+            if abs(norm - 1.0) > cfg.quaternion_norm_tolerance:
+                return f"rigid body {rb.id} quaternion norm {norm:.3f}"
+        return None
 
     def _frame(self, frame: FrameOfData, now: float) -> None:
         clock_hz = self.server_info.clock_frequency_hz if self.server_info else None

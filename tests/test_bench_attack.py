@@ -1,0 +1,32 @@
+"""Hostile input on loopback while a real-time simulated flight runs (groundstation/bench_attack.py):
+a separate process floods the station's NatNet socket with malformed datagrams and its ZeroMQ API
+with malformed requests; the flight must be as the clean one and the bad input counted."""
+
+from __future__ import annotations
+
+from groundstation.bench_attack import _flight_facts, fly, judge
+
+
+def test_a_flight_under_a_malformed_natnet_and_api_flood_tracks_as_the_clean_flight():
+    clean, _, _ = fly(6.0, None)
+    attacked, sent, counted = fly(6.0, 6.0, natnet_rate=1000.0, api_rate=200.0)
+    result = judge(_flight_facts(clean), _flight_facts(attacked), sent, counted)
+    assert sent["natnet"] >= 5000 and sent["api"] >= 500, sent
+    assert counted["natnet_malformed"] > 0.5 * sent["natnet"]           # the garbage was seen and counted
+    assert counted["natnet_invalid_poses"] > 0 and counted["api_errors"] > 100
+    assert result["attacked"]["final_state"] == "landed" and result["attacked"]["failsafes"] == []
+    assert result["rmse_ratio"] <= 1.10, result
+
+
+def _facts(rmse: float, final: str = "landed", failsafes=()):
+    return {"rmse_m": rmse, "final_state": final, "failsafes": list(failsafes)}
+
+
+def test_the_judge_fails_a_degraded_flight_and_uncounted_input():
+    counted = {"natnet_malformed": 10, "natnet_invalid_poses": 0, "natnet_out_of_order": 0, "api_errors": 5}
+    sent = {"natnet": 100, "api": 10}
+    assert judge(_facts(0.10), _facts(0.109), sent, counted)["passed"]
+    assert not judge(_facts(0.10), _facts(0.111), sent, counted)["passed"]
+    assert not judge(_facts(0.10), _facts(0.10, "hold", ["mocap_lost"]), sent, counted)["passed"]
+    silent = dict(counted, natnet_malformed=0)
+    assert "no malformed NatNet datagram was counted" in judge(_facts(0.1), _facts(0.1), sent, silent)["why"]
