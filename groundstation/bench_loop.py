@@ -62,10 +62,10 @@ def lockstep_tick_times(n: int, hover_s: float) -> dict:
     # and the planners in their worker process, as in the real-time service
     sim = LockstepSimulation(cfg, f"bench{n}", planner_time_limit_s=4e-3, planner_process=True)
     summary = sim.run()
-    ticks = np.concatenate([np.asarray(r.tick_s) for r in sim.records]) * 1e3
+    ticks = np.concatenate([r.tick_s.values() for r in sim.records]) * 1e3
     period_ms = 1e3 / cfg.station.control_rate_hz
     # one loop tick runs every drone's pipeline: that sum is what must fit in the period
-    per_tick = np.sum(np.stack([np.asarray(r.tick_s) for r in sim.records]), axis=0) * 1e3
+    per_tick = np.sum(np.stack([r.tick_s.values() for r in sim.records]), axis=0) * 1e3
     return {
         "drones": n,
         "ticks": int(ticks.size),

@@ -235,7 +235,7 @@ class LockstepSimulation:
                     rec.errors.append(float(np.linalg.norm(positions[i] - np.asarray(out.reference))))
                 outputs.append(out)
             if self.recorder is not None:
-                ms = {r.name: round(r.tick_s[-1] * 1e3, 4) for r in self.records}
+                ms = {r.name: round(r.tick_s.last * 1e3, 4) for r in self.records}
                 self.recorder.loop_timing(t, ms, None)
             airborne = [
                 positions[i][2] > self.config.drones[i].start[2] + 0.05 or self.pipelines[i].state in FLYING
@@ -251,7 +251,7 @@ class LockstepSimulation:
                         tuple(outputs),
                         tuple(fw.battery_voltage for fw in self.firmwares),
                         tuple(p.link_up for p in self.pipelines),
-                        tuple(r.tick_s[-1] * 1e3 if r.tick_s else 0.0 for r in self.records),
+                        tuple(r.tick_s.last * 1e3 if r.tick_s.count else 0.0 for r in self.records),
                         tuple(t - p.pose.t if p.pose else math.inf for p in self.pipelines),
                     )
                 )

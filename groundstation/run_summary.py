@@ -27,6 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from groundstation.flight_state import Transition
+from groundstation.recent_samples import RecentSamples
 from planning.obstacles import CRAZYFLIE_HALF_SIZE_M, Ellipsoid, ellipsoid_distance
 
 
@@ -35,8 +36,10 @@ class DroneRecord:
     """Accumulated per tick by the runner."""
 
     name: str
-    errors: list[float] = field(default_factory=list)
-    tick_s: list[float] = field(default_factory=list)
+    errors: RecentSamples = field(default_factory=RecentSamples)
+    """Tracking error [m] per mission tick."""
+    tick_s: RecentSamples = field(default_factory=RecentSamples)
+    """Pipeline compute time [s] per tick."""
     min_clearance_obstacle: float = math.inf
     min_clearance_drone: float = math.inf
     deadline_misses: int = 0
@@ -60,12 +63,12 @@ class DroneRecord:
         self.tick_errors = pipeline.counters.tick_errors
 
     def summary(self, duration_s: float) -> dict:
-        e = np.asarray(self.errors)
-        t = np.asarray(self.tick_s) * 1e3
+        e = self.errors
+        t = self.tick_s.values() * 1e3
         sent = self.setpoints_sent + self.setpoints_lost
         return {
-            "rmse_m": round(float(np.sqrt(np.mean(e**2))), 4) if e.size else None,
-            "max_error_m": round(float(e.max()), 4) if e.size else None,
+            "rmse_m": round(e.rms, 4) if e.count else None,
+            "max_error_m": round(e.max, 4) if e.count else None,
             "min_clearance_obstacle_m": _finite(self.min_clearance_obstacle),
             "min_clearance_drone_m": _finite(self.min_clearance_drone),
             "final_state": self.final_state,
@@ -73,7 +76,7 @@ class DroneRecord:
             "time_in_state_s": {k: round(v, 2) for k, v in self.time_in_state.items()},
             "tick_p50_ms": round(float(np.median(t)), 3) if t.size else None,
             "tick_p99_ms": round(float(np.percentile(t, 99)), 3) if t.size else None,
-            "tick_max_ms": round(float(t.max()), 3) if t.size else None,
+            "tick_max_ms": round(self.tick_s.max * 1e3, 3) if t.size else None,
             "deadline_misses": self.deadline_misses,
             "mocap_rate_hz": round(self.poses / duration_s, 1) if duration_s > 0 else 0.0,
             "radio_loss": round(self.setpoints_lost / sent, 4) if sent else 0.0,
