@@ -39,6 +39,7 @@ from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
 from groundstation.operator_commands import OperatorCommands
 from groundstation.planner_worker import InlinePlanner, PlannerProcess
+from groundstation.recent_samples import RecentSamples
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
 
@@ -133,7 +134,7 @@ class SimulatedBackEnd:
 
 @dataclass
 class LoopStats:
-    lateness_s: list[float] = field(default_factory=list)
+    lateness_s: RecentSamples = field(default_factory=RecentSamples)
     misses: int = 0
 
 
@@ -183,7 +184,7 @@ class RealtimeStation:
         self._by_body = {str(d.rigid_body): i for i, d in enumerate(config.drones)}
         self.links: list[AsyncCrazyflieLink] = []
         self.mocap: NatNetClient | None = None
-        self.latencies_s: list[float] = []
+        self.latencies_s = RecentSamples()
         self.api = None
         self.publisher = None
         self.on_clock_start: Callable[[float], None] | None = None
@@ -343,7 +344,9 @@ class RealtimeStation:
                     elif isinstance(msg, LinkEvent):
                         if msg.kind in ("link_lost", "disconnected", "connection_failed"):
                             p.set_link(False)
-                        elif msg.kind in ("connected", "reconnected"):
+                        elif msg.kind in ("connected", "reconnected", "link_restored"):
+                            # link_restored: telemetry flows again after a silence (link.py _watch);
+                            # the state machine then holds an airborne drone or lands one on the floor
                             p.set_link(True)
                 c0 = time.perf_counter()
                 out = p.tick(t)
@@ -366,7 +369,7 @@ class RealtimeStation:
                         self.recorder.event(tr)
                 outputs.append(out)
             if self.recorder is not None:
-                self.recorder.loop_timing(t, {r.name: round(r.tick_s[-1] * 1e3, 4) for r in self.records},
+                self.recorder.loop_timing(t, {r.name: round(r.tick_s.last * 1e3, 4) for r in self.records},
                                           round(lateness * 1e3, 4))
             positions = np.array(
                 [
@@ -388,7 +391,7 @@ class RealtimeStation:
                         tuple(outputs),
                         tuple(p.telemetry.battery_v if p.telemetry else math.nan for p in self.pipelines),
                         tuple(p.link_up for p in self.pipelines),
-                        tuple(r.tick_s[-1] * 1e3 if r.tick_s else 0.0 for r in self.records),
+                        tuple(r.tick_s.last * 1e3 if r.tick_s.count else 0.0 for r in self.records),
                         tuple(t - p.pose.t if p.pose else math.inf for p in self.pipelines),
                     )
                 )
@@ -411,7 +414,7 @@ class RealtimeStation:
         summary = build_summary(
             self.scenario, "realtime", flown, self.records, self.clearance.collisions, self.events
         )
-        late = np.asarray(self.stats.lateness_s) * 1e3
+        late = self.stats.lateness_s.values() * 1e3
         summary["loop"] = {
             "lateness_p50_ms": round(float(np.median(late)), 3),
             "lateness_p99_ms": round(float(np.percentile(late, 99)), 3),
@@ -614,8 +617,8 @@ def _run_realtime_sim(config, scenario, duration_s, observer, progress, station_
         proc.join(10.0)
         if proc.is_alive():
             proc.terminate()
-    if station.latencies_s:
-        lat = np.asarray(station.latencies_s) * 1e3
+    if station.latencies_s.count:
+        lat = station.latencies_s.values() * 1e3
         summary["mocap_to_setpoint_ms"] = {
             "p50": round(float(np.median(lat)), 3),
             "p99": round(float(np.percentile(lat, 99)), 3),
