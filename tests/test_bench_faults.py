@@ -1,0 +1,254 @@
+"""The fault campaign (groundstation/bench_faults.py): its quick run flown, and its judge on
+constructed flights whose verdict is known."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from groundstation.bench_faults import (
+    HARD_TOUCHDOWN_MPS,
+    PHASES,
+    QUICK,
+    FaultCase,
+    FlightFacts,
+    _fault,
+    _Monitor,
+    case_config,
+    fault_cases,
+    judge,
+    run_bench_faults,
+    run_case,
+)
+from groundstation.config import SafetyConfig
+from groundstation.flight_state import FlightState
+
+JSON_CASE_KEYS = {"name", "fault", "phase", "magnitude", "passed", "outcome", "failsafe_s", "landed_s",
+                  "collisions", "bad_commands", "final_states"}
+
+
+# ------------------------------------------------------------------------------- the quick campaign
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory):
+    path = tmp_path_factory.mktemp("faults") / "faults.json"
+    code = run_bench_faults(str(path), quick=True)
+    return code, json.loads(path.read_text())
+
+
+def _case(report: dict, fault: str, phase: str) -> dict:
+    return next(c for c in report["cases"] if c["fault"] == fault and c["phase"] == phase)
+
+
+def test_the_quick_campaign_passes_and_its_json_has_the_keys(quick_run):
+    code, report = quick_run
+    assert {"date", "machine", "cases", "passed", "failed"} <= set(report)
+    assert report["machine"].endswith("cores")
+    assert len(report["cases"]) == len(QUICK) == report["passed"] and report["failed"] == 0
+    assert code == 0
+    for c in report["cases"]:
+        assert set(c) >= JSON_CASE_KEYS, c
+        assert c["passed"] is True and c["collisions"] == 0 and c["bad_commands"] == 0, c
+
+
+def test_a_mocap_dropout_while_tracking_descends_then_holds_and_lands(quick_run):
+    _, report = quick_run
+    c = _case(report, "mocap_dropout", "tracking")
+    safety = SafetyConfig()
+    # lost once the newest pose is mocap_timeout_s old (the last one arrived up to a frame before)
+    assert safety.mocap_timeout_s - 1.0 / 120 - 1e-9 <= c["failsafe_s"] <= 1.0
+    assert c["final_states"] == {"cf1": "landed"}
+    assert c["failsafes"]["cf1"][:2] == ["mocap_lost", "mocap_back"]
+    assert c["outcome"] == "landed after mocap_lost → mocap_back"
+    # back after 1 s, a 2 s hold, then a landing from 0.8 m at 0.3 m/s: on the floor 5–9 s after
+    assert 5.0 < c["landed_s"] < 9.0
+
+
+def test_the_other_quick_cases_fire_their_failsafe_in_time(quick_run):
+    _, report = quick_run
+    radio = _case(report, "radio_silence", "tracking")
+    assert radio["failsafes"]["cf1"][:2] == ["link_lost", "link_back"]
+    assert 0.45 <= radio["failsafe_s"] <= 0.55                   # LINK_LOSS_DETECT_S
+    battery = _case(report, "battery_sag", "takeoff")
+    assert battery["failsafes"]["cf1"] == ["battery_low"]
+    assert 1.0 <= battery["failsafe_s"] <= 1.15                  # low_battery_s, telemetry at 10 Hz
+    assert battery["final_states"] == {"cf1": "landed"}
+    stop = _case(report, "emergency_stop", "tracking")
+    assert stop["final_states"] == {"cf1": "emergency"} and stop["landed_s"] is None
+    assert stop["failsafe_s"] <= 0.011
+    combo = _case(report, "mocap_dropout+packet_loss", "tracking")
+    assert combo["failsafes"]["cf1"][0] == "mocap_lost" and combo["final_states"] == {"cf1": "landed"}
+
+
+def test_a_case_flies_the_same_every_run():
+    case = next(c for c in fault_cases() if c.name == "mocap_dropout_to_end@takeoff")
+    a, b = run_case(case), run_case(case)
+    assert dataclasses.replace(a, wall_s=0.0) == dataclasses.replace(b, wall_s=0.0)
+    # mocap never comes back: the blind descent from the climb ends on the floor
+    assert a.passed and a.final_states == {"cf1": "landed"} and a.failsafes == {"cf1": ("mocap_lost",)}
+    assert a.touchdown_mps["cf1"] < HARD_TOUCHDOWN_MPS
+
+
+# ------------------------------------------------------------------------------- the cases
+def test_every_fault_is_flown_in_every_phase_and_every_magnitude_while_tracking():
+    cases = fault_cases()
+    names = [c.name for c in cases]
+    assert len(names) == len(set(names))
+    single = [c for c in cases if "+" not in c.fault and " " not in c.fault]
+    for fault in {c.fault for c in single}:
+        assert {c.phase for c in single if c.fault == fault} == set(PHASES), fault
+    for row in {c.row for c in single}:
+        assert any(c.phase == "tracking" for c in single if c.row == row), row
+    assert {c.magnitude for c in single if c.fault == "mocap_dropout"} == {"0.3 s", "1 s", "to the end"}
+    assert {c.magnitude for c in single if c.fault == "packet_loss"} == {"20%", "50%", "80%"}
+    kinds = {f.kind for c in cases for f in c.faults}
+    assert kinds == {"mocap_dropout", "mocap_glitch", "radio_silence", "packet_loss", "battery_sag", "wind",
+                     "emergency_stop", "land"}
+    assert {c.name for c in fault_cases(quick=True)} <= set(names)
+    assert fault_cases() == cases
+    # the thresholds come from the service's safety configuration
+    sag = {c.magnitude for c in cases if c.fault == "battery_sag"}
+    assert sag == {"3.20 V (= threshold)", "3.10 V", "2.90 V"}
+    # the multi-drone phase faults one drone, the others fly on
+    assert all(c.faulted == "cf1" for c in cases if c.phase == "multi")
+    payload = next(c for c in cases if c.fault == "battery_sag+payload")
+    assert case_config(payload).drones[0].payload_grams > 0
+
+
+# ------------------------------------------------------------------------------- the judge
+def _summary(final="landed", failsafes=(), events=(), collisions=0, clearance_obstacle=None,
+             clearance_drone=None, tick_errors=0, name="cf1"):
+    return {
+        "scenario": "t", "mode": "lockstep", "duration_s": 15.0, "collisions": collisions,
+        "drones": {name: {"final_state": final, "failsafes": list(failsafes), "tick_errors": tick_errors,
+                          "min_clearance_obstacle_m": clearance_obstacle,
+                          "min_clearance_drone_m": clearance_drone}},
+        "events": list(events),
+    }
+
+
+def _ev(t, old, new, failsafe=None, reason="", drone="cf1"):
+    return {"t": t, "drone": drone, "from": old, "to": new, "reason": reason, "failsafe": failsafe}
+
+
+DROPOUT = FaultCase("dropout", "mocap_dropout", "1 s", "tracking", (_fault("mocap_dropout", 7.0, None, 1.0),),
+                    expect_failsafe="mocap_lost", max_failsafe_s=0.3)
+GOOD_EVENTS = (
+    _ev(0.2, "ready", "takeoff"), _ev(3.95, "takeoff", "mission"),
+    _ev(7.25, "mission", "descent", "mocap_lost"), _ev(8.0, "descent", "hold", "mocap_back"),
+    _ev(10.0, "hold", "landing"), _ev(13.84, "landing", "landed", reason="on the floor"),
+)
+
+
+def _facts(summary, z=0.0, bad=(), touchdown=1.1, cut=False, touches=(("cf1", 13.9, "landed"),),
+           floor_flying=0.0):
+    return FlightFacts(summary, {"cf1": (0.1, 0.2, z)}, {"cf1": 0.0}, tuple(bad), {"cf1": touchdown},
+                       {"cf1": cut}, floor_touches=tuple(touches), floor_flying_s={"cf1": floor_flying})
+
+
+def test_the_judge_passes_a_flight_that_did_the_right_thing():
+    r = judge(DROPOUT, _facts(_summary(failsafes=("mocap_lost", "mocap_back"), events=GOOD_EVENTS)))
+    assert r.passed and r.why == ()
+    assert r.failsafe_s == pytest.approx(0.25) and r.landed_s == pytest.approx(6.84)
+    assert r.outcome == "landed after mocap_lost → mocap_back"
+    assert r.final_states == {"cf1": "landed"} and r.collisions == 0 and r.bad_commands == 0
+
+
+def test_the_judge_fails_a_collision():
+    s = _summary(events=GOOD_EVENTS, collisions=1, clearance_obstacle=-0.012)
+    r = judge(DROPOUT, _facts(s))
+    assert not r.passed and r.collisions == 1
+    assert any("collision" in w and "cf1-obstacle -0.012" in w for w in r.why)
+
+
+def test_the_judge_fails_a_bad_command_or_a_tick_that_raised():
+    bad = ["cf1 t=7.30: thrust 70000 outside 0..60000"]
+    r = judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS), bad=bad))
+    assert not r.passed and r.bad_commands == 1 and "bad setpoints" in r.why[0]
+    r = judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS, tick_errors=2)))
+    assert not r.passed and r.bad_commands == 2 and "ticks raised" in r.why[0]
+
+
+def test_the_judge_fails_a_missing_or_late_failsafe():
+    no_failsafe = tuple(e for e in GOOD_EVENTS if e["failsafe"] is None)
+    r = judge(DROPOUT, _facts(_summary(events=no_failsafe)))
+    assert not r.passed and r.why == ("no mocap_lost on cf1",) and r.failsafe_s is None
+    late = tuple(dict(e, t=7.6) if e["failsafe"] == "mocap_lost" else e for e in GOOD_EVENTS)
+    r = judge(DROPOUT, _facts(_summary(events=late)))
+    assert not r.passed and r.failsafe_s == pytest.approx(0.6) and "after 0.60 s" in r.why[0]
+
+
+def test_the_judge_fails_a_drone_that_did_not_end_on_the_floor():
+    r = judge(DROPOUT, _facts(_summary(final="landing", events=GOOD_EVENTS[:-1])))
+    assert not r.passed and r.why == ("cf1 ended landing",) and r.landed_s is None
+    r = judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS), z=0.5))     # "landed" in the air
+    assert not r.passed and "landed but 0.50 m up" in r.why[0]
+    hold = judge(DROPOUT, _facts(_summary(final="hold", events=GOOD_EVENTS[:-2]), z=0.8))
+    assert hold.passed                                                  # holding inside the geofence
+
+
+def test_the_judge_fails_a_fall_unless_the_motors_are_cut_by_design():
+    r = judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS), touchdown=3.5))
+    assert not r.passed and "hit the floor at 3.5 m/s" in r.why[0]
+    stop = FaultCase("stop", "emergency_stop", "", "tracking", (_fault("emergency_stop", 7.0, None),),
+                     expect_failsafe="emergency_stop", max_failsafe_s=0.011, expect_final="emergency",
+                     expect_fall=True)
+    events = (*GOOD_EVENTS[:2], _ev(7.0, "mission", "emergency", "emergency_stop"))
+    ok = judge(stop, _facts(_summary(final="emergency", events=events), touchdown=3.5, cut=True))
+    assert ok.passed and ok.failsafe_s == 0.0 and ok.landed_s is None
+    not_cut = judge(stop, _facts(_summary(final="emergency", events=events), touchdown=3.5, cut=False))
+    assert not not_cut.passed and "motors are not cut" in not_cut.why[0]
+
+
+def test_the_monitor_flags_every_kind_of_bad_setpoint():
+    case = next(c for c in fault_cases() if c.phase == "tracking")
+    cfg = case_config(case)
+    monitor = _Monitor(SimpleNamespace(config=cfg))
+    assert cfg.safety.max_tilt_deg == 25.0
+
+    def step(t, sp, state=FlightState.MISSION):
+        out = SimpleNamespace(setpoint=sp, state=state)
+        monitor(SimpleNamespace(t=t, outputs=(out,), positions=np.array([[0.0, 0.0, 0.8]])))
+
+    def sp(roll=0.0, pitch=0.0, yaw=0.0, thrust=30000):
+        return SimpleNamespace(roll_deg=roll, pitch_deg=pitch, yaw_rate_dps=yaw, thrust=thrust)
+
+    step(0.00, sp())
+    step(0.01, sp(roll=24.9, thrust=60000))
+    assert monitor.bad == []
+    step(0.02, sp(roll=math.nan))
+    step(0.03, sp(pitch=-30.0))
+    step(0.04, sp(thrust=60001))
+    step(0.05, sp(thrust=31000.5))
+    step(0.06, sp(), FlightState.EMERGENCY)
+    step(0.07, None, FlightState.EMERGENCY)                     # nothing sent: right
+    assert len(monitor.bad) == 5
+    assert "non-finite" in monitor.bad[0] and "tilt" in monitor.bad[1] and "thrust 60001" in monitor.bad[2]
+    assert "thrust 31000.5" in monitor.bad[3] and "after the emergency stop" in monitor.bad[4]
+
+
+def test_the_judge_fails_a_loss_of_height_control():
+    # the drone reached the floor while the station held it in the air
+    touches = (("cf1", 9.2, "hold"), ("cf1", 13.9, "landed"))
+    r = judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS), touches=touches))
+    assert not r.passed and r.why == ("cf1 hit the floor in hold at 9.20 s",)
+    # ... or lay on the floor for long while the station still flew it (thrust on, "airborne")
+    r = judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS), floor_flying=12.5))
+    assert not r.passed and "on the floor 12.5 s while the station flew it" in r.why[0]
+    # a blind descent that waits its margin on the floor is the design
+    assert judge(DROPOUT, _facts(_summary(events=GOOD_EVENTS), floor_flying=1.6)).passed
+
+
+def test_the_judge_fails_a_fault_that_missed_the_flight():
+    # the drone was already down (a failsafe of its own) when the fault started
+    events = (GOOD_EVENTS[0], _ev(4.04, "takeoff", "descent", "estimator_unhealthy"),
+              _ev(5.55, "descent", "landed", reason="blind descent complete"))
+    r = judge(DROPOUT, _facts(_summary(failsafes=("estimator_unhealthy",), events=events)))
+    assert not r.passed
+    assert "the fault found cf1 landed" in r.why
+    assert "cf1 estimator_unhealthy at 4.04 s, before the fault" in r.why
+    assert "no mocap_lost on cf1" in r.why
