@@ -206,6 +206,7 @@ class DronePipeline:
         self._yaw_pose: PoseSample | None = None
         self._yaw = 0.0
         self._last_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._previous_pose: PoseSample | None = None
         self._command_u = np.zeros(3)
         self._shaper = np.zeros(6)
         self._last_cmd = (0.0, 0.0, params.total_mass * GRAVITY)  # roll, pitch [rad], thrust [N] for the KF
@@ -248,6 +249,7 @@ class DronePipeline:
         if self.pose is not None and pose.t <= self.pose.t:
             self.counters.poses_rejected += 1
             return
+        self._previous_pose = self.pose
         self.pose = pose
         self._pose_fresh = True
         self.counters.poses += 1
@@ -433,6 +435,14 @@ class DronePipeline:
             return (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt), v
         return s.position, s.velocity
 
+    def _mocap_velocity(self) -> tuple[float, float, float]:
+        """The velocity [m/s] between the last two poses (0 if they are not 5-100 ms apart)."""
+        a, b = self._previous_pose, self.pose
+        if a is None or b is None or not 0.005 <= b.t - a.t <= 0.1:
+            return (0.0, 0.0, 0.0)
+        dt = b.t - a.t
+        return tuple((b.position[i] - a.position[i]) / dt for i in range(3))  # type: ignore[return-value]
+
     def _pose_yaw(self) -> float:
         """Yaw [rad] of the newest pose, computed once per pose (the KF and the command both use it)."""
         if self._yaw_pose is not self.pose:
@@ -484,6 +494,7 @@ class DronePipeline:
             takeoff_done,
             mission_done,
             landing_done,
+            (self.pose.position[2] - self.drone.start[2]) if self.pose is not None else None,
         )
 
     # --------------------------------------------------------------------------------- transitions
@@ -506,6 +517,15 @@ class DronePipeline:
                     p, self.mpc.lambda_c, TimeConstantEkfConfig(sample_time_s=self.ts, position_variance=1e-4)
                 )
         elif tr.new is FlightState.HOLD:
+            if tr.old is FlightState.LINK_LOST and self.pose is not None \
+                    and tr.t - self.pose.t <= self.config.safety.mocap_timeout_s:
+                # back from a radio silence: the KF predicted with the last command throughout (a
+                # climb, during a take-off), not what the firmware did, and its gate refused the
+                # poses; hold where mocap says the drone is, at the velocity mocap shows
+                v0 = self._mocap_velocity()
+                self.kf.initialize(tr.t, self.pose.position, v0)
+                self.counters.estimator_resets += 1
+                p, v = np.asarray(self.pose.position, float), np.asarray(v0, float)
             target = np.clip(p, self.fence_lo + 0.1, self.fence_hi - 0.1)
             self._reference, self._reference_t0 = Hover(tuple(target)), tr.t
             if tr.old not in FLYING:  # back from link_lost: restart the loop from the estimate

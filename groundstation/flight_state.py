@@ -69,6 +69,8 @@ class HealthSample:
     takeoff_done: bool
     mission_done: bool
     landing_done: bool
+    mocap_height_m: float | None = None
+    """Height of the newest usable pose above the drone's start [m] (None without one)."""
 
 
 @dataclass(frozen=True)
@@ -220,7 +222,11 @@ class FlightStateMachine:
         sf = self.safety
         if s is FlightState.LINK_LOST:
             if h.link_up:
-                on_floor = h.height_m is not None and h.height_m <= 0.15
+                # the estimate ran on the last command through the silence, not on what the firmware
+                # did (it levels, then stops the motors): fresh mocap says where the drone is
+                fresh = h.mocap_age_s <= sf.mocap_timeout_s and h.mocap_height_m is not None
+                height = h.mocap_height_m if fresh else h.height_m
+                on_floor = height is not None and height <= 0.15
                 if on_floor:
                     self._go(h, FlightState.LANDED, "radio link back, on the floor", out, "link_back")
                 elif h.mocap_age_s <= sf.mocap_timeout_s:

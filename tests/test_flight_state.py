@@ -357,6 +357,27 @@ def test_link_back_on_the_floor_is_landed(height):
     assert tr.reason == "radio link back, on the floor"
 
 
+def test_link_back_judges_the_floor_by_fresh_mocap_not_by_an_estimate_that_drifted_in_the_silence():
+    # the firmware stopped the motors during the silence; the estimate, fed the last command, says 3.3 m
+    m = machine()
+    t = to_mission(m)
+    m.step(fly(t + 1.0, link_up=False))
+    tr = one(m.step(fly(t + 4.0, height_m=3.3, mocap_height_m=0.02)))
+    assert (tr.old, tr.new) == (S.LINK_LOST, S.LANDED)
+    # and an airborne drone (by mocap) holds even if the estimate says it is on the floor
+    m = machine()
+    t = to_mission(m)
+    m.step(fly(t + 1.0, link_up=False))
+    tr = one(m.step(fly(t + 2.0, height_m=0.05, mocap_height_m=0.6)))
+    assert (tr.old, tr.new) == (S.LINK_LOST, S.HOLD)
+    # stale mocap: the estimate is all there is
+    m = machine()
+    t = to_mission(m)
+    m.step(fly(t + 1.0, link_up=False))
+    tr = one(m.step(fly(t + 2.0, height_m=0.05, mocap_height_m=0.6, mocap_age_s=1.0)))
+    assert (tr.old, tr.new) == (S.LINK_LOST, S.LANDED)
+
+
 def test_link_lost_during_a_blind_descent():
     m = machine()
     t = to_mission(m)
