@@ -226,6 +226,12 @@ def build_parser() -> argparse.ArgumentParser:
     batk.add_argument("--seconds", type=positive_seconds, default=15.0, help="helix length and attack "
                       "length (default 15)")
     batk.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    bsoak = bench_sub.add_parser("soak", help="drones flying a repeating mission in real time over loopback "
+                                             "for a long time: memory, deadline-miss drift, the log")
+    bsoak.add_argument("--minutes", type=positive_seconds, default=30.0, help="flight time (default 30)")
+    bsoak.add_argument("--drones", type=int, default=4, choices=(1, 2, 3, 4), help="drones (default 4)")
+    bsoak.add_argument("--log", metavar="PATH", help="keep the flight log here (default: a temporary file)")
+    bsoak.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -325,6 +331,11 @@ def main(argv: Sequence[str] | None = None) -> int:
             from groundstation.bench_attack import run_bench_attack
 
             return run_bench_attack(json_path=args.json, seconds=args.seconds)
+        if args.command == "bench" and args.bench == "soak":
+            from groundstation.bench_soak import run_bench_soak
+
+            return run_bench_soak(minutes=args.minutes, drones=args.drones, json_path=args.json,
+                                  log_path=args.log)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 
