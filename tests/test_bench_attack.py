@@ -15,7 +15,10 @@ def test_a_flight_under_a_malformed_natnet_and_api_flood_tracks_as_the_clean_fli
     assert counted["natnet_malformed"] > 0.5 * sent["natnet"]           # the garbage was seen and counted
     assert counted["natnet_invalid_poses"] > 0 and counted["api_errors"] > 100
     assert result["attacked"]["final_state"] == "landed" and result["attacked"]["failsafes"] == []
-    assert result["rmse_ratio"] <= 1.10, result
+    # the figure of record is `bench attack`'s 15 s helix (ratio 1.000, docs/BENCHMARKS.md). These
+    # 6 s flights measured 1.000-1.102 under the same attack (clean against clean: within 0.7 %),
+    # so the test bounds the ratio at 1.15: the defects the attack found measured 1.25x and 2.02x
+    assert result["rmse_ratio"] <= 1.15, result
 
 
 def _facts(rmse: float, final: str = "landed", failsafes=()):
