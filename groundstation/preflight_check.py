@@ -42,9 +42,10 @@ from control.quaternion import yaw_of_unit
 from drivers.crazyradio.link import CrazyflieLink, LinkConfig, LinkError
 from drivers.crazyradio.messages import AttitudeTelemetry
 from drivers.optitrack_natnet.axes import AxisConvention
-from drivers.optitrack_natnet.client import MocapError, NatNetClient, NatNetClientConfig
+from drivers.optitrack_natnet.client import MocapError, NatNetClient
 from groundstation.config import Config, DroneConfig
 from groundstation.drone_pipeline import GEOFENCE_SLACK_M
+from groundstation.realtime_service import natnet_client_config
 
 WINDOW_S = 3.0
 MAX_LINK_LOSS = 0.05
@@ -265,10 +266,8 @@ async def run_checks(cfg: Config, uris: list[str] | None = None, natnet_port: in
     drone or a Motive that does not answer: that is a no-go row."""
     uris = uris or [d.uri for d in cfg.drones]
     m = cfg.mocap
-    client: NatNetClient | None = NatNetClient(NatNetClientConfig(
-        server=m.server, command_port=natnet_port or m.command_port, multicast=m.multicast,
-        multicast_group=m.multicast_group if m.multicast else None, interface=m.interface,
-        up_axis=m.up_axis, version=m.version), on_pose=lambda pose: None)  # latest() is all we read
+    client: NatNetClient | None = NatNetClient(natnet_client_config(m, natnet_port or m.command_port),
+                                               on_pose=lambda pose: None)  # latest() is all we read
     mocap_error = None
     listeners = [_Listener(uri, connect_timeout_s) for uri in uris]
 

@@ -50,6 +50,20 @@ RIGID_BODY_TIMEOUT_S = 3.0
 """How long Motive gets to describe and stream every configured rigid body before the run stops."""
 
 
+def natnet_client_config(mocap, command_port: int) -> NatNetClientConfig:
+    """The NatNet client's settings from the configuration's ``[mocap]`` (the station and the
+    preflight check connect alike)."""
+    return NatNetClientConfig(
+        server=mocap.server,
+        command_port=command_port,
+        multicast=mocap.multicast,
+        multicast_group=mocap.multicast_group if mocap.multicast else None,
+        interface=mocap.interface,
+        up_axis=mocap.up_axis,
+        version=mocap.version,
+    )
+
+
 def free_udp_port(count: int = 1) -> int:
     """A base port with ``count`` consecutive free UDP ports on 127.0.0.1 (probed, then released)."""
     for _ in range(50):
@@ -252,18 +266,7 @@ class RealtimeStation:
         cfg = self.config
         self._t0 = time.monotonic()
         m = cfg.mocap
-        self.mocap = NatNetClient(
-            NatNetClientConfig(
-                server=m.server,
-                command_port=self.natnet_port,
-                multicast=m.multicast,
-                multicast_group=m.multicast_group if m.multicast else None,
-                interface=m.interface,
-                up_axis=m.up_axis,
-                version=m.version,
-            ),
-            on_pose=self._on_pose,
-        )
+        self.mocap = NatNetClient(natnet_client_config(m, self.natnet_port), on_pose=self._on_pose)
         if self.recorder is not None:
             t0, recorder = self._t0, self.recorder
             self.mocap.on_datagram = lambda data, now, ch: recorder.natnet_datagram(data, now - t0, ch)

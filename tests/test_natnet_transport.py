@@ -277,6 +277,18 @@ def frame(n: int, bodies, version: str = "4.1") -> bytes:
 GOOD = RigidBody(1, (0.1, 1.0, -0.2), (0.0, 0.0, 0.0, 1.0), 0.0002, 1)
 
 
+def _client_of(rogue: RogueServer) -> NatNetClient:
+    """A client that listened 1.5 s to ``rogue`` (stopped after), for its counters and poses."""
+    try:
+        async def main():
+            async with NatNetClient(NatNetClientConfig(command_port=rogue.port)) as client:
+                await asyncio.sleep(1.5)
+                return client
+        return run(main())
+    finally:
+        rogue.stop()
+
+
 def test_rogue_server_bad_frames_are_counted_never_presented():
     rogue = RogueServer("4.1")
     nan_body = RigidBody(1, (math.nan, 1.0, 0.0), (0.0, 0.0, 0.0, 1.0), 0.0, 1)
@@ -295,14 +307,7 @@ def test_rogue_server_bad_frames_are_counted_never_presented():
         frame(9, [GOOD]),  # out of order
         frame(18, [GOOD]),
     ]
-    try:
-        async def main():
-            async with NatNetClient(NatNetClientConfig(command_port=rogue.port)) as client:
-                await asyncio.sleep(1.5)
-                return client
-        client = run(main())
-    finally:
-        rogue.stop()
+    client = _client_of(rogue)
     h = client.health()
     assert h.malformed == 5
     assert h.version_mismatch >= 1
@@ -390,14 +395,7 @@ def test_one_frame_numbered_far_away_cannot_stall_the_stream_and_a_restart_is_fo
         frame(5004, [GOOD]),
         frame(7, [GOOD]), frame(8, [GOOD]),          # Motive restarted: 7, then 8 confirms it
     ]
-    try:
-        async def main():
-            async with NatNetClient(NatNetClientConfig(command_port=rogue.port)) as client:
-                await asyncio.sleep(1.5)
-                return client
-        client = run(main())
-    finally:
-        rogue.stop()
+    client = _client_of(rogue)
     assert client.frame_number_jumps == 3 and client.frame_number_resets == 1
     assert client.health().frames == 6            # 5000-5004 but the foreign ones, and 8
     last = client._latest[1]
@@ -410,14 +408,7 @@ def test_motives_stream_held_back_by_a_foreign_frame_numbered_just_ahead_recover
     near = RigidBody(1, (5.0, 5.0, 5.0), (0.0, 0.0, 0.0, 1.0), 0.0, 1)
     rogue.frames = [frame(100, [GOOD]), frame(101, [GOOD]), frame(150, [near]),   # 49 ahead: taken
                     frame(102, [GOOD]), frame(103, [GOOD]), frame(104, [GOOD]), frame(105, [GOOD])]
-    try:
-        async def main():
-            async with NatNetClient(NatNetClientConfig(command_port=rogue.port)) as client:
-                await asyncio.sleep(1.5)
-                return client
-        client = run(main())
-    finally:
-        rogue.stop()
+    client = _client_of(rogue)
     assert client.out_of_order == 2 and client.frame_number_resets == 1   # 102, 103 held; 104 resyncs
     assert client._latest[1].frame_number == 105
     np.testing.assert_allclose(client._latest[1].position, (0.1, 0.2, 1.0), atol=1e-6)

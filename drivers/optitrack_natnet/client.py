@@ -588,11 +588,7 @@ class NatNetClient:
             if tracker is None:
                 tracker = self._trackers[rb.id] = BodyTracker(rb.id, self._names.get(rb.id))
             valid = rb.tracking_valid is not False
-            pose = None
-            if valid:
-                pose = self._pose(rb, frame, now, exposure, latency)
-                if pose is None:
-                    valid = False
+            pose = self._pose(rb, frame, now, exposure, latency) if valid else None
             tracker.update(frame.frame_number, now, valid,
                            None if latency is None else 1000.0 * latency)
             if pose is None:
@@ -615,20 +611,12 @@ class NatNetClient:
                 tracker.missing()
 
     def _pose(self, rb, frame: FrameOfData, now: float, exposure: float | None,
-              latency: float | None) -> MocapPose | None:
-        cfg = self.config
+              latency: float | None) -> MocapPose:
+        """A tracked body's pose in the world frame; :meth:`_corrupt_body` has already refused any
+        frame whose tracked bodies are not finite, in the lab and unit quaternions."""
         p = rb.position
         q = rb.quaternion_xyzw
-        if not all(math.isfinite(v) for v in (*p, *q)) or max(abs(v) for v in p) > cfg.max_abs_position_m:
-            self.invalid_poses += 1
-            self.log.warn("bad-pose", f"NatNet: rigid body {rb.id} has a non-finite or out-of-lab "
-                                      f"pose {p} {q}; ignored")
-            return None
         n = math.sqrt(sum(c * c for c in q))
-        if abs(n - 1.0) > cfg.quaternion_norm_tolerance:
-            self.invalid_poses += 1
-            self.log.warn("bad-quaternion", f"NatNet: rigid body {rb.id} quaternion norm {n:.3f}; ignored")
-            return None
         qw = self.axes.quaternion_to_world((q[0] / n, q[1] / n, q[2] / n, q[3] / n))
         return MocapPose(
             body_id=rb.id, name=self._names.get(rb.id), position=self.axes.position_to_world(p),
