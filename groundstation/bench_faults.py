@@ -95,10 +95,6 @@ FLOOR_FLYING_LIMIT_S = 3.0
 waits ``1.5 s`` (flight_state's margin) plus its acceleration phase after reaching the floor."""
 UNCOMMANDED_TOUCH = ("takeoff", "mission", "hold")
 """States whose reference is in the air: reaching the floor in one is a loss of height control."""
-GLITCH_LEAD_S = 0.8
-"""A marker swap moves the drone only once the KF restarts on a swapped pose: the filter refuses
-the swapped poses for 0.5 s (50 in a row), is restarted from the newest (swapped) one, and the
-drone needs a moment to move. So a glitch starts this long before the phase's moment [s]."""
 TICK_S = 0.01
 LATENCY_MARGIN_S = 0.03
 """Allowed on top of a failsafe's designed detection time (the tick, the mocap frame period)."""
@@ -257,14 +253,15 @@ def _rows(cfg: Config) -> list[_Row]:
             "battery_low" if below else None, battery_s if below else None,
             note="" if below else "at low_battery_v, not below it: no landing by design",
         ))
-    # the swapped marker is reported on the -y side: the station pulls the drone towards +y (in
-    # ``obstacle``, towards the ellipsoid; in ``multi``, across cf2's path). The glitch starts
-    # GLITCH_LEAD_S early, so that the swapped pose is taken at the phase's moment
+    # the swapped marker is reported on the -y side: a station that believed it would pull the
+    # drone towards +y (in ``obstacle``, towards the ellipsoid; in ``multi``, across cf2's path).
+    # The jump gate refuses the swapped poses (groundstation/mocap_jump_gate.py), so a swap is mocap
+    # lost for as long as it lasts: the descent, then a hold when the true poses are back
     for offset, phases in ((0.3, ("tracking",)), (1.0, ALL)):
         rows.append(_Row(
             "mocap_glitch", f"{offset:g} m",
-            lambda t, d, o=offset: (_fault("mocap_glitch", t - GLITCH_LEAD_S, d, 3.0, vector=(0, -o, 0)),),
-            phases))
+            lambda t, d, o=offset: (_fault("mocap_glitch", t, d, 3.0, vector=(0, -o, 0)),),
+            phases, "mocap_lost", mocap_lost_s))
     for force, phases in ((0.02, ("tracking",)), (0.05, ALL)):
         rows.append(_Row("wind", f"{force:g} N",
                          lambda t, d, f=force: (_fault("wind", t, d, 4.0, vector=(0.0, f, 0.0)),), phases))

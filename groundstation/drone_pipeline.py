@@ -38,6 +38,7 @@ from control.quaternion import yaw_of_unit
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
 from drivers.rate_limited_log import RateLimitedLog
+from groundstation.blind_sidestep import SIDESTEP_TILT_DEG, Sidestep, plan_sidestep
 from groundstation.config import Config, DroneConfig, TrajectoryConfig, config_to_data
 from groundstation.flight_state import FLYING, FlightState, FlightStateMachine, HealthSample, Transition
 from groundstation.mission import (
@@ -47,12 +48,13 @@ from groundstation.mission import (
     commanded_timeline,
     landing_reference,
 )
+from groundstation.mocap_jump_gate import MocapJumpGate
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, PlanRequest
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
 from planning.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
-from planning.obstacles import AgentState, Ellipsoid, Plane, flight_planes, self_radius
+from planning.obstacles import AgentState, Ellipsoid, Plane, flight_planes, geofence, self_radius
 from planning.reference_trajectories import Hover
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
@@ -77,8 +79,23 @@ GEOFENCE_SLACK_M = 0.05
 KF_DEAD_RECKON_AFTER_S = 0.03
 """With no pose for this long the filter predicts to the tick's time (a dropout); before that it
 waits at the last pose's time, so that a late pose can still be used at its own time."""
+KF_TRUST_MOCAP_AFTER = 10
+"""The KF refusing this many poses in a row that the jump gate passed (continuous with the track:
+groundstation/mocap_jump_gate.py) is the filter's model being wrong, not mocap: it is restarted from
+mocap (measured: with a 6 g payload and a battery sagged to 2.9 V the filter refused 0.5 s of poses
+while the drone sank 0.3 m and hit the floor)."""
 KF_MAX_RESETS = 3
 """More re-initialisations than this within the window: the estimator is unhealthy (failsafe)."""
+SIDESTEP_POSE_AGE_S = 1.0
+"""With no estimate, a pose this recent [s] still says where a sidestep starts."""
+AGENT_SIDESTEP_RADIUS_M = 0.45
+"""Another drone, for the sidestep: its size, the downwash round it and its planner's room [m]
+(measured: with 0.3 the two drones of ``bench faults``' stacked case touched)."""
+FLOOR_AGENT_COVARIANCE = np.diag([1e-6] * 3 + [1e-4] * 3)
+FLOOR_AGENT_COVARIANCE.setflags(write=False)
+"""The covariance [m², m²/s²] a drone on the floor is shared with: mocap's millimetre, at rest."""
+MAX_TRIM_DEG = 3.0
+"""The largest attitude drift [deg] the blind descent takes off (a wrong estimate cannot tilt it far)."""
 
 
 @dataclass(frozen=True)
@@ -130,6 +147,9 @@ class PipelineCounters:
     setpoints: int = 0
     extposes: int = 0
     poses_late_for_kf: int = 0
+    poses_jumped: int = 0
+    """Poses off the drone's track (a marker swap): groundstation/mocap_jump_gate.py."""
+    jumps_accepted: int = 0
     fallback_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -186,6 +206,11 @@ class DronePipeline:
         self.obstacles = config.obstacles
         lo, hi = config.safety.geofence_lower, config.safety.geofence_upper
         self.planes: tuple[Plane, ...] = flight_planes(lo, hi)
+        # in mission and hold the floor is a plane too: nothing else keeps a planner that makes way
+        # for a drone above from pushing its own into the floor (measured in ``bench faults``: the
+        # hard QP's plan went 0.8 m below it). Not in take-off and landing, which start and end on it
+        self._planes_in_the_air: tuple[Plane, ...] = self.planes + tuple(
+            p for p in geofence(lo, hi) if p.normal[2] > 0.5)
         self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
         # the health check's bounds as floats, with the slack for the estimate's noise at the walls
         self._inside_lo = tuple(float(x) - GEOFENCE_SLACK_M for x in lo)
@@ -207,6 +232,8 @@ class DronePipeline:
         self._yaw = 0.0
         self._last_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
         self._previous_pose: PoseSample | None = None
+        self._jump_gate = MocapJumpGate()
+        self._kf_gated_in_row = 0
         self._command_u = np.zeros(3)
         self._shaper = np.zeros(6)
         self._last_cmd = (0.0, 0.0, params.total_mass * GRAVITY)  # roll, pitch [rad], thrust [N] for the KF
@@ -215,6 +242,9 @@ class DronePipeline:
         self._reference_t0 = 0.0
         self._fallback_since: float | None = None
         self._descent_t0 = 0.0
+        """When the level descent begins [s] (after a sidestep, if there is one)."""
+        self._sidestep: Sidestep | None = None
+        self._descent_trim = (0.0, 0.0)
         self._notify_stopped = False
         self._emergency_sent = False
         self._last_plan: ObstacleSolution | None = None
@@ -248,6 +278,16 @@ class DronePipeline:
             return
         if self.pose is not None and pose.t <= self.pose.t:
             self.counters.poses_rejected += 1
+            return
+        verdict = self._jump_gate.check(pose.t, pose.position)
+        if verdict.accepted_jump:
+            self.counters.jumps_accepted += 1
+            self._log.warn("mocap_jump_accepted", f"{self.name}: mocap stayed off the drone's track for "
+                           f"{self._jump_gate.accept_after_s:g} s: taken as the truth from now on")
+        elif not verdict.on_drone:
+            self.counters.poses_jumped += 1
+            self._log.warn("mocap_jump", f"{self.name}: mocap pose {verdict.offset_m:.2f} m off the drone's "
+                           "track (a marker swap?): not used")
             return
         self._previous_pose = self.pose
         self.pose = pose
@@ -357,6 +397,7 @@ class DronePipeline:
         if state in (FlightState.DISCONNECTED, FlightState.LINK_LOST):
             return TickOutput(t, state, None, transitions=transitions)
         if state in (FlightState.CONNECTED, FlightState.READY, FlightState.LANDED):
+            self._offer_floor_state(t)
             notify = self.fsm.notify_stop_due(t)
             if self.fsm.notify_sent and not notify:
                 return TickOutput(t, state, None, extpose, transitions=transitions)
@@ -403,6 +444,12 @@ class DronePipeline:
                     kf.predict(pose.t, roll, pitch, thrust)
                     if kf.update(pose.t, pose.position, self._pose_yaw()):
                         self._kf_updates += 1
+                        self._kf_gated_in_row = 0
+                    elif kf.last_nis > kf.gate_chi2:
+                        self._kf_gated_in_row += 1
+                        if self._kf_gated_in_row >= KF_TRUST_MOCAP_AFTER:
+                            why = f"refused {self._kf_gated_in_row} poses in a row, continuous with the track"
+                            self._restart_kf_from_mocap(why)
                 else:
                     self.counters.poses_late_for_kf += 1
             elif t - kf.time > KF_DEAD_RECKON_AFTER_S:
@@ -423,6 +470,7 @@ class DronePipeline:
                 level=logging.INFO if touchdown else logging.WARNING,
             )
             kf.initialize(t, self.pose.position, self._last_velocity)
+            self._kf_gated_in_row = 0
             s = kf.state()
         self._kf_state = s          # this tick's snapshot, for the health check and the planner
         if not s.healthy:
@@ -434,6 +482,29 @@ class DronePipeline:
             p, v = s.position, s.velocity
             return (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt), v
         return s.position, s.velocity
+
+    def _offer_floor_state(self, t: float) -> None:
+        """A drone on the floor is on the board too, where mocap sees it, at rest: the others' planners
+        must not land on it (measured in ``bench faults``: a drone that had come down blind beside its
+        mission's place was landed on by the other drone, whose landing began above it)."""
+        pose = self.pose
+        if pose is None or (self._tick_index - self.plan_offset) % self.plan_every \
+                or t - pose.t > self.config.safety.mocap_timeout_s:
+            return
+        self.board.offer(AgentState(self.name, np.asarray(pose.position, float), np.zeros(3),
+                                    FLOOR_AGENT_COVARIANCE, t), t)
+
+    def _restart_kf_from_mocap(self, why: str) -> None:
+        """Re-initialise the KF at the newest pose with mocap's velocity.
+
+        Counted and logged, but not towards ``KF_MAX_RESETS``: the estimate restarts from a fresh,
+        continuous track, and declaring it unhealthy would trade it for a blind descent (measured: a
+        drone at full thrust, sinking, was switched to the descent's lower thrust and hit the floor at
+        1.7 m/s)."""
+        self.counters.estimator_resets += 1
+        self._log.warn("kf_reset", f"{self.name}: position KF re-initialised from mocap ({why})")
+        self.kf.initialize(self.pose.t, self.pose.position, self._mocap_velocity())
+        self._kf_gated_in_row = 0
 
     def _mocap_velocity(self) -> tuple[float, float, float]:
         """The velocity [m/s] between the last two poses (0 if they are not 5-100 ms apart)."""
@@ -539,6 +610,26 @@ class DronePipeline:
             self._reference_t0 = tr.t
         elif tr.new is FlightState.DESCENT:
             self._descent_t0 = tr.t
+            self._sidestep = None
+            self._descent_trim = self._attitude_trim()
+            where = tuple(p) if est else None
+            if where is None and self.pose is not None and tr.t - self.pose.t <= SIDESTEP_POSE_AGE_S:
+                where = self.pose.position
+            if where is not None:
+                # the other drones too, as spheres where the board last saw them: one below would be
+                # landed on (its planner then sees this one come down beside it, not onto it)
+                others = tuple(Ellipsoid(a.position, (AGENT_SIDESTEP_RADIUS_M,) * 3)
+                               for a in self.board.agents(tr.t, exclude=self.name))
+                self._sidestep = plan_sidestep(
+                    where, tuple(self.obstacles) + others, self.drone.start[2], self.fence_lo, self.fence_hi,
+                    self_radius(), min(SIDESTEP_TILT_DEG, self.config.safety.max_tilt_deg))
+            if self._sidestep is not None:
+                side = self._sidestep
+                self._descent_t0 = tr.t + side.duration_s
+                self.fsm.extend_descent(side.duration_s)
+                self._log.warn("sidestep", f"{self.name}: an obstacle or a drone below: blind sidestep of "
+                               f"{side.distance_m:.2f} m towards ({side.direction[0]:+.2f}, "
+                               f"{side.direction[1]:+.2f}) before the descent", level=logging.WARNING)
 
     # --------------------------------------------------------------------------------- flying
     def _closed_loop(self, t: float, est, extpose, transitions) -> TickOutput:
@@ -609,7 +700,8 @@ class DronePipeline:
                 self.mpc.set_model(self.lambda_ekf.lambda_c)
         assert self._reference is not None
         window = self._reference_window(t - self._reference_t0, c.sample_time_s, c.horizon + 1)
-        scene = (self.obstacles, self.planes)
+        airborne = self.fsm.state in (FlightState.MISSION, FlightState.HOLD)
+        scene = (self.obstacles, self._planes_in_the_air if airborne else self.planes)
         if self._scene is None or self._scene[0] is not scene[0] or self._scene[1] is not scene[1]:
             self._scene = scene
             self.planner.set_scene(self.name, *scene)
@@ -695,10 +787,45 @@ class DronePipeline:
     def _descent_setpoint(self, t: float) -> RpytSetpoint:
         """Level attitude; thrust below hover for v_d / a_d seconds (accelerate down to v_d), then at
         hover (the descent speed kept, drag slowing it slightly)."""
+        side = self._sidestep
+        if side is not None and t < self._descent_t0:
+            # the blind sidestep first (groundstation/blind_sidestep.py): tilted, height kept
+            ax, ay = side.acceleration(t - (self._descent_t0 - side.duration_s))
+            m = self.params.total_mass
+            yaw = self._pose_yaw() if self.pose is not None else 0.0
+            cmd = thrust_vector_to_attitude_command(
+                (m * ax, m * ay, m * GRAVITY), yaw, yaw, self.thrust_map,
+                battery_voltage=self.telemetry.battery_v if self.telemetry else None,
+                max_tilt_deg=self.config.safety.max_tilt_deg)
+            roll, pitch = self._trimmed(cmd.roll_deg, cmd.pitch_deg)
+            # the KF is told what is sent: its drift states add the rest (true = sent + drift)
+            self._last_cmd = (math.radians(roll), math.radians(pitch),
+                              m * math.sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY))
+            return RpytSetpoint(roll, pitch, 0.0, int(cmd.thrust))
         accel_time = self.config.safety.descent_speed_mps / DESCENT_ACCEL_MPS2
         factor = 1.0 - DESCENT_ACCEL_MPS2 / GRAVITY if t - self._descent_t0 < accel_time else 0.99
-        self._last_cmd = (0.0, 0.0, factor * self.params.total_mass * GRAVITY)
-        return RpytSetpoint(0.0, 0.0, 0.0, self._hover_command(factor))
+        roll, pitch = self._trimmed(0.0, 0.0)
+        self._last_cmd = (math.radians(roll), math.radians(pitch), factor * self.params.total_mass * GRAVITY)
+        return RpytSetpoint(roll, pitch, 0.0, self._hover_command(factor))
+
+    def _attitude_trim(self) -> tuple[float, float]:
+        """The KF's attitude drift (φ̂_b, θ̂_b) [deg], clamped to ``MAX_TRIM_DEG``: what a truly level
+        attitude needs on top of the command (SPEC §4.3: send φ_r − φ̂_b). (0, 0) from a filter that
+        has not converged."""
+        s = self._kf_state
+        if s is None or self._kf_updates < ESTIMATOR_READY_UPDATES:
+            return (0.0, 0.0)
+        b = s.attitude_bias
+        if not (math.isfinite(b[0]) and math.isfinite(b[1])):
+            return (0.0, 0.0)
+        lim = MAX_TRIM_DEG
+        return (min(max(math.degrees(b[0]), -lim), lim), min(max(math.degrees(b[1]), -lim), lim))
+
+    def _trimmed(self, roll_deg: float, pitch_deg: float) -> tuple[float, float]:
+        """A blind command with the descent's trim taken off, within ``safety.max_tilt_deg``."""
+        lim = self.config.safety.max_tilt_deg
+        trim = self._descent_trim
+        return (min(max(roll_deg - trim[0], -lim), lim) + 0.0, min(max(pitch_deg - trim[1], -lim), lim) + 0.0)
 
     def _safe_setpoint(self) -> RpytSetpoint:
         """The command sent when the tick cannot compute one: level, a slow descent's thrust."""

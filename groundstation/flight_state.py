@@ -159,6 +159,11 @@ class FlightStateMachine:
             self._go(h, FlightState.LANDED, "blind descent complete", out)
         return out
 
+    def extend_descent(self, seconds: float) -> None:
+        """Let the blind descent in progress last ``seconds`` [s] longer (a sidestep before it)."""
+        if self.state is FlightState.DESCENT and math.isfinite(seconds) and seconds > 0.0:
+            self._descent_end += seconds
+
     def notify_stop_due(self, t: float) -> bool:
         """True once, ``landed_zero_thrust_s`` after landing (the pipeline then sends notify-stop)."""
         if (

@@ -93,6 +93,45 @@ def test_a_case_flies_the_same_every_run():
     assert a.touchdown_mps["cf1"] < HARD_TOUCHDOWN_MPS
 
 
+def _named(name: str) -> FaultCase:
+    return next(c for c in fault_cases() if c.name == name)
+
+
+def test_a_sagging_battery_with_a_payload_is_flown_down_on_mocap_not_on_a_stale_estimate():
+    # the KF's model (5.2) is far off (6 g it does not know, motors at full command and sinking): it
+    # refused the continuous poses for 0.5 s and the drone hit the floor in mission at 1.4 m/s; the
+    # KF is now restarted from mocap after 10, and the estimate stays healthy
+    r = run_case(_named("battery_sag_2.90V_payload_6g@tracking"))
+    assert r.passed, r.why
+    assert r.failsafes == {"cf1": ("battery_low",)}
+    assert r.touchdown_mps["cf1"] < 1.0
+
+
+def test_a_marker_swap_beside_the_obstacle_is_refused_not_flown_into_it():
+    # the swapped pose (1 m towards -y) is never believed: mocap counts as lost while it lasts
+    r = run_case(_named("mocap_glitch_1m@obstacle"))
+    assert r.passed, r.why
+    assert r.failsafes["cf1"][0] == "mocap_lost"
+    assert r.clearance_m["cf1"]["obstacle"] > 0.1
+
+
+def test_a_blind_descent_over_a_low_obstacle_steps_aside_first():
+    # level and straight down it went 0.19 m into the box 0.35 m below; the sidestep takes it out
+    r = run_case(_named("mocap_dropout_to_end_over_low_obstacle@obstacle"))
+    assert r.passed, r.why
+    assert r.collisions == 0 and r.clearance_m["cf1"]["obstacle"] > 0.1
+    assert r.final_states == {"cf1": "landed"}
+
+
+def test_a_drone_below_one_that_lost_mocap_makes_way_without_touching_the_floor():
+    # cf1 loses mocap for good 0.7 m above cf2: it steps aside blind and comes down; cf2's planner,
+    # which had no floor plane in mission, pushed cf2 into the floor (0.8 m below it in its plan)
+    r = run_case(_named("mocap_dropout_to_end_over_drone@multi"))
+    assert r.passed, r.why
+    assert r.collisions == 0 and r.final_states == {"cf1": "landed", "cf2": "landed"}
+    assert r.failsafes["cf2"] == ()
+
+
 # ------------------------------------------------------------------------------- the cases
 def test_every_fault_is_flown_in_every_phase_and_every_magnitude_while_tracking():
     cases = fault_cases()

@@ -16,6 +16,7 @@ from rrd_read import log_texts, scalar_series
 
 from drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_TILT_COMMAND_DEG
 from groundstation.config import parse_config
+from groundstation.drone_pipeline import MAX_TRIM_DEG
 from groundstation.lockstep_sim import LockstepSimulation
 from groundstation.rerun_view import RunView
 
@@ -150,9 +151,14 @@ def test_mocap_dropout_descends_level_then_holds_and_lands(tmp_path):
     descent = [t for t, _, states, _ in watch.samples if states[0] == "descent"]
     # lost 0.25 s after the last pose, back with the first pose after the dropout
     assert 5.2 <= descent[0] <= 5.3 and 6.15 <= descent[-1] <= 6.21
-    # level while descending: every setpoint of the descent has zero roll and pitch
+    # level while descending: one roll and pitch throughout, the KF's attitude drift taken off
+    # (within MAX_TRIM_DEG), nothing of a closed loop
     in_descent = [sp for t, _, sp in watch.setpoints if descent[0] <= t <= descent[-1]]
-    assert in_descent and all(sp[0] == 0.0 and sp[1] == 0.0 for sp in in_descent)
+    assert in_descent and len({(sp[0], sp[1]) for sp in in_descent}) == 1
+    roll, pitch = in_descent[0][0], in_descent[0][1]
+    assert max(abs(roll), abs(pitch)) <= MAX_TRIM_DEG
+    trim = sim.pipelines[0]._descent_trim    # the KF's drift [deg] when the descent began
+    assert (roll, pitch) == pytest.approx((-trim[0], -trim[1]), abs=1e-9) and trim != (0.0, 0.0)
     z = {round(t, 2): pos[0][2] for t, pos, _, _ in watch.samples}
     assert z[round(descent[-1], 2)] < z[round(descent[0], 2)] - 0.03      # it went down
     assert z[round(descent[-1], 2)] > 0.3                                  # but did not fall
@@ -271,23 +277,23 @@ def test_ctrl_c_lands_and_a_third_press_cuts_the_motors(tmp_path, presses, final
     assert summary["duration_s"] < 20.0
 
 
-def test_a_mocap_glitch_makes_the_estimator_unhealthy_and_the_drone_descends_level(tmp_path):
-    # marker swaps: the body reported 0.6 m away for 0.6 s, then right for 0.6 s, for 4 s; the KF
-    # keeps refusing and restarting, more than 3 times in 5 s, so it is declared unhealthy
+def test_a_mocap_glitch_is_refused_as_mocap_lost_and_the_drone_does_not_follow_it(tmp_path):
+    # marker swaps: the body reported 0.6 m away for 0.6 s, then right for 0.6 s, for 4 s. The jump
+    # gate refuses the swapped poses, so each swap is mocap lost (a blind descent) and each swap
+    # back is mocap back (a hold). Before the gate the KF restarted on a swapped pose and flew the
+    # drone 0.6 m towards the false place.
     glitch = {"kind": "mocap_glitch", "start_s": 5.0, "duration_s": 4.0, "vector": [0.0, 0.6, 0.0]}
     summary, sim, watch, rrd = _fly(_config([_drone(duration_s=10.0)], faults=[glitch]), tmp_path)
     d = summary["drones"]["cf1"]
-    assert d["failsafes"][0] == "estimator_unhealthy" and d["final_state"] == "landed"
-    event = next(e for e in summary["events"] if e["failsafe"] == "estimator_unhealthy")
-    assert event["to"] == "descent" and 5.0 < event["t"] < 9.0
-    in_descent = [sp for t, _, sp in watch.setpoints if t > event["t"] and watch_state(watch, t) == "descent"]
-    assert in_descent and all(sp[0] == 0.0 and sp[1] == 0.0 for sp in in_descent)   # level
-    # the KF's first restart lands on a swapped pose, so the drone does move (about the swap's
-    # 0.6 m) before the estimator is declared unhealthy: it stays inside the geofence, and no further
-    y = np.array([pos[0][1] for _, pos, _, _ in watch.samples])
-    assert np.abs(y).max() < 0.6 + 0.2
+    assert d["failsafes"][:2] == ["mocap_lost", "mocap_back"] and d["final_state"] == "landed"
+    assert "estimator_unhealthy" not in d["failsafes"]
+    event = next(e for e in summary["events"] if e["failsafe"] == "mocap_lost")
+    assert event["to"] == "descent" and 5.25 <= event["t"] <= 5.3        # the mocap timeout, 0.25 s
+    assert sim.pipelines[0].counters.poses_jumped >= 100
+    y = np.array([pos[0][1] for t, pos, _, _ in watch.samples if t >= 5.0])
+    assert np.abs(y).max() < 0.15          # never pulled towards +0.6 m
     assert sim.firmwares[0].supervisor.state.name != "CRASHED"
-    assert any("estimator unhealthy" in x for x in log_texts(rrd))
+    assert any("mocap lost" in x for x in log_texts(rrd))
 
 
 def watch_state(watch: _Watch, t: float) -> str:

@@ -1,0 +1,123 @@
+"""A gate on the mocap stream of one rigid body: a pose that *jumps* is not the drone.
+
+Not in the thesis. The position KF's own gate (control/position_kf.py, NIS > ``gate_chi2``) cannot
+tell the two ways a pose can disagree with the filter:
+
+* **A jump** (a marker swap, a reflection taken for a marker, a body re-fitted onto the wrong
+  markers): the reported position steps from one frame to the next by far more than the drone can
+  move in a frame period, then continues from the wrong place, and often steps back. The drone did
+  not move; its estimate must not follow.
+* **A drift** (the filter's model (5.2) is wrong: a payload, a sagging battery, a thrust the motors
+  did not give, a touchdown): consecutive poses are continuous, only the filter's prediction is
+  off. These poses are the truth, and refusing them (measured: 0.5 s while a drone with a payload
+  and a sagged battery sank 0.3 m) flies the controller on a fiction.
+
+So the gate compares each pose with the previous one: a step of more than
+``jump_m + speed_allowance_mps · Δt`` beyond where the last velocity carries it is a jump. It keeps
+the sum of the jumps since the stream was last on the drone: a pose is *on* the drone when that sum
+is within ``jump_m`` (a swap and its swap back cancel), and *off* otherwise. Poses further apart
+than ``max_compare_gap_s`` are not compared (a dropout: the drone moved meanwhile) and restart the
+sum. A stream off the drone for ``accept_after_s`` is taken as the truth from then on: a rigid body
+really moved (re-defined in Motive), or the gate misjudged; refusing it forever would keep a landed
+drone from ever being ready again, and the mocap-lost failsafe has flown the drone down meanwhile.
+
+Pure: no clock, no I/O. All times are the poses' own [s]; positions [m], in the world frame.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+POSE_JUMP_M = 0.1
+"""A step this far [m] beyond the last velocity's reach in one frame is a jump. At 100-120 Hz a
+drone at 3 m/s moves 3 cm a frame, and the arrival-time jitter of a real-time pose (a few ms) moves
+its expected place by 1-2 cm; the marker swaps seen in labs are 0.2 m and more."""
+SPEED_ALLOWANCE_MPS = 1.0
+"""The velocity's error [m/s] allowed on top: a hard acceleration between two frames."""
+MAX_COMPARE_GAP_S = 0.1
+"""Poses further apart than this [s] are not compared (the stream had a gap)."""
+ACCEPT_AFTER_S = 2.0
+"""A stream off the drone this long [s] is taken as the truth (module docstring)."""
+MIN_VELOCITY_GAP_S = 0.005
+"""The velocity is taken from two poses at least this far apart [s] (real-time arrival bunching)."""
+
+
+@dataclass(frozen=True)
+class JumpVerdict:
+    """What the gate made of one pose."""
+
+    on_drone: bool
+    """True: use the pose. False: it is off the drone (jumped away and not back)."""
+    jumped: bool
+    """This pose stepped (a jump away or back)."""
+    accepted_jump: bool = False
+    """A stream off the drone for ``accept_after_s`` was taken as the truth at this pose."""
+    offset_m: float = 0.0
+    """The size of the summed jumps [m] (0 on the drone)."""
+
+
+class MocapJumpGate:
+    """The jump gate of one rigid body (module docstring)."""
+
+    def __init__(
+        self,
+        jump_m: float = POSE_JUMP_M,
+        speed_allowance_mps: float = SPEED_ALLOWANCE_MPS,
+        max_compare_gap_s: float = MAX_COMPARE_GAP_S,
+        accept_after_s: float = ACCEPT_AFTER_S,
+    ) -> None:
+        for name, value in (("jump_m", jump_m), ("speed_allowance_mps", speed_allowance_mps),
+                            ("max_compare_gap_s", max_compare_gap_s), ("accept_after_s", accept_after_s)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"MocapJumpGate: {name} must be finite and > 0, got {value!r}")
+        self.jump_m = jump_m
+        self.speed_allowance_mps = speed_allowance_mps
+        self.max_compare_gap_s = max_compare_gap_s
+        self.accept_after_s = accept_after_s
+        self._last: tuple[float, tuple[float, float, float]] | None = None
+        self._velocity = (0.0, 0.0, 0.0)
+        self._offset = [0.0, 0.0, 0.0]
+        self._off_since: float | None = None
+
+    @property
+    def on_drone(self) -> bool:
+        """Whether the newest pose was on the drone."""
+        return self._off_since is None
+
+    def check(self, t: float, position: tuple[float, float, float]) -> JumpVerdict:
+        """Judge a (finite, newer) pose at time ``t`` [s]; the gate's state moves on to it."""
+        last = self._last
+        self._last = (t, position)
+        if last is None:
+            return JumpVerdict(True, False)
+        t0, p0 = last
+        dt = t - t0
+        if not 0.0 < dt <= self.max_compare_gap_s:
+            # a gap: the drone moved meanwhile, nothing to compare with; start afresh from here
+            self._velocity = (0.0, 0.0, 0.0)
+            self._offset = [0.0, 0.0, 0.0]
+            self._off_since = None
+            return JumpVerdict(True, False)
+        v = self._velocity
+        step = [position[i] - p0[i] - v[i] * dt for i in range(3)]
+        reach = self.jump_m + self.speed_allowance_mps * dt
+        jumped = math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) > reach
+        if jumped:
+            # the velocity stays the one from before the step: it does not straddle a jump
+            for i in range(3):
+                self._offset[i] += step[i]
+        elif dt >= MIN_VELOCITY_GAP_S:
+            self._velocity = tuple((position[i] - p0[i]) / dt for i in range(3))  # type: ignore[assignment]
+        offset = math.sqrt(sum(o * o for o in self._offset))
+        if offset <= self.jump_m:
+            self._offset = [0.0, 0.0, 0.0]
+            self._off_since = None
+            return JumpVerdict(True, jumped)
+        if self._off_since is None:
+            self._off_since = t
+        elif t - self._off_since >= self.accept_after_s:
+            self._offset = [0.0, 0.0, 0.0]
+            self._off_since = None
+            return JumpVerdict(True, jumped, accepted_jump=True)
+        return JumpVerdict(False, jumped, offset_m=offset)
