@@ -5,6 +5,12 @@ encodes JSON and writes MCAP (replay/log_schema.py) with small zstd chunks, flus
 ``flush_period_s`` (0.5 s), so that a crash, a power cut or ``kill -9`` loses at most the last
 flush period of the flight. A full queue drops (counted, and noted in the log); a disk that
 fills up (any OSError) stops the recording with a warning and the flight goes on.
+
+The file has chunk indexes but no message indexes (``MESSAGE_INDEXES``): the writer keeps every
+chunk's index in memory until the file is closed, and with a message index per channel per chunk
+that was 5 MB per half hour at two chunks a second (measured with tracemalloc, 20 channels;
+1 MB without). A chunk holds 0.5 s, so its index alone seeks to within half a second, and this
+package's reader reads the file front to back (replay/flight_log.py).
 """
 
 from __future__ import annotations
@@ -18,7 +24,7 @@ import threading
 import time
 from pathlib import Path
 
-from mcap.writer import CompressionType, Writer
+from mcap.writer import CompressionType, IndexType, Writer
 
 from replay.log_schema import (
     EVENTS,
@@ -38,6 +44,8 @@ from replay.log_schema import (
 _log = logging.getLogger(__name__)
 
 CHUNK_BYTES = 64 * 1024
+MESSAGE_INDEXES = False
+"""Whether the file gets per-chunk message indexes (module docstring)."""
 FLUSH_PERIOD_S = 0.5
 QUEUE_LIMIT = 200_000
 """About 5 minutes of ten drones' messages: a writer that falls that far behind is broken."""
@@ -87,7 +95,9 @@ class FlightRecorder:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             stream = open(self.path, "wb")   # noqa: SIM115 (owned by the writer thread until close)
         self._file = stream
-        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD)
+        indexes = IndexType.ALL if MESSAGE_INDEXES else IndexType.ALL & ~IndexType.MESSAGE
+        self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD,
+                              index_types=indexes)
         self._writer.start(profile=PROFILE, library=f"groundstation {run_info.get('package_version', '')}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}

@@ -20,7 +20,9 @@ from mcap.reader import make_reader
 from mcap.writer import Writer
 
 from groundstation.config import parse_config
-from groundstation.lockstep_sim import LockstepSimulation
+from groundstation.drone_pipeline import DronePipeline
+from groundstation.lockstep_sim import LockstepSimulation, simulated_thrust_map
+from planning.agent_board import AgentBoard
 from replay.flight_log import FlightLogError, read_flight_log
 from replay.recorder import FlightRecorder, attach, run_info
 from replay.replayer import export_csv, replay
@@ -133,11 +135,26 @@ def test_a_truncated_log_reads_and_replays_what_was_recovered(flight, tmp_path):
     assert result.compared > 500 and result.max_command_diff == 0.0
 
 
+def _chunk_records(data: bytes) -> list[tuple[int, int]]:
+    """(offset, length) of every Chunk record (opcode 0x06): the MCAP framing is magic, then
+    records of opcode (1 byte) and length (uint64 LE) up to the footer."""
+    out, off = [], 8
+    while off + 9 <= len(data) - 8:
+        op, length = data[off], int.from_bytes(data[off + 1:off + 9], "little")
+        if op == 0x06:
+            out.append((off + 9, length))
+        off += 9 + length
+    assert out, "no chunk records found"
+    return out
+
+
 def test_a_damaged_chunk_is_reported_with_the_part_before_it(flight, tmp_path):
     path, _, _ = flight
     data = bytearray(path.read_bytes())
-    middle = len(data) // 2
-    data[middle:middle + 64] = bytes(64)                # zeros over a chunk's compressed bytes
+    chunks = _chunk_records(bytes(data))
+    start, length = chunks[len(chunks) // 2]             # a chunk in the middle of the flight
+    middle = start + length // 2
+    data[middle:middle + 64] = bytes(64)                # zeros over its compressed bytes
     bad = tmp_path / "bad.mcap"
     bad.write_bytes(bytes(data))
     log = read_flight_log(bad)
@@ -267,16 +284,49 @@ def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path
     }, "<test>", name="rt-log")
     path = tmp_path / "rt.mcap"
     holder = {}
+    calls: list[tuple] = []
+    sent: list = []
 
     def hook(station):
         info = run_info(cfg, "realtime", "rt-log", station.pipelines[0].thrust_map, 1.0)
         holder["rec"] = FlightRecorder(path, info)
         attach(holder["rec"], station)
+        # and, beside the recorder, every call the loop makes into the pipeline, straight from it
+        p = station.pipelines[0]
+        for name in ("on_pose", "on_telemetry", "set_link", "request"):
+            original = getattr(p, name)
+
+            def spy(*args, _name=name, _original=original):
+                calls.append((_name, args))
+                return _original(*args)
+
+            setattr(p, name, spy)
+        tick = p.tick
+
+        def spy_tick(t):
+            calls.append(("tick", (t,)))
+            out = tick(t)
+            sent.append(out.setpoint)
+            return out
+
+        p.tick = spy_tick
 
     # OSQP's wall-clock limit lifted, so that no plan depends on how fast this machine was
     summary = run_realtime_sim(cfg, "rt-log", 25.0, station_hook=hook, planner_time_limit_s=1.0)
     holder["rec"].close()
     assert summary["drones"]["cf1"]["final_state"] == "landed"
+    # the same calls into a fresh pipeline outside any loop: every setpoint, bit for bit (the
+    # real-time pipeline is a function of its inputs, whatever the loop's timing was)
+    fresh = DronePipeline(cfg, cfg.drones[0], 0, simulated_thrust_map(), AgentBoard(),
+                          planner_time_limit_s=1.0)
+    again = []
+    for name, args in calls:
+        if name == "tick":
+            again.append(fresh.tick(*args).setpoint)
+        else:
+            getattr(fresh, name)(*args)
+    assert len([s for s in sent if s is not None and s.thrust > 0]) > 1000     # it really flew
+    assert again == sent
     log = read_flight_log(path)
     assert log.run_info["mode"] == "realtime" and log.complete
     # the raw NatNet datagrams as received (at Motive's 120 Hz), and the loop's timing per tick
