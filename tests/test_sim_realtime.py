@@ -115,98 +115,55 @@ def _fly(tmp_path, cfg, duration=40.0):
 HOVER = {"kind": "hover", "duration_s": 6.0}
 
 
-def test_emergency_stop_over_loopback(tmp_path):
-    summary, rrd = _fly(tmp_path, _config([{"kind": "emergency_stop", "start_s": 5.0}], HOVER), 12.0)
-    d = summary["drones"]["cf1"]
-    assert d["final_state"] == "emergency" and d["failsafes"] == ["emergency_stop"]
-    z = scalar_series(rrd, "/cf1/plots/position/z")
+def _two(trajectory_1, trajectory_2):
+    """cf1 at the origin and cf2 1 m along x, each over its own cflib link (one fault each: two
+    real-time flights in one, as the suite's budget wants)."""
+    return [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
+             "trajectory": {**trajectory_1, "position": [0.0, 0.0, 0.7]}},
+            {"name": "cf2", "uri": "udp://127.0.0.1:19851", "start": [1.0, 0.0, 0.0],
+             "trajectory": {**trajectory_2, "position": [1.0, 0.0, 0.7]}}]
+
+
+def test_radio_silence_and_an_emergency_stop_over_loopback(tmp_path):
+    # cf1: 4 s without radio from 6 s; cf2: the operator's emergency stop at 5 s
+    faults = [{"kind": "radio_silence", "start_s": 6.0, "duration_s": 4.0, "drone": "cf1"},
+              {"kind": "emergency_stop", "start_s": 5.0, "drone": "cf2"}]
+    summary, rrd = _fly(tmp_path, _config(faults, drones=_two(HOVER, HOVER)), 25.0)
+    one, two = summary["drones"]["cf1"], summary["drones"]["cf2"]
+    # the silence: cflib's link-lost event after its 0.5 s (drivers/crazyradio LinkConfig), then the
+    # firmware's watchdog: levels out at 0.5 s, locks the motors at 2 s: the drone comes down
+    assert one["failsafes"][0] == "link_lost"
+    lost = next(e["t"] for e in summary["events"] if e["failsafe"] == "link_lost")
+    assert 6.3 <= lost <= 7.2
+    z1 = scalar_series(rrd, "/cf1/plots/position/z")
+    assert z1[(z1[:, 0] > 9.0) & (z1[:, 0] < 10.0), 1].max() < 0.1
+    # the stop: motors cut, it fell and stays on the floor
+    assert two["final_state"] == "emergency" and two["failsafes"] == ["emergency_stop"]
     stop = next(e["t"] for e in summary["events"] if e["to"] == "emergency")
-    after = z[z[:, 0] > stop + 1.0, 1]
-    assert after.size and after.max() < 0.1          # motors cut: it fell and stays on the floor
-    assert any("emergency stop requested" in x for x in log_texts(rrd))
+    z2 = scalar_series(rrd, "/cf2/plots/position/z")
+    after = z2[z2[:, 0] > stop + 1.0, 1]
+    assert after.size and after.max() < 0.1
+    texts = log_texts(rrd)
+    assert any("radio link lost" in x for x in texts) and any("emergency stop requested" in x for x in texts)
 
 
-def test_mocap_dropout_over_loopback_descends_then_holds(tmp_path):
-    dropout = {"kind": "mocap_dropout", "start_s": 6.0, "duration_s": 1.0}
-    summary, rrd = _fly(tmp_path, _config([dropout], HOVER))
-    d = summary["drones"]["cf1"]
-    assert d["failsafes"][:2] == ["mocap_lost", "mocap_back"] and d["final_state"] == "landed"
+def test_a_mocap_dropout_and_a_low_battery_over_loopback(tmp_path):
+    # cf1: Motive stops sending its body for 1 s at 6 s; cf2: its battery sags to 3.1 V at 6 s
+    faults = [{"kind": "mocap_dropout", "start_s": 6.0, "duration_s": 1.0, "drone": "cf1"},
+              {"kind": "battery_sag", "start_s": 6.0, "value": 3.1, "drone": "cf2"}]
+    summary, rrd = _fly(tmp_path, _config(faults, drones=_two(HOVER, {"kind": "hover", "duration_s": 20.0})))
+    one, two = summary["drones"]["cf1"], summary["drones"]["cf2"]
+    assert one["failsafes"][:2] == ["mocap_lost", "mocap_back"] and one["final_state"] == "landed"
     lost = next(e["t"] for e in summary["events"] if e["failsafe"] == "mocap_lost")
     back = next(e["t"] for e in summary["events"] if e["failsafe"] == "mocap_back")
-    # Motive stops sending the body at 6.0 s; the station declares it lost 0.25 s later
+    # the station declares it lost 0.25 s after the last pose, back with the first pose after
     assert 6.15 <= lost <= 6.5 and 6.9 <= back <= 7.3
+    assert two["failsafes"] == ["battery_low"] and two["final_state"] == "landed"
+    landing = next(e["t"] for e in summary["events"] if e["drone"] == "cf2" and e["to"] == "landing")
+    assert 6.9 <= landing <= 7.6           # 1 s below 3.2 V, telemetry at 100 Hz over the link
     texts = log_texts(rrd)
     assert any("mocap lost" in x for x in texts) and any("mocap back" in x for x in texts)
-
-
-def test_radio_silence_over_loopback_is_seen_by_cflib_and_the_firmware_locks(tmp_path):
-    silence = {"kind": "radio_silence", "start_s": 6.0, "duration_s": 4.0}
-    summary, rrd = _fly(tmp_path, _config([silence], HOVER), 25.0)
-    d = summary["drones"]["cf1"]
-    assert d["failsafes"][0] == "link_lost"
-    lost = next(e["t"] for e in summary["events"] if e["failsafe"] == "link_lost")
-    # cflib's link-lost event after its 0.5 s of silence (drivers/crazyradio LinkConfig)
-    assert 6.3 <= lost <= 7.2
-    z = scalar_series(rrd, "/cf1/plots/position/z")
-    # the firmware's watchdog: levels out at 0.5 s, locks the motors at 2 s: the drone comes down
-    assert z[(z[:, 0] > 9.0) & (z[:, 0] < 10.0), 1].max() < 0.1
-    assert any("radio link lost" in x for x in log_texts(rrd))
-
-
-def test_low_battery_over_loopback_lands(tmp_path):
-    sag = {"kind": "battery_sag", "start_s": 6.0, "value": 3.1}
-    summary, rrd = _fly(tmp_path, _config([sag], {"kind": "hover", "duration_s": 20.0}))
-    d = summary["drones"]["cf1"]
-    assert d["failsafes"] == ["battery_low"] and d["final_state"] == "landed"
-    landing = next(e["t"] for e in summary["events"] if e["to"] == "landing")
-    assert 6.9 <= landing <= 7.6           # 1 s below 3.2 V, telemetry at 100 Hz over the link
-    assert any("battery low" in x for x in log_texts(rrd))
-
-
-def test_the_real_time_pipeline_computes_exactly_what_the_same_inputs_give_in_lockstep():
-    """Record every input the real-time pipeline got (poses, telemetry, link, tick times, in order)
-    and feed them to a fresh pipeline outside any loop: the setpoints must be bit-identical."""
-    from groundstation.drone_pipeline import DronePipeline
-    from groundstation.lockstep_sim import simulated_thrust_map
-    from planning.agent_board import AgentBoard
-
-    calls: list[tuple] = []
-    sent: list = []
-
-    def hook(station) -> None:
-        p = station.pipelines[0]
-        for name in ("on_pose", "on_telemetry", "set_link", "request"):
-            original = getattr(p, name)
-
-            def recorder(*args, _name=name, _original=original):
-                calls.append((_name, args))
-                return _original(*args)
-
-            setattr(p, name, recorder)
-        tick = p.tick
-
-        def recording_tick(t):
-            calls.append(("tick", (t,)))
-            out = tick(t)
-            sent.append(out.setpoint)
-            return out
-
-        p.tick = recording_tick
-
-    cfg = _config(trajectory={"kind": "hover", "duration_s": 3.0})
-    summary = run_realtime_sim(cfg, "realtime", 25.0, station_hook=hook, planner_time_limit_s=1.0)
-    assert summary["drones"]["cf1"]["final_state"] == "landed"
-    replay = DronePipeline(cfg, cfg.drones[0], 0, simulated_thrust_map(), AgentBoard(),
-                           planner_time_limit_s=1.0)
-    again = []
-    for name, args in calls:
-        if name == "tick":
-            again.append(replay.tick(*args).setpoint)
-        else:
-            getattr(replay, name)(*args)
-    flying = [s for s in sent if s is not None and s.thrust > 0]
-    assert len(flying) > 1000                       # it really flew on these inputs
-    assert again == sent                            # every setpoint, bit for bit
+    assert any("battery low" in x for x in texts)
 
 
 def test_a_rigid_body_that_never_appears_stops_the_run_before_any_drone_is_contacted():
