@@ -246,7 +246,7 @@ def geofence(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...
 
 def flight_planes(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...]:
     """The geofence's walls and ceiling as planner planes (6.27): the floor is left out, since
-    take-off starts and landing ends on it."""
+    take-off starts and landing ends on it (the pipeline adds it in mission and hold)."""
     return tuple(p for p in geofence(lower, upper)
                  if not (p.normal[2] > 0.5 and p.point[2] <= float(lower[2]) + 1e-9))
 
