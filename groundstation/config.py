@@ -13,7 +13,7 @@ real hardware)::
     [safety]    geofence_lower/upper [m], mocap_timeout_s, descent_speed_mps, low_battery_v, ...
     [mission]   takeoff_height_m, takeoff_speed_mps, landing_speed_mps, hover_before_s, ...
     [planner]   response_lambda [1/s] (Λ of (6.1)), estimate_lambda (Algorithm 3)
-    [[drones]]  name, uri, rigid_body, start, estimator, trajectory = {kind = ...}, thrust_map
+    [[drones]]  name, uri, rigid_body, start, estimator, trajectory = {kind = ...}
     [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
     [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
     [sim]       duration_s, seed, mocap_noise_m, [[sim.faults]] (simulation only)

@@ -201,6 +201,9 @@ class StationApi:
                 request = json.loads(body.decode("utf-8"))
             except (UnicodeDecodeError, json.JSONDecodeError) as exc:
                 raise ApiError(f"request is not JSON text: {exc}") from None
+            except RecursionError:
+                # the decoder's own limit (about 1000 levels): hostile input, not a handler bug
+                raise ApiError("request nests arrays or objects too deeply to be a command") from None
             if not isinstance(request, dict):
                 raise ApiError(f"request must be a JSON object, got {type(request).__name__}")
             request_id = request.get("id")

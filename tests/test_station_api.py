@@ -101,6 +101,7 @@ def test_status_and_commands_round_trip(station):
     (b'{"cmd": "remove_obstacle", "name": "nothing"}', "no obstacle named 'nothing'"),
     (b'{"cmd": "set_trajectory", "drone": "cf1", "trajectory": {"kind": "spiral"}}', "trajectory.kind"),
     (b'{"cmd": "status", "id": {"a": 1}}', "id must be"),
+    (b"[" * 5000 + b"]" * 5000, "nests arrays or objects too deeply"),
 ])
 def test_bad_requests_get_an_error_reply_naming_the_problem(station, body, needle):
     api, _, _ = station
@@ -115,6 +116,7 @@ def test_bad_requests_get_an_error_reply_naming_the_problem(station, body, needl
 
     reply = _exchange(api, client)
     assert reply["ok"] is False and needle in reply["error"], reply
+    assert "internal error" not in reply["error"]       # refused as bad input, not a handler failure
 
 
 def test_a_flood_is_answered_in_bounded_slices_and_an_oversized_message_is_dropped(station):
