@@ -77,7 +77,8 @@ class MocapJumpGate:
         self.accept_after_s = accept_after_s
         self._last: tuple[float, tuple[float, float, float]] | None = None
         self._velocity = (0.0, 0.0, 0.0)
-        self._offset = [0.0, 0.0, 0.0]
+        self._offset = (0.0, 0.0, 0.0)
+        """The sum of the jumps [m] since the stream was last on the drone."""
         self._off_since: float | None = None
 
     @property
@@ -90,34 +91,42 @@ class MocapJumpGate:
         last = self._last
         self._last = (t, position)
         if last is None:
-            return JumpVerdict(True, False)
+            return _ON
         t0, p0 = last
         dt = t - t0
         if not 0.0 < dt <= self.max_compare_gap_s:
             # a gap: the drone moved meanwhile, nothing to compare with; start afresh from here
             self._velocity = (0.0, 0.0, 0.0)
-            self._offset = [0.0, 0.0, 0.0]
-            self._off_since = None
-            return JumpVerdict(True, False)
+            self._back_on_drone()
+            return _ON
         v = self._velocity
-        step = [position[i] - p0[i] - v[i] * dt for i in range(3)]
-        reach = self.jump_m + self.speed_allowance_mps * dt
-        jumped = math.sqrt(step[0] ** 2 + step[1] ** 2 + step[2] ** 2) > reach
+        sx, sy, sz = (position[0] - p0[0] - v[0] * dt, position[1] - p0[1] - v[1] * dt,
+                      position[2] - p0[2] - v[2] * dt)
+        jumped = math.hypot(sx, sy, sz) > self.jump_m + self.speed_allowance_mps * dt
         if jumped:
             # the velocity stays the one from before the step: it does not straddle a jump
-            for i in range(3):
-                self._offset[i] += step[i]
+            o = self._offset
+            self._offset = (o[0] + sx, o[1] + sy, o[2] + sz)
         elif dt >= MIN_VELOCITY_GAP_S:
-            self._velocity = tuple((position[i] - p0[i]) / dt for i in range(3))  # type: ignore[assignment]
-        offset = math.sqrt(sum(o * o for o in self._offset))
+            self._velocity = ((position[0] - p0[0]) / dt, (position[1] - p0[1]) / dt,
+                              (position[2] - p0[2]) / dt)
+        if self._off_since is None and not jumped:
+            return _ON                      # the common case: on the drone, and it stays there
+        offset = math.hypot(*self._offset)
         if offset <= self.jump_m:
-            self._offset = [0.0, 0.0, 0.0]
-            self._off_since = None
-            return JumpVerdict(True, jumped)
+            self._back_on_drone()
+            return _ON_JUMPED if jumped else _ON
         if self._off_since is None:
             self._off_since = t
         elif t - self._off_since >= self.accept_after_s:
-            self._offset = [0.0, 0.0, 0.0]
-            self._off_since = None
+            self._back_on_drone()
             return JumpVerdict(True, jumped, accepted_jump=True)
         return JumpVerdict(False, jumped, offset_m=offset)
+
+    def _back_on_drone(self) -> None:
+        self._offset = (0.0, 0.0, 0.0)
+        self._off_since = None
+
+
+_ON = JumpVerdict(True, False)
+_ON_JUMPED = JumpVerdict(True, True)
