@@ -242,7 +242,8 @@ class RealtimeStation:
         cfg = self.config.api
         if not cfg.enabled:
             return
-        from groundstation.station_api import CurveKeys, StatePublisher, StationApi, StationCommands
+        from groundstation.station_api import CurveKeys, StatePublisher, StationApi
+        from groundstation.station_commands import StationCommands
 
         keys = CurveKeys.load(cfg.keys_dir) if cfg.keys_dir else None
         self.api = StationApi(

@@ -22,9 +22,9 @@ from groundstation.station_api import (
     StatePublisher,
     StationApi,
     StationClient,
-    StationCommands,
     generate_keys,
 )
+from groundstation.station_commands import StationCommands
 from planning.agent_board import AgentBoard
 
 WILDCARD = "tcp://127.0.0.1:*"
