@@ -3,14 +3,29 @@
 Subcommands that later work fills in say so and exit with status 2; they never pretend to run.
 Bad arguments (a negative step size, an unknown subcommand, a non-finite number) give a one-line
 error naming the value, and status 2, never a traceback.
+
+Output paths (every ``PATH`` and ``DIR`` argument, registered with :func:`_output`) are checked
+before anything runs, flies or connects (:func:`output_path_problem`): a path that is a directory
+where a file is expected (or a file where a directory is), whose directory does not exist, that
+cannot be written, that would overwrite a flight log, or that names an input or another output is a
+one-line error naming the flag, and status 2. A directory named on the command line is never
+created for a file in it: a missing one is far more often a typo than a wish, and a refusal before
+the flight costs a retyped command, not a flight. (The station's own defaults, ``runs/`` and the
+configuration's ``[outputs]`` paths, do get their directory created.)
+
+A reader that goes away (``groundstation ... | head``) ends the command quietly with status 1, as
+the Python documentation recommends for SIGPIPE (stdout is pointed at /dev/null so that the final
+flush does not raise again).
 """
 
 from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 
 from control.params import ParameterError
 from groundstation import __version__
@@ -65,6 +80,95 @@ def drone_counts(text: str) -> list[int]:
     return counts
 
 
+OUTPUT_KINDS = {
+    "file": "a file, replaced if it exists",
+    "log": "a new file: a flight log is never overwritten",
+    "dir": "a directory, created if missing (its parent must exist)",
+}
+
+
+def output_path_problem(path: str, kind: str = "file", *, create_parent: bool = False) -> str | None:
+    """Why ``path`` cannot take an output of ``kind`` (:data:`OUTPUT_KINDS`), or None.
+
+    ``create_parent``: the directory will be created if missing (the station's own defaults); else
+    it must exist. Nothing is created or written here; permissions are checked with ``os.access``
+    (which a root user passes: a write can still fail later, and the commands say so then)."""
+    if kind not in OUTPUT_KINDS:
+        raise ValueError(f"unknown output kind {kind!r}")
+    if not path.strip():
+        return "is empty: expected a path"
+    if "\0" in path:
+        return "holds a NUL character: expected a path"
+    p = Path(path)
+    try:
+        if kind == "dir":
+            if p.exists() and not p.is_dir():
+                return "is a file: expected a directory (one that does not exist yet is created)"
+        else:
+            if path.endswith(("/", os.sep)) or p.is_dir():
+                return "is a directory: expected a file name"
+            if kind == "log" and (p.exists() or p.is_symlink()):
+                return ("exists: a flight log is never overwritten (give a new file name, or move that "
+                        "one away)")
+        parent = p.parent
+        if create_parent:
+            base = parent
+            while not base.exists() and base != base.parent:
+                base = base.parent
+            if not base.is_dir():
+                return f"{base} is a file, so the directory {parent} cannot be created"
+        else:
+            if not parent.exists():
+                return (f"the directory {parent} does not exist (create it first: a directory named on "
+                        "the command line is never created)")
+            if not parent.is_dir():
+                return f"{parent} is a file, not a directory"
+            base = parent
+        if p.exists():
+            mode = os.W_OK | os.X_OK if kind == "dir" else os.W_OK
+            if not os.access(p, mode):
+                return "is not writable (permissions)"
+        elif not os.access(base, os.W_OK | os.X_OK):
+            return f"cannot create anything in {base} (permissions)"
+    except OSError as exc:
+        return f"cannot be checked: {exc.strerror or exc}"
+    return None
+
+
+def _output(p: argparse.ArgumentParser, flag: str, kind: str, help: str, metavar: str = "PATH") -> None:
+    """``p.add_argument(flag)`` for an output path of ``kind``, registered so that :func:`main`
+    checks it before the command runs."""
+    action = p.add_argument(flag, metavar=metavar, help=help)
+    p.set_defaults(output_paths=(*(p.get_default("output_paths") or ()), (flag, action.dest, kind)))
+
+
+def _inputs(p: argparse.ArgumentParser, *flags: tuple[str, str]) -> None:
+    """Register ``(flag, dest)`` input paths: no output may name one of them."""
+    p.set_defaults(input_paths=flags)
+
+
+def check_outputs(args: argparse.Namespace) -> str | None:
+    """The first problem with ``args``' output paths (:func:`output_path_problem`; an output that
+    names an input or another output), as ``"--flag PATH: what"``, or None."""
+    outputs = [(flag, value, kind) for flag, dest, kind in getattr(args, "output_paths", ())
+               if isinstance(value := getattr(args, dest, None), str)]
+    inputs = [(flag, value) for flag, dest in getattr(args, "input_paths", ())
+              if isinstance(value := getattr(args, dest, None), str) and Path(value).exists()]
+    for flag, value, kind in outputs:
+        problem = output_path_problem(value, kind)
+        if problem:
+            return f"{flag} {value}: {problem}"
+    for i, (flag, value, _) in enumerate(outputs):
+        here = os.path.realpath(value)
+        for other, name in inputs:
+            if os.path.realpath(name) == here:
+                return f"{flag} {value}: is the {other} input: an output must not overwrite it"
+        for other, name, _ in outputs[i + 1:]:
+            if os.path.realpath(name) == here:
+                return f"{flag} {value}: {other} names the same path: give each output its own"
+    return None
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="groundstation",
@@ -86,22 +190,24 @@ def build_parser() -> argparse.ArgumentParser:
     sim.add_argument("--duration", type=positive_seconds, default=None,
                      help="simulated seconds at most (default: the scenario's; ends when all landed)")
     sim.add_argument("--fast", action="store_true", help="lockstep in process, as fast as possible")
-    sim.add_argument("--rrd", metavar="PATH", help="save the Rerun recording here (default: the config's)")
+    _output(sim, "--rrd", "file", "save the Rerun recording here (default: the config's)")
     sim.add_argument("--no-rerun", action="store_true", help="no Rerun output at all")
-    sim.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
+    _output(sim, "--summary-json", "file", "also write the summary as JSON")
     sim.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
-    sim.add_argument("--record", metavar="PATH", help="the flight log (MCAP; default runs/<date-time>.mcap)")
+    _output(sim, "--record", "log", "the flight log (MCAP, a new file; default runs/<date-time>.mcap)")
     sim.add_argument("--no-record", action="store_true", help="no flight log")
+    _inputs(sim, ("--config", "config"), ("--scenario", "scenario"))
 
     fly = sub.add_parser("fly", help="fly real Crazyflies with OptiTrack (Crazyradio + NatNet)")
     fly.add_argument("--config", metavar="FILE", required=True, help="the lab's configuration (see "
                      "configs/lab.example.toml)")
     fly.add_argument("--duration", type=positive_seconds, default=600.0,
                      help="longest session in seconds (default 600; Ctrl-C lands earlier)")
-    fly.add_argument("--rrd", metavar="PATH", help="save the Rerun recording here")
-    fly.add_argument("--summary-json", metavar="PATH", help="also write the summary as JSON")
-    fly.add_argument("--record", metavar="PATH", help="the flight log (MCAP; default runs/<date-time>.mcap)")
+    _output(fly, "--rrd", "file", "save the Rerun recording here")
+    _output(fly, "--summary-json", "file", "also write the summary as JSON")
+    _output(fly, "--record", "log", "the flight log (MCAP, a new file; default runs/<date-time>.mcap)")
     fly.add_argument("--no-record", action="store_true", help="no flight log")
+    _inputs(fly, ("--config", "config"))
     fly.add_argument("--force", metavar="REASON", help="take off even if the preflight check says no-go; "
                      "the reason goes into the flight log")
 
@@ -112,7 +218,8 @@ def build_parser() -> argparse.ArgumentParser:
                      "(simulated Crazyflies on UDP, simulated Motive) instead of the lab")
     chk.add_argument("--window", type=positive_seconds, default=3.0,
                      help="how long to listen before judging [s] (default 3)")
-    chk.add_argument("--json", metavar="PATH", help="also write the table as JSON to PATH")
+    _output(chk, "--json", "file", "also write the table as JSON to PATH")
+    _inputs(chk, ("--config", "config"))
 
     rp = sub.add_parser("replay", help="replay a flight log (MCAP) through the pipeline and compare the "
                                        "commands; --info lists it, --export writes CSV")
@@ -120,14 +227,20 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--config", metavar="FILE", help="replay with this configuration instead of the "
                     "recorded one (same drones; e.g. retuned gains)")
     rp.add_argument("--info", action="store_true", help="list channels, durations, message counts and gaps")
-    rp.add_argument("--export", metavar="DIR", help="write one CSV per channel into DIR")
+    _output(rp, "--export", "dir", "write one CSV per channel into DIR (created if missing; files already "
+            "there are never replaced)", metavar="DIR")
     rp.add_argument("--realtime", action="store_true", help="replay at 1x instead of as fast as possible")
-    rp.add_argument("--rrd", metavar="PATH", help="write recorded and recomputed setpoints to a Rerun file")
-    rp.add_argument("--summary-json", metavar="PATH", help="write the comparison as JSON")
+    _output(rp, "--rrd", "file", "write recorded and recomputed setpoints to a Rerun file")
+    _output(rp, "--summary-json", "file", "write the comparison as JSON")
+    _inputs(rp, ("LOG.mcap", "log"), ("--config", "config"))
 
     keygen = sub.add_parser("keygen", help="CurveZMQ keys for the API (needed to bind it beyond loopback)")
-    keygen.add_argument("directory", help="where to write server.key(_secret), client keys and clients/")
+    keygen.add_argument("directory", metavar="DIR", help="where to write server.key(_secret), client keys "
+                        "and clients/ (created if missing, owner-only; its parent must exist)")
+    keygen.set_defaults(output_paths=(("DIR", "directory", "dir"),))
     keygen.add_argument("--clients", type=int, default=1, help="how many client key pairs (default 1)")
+    keygen.add_argument("--force", action="store_true", help="replace keys that exist already (clients "
+                        "holding the old ones are locked out)")
 
     serve = sub.add_parser("serve-sim", help="serve simulated Crazyflies over UDP (cflib udp:// "
                                              "URIs) until Ctrl-C")
@@ -195,55 +308,81 @@ def build_parser() -> argparse.ArgumentParser:
                       help="wall time to measure each fleet size for (default 2)")
     bsim.add_argument("--integrator", choices=("rk4", "rk5"), default="rk4")
     bsim.add_argument("--backend", choices=("auto", "scalar", "vector"), default="auto")
-    bsim.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(bsim, "--json", "file", "also write the figures as JSON to PATH")
     bctl = bench_sub.add_parser("control", help="the thesis's control results in the lockstep simulator")
     bctl.add_argument("--quick", action="store_true", help="shorter runs (for a smoke test)")
-    bctl.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(bctl, "--json", "file", "also write the figures as JSON to PATH")
     bmpc = bench_sub.add_parser("mpc", help="the MPC local planner: thesis obstacle scenario, swaps of 4 "
                                             "and 8 drones, solve time per tick, CVXPY comparison")
     bmpc.add_argument("--quick", action="store_true", help="shorter runs, no 8-drone swap (a smoke test)")
-    bmpc.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
-    bmpc.add_argument("--rrd", metavar="PATH", help="also write the flights as a Rerun recording to PATH "
-                                                    "(open with: rerun PATH)")
+    _output(bmpc, "--json", "file", "also write the figures as JSON to PATH")
+    _output(bmpc, "--rrd", "file", "also write the flights as a Rerun recording to PATH "
+            "(open with: rerun PATH)")
     best = bench_sub.add_parser("estimation", help="the thesis's filter test (ESEKF, KF) and the "
                                                    "alternatives, in the lockstep simulator")
     best.add_argument("--seeds", type=int, default=4, help="number of seeds (default 4)")
-    best.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(best, "--json", "file", "also write the figures as JSON to PATH")
     bloop = bench_sub.add_parser("loop", help="the service loop: per-drone tick for 1/4/10 drones, real-time "
                                               "lateness and mocap-to-setpoint latency over loopback")
     bloop.add_argument("--quick", action="store_true", help="shorter flights, 1 and 4 drones")
-    bloop.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(bloop, "--json", "file", "also write the figures as JSON to PATH")
     brep = bench_sub.add_parser("replay", help="flight-log replay throughput (a one-drone flight, "
                                                "recorded and replayed)")
     brep.add_argument("--seconds", type=positive_seconds, default=60.0, help="flight length (default 60)")
-    brep.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(brep, "--json", "file", "also write the figures as JSON to PATH")
     bfault = bench_sub.add_parser("faults", help="the fault campaign: every failsafe x magnitudes x flight "
                                                  "phases, and combinations, in the lockstep simulator")
     bfault.add_argument("--quick", action="store_true", help="a handful of cases")
-    bfault.add_argument("--json", metavar="PATH", help="also write the cases as JSON to PATH")
+    _output(bfault, "--json", "file", "also write the cases as JSON to PATH")
     batk = bench_sub.add_parser("attack", help="a real-time flight while a loopback peer floods NatNet and "
                                                "the API with malformed input, against the same flight clean")
     batk.add_argument("--seconds", type=positive_seconds, default=15.0, help="helix length and attack "
                       "length (default 15)")
-    batk.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(batk, "--json", "file", "also write the figures as JSON to PATH")
     bsoak = bench_sub.add_parser("soak", help="drones flying a repeating mission in real time over loopback "
                                              "for a long time: memory, deadline-miss drift, the log")
     bsoak.add_argument("--minutes", type=positive_seconds, default=30.0, help="flight time (default 30)")
     bsoak.add_argument("--drones", type=int, default=4, choices=(1, 2, 3, 4), help="drones (default 4)")
-    bsoak.add_argument("--log", metavar="PATH", help="keep the flight log here (default: a temporary file)")
-    bsoak.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(bsoak, "--log", "log", "keep the flight log here (a new file; default: a temporary file)")
+    _output(bsoak, "--json", "file", "also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
     bnat.add_argument("--version", dest="natnet_version", default="4.1",
                       choices=("3.0", "3.1", "4.0", "4.1"))
-    bnat.add_argument("--json", metavar="PATH", help="also write the figures as JSON to PATH")
+    _output(bnat, "--json", "file", "also write the figures as JSON to PATH")
     return parser
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    try:
+        code = _main(argv)
+        sys.stdout.flush()
+    except BrokenPipeError:
+        _quiet_stdout()
+        return 1
+    return code
+
+
+def _quiet_stdout() -> None:
+    """The reader of stdout went away (``| head``): point stdout at /dev/null so that nothing more
+    (not even the interpreter's last flush) raises, as the Python docs' SIGPIPE note does."""
+    try:
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        os.close(devnull)
+    except (OSError, ValueError, AttributeError):   # no real file descriptor (a test's capture)
+        pass
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    problem = check_outputs(args)
+    if problem:
+        label = f"{args.command} {args.bench}" if args.command == "bench" else args.command
+        print(f"groundstation {label}: {problem}", file=sys.stderr)
+        return 2
     try:
         if args.command in NOT_BUILT:
             print(f"groundstation {args.command}: not built yet ({NOT_BUILT[args.command]}). "
@@ -264,6 +403,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command == "check":
             from groundstation.preflight_check import run_check_command
 
+            if not args.sim:
+                from groundstation.sim_command import refuse_sim_faults
+
+                if refuse_sim_faults(args.config, "check"):
+                    return 2
+
             return run_check_command(args.config, sim=args.sim, window_s=args.window, json_path=args.json)
         if args.command == "replay":
             from replay.replay_command import run_replay
@@ -271,14 +416,23 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_replay(args.log, config=args.config, info_only=args.info, export=args.export,
                               realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json)
         if args.command == "keygen":
-            from groundstation.station_api import generate_keys
+            from groundstation.station_api import KeysExistError, generate_keys, stale_client_keys
 
             if not 1 <= args.clients <= 100:
                 parser.error(f"--clients must be within 1..100, got {args.clients}")
-            for path in generate_keys(args.directory, args.clients):
+            try:
+                made = generate_keys(args.directory, args.clients, force=args.force)
+            except KeysExistError as exc:
+                print(f"groundstation keygen: {exc}", file=sys.stderr)
+                return 2
+            for path in made:
                 print(path)
             print(f"Set [api] keys_dir = \"{args.directory}\" in the station's configuration; give each "
-                  "client its clientN.key_secret and server.key.")
+                  "client its clientN.key_secret and server.key (secret keys are readable by you only).")
+            stale = stale_client_keys(args.directory, args.clients)
+            if stale:
+                print(f"note: {Path(args.directory) / 'clients'} also allows {', '.join(stale)} (not made "
+                      "now): remove them to lock those clients out", file=sys.stderr)
             return 0
         if args.command == "serve-sim":
             from groundstation.serve_sim import run_serve_sim
@@ -350,6 +504,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (ParameterError, ValueError) as exc:
         print(f"groundstation: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:
+        raise                                   # main: the reader went away, end quietly
+    except OSError as exc:
+        # the last resort for a file or socket that failed after the checks (a full disk): one line
+        where = f" ({exc.filename})" if exc.filename else ""
+        print(f"groundstation {args.command}: error: {exc.strerror or exc}{where}", file=sys.stderr)
+        return 1
     except KeyboardInterrupt:
         print("groundstation: interrupted", file=sys.stderr)
         return 130

@@ -363,6 +363,12 @@ def run_check_command(config_path: str, *, sim: bool = False, window_s: float = 
         report = asyncio.run(run_checks(cfg, window_s=window_s))
     print(report.table())
     if json_path:
-        Path(json_path).write_text(json.dumps(report.to_dict(), indent=2))
+        from groundstation.sim_command import save_json_output
+
+        data = report.to_dict()
+        # the table is out already; a write that fails (a full disk) puts the JSON on stderr instead
+        if not save_json_output(lambda: Path(json_path).write_text(json.dumps(data, indent=2)), data,
+                                json_path, "--json", "check"):
+            return 1
         print(f"wrote {json_path}")
     return 0 if report.go else 1

@@ -74,11 +74,14 @@ class RunView:
         self.names = [d.name for d in config.drones]
         self.rec = rr.RecordingStream(application_id=application_id)
         self.path = Path(path) if path else None
+        self.saved_path: Path | None = None
+        """The ``.rrd`` file this view writes (``save``, or ``spawn`` without a viewer), else None."""
         if output == "save":
             if self.path is None:
                 raise ValueError("rerun output 'save' needs a path")
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self.rec.save(str(self.path), default_blueprint=self.blueprint())
+            self.saved_path = self.path
         elif output == "spawn":
             import shutil
 
@@ -88,6 +91,7 @@ class RunView:
                 _log.warning("no Rerun viewer to spawn (rerun not on PATH); saving %s instead", self.path)
                 self.path.parent.mkdir(parents=True, exist_ok=True)
                 self.rec.save(str(self.path), default_blueprint=self.blueprint())
+                self.saved_path = self.path
             else:
                 self.rec.spawn(default_blueprint=self.blueprint())
         elif output == "connect":

@@ -9,15 +9,25 @@ Scenarios are TOML files in ``configs/scenarios/`` (``hover``, ``helix``, ``obst
 ``robustness``) or any path; ``--config`` takes a full configuration instead (default
 ``configs/sim.toml``). ``--drones N`` copies the first drone N times on a grid inside the geofence,
 each flying its trajectory shifted by its start offset.
+
+Outputs: the paths given on the command line were checked by groundstation/cli.py; the
+configuration's ``[outputs]`` paths (their directory is created) are checked here, before anything
+flies. After the flight the table is printed first; an output that still cannot be written (a full
+disk, a directory removed during the flight) is one line on stderr, the summary JSON then follows
+on stderr (the disk that refused it may refuse a fallback file too, and a script reading stdout
+gets no stray JSON), and the exit status is 1. The flight log is the other copy of the run.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import json
 import math
 import signal
 import sys
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 from groundstation.config import Config, ConfigError, DroneConfig, load_config
@@ -64,6 +74,143 @@ def backend_lag_warning(backend: dict) -> str:
             f"({skipped:.2f} s of simulated time skipped; it used {backend.get('cpu_fraction', 0):.0%} "
             "of a core): this machine is too busy for this many simulated drones, so the failsafes "
             "and figures of this run say more about the machine than about the station")
+
+
+def _fault_text(f) -> str:
+    drone = f.drone
+    who = ("every drone" if drone is None else drone if isinstance(drone, str)
+           else ", ".join(str(d) for d in drone))
+    return f"{f.kind} at {f.start_s:g} s ({who})"
+
+
+def sim_faults_refusal(cfg: Config, source: str, command: str) -> str | None:
+    """The refusal for a lab command (``fly``, ``check``) given a configuration that schedules
+    ``[[sim.faults]]``, or None: a simulation's schedule (a ``land``, an ``emergency_stop`` that
+    cuts the motors) must never act on real drones."""
+    faults = cfg.sim.faults
+    if not faults:
+        return None
+    listed = "; ".join(_fault_text(f) for f in faults[:6]) + ("; ..." if len(faults) > 6 else "")
+    return (f"groundstation {command}: {source} schedules simulated faults ([[sim.faults]]: {listed}); "
+            "those are for the simulator only and would act on real drones: remove the [[sim.faults]] "
+            "tables from the lab's configuration")
+
+
+def refuse_sim_faults(config_path: str, command: str) -> bool:
+    """Print :func:`sim_faults_refusal` for ``config_path`` and return True when it applies; False
+    otherwise (a configuration that does not load is left to the command to report)."""
+    try:
+        cfg = load_config(config_path)
+    except ConfigError:
+        return False
+    message = sim_faults_refusal(cfg, config_path, command)
+    if message:
+        print(message, file=sys.stderr)
+    return message is not None
+
+
+def _config_output_problem(cfg: Config, rrd: str | None, summary_json: str | None, no_rerun: bool) -> str:
+    """Why the configuration's own output paths cannot be written (their directories are created),
+    as ``"[outputs] key PATH: what"``, or ''; the command line's paths override them."""
+    from groundstation.cli import output_path_problem
+
+    out = cfg.outputs
+    wanted = []
+    if not rrd and not no_rerun and out.rerun == "save" and out.rrd_path:
+        wanted.append(("rrd_path", out.rrd_path))
+    if not summary_json and out.summary_json:
+        wanted.append(("summary_json", out.summary_json))
+    for key, path in wanted:
+        problem = output_path_problem(path, "file", create_parent=True)
+        if problem:
+            return f"[outputs] {key} {path}: {problem}"
+    return ""
+
+
+def new_log_path() -> Path:
+    """The default flight log, ``runs/<date-time>.mcap``, or ``...-2.mcap`` and on if a run in the
+    same second wrote that one already: a flight log is never overwritten."""
+    path = default_log_path()
+    k = 1
+    while path.exists():
+        k += 1
+        path = path.with_name(f"{default_log_path().stem}-{k}.mcap")
+    return path
+
+
+def _open_view(cfg: Config, output: str, path: str | None, command: str):
+    """The Rerun view, or None after a one-line error if it cannot be opened (nothing has flown)."""
+    from groundstation.rerun_view import RunView
+
+    try:
+        return RunView(cfg, output, path, cfg.outputs.rerun_url), ""
+    except (OSError, RuntimeError, ValueError) as exc:
+        return None, f"groundstation {command}: cannot open the Rerun output ({output} {path or ''}): {exc}"
+
+
+_stdout_gone = False
+"""stdout's reader went away during this command (:func:`_say`)."""
+
+
+def _reset_stdout_state() -> None:
+    global _stdout_gone
+    _stdout_gone = False
+
+
+def _say(text: str = "") -> None:
+    """``print`` to stdout that survives a reader that went away (``| head``): after a flight, the
+    files still get written; the command then exits 1."""
+    global _stdout_gone
+    if _stdout_gone:
+        return
+    try:
+        print(text, flush=True)
+    except BrokenPipeError:
+        from groundstation.cli import _quiet_stdout
+
+        _stdout_gone = True
+        _quiet_stdout()
+
+
+def save_json_output(write: Callable[[], object], data: dict, path: str, flag: str, command: str) -> bool:
+    """``write()`` (which writes ``data`` as JSON to ``path``); if that fails, one line naming the
+    path and why, then ``data`` as one line of JSON on stderr, so that nothing is lost (module
+    docstring). True if it was written."""
+    try:
+        write()
+        return True
+    except (OSError, TypeError, ValueError) as exc:
+        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
+        print(f"groundstation {command}: {flag} {path}: cannot write it ({reason}); the JSON follows here "
+              "on stderr instead", file=sys.stderr)
+        with contextlib.suppress(OSError, TypeError, ValueError):
+            print(json.dumps(data, default=str), file=sys.stderr, flush=True)
+        return False
+
+
+def _finish_outputs(summary: dict, view, summary_target: str | None, command: str) -> int:
+    """After the table: the Rerun recording's and the summary JSON's fate; 0, or 1 if one of them
+    (or stdout) failed."""
+    status = 0
+    saved = getattr(view, "saved_path", None) if view is not None else None
+    if saved is not None:
+        try:
+            written = saved.is_file() and saved.stat().st_size > 0
+        except OSError:
+            written = False
+        if written:
+            _say(f"Rerun recording: {saved} (open it with: rerun {saved})")
+        else:
+            print(f"groundstation {command}: the Rerun recording {saved} was not written (its directory was "
+                  "removed or the disk refused it during the flight)", file=sys.stderr)
+            status = 1
+    if summary_target:
+        if save_json_output(lambda: write_summary(summary, summary_target), summary, summary_target,
+                            "--summary-json", command):
+            _say(f"summary JSON: {summary_target}")
+        else:
+            status = 1
+    return 1 if _stdout_gone else status
 
 
 def with_drone_count(cfg: Config, n: int) -> Config:
@@ -114,7 +261,8 @@ def _ctrl_c(target):
         if loop is not None:
             loop.interrupt()
             what = {1: "landing every drone", 2: "landing at once"}.get(loop.interrupts, "cutting the motors")
-            print(f"\n  Ctrl-C ({loop.interrupts}): {what}", file=sys.stderr)
+            with contextlib.suppress(OSError):    # stderr gone: the press still counts, nothing raises
+                print(f"\n  Ctrl-C ({loop.interrupts}): {what}", file=sys.stderr)
 
     return on_sigint
 
@@ -141,15 +289,21 @@ def run_sim(
     except ConfigError as exc:
         print(f"groundstation sim: {exc}", file=sys.stderr)
         return 2
+    problem = _config_output_problem(cfg, rrd, summary_json, no_rerun)
+    if problem:
+        print(f"groundstation sim: {problem}", file=sys.stderr)
+        return 2
+    _reset_stdout_state()
     from groundstation.lockstep_sim import LockstepSimulation
 
     view = None
     out = cfg.outputs
     rrd_path = rrd or (out.rrd_path if out.rerun == "save" else None)
     if not no_rerun and (rrd or out.rerun != "none"):
-        from groundstation.rerun_view import RunView
-
-        view = RunView(cfg, "save" if rrd else out.rerun, rrd_path, out.rerun_url)
+        view, error = _open_view(cfg, "save" if rrd else out.rerun, rrd_path, "sim")
+        if view is None:
+            print(error, file=sys.stderr)
+            return 2
     duration_s = duration if duration is not None else cfg.sim.duration_s
     print(
         f"groundstation sim{' --fast' if fast else ' (real time, loopback sockets)'}: scenario {name!r}, "
@@ -158,9 +312,10 @@ def run_sim(
         file=sys.stderr,
     )
     observer = view.observe if view else None
-    log_path = None if no_record else (record or str(default_log_path()))
+    log_path = None if no_record else (record or str(new_log_path()))
+    target = summary_json or out.summary_json
     if not fast:
-        return _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path)
+        return _run_realtime(cfg, name, duration_s, view, observer, target, log_path)
     sim = LockstepSimulation(cfg, name, observer=observer)
     recorder = _start_recording(log_path, cfg, "lockstep", name, sim, 1.0)
     started = time.perf_counter()
@@ -184,16 +339,10 @@ def run_sim(
     if tty:
         print(file=sys.stderr)
     wall = time.perf_counter() - started
-    print(format_table(summary))
+    _say(format_table(summary))
     flown = summary["duration_s"]
-    print(f"\n{flown:.1f} s simulated in {wall:.1f} s ({flown / wall:.1f}x real time)")
-    if view is not None and rrd_path:
-        print(f"Rerun recording: {rrd_path} (open it with: rerun {rrd_path})")
-    target = summary_json or out.summary_json
-    if target:
-        write_summary(summary, target)
-        print(f"summary JSON: {target}")
-    return 0
+    _say(f"\n{flown:.1f} s simulated in {wall:.1f} s ({flown / wall:.1f}x real time)")
+    return _finish_outputs(summary, view, target, "sim")
 
 
 def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_time_limit_s: float,
@@ -219,8 +368,8 @@ def _stop_recording(recorder) -> None:
     if recorder.failed:
         print(f"flight log: {recorder.path} STOPPED EARLY: {recorder.failed}{note}", file=sys.stderr)
     else:
-        print(f"flight log: {recorder.path} ({recorder.written} messages{note}; "
-              f"replay it with: groundstation replay {recorder.path})")
+        _say(f"flight log: {recorder.path} ({recorder.written} messages{note}; "
+             f"replay it with: groundstation replay {recorder.path})")
 
 
 def _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path=None) -> int:
@@ -245,24 +394,18 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path=
         if view is not None:
             view.close()
         _stop_recording(holder.get("recorder"))
-    print(format_table(summary))
+    _say(format_table(summary))
     loop = summary.get("loop", {})
     lat = summary.get("mocap_to_setpoint_ms", {})
-    print(
+    _say(
         f"\nloop lateness p50 {loop.get('lateness_p50_ms')} ms, p99 {loop.get('lateness_p99_ms')} ms, "
         f"deadline misses {loop.get('deadline_misses')}; mocap pose to setpoint p50 {lat.get('p50')} ms "
         f"({time.perf_counter() - started:.1f} s wall)"
     )
     warning = backend_lag_warning(summary.get("backend", {}))
     if warning:
-        print(warning)
-    if view is not None and view.path:
-        print(f"Rerun recording: {view.path} (open it with: rerun {view.path})")
-    target = summary_json or cfg.outputs.summary_json
-    if target:
-        write_summary(summary, target)
-        print(f"summary JSON: {target}")
-    return 0
+        _say(warning)
+    return _finish_outputs(summary, view, summary_json, "sim")
 
 
 def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summary_json: str | None,
@@ -284,14 +427,23 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
             file=sys.stderr,
         )
         return 2
+    refusal = sim_faults_refusal(cfg, config_path, "fly")
+    if refusal:                                   # before the check: nothing has connected yet
+        print(refusal, file=sys.stderr)
+        return 2
+    if force is not None and not force.strip():
+        print("groundstation fly: --force needs a reason (it goes into the flight log)", file=sys.stderr)
+        return 2
+    problem = _config_output_problem(cfg, rrd, summary_json, False)
+    if problem:
+        print(f"groundstation fly: {problem}", file=sys.stderr)
+        return 2
+    _reset_stdout_state()
     import asyncio
 
     from groundstation.preflight_check import run_checks
     from groundstation.realtime_service import run_fly
 
-    if force is not None and not force.strip():
-        print("groundstation fly: --force needs a reason (it goes into the flight log)", file=sys.stderr)
-        return 2
     print("preflight check (groundstation check) ...")
     report = asyncio.run(run_checks(cfg))
     print(report.table())
@@ -306,11 +458,12 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
     view = None
     out = cfg.outputs
     if rrd or out.rerun != "none":
-        from groundstation.rerun_view import RunView
-
-        view = RunView(cfg, "save" if rrd else out.rerun, rrd or out.rrd_path, out.rerun_url)
+        view, error = _open_view(cfg, "save" if rrd else out.rerun, rrd or out.rrd_path, "fly")
+        if view is None:
+            print(error, file=sys.stderr)
+            return 2
     holder: dict = {}
-    log_path = None if no_record else (record or str(default_log_path()))
+    log_path = None if no_record else (record or str(new_log_path()))
 
     def hook(station) -> None:
         holder["station"] = station
@@ -334,7 +487,5 @@ def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summar
         if view is not None:
             view.close()
         _stop_recording(holder.get("recorder"))
-    print(format_table(summary))
-    if summary_json or out.summary_json:
-        write_summary(summary, summary_json or out.summary_json)
-    return 0
+    _say(format_table(summary))
+    return _finish_outputs(summary, view, summary_json or out.summary_json, "fly")

@@ -69,12 +69,18 @@ class CurveKeys:
 
     @classmethod
     def load(cls, directory: str | Path) -> CurveKeys:
+        """The keys in ``directory``; ApiError if missing, or if the server's secret key can be read
+        by other users (as ssh refuses such a key: it may have been copied already)."""
         import zmq.auth
 
         d = Path(directory)
         secret = d / "server.key_secret"
         if not secret.exists():
             raise ApiError(f"{secret} not found: create keys with `groundstation keygen {d}`")
+        mode = secret.stat().st_mode & 0o777
+        if mode & 0o077:
+            raise ApiError(f"{secret} can be read by other users (mode {mode:04o}): `chmod 600 {secret}`, "
+                           f"or make new keys with `groundstation keygen --force {d}`")
         public, private = zmq.auth.load_certificate(str(secret))
         if private is None:
             raise ApiError(f"{secret} holds no secret key")
@@ -84,22 +90,71 @@ class CurveKeys:
         return cls(public, private, clients)
 
 
-def generate_keys(directory: str | Path, clients: int = 1) -> list[Path]:
+class KeysExistError(ApiError):
+    """``generate_keys`` would replace keys that exist (nothing was written)."""
+
+
+SECRET_MODE = 0o600
+PUBLIC_MODE = 0o644
+KEYS_DIR_MODE = 0o700
+
+
+def key_files(clients: int) -> list[str]:
+    """The files ``generate_keys`` writes, relative to its directory."""
+    names = ["server.key", "server.key_secret"]
+    for k in range(1, clients + 1):
+        names += [f"client{k}.key", f"client{k}.key_secret", f"clients/client{k}.key"]
+    return names
+
+
+def stale_client_keys(directory: str | Path, clients: int) -> list[str]:
+    """Public keys in ``directory/clients`` that ``generate_keys(directory, clients)`` did not make
+    (still allowed in: an earlier keygen's, or copied there by hand)."""
+    ours = {f"client{k}.key" for k in range(1, clients + 1)}
+    allow = Path(directory) / "clients"
+    return sorted(p.name for p in allow.glob("*.key") if p.name not in ours) if allow.is_dir() else []
+
+
+def generate_keys(directory: str | Path, clients: int = 1, *, force: bool = False) -> list[Path]:
     """Server and client key pairs for CurveZMQ: ``server.key(_secret)``, ``client<N>.key(_secret)``
-    and the public client keys copied into ``clients/`` (the allow list)."""
+    and the public client keys copied into ``clients/`` (the allow list).
+
+    Secret keys are mode 0600 from the moment they exist: every file is written, under umask 077,
+    into a fresh owner-only directory beside the keys and then renamed into place (a rename replaces
+    a file whole, so a key written over an old world-readable one never inherits its mode); public
+    keys are then made 0644. A directory created here is 0700. Keys that exist already are
+    KeysExistError (nothing written) unless ``force``."""
+    import os
     import shutil
+    import tempfile
 
     import zmq.auth
 
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
-    (d / "clients").mkdir(exist_ok=True)
-    made = [Path(p) for p in zmq.auth.create_certificates(str(d), "server")]
-    for k in range(1, clients + 1):
-        public, secret = (Path(p) for p in zmq.auth.create_certificates(str(d), f"client{k}"))
-        shutil.copy(public, d / "clients" / public.name)
-        made += [public, secret]
-    return made
+    names = key_files(clients)
+    existing = [n for n in names if (d / n).exists()]
+    if existing and not force:
+        more = f" and {len(existing) - 1} more key file(s)" if len(existing) > 1 else ""
+        raise KeysExistError(f"{d / existing[0]}{more} exist already: pass --force to replace them (clients "
+                             "holding the old keys are then locked out), or choose another directory")
+    previous = os.umask(0o077)
+    try:
+        d.mkdir(mode=KEYS_DIR_MODE, exist_ok=True)
+        (d / "clients").mkdir(mode=KEYS_DIR_MODE, exist_ok=True)
+        with tempfile.TemporaryDirectory(prefix=".keygen-", dir=d) as tmp:    # 0700, same filesystem
+            t = Path(tmp)
+            (t / "clients").mkdir()
+            zmq.auth.create_certificates(str(t), "server")
+            for k in range(1, clients + 1):
+                public, _ = zmq.auth.create_certificates(str(t), f"client{k}")
+                shutil.copyfile(public, t / "clients" / Path(public).name)
+            for name in names:
+                os.chmod(t / name, SECRET_MODE if name.endswith("_secret") else PUBLIC_MODE)
+                os.replace(t / name, d / name)
+    finally:
+        os.umask(previous)
+    order = ["server.key", "server.key_secret"] + [n for n in names[2:] if not n.startswith("clients/")]
+    return [d / n for n in order]
 
 
 class StationApi:

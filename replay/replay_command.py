@@ -1,5 +1,10 @@
 """``groundstation replay LOG.mcap [--config FILE] [--info] [--export DIR] [--realtime] [--rrd PATH]
-[--summary-json PATH]``."""
+[--summary-json PATH]``.
+
+The output paths were checked before the log was read (groundstation/cli.py); a write that still
+fails (a full disk) is said in one line after the comparison was printed, the summary JSON goes to
+stderr instead, and the exit status is 1.
+"""
 
 from __future__ import annotations
 
@@ -11,6 +16,7 @@ from groundstation.config import ConfigError, load_config
 from replay.flight_log import FlightLogError, read_flight_log
 from replay.replayer import (
     FIELDS,
+    ExportError,
     export_csv,
     info,
     progress_bar,
@@ -33,7 +39,15 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
         print(info(log))
         return 0
     if export:
-        files = export_csv(log, export)
+        try:
+            files = export_csv(log, export)
+        except ExportError as exc:
+            print(f"groundstation replay: --export {export}: {exc}", file=sys.stderr)
+            return 2
+        except OSError as exc:
+            print(f"groundstation replay: --export {export}: cannot write the CSV files: "
+                  f"{exc.strerror or exc} (the files written before it are left there)", file=sys.stderr)
+            return 1
         print(f"wrote {len(files)} CSV files to {export}: {', '.join(f.name for f in files)}")
         return 0
     try:
@@ -58,11 +72,21 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
     print(f"  max |recomputed - recorded|: {diffs}: {verdict}")
     if not log.complete:
         print("  (the log was cut short: the replay covers what was recovered)")
+    status = 0
     if rrd:
-        write_comparison_rrd(log, result, rrd)
-        print(f"Rerun recording: {rrd} (recorded and replayed setpoints; open it with: rerun {rrd})")
+        try:
+            write_comparison_rrd(log, result, rrd)
+            print(f"Rerun recording: {rrd} (recorded and replayed setpoints; open it with: rerun {rrd})")
+        except (OSError, RuntimeError) as exc:        # rerun's file sink raises RuntimeError
+            print(f"groundstation replay: --rrd {rrd}: the Rerun recording could not be written: {exc}",
+                  file=sys.stderr)
+            status = 1
     if summary_json:
-        Path(summary_json).parent.mkdir(parents=True, exist_ok=True)
-        Path(summary_json).write_text(json.dumps(s, indent=2))
-        print(f"summary JSON: {summary_json}")
-    return 0
+        from groundstation.sim_command import save_json_output
+
+        if save_json_output(lambda: Path(summary_json).write_text(json.dumps(s, indent=2)), s,
+                            summary_json, "--summary-json", "replay"):
+            print(f"summary JSON: {summary_json}")
+        else:
+            status = 1
+    return status

@@ -13,6 +13,7 @@ from __future__ import annotations
 import csv
 import dataclasses
 import math
+import re
 import sys
 import time
 from collections.abc import Callable
@@ -103,12 +104,18 @@ def replay(log: FlightLog, config: Config | None = None, *, realtime: bool = Fal
     """Feed ``log``'s inputs through fresh pipelines (module docstring)."""
     config = config or recorded_config(log)
     names = [d.name for d in config.drones]
-    recorded_names = [d["name"] for d in log.run_info["config"].get("drones", [])]
+    drones = log.run_info["config"].get("drones", [])
+    recorded_names = [d.get("name") if isinstance(d, dict) else None
+                      for d in (drones if isinstance(drones, list) else [])]
     if names != recorded_names:
         raise ValueError(f"the configuration's drones {names} are not the recorded ones {recorded_names}: "
                          "a replay needs the same drones in the same order")
     started = time.perf_counter()
-    pipelines = build_pipelines(config, log, planner_process)
+    try:
+        pipelines = build_pipelines(config, log, planner_process)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{log.path}: the recorded thrust map or planner settings cannot be used: "
+                         f"{type(exc).__name__}: {exc}") from None
     try:
         return _replay(log, pipelines, names, realtime, progress, started)
     finally:
@@ -121,20 +128,32 @@ def _replay(log: FlightLog, pipelines: list[DronePipeline], names: list[str], re
     recorded = {n: log.setpoints(n) for n in names}
     index = dict.fromkeys(names, 0)
     ticks = [m for m in log.inputs if m.get("kind") == "tick"]
-    t_end = float(ticks[-1]["t"]) if ticks else 0.0
+    try:
+        t_end = float(ticks[-1]["t"]) if ticks else 0.0
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"{log.path}: the last tick has no time: {type(exc).__name__}: {exc}") from None
+    if not math.isfinite(t_end):
+        raise ValueError(f"{log.path}: the last tick's time is {t_end}: not a flight to replay")
     result = ReplayResult(messages=log.message_count, duration_s=t_end,
                           recomputed={n: [] for n in names})
     total = len(log.inputs)
     for k, m in enumerate(log.inputs):
-        p = by_name.get(m.get("drone"))
+        drone = m.get("drone")
+        p = by_name.get(drone) if isinstance(drone, str) else None
         if p is None:
             continue
-        if realtime and m.get("kind") == "tick":
-            # 1x: wait until the wall clock reaches the tick's time since the replay began
-            delay = float(m["t"]) - (time.perf_counter() - started)
-            if delay > 0:
-                time.sleep(delay)
-        out = _apply(p, m)
+        try:
+            if realtime and m.get("kind") == "tick":
+                # 1x: wait until the wall clock reaches the tick's time since the replay began
+                # (never longer than the whole flight: a nonsense time in a damaged log is no hang)
+                delay = float(m["t"]) - (time.perf_counter() - started)
+                if delay > 0:
+                    time.sleep(min(delay, t_end + 1.0))
+            out = _apply(p, m)
+        except (KeyError, TypeError, ValueError, IndexError) as exc:
+            # a message the recorder could not have written (a damaged or foreign log): named, not a traceback
+            raise ValueError(f"{log.path}: input #{m.get('seq')} ({str(m.get('kind'))[:40]} for "
+                             f"{p.name}) cannot be replayed: {type(exc).__name__}: {exc}") from None
         if out is None:
             continue
         result.ticks += 1
@@ -197,11 +216,47 @@ def _flatten(prefix: str, value, out: dict) -> None:
         out[prefix] = value if not isinstance(value, list) else repr(value)
 
 
+class ExportError(ValueError):
+    """An export that would replace files: nothing was written."""
+
+
+_UNSAFE_NAME = re.compile(r"[^A-Za-z0-9_.-]")
+MAX_NAME = 120
+"""A CSV's name at most this long (before ``.csv``): a log's topic names are not ours to trust."""
+
+
+def export_names(log: FlightLog) -> dict[str, str]:
+    """The CSV file name for each exported channel (``/cf1/setpoint`` → ``cf1_setpoint.csv``): what a
+    topic has beyond letters, digits, ``_.-`` becomes ``_``; two topics that come out the same get
+    ``-2``, ``-3``; so no name leaves the directory and no channel overwrites another."""
+    names: dict[str, str] = {}
+    taken: set[str] = set()
+    for topic in sorted({*log.messages, INPUTS, "/run_info"}):
+        stem = _UNSAFE_NAME.sub("_", topic.strip("/").replace("/", "_"))[:MAX_NAME].lstrip(".") or "channel"
+        name, k = f"{stem}.csv", 1
+        while name.lower() in taken:
+            k += 1
+            name = f"{stem}-{k}.csv"
+        taken.add(name.lower())
+        names[topic] = name
+    return names
+
+
 def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
-    """One CSV per channel (``/cf1/setpoint`` → ``cf1_setpoint.csv``), JSON fields flattened
-    (``setpoint[0]``, ``pose.position.x``), the MCAP log time in ``log_time_ns``."""
+    """One CSV per channel (:func:`export_names`), JSON fields flattened (``setpoint[0]``,
+    ``pose.position.x``), the MCAP log time in ``log_time_ns``. ``directory`` is created if missing
+    (its parent must exist); a file there that the export would write is never replaced: ExportError
+    before anything is written (an earlier export, or someone else's file of the same name)."""
     d = Path(directory)
-    d.mkdir(parents=True, exist_ok=True)
+    if d.exists() and not d.is_dir():
+        raise ExportError(f"{d} is a file, not a directory: give a directory for the CSV files")
+    names = export_names(log)
+    existing = sorted(n for n in names.values() if (d / n).exists())
+    if existing:
+        more = f" and {len(existing) - 1} more of the files it would write" if len(existing) > 1 else ""
+        raise ExportError(f"{d} already holds {existing[0]}{more}: export into an empty or new directory "
+                          "(nothing was written)")
+    d.mkdir(exist_ok=True)
     written = []
     topics = {topic: log.decoded(topic) for topic in log.messages}
     topics[INPUTS] = [(0, m) for m in log.inputs]
@@ -217,8 +272,8 @@ def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
             for k in row:
                 if k not in columns:
                     columns.append(k)
-        path = d / (topic.strip("/").replace("/", "_") + ".csv")
-        with open(path, "w", newline="") as f:
+        path = d / names[topic]
+        with open(path, "x", newline="") as f:     # "x": never over a file that appeared meanwhile
             w = csv.DictWriter(f, fieldnames=columns)
             w.writeheader()
             w.writerows(flat)

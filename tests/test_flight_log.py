@@ -3,11 +3,13 @@ logs that are cut short, damaged or not ours."""
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import errno
 import io
 import json
 import os
+import random
 import signal
 import subprocess
 import sys
@@ -23,9 +25,9 @@ from groundstation.config import parse_config
 from groundstation.drone_pipeline import DronePipeline
 from groundstation.lockstep_sim import LockstepSimulation, simulated_thrust_map
 from planning.agent_board import AgentBoard
-from replay.flight_log import FlightLogError, read_flight_log
+from replay.flight_log import FlightLog, FlightLogError, read_flight_log
 from replay.recorder import FlightRecorder, attach, run_info
-from replay.replayer import export_csv, replay
+from replay.replayer import export_csv, info, replay
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -337,3 +339,153 @@ def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path
     assert len(loop) == len(log.outputs("cf1")) and all("cf1" in m["tick_ms"] for _, m in loop)
     result = replay(log)
     assert result.compared > 1000 and result.mismatched_ticks == 0 and result.max_command_diff == 0.0
+
+
+# ----------------------------------------------------------------------------- damaged framing
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory):
+    """A 2 s lockstep flight recorded in many small chunks (a flush every 20 ms of wall time)."""
+    path = tmp_path_factory.mktemp("tiny") / "tiny.mcap"
+    cfg = parse_config({
+        "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0],
+                    "trajectory": {"kind": "hover", "duration_s": 0.5}}],
+        "mission": {"takeoff_height_m": 0.3, "hover_before_s": 0.2},
+        "sim": {"duration_s": 2.0, "seed": 5},
+    }, "<test>", name="tiny")
+    sim = LockstepSimulation(cfg, "tiny")
+    recorder = FlightRecorder(path, run_info(cfg, "lockstep", "tiny", sim.pipelines[0].thrust_map, 1.0),
+                              flush_period_s=0.02)
+    attach(recorder, sim)
+    sim.run()
+    recorder.close()
+    log = read_flight_log(path)
+    assert log.complete and len(log.inputs) > 300 and len(_chunk_records(path.read_bytes())) >= 4
+    return path
+
+
+class _HangError(Exception):
+    pass
+
+
+@contextlib.contextmanager
+def _bounded(seconds: float):
+    """Fail a call that runs this long (a hang), without judging its speed: the bound is 100x the
+    slowest case seen on a loaded machine."""
+    def on_alarm(signum, frame):
+        raise _HangError(f"still reading after {seconds} s")
+
+    previous = signal.signal(signal.SIGALRM, on_alarm)
+    signal.setitimer(signal.ITIMER_REAL, seconds)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
+def _read_damaged(data: bytes, path: Path) -> FlightLog | None:
+    """``data`` read as a flight log: the log, or None for the reader's own FlightLogError; anything
+    else (MemoryError, an exception of the mcap or zstd libraries, a hang) fails the test."""
+    path.write_bytes(data)
+    with _bounded(20.0):
+        try:
+            log = read_flight_log(path)
+        except FlightLogError:
+            return None
+        info(log)                                   # replay --info on what was recovered
+    return log
+
+
+def test_a_flipped_bit_in_a_length_field_is_damage_not_a_memory_error(tiny, tmp_path):
+    """The chunk's record length, its compressed-data length and its uncompressed size: a high bit
+    flipped in any of them (a petabyte asked for) is read as damage at that chunk, with the part
+    before it recovered and said so."""
+    data = tiny.read_bytes()
+    full = read_flight_log(tiny)
+    body, _ = _chunk_records(data)[2]               # the third chunk's body
+    # body: start time 8, end time 8, uncompressed size 8, crc 4, compression (4 + "zstd"), data length 8
+    fields = {"data length": body + 36, "record length": body - 8, "uncompressed size": body + 16}
+    for name, offset in fields.items():
+        for bit in (62, 50, 45, 33):
+            bad = bytearray(data)
+            bad[offset + bit // 8] ^= 1 << (bit % 8)
+            log = _read_damaged(bytes(bad), tmp_path / "flip.mcap")
+            assert log is not None and not log.complete, (name, bit)
+            assert 0 < log.message_count < full.message_count, (name, bit)
+            (note,) = log.notes
+            assert f"damaged at byte {body - 9} of {len(data)}" in note and "were recovered" in note, note
+
+
+def test_bit_flips_and_cuts_never_crash_or_hang_the_reader(tiny, tmp_path):
+    """Bounded, seeded fuzz: every bit of the length fields of one chunk, then single bits flipped
+    at random offsets (most in record headers, where the lengths are) and cuts at random lengths.
+    Each gives a log (read up to the damage) or the reader's own FlightLogError; a few of those
+    logs are also exported and replayed."""
+    data = tiny.read_bytes()
+    full = read_flight_log(tiny)
+    rng = random.Random(17)
+    body, _ = _chunk_records(data)[1]
+    cases = [(body + 36 + byte, bit) for byte in reversed(range(8)) for bit in range(8)]   # data length
+    cases += [(body - 8 + byte, bit) for byte in reversed(range(8)) for bit in range(8)]   # record length
+    heads = [off - 9 for off, _ in _chunk_records(data)]
+    for _ in range(120):
+        offset = rng.choice(heads) + rng.randrange(60) if rng.random() < 0.6 else rng.randrange(len(data))
+        cases.append((min(offset, len(data) - 1), rng.randrange(8)))
+    cuts = [rng.randrange(len(data)) for _ in range(40)]
+    outcomes = {"read": 0, "refused": 0, "replayed": 0}
+    for k, (offset, bit) in enumerate(cases):
+        bad = bytearray(data)
+        bad[offset] ^= 1 << bit
+        log = _read_damaged(bytes(bad), tmp_path / "flip.mcap")
+        outcomes["read" if log else "refused"] += 1
+        if log is not None:
+            assert log.message_count <= full.message_count
+            if not log.complete:
+                assert log.notes and "were recovered" in log.notes[-1]
+            if k % 40 == 0 and log.inputs:
+                with _bounded(60.0):
+                    export_csv(log, tmp_path / f"csv{k}")
+                    replay(log)
+                outcomes["replayed"] += 1
+    for cut in cuts:
+        log = _read_damaged(data[:cut], tmp_path / "cut.mcap")
+        outcomes["read" if log else "refused"] += 1
+        assert log is None or (not log.complete and len(log.inputs) <= len(full.inputs))
+    assert outcomes["read"] > 100 and outcomes["replayed"] >= 3, outcomes   # most damage leaves a log
+
+
+def test_a_malformed_input_in_a_log_is_a_clear_replay_error(tiny, tmp_path, capsys):
+    """A log whose framing is sound but whose inputs the recorder could not have written (a pose
+    without a position): named with its sequence number, exit 2, no traceback."""
+    from replay.replay_command import run_replay
+
+    info_msg = read_flight_log(tiny).run_info
+    path = tmp_path / "odd.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start(profile="groundstation", library="test")
+        sid = w.register_schema("x", "jsonschema", b"{}")
+        run, inputs = w.register_channel("/run_info", "json", sid), w.register_channel("/inputs", "json", sid)
+        w.add_message(run, 1, json.dumps(info_msg).encode(), 1)
+        w.add_message(inputs, 2, b'{"seq": 0, "drone": "cf1", "kind": "tick", "t": 0.0}', 2)
+        w.add_message(inputs, 3, b'{"seq": 1, "drone": "cf1", "kind": "pose", "t": 0.01}', 3)
+        w.add_message(inputs, 4, b'[1, 2]', 4)
+        w.finish()
+    assert run_replay(str(path)) == 2
+    err = capsys.readouterr().err
+    assert "input #1 (pose for cf1) cannot be replayed: KeyError" in err
+    assert "a message that is not a JSON object was skipped" in err
+
+
+def test_export_file_names_stay_in_the_directory_and_never_collide(tmp_path):
+    messages = {"/cf1/setpoint": [(1, b'{"a": 1}')], "/cf1_setpoint": [(2, b'{"a": 2}')],
+                "/../../escape": [(3, b'{"a": 3}')], "/a:b*c?": [(4, b'{"a": 4}')]}
+    log = FlightLog(tmp_path / "x.mcap", {"config": {}}, [], messages, {}, True)
+    out = tmp_path / "csv"
+    files = export_csv(log, out)
+    assert len(files) == len(messages) + 2 and len({f.name for f in files}) == len(files)
+    assert all(f.parent == out for f in files) and sorted(os.listdir(tmp_path)) == ["csv"]
+    values = sorted(next(csv.DictReader(f.read_text().splitlines()))["a"] for f in files
+                    if f.name not in ("inputs.csv", "run_info.csv"))
+    assert values == ["1", "2", "3", "4"]           # every channel kept, none written over another
