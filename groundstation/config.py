@@ -212,6 +212,9 @@ class SafetyConfig:
     max_tilt_deg: float = 25.0
     landed_zero_thrust_s: float = 2.5
     """Zero thrust kept after landing, past the firmware's 2 s flying window, before notify-stop."""
+    geofence_cutoff_m: float = 0.5
+    """A drone that mocap sees this far beyond the geofence [m], in any airborne state, has its
+    motors cut (emergency): the last resort when braking and the pull back inside did not hold it."""
 
 
 @dataclass(frozen=True)
@@ -426,6 +429,7 @@ def _safety(t: _Table) -> SafetyConfig:
         t.number("planner_fallback_s", 1.0, low=0.1, high=30.0),
         t.number("max_tilt_deg", 25.0, low=5.0, high=45.0),
         t.number("landed_zero_thrust_s", 2.5, low=2.1, high=30.0),
+        t.number("geofence_cutoff_m", 0.5, low=0.1, high=5.0),
     )
     t.done()
     if c.ready_battery_v < c.low_battery_v:
@@ -567,6 +571,9 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
     for f in t.tables("faults"):
         kind = f.string("kind", None, choices=FAULT_KINDS)
         drone = f.raw("drone", None)
+        if drone is not None and not isinstance(drone, str):
+            raise f.fail("drone", f"expected one drone's name (a string; leave it out for every drone), "
+                                  f"got {_short(drone)}")
         if drone is not None and drone not in names:
             raise f.fail("drone", f"no drone named {drone!r} (drones: {', '.join(sorted(names))})")
         duration = f.raw("duration_s", None)
@@ -677,27 +684,36 @@ def drone_label(d: DroneConfig) -> str:
 
 
 def _check_missions(cfg: Config) -> None:
-    """Each drone's mission reference (take-off, trajectory, as the pipeline builds it) inside the
-    geofence's walls and ceiling with the drone's size to spare, its goal outside every obstacle
-    (inflated as the planner's hard constraint is), and no two obstacles overlapping
-    (planning/scene_check.py): a mistake in the scenario is an error now, not a geofence failsafe
-    in the air."""
+    """Each drone's mission reference (take-off, trajectory, as the pipeline builds it) and the
+    obstacles, through the flight envelope's checks (groundstation/flight_envelope.py: the same
+    ones an API request passes): inside the geofence's walls and ceiling with the drone's size to
+    spare, the airborne part above the floor, within the planner's speed and the drone's tilt, the
+    goal outside every obstacle; the obstacles inside the fence, apart, and clear of every drone's
+    start, take-off point and goal. A mistake in the scenario is an error now, not a failsafe in
+    the air."""
+    from groundstation.flight_envelope import (
+        FlightEnvelope,
+        obstacle_problems,
+        reference_problems,
+        sample_timeline,
+    )
     from groundstation.mission import build_timeline  # mission imports this module
-    from planning.obstacles import flight_planes
-    from planning.scene_check import SceneError, check_scene, sample_reference
 
-    planes = flight_planes(cfg.safety.geofence_lower, cfg.safety.geofence_upper)
+    env = FlightEnvelope.of(cfg)
+    keep_clear: list[tuple[str, tuple[float, float, float]]] = []
     for i, d in enumerate(cfg.drones):
         timeline = build_timeline(d, cfg.mission)
-        samples = sample_reference(timeline, timeline.end_s, 0.05)
-        try:
-            # the path may cross an obstacle (the planner goes round it); its goal may not
-            check_scene(samples, (), planes)
-            check_scene(samples[-1:], cfg.obstacles, ())
-        except SceneError as exc:
-            problems = "; ".join(exc.problems)
+        samples = sample_timeline(timeline)
+        # the path may cross an obstacle (the planner goes round it); its goal may not
+        problems = reference_problems(env, samples, timeline.takeoff_end_s, cfg.obstacles)
+        if problems:
             raise ConfigError(f"{cfg.source}: drones[{i}].trajectory: {drone_label(d)}: the mission "
-                              f"cannot be flown as written: {problems}") from None
+                              f"cannot be flown as written: {'; '.join(problems)}")
+        hover = tuple(float(x) for x in timeline(timeline.takeoff_end_s).position)
+        keep_clear += [(f"{drone_label(d)}'s start", d.start), (f"{drone_label(d)}'s take-off point", hover)]
+    problems = obstacle_problems(env, cfg.obstacles, keep_clear)
+    if problems:
+        raise ConfigError(f"{cfg.source}: obstacles: {'; '.join(problems)}")
 
 
 def config_to_data(cfg: Config) -> dict[str, Any]:

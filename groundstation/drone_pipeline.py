@@ -40,7 +40,16 @@ from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoin
 from drivers.rate_limited_log import RateLimitedLog
 from groundstation.blind_sidestep import SIDESTEP_TILT_DEG, Sidestep, plan_sidestep
 from groundstation.config import Config, DroneConfig, TrajectoryConfig, config_to_data
-from groundstation.flight_state import FLYING, FlightState, FlightStateMachine, HealthSample, Transition
+from groundstation.flight_state import (
+    FAST_LANDING_FACTOR,
+    FAST_LANDING_MAX_MPS,
+    FLYING,
+    TAKEOFF_ARRIVAL_M,
+    FlightState,
+    FlightStateMachine,
+    HealthSample,
+    Transition,
+)
 from groundstation.mission import (
     MissionTimeline,
     Reference,
@@ -69,6 +78,9 @@ KF_ACCEL_PROCESS_STD = 2.0
 which in flight differs from the achieved one by up to ~1–2 m/s² (thrust-map error, motor lag, an
 unknown payload); at the filter's default 0.3 the 0.5 mm mocap then looks like outliers (measured:
 50 rejections in a row on every payload take-off and touchdown)."""
+LANDING_OVERRUN_S = 5.0
+"""A landing not down this long after its reference reached the floor [s] goes on without the planner
+(a planner that holds the drone up: a scene that blocks the way down, a solver gone wrong)."""
 LANDING_PULL_PER_S = 1.0
 """Gain [1/s] of the planner-free landing (the planner braking): u = V_ref + k (P_ref − P_r)."""
 MISSION_ARRIVAL_M = 0.15
@@ -76,6 +88,13 @@ MISSION_OVERRUN_S = 15.0
 KF_RESET_WINDOW_S = 5.0
 GEOFENCE_SLACK_M = 0.05
 """The geofence check's allowance [m] for the estimate's noise (a drone on a floor at the lower bound)."""
+FENCE_INSIDE_M = 0.1
+"""Where a drone is brought back to after a geofence breach: this far inside the walls and ceiling [m];
+the pull back inside ends once the estimate is there."""
+FENCE_BRAKE_RESET_S = 0.5
+"""The fence brake overruling plans on and off counts as one spell until this long [s] passes without."""
+FENCE_PULL_PER_S = 1.0
+"""Gain [1/s] of the pull back inside the geofence, past the planner: u = V_ref + k (P_inside − P_r)."""
 KF_DEAD_RECKON_AFTER_S = 0.03
 """With no pose for this long the filter predicts to the tick's time (a dropout); before that it
 waits at the last pose's time, so that a late pose can still be used at its own time."""
@@ -150,6 +169,10 @@ class PipelineCounters:
     poses_jumped: int = 0
     """Poses off the drone's track (a marker swap): groundstation/mocap_jump_gate.py."""
     jumps_accepted: int = 0
+    obstacles_ignored: int = 0
+    fence_brakes: int = 0
+    """Ticks whose plan would not have stopped inside the geofence (braked at the full command)."""
+    """Times the drone was found inside an obstacle's own surface (that obstacle then not avoided)."""
     fallback_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -255,6 +278,17 @@ class DronePipeline:
         self._window_memo: tuple[object, dict[float, tuple]] = (None, {})
         self._commanded_mission = False
         """True once the API gave a goto or a trajectory: the drone then flies until told to land."""
+        self._fence_pull = False
+        """Outside the geofence: the reference model is pulled back inside, past the planner."""
+        self._fence_recoveries = 0
+        """Pulls back inside in this flight; after the second the planner is not trusted again until
+        the drone lands (it took the drone out, or could not keep it in, twice)."""
+        self._obstacles_ignored: tuple[Ellipsoid, ...] = ()
+        self._landing_without_planner = False
+        self._brake_since: float | None = None
+        """Since when the fence brake has overruled the plans (until ``FENCE_BRAKE_RESET_S`` without)."""
+        self._last_brake_t = -math.inf
+        self._kept_obstacles: tuple[tuple[Ellipsoid, ...]] | None = None
 
     # --------------------------------------------------------------------------------- inputs
     def on_pose(self, pose: PoseSample) -> None:
@@ -336,24 +370,57 @@ class DronePipeline:
             self.recorder(self.name, kind, data)
         self._pending_commands.append((kind, payload))
 
+    def commanded_timeline(self, kind: str, payload, t: float | None = None) -> MissionTimeline:
+        """The reference a ``goto`` (payload (target, speed)) or a ``set_trajectory`` (payload a
+        TrajectoryConfig) would fly from the current reference point at ``t`` (default: the last
+        tick's time): what :meth:`_apply_commands` applies, and what the API checks first. Needs the
+        mission state (ValueError otherwise)."""
+        if self.fsm.state is not FlightState.MISSION or self._reference is None:
+            raise ValueError(f"{self.name} is {self.fsm.state.value}: {kind} needs the mission state")
+        t = self._t if t is None else t
+        current = tuple(float(x) for x in self._reference(self._ref_time(t)).position)
+        if kind == "goto":
+            target, speed = payload
+            return commanded_timeline(current, None, target, speed)  # type: ignore[arg-type]
+        return commanded_timeline(current, payload, None,  # type: ignore[arg-type]
+                                  self.config.mission.transfer_speed_mps)
+
     def _apply_commands(self, t: float) -> None:
         while self._pending_commands:
             kind, payload = self._pending_commands.pop(0)
             if self.fsm.state is not FlightState.MISSION or self._reference is None:
+                self.fsm.dropped += 1
+                self.fsm.last_dropped = f"{kind} at {t:.2f} s: the drone is no longer in the mission " \
+                                        f"({self.fsm.state.value})"
+                self._log.warn("command_dropped", f"{self.name}: {self.fsm.last_dropped}")
                 continue
-            current = tuple(float(x) for x in self._reference(t - self._reference_t0).position)
-            if kind == "goto":
-                target, speed = payload
-                timeline = commanded_timeline(current, None, target, speed)  # type: ignore[arg-type]
-            else:
-                timeline = commanded_timeline(
-                    current,
-                    payload,
-                    None,  # type: ignore[arg-type]
-                    self.config.mission.transfer_speed_mps,
-                )
-            self._reference, self._reference_t0 = timeline, t
+            self._reference, self._reference_t0 = self.commanded_timeline(kind, payload, t), t
             self._commanded_mission = True
+
+    def _ref_time(self, t: float) -> float:
+        """Time [s] on the current reference at ``t``: in take-off it waits at the climb's end until
+        the drone is at the take-off height (a slow climb must not start the mission's moves)."""
+        tau = t - self._reference_t0
+        if self.fsm.state is FlightState.TAKEOFF:
+            return min(tau, self.timeline.takeoff_end_s)
+        return tau
+
+    def envelope_points(self) -> list[tuple[str, tuple[float, float, float]]]:
+        """Where this drone is and where it is bound for, [(what, point [m])], for the scene checks
+        (groundstation/flight_envelope.py): an obstacle must not contain or touch any of them."""
+        here = self.pose.position if self.pose is not None else self.drone.start
+        points = [(f"drone {self.name!r} (now)", tuple(float(x) for x in here))]
+        state = self.fsm.state
+        if state in (FlightState.DISCONNECTED, FlightState.CONNECTED, FlightState.READY):
+            hover = self.timeline(self.timeline.takeoff_end_s).position
+            points.append((f"drone {self.name!r}'s take-off point", tuple(float(x) for x in hover)))
+            points.append((f"drone {self.name!r}'s mission goal", self._mission_end_point))
+        elif state in FLYING and self._reference is not None:
+            ref = self._reference
+            end = getattr(ref, "end_s", None)
+            goal = ref(end if end is not None else self._ref_time(self._t)).position
+            points.append((f"drone {self.name!r}'s goal", tuple(float(x) for x in goal)))
+        return points
 
     @property
     def state(self) -> FlightState:
@@ -523,6 +590,11 @@ class DronePipeline:
 
     def _health(self, t: float, est) -> HealthSample:
         mocap_age = t - self.pose.t if self.pose is not None else math.inf
+        mocap_outside = 0.0
+        if self.pose is not None and mocap_age <= self.config.safety.mocap_timeout_s:
+            q = self.pose.position
+            lo, hi = self.fence_lo, self.fence_hi
+            mocap_outside = max(0.0, max(lo[k] - q[k] for k in range(3)), max(q[k] - hi[k] for k in range(3)))
         kf_state = self._kf_state
         healthy = (
             kf_state is not None
@@ -535,7 +607,13 @@ class DronePipeline:
             p, lo, hi = est[0], self._inside_lo, self._inside_hi
             inside = lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2]
         flight_t = t - self._flight_t0 if self._flight_t0 is not None else -1.0
-        takeoff_done = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
+        climbed = self._flight_t0 is not None and flight_t >= self.timeline.takeoff_end_s
+        # done when the drone is at the take-off height, not when the climb's clock ran out (a drone
+        # that cannot lift, a payload, must not start its mission on the floor)
+        climb = self.config.mission.takeoff_height_m
+        at_height = height is not None and abs(height - climb) <= TAKEOFF_ARRIVAL_M
+        takeoff_done = climbed and at_height
+        overdue = flight_t - self.timeline.takeoff_end_s if climbed and not at_height else 0.0
         mission_done = False
         if self._flight_t0 is not None and flight_t >= self.timeline.end_s and not self._commanded_mission:
             # done when the drone is at the trajectory's last point (an avoidance detour delays it),
@@ -549,9 +627,12 @@ class DronePipeline:
             and est[0][2] - self.drone.start[2] < LANDED_HEIGHT_M
             and self._reference is not None
             # the drone touches down a little before the descent's reference does
-            and self._reference(t - self._reference_t0).position[2] - self.drone.start[2] < 0.1
+            and self._reference(self._ref_time(t)).position[2] - self.drone.start[2] < 0.1
         )
         fallback_s = t - self._fallback_since if self._fallback_since is not None else 0.0
+        if self._brake_since is not None:
+            # plans the fence brake has to overrule are no better than a planner braking to hover
+            fallback_s = max(fallback_s, t - self._brake_since)
         return HealthSample(
             t,
             self.link_up,
@@ -566,6 +647,8 @@ class DronePipeline:
             mission_done,
             landing_done,
             (self.pose.position[2] - self.drone.start[2]) if self.pose is not None else None,
+            overdue,
+            mocap_outside,
         )
 
     # --------------------------------------------------------------------------------- transitions
@@ -577,8 +660,18 @@ class DronePipeline:
         )
         p = np.asarray(est[0]) if est else np.asarray(self.drone.start, float)
         v = np.asarray(est[1]) if est else np.zeros(3)
+        if tr.new is tr.old is FlightState.DESCENT:
+            return  # an event only (a breach during the blind descent): the descent goes on as planned
+        if tr.new is FlightState.MISSION and tr.old is FlightState.TAKEOFF and self._flight_t0 is not None:
+            late = tr.t - self._flight_t0 - self.timeline.takeoff_end_s
+            if late > 0.0:
+                # the climb took longer than planned: the mission starts from the climb's end now
+                self._flight_t0 += late
+                self._reference_t0 += late
         if tr.new is FlightState.TAKEOFF:
             self._flight_t0 = tr.t
+            self._fence_recoveries = 0
+            self._fence_pull = False
             self._reference, self._reference_t0 = self.timeline, tr.t
             self._shaper = np.concatenate([p, np.zeros(3)])
             self._command_u = np.zeros(3)
@@ -605,9 +698,18 @@ class DronePipeline:
         elif tr.new is FlightState.LANDING:
             floor = self.drone.start[2]
             speed = self.config.mission.landing_speed_mps
-            start = tuple(np.clip(p, self.fence_lo, self.fence_hi))
-            self._reference = landing_reference(start, floor, speed)  # type: ignore[arg-type]
+            if self.fsm.fast_landing:
+                speed = max(speed, min(FAST_LANDING_FACTOR * speed, FAST_LANDING_MAX_MPS))
+            # from the nearest point inside the walls and ceiling: a landing that begins outside (a
+            # breach) comes back in on the way down (the fence pull drives it there)
+            inner_lo = self.fence_lo + FENCE_INSIDE_M
+            inner_hi = self.fence_hi - FENCE_INSIDE_M
+            start = (float(np.clip(p[0], inner_lo[0], inner_hi[0])),
+                     float(np.clip(p[1], inner_lo[1], inner_hi[1])),
+                     float(min(max(p[2], self.fence_lo[2]), inner_hi[2])))
+            self._reference = landing_reference(start, floor, speed)
             self._reference_t0 = tr.t
+            self._landing_without_planner = False
         elif tr.new is FlightState.DESCENT:
             self._descent_t0 = tr.t
             self._sidestep = None
@@ -641,14 +743,28 @@ class DronePipeline:
         plan = self._apply_pending_plan(t)
         if (self._tick_index - self.plan_offset) % self.plan_every == 0:
             self._submit_plan(t, np.asarray(p, float), np.asarray(v, float))
-        if self._fallback_since is not None and state is FlightState.LANDING:
-            # the planner keeps braking: land without it, the reference model driven straight by
-            # the landing reference (its velocity plus a pull towards it), so a broken planner can
-            # never keep a drone in the air
-            r = self._reference(t - self._reference_t0)
+        self._update_fence_pull(p)
+        if self._fence_pull or self._fence_recoveries >= 2:
+            # outside the geofence (or the planner took it out twice): the reference model is driven
+            # straight back inside, past the planner, towards the reference kept inside the walls
+            # and ceiling (hold: the braking point; landing: the descent from the nearest point inside)
+            r = self._reference(self._ref_time(t))
+            inside = np.clip(np.asarray(r.position, float), self.fence_lo + FENCE_INSIDE_M,
+                             self.fence_hi - FENCE_INSIDE_M)
+            inside[2] = min(max(float(r.position[2]), self.fence_lo[2]), self.fence_hi[2] - FENCE_INSIDE_M)
+            pull = np.asarray(r.velocity) + FENCE_PULL_PER_S * (inside - self._shaper[0:3])
+            limit = self.mpc_config.max_command_mps
+            self._command_u = np.clip(pull, -limit, limit)
+        elif state is FlightState.LANDING and (self._fallback_since is not None
+                                               or self._brake_since is not None or self._landing_overdue(t)):
+            # the planner keeps braking, or has not brought the drone down in time: land without it,
+            # the reference model driven straight by the landing reference (its velocity plus a pull
+            # towards it), so a broken planner can never keep a drone in the air
+            r = self._reference(self._ref_time(t))
             pull = np.asarray(r.velocity) + LANDING_PULL_PER_S * (np.asarray(r.position) - self._shaper[0:3])
             limit = self.mpc_config.max_command_mps
             self._command_u = np.clip(pull, -limit, limit)
+        self._brake_at_the_fence(state)
         # (6.1) reference model driven by u, integrated exactly over one control period
         self._shaper = self.shaper_a @ self._shaper + self.shaper_b @ self._command_u
         shaped = self._shaper.tolist()
@@ -669,7 +785,7 @@ class DronePipeline:
         )
         sp = RpytSetpoint(float(cmd.roll_deg), float(cmd.pitch_deg), float(cmd.yaw_rate_dps), int(cmd.thrust))
         self._last_cmd = (math.radians(cmd.roll_deg), math.radians(cmd.pitch_deg), float(out.thrust_n))
-        ref_now = self._reference(t - self._reference_t0).position
+        ref_now = self._reference(self._ref_time(t)).position
         return TickOutput(
             t,
             state,
@@ -683,6 +799,98 @@ class DronePipeline:
             sliding=out.sliding,
             plan=plan,
         )
+
+    def _obstacles_to_avoid(self, p: np.ndarray) -> tuple[Ellipsoid, ...]:
+        """The obstacles the planner gets: all, except one whose own surface (not inflated) holds the
+        estimate. A drone cannot be inside a real obstacle, so that one is wrong (a hostile or mistaken
+        scene, or mocap calibrated off): measured with a 100 m ellipsoid round a hovering drone, the
+        planner's soft constraint drove it out along the nearest way, into the floor, at full speed.
+        Inside its inflation only (a soft tick beside a real obstacle), it stays: the slack (6.29)
+        pushes the drone out gently."""
+        inside = [e for e in self.obstacles if _inside_ellipsoid(e, p)]
+        if not inside:
+            self._obstacles_ignored = ()
+            return self.obstacles
+        kept = tuple(e for e in self.obstacles if not any(e is x for x in inside))
+        if tuple(inside) != self._obstacles_ignored:
+            self._obstacles_ignored = tuple(inside)
+            self.counters.obstacles_ignored += 1
+            self._log.warn("obstacle_ignored", f"{self.name}: inside obstacle(s) "
+                           + ", ".join(f"centre {tuple(round(float(x), 2) for x in e.centre)}"
+                                       for e in inside)
+                           + ": a drone cannot be inside a real one, so it is not avoided while the drone is",
+                           level=logging.WARNING)
+        # the same tuple object while the set is unchanged (the planner caches its arrays on it)
+        if self._kept_obstacles is None or self._kept_obstacles[0] != kept:
+            self._kept_obstacles = (kept,)
+        return self._kept_obstacles[0]
+
+    def _landing_overdue(self, t: float) -> bool:
+        """The landing has run ``LANDING_OVERRUN_S`` past its reference's end without touching down."""
+        if self._reference is None:
+            return False
+        overdue = t - self._reference_t0 > getattr(self._reference, "duration_s", 0.0) + LANDING_OVERRUN_S
+        if overdue and not self._landing_without_planner:
+            self._landing_without_planner = True
+            self._log.warn("landing_overdue", f"{self.name}: not down {LANDING_OVERRUN_S:g} s after the "
+                           "landing's end: landing without the planner", level=logging.WARNING)
+        return overdue
+
+    def _brake_at_the_fence(self, state: FlightState) -> None:
+        """Where the reference model, driven by this command for one planner period and then braking
+        at the full command, would not stop inside the geofence's walls and ceiling (and floor, in
+        mission and hold), brake now at the full command on that axis. The planner's planes (6.27)
+        keep its plans inside; this catches a plan that does not (a soft QP trading a plane's slack
+        for an obstacle's, a planner gone wrong) before the drone is out, not after."""
+        lam, tau = self._lambda_r, self.ts
+        limit = self.mpc_config.max_command_mps
+        p_r, v_r = self._shaper[0:3].tolist(), self._shaper[3:6].tolist()
+        u = self._command_u.tolist()
+        # the planner's own planes: the drone's sphere inside the walls (6.27); its plans respect them
+        # with a slower braking (Δu bounded), so a plan it can fly never trips this
+        r_d = self_radius()
+        lo, hi = self.fence_lo + r_d, self.fence_hi - r_d
+        floor = state in (FlightState.MISSION, FlightState.HOLD)
+        braked = False
+        for i in range(3):
+            decay = math.exp(-lam[i] * tau)
+            v1 = u[i] + (v_r[i] - u[i]) * decay
+            p1 = p_r[i] + u[i] * tau + (v_r[i] - u[i]) * (1.0 - decay) / lam[i]
+            speed = abs(v1)
+            # V̇ = Λ (−u_max sign V − V): stops after ln((|V| + u_max) / u_max) / Λ, |V| / Λ − u_max t on
+            stop = p1 + math.copysign(speed / lam[i] - limit * math.log1p(speed / limit) / lam[i], v1)
+            low = lo[i] if (i < 2 or floor) else -math.inf
+            if (stop > hi[i] and v_r[i] > 0.0) or (stop < low and v_r[i] < 0.0):
+                u[i] = -math.copysign(limit, v_r[i])
+                braked = True
+        t = self._t
+        if not braked:
+            if self._brake_since is not None and t - self._last_brake_t > FENCE_BRAKE_RESET_S:
+                self._brake_since = None
+            return
+        self._last_brake_t = t
+        if self._brake_since is None:
+            self._brake_since = t
+        if braked:
+            self._command_u = np.asarray(u, float)
+            self.counters.fence_brakes += 1
+            self._log.warn("fence_brake", f"{self.name}: the plan would not stop inside the geofence: "
+                           "braking")
+
+    def _update_fence_pull(self, p) -> None:
+        """Start the pull back inside when the estimate leaves the geofence (beyond the health check's
+        slack), end it once the drone is ``FENCE_INSIDE_M`` inside the walls and ceiling again."""
+        lo, hi = self._inside_lo, self._inside_hi
+        outside = not (lo[0] <= p[0] <= hi[0] and lo[1] <= p[1] <= hi[1] and lo[2] <= p[2] <= hi[2])
+        if outside and not self._fence_pull:
+            self._fence_pull = True
+            self._fence_recoveries += 1
+            self._log.warn("fence_pull", f"{self.name}: outside the geofence at ({p[0]:.2f}, {p[1]:.2f}, "
+                           f"{p[2]:.2f}) m: pulled back inside, past the planner", level=logging.WARNING)
+        elif self._fence_pull and not outside:
+            a, b = self.fence_lo + FENCE_INSIDE_M, self.fence_hi - FENCE_INSIDE_M
+            if a[0] <= p[0] <= b[0] and a[1] <= p[1] <= b[1] and p[2] <= b[2]:
+                self._fence_pull = False
 
     def _submit_plan(self, t: float, p: np.ndarray, v: np.ndarray) -> None:
         """Algorithm 4's inputs at ``t`` (state, u(k−1), reference window, scene) to the planner."""
@@ -699,9 +907,11 @@ class DronePipeline:
             if lambda_changed_enough(self.mpc.lambda_c, self.lambda_ekf.lambda_c):
                 self.mpc.set_model(self.lambda_ekf.lambda_c)
         assert self._reference is not None
-        window = self._reference_window(t - self._reference_t0, c.sample_time_s, c.horizon + 1)
+        window = self._reference_window(t - self._reference_t0, c.sample_time_s, c.horizon + 1,
+                                        self.timeline.takeoff_end_s if self.fsm.state is FlightState.TAKEOFF
+                                        else math.inf)
         airborne = self.fsm.state in (FlightState.MISSION, FlightState.HOLD)
-        scene = (self.obstacles, self._planes_in_the_air if airborne else self.planes)
+        scene = (self._obstacles_to_avoid(p), self._planes_in_the_air if airborne else self.planes)
         if self._scene is None or self._scene[0] is not scene[0] or self._scene[1] is not scene[1]:
             self._scene = scene
             self.planner.set_scene(self.name, *scene)
@@ -725,8 +935,9 @@ class DronePipeline:
             self.planner.submit(req)
         self._pending_plan = (req, self._tick_index)
 
-    def _reference_window(self, t0: float, ts: float, n: int) -> np.ndarray:
-        """The reference's (position, velocity) at ``t0 + i ts``, i < n [s since the reference began].
+    def _reference_window(self, t0: float, ts: float, n: int, cap: float = math.inf) -> np.ndarray:
+        """The reference's (position, velocity) at ``min(t0 + i ts, cap)``, i < n [s since the
+        reference began]; ``cap``: the take-off waits at the climb's end (:meth:`_ref_time`).
 
         Consecutive plans' windows overlap in all but one sample, so samples are kept, keyed on
         their time to the nanosecond (and the reference object): a plan evaluates one new sample
@@ -738,7 +949,7 @@ class DronePipeline:
         memo = self._window_memo[1]
         rows, keep = [], {}
         for i in range(n):
-            tau = t0 + i * ts
+            tau = min(t0 + i * ts, cap)
             key = round(tau, 9)
             row = memo.get(key)
             if row is None:
@@ -844,6 +1055,13 @@ class DronePipeline:
             return None
         self.counters.extposes += 1
         return pose
+
+
+def _inside_ellipsoid(e: Ellipsoid, p) -> bool:
+    """``p`` [m] inside the ellipsoid's own surface (not inflated)."""
+    d = np.asarray(p, float) - np.asarray(e.centre, float)
+    local = np.asarray(e.rotation, float).T @ d
+    return float(np.sum((local / np.asarray(e.half_axes, float)) ** 2)) < 1.0
 
 
 def world_truth_pose(

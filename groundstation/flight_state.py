@@ -12,9 +12,22 @@ Failsafes while flying (takeoff, mission, hold, landing, descent):
 * radio link lost → **link_lost**: nothing can be sent, the firmware's watchdog takes over (level
   after 0.5 s, motors locked after 2 s); when the link returns, landed if on the floor, else hold;
 * battery below ``low_battery_v`` for ``low_battery_s`` → landing;
-* geofence breach → hold (brake at the nearest point inside), then landing;
+* geofence breach, in every airborne state (the pipeline also pulls the reference back inside,
+  past the planner, for as long as the drone is out): in take-off or mission → hold (brake at the
+  nearest point inside), then landing; in hold → landing; in landing → the landing restarts from
+  the nearest point inside; in the blind descent → noted (nothing better can be done blind);
+* a drone that mocap sees ``geofence_cutoff_m`` beyond the geofence, in any airborne state →
+  **emergency** (motors cut): the last resort when braking did not keep it in;
+* take-off height not reached ``TAKEOFF_TIMEOUT_S`` after the climb's planned end → landing;
 * the planner braking to hover for ``planner_fallback_s`` → landing;
 * estimator unhealthy (refusing updates) → descent, as without mocap.
+
+Commands (:meth:`FlightStateMachine.request`, from the API, Ctrl-C or a schedule): ``takeoff``
+(ready only), ``land`` (take-off, mission, hold), ``land_now`` (the same, or a landing already in
+progress, at ``FAST_LANDING_FACTOR`` × the landing speed: the second Ctrl-C), ``hold`` (take-off,
+mission), ``emergency_stop`` (always). :meth:`FlightStateMachine.refusal` says why a command would
+not apply now (the API answers with it); a queued command that no longer applies when its tick
+comes (the state changed meanwhile) is counted in ``dropped`` and named in ``last_dropped``.
 
 A failsafe never makes the state less safe: the order is emergency > link_lost/descent > landing >
 hold > mission. Landed keeps zero thrust for ``landed_zero_thrust_s`` (past the firmware's 2 s
@@ -48,6 +61,24 @@ FLYING = frozenset(
     {FlightState.TAKEOFF, FlightState.MISSION, FlightState.HOLD, FlightState.LANDING, FlightState.DESCENT}
 )
 COMMANDS = ("takeoff", "land", "land_now", "hold", "emergency_stop")
+TAKEOFF_ARRIVAL_M = 0.1
+"""Take-off ends when the estimated height is this close to the take-off height [m]."""
+TAKEOFF_TIMEOUT_S = 5.0
+"""... and fails (the drone lands) if that has not happened this long after the climb's planned
+end [s] (measured: a 10 g payload kept the simulated Crazyflie on the floor while the take-off's
+clock ran out, and the mission began on the floor)."""
+FAST_LANDING_FACTOR = 2.0
+"""``land_now`` lands this many times faster than ``mission.landing_speed_mps`` ..."""
+FAST_LANDING_MAX_MPS = 0.6
+"""... but not faster than this [m/s] (a touchdown at 0.6 m/s with the thrust cut 6 cm up meets
+the floor at about 1.2 m/s, under the fault campaign's 1.5 m/s hard-touchdown bound)."""
+LINK_BACK_ON_FLOOR_M = 0.15
+"""Mocap height above the start [m] at or below which a drone whose radio link comes back is on
+the floor: the firmware's watchdog has levelled it, then stopped its motors."""
+MOCAP_BACK_ON_FLOOR_M = 0.06
+"""... and at or below which a drone whose mocap comes back during a blind descent is landed
+rather than held (the height at which a normal landing cuts the thrust,
+drone_pipeline.LANDED_HEIGHT_M): a hold would lift it off the floor again."""
 
 
 @dataclass(frozen=True)
@@ -67,10 +98,15 @@ class HealthSample:
     planner_fallback_s: float
     """How long the planner has been braking to hover without a break [s]."""
     takeoff_done: bool
+    """The take-off's climb is over and the drone is at the take-off height (``TAKEOFF_ARRIVAL_M``)."""
     mission_done: bool
     landing_done: bool
     mocap_height_m: float | None = None
     """Height of the newest usable pose above the drone's start [m] (None without one)."""
+    takeoff_overdue_s: float = 0.0
+    """How long past the climb's planned end the take-off is without reaching its height [s]."""
+    mocap_outside_m: float = 0.0
+    """How far outside the geofence the newest fresh pose is [m] (0 inside, or without one)."""
 
 
 @dataclass(frozen=True)
@@ -103,6 +139,15 @@ class FlightStateMachine:
         self._notify_sent = False
         self.time_in_state: dict[str, float] = {}
         self._last_t: float | None = None
+        self._was_inside = True
+        self.fast_landing = False
+        """The landing in progress is ``land_now``'s (the pipeline lands at the fast speed)."""
+        self.geofence_breaches = 0
+        """Breaches (the drone leaving the geofence) in this flight."""
+        self.dropped = 0
+        """Queued commands that did not apply when their tick came (the state had changed)."""
+        self.last_dropped = ""
+        self._not_ready_text = "no health sample yet"
 
     # ----------------------------------------------------------------------------------- commands
     def request(self, command: str) -> None:
@@ -110,6 +155,47 @@ class FlightStateMachine:
         if command not in COMMANDS:
             raise ValueError(f"unknown flight command {command!r}; expected one of {', '.join(COMMANDS)}")
         self._pending.append(command)
+
+    def refusal(self, command: str) -> str | None:
+        """Why ``command`` would not apply in the current state (None: it applies). The API refuses
+        with this instead of answering "queued" for a command that would then do nothing."""
+        if command not in COMMANDS:
+            return f"unknown flight command {command!r}; expected one of {', '.join(COMMANDS)}"
+        s = self.state
+        if command == "emergency_stop":
+            return "the motors are already cut (emergency)" if s is FlightState.EMERGENCY else None
+        if s is FlightState.EMERGENCY:
+            return "the motors are cut (emergency): restart the run to fly again"
+        if command == "takeoff":
+            if s is FlightState.READY:
+                return None
+            if s is FlightState.DISCONNECTED:
+                return "not connected (radio link down)"
+            if s is FlightState.CONNECTED:
+                return f"not ready to take off ({self._not_ready_text})"
+            if s is FlightState.LANDED:
+                return "has landed; a drone takes off once per run (start a new run to fly it again)"
+            if s is FlightState.LINK_LOST:
+                return "radio link lost"
+            return f"already flying ({s.value})"
+        if command in ("land", "land_now"):
+            if s in (FlightState.TAKEOFF, FlightState.MISSION, FlightState.HOLD):
+                return None
+            if s is FlightState.LANDING:
+                if command == "land_now" and not self.fast_landing:
+                    return None
+                return "already landing"
+            if s is FlightState.DESCENT:
+                return "descending blind (mocap lost or estimator unhealthy): it lands by itself"
+            if s is FlightState.LINK_LOST:
+                return "radio link lost: nothing can be sent (the firmware's watchdog stops the motors)"
+            return f"not flying ({s.value})"
+        # hold
+        if s in (FlightState.TAKEOFF, FlightState.MISSION):
+            return None
+        if s is FlightState.HOLD:
+            return "already holding"
+        return f"hold needs take-off or mission, the drone is {s.value}"
 
     # ----------------------------------------------------------------------------------- stepping
     def step(self, h: HealthSample) -> list[Transition]:
@@ -149,6 +235,10 @@ class FlightStateMachine:
                 self._go(h, FlightState.TAKEOFF, "autostart", out)
         elif s is FlightState.TAKEOFF and h.takeoff_done:
             self._go(h, FlightState.MISSION, "take-off height reached", out)
+        elif s is FlightState.TAKEOFF and h.takeoff_overdue_s >= TAKEOFF_TIMEOUT_S:
+            height = "unknown" if h.height_m is None else f"{h.height_m:.2f} m"
+            self._go(h, FlightState.LANDING, f"take-off height not reached {TAKEOFF_TIMEOUT_S:g} s after "
+                     f"the climb's end (height {height}): landing", out, "takeoff_failed")
         elif s is FlightState.MISSION and h.mission_done:
             self._go(h, FlightState.LANDING, "mission complete", out)
         elif s is FlightState.HOLD and h.t >= self._hold_end:
@@ -182,14 +272,18 @@ class FlightStateMachine:
 
     # ----------------------------------------------------------------------------------- internals
     def _ready(self, h: HealthSample) -> bool:
-        return (
+        ready = (
             h.estimator_ready
             and h.mocap_age_s <= self.safety.mocap_timeout_s
             and h.battery_v is not None
             and h.battery_v >= self.safety.ready_battery_v
         )
+        self._not_ready_text = "" if ready else self._not_ready_reason(h)
+        return ready
 
     def _not_ready_reason(self, h: HealthSample) -> str:
+        if not h.link_up:
+            return "radio link down"
         if not h.estimator_ready:
             return "estimator not converged"
         if h.mocap_age_s > self.safety.mocap_timeout_s:
@@ -207,19 +301,25 @@ class FlightStateMachine:
             self._low_battery_since = None
 
     def _command(self, cmd: str, h: HealthSample, out: list[Transition]) -> None:
-        s = self.state
-        if cmd == "emergency_stop":
-            if s is not FlightState.EMERGENCY:
-                self._go(h, FlightState.EMERGENCY, "emergency stop requested", out, "emergency_stop")
-        elif cmd == "takeoff":
+        refused = self.refusal(cmd)
+        if cmd == "takeoff" and refused is None and not self._ready(h):
             # readiness is re-checked on this very sample: a request queued while ready must not
             # launch a drone whose estimator or battery just stopped being ready
-            if s is FlightState.READY and self._ready(h):
-                self._go(h, FlightState.TAKEOFF, "take-off requested", out)
-        elif cmd in ("land", "land_now"):
-            if s in (FlightState.TAKEOFF, FlightState.MISSION, FlightState.HOLD):
-                self._go(h, FlightState.LANDING, "landing requested", out)
-        elif cmd == "hold" and s in (FlightState.TAKEOFF, FlightState.MISSION):
+            refused = f"not ready to take off ({self._not_ready_text})"
+        if refused is not None:
+            self.dropped += 1
+            self.last_dropped = f"{cmd} at {h.t:.2f} s: {refused}"
+            return
+        if cmd == "emergency_stop":
+            self._go(h, FlightState.EMERGENCY, "emergency stop requested", out, "emergency_stop")
+        elif cmd == "takeoff":
+            self._go(h, FlightState.TAKEOFF, "take-off requested", out)
+        elif cmd == "land":
+            self._go(h, FlightState.LANDING, "landing requested", out)
+        elif cmd == "land_now":
+            self._go(h, FlightState.LANDING, "landing at once requested (faster)", out, again=True)
+            self.fast_landing = True
+        else:
             self._hold(h, "hold requested", out, None)
 
     def _failsafes(self, h: HealthSample, out: list[Transition]) -> None:
@@ -231,7 +331,7 @@ class FlightStateMachine:
                 # did (it levels, then stops the motors): fresh mocap says where the drone is
                 fresh = h.mocap_age_s <= sf.mocap_timeout_s and h.mocap_height_m is not None
                 height = h.mocap_height_m if fresh else h.height_m
-                on_floor = height is not None and height <= 0.15
+                on_floor = height is not None and height <= LINK_BACK_ON_FLOOR_M
                 if on_floor:
                     self._go(h, FlightState.LANDED, "radio link back, on the floor", out, "link_back")
                 elif h.mocap_age_s <= sf.mocap_timeout_s:
@@ -251,9 +351,21 @@ class FlightStateMachine:
                 "link_lost",
             )
             return
+        if h.mocap_outside_m >= sf.geofence_cutoff_m:
+            self._go(h, FlightState.EMERGENCY, f"{h.mocap_outside_m:.2f} m outside the geofence (cut-off "
+                     f"{sf.geofence_cutoff_m:g} m): motors cut", out, "geofence_cutoff")
+            return
+        breach = self._geofence_onset(h)
         if s is FlightState.DESCENT:
             if h.mocap_age_s <= sf.mocap_timeout_s and h.estimator_healthy:
-                self._hold(h, "mocap back: holding", out, "mocap_back")
+                if h.mocap_height_m is not None and h.mocap_height_m <= MOCAP_BACK_ON_FLOOR_M:
+                    # it came down blind onto the floor (or nearly): landed, never lifted again
+                    self._go(h, FlightState.LANDED, "mocap back, on the floor", out, "mocap_back")
+                else:
+                    self._hold(h, "mocap back: holding", out, "mocap_back")
+            elif breach:
+                self._go(h, FlightState.DESCENT, "geofence breach during the blind descent: descending on",
+                         out, "geofence", again=True)
             return
         if h.mocap_age_s > sf.mocap_timeout_s:
             self._descent(
@@ -281,8 +393,14 @@ class FlightStateMachine:
                 "battery_low",
             )
             return
-        if not h.inside_geofence and s in (FlightState.TAKEOFF, FlightState.MISSION):
-            self._hold(h, "geofence breach: braking, then landing", out, "geofence")
+        if breach:
+            if s in (FlightState.TAKEOFF, FlightState.MISSION):
+                self._hold(h, "geofence breach: braking, then landing", out, "geofence")
+            elif s is FlightState.HOLD:
+                self._go(h, FlightState.LANDING, "geofence breach while holding: landing", out, "geofence")
+            else:
+                self._go(h, FlightState.LANDING, "geofence breach while landing: landing from inside",
+                         out, "geofence", again=True)
             return
         if h.planner_fallback_s >= sf.planner_fallback_s and s in (
             FlightState.TAKEOFF,
@@ -296,6 +414,14 @@ class FlightStateMachine:
                 out,
                 "planner_fallback",
             )
+
+    def _geofence_onset(self, h: HealthSample) -> bool:
+        """True on the tick the drone leaves the geofence (it was inside on the tick before)."""
+        onset = self._was_inside and not h.inside_geofence
+        self._was_inside = h.inside_geofence
+        if onset:
+            self.geofence_breaches += 1
+        return onset
 
     def _hold(self, h: HealthSample, reason: str, out: list[Transition], failsafe: str | None) -> None:
         self._hold_end = h.t + self.safety.hold_s
@@ -314,9 +440,15 @@ class FlightStateMachine:
         reason: str,
         out: list[Transition],
         failsafe: str | None = None,
+        *,
+        again: bool = False,
     ) -> None:
-        if new is self.state:
+        """Change state. ``again``: a transition to the state it is in is made too (a landing
+        restarted: faster, or from inside the geofence), as an event the pipeline acts on."""
+        if new is self.state and not again:
             return
+        if new is FlightState.LANDING and self.state is not FlightState.LANDING:
+            self.fast_landing = False
         out.append(Transition(h.t, self.drone, self.state, new, reason, failsafe))
         if failsafe is not None:
             self.failsafes.append(failsafe)

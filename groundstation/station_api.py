@@ -302,7 +302,14 @@ class StationClient:
         return self.receive()
 
     def send_raw(self, body: bytes) -> None:
-        self.sock.send_multipart([b"", body])
+        # a DEALER blocks a send while it has no connected peer (a station that is down, or that
+        # refused this client's key): wait at most the timeout, then say so
+        if not self.sock.poll(self.timeout_ms, zmq.POLLOUT):
+            raise TimeoutError(f"cannot send to the station within {self.timeout_ms} ms (not connected)")
+        try:
+            self.sock.send_multipart([b"", body], zmq.NOBLOCK)
+        except zmq.Again:
+            raise TimeoutError("cannot send to the station (not connected)") from None
 
     def receive(self) -> dict:
         if not self.sock.poll(self.timeout_ms):

@@ -265,6 +265,22 @@ def check_scene(samples: FloatArray, ellipsoids: Sequence[Ellipsoid] = (), plane
             f"expected φ >= 1; move the {what} outside the inflated ellipsoid{others}")
 
     # (c) overlapping inflated ellipsoids
+    problems.extend(overlap_problems(ellipsoids, r_d, float(safety_factor), mats))
+
+    if problems:
+        raise SceneError(problems)
+
+
+def overlap_problems(ellipsoids: Sequence[Ellipsoid], self_radius_m: float = CRAZYFLIE_HALF_SIZE_M,
+                     safety_factor: float = SF_CONSTRAINT, mats: Sequence[FloatArray] | None = None,
+                     label: str = "ellipsoids") -> list[str]:
+    """The pairs of ``ellipsoids`` that overlap once inflated for the hard constraint (module
+    docstring, test (c)); [] when none do. ``mats``: their shape matrices, if already built."""
+    ellipsoids = tuple(ellipsoids)
+    r_d = float(self_radius_m)
+    if mats is None:
+        mats = [e.shape_matrix(r_d, float(safety_factor)) for e in ellipsoids]
+    problems: list[str] = []
     for a in range(len(ellipsoids)):
         for b in range(a + 1, len(ellipsoids)):
             ca, cb = np.asarray(ellipsoids[a].centre), np.asarray(ellipsoids[b].centre)
@@ -272,12 +288,10 @@ def check_scene(samples: FloatArray, ellipsoids: Sequence[Ellipsoid] = (), plane
             if k_max > 1.0:
                 continue
             problems.append(
-                f"ellipsoids {a} (centre {_fmt(ca)} m) and {b} (centre {_fmt(cb)} m) overlap once inflated "
+                f"{label} {a} (centre {_fmt(ca)} m) and {b} (centre {_fmt(cb)} m) overlap once inflated "
                 f"for the hard constraint (sf {float(safety_factor):g}, r_d {r_d:.3f} m): separation "
                 f"max_t K(t) = {k_max:.3f}, expected > 1 (they would only touch with both scaled by "
                 f"{math.sqrt(max(k_max, 0.0)):.3f}); merge them into one enclosing ellipsoid or move them "
                 "apart — the planner's tangent-plane linearisation can trap the drone between overlapping "
                 "ellipsoids")
-
-    if problems:
-        raise SceneError(problems)
+    return problems

@@ -443,7 +443,7 @@ def test_a_trajectory_that_leaves_the_geofence_is_refused_before_anything_flies(
 def test_a_goal_inside_an_obstacle_is_refused_but_a_path_through_one_is_not(tmp_path: Path):
     obstacle = "[[obstacles]]\ncentre = [1.0, 0.0, 1.0]\nhalf_axes = [0.3, 0.3, 0.4]\n"
     inside = drone("cf1", trajectory='{ kind = "hover", position = [1.0, 0.0, 1.0], duration_s = 2.0 }')
-    refused(tmp_path, inside + obstacle, "drones[0].trajectory", "inside ellipsoid 0")
+    refused(tmp_path, inside + obstacle, "drones[0].trajectory", "inside obstacle 0")
     # the straight line to (1.8, 0, 1) crosses the ellipsoid: the planner's job, not an error
     through = drone("cf1", trajectory='{ kind = "hover", position = [1.8, 0.0, 1.0], duration_s = 2.0 }')
     cfg = load_config(write(tmp_path, through + obstacle, "ok.toml"))

@@ -10,6 +10,8 @@ import pytest
 from groundstation.config import SafetyConfig
 from groundstation.flight_state import (
     COMMANDS,
+    MOCAP_BACK_ON_FLOOR_M,
+    TAKEOFF_TIMEOUT_S,
     FlightState,
     FlightStateMachine,
     HealthSample,
@@ -209,13 +211,70 @@ def test_unknown_command_raises_and_names_it():
     assert m.state is S.MISSION
 
 
-@pytest.mark.parametrize("command", ["land", "land_now"])
-def test_land_command_in_mission(command):
+@pytest.mark.parametrize(("command", "reason", "fast"), [
+    ("land", "landing requested", False), ("land_now", "landing at once requested (faster)", True)])
+def test_land_command_in_mission(command, reason, fast):
     m = machine()
     t = to_mission(m)
     m.request(command)
     tr = one(m.step(fly(t + 0.01)))
-    assert (tr.old, tr.new, tr.reason, tr.failsafe) == (S.MISSION, S.LANDING, "landing requested", None)
+    assert (tr.old, tr.new, tr.reason, tr.failsafe) == (S.MISSION, S.LANDING, reason, None)
+    assert m.fast_landing is fast
+
+
+def test_ctrl_c_levels_land_then_land_faster_then_cut():
+    """The three presses (groundstation/operator_commands.py): land; land at once (a landing in
+    progress restarts at the fast speed); emergency stop."""
+    m = machine()
+    t = to_mission(m)
+    m.request("land")
+    tr = one(m.step(fly(t + 0.01)))
+    assert (tr.new, m.fast_landing) == (S.LANDING, False)
+    m.request("land_now")
+    tr = one(m.step(fly(t + 0.5)))
+    assert (tr.old, tr.new, tr.reason) == (S.LANDING, S.LANDING, "landing at once requested (faster)")
+    assert m.fast_landing is True
+    assert m.refusal("land_now") == "already landing"   # a fourth land_now changes nothing
+    m.request("emergency_stop")
+    tr = one(m.step(fly(t + 0.6)))
+    assert (tr.new, tr.failsafe) == (S.EMERGENCY, "emergency_stop")
+
+
+@pytest.mark.parametrize(("state", "command", "why"), [
+    ("disconnected", "takeoff", "not connected (radio link down)"),
+    ("connected", "takeoff", "not ready to take off (estimator not converged)"),
+    ("takeoff", "takeoff", "already flying (takeoff)"),
+    ("mission", "takeoff", "already flying (mission)"),
+    ("landed", "takeoff", "has landed"),
+    ("descent", "land", "descending blind"),
+    ("landing", "land", "already landing"),
+    ("landed", "land", "not flying (landed)"),
+    ("ready", "hold", "hold needs take-off or mission, the drone is ready"),
+    ("hold", "hold", "already holding"),
+    ("link_lost", "land", "radio link lost"),
+])
+def test_a_command_that_would_do_nothing_is_refused_with_the_reason(state, command, why):
+    m, t = _reach(state)
+    if state == "connected":
+        m.step(sample(t + 0.01, estimator_ready=False))
+    assert m.state.value == state
+    assert why in m.refusal(command)
+    m.request(command)           # queued anyway (a schedule, Ctrl-C): dropped, counted and named
+    before = m.state
+    stay = {"disconnected": {"link_up": False, "height_m": 0.0}, "connected": {"estimator_ready": False},
+            "landed": {"height_m": 0.0}, "descent": {"mocap_age_s": 0.5}, "link_lost": {"link_up": False},
+            "ready": {"height_m": 0.0}}.get(state, {})
+    m.step(fly(t + 0.02, **stay))
+    assert m.dropped == 1 and m.last_dropped.startswith(command) and why in m.last_dropped
+    assert m.state is before
+
+
+@pytest.mark.parametrize(("state", "command"), [
+    ("ready", "takeoff"), ("takeoff", "land"), ("mission", "hold"), ("hold", "land"), ("landing", "land_now"),
+    ("descent", "emergency_stop")])
+def test_a_command_that_applies_has_no_refusal(state, command):
+    m, _ = _reach(state)
+    assert m.refusal(command) is None
 
 
 def test_hold_command_then_landing_after_hold_s():
@@ -449,13 +508,96 @@ def test_geofence_breach_holds_then_lands():
     assert m.failsafes == ["geofence"]
 
 
-def test_geofence_breach_while_landing_keeps_landing():
+def test_geofence_breach_while_landing_restarts_the_landing_from_inside():
     m = machine()
     t = to_mission(m)
     m.request("land")
     m.step(fly(t + 0.5))
-    assert m.step(fly(t + 1.0, inside_geofence=False)) == []
-    assert m.state is S.LANDING
+    tr = one(m.step(fly(t + 1.0, inside_geofence=False)))
+    assert (tr.old, tr.new, tr.failsafe) == (S.LANDING, S.LANDING, "geofence")
+    assert tr.reason == "geofence breach while landing: landing from inside"
+    assert m.step(fly(t + 1.1, inside_geofence=False)) == []   # once per breach, not per tick
+
+
+def test_geofence_breach_while_holding_lands():
+    m = machine()
+    t = to_mission(m)
+    m.request("hold")
+    m.step(fly(t + 0.1))
+    tr = one(m.step(fly(t + 0.5, inside_geofence=False)))
+    assert (tr.old, tr.new, tr.failsafe) == (S.HOLD, S.LANDING, "geofence")
+
+
+def test_a_breach_from_mission_does_not_escalate_while_the_drone_is_still_outside():
+    """The hold a breach starts takes the drone back inside over a few ticks: those ticks outside are
+    the same breach, not a new one that would turn the hold into a landing at once."""
+    m = machine()
+    t = to_mission(m)
+    assert one(m.step(fly(t + 1.0, inside_geofence=False))).new is S.HOLD
+    for k in range(1, 20):
+        assert m.step(fly(t + 1.0 + 0.01 * k, inside_geofence=False)) == []
+    assert m.state is S.HOLD and m.geofence_breaches == 1
+    m.step(fly(t + 1.3))                                    # back inside
+    tr = one(m.step(fly(t + 1.4, inside_geofence=False)))     # out again: a second breach
+    assert (tr.new, tr.failsafe, m.geofence_breaches) == (S.LANDING, "geofence", 2)
+
+
+def test_geofence_breach_during_the_blind_descent_is_an_event_and_the_descent_goes_on():
+    m = machine()
+    t = to_mission(m)
+    m.step(fly(t + 0.5, estimator_healthy=False))
+    assert m.state is S.DESCENT
+    tr = one(m.step(fly(t + 0.6, estimator_healthy=False, inside_geofence=False)))
+    assert (tr.old, tr.new, tr.failsafe) == (S.DESCENT, S.DESCENT, "geofence")
+    assert m.failsafes == ["estimator_unhealthy", "geofence"]
+
+
+@pytest.mark.parametrize("state", ["takeoff", "mission", "hold", "landing", "descent"])
+def test_a_drone_mocap_sees_past_the_cutoff_has_its_motors_cut_in_every_airborne_state(state):
+    m, t = _reach(state)
+    assert m.state.value == state
+    assert m.step(fly(t + 0.01, mocap_outside_m=SAFETY.geofence_cutoff_m - 0.01,
+                      estimator_healthy=state != "descent", mocap_age_s=0.01)) == [] \
+        or m.state is not S.EMERGENCY
+    tr = one(m.step(fly(t + 0.02, mocap_outside_m=SAFETY.geofence_cutoff_m, mocap_age_s=0.01,
+                        estimator_healthy=state != "descent")))
+    assert (tr.new, tr.failsafe) == (S.EMERGENCY, "geofence_cutoff")
+    assert "outside the geofence" in tr.reason
+
+
+# ------------------------------------------------------------------------------ take-off
+def test_takeoff_ends_at_the_height_not_on_the_clock_and_fails_after_the_timeout():
+    m = machine()
+    t = to_ready(m)
+    m.step(sample(t + 0.01))
+    assert m.state is S.TAKEOFF
+    # the climb's clock ran out with the drone still low: no mission yet
+    assert m.step(sample(t + 3.0, height_m=0.02, takeoff_overdue_s=0.5)) == []
+    assert m.state is S.TAKEOFF
+    tr = one(m.step(sample(t + 3.0 + TAKEOFF_TIMEOUT_S, height_m=0.02,
+                           takeoff_overdue_s=TAKEOFF_TIMEOUT_S)))
+    assert (tr.old, tr.new, tr.failsafe) == (S.TAKEOFF, S.LANDING, "takeoff_failed")
+    assert "take-off height not reached" in tr.reason and "0.02 m" in tr.reason
+
+
+# ------------------------------------------------------------------------------ mocap back on the floor
+def test_mocap_back_after_a_blind_descent_reached_the_floor_lands_rather_than_holds():
+    m = machine()
+    t = to_ready(m)
+    m.step(sample(t + 0.01))                                          # take-off
+    m.step(sample(t + 0.5, height_m=0.05, mocap_age_s=0.3))          # lost at 5 cm
+    assert m.state is S.DESCENT
+    tr = one(m.step(sample(t + 1.5, height_m=0.0, mocap_height_m=MOCAP_BACK_ON_FLOOR_M - 0.01)))
+    assert (tr.old, tr.new, tr.reason, tr.failsafe) == (S.DESCENT, S.LANDED, "mocap back, on the floor",
+                                                        "mocap_back")
+
+
+def test_mocap_back_in_the_air_during_a_blind_descent_holds():
+    m = machine()
+    t = to_mission(m)
+    m.step(fly(t + 0.5, mocap_age_s=0.3))
+    tr = one(m.step(fly(t + 1.0, mocap_height_m=0.6)))
+    assert (tr.new, tr.reason) == (S.HOLD, "mocap back: holding")
 
 
 def test_planner_fallback_exceeded_lands():

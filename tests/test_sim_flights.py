@@ -198,21 +198,32 @@ def test_low_battery_lands(tmp_path):
     assert any("battery low" in x for x in log_texts(rrd))
 
 
-def test_a_geofence_breach_brakes_and_lands(tmp_path):
-    # a 0.2 N gust (7 m/s² on 27 g, more than the 25° tilt limit can hold) pushes the drone through
-    # the wall 0.5 m away
-    gust = {"kind": "wind", "start_s": 4.0, "duration_s": 2.5, "vector": [0.2, 0.0, 0.0]}
+@pytest.mark.parametrize("force_n", [0.2, 0.12])
+def test_a_geofence_breach_brakes_and_lands_or_past_the_cutoff_cuts_the_motors(tmp_path, force_n):
+    # a gust pushes the drone through the wall 0.5 m away. 0.2 N is more than the 25° tilt limit can
+    # hold (0.29 N × tan 25° = 0.135 N): before the cut-off it blew the drone 9.95 m past the wall,
+    # braking at full tilt all the way. 0.12 N it can hold: it brakes, comes back inside and lands
+    gust = {"kind": "wind", "start_s": 4.0, "duration_s": 2.5, "vector": [force_n, 0.0, 0.0]}
     cfg = _config([_drone(start=(0.5, 0.0, 0.0), duration_s=8.0)], faults=[gust],
                   safety={"geofence_lower": [-1.0, -1.0, 0.0], "geofence_upper": [1.0, 1.0, 2.0]})
     summary, sim, watch, rrd = _fly(cfg, tmp_path)
     d = summary["drones"]["cf1"]
-    assert d["failsafes"][0] == "geofence" and d["final_state"] == "landed"
     breach = next(e for e in summary["events"] if e["failsafe"] == "geofence")
     assert breach["from"] == "mission" and breach["to"] == "hold" and 4.0 < breach["t"] < 6.5
     x = np.array([pos[0][0] for _, pos, _, _ in watch.samples])
-    assert x.max() > 1.0                                    # it really was outside
-    assert sim.firmwares[0].supervisor.state.name != "CRASHED"
+    z = np.array([pos[0][2] for _, pos, _, _ in watch.samples])
     assert any("geofence breach" in t for t in log_texts(rrd))
+    if force_n < 0.135:
+        assert d["failsafes"][0] == "geofence" and d["final_state"] == "landed"
+        assert 1.0 < x.max() < 1.0 + cfg.safety.geofence_cutoff_m    # outside, then back
+        assert abs(x[-1]) <= 1.0 and sim.firmwares[0].supervisor.state.name != "CRASHED"
+    else:
+        # the last resort: mocap sees it 0.5 m past the wall, and the motors are cut there
+        assert d["failsafes"] == ["geofence", "geofence_cutoff"] and d["final_state"] == "emergency"
+        cut = next(e for e in summary["events"] if e["failsafe"] == "geofence_cutoff")
+        i = next(k for k, (t, *_rest) in enumerate(watch.samples) if t >= cut["t"])
+        assert 1.5 <= x[i] < 1.55 and sim.firmwares[0].supervisor.locked
+        assert z[-1] < 0.05                    # down (the simulated gust still pushes it as it falls)
 
 
 def test_a_planner_that_keeps_failing_lands_the_drone_without_it(tmp_path):
@@ -248,6 +259,7 @@ def test_a_planner_that_keeps_failing_lands_the_drone_without_it(tmp_path):
 
 @pytest.mark.parametrize("presses, final, failsafes", [
     (1, "landed", []),
+    (2, "landed", []),
     (3, "emergency", ["emergency_stop"]),
 ])
 def test_ctrl_c_lands_and_a_third_press_cuts_the_motors(tmp_path, presses, final, failsafes):
@@ -273,6 +285,16 @@ def test_ctrl_c_lands_and_a_third_press_cuts_the_motors(tmp_path, presses, final
     if presses == 3:
         stop = next(e for e in summary["events"] if e["to"] == "emergency")
         assert stop["t"] <= pressed[2] + 0.011 and sim.firmwares[0].supervisor.locked
+    else:
+        # 0.8 m down: at landing_speed_mps (0.3 m/s, a 5 s minimum-jerk descent) after one press; the
+        # second press restarts it at twice the speed (2.5 s), as the README says
+        landed = next(e for e in summary["events"] if e["to"] == "landed")["t"] - pressed[0]
+        if presses == 1:
+            assert 4.0 <= landed <= 6.5
+        else:
+            again = next(e for e in summary["events"] if e["from"] == e["to"] == "landing")
+            assert again["t"] <= pressed[1] + 0.011 and "faster" in again["reason"]
+            assert 2.0 <= landed <= 3.6
     # the mission (20 s of hover) did not run to its end
     assert summary["duration_s"] < 20.0
 

@@ -7,6 +7,8 @@ second thread. Every loop below is bounded in count and time.
 from __future__ import annotations
 
 import json
+import os
+import stat
 import threading
 import time
 
@@ -19,6 +21,7 @@ from groundstation.lockstep_sim import LockstepSimulation, simulated_thrust_map
 from groundstation.station_api import (
     ApiError,
     CurveKeys,
+    KeysExistError,
     StatePublisher,
     StationApi,
     StationClient,
@@ -82,8 +85,9 @@ def test_status_and_commands_round_trip(station):
     status, takeoff, one = _exchange(api, client)
     assert status["ok"] and set(status["result"]["drones"]) == {"cf1", "cf2"}
     assert status["result"]["drones"]["cf1"]["state"] == "disconnected"
-    assert takeoff == {"id": 2, "ok": True, "result": {"queued": ["cf2"]}}
-    assert pipelines[1].fsm._pending == ["takeoff"] and pipelines[0].fsm._pending == []
+    # a drone that is not ready is refused with the reason, not answered "queued" for nothing
+    assert takeoff == {"id": 2, "ok": False, "error": "takeoff refused: cf2 not connected (radio link down)"}
+    assert pipelines[1].fsm._pending == [] and pipelines[0].fsm._pending == []
     assert list(one["result"]["drones"]) == ["cf1"]
 
 
@@ -264,3 +268,56 @@ def test_states_and_events_are_published():
     finally:
         sub.close(0)
         api.close()
+
+
+@pytest.fixture
+def umask_022():
+    """The usual umask, whatever the test runner's: a file created plainly is then 0644."""
+    previous = os.umask(0o022)
+    yield
+    os.umask(previous)
+
+
+def _mode(path) -> int:
+    return stat.S_IMODE(path.stat().st_mode)
+
+
+def test_keygen_writes_secret_keys_for_the_owner_only(tmp_path, umask_022):
+    keys = tmp_path / "keys"
+    made = generate_keys(keys, clients=2)
+    secrets = sorted(keys.glob("*.key_secret"))
+    assert [p.name for p in secrets] == ["client1.key_secret", "client2.key_secret", "server.key_secret"]
+    assert set(made) >= set(secrets)
+    for secret in secrets:
+        assert _mode(secret) == 0o600, secret                   # never readable by others
+        assert b"secret-key" in secret.read_bytes()
+    for public in [*keys.glob("*.key"), *(keys / "clients").glob("*.key")]:
+        assert _mode(public) == 0o644 and b"secret-key" not in public.read_bytes()
+    assert _mode(keys) == 0o700 and _mode(keys / "clients") == 0o700
+    assert not [p for p in keys.iterdir() if p.name.startswith(".keygen")]    # no temporary left
+    CurveKeys.load(keys)                                        # and the station takes them
+
+
+def test_keygen_refuses_to_replace_keys_and_force_replaces_them_privately(tmp_path, umask_022):
+    keys = tmp_path / "keys"
+    generate_keys(keys)
+    old = {p.name: p.read_bytes() for p in keys.glob("*.key*")}
+    with pytest.raises(KeysExistError, match=r"server\.key and 4 more key file\(s\) exist already.*--force"):
+        generate_keys(keys)
+    assert {p.name: p.read_bytes() for p in keys.glob("*.key*")} == old
+    # an old key left world-readable (as the keygen before this one wrote them): --force must not
+    # write the new secret into that file and inherit its mode
+    os.chmod(keys / "server.key_secret", 0o644)
+    generate_keys(keys, force=True)
+    new = {p.name: p.read_bytes() for p in keys.glob("*.key*")}
+    assert set(new) == set(old) and all(new[n] != old[n] for n in new)
+    assert _mode(keys / "server.key_secret") == 0o600 and _mode(keys / "client1.key_secret") == 0o600
+    assert (keys / "clients" / "client1.key").read_bytes() == new["client1.key"]
+
+
+def test_the_station_refuses_a_server_secret_others_can_read(tmp_path, umask_022):
+    keys = tmp_path / "keys"
+    generate_keys(keys)
+    os.chmod(keys / "server.key_secret", 0o644)
+    with pytest.raises(ApiError, match=r"can be read by other users \(mode 0644\): `chmod 600"):
+        CurveKeys.load(keys)
