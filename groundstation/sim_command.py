@@ -260,7 +260,8 @@ def _ctrl_c(target):
         loop = target()
         if loop is not None:
             loop.interrupt()
-            what = {1: "landing every drone", 2: "landing at once"}.get(loop.interrupts, "cutting the motors")
+            what = {1: "landing every drone", 2: "landing at once, twice as fast"}.get(loop.interrupts,
+                                                                                 "cutting the motors")
             with contextlib.suppress(OSError):    # stderr gone: the press still counts, nothing raises
                 print(f"\n  Ctrl-C ({loop.interrupts}): {what}", file=sys.stderr)
 
@@ -308,7 +309,7 @@ def run_sim(
     print(
         f"groundstation sim{' --fast' if fast else ' (real time, loopback sockets)'}: scenario {name!r}, "
         f"{len(cfg.drones)} drone(s), up to {duration_s:.0f} s "
-        f"of simulated time (Ctrl-C lands every drone; again lands at once; a third cuts the motors)",
+        f"of simulated time (Ctrl-C lands every drone; again lands at once, faster; a third cuts the motors)",
         file=sys.stderr,
     )
     observer = view.observe if view else None

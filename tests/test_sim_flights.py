@@ -226,6 +226,22 @@ def test_a_geofence_breach_brakes_and_lands_or_past_the_cutoff_cuts_the_motors(t
         assert z[-1] < 0.05                    # down (the simulated gust still pushes it as it falls)
 
 
+def test_a_take_off_that_cannot_reach_its_height_lands_instead_of_starting_the_mission(tmp_path):
+    """A 15 g payload the station does not know: the simulated Crazyflie does not climb past about
+    0.5 m. Take-off used to end on the climb's clock, and the mission began 0.11 m up; it ends at the
+    take-off height now, or fails with the reason 5 s after the climb's end and lands."""
+    cfg = _config([{**_drone(duration_s=3.0), "payload_grams": 15.0}], duration=20.0)
+    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"] == ["takeoff_failed"] and d["final_state"] == "landed"
+    assert "mission" not in {state for _, _, (state,), _ in watch.samples}
+    failed = next(e for e in summary["events"] if e["failsafe"] == "takeoff_failed")
+    assert failed["from"] == "takeoff" and failed["to"] == "landing"
+    assert "take-off height not reached" in failed["reason"]
+    climb_end = sim.pipelines[0].timeline.takeoff_end_s + 0.2          # take-off begins at 0.2 s
+    assert climb_end + 5.0 <= failed["t"] <= climb_end + 5.05
+
+
 def test_a_planner_that_keeps_failing_lands_the_drone_without_it(tmp_path):
     """Fault injection: from 5 s the real planner's own brake-to-hover fallback is returned every tick
     (a stand-in for a solver that fails; OSQP cannot be made to fail on demand)."""
