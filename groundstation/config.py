@@ -136,7 +136,7 @@ class _Table:
         if (
             not isinstance(v, list | tuple)
             or len(v) != 3
-            or not all(isinstance(x, int | float) and not isinstance(x, bool) and math.isfinite(x) for x in v)
+            or not all(_finite_number(x) for x in v)
         ):
             raise self.fail(key, f"expected three finite numbers [x, y, z], got {v!r}")
         return (float(v[0]), float(v[1]), float(v[2]))

@@ -218,8 +218,9 @@ def goal_problems(env: FlightEnvelope, goal: Sequence[float], obstacles: Sequenc
     for k, e in enumerate(obstacles):
         m = e.shape_matrix(env.self_radius_m, SF_CONSTRAINT)
         d = g - np.asarray(e.centre, float)
-        phi = float(d @ m @ d)
-        if phi < 1.0:
+        with np.errstate(over="ignore", invalid="ignore"):
+            phi = float(d @ m @ d)
+        if not phi >= 1.0:
             problems.append(f"{what} {_fmt(g)} m is inside obstacle {k} (centre {_fmt(e.centre)} m, "
                             f"half-axes {_fmt(e.half_axes)} m, inflated for the hard constraint by sf "
                             f"{SF_CONSTRAINT:g} × (r_d {env.self_radius_m:.3f} + half-axis)): "
@@ -251,10 +252,12 @@ def obstacle_problems(env: FlightEnvelope, obstacles: Sequence[Ellipsoid],
     lo, hi = np.asarray(env.lower, float), np.asarray(env.upper, float)
     for k, e in enumerate(obstacles):
         c = np.asarray(e.centre, float)
-        ext = _bounding_half_extent(e)
-        low, high = c - ext, c + ext
+        with np.errstate(over="ignore", invalid="ignore"):
+            ext = _bounding_half_extent(e)
+            low, high = c - ext, c + ext
+        # "not inside" rather than "outside": a NaN from an absurd size must not read as fitting
         out = [f"{'xyz'[i]} {low[i]:.3f}..{high[i]:.3f}" for i in range(3)
-               if high[i] > hi[i] + 1e-9 or (i < 2 and low[i] < lo[i] - 1e-9)]
+               if not high[i] <= hi[i] + 1e-9 or (i < 2 and not low[i] >= lo[i] - 1e-9)]
         if not np.all((lo <= c) & (c <= hi)) or out:
             problems.append(
                 f"{label[k]} (centre {_fmt(c)} m, half-axes {_fmt(e.half_axes)} m) does not fit inside the "
@@ -268,8 +271,9 @@ def obstacle_problems(env: FlightEnvelope, obstacles: Sequence[Ellipsoid],
         c = np.asarray(e.centre, float)
         for what, point in keep_clear:
             d = np.asarray(point, float) - c
-            phi = float(d @ m @ d)
-            if phi < 1.0:
+            with np.errstate(over="ignore", invalid="ignore"):
+                phi = float(d @ m @ d)
+            if not phi >= 1.0:
                 problems.append(
                     f"{label[k]} (centre {_fmt(c)} m, half-axes {_fmt(e.half_axes)} m) would contain or "
                     f"touch "

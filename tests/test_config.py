@@ -456,3 +456,59 @@ def test_drones_copies_whose_shifted_trajectory_leaves_the_geofence_say_why(tmp_
     cfg = load_config(ROOT / "configs" / "scenarios" / "swap4.toml")
     with pytest.raises(ConfigError, match=r"outside plane .*\(--drones 1 flies copies of the first drone"):
         with_drone_count(cfg, 1)
+
+
+# ------------------------------------------------------------------------------ wrong types anywhere
+_WRONG_VALUES = ([], ["cf1"], {}, {"a": 1}, "", "x", True, 10**400, -1, 1e308, float("nan"), None)
+
+
+def _leaves(node, path=()):
+    """Every (path, value) of a TOML-shaped tree, lists and tables included."""
+    if isinstance(node, dict):
+        for k, v in node.items():
+            yield (*path, k), v
+            yield from _leaves(v, (*path, k))
+    elif isinstance(node, list):
+        for i, v in enumerate(node):
+            yield (*path, i), v
+            yield from _leaves(v, (*path, i))
+
+
+def _replaced(node, path, value):
+    import copy
+
+    out = copy.deepcopy(node)
+    target = out
+    for key in path[:-1]:
+        target = target[key]
+    target[path[-1]] = value
+    return out
+
+
+def test_a_wrong_type_at_any_key_is_a_config_error_never_a_traceback():
+    """Every key of a full configuration (drones, obstacles, faults, outputs, api) replaced by each of
+    a dozen wrong values: the parser refuses each with ConfigError naming where, or accepts it; it
+    never raises anything else (``[[sim.faults]] drone = ["cf1"]`` used to be a TypeError)."""
+    import tomllib
+
+    data = tomllib.loads((ROOT / "configs" / "sim.toml").read_text())
+    data["obstacles"] = [{"centre": [1.0, 1.0, 1.0], "half_axes": [0.2, 0.2, 0.3]}]
+    data.setdefault("sim", {})["faults"] = [
+        {"kind": "wind", "start_s": 5.0, "duration_s": 1.0, "drone": data["drones"][0]["name"],
+         "vector": [0.0, 0.01, 0.0]}]
+    data["api"] = {"enabled": False, "keys_dir": "keys"}
+    parse_config(data, "<base>")                       # the base configuration is valid
+    cases = refused = 0
+    for path, _ in _leaves(data):
+        for value in _WRONG_VALUES:
+            cases += 1
+            try:
+                parse_config(_replaced(data, path, value), "<fuzz>")
+            except ConfigError:
+                refused += 1
+    assert cases > 500 and refused > cases // 2, (cases, refused)
+
+
+def test_a_fault_for_a_list_of_drones_is_refused_by_name(tmp_path):
+    text = drone("cf1") + '[[sim.faults]]\nkind = "land"\nstart_s = 5.0\ndrone = ["cf1"]\n'
+    refused(tmp_path, text, "sim.faults[0].drone: expected one drone's name", "['cf1']")

@@ -96,6 +96,7 @@ def test_a_goal_inside_an_obstacle_is_refused_but_a_path_through_one_is_not():
 @pytest.mark.parametrize(("obstacle", "needle"), [
     (((0.0, 0.0, 1.0), (100.0, 100.0, 100.0)), "does not fit inside the geofence"),
     (((0.0, 0.0, 1.0), (3.0, 3.0, 3.0)), "does not fit inside the geofence"),
+    (((0.0, 0.0, 1.0), (1e308, 1e308, 1e308)), "does not fit inside the geofence"),  # NaN extents
     (((1.9, 0.0, 1.0), (0.3, 0.3, 0.3)), "spans x"),                       # through the wall
     (((0.0, 0.0, 2.4), (0.2, 0.2, 0.3)), "spans z"),                       # through the ceiling
     (((5.0, 0.0, 1.0), (0.1, 0.1, 0.1)), "spans x 4.900..5.100"),
