@@ -50,6 +50,41 @@ class _Outside:
             self.states.add(out.state.value)
 
 
+_WRONG = ([], [1, 2], {}, {"x": 1}, "", "cf1", True, None, float("nan"), 1e308, -1, 10**30)
+_GOOD = {
+    "goto": {"drone": "cf1", "position": [0.5, 0.0, 1.0], "speed_mps": 0.5},
+    "set_trajectory": {"drone": "cf1", "trajectory": {"kind": "helix", "centre": [0, 0, 1], "radius_m": 0.3,
+                                                      "frequency_hz": 0.2, "duration_s": 5.0}},
+    "add_obstacle": {"name": "b2", "centre": [-1.0, -1.0, 1.0], "half_axes": [0.2, 0.2, 0.2]},
+}
+
+
+def _wrong_types(commands: StationCommands) -> int:
+    """Each field of each reference and scene request (and each trajectory key) given a wrong type or
+    value: every one is refused as bad input naming the problem, never an internal error, and none
+    changes the flight. Returns how many were sent."""
+    sent = 0
+    for cmd, good in _GOOD.items():
+        fields = [(k,) for k in good] + [("trajectory", k) for k in good.get("trajectory", {})]
+        for path in fields:
+            for value in _WRONG:
+                request = {"cmd": cmd, **{k: dict(v) if isinstance(v, dict) else v for k, v in good.items()}}
+                target = request
+                for key in path[:-1]:
+                    target = target[key]
+                if path[-1] == "duration_s" or (path[-1] in ("drone", "name") and value == "cf1") \
+                        or (path == ("trajectory",) and value == {}):
+                    continue          # a valid value for these keys (an empty table: a hover here)
+                target[path[-1]] = value
+                try:
+                    message = _refused(commands, request)
+                except BaseException:
+                    raise AssertionError(f"accepted: {request}") from None
+                assert "internal error" not in message, (request, message)
+                sent += 1
+    return sent
+
+
 HOSTILE_TRAJECTORIES = [
     ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 9.0}, "outside plane"),
     ({"kind": "waypoints", "points": [[0, 0, 1], [10, 10, 10]]}, "outside plane"),
@@ -105,6 +140,7 @@ def test_requests_that_would_leave_the_envelope_are_refused_during_a_flight_and_
                     _refused(commands, {"cmd": "set_trajectory", "drone": "cf1", "trajectory": t})
                     for t, _ in HOSTILE_TRAJECTORIES],
                 "takeoff": _refused(commands, {"cmd": "takeoff", "drone": "cf1"}),
+                "wrong_types": _wrong_types(commands),
                 "goto": commands({"cmd": "goto", "drone": "cf1", "position": [0.5, -0.5, 1.0]}),
             }
         if state == "mission" and "land" not in seen and step.t > seen.get("mission_t", 1e9) + 5.0:
@@ -127,6 +163,7 @@ def test_requests_that_would_leave_the_envelope_are_refused_during_a_flight_and_
     for message, (_, needle) in zip(m["trajectories"], HOSTILE_TRAJECTORIES, strict=True):
         assert message.startswith("set_trajectory refused for cf1") and needle in message, message
     assert "already flying (mission)" in m["takeoff"]
+    assert m["wrong_types"] >= 140
     assert m["goto"] == {"drone": "cf1", "position": [0.5, -0.5, 1.0]}
     assert seen["land"] == {"queued": ["cf1"], "not_applied": {"cf2": "not flying (ready)"}}
     assert "has landed" in seen["after"]

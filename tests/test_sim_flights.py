@@ -231,7 +231,7 @@ def test_a_take_off_that_cannot_reach_its_height_lands_instead_of_starting_the_m
     0.5 m. Take-off used to end on the climb's clock, and the mission began 0.11 m up; it ends at the
     take-off height now, or fails with the reason 5 s after the climb's end and lands."""
     cfg = _config([{**_drone(duration_s=3.0), "payload_grams": 15.0}], duration=20.0)
-    summary, sim, watch, rrd = _fly(cfg, tmp_path)
+    summary, sim, watch, _rrd = _fly(cfg, tmp_path)
     d = summary["drones"]["cf1"]
     assert d["failsafes"] == ["takeoff_failed"] and d["final_state"] == "landed"
     assert "mission" not in {state for _, _, (state,), _ in watch.samples}
