@@ -18,14 +18,25 @@ caches their arrays while the same objects come back).
 
 Failure is always a plan the pipeline can use: a reply that does not come within
 ``timeout_s`` gives a brake-to-hover fallback with the reason (and the late reply is dropped); a
-worker that dies is reported once and the pipelines plan inline from then on.
+worker that dies, or stops reading its requests (stopped, hung: its pipe stays full for
+``timeout_s``), is reported once and the pipelines plan inline from then on. Nothing the station
+does waits on the worker without a bound: a send waits at most ``timeout_s`` for room in the pipe,
+a reply at most ``timeout_s``, the start-up :data:`STARTUP_TIMEOUT_S`, the close a few seconds.
+
+The worker ends with the station: it exits at its pipe's end of file (the station gone, however it
+went), and on Linux the kernel kills it when the station dies (:func:`end_with_parent`).
 """
 
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import logging
 import multiprocessing
+import os
+import select
+import signal
+import sys
 import time
 from dataclasses import dataclass
 
@@ -40,6 +51,43 @@ _log = logging.getLogger(__name__)
 
 STARTUP_TIMEOUT_S = 60.0
 """The worker imports numpy, scipy and OSQP: a few seconds on a cold, busy machine."""
+_PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal this process gets when its parent dies (linux/prctl.h)."""
+
+
+def end_with_parent(parent_pid: int | None) -> None:
+    """In a child process, at its start: have the kernel kill it (SIGKILL) when its parent dies,
+    so that a station killed with ``kill -9`` leaves no simulator or planner running (Linux:
+    prctl PR_SET_PDEATHSIG; other platforms skip this and rely on the child noticing its pipe's end
+    of file). If the parent already died before this ran (``os.getppid()`` is no longer
+    ``parent_pid``), the child exits at once.
+
+    Linux counts as the parent the *thread* that started the child: the children here are started
+    and stopped by one call (``run_realtime_sim``) or by the object that owns them, whose thread
+    outlives them. A child started from a thread that then ends is killed with it (a planner worker:
+    the pipelines then plan inline, as after any worker death)."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+                _log.warning("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+        except (OSError, AttributeError) as exc:   # no libc with prctl: the pipe's EOF still ends us
+            _log.warning("prctl(PR_SET_PDEATHSIG) unavailable: %s", exc)
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(0)
+
+
+def wait_writable(fd: int, timeout_s: float) -> bool:
+    """True when ``fd`` (a pipe or socket) has room to write, waiting at most ``timeout_s`` [s].
+    On Windows a pipe handle cannot be polled: True (the send may then block, as it always did)."""
+    if sys.platform == "win32":
+        return True
+    timeout_s = max(0.0, timeout_s)
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        return bool(poller.poll(timeout_s * 1e3))
+    return bool(select.select([], [fd], [], timeout_s)[1])
 
 
 @dataclass(frozen=True)
@@ -140,13 +188,18 @@ class InlinePlanner:
         self._results.clear()
 
 
-def _worker_main(conn, board_config: AgentBoardConfig) -> None:
+def _worker_main(conn, board_config: AgentBoardConfig, parent_pid: int | None = None) -> None:
     """The worker's loop: ("add", name, config, obstacle config, Λ_c), ("scene", name, obstacles,
     planes), ("agent", state, now) (the station's board accepted it), ("plan", request) answered
-    with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("stop",)."""
+    with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("stop",). It ends
+    at "stop", at the pipe's end of file, or when a reply cannot be sent: the station is gone."""
+    end_with_parent(parent_pid)
     drones: dict[str, _DronePlanner] = {}
     board = AgentBoard(board_config)
-    conn.send(("ready",))
+    try:
+        conn.send(("ready",))
+    except OSError:
+        return
     while True:
         try:
             msg = conn.recv()
@@ -160,7 +213,7 @@ def _worker_main(conn, board_config: AgentBoardConfig) -> None:
                 board.offer(msg[1], msg[2])
             elif kind == "plan":
                 req: PlanRequest = msg[1]
-                conn.send(("plan", req.drone, req.sequence, drones[req.drone].solve(board, req)))
+                reply = ("plan", req.drone, req.sequence, drones[req.drone].solve(board, req))
             elif kind == "add":
                 _, name, config, obstacle_config, lambda_c = msg
                 drones[name] = _DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
@@ -168,10 +221,15 @@ def _worker_main(conn, board_config: AgentBoardConfig) -> None:
                 _, name, obstacles, planes = msg
                 drones[name].obstacles, drones[name].planes = obstacles, planes
         except Exception as exc:   # a bad message must not end the worker (the loop falls back)
-            if kind == "plan":
-                conn.send(("error", msg[1].drone, msg[1].sequence, f"{type(exc).__name__}: {exc}"))
-            else:
+            if kind != "plan":
                 _log.error("planner worker: %s failed: %s", kind, exc)
+                continue
+            reply = ("error", msg[1].drone, msg[1].sequence, f"{type(exc).__name__}: {exc}")
+        if kind == "plan":
+            try:
+                conn.send(reply)
+            except OSError:      # the station closed its end (or died): nobody to plan for
+                return
 
 
 class PlannerProcess:
@@ -186,8 +244,8 @@ class PlannerProcess:
         self.timeout_s = float(timeout_s)
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
-        self._proc = ctx.Process(target=_worker_main, args=(child, board.config), name="planner-worker",
-                                 daemon=True)
+        self._proc = ctx.Process(target=_worker_main, args=(child, board.config, os.getpid()),
+                                 name="planner-worker", daemon=True)
         self._proc.start()
         child.close()
         try:
@@ -213,10 +271,21 @@ class PlannerProcess:
     def _on_agent(self, state: AgentState, now_s: float) -> None:
         self._send(("agent", state, now_s))
 
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id (None before it started)."""
+        return self._proc.pid
+
     def _send(self, msg: tuple) -> bool:
         if not self.alive:
             return False
         try:
+            # a worker that stopped reading (SIGSTOP, a hang) fills the pipe; a blocking send would
+            # then stop the control loop for good: wait for room at most timeout_s, then give up
+            if not wait_writable(self._conn.fileno(), self.timeout_s):
+                self._died(f"the worker has not read its requests for {self.timeout_s * 1e3:.0f} ms "
+                           "(stopped or hung)")
+                return False
             self._conn.send(msg)
             return True
         except (OSError, ValueError) as exc:

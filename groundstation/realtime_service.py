@@ -9,18 +9,27 @@ asyncio NatNet client, so nothing in the control path knows it is a simulation.
 The loop is asyncio on the monotonic clock, drift-free: tick k is due at start + k·period, and each
 tick records its lateness and its compute time; a tick that starts after the next one was due is a
 deadline miss. The Rerun view gets copies through its bounded queue (never blocks the loop).
+
+What the session flies through can die: the simulated back end's process, a Crazyradio, Motive.
+:class:`SessionWatch` ends the session then, after the drones' own failsafes, with the cause in
+the summary (``ended_by``): a drone still flying is never abandoned. The back end talks to the
+station over one pipe and nothing else (no lock is shared with it, so a killed back end cannot
+block the station), every wait on it is bounded, and it ends with the station (its pipe's end of
+file; on Linux the kernel kills it with the station: ``planner_worker.end_with_parent``).
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import logging
 import math
-import queue
+import os
+import signal
 import socket
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -33,12 +42,12 @@ from drivers.crazyradio.sim_server import SimServer
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
 from drivers.optitrack_natnet.client import MocapPose, NatNetClient, NatNetClientConfig
 from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, SimulatedMotive
-from groundstation.config import Config
+from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
 from groundstation.operator_commands import OperatorCommands
-from groundstation.planner_worker import InlinePlanner, PlannerProcess
+from groundstation.planner_worker import InlinePlanner, PlannerProcess, end_with_parent
 from groundstation.recent_samples import RecentSamples
 from groundstation.run_summary import ClearanceTracker, DroneRecord, build_summary
 from planning.agent_board import AgentBoard
@@ -48,6 +57,21 @@ SESSION_END_LANDING_S = 60.0
 """When the session's duration is up, drones still flying get this long to land before the links close."""
 RIGID_BODY_TIMEOUT_S = 3.0
 """How long Motive gets to describe and stream every configured rigid body before the run stops."""
+DEAD_BACKEND_GRACE_S = 2.5
+"""After the back end (radios and Motive at once) is known dead, the loop runs this long before
+the session ends: past the firmware's 2 s motor lock (a drone that hears no setpoint for 2 s has
+its motors locked: shared/reference/crtp-firmware.md §7.5), so every drone's link-lost and mocap-lost
+failsafes are recorded as they happen on hardware, and nothing is closed under a drone in the air."""
+RADIO_SILENT_END_S = 5.0
+"""Every drone's radio link down this long ends the session: each has then had no setpoint for
+3 s past its firmware's 2 s motor lock (the station sends nothing on a lost link), and a link that
+was only silent for a moment (an obstacle in the way) has had time to come back."""
+MOCAP_SILENT_END_S = 5.0
+"""No usable pose of any drone from Motive for this long, with no drone flying, ends the session:
+nothing can take off without mocap, and a drone that was flying has descended blind and landed
+(mocap lost is declared after ``mocap_timeout_s`` ≤ 5 s). Not a hiccup: Motive streams at ≥ 100 Hz."""
+BACKEND_START_TIMEOUT_S = 60.0
+BACKEND_STOP_TIMEOUT_S = 10.0
 
 
 def natnet_client_config(mocap, command_port: int) -> NatNetClientConfig:
@@ -146,6 +170,87 @@ class SimulatedBackEnd:
         self.server.stop()
 
 
+@dataclass(frozen=True)
+class SessionEnd:
+    """Why a session ended before its time: ``what`` went (``"backend"``, ``"radio"``,
+    ``"mocap"`` or ``"radio+mocap"``), noticed at ``t`` [s] on the run clock, and a sentence saying so."""
+
+    what: str
+    t: float
+    reason: str
+
+    def to_dict(self) -> dict:
+        return {"what": self.what, "t": round(self.t, 3), "reason": self.reason}
+
+
+class SessionWatch:
+    """When the session must end because what it flies through has died (pure: time passed in).
+
+    The rule, checked once per tick after the drones' own failsafes have run:
+
+    * a drone still flying (takeoff, mission, hold, landing, descent) is never abandoned: while one
+      is, the session goes on (flying needs its radio, so this only waits for blind descents);
+    * a process the radios and Motive run in (the simulated back end) reported dead
+      (:meth:`dead`) → the session ends :data:`DEAD_BACKEND_GRACE_S` later;
+    * every drone's radio link down for :data:`RADIO_SILENT_END_S` → ends ("radio");
+    * no usable pose of any drone from Motive for :data:`MOCAP_SILENT_END_S` → ends ("mocap");
+      both named ("radio+mocap") when both have been silent for a second or more by then.
+
+    The first cause is kept in :attr:`cause` (the summary's ``ended_by``)."""
+
+    def __init__(self, names: Sequence[str], dead_grace_s: float = DEAD_BACKEND_GRACE_S,
+                 radio_silent_s: float = RADIO_SILENT_END_S,
+                 mocap_silent_s: float = MOCAP_SILENT_END_S) -> None:
+        self.names = list(names)
+        self.dead_grace_s = dead_grace_s
+        self.radio_silent_s, self.mocap_silent_s = radio_silent_s, mocap_silent_s
+        self.cause: SessionEnd | None = None
+        self._dead_at: float | None = None
+        self._radio_down_since: float | None = None
+        self._link_lost_at: dict[str, float] = {}
+
+    def dead(self, t: float, what: str, reason: str) -> None:
+        """A process the session depends on died (``reason`` says which and how)."""
+        if self._dead_at is None:
+            self._dead_at = t
+            if self.cause is None:
+                self.cause = SessionEnd(what, t, reason)
+
+    def update(self, t: float, link_up: Sequence[bool], last_pose_t: float | None,
+               flying: Sequence[bool]) -> bool:
+        """True when the session must end now. ``last_pose_t``: run time [s] of the newest usable
+        pose of any drone (None: none yet)."""
+        for name, up in zip(self.names, link_up, strict=True):
+            if up:
+                self._link_lost_at.pop(name, None)
+            else:
+                self._link_lost_at.setdefault(name, t)
+        if any(link_up):
+            self._radio_down_since = None
+        elif self._radio_down_since is None:
+            self._radio_down_since = t
+        if any(flying):
+            return False
+        if self._dead_at is not None:
+            return t - self._dead_at >= self.dead_grace_s
+        radio_down = -1.0 if self._radio_down_since is None else t - self._radio_down_since
+        silent = t - (last_pose_t if last_pose_t is not None else 0.0)
+        if radio_down < self.radio_silent_s and silent < self.mocap_silent_s:
+            return False
+        # what went silent: both, when both did (a dead back end or a dead network takes both)
+        kinds, parts = [], []
+        if radio_down >= min(1.0, self.radio_silent_s):
+            lost = ", ".join(f"{n} at t = {self._link_lost_at[n]:.2f} s" for n in self.names)
+            kinds.append("radio")
+            parts.append(f"no drone's radio link for {radio_down:.1f} s (lost: {lost})")
+        if silent >= min(1.0, self.mocap_silent_s):
+            since = "since the start" if last_pose_t is None else f"since t = {last_pose_t:.2f} s"
+            kinds.append("mocap")
+            parts.append(f"Motive silent: no usable pose of any drone {since} ({silent:.1f} s)")
+        self.cause = SessionEnd("+".join(kinds), t, "; ".join(parts) + "; no drone flying")
+        return True
+
+
 @dataclass
 class LoopStats:
     lateness_s: RecentSamples = field(default_factory=RecentSamples)
@@ -166,9 +271,13 @@ class RealtimeStation:
         planner_time_limit_s: float = 4e-3,
         thrust_map=None,
         planner: InlinePlanner | PlannerProcess | None = None,
+        fault_schedule: Sequence[FaultConfig] = (),
     ) -> None:
         """``planner``: a planner already started on this station's board (``planner.board``);
-        default: one started here as ``station.planner_process`` says."""
+        default: one started here as ``station.planner_process`` says. ``fault_schedule``: the
+        simulation's ``[[sim.faults]]`` whose ``land`` and ``emergency_stop`` the station requests
+        on their time (``run_realtime_sim`` passes them); none by default, and never in ``fly``:
+        a simulation's schedule must not cut a real drone's motors."""
         self.config = config
         self.scenario = scenario or config.name or "sim"
         self.uris = uris
@@ -193,7 +302,16 @@ class RealtimeStation:
         self.clearance = ClearanceTracker(self.records, config.obstacles)
         self.events: list[Transition] = []
         self.stats = LoopStats()
-        self.operator = OperatorCommands(self.pipelines, config.sim.faults)
+        self.operator = OperatorCommands(self.pipelines, fault_schedule)
+        self.watch = SessionWatch([d.name for d in config.drones])
+        self.backend_watch: Callable[[], str | None] | None = None
+        """The process the radios and Motive run in (the simulated back end), checked every tick:
+        None while it runs, else a sentence saying what happened to it."""
+        self.processes: dict[str, int] = {}
+        """The child processes this station works with, by name: their process ids."""
+        if isinstance(self.planner, PlannerProcess) and self.planner.pid is not None:
+            self.processes["planner worker"] = self.planner.pid
+        self._last_pose_t: float | None = None
         self._t0 = 0.0
         self._by_body = {str(d.rigid_body): i for i, d in enumerate(config.drones)}
         self.links: list[AsyncCrazyflieLink] = []
@@ -258,7 +376,8 @@ class RealtimeStation:
             i = self._by_body.get(str(pose.body_id))  # a rigid body configured by streaming id
         if i is None or not pose.tracking_valid:
             return
-        self.pipelines[i].on_pose(PoseSample(pose.receive_time - self._t0, pose.position, pose.quaternion))
+        self._last_pose_t = pose.receive_time - self._t0
+        self.pipelines[i].on_pose(PoseSample(self._last_pose_t, pose.position, pose.quaternion))
         self.records[i].poses += 1
         if self._frame is not None:
             self._frame.set()
@@ -282,11 +401,12 @@ class RealtimeStation:
                 p.set_link(True)
             return await self._loop(duration_s, progress)
         finally:
-            for link in self.links:
-                try:
-                    await asyncio.wait_for(link.close(), 5.0)
-                except Exception as exc:  # closing must not hide the run's result
-                    _log.warning("closing %s: %s", link.uri, exc)
+            # all at once: a link stuck in cflib takes its whole close timeout, not N of them in turn
+            closed = await asyncio.gather(*(asyncio.wait_for(link.close(), 6.0) for link in self.links),
+                                          return_exceptions=True)
+            for link, result in zip(self.links, closed, strict=True):
+                if isinstance(result, BaseException):  # closing must not hide the run's result
+                    _log.warning("closing %s: %s", link.uri, result or type(result).__name__)
             await self.mocap.close()
             if self.api is not None:
                 self.api.close()
@@ -337,6 +457,8 @@ class RealtimeStation:
                                  ", ".join(p.name for p in airborne))
                     for p in airborne:
                         p.request("land")
+            if self.backend_watch is not None and self.watch.cause is None:
+                self._check_backend(t)
             self.operator.apply(t)
             if self.api is not None:
                 self.api.poll()
@@ -401,6 +523,9 @@ class RealtimeStation:
                 )
             if progress is not None and k % 100 == 0:
                 progress(t, duration_s)
+            if self.watch.update(t, [p.link_up for p in self.pipelines], self._last_pose_t, airborne):
+                _log.error("the session ends at t = %.2f s: %s", t, self.watch.cause.reason)
+                break
             if all(
                 p.state is FlightState.EMERGENCY or (p.state is FlightState.LANDED and p.fsm.notify_sent)
                 for p in self.pipelines
@@ -424,7 +549,26 @@ class RealtimeStation:
             "lateness_p99_ms": round(float(np.percentile(late, 99)), 3),
             "deadline_misses": self.stats.misses,
         }
+        summary["ended_by"] = self.watch.cause.to_dict() if self.watch.cause is not None else None
+        if isinstance(self.planner, PlannerProcess) and not self.planner.alive and self.planner.dead_reason:
+            summary["planner_worker"] = {"error": self.planner.dead_reason}
         return summary
+
+    def _check_backend(self, t: float) -> None:
+        """The back end died: its radios went with it (every link down, the drones' link-lost
+        failsafes), and Motive (mocap lost follows); the session ends after the grace."""
+        try:
+            reason = self.backend_watch()
+        except Exception as exc:  # a broken check must not stop the loop; it says so once
+            reason = f"the back end's check failed: {type(exc).__name__}: {exc}"
+        if reason is None:
+            return
+        self.watch.dead(t, "backend", reason)
+        _log.error("%s (t = %.2f s): every radio link is down; the session ends in %.1f s",
+                   reason, t, self.watch.dead_grace_s)
+        for p in self.pipelines:
+            if p.link_up:
+                p.set_link(False)
 
     def _send(self, link: AsyncCrazyflieLink, out, i: int) -> None:
         try:
@@ -445,45 +589,183 @@ class RealtimeStation:
 
 
 
-def _backend_process(
-    config: Config, base_port: int, natnet_port: int, ready, stop, errors, clock_start, report=None
-) -> None:
+def _send_quietly(conn, msg: tuple) -> bool:
+    """Send on a pipe whose other end may be gone (then False, never an exception)."""
+    try:
+        conn.send(msg)
+        return True
+    except (OSError, ValueError):
+        return False
+
+
+def _backend_process(config: Config, base_port: int, natnet_port: int, conn, parent_pid: int) -> None:
     """The simulated back end's own process: its physics and firmware threads must not compete with
     the station's loop for one interpreter lock (measured in one process: loop lateness p99 84 ms,
-    mocap lost every few seconds). It also injects the scenario's faults on the station's clock
-    (``clock_start`` delivers the station's t = 0 on the shared monotonic clock)."""
+    mocap lost every few seconds). It also injects the scenario's faults on the station's clock.
+
+    One duplex pipe ``conn`` is all it shares with the station (no lock: a process killed while
+    holding a multiprocessing lock blocks whoever waits on it for ever). To the station:
+    ("ready",), ("error", text), ("report", stats) at the end; from it: ("clock", t0) (the
+    station's t = 0 on the shared monotonic clock), ("stop",). It stops at "stop", at the pipe's end
+    of file (the station is gone), or when its simulator fails; on Linux the kernel also kills it
+    when the station dies."""
+    end_with_parent(parent_pid)
     try:
         backend = SimulatedBackEnd(config, base_port, natnet_port)
         backend.start()
     except Exception as exc:
-        errors.put(f"{type(exc).__name__}: {exc}")
-        ready.set()
+        _send_quietly(conn, ("error", f"{type(exc).__name__}: {exc}"))
         return
-    ready.set()
+    _send_quietly(conn, ("ready",))
     faults = _FaultInjector(config, backend)
     t0 = None
     wall0, cpu0 = time.monotonic(), time.process_time()
     try:
-        while not stop.wait(0.005):
+        while True:
             if backend.server.error is not None:
-                errors.put(f"simulator stopped: {backend.server.error}")
+                _send_quietly(conn, ("error", f"simulator stopped: {backend.server.error}"))
                 break
-            if t0 is None and not clock_start.empty():
-                t0 = clock_start.get()
+            try:
+                if conn.poll(0.005):
+                    msg = conn.recv()
+                    if msg[0] == "stop":
+                        break
+                    if msg[0] == "clock":
+                        t0 = float(msg[1])
+            except (EOFError, OSError):
+                break          # the station is gone: nobody to simulate for
             if t0 is not None:
                 faults.apply(time.monotonic() - t0, t0)
     finally:
         backend.stop()
-        if report is not None:
-            st = backend.server.pacer.stats
-            wall = max(time.monotonic() - wall0, 1e-9)
-            # whether the simulator kept real time: a lagging world is a slower plant to the station
-            report.put({
-                "wall_s": round(wall, 2),
-                "cpu_fraction": round((time.process_time() - cpu0) / wall, 3),
-                "max_lag_ms": round(st.max_lag_s * 1e3, 2),
-                "skipped_s": round(st.skipped_s, 3),
-            })
+        st = backend.server.pacer.stats
+        wall = max(time.monotonic() - wall0, 1e-9)
+        # whether the simulator kept real time: a lagging world is a slower plant to the station
+        _send_quietly(conn, ("report", {
+            "wall_s": round(wall, 2),
+            "cpu_fraction": round((time.process_time() - cpu0) / wall, 3),
+            "max_lag_ms": round(st.max_lag_s * 1e3, 2),
+            "skipped_s": round(st.skipped_s, 3),
+        }))
+        conn.close()
+
+
+def describe_exit(name: str, pid: int | None, exitcode: int | None) -> str:
+    """``name`` (process ``pid``) and how it ended, from its exit code (negative: the signal)."""
+    who = f"the {name} (process {pid})"
+    if exitcode is None:
+        return f"{who} closed its pipe"
+    if exitcode < 0:
+        try:
+            how = f"was killed by {signal.Signals(-exitcode).name}"
+        except ValueError:
+            how = f"was killed by signal {-exitcode}"
+        return f"{who} {how}"
+    return f"{who} exited with code {exitcode} without being asked to stop"
+
+
+class BackendProcess:
+    """The simulated back end's process, from the station's side: start it, hand it the clock,
+    notice its death, stop it. Every wait is bounded and a dead process is never waited on."""
+
+    NAME = "simulated back end"
+
+    def __init__(self, config: Config, base_port: int, natnet_port: int) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self.proc = ctx.Process(target=_backend_process, args=(config, base_port, natnet_port, child,
+                                                               os.getpid()),
+                                name="simulated-back-end", daemon=True)
+        self.proc.start()
+        child.close()       # only the child holds its end: its death is this end's EOF
+        self.error: str | None = None
+        """What the back end reported, or how it died (None while it runs)."""
+        self.report: dict = {}
+        self._eof = False
+        self._stopping = False
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid
+
+    def _take(self, timeout_s: float) -> tuple | None:
+        """The next message within ``timeout_s`` [s], or None (EOF noted in ``_eof``)."""
+        if self._eof:
+            return None
+        try:
+            if not self._conn.poll(max(0.0, timeout_s)):
+                return None
+            msg = self._conn.recv()
+        except (EOFError, OSError):
+            self._eof = True
+            return None
+        except Exception as exc:       # a message cut short by the child's death
+            self._eof = True
+            _log.warning("%s: unreadable message: %s", self.NAME, exc)
+            return None
+        if msg[0] == "error" and self.error is None:
+            self.error = f"the {self.NAME} (process {self.pid}) failed: {msg[1]}"
+        elif msg[0] == "report":
+            self.report = dict(msg[1])
+        return msg
+
+    def wait_ready(self, timeout_s: float = BACKEND_START_TIMEOUT_S) -> None:
+        """Block (at most ``timeout_s``) until the back end serves; RuntimeError saying why not."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            msg = self._take(0.2)
+            if msg is not None and msg[0] == "ready":
+                return
+            if self.error is not None:
+                self.stop()
+                raise RuntimeError(self.error)
+            if self._eof or not self.proc.is_alive():
+                self.proc.join(1.0)
+                raise RuntimeError(
+                    f"the simulated back end exited (code {self.proc.exitcode}) before it started; a "
+                    'script that calls this needs an `if __name__ == "__main__":` guard '
+                    "(multiprocessing spawn)")
+            if time.monotonic() > deadline:
+                self.stop()
+                raise RuntimeError(f"the simulated back end did not start within {timeout_s:.0f} s")
+
+    def start_clock(self, t0: float) -> None:
+        """The station's t = 0 on the shared monotonic clock (the faults run on it)."""
+        _send_quietly(self._conn, ("clock", t0))
+
+    def check(self) -> str | None:
+        """None while the back end runs; once it died or failed, a sentence saying which and how.
+        Non-blocking (a poll and a waitpid), called every tick."""
+        if self.error is not None:
+            return self.error
+        while self._take(0.0) is not None and self.error is None:
+            pass
+        if self.error is None and (self._eof or self.proc.exitcode is not None):
+            if self.proc.exitcode is None:
+                self.proc.join(0.05)       # it is exiting: its pipe closed first
+            self.error = describe_exit(self.NAME, self.pid, self.proc.exitcode)
+        return self.error
+
+    def stop(self, timeout_s: float = BACKEND_STOP_TIMEOUT_S) -> dict:
+        """Ask it to stop, collect its report (bounded), and make sure the process is gone."""
+        if not self._stopping:
+            self._stopping = True
+            if not self._eof:
+                _send_quietly(self._conn, ("stop",))
+            deadline = time.monotonic() + timeout_s
+            while not self._eof and not self.report and time.monotonic() < deadline:
+                self._take(min(0.2, max(0.0, deadline - time.monotonic())))
+            self.proc.join(max(0.0, min(5.0, deadline - time.monotonic())))
+            if self.proc.is_alive():
+                self.proc.terminate()
+                self.proc.join(2.0)
+            if self.proc.is_alive():
+                self.proc.kill()
+                self.proc.join(2.0)
+            self._conn.close()
+        return self.report
 
 
 class _FaultInjector:
@@ -552,7 +834,11 @@ def run_realtime_sim(
     planner_time_limit_s: float = 4e-3,
 ) -> dict:
     """Start the simulated back end (its own process) on free loopback ports, fly, stop it.
-    ``planner_time_limit_s``: OSQP's real-time limit (a test that compares runs lifts it)."""
+    ``planner_time_limit_s``: OSQP's real-time limit (a test that compares runs lifts it).
+    ``station_hook`` gets the station before it connects (``station.processes`` holds the back
+    end's and the planner worker's process ids). A back end that dies mid-run ends the session
+    (:class:`SessionWatch`): the summary's ``ended_by`` and ``backend.error`` say which process
+    died, how, and when on the run clock."""
     # the planner worker and the thrust map's calibration hover first: their CPU (imports,
     # compiling, a simulated hover) must not be taken from a back end whose world already runs in
     # real time (measured: 267 ms behind, and mocap-lost failsafes, in a clean-clone run)
@@ -569,67 +855,51 @@ def run_realtime_sim(
 
 def _run_realtime_sim(config, scenario, duration_s, observer, progress, station_hook,
                       planner_time_limit_s, planner) -> dict:
-    import dataclasses
-    import multiprocessing as mp
-
     base = free_udp_port(len(config.drones))
     natnet = free_udp_port(2)
     uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(config.drones))]
-    ctx = mp.get_context("spawn")
-    ready, stop, errors, clock_start = ctx.Event(), ctx.Event(), ctx.Queue(), ctx.Queue()
-    report = ctx.Queue()
-    proc = ctx.Process(
-        target=_backend_process,
-        args=(config, base, natnet, ready, stop, errors, clock_start, report),
-        name="simulated-back-end",
-        daemon=True,
-    )
-    proc.start()
-    deadline = time.monotonic() + 60.0
-    while not ready.wait(0.2):
-        if not proc.is_alive():
-            raise RuntimeError(
-                f"the simulated back end exited (code {proc.exitcode}) before it started; a "
-                'script that calls this needs an `if __name__ == "__main__":` guard '
-                "(multiprocessing spawn)"
-            )
-        if time.monotonic() > deadline:
-            proc.terminate()
-            raise RuntimeError("the simulated back end did not start within 60 s")
-    if not errors.empty():
-        proc.join(5.0)
-        raise RuntimeError(f"the simulated back end failed: {errors.get()}")
-    # the station addresses the drones by the back end's URIs (the config's are for serve-sim)
-    config = dataclasses.replace(
-        config, drones=tuple(dataclasses.replace(d, uri=u) for d, u in zip(config.drones, uris, strict=True))
-    )
-    local_mocap = dataclasses.replace(
-        config.mocap, server="127.0.0.1", interface="127.0.0.1", multicast=False
-    )
-    config = dataclasses.replace(config, mocap=local_mocap)
-    station = RealtimeStation(
-        config, uris, natnet, scenario, observer=observer, planner_time_limit_s=planner_time_limit_s,
-        planner=planner,
-    )
-    station.on_clock_start = clock_start.put
-    if station_hook is not None:
-        station_hook(station)
+    backend = BackendProcess(config, base, natnet)
     try:
-        summary = asyncio.run(station.run(duration_s, progress))
+        backend.wait_ready()
+        faults = config.sim.faults
+        # the station addresses the drones by the back end's URIs (the config's are for serve-sim)
+        config = dataclasses.replace(
+            config,
+            drones=tuple(dataclasses.replace(d, uri=u) for d, u in zip(config.drones, uris, strict=True)),
+        )
+        local_mocap = dataclasses.replace(
+            config.mocap, server="127.0.0.1", interface="127.0.0.1", multicast=False
+        )
+        config = dataclasses.replace(config, mocap=local_mocap)
+        station = RealtimeStation(
+            config, uris, natnet, scenario, observer=observer, planner_time_limit_s=planner_time_limit_s,
+            planner=planner, fault_schedule=faults,
+        )
+        station.on_clock_start = backend.start_clock
+        station.backend_watch = backend.check
+        station.processes[BackendProcess.NAME] = backend.pid
+        if station_hook is not None:
+            station_hook(station)
+        try:
+            summary = asyncio.run(station.run(duration_s, progress))
+        except Exception as exc:
+            dead = backend.check()
+            if dead is not None:     # the station failed because the back end died: say so first
+                raise RuntimeError(f"{dead}; then: {type(exc).__name__}: {exc}") from exc
+            raise
     finally:
-        stop.set()
-        proc.join(10.0)
-        if proc.is_alive():
-            proc.terminate()
+        report = backend.stop()
     if station.latencies_s.count:
         lat = station.latencies_s.values() * 1e3
         summary["mocap_to_setpoint_ms"] = {
             "p50": round(float(np.median(lat)), 3),
             "p99": round(float(np.percentile(lat, 99)), 3),
         }
-    summary["backend"] = {"error": None if errors.empty() else errors.get()}
-    with contextlib.suppress(queue.Empty):
-        summary["backend"].update(report.get(timeout=2.0))
+    cause = summary.get("ended_by")
+    error = backend.error
+    if error is not None and cause is not None and cause["what"] == "backend":
+        error = f"{error} at t = {cause['t']:.2f} s"
+    summary["backend"] = {"error": error, **report}
     return summary
 
 
@@ -641,10 +911,17 @@ def run_fly(
     progress=None,
     station_hook: Callable[[RealtimeStation], None] | None = None,
 ) -> dict:
-    """Real Crazyflies and Motive, as configured: the same station as the simulation's."""
+    """Real Crazyflies and Motive, as configured: the same station as the simulation's, without
+    the simulation's schedule: ``[[sim.faults]]`` never reach a real drone (the station gets no
+    fault schedule, and the configuration it holds has none either, whatever the file says). A
+    radio or a Motive that goes silent ends the session as :class:`SessionWatch` says."""
     from control.params import CRAZYFLIE_2_0
     from control.thrust_map import PolynomialThrustMap
 
+    if config.sim.faults:
+        _log.warning("fly: the configuration's %d [[sim.faults]] are ignored (simulation only)",
+                     len(config.sim.faults))
+    config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, faults=()))
     # the thesis's fitted polynomial (2.3) with the battery correction: a real Crazyflie 2.0's map
     tmap = PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map, voltage_correction=True)
     station = RealtimeStation(
@@ -654,7 +931,11 @@ def run_fly(
         name,
         observer=observer,
         thrust_map=tmap,
+        fault_schedule=(),
     )
-    if station_hook is not None:
-        station_hook(station)
-    return asyncio.run(station.run(duration_s, progress))
+    try:
+        if station_hook is not None:
+            station_hook(station)
+        return asyncio.run(station.run(duration_s, progress))
+    finally:
+        station.planner.close()      # run() closes it too; this covers a hook or a start that fails

@@ -9,6 +9,11 @@ JSON (``--summary-json PATH``), documented in the README::
                        "mocap_rate_hz", "radio_loss", "planner_fallbacks", "tick_errors", "setpoints"}},
      "events": [{"t", "drone", "from", "to", "reason", "failsafe"}]}
 
+In real time also ``"ended_by"``: null, or ``{"what": "backend" | "radio" | "mocap", "t", "reason"}``
+when the session ended because what it flies through died (groundstation/realtime_service.py
+``SessionWatch``); ``"planner_worker": {"error"}`` when the planner worker died (the pipelines then
+planned inline); in ``sim`` ``"backend": {"error", ...}`` (the simulated back end's death or failure).
+
 Tracking error is |position − reference| over the mission phase [m] (the simulated truth in
 simulation, the mocap pose on hardware). Clearance to an obstacle is the distance from the
 drone's centre to the ellipsoid's surface less the drone's half size l; to another drone, the
@@ -249,7 +254,21 @@ def format_table(summary: dict) -> str:
             ", ".join(d["failsafes"]) or "none",
         ]
         lines.append("  ".join(f"{v:<{w}}" if w else v for v, (_, w) in zip(row, cols, strict=True)))
+    lines.extend(process_fault_lines(summary))
     return "\n".join(lines)
+
+
+def process_fault_lines(summary: dict) -> list[str]:
+    """What died during the run, one line each (none in a clean run): the cause that ended the
+    session early, and a planner worker that stopped."""
+    out = []
+    ended = summary.get("ended_by")
+    if ended:
+        out.append(f"SESSION ENDED EARLY at t = {ended['t']:.2f} s ({ended['what']}): {ended['reason']}")
+    worker = summary.get("planner_worker")
+    if worker and worker.get("error"):
+        out.append(f"planner worker stopped ({worker['error']}): the drones planned inline from then on")
+    return out
 
 
 def write_summary(summary: dict, path: str | Path) -> None:

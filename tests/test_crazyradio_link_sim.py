@@ -474,6 +474,31 @@ def test_link_lost_and_restored_events_and_reconnect(sim, tmp_path):
         link.close()
 
 
+def test_a_link_thread_stuck_in_cflib_still_reports_the_link_lost(sim, tmp_path):
+    import threading
+
+    # cflib's UDP driver reports a send error from inside send_packet, holding its send lock; its
+    # "disconnected" callbacks then join the ping thread, which waits for that lock: the link
+    # thread never comes back (seen when the back end died). The watchdog must not live on it.
+    link, rec = open_link(sim, tmp_path, link_lost_timeout_s=0.3)
+    stuck, release = threading.Event(), threading.Event()
+
+    def blocked(*args) -> None:
+        stuck.set()
+        release.wait(10.0)
+
+    link._cf.commander.send_setpoint = blocked
+    try:
+        link.send_setpoint(RpytSetpoint(0.0, 0.0, 0.0, 0))
+        assert stuck.wait(2.0)
+        sim.server.set_faults(0, LinkFaults(silent=True))
+        assert wait_for(lambda: any(getattr(m, "kind", "") == "link_lost" for m in rec.messages), 3.0)
+        assert not link.is_connected
+    finally:
+        release.set()
+        link.close()
+
+
 def test_injected_latency_shows_in_the_ping(sim, tmp_path):
     sim.server.set_faults(0, LinkFaults(extra_latency_s=0.02))
     link, _ = open_link(sim, tmp_path)
@@ -529,3 +554,64 @@ def test_one_slot_mailbox_keeps_only_the_newest():
     for k in range(5):
         box.put(k)
     assert box.take() == 4 and box.take() is None and box.superseded == 4
+
+
+# ------------------------------------------------- lost and restored, driven through cflib's callbacks
+
+class _Clock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+def _unit_link(timeout_s: float = 0.5) -> tuple[CrazyflieLink, _Clock, list]:
+    """A link whose cflib callbacks and watchdog the test calls itself, on its own clock."""
+    clock, events = _Clock(), []
+    link = CrazyflieLink("udp://127.0.0.1:9", LinkConfig(link_lost_timeout_s=timeout_s),
+                         on_message=lambda m: events.append(m.kind) if hasattr(m, "kind") else None,
+                         clock=clock)
+    link._health_due = math.inf
+    return link, clock, events
+
+
+def _stream(link: CrazyflieLink, clock: _Clock, seconds: float, period: float = 0.01) -> None:
+    """Packets every ``period`` for ``seconds``, the watchdog after each (as the link thread runs it)."""
+    for _ in range(round(seconds / period)):
+        clock.t += period
+        link._on_packet(None)
+        link._watch()
+
+
+def test_no_link_restored_after_cflib_reports_the_link_lost():
+    # defect 5: cflib's connection_lost (the back end killed: ECONNREFUSED) came while packets were
+    # fresh; the watchdog then saw a recent packet and reported the link back, on a closed link
+    link, clock, events = _unit_link()
+    _stream(link, clock, 0.5)
+    link._on_connection_lost(link.uri, "Error communicating with the Crazyflie\nException: [Errno 111]")
+    for _ in range(200):                  # 2 s of the link thread's watchdog
+        clock.t += 0.01
+        link._watch()
+    assert events == ["link_lost"] and not link.is_connected
+    _stream(link, clock, 0.5)             # whatever cflib still hands over: closed until a reconnect
+    assert events == ["link_lost"]
+
+
+def test_a_backlog_after_a_silence_is_not_a_restored_link_but_a_steady_stream_is():
+    link, clock, events = _unit_link()
+    _stream(link, clock, 0.3)
+    for _ in range(60):                   # 0.6 s of silence: lost
+        clock.t += 0.01
+        link._watch()
+    assert events == ["link_lost"]
+    for _ in range(30):                   # a backlog handed over at once (2 ms), then silence again
+        clock.t += 0.0001
+        link._on_packet(None)
+    link._watch()
+    for _ in range(100):
+        clock.t += 0.01
+        link._watch()
+    assert events == ["link_lost"]
+    _stream(link, clock, 0.3)             # packets at 100 Hz again: back, once
+    assert events == ["link_lost", "link_restored"] and not link._lost

@@ -153,3 +153,49 @@ def test_batched_agent_predictions_equal_the_one_by_one_ones():
         np.testing.assert_allclose(b.table, one.table, rtol=1e-12, atol=1e-12)
         # brought forward by the age: index 0 is where the agent is now
         np.testing.assert_allclose(b.positions[0], np.asarray(s.position) + age * np.asarray(s.velocity))
+
+
+def test_a_stopped_worker_never_blocks_the_station_and_the_pipelines_fall_back():
+    import dataclasses
+    import os
+    import signal
+    import threading
+
+    # SIGSTOP: the worker lives but reads nothing; the station's sends filled the pipe and then
+    # blocked the control loop for good (a plan request is 1.5 kB, the pipe holds about 200 kB)
+    worker = PlannerProcess(AgentBoard(), timeout_s=0.05)
+    pid = worker._proc.pid
+    req = _requests(1)[0][0]
+    refused: list[int] = []
+
+    def flood() -> None:
+        for k in range(5000):
+            if not worker.submit(dataclasses.replace(req, sequence=k)):
+                refused.append(k)
+                return
+
+    try:
+        os.kill(pid, signal.SIGSTOP)
+        sender = threading.Thread(target=flood, daemon=True)
+        sender.start()
+        sender.join(30.0)
+        assert not sender.is_alive(), "submit blocked on a stopped worker"
+        assert refused and not worker.alive and "stopped or hung" in worker.dead_reason
+        worker.close()                                      # bounded: the stopped worker is killed
+        assert worker._proc.exitcode == -signal.SIGKILL
+    finally:
+        if worker._proc.is_alive():
+            os.kill(pid, signal.SIGKILL)
+        worker._proc.join(5.0)
+
+
+def test_the_worker_exits_when_the_station_end_of_its_pipe_closes():
+    worker = PlannerProcess(AgentBoard(), timeout_s=1.0)
+    try:
+        worker._conn.close()                                # the station gone, however it went
+        worker._proc.join(10.0)
+        assert worker._proc.exitcode == 0
+    finally:
+        if worker._proc.is_alive():
+            worker._proc.kill()
+            worker._proc.join(5.0)

@@ -6,7 +6,11 @@ the newest setpoint and the newest external pose from one-slot mailboxes (a setp
 superseded before it is sent is dropped and counted, never queued), and commands (stop,
 notify-stop, emergency stop) from a small queue that goes first. Telemetry arrives on cflib's
 threads and is handed to ``on_message`` as typed SI messages (:mod:`drivers.crazyradio.messages`);
-the asyncio adapter (:mod:`drivers.crazyradio.async_link`) forwards them thread-safely.
+the asyncio adapter (:mod:`drivers.crazyradio.async_link`) forwards them thread-safely. The
+link's watchdog (link lost and restored, health) runs on a thread of its own: a link thread stuck in
+cflib must not silence it (cflib's UDP driver reports a send error from inside ``send_packet``,
+holding cflib's send lock, and its ``disconnected`` callbacks then join the ping thread, which waits
+for that lock: the link thread never returns, and a watchdog on it would never say "link_lost").
 
 Connect. cflib's ``open_link`` never times out by itself (and over UDP never resends), so
 :meth:`CrazyflieLink.connect` waits for "fully connected" (TOCs and parameter values) at most
@@ -16,7 +20,11 @@ Connect. cflib's ``open_link`` never times out by itself (and over UDP never res
 Health. Packet loss is measured on the 100 Hz IMU block from the Crazyflie's own timestamps
 (expected samples versus received ones), which works the same over radio and UDP; latency is
 cflib's ping (95th percentile); "link_lost" fires when nothing at all arrived for
-``link_lost_timeout_s``, and :meth:`CrazyflieLink.reconnect` opens the link again.
+``link_lost_timeout_s``, or when cflib reports the link lost (it then has closed it), and
+:meth:`CrazyflieLink.reconnect` opens the link again. "link_restored" fires only when packets flow
+again after a silence: received after the loss, over at least :data:`RESTORE_SPAN_S` (a backlog
+handed over at once shows the link was up, not that it is), and never after cflib closed the link
+(nothing arrives on a closed link until a reconnect).
 """
 
 from __future__ import annotations
@@ -50,8 +58,35 @@ from drivers.crazyradio.messages import (
 
 log = logging.getLogger(__name__)
 
+
+class _NoTracebackInCflibWarnings(logging.Filter):
+    """cflib logs a link error with the driver's whole traceback in the message (a simulator that
+    stopped: ECONNREFUSED; a radio unplugged): keep the lines before the traceback. The link reports
+    the loss itself (a ``link_lost`` event), and a user is never shown a traceback."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.WARNING and not record.exc_info:
+            try:
+                text = record.getMessage()
+            except Exception:  # a record cflib formatted wrongly: leave it to the handler
+                return True
+            if "Traceback (most recent call last)" in text:
+                head, _, tail = text.partition("Traceback (most recent call last)")
+                last = tail.rstrip().splitlines()[-1] if tail.strip() else ""
+                record.msg = " ".join(line.strip() for line in head.splitlines() if line.strip())
+                if last.startswith("]"):      # cflib's "...] in state [N]" closes the message
+                    record.msg += last
+                record.args = ()
+        return True
+
+
+logging.getLogger("cflib.crazyflie").addFilter(_NoTracebackInCflibWarnings())
+
 _DRIVERS_LOCK = threading.Lock()
 _DRIVERS_READY = False
+RESTORE_SPAN_S = 0.1
+"""After a silence, packets must keep arriving over this long [s] before the link counts as back:
+ten 100 Hz IMU samples, while a backlog cflib hands over at once spans a few milliseconds."""
 
 
 class LinkError(RuntimeError):
@@ -157,6 +192,13 @@ class CrazyflieLink:
         self._lock = threading.Lock()
         self._last_rx = 0.0
         self._lost = False
+        self._lost_at = 0.0
+        self._closed_by_cflib = False
+        """cflib reported the link lost and closed it: only a reconnect brings it back."""
+        self._first_rx_after_loss: float | None = None
+        self._state_lock = threading.Lock()   # lost/restored from the watchdog and cflib's threads
+        self._generation = 0
+        """Counts connections: a watchdog ends when a newer connection replaced its own."""
         self.setpoints_sent = 0
         self.poses_sent = 0
         self.latency_ms = 0.0
@@ -172,6 +214,7 @@ class CrazyflieLink:
         """Open the link and start telemetry; blocks at most ``connect_timeout_s``."""
         if self._thread is not None and self._thread.is_alive():
             raise LinkError(f"{self.uri}: already connected")
+        self._generation += 1
         self._stop.clear()
         self._connected.clear()
         self._connect_done.clear()
@@ -193,11 +236,15 @@ class CrazyflieLink:
                 "`groundstation serve-sim` running?)")
 
     def close(self) -> None:
-        """Stop sending, close the link (cflib sends a zero setpoint on close) and end the thread."""
+        """Stop sending, close the link (cflib sends a zero setpoint on close) and end the thread.
+        Bounded: 5 s for a live link to close, 1 s for a lost one (nobody hears the zero setpoint,
+        and its thread may be stuck in cflib for good: it is a daemon, left behind)."""
         self._stop.set()
         self._wake.set()
         if self._thread is not None:
-            self._thread.join(5.0)
+            self._thread.join(1.0 if self._lost else 5.0)
+            if self._thread.is_alive():
+                log.warning("%s: the link thread did not end (stuck in cflib); left behind", self.uri)
         self._thread = None
 
     def reconnect(self) -> None:
@@ -370,10 +417,23 @@ class CrazyflieLink:
             self._connect_error = LinkError(f"{self.uri}: connection failed: {exc or type(exc).__name__}")
             self._connect_done.set()
             return
+        ended = threading.Event()
+        threading.Thread(target=self._watch_loop, args=(ended, self._generation),
+                         name=f"link-watch {self.uri}", daemon=True).start()
         try:
             self._send_loop()
         finally:
+            ended.set()
             self._shutdown()
+
+    def _watch_loop(self, ended: threading.Event, generation: int) -> None:
+        """The watchdog, every 20 ms, until this connection's thread ends, the link is closed, or a
+        new connection replaced this one (whose thread may be stuck in cflib, never to end)."""
+        while not ended.wait(0.02) and not self._stop.is_set() and self._generation == generation:
+            try:
+                self._watch()
+            except Exception:  # a consumer's or a clock's bug must not end the watchdog
+                log.exception("%s: link watchdog failed", self.uri)
 
     def _open(self) -> None:
         global _DRIVERS_READY
@@ -420,7 +480,10 @@ class CrazyflieLink:
             raise ConnectTimeoutError(self._timeout_message())
         self._start_logs(cf)
         self._connected.set()
-        self._lost = False
+        with self._state_lock:
+            self._lost = False
+            self._closed_by_cflib = False
+            self._first_rx_after_loss = None
         self._last_rx = self.clock()
         self._health_due = self.clock() + self.config.health_period_s
         self._connect_done.set()
@@ -461,22 +524,40 @@ class CrazyflieLink:
                 w, x, y, z = pose.quaternion
                 cf.extpos.send_extpose(*pose.position, x, y, z, w)
                 self.poses_sent += 1
-            self._watch()
             if self._lost and self.config.auto_reconnect:
                 return
 
     def _watch(self) -> None:
         now = self.clock()
-        if not self._lost and now - self._last_rx > self.config.link_lost_timeout_s:
-            self._lost = True
-            self._emit(LinkEvent(self.uri, now, "link_lost",
-                                 f"nothing received for {now - self._last_rx:.2f} s"))
-        elif self._lost and now - self._last_rx < self.config.link_lost_timeout_s:
-            self._lost = False
-            self._emit(LinkEvent(self.uri, now, "link_restored"))
+        event = None
+        with self._state_lock:
+            last = self._last_rx
+            if not self._lost and now - last > self.config.link_lost_timeout_s:
+                self._mark_lost(now)
+                event = LinkEvent(self.uri, now, "link_lost", f"nothing received for {now - last:.2f} s")
+            elif self._lost and self._flowing_again(now):
+                self._lost = False
+                self._first_rx_after_loss = None
+                event = LinkEvent(self.uri, now, "link_restored")
+        if event is not None:
+            self._emit(event)
         if now >= self._health_due:
             self._health_due = now + self.config.health_period_s
             self._emit(self.health())
+
+    def _mark_lost(self, now: float) -> None:
+        """(under ``_state_lock``) The link is lost from ``now``: what arrived before does not count."""
+        self._lost = True
+        self._lost_at = now
+        self._first_rx_after_loss = None
+
+    def _flowing_again(self, now: float) -> bool:
+        """(under ``_state_lock``) Packets arrive again after the loss: received after it, recent,
+        and over at least RESTORE_SPAN_S; never on a link cflib closed."""
+        first = self._first_rx_after_loss
+        return (not self._closed_by_cflib and first is not None
+                and now - self._last_rx < self.config.link_lost_timeout_s
+                and self._last_rx - first >= RESTORE_SPAN_S)
 
     def _shutdown(self) -> None:
         cf = self._cf
@@ -505,14 +586,34 @@ class CrazyflieLink:
     # ------------------------------------------------------------------ cflib callbacks
 
     def _on_packet(self, pk: Any) -> None:
-        self._last_rx = self.clock()
+        now = self.clock()
+        previous, self._last_rx = self._last_rx, now
+        if self._lost:
+            with self._state_lock:
+                # the stream after the loss starts here (again, after another silence)
+                first = self._first_rx_after_loss
+                if self._lost and now > self._lost_at and (
+                        first is None or now - previous > self.config.link_lost_timeout_s):
+                    self._first_rx_after_loss = now
 
     def _on_latency(self, latency_ms: float) -> None:
         self.latency_ms = float(latency_ms)
 
     def _on_connection_lost(self, uri: str, msg: str) -> None:
-        self._lost = True
-        self._emit(LinkEvent(self.uri, self.clock(), "link_lost", msg.splitlines()[0] if msg else ""))
+        """cflib lost the link and closed it (its driver reported an error): lost until a
+        reconnect, whatever arrived just before (the old code left ``_last_rx`` fresh here, and
+        the next ``_watch`` reported a false "link_restored")."""
+        detail = msg.splitlines()[0] if msg else "cflib reported the link lost"
+        now = self.clock()
+        with self._state_lock:
+            already = self._lost
+            self._closed_by_cflib = True
+            if not already:
+                self._mark_lost(now)
+        if already:   # declared lost on silence first: one event per loss, cflib's reason logged
+            log.info("%s: cflib closed the lost link: %s", self.uri, detail)
+        else:
+            self._emit(LinkEvent(self.uri, now, "link_lost", detail))
 
     def _on_log(self, timestamp: int, data: dict[str, float], logconf: Any) -> None:
         now = self.clock()
