@@ -241,6 +241,8 @@ class LockstepSimulation:
                 positions[i][2] > self.config.drones[i].start[2] + 0.05 or self.pipelines[i].state in FLYING
                 for i in range(self.n)
             ]
+            # the obstacles the API may have changed (one tuple shared by every pipeline)
+            self.clearance.set_obstacles(self.pipelines[0].obstacles)
             self.clearance.update(positions, airborne)
             if self.observer is not None:
                 self.observer(

@@ -507,6 +507,8 @@ class RealtimeStation:
             if self.publisher is not None:
                 self.publisher(t, self.pipelines, outputs)
             airborne = [p.state in FLYING for p in self.pipelines]
+            # the obstacles the API may have changed (one tuple shared by every pipeline)
+            self.clearance.set_obstacles(self.pipelines[0].obstacles)
             self.clearance.update(positions, airborne)
             if self.observer is not None:
                 self.observer(

@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -125,6 +126,19 @@ class ClearanceTracker:
         """Contact events so far (a drone touching an obstacle or another drone), all ticks measured."""
         self.flush()
         return self._collisions
+
+    def set_obstacles(self, obstacles: Sequence[Ellipsoid]) -> None:
+        """The obstacles from now on (an API ``add_obstacle`` or ``remove_obstacle``): the ticks so
+        far are measured against the old ones first."""
+        obstacles = tuple(obstacles)
+        if obstacles is self.obstacles:
+            return
+        self.flush()
+        self.obstacles = obstacles
+        self._reach = [float(np.max(e.half_axes)) for e in self.obstacles]
+        for rec in self.records:
+            # a contact continues only with the same obstacle object
+            rec._touching = {k for k in rec._touching if k[0] != "o"}
 
     def update(self, positions: np.ndarray, airborne: Sequence[bool]) -> None:
         self._positions.append(np.array(positions, float, copy=True))
@@ -272,7 +286,14 @@ def process_fault_lines(summary: dict) -> list[str]:
 
 
 def write_summary(summary: dict, path: str | Path) -> None:
+    """The summary as JSON at ``path``, whole or not at all: written beside it, then renamed (a full
+    disk leaves the temporary, never a truncated summary under the real name)."""
     p = Path(path)
     if p.parent and not p.parent.exists():
         p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(summary, indent=2))
+    tmp = p.with_name(f".{p.name}.tmp")
+    try:
+        tmp.write_text(json.dumps(summary, indent=2))
+        os.replace(tmp, p)
+    finally:
+        tmp.unlink(missing_ok=True)

@@ -190,8 +190,9 @@ def save_json_output(write: Callable[[], object], data: dict, path: str, flag: s
 
 def _finish_outputs(summary: dict, view, summary_target: str | None, command: str) -> int:
     """After the table: the Rerun recording's and the summary JSON's fate; 0, or 1 if one of them
-    (or stdout) failed."""
-    status = 0
+    (or stdout) failed, or the session ended early because something it depends on died
+    (``ended_by``: the simulated back end, the radios, Motive)."""
+    status = 1 if summary.get("ended_by") else 0
     saved = getattr(view, "saved_path", None) if view is not None else None
     if saved is not None:
         try:

@@ -170,6 +170,8 @@ def test_requests_that_would_leave_the_envelope_are_refused_during_a_flight_and_
     assert "applies to no drone" in seen["land_again"] and "cf1 not flying (landed)" in seen["land_again"]
     d = summary["drones"]["cf1"]
     assert d["final_state"] == "landed" and d["failsafes"] == []
+    # the clearance counts the obstacle the API added (it used to count the configured ones only)
+    assert d["min_clearance_obstacle_m"] is not None and 0.8 < d["min_clearance_obstacle_m"] < 1.3
     assert outside.worst <= 0.0
     final = sim.world.poses()[0][0]
     assert np.linalg.norm(final[:2] - np.array([0.5, -0.5])) < 0.1    # it flew the accepted goto
