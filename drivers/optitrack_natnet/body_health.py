@@ -8,6 +8,10 @@ from __future__ import annotations
 from collections import deque
 from dataclasses import dataclass
 
+MAX_TIMES = 4096
+"""Receive times kept per body for its rate: 2 s at 2 kHz, past any Motive frame rate. A stream
+faster than that (only a flood can be) keeps the newest, and the rate over them stays right."""
+
 
 @dataclass(frozen=True)
 class BodyHealth:
@@ -38,7 +42,7 @@ class BodyTracker:
         self.id = body_id
         self.name = name
         self.window_s = window_s
-        self._times: deque[float] = deque()
+        self._times: deque[float] = deque(maxlen=MAX_TIMES)
         self.last_frame: int | None = None
         self.dropped = 0
         self.out_of_order = 0

@@ -1,16 +1,27 @@
 """asyncio NatNet client: rigid-body poses from Motive, in the ground station's Z-up world frame.
 
-Transport (natnet.md §2): a command socket (ephemeral port) for CONNECT, requests, echoes and
-keep-alives; in unicast Motive sends the frames back to that socket, so they are read there; in
-multicast a second socket bound to ``('', data_port)`` joins the group on the chosen interface (on
-Linux a socket bound to a unicast address does not receive group traffic). The stream's NatNet
-version comes from SERVERINFO (or the version asked for with ``Bitstream,x.y``) and chooses the
-layout, never Motive's version.
+Transport (natnet.md §2): a command socket for CONNECT, requests, echoes and keep-alives, bound to
+the configured interface (an ephemeral port; ``0.0.0.0`` only when the interface is); in unicast
+Motive sends the frames back to that socket, so they are read there; in multicast a second socket
+bound to ``('', data_port)`` joins the group on the chosen interface: on Linux a socket bound to a
+unicast address does not receive group traffic, so this one listens on every interface and relies
+on the source filter below. The stream's NatNet version comes from SERVERINFO (or the version asked
+for with ``Bitstream,x.y``) and chooses the layout, never Motive's version.
 
-Every datagram is untrusted: a malformed one is counted and dropped with a rate-limited log line;
-a pose that is non-finite, far from the lab, or whose quaternion norm is far from 1 is counted and
-never presented; duplicate rigid-body ids in a frame keep the first; an out-of-order frame is
-dropped. :meth:`NatNetClient.latest` returns a body's newest valid pose only while it is fresh.
+Every datagram is untrusted. With ``accept_only_server`` (default) a datagram whose source is not the
+server's address (the name resolved once at connect), or a reply that is not from its command port,
+is counted and dropped; a MODELDEF nobody asked for is dropped unread. A malformed datagram is
+counted and dropped with a rate-limited log line; a pose that is non-finite, far from the lab, or
+whose quaternion norm is far from 1 is counted and never presented; duplicate rigid-body ids in a
+frame keep the first; an out-of-order frame is dropped. :meth:`NatNetClient.latest` returns a body's
+newest valid pose only while it is fresh.
+
+Per-body state (the latest pose and a :class:`BodyTracker`) is bounded whatever the stream holds:
+with ``bodies`` configured, only those bodies have any; without, at most ``max_bodies``, where a
+new id takes the slot of the body unseen longest only once that one has been gone for
+``_EVICT_AFTER_S``, so a burst of forged ids cannot push out the bodies Motive streams every frame.
+A frame's work is proportional to the bodies in it and in the frame before, never to the ids ever
+seen.
 
 Latency: Motive's own exposure-to-transmit latency is in every frame (tick stamps / clock
 frequency); with echo-based clock sync (Cristian's algorithm, :mod:`clock_sync`) the client also
@@ -22,11 +33,12 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import ipaddress
 import logging
 import math
 import socket
 import time
-from collections import deque
+from collections import OrderedDict, deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 
@@ -68,6 +80,17 @@ _CONFIRM_BEHIND = 3
 """This many consecutive frames in sequence behind the stream's number are the stream itself."""
 _CONFIRM_FRAMES = 10
 """After a discontinuity, the next frame must be at most this far ahead for the new numbering to hold."""
+_EVICT_AFTER_S = 2.0
+"""Without a ``bodies`` filter and with the table full, a new rigid-body id replaces the body unseen
+longest only if that one has not been in a frame for this long (Motive's bodies are in every frame;
+an occluded one is still listed, with tracking invalid)."""
+_MODELDEF_MIN_PERIOD_S = 1.0
+"""At most one MODELDEF request per this period when frames flag "tracked models changed" (a later
+flag is served when the period is over): a flood of flagged frames must not make the client ask
+Motive for its whole model list at the flood's rate."""
+_MAX_MODELDEF_WINDOWS = 8
+_RCVBUF_BYTES = 1 << 20
+"""Receive buffer asked for on the sockets frames arrive on (Linux caps it at net.core.rmem_max)."""
 
 
 class MocapError(RuntimeError):
@@ -87,7 +110,9 @@ class NatNetClientConfig:
     data_port: int | None = None
     """Multicast data port; None: the one SERVERINFO announces (1511 by default)."""
     interface: str = "0.0.0.0"
-    """Local interface address to join the group on (the NIC facing Motive when there are several)."""
+    """This computer's IPv4 address facing Motive (the NIC on the Motive network when there are
+    several): the command socket binds to it, and the multicast group is joined on it. ``0.0.0.0``:
+    any interface."""
     up_axis: str = "y"
     """Motive's streaming Up Axis setting: ``"y"`` (default) or ``"z"``."""
     version: str | None = None
@@ -100,9 +125,46 @@ class NatNetClientConfig:
     max_abs_position_m: float = 50.0
     quaternion_norm_tolerance: float = 0.05
     queue_size: int = 1024
+    bodies: tuple[str | int, ...] | None = None
+    """The rigid bodies to keep state for and deliver, by Motive name or streaming id (a string of
+    digits also matches that id, as the station's ``rigid_body`` does); every other body in the
+    frames is counted in ``ignored_bodies`` and costs nothing more. None: every body (mocap-monitor),
+    up to ``max_bodies``."""
+    max_bodies: int = 256
+    """Without ``bodies``: the most rigid bodies that have state (pose, health) at once. A new id
+    beyond it is ignored (counted in ``table_full``) unless the body unseen longest has been absent
+    for 2 s; then that one is evicted (``evicted_bodies``)."""
+    accept_only_server: bool = True
+    """Drop, and count in ``foreign_datagrams``, every datagram whose source address is not the
+    server's, and every reply (not a frame) that does not come from its command port: Motive sends
+    everything from its own address (frames in unicast and multicast, replies from the command
+    port). Off only for a Motive PC that streams from another of its addresses than ``server``."""
 
     def __post_init__(self) -> None:
         AxisConvention(self.up_axis)
+        try:
+            ipaddress.IPv4Address(self.interface)
+        except ValueError:
+            raise ValueError(f"NatNetClientConfig.interface must be an IPv4 address of this computer "
+                             f"(or 0.0.0.0 for any), got {self.interface!r}") from None
+        if not isinstance(self.accept_only_server, bool):
+            raise ValueError(f"NatNetClientConfig.accept_only_server must be true or false, got "
+                             f"{self.accept_only_server!r}")
+        if isinstance(self.max_bodies, bool) or not isinstance(self.max_bodies, int) \
+                or not 1 <= self.max_bodies <= 65536:
+            raise ValueError(f"NatNetClientConfig.max_bodies must be an integer 1..65536, got "
+                             f"{self.max_bodies!r}")
+        if self.bodies is not None:
+            if isinstance(self.bodies, str | int) or not isinstance(self.bodies, tuple | list):
+                raise ValueError(f"NatNetClientConfig.bodies must be a list of rigid-body names or "
+                                 f"streaming ids, got {self.bodies!r}")
+            for b in self.bodies:
+                name = isinstance(b, str) and b != ""
+                streaming_id = isinstance(b, int) and not isinstance(b, bool) and b >= 0
+                if not (name or streaming_id):
+                    raise ValueError(f"NatNetClientConfig.bodies: {b!r} is neither a rigid-body name "
+                                     "nor a streaming id (an integer >= 0)")
+            object.__setattr__(self, "bodies", tuple(self.bodies))
         for name in ("connect_timeout_s", "keepalive_period_s", "echo_period_s", "stale_after_s",
                      "max_abs_position_m", "quaternion_norm_tolerance"):
             v = getattr(self, name)
@@ -156,6 +218,17 @@ class MocapHealth:
     clock_offset_s: float | None
     clock_round_trip_s: float | None
     bodies: tuple[BodyHealth, ...]
+    """The bodies that have state: the configured ones, or at most ``max_bodies``."""
+    ignored_bodies: int = 0
+    """Rigid-body entries in accepted frames that are not among the configured ``bodies``."""
+    table_full: int = 0
+    """Rigid-body entries ignored because ``max_bodies`` bodies, all recently seen, had state."""
+    evicted_bodies: int = 0
+    """Bodies whose state was dropped to make room (absent for 2 s, the table full)."""
+    foreign_datagrams: int = 0
+    """Datagrams dropped because they did not come from the server's address (or its command port)."""
+    unsolicited_modeldefs: int = 0
+    """MODELDEF datagrams dropped unread because no request of ours was waiting for one."""
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -192,7 +265,22 @@ class NatNetClient:
         self._names: dict[int, str] = {}
         self._ids: dict[str, int] = {}
         self._latest: dict[int, MocapPose] = {}
-        self._trackers: dict[int, BodyTracker] = {}
+        self._trackers: OrderedDict[int, BodyTracker] = OrderedDict()
+        """Per-body state, least recently seen first (without a ``bodies`` filter: the eviction order)."""
+        self._present: list[int] = []
+        """Ids with state in the last accepted frame: the only ones a frame can newly find missing."""
+        self._wanted: frozenset[str] | None = (
+            None if self.config.bodies is None else frozenset(str(b) for b in self.config.bodies))
+        self._accepted: set[int] = set()
+        self._update_accepted()
+        self._server_addr: tuple[str, int] | None = None
+        """(IPv4, command port) of the server: what replies come from and commands go to."""
+        with contextlib.suppress(ValueError):
+            self._server_addr = (str(ipaddress.IPv4Address(self.config.server)), self.config.command_port)
+        self._modeldef_windows: deque[float] = deque(maxlen=_MAX_MODELDEF_WINDOWS)
+        """Deadlines of our MODELDEF requests not yet answered: one MODELDEF accepted per request."""
+        self._modeldef_next_s = -math.inf
+        self._models_wanted = False
         self._queue: deque[MocapPose] = deque(maxlen=self.config.queue_size)
         self._ready = asyncio.Event()
         self._pending: dict[str, asyncio.Future] = {}
@@ -221,6 +309,12 @@ class NatNetClient:
         self.before_server_info = 0
         self._switching_from: NatNetVersion | None = None
         self._consecutive_bad = 0
+        self.ignored_bodies = 0
+        self.table_full = 0
+        self.evicted_bodies = 0
+        self.foreign_datagrams = 0
+        self.unsolicited_modeldefs = 0
+        self.duplicate_model_names = 0
 
     # ------------------------------------------------------------------ lifecycle
 
@@ -229,12 +323,22 @@ class NatNetClient:
         keep-alives and clock sync, and (multicast) join the group."""
         cfg = self.config
         loop = asyncio.get_running_loop()
+        self._server_addr = (await _resolve(loop, cfg.server), cfg.command_port)
+        check_route(cfg.interface, self._server_addr, cfg.server)
         try:
             transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(self, "command"), local_addr=("0.0.0.0", 0), family=socket.AF_INET)
+                lambda: _Protocol(self, "command"), local_addr=(cfg.interface, 0), family=socket.AF_INET)
         except OSError as exc:
-            raise MocapError(f"cannot open a UDP socket: {exc.strerror}") from None
+            raise MocapError(f"cannot open a UDP socket on interface {cfg.interface}: "
+                             f"{exc.strerror}") from None
         self._command = transport
+        sock = transport.get_extra_info("socket")
+        if sock is not None:
+            # unicast frames arrive here: a large buffer holds Motive's frames while the loop is
+            # busy, rather than losing them to a full one (a flood of big forged frames fills the
+            # default 208 KiB in a few datagrams); as the multicast socket's
+            with contextlib.suppress(OSError):
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         wanted = NatNetVersion.parse(cfg.version) if cfg.version else None
         info = await self._ask("serverinfo", encode_connect(wanted), retries=3)
         if not isinstance(info, ServerInfo):
@@ -296,14 +400,18 @@ class NatNetClient:
         group = cfg.multicast_group or info.multicast_group or "239.255.42.99"
         port = cfg.data_port or info.data_port or 1511
         interface = cfg.interface
-        if interface == "0.0.0.0" and cfg.server.startswith("127."):
+        server_ip = self._server_addr[0] if self._server_addr else cfg.server
+        if interface == "0.0.0.0" and server_ip.startswith("127."):
             interface = "127.0.0.1"  # a local server sends its group traffic on the loopback
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
             with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 20)
-            sock.bind(("", port))  # not the NIC address: Linux would filter out the group's traffic
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
+            # not the NIC address: Linux would not deliver the group's traffic to it. Bound to every
+            # interface, this socket also gets unicast to the port: the source filter drops what is
+            # not the server's (accept_only_server)
+            sock.bind(("", port))
             sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP,
                             socket.inet_aton(group) + socket.inet_aton(interface))
         except OSError as exc:
@@ -317,7 +425,9 @@ class NatNetClient:
 
     def _send(self, datagram: bytes) -> None:
         if self._command is not None:
-            self._command.sendto(datagram, (self.config.server, self.config.command_port))
+            # the resolved address: a host name would be looked up again on every send
+            addr = self._server_addr or (self.config.server, self.config.command_port)
+            self._command.sendto(datagram, addr)
 
     async def _ask(self, kind: str, datagram: bytes, retries: int = 2) -> object:
         """Send a command and wait for the reply of ``kind`` (replies come back in order)."""
@@ -326,6 +436,8 @@ class NatNetClient:
         for _ in range(retries):
             fut: asyncio.Future = loop.create_future()
             self._pending[kind] = fut
+            if kind == "modeldef":
+                self._modeldef_windows.append(self.clock() + self.config.connect_timeout_s)
             self._send(datagram)
             try:
                 return await asyncio.wait_for(fut, timeout)
@@ -357,11 +469,39 @@ class NatNetClient:
     # ------------------------------------------------------------------ bodies
 
     def _set_models(self, models: ModelDefinitions) -> None:
+        """Take Motive's model list (replacing the last one, never added to it). Its size is bounded
+        by one datagram: at most about 1,980 rigid-body descriptions fit in a MODELDEF (33 bytes each
+        at least in 4.1, uint16 payload size). Names are unique in Motive: a repeated name or id keeps
+        its first description (counted), so that one name cannot stand for several streaming ids."""
         self.models = models
-        self._names = {d.id: d.name for d in models.rigid_bodies}
-        self._ids = {d.name: d.id for d in models.rigid_bodies}
+        names: dict[int, str] = {}
+        ids: dict[str, int] = {}
+        for d in models.rigid_bodies:
+            if d.id in names or d.name in ids:
+                self.duplicate_model_names += 1
+                self.log.warn("model-duplicate", f"NatNet: model definitions list rigid body {d.name!r} "
+                                                 f"(id {d.id}) twice or under a name already used; "
+                                                 "keeping the first")
+                continue
+            names[d.id] = d.name
+            ids[d.name] = d.id
+        self._names, self._ids = names, ids
+        self._update_accepted()
+        for body_id in [b for b in self._trackers if not self._keeps(b)]:
+            del self._trackers[body_id]   # renamed in Motive: no longer a configured body
+            self._latest.pop(body_id, None)
         for body_id, tracker in self._trackers.items():
             tracker.name = self._names.get(body_id)
+
+    def _update_accepted(self) -> None:
+        """The streaming ids of the configured ``bodies`` (by id, and by name once Motive named them)."""
+        if self._wanted is None:
+            return
+        self._accepted = {int(w) for w in self._wanted if w.isdigit()}
+        self._accepted.update(self._ids[w] for w in self._wanted if w in self._ids)
+
+    def _keeps(self, body_id: int) -> bool:
+        return self._wanted is None or body_id in self._accepted
 
     @property
     def local_address(self) -> tuple[str, int] | None:
@@ -371,10 +511,14 @@ class NatNetClient:
         return self._command.get_extra_info("sockname")[:2]
 
     def body_id(self, body: str | int) -> int | None:
-        """Resolve a rigid body by streaming id or by its name in Motive."""
+        """Resolve a rigid body by streaming id or by its name in Motive; a string of digits that is
+        not a name is an id (as the station's ``rigid_body`` setting)."""
         if isinstance(body, int):
             return body
-        return self._ids.get(body)
+        found = self._ids.get(body)
+        if found is None and body.isdigit():
+            return int(body)
+        return found
 
     @property
     def body_names(self) -> dict[int, str]:
@@ -415,7 +559,10 @@ class NatNetClient:
             last_frame_age_s=None if self._last_frame_time is None else now - self._last_frame_time,
             clock_offset_s=est.offset_s if est else None,
             clock_round_trip_s=est.round_trip_s if est else None,
-            bodies=tuple(t.snapshot(now) for t in self._trackers.values()))
+            bodies=tuple(t.snapshot(now) for t in self._trackers.values()),
+            ignored_bodies=self.ignored_bodies, table_full=self.table_full,
+            evicted_bodies=self.evicted_bodies, foreign_datagrams=self.foreign_datagrams,
+            unsolicited_modeldefs=self.unsolicited_modeldefs)
 
     # ------------------------------------------------------------------ receive
 
@@ -425,12 +572,22 @@ class NatNetClient:
 
     def _datagram(self, data: bytes, addr: tuple[str, int], channel: str) -> None:
         now = self.clock()
+        msg_id = int.from_bytes(data[:2], "little") if len(data) >= 2 else -1
+        if self.config.accept_only_server and not self._from_server(addr, msg_id == MessageId.FRAMEOFDATA):
+            return
         if self.on_datagram is not None:
             self.on_datagram(data, now, channel)
-        if len(data) >= 2 and int.from_bytes(data[:2], "little") == MessageId.FRAMEOFDATA:
+        if msg_id == MessageId.FRAMEOFDATA:
             self._frame_datagram(data, now)
             return
         if channel != "command":
+            return
+        if msg_id == MessageId.MODELDEF and not self._modeldef_expected(now):
+            # Motive sends its model list only when asked; decoding one costs as much as ~2000
+            # bodies, and taking it would rename (or unname) the flown bodies
+            self.unsolicited_modeldefs += 1
+            self.log.warn("modeldef-unsolicited", f"NatNet: model definitions from {addr[0]}:{addr[1]} "
+                                                  "that no request asked for; dropped")
             return
         try:
             msg = decode_packet(data, self.version)
@@ -453,6 +610,46 @@ class NatNetClient:
             sent = self._echo_sent.pop(msg.client_stamp, None)
             if sent is not None and self._clock_sync is not None:
                 self._clock_sync.add(sent, now, msg.server_ticks)
+
+    def _from_server(self, addr: tuple[str, int], is_frame: bool) -> bool:
+        """Whether a datagram from ``addr`` may be the server's: its address; for a reply also its
+        command port (frames may come from another port: the data port in multicast). Counted and
+        logged (rate-limited, with the fix) when not."""
+        server = self._server_addr
+        if server is None:  # a host name not resolved yet: nothing can have arrived but a test's
+            return True
+        if addr[0] == server[0] and (is_frame or addr[1] == server[1]):
+            return True
+        self.foreign_datagrams += 1
+        what = "frame" if is_frame else "datagram"
+        self.log.warn("foreign", f"NatNet: dropped a {what} from {addr[0]}:{addr[1]}, not the NatNet "
+                                 f"server {self.config.server} ({server[0]}, replies from port {server[1]}). "
+                                 "If that is Motive streaming from another of its addresses, set the "
+                                 "server to that address, or accept every sender with accept_only_server "
+                                 "= false in [mocap]")
+        return False
+
+    def _modeldef_expected(self, now: float) -> bool:
+        """One MODELDEF is taken per request of ours still within its timeout."""
+        windows = self._modeldef_windows
+        while windows and windows[0] < now:
+            windows.popleft()
+        if not windows:
+            return False
+        windows.popleft()
+        return True
+
+    def _request_models(self, now: float) -> None:
+        """Ask for the model list again (frames flagged a change), at most once per period."""
+        if self._command is None:
+            return
+        if now < self._modeldef_next_s:
+            self._models_wanted = True  # served by a frame after the period
+            return
+        self._models_wanted = False
+        self._modeldef_next_s = now + _MODELDEF_MIN_PERIOD_S
+        self._modeldef_windows.append(now + self.config.connect_timeout_s)
+        self._send(encode_request_modeldef())
 
     def _resolve(self, kind: str, msg: object) -> None:
         fut = self._pending.get(kind)
@@ -485,8 +682,6 @@ class NatNetClient:
         self._consecutive_bad = 0
         if self._switching_from is not None and frame.bitstream_changed:
             self._switching_from = None
-        if frame.tracked_models_changed and self._command is not None:
-            self._send(encode_request_modeldef())  # Motive's list of models changed
         bad = self._corrupt_body(frame)
         if bad is not None:
             # Motive never streams a tracked body with a NaN, out-of-lab or non-unit pose: the frame
@@ -521,6 +716,9 @@ class NatNetClient:
         self._last_frame_number = n
         self._last_frame_time = now
         self.frames += 1
+        # only an accepted frame's flag counts: a dropped one is not Motive's stream
+        if frame.tracked_models_changed or self._models_wanted:
+            self._request_models(now)   # Motive's list of models changed
         self._frame(frame, now)
 
     def _diagnose(self, data: bytes, exc: NatNetDecodeError) -> None:
@@ -552,17 +750,27 @@ class NatNetClient:
             tracker.last_frame = None
 
     def _corrupt_body(self, frame: FrameOfData) -> str | None:
-        """Why a tracked rigid body of ``frame`` cannot be Motive's, or None."""
+        """Why a tracked rigid body of ``frame`` cannot be Motive's, or None. Every body of a frame
+        passes through here, so the common case is one chained comparison per body (a frame of
+        1000 bodies: 0.4 ms, was 7 ms with generator expressions): a NaN fails every comparison and
+        an infinity is out of range, so finiteness, the lab's bounds and the quaternion's norm
+        (|q|^2 within [(1 - tol)^2, (1 + tol)^2]) are one test."""
         cfg = self.config
+        lim = cfg.max_abs_position_m
+        tol = cfg.quaternion_norm_tolerance
+        lo, hi = max(0.0, 1.0 - tol) ** 2, (1.0 + tol) ** 2
         for rb in frame.rigid_bodies:
-            if rb.tracking_valid is False:
+            x, y, z = rb.position
+            qx, qy, qz, qw = rb.quaternion_xyzw
+            if -lim <= x <= lim and -lim <= y <= lim and -lim <= z <= lim \
+                    and lo <= qx * qx + qy * qy + qz * qz + qw * qw <= hi:
                 continue
+            if rb.tracking_valid is False:
+                continue              # Motive's stale pose of an untracked body is not presented
             p, q = rb.position, rb.quaternion_xyzw
-            if not all(math.isfinite(v) for v in (*p, *q)) or max(abs(v) for v in p) > cfg.max_abs_position_m:
+            if not all(math.isfinite(v) for v in (*p, *q)) or max(abs(v) for v in p) > lim:
                 return f"rigid body {rb.id} has a non-finite or out-of-lab pose {p} {q}"
-            norm = math.sqrt(sum(c * c for c in q))
-            if abs(norm - 1.0) > cfg.quaternion_norm_tolerance:
-                return f"rigid body {rb.id} quaternion norm {norm:.3f}"
+            return f"rigid body {rb.id} quaternion norm {math.sqrt(sum(c * c for c in q)):.3f}"
         return None
 
     def _frame(self, frame: FrameOfData, now: float) -> None:
@@ -577,16 +785,38 @@ class NatNetClient:
         if latency is None and clock_hz:
             latency = frame.system_latency_s(clock_hz)
         seen: set[int] = set()
+        present: list[int] = []
+        full = 0
+        accepted = None if self._wanted is None else self._accepted
+        ignored = 0
+        locked = False
+        """The table is full of bodies seen lately: no new undescribed id gets state in this frame
+        (the oldest body cannot turn stale within one frame), so the rest are refused at once."""
         for rb in frame.rigid_bodies:
+            if accepted is not None:
+                if rb.id not in accepted:
+                    ignored += 1  # not a configured body: no state, no pose, nothing more to do
+                    continue
+            elif locked and rb.id not in self._trackers and rb.id not in self._names:
+                full += 1
+                continue
             if rb.id in seen:
                 self.duplicate_ids += 1
                 self.log.warn("duplicate", f"NatNet: rigid body id {rb.id} twice in frame "
                                            f"{frame.frame_number}; keeping the first")
                 continue
             seen.add(rb.id)
-            tracker = self._trackers.get(rb.id)
-            if tracker is None:
-                tracker = self._trackers[rb.id] = BodyTracker(rb.id, self._names.get(rb.id))
+            if accepted is not None:
+                tracker = self._trackers.get(rb.id)
+                if tracker is None:
+                    tracker = self._trackers[rb.id] = BodyTracker(rb.id, self._names.get(rb.id))
+            else:
+                tracker = self._admit(rb.id, now)
+                if tracker is None:
+                    full += 1
+                    locked = True
+                    continue
+            present.append(rb.id)
             valid = rb.tracking_valid is not False
             pose = self._pose(rb, frame, now, exposure, latency) if valid else None
             tracker.update(frame.frame_number, now, valid,
@@ -606,9 +836,40 @@ class NatNetClient:
                     self.on_pose(pose)
                 except Exception:  # a consumer's bug must not stop the stream
                     log.exception("NatNet pose callback raised")
-        for body_id, tracker in self._trackers.items():
+        self.ignored_bodies += ignored
+        if full:
+            self.table_full += full
+            self.log.warn("table-full", f"NatNet: {full} rigid bodies of frame {frame.frame_number} ignored: "
+                                        f"{len(self._trackers)} bodies (max_bodies) already have state, all "
+                                        f"seen in the last {_EVICT_AFTER_S:g} s (forged ids?)")
+        # a body absent from this frame: only those of the last frame can have just gone missing
+        # (missing() again on one already missing would change nothing)
+        for body_id in self._present:
             if body_id not in seen:
-                tracker.missing()
+                tracker = self._trackers.get(body_id)
+                if tracker is not None:
+                    tracker.missing()
+        self._present = present
+
+    def _admit(self, body_id: int, now: float) -> BodyTracker | None:
+        """Without a ``bodies`` filter: the tracker of ``body_id``, made if there is room (module
+        docstring); None if the table is full of bodies seen lately."""
+        trackers = self._trackers
+        tracker = trackers.get(body_id)
+        if tracker is not None:
+            trackers.move_to_end(body_id)
+            return tracker
+        if len(trackers) >= self.config.max_bodies:
+            oldest_id, oldest = next(iter(trackers.items()))
+            if now - oldest.last_receive_time < _EVICT_AFTER_S and body_id not in self._names:
+                return None   # counted and logged once per frame by the caller
+            del trackers[oldest_id]
+            self._latest.pop(oldest_id, None)
+            self.evicted_bodies += 1
+            self.log.warn("evicted", f"NatNet: state of rigid body id {oldest_id} dropped to make room "
+                                     f"for id {body_id} ({len(trackers) + 1} bodies, max_bodies)")
+        tracker = trackers[body_id] = BodyTracker(body_id, self._names.get(body_id))
+        return tracker
 
     def _pose(self, rb, frame: FrameOfData, now: float, exposure: float | None,
               latency: float | None) -> MocapPose:
@@ -627,3 +888,36 @@ class NatNetClient:
     # test/diagnostic helper
     def stream_version_supported(self) -> bool:
         return self.version is not None and is_supported_version(self.version)
+
+
+async def _resolve(loop: asyncio.AbstractEventLoop, server: str) -> str:
+    """The server's IPv4 address, looked up once (commands go to it, datagrams must come from it)."""
+    try:
+        infos = await loop.getaddrinfo(server, None, family=socket.AF_INET, type=socket.SOCK_DGRAM)
+    except (socket.gaierror, UnicodeError) as exc:
+        raise MocapError(f"cannot resolve the NatNet server {server!r}: {exc}") from None
+    if not infos:
+        raise MocapError(f"the NatNet server {server!r} has no IPv4 address")
+    return infos[0][4][0]
+
+
+def check_route(interface: str, server_addr: tuple[str, int], server: str) -> None:
+    """Raise :class:`MocapError` if a socket bound to ``interface`` cannot send to the server
+    (a UDP ``connect`` only looks the route up: nothing is sent). Binding to a loopback address
+    with Motive on another PC is the usual case: Linux refuses every send with EINVAL, and the
+    client would only time out."""
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    try:
+        try:
+            probe.bind((interface, 0))
+        except OSError as exc:
+            raise MocapError(f"cannot bind the NatNet socket to interface {interface}: {exc.strerror} "
+                             "(mocap.interface must be an address of this computer, or 0.0.0.0)") from None
+        try:
+            probe.connect(server_addr)
+        except OSError as exc:
+            raise MocapError(f"the NatNet server {server} ({server_addr[0]}) cannot be reached from "
+                             f"interface {interface}: {exc.strerror} (set mocap.interface to this "
+                             "computer's address on the Motive network, or 0.0.0.0)") from None
+    finally:
+        probe.close()
