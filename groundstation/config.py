@@ -189,6 +189,10 @@ class MocapConfig:
     up_axis: str = "z"
     version: str | None = None
     expected_rate_hz: float = 120.0
+    accept_only_server: bool = True
+    """Drop NatNet datagrams from any address but ``server``'s (and replies from any port but its
+    command port): NatNet has no authentication. Off for a Motive PC that streams from another of its
+    addresses (several network cards)."""
 
 
 @dataclass(frozen=True)
@@ -404,8 +408,23 @@ def _mocap(t: _Table) -> MocapConfig:
         t.string("up_axis", "z", choices=("y", "z")),
         version,
         t.number("expected_rate_hz", 120.0, low=1.0, high=1000.0),
+        t.boolean("accept_only_server", True),
     )
     t.done()
+    import ipaddress
+
+    try:
+        interface = ipaddress.IPv4Address(c.interface)
+    except ValueError:
+        raise t.fail("interface", f"expected this computer's IPv4 address on Motive's network (or "
+                                  f"0.0.0.0 for any), got {c.interface!r}") from None
+    try:
+        server = ipaddress.ip_address(c.server)
+    except ValueError:
+        server = None                          # a host name: resolved when the client connects
+    if interface.is_loopback and server is not None and not server.is_loopback:
+        raise t.fail("interface", f"{c.interface} (loopback) cannot reach the Motive server {c.server}: "
+                                  "set it to this computer's address on Motive's network, or 0.0.0.0")
     return c
 
 

@@ -266,7 +266,8 @@ async def run_checks(cfg: Config, uris: list[str] | None = None, natnet_port: in
     drone or a Motive that does not answer: that is a no-go row."""
     uris = uris or [d.uri for d in cfg.drones]
     m = cfg.mocap
-    client: NatNetClient | None = NatNetClient(natnet_client_config(m, natnet_port or m.command_port),
+    bodies = [d.rigid_body for d in cfg.drones]
+    client: NatNetClient | None = NatNetClient(natnet_client_config(m, natnet_port or m.command_port, bodies),
                                                on_pose=lambda pose: None)  # latest() is all we read
     mocap_error = None
     listeners = [_Listener(uri, connect_timeout_s) for uri in uris]

@@ -74,9 +74,10 @@ BACKEND_START_TIMEOUT_S = 60.0
 BACKEND_STOP_TIMEOUT_S = 10.0
 
 
-def natnet_client_config(mocap, command_port: int) -> NatNetClientConfig:
+def natnet_client_config(mocap, command_port: int, bodies=None) -> NatNetClientConfig:
     """The NatNet client's settings from the configuration's ``[mocap]`` (the station and the
-    preflight check connect alike)."""
+    preflight check connect alike). ``bodies``: the configured rigid bodies (names or streaming
+    ids), the only ones the client keeps state for (a forged burst of ids cannot grow it)."""
     return NatNetClientConfig(
         server=mocap.server,
         command_port=command_port,
@@ -85,6 +86,8 @@ def natnet_client_config(mocap, command_port: int) -> NatNetClientConfig:
         interface=mocap.interface,
         up_axis=mocap.up_axis,
         version=mocap.version,
+        bodies=None if bodies is None else tuple(bodies),
+        accept_only_server=mocap.accept_only_server,
     )
 
 
@@ -386,7 +389,8 @@ class RealtimeStation:
         cfg = self.config
         self._t0 = time.monotonic()
         m = cfg.mocap
-        self.mocap = NatNetClient(natnet_client_config(m, self.natnet_port), on_pose=self._on_pose)
+        bodies = [d.rigid_body for d in cfg.drones]
+        self.mocap = NatNetClient(natnet_client_config(m, self.natnet_port, bodies), on_pose=self._on_pose)
         if self.recorder is not None:
             t0, recorder = self._t0, self.recorder
             self.mocap.on_datagram = lambda data, now, ch: recorder.natnet_datagram(data, now - t0, ch)

@@ -49,6 +49,8 @@ MESSAGE_INDEXES = False
 FLUSH_PERIOD_S = 0.5
 QUEUE_LIMIT = 200_000
 """About 5 minutes of ten drones' messages: a writer that falls that far behind is broken."""
+RAW_QUEUE_BYTES = 32 * 1024 * 1024
+"""Raw NatNet datagrams queued for the writer at most [bytes] (``FlightRecorder.natnet_datagram``)."""
 
 
 def default_log_path(now: datetime.datetime | None = None) -> Path:
@@ -109,19 +111,24 @@ class FlightRecorder:
         """Why the recording stopped early (a full disk), or ''."""
         self._seq = 0
         self._closed = False
+        self._raw_lock = threading.Lock()
+        self._raw_queued = 0
+        """Bytes of raw datagrams in the queue (``natnet_datagram``)."""
         self._write(RUN_INFO, {"schema_version": SCHEMA_VERSION, **run_info}, time.time_ns())
         self._writer.flush()
         self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
         self._thread.start()
 
     # ------------------------------------------------------------------ the control path's side
-    def _put(self, item: tuple) -> None:
+    def _put(self, item: tuple) -> bool:
         if self._closed or self.failed:
-            return
+            return False
         try:
             self._queue.put_nowait(item)
         except queue.Full:
             self.dropped += 1
+            return False
+        return True
 
     def input(self, drone: str, kind: str, fields: dict) -> None:
         """One pipeline input (DronePipeline.recorder)."""
@@ -138,9 +145,20 @@ class FlightRecorder:
         self._put(("loop", {"t": t, "tick_ms": tick_ms, "lateness_ms": lateness_ms}, time.time_ns()))
 
     def natnet_datagram(self, data: bytes, received_s: float, channel: str) -> None:
-        """A raw NatNet datagram as received (``received_s`` on the pipeline clock)."""
+        """A raw NatNet datagram as received (``received_s`` on the pipeline clock). The queue's
+        item limit does not bound bytes, and a datagram is up to 64 KiB: a flood from a local process
+        (NatNet has no authentication) could queue gigabytes, so raw datagrams have their own byte
+        budget, ``RAW_QUEUE_BYTES``, and beyond it are dropped (counted)."""
         if channel == "data" or channel == "command":
-            self._put(("raw", bytes(data), received_s, time.time_ns()))
+            n = len(data)
+            with self._raw_lock:
+                if self._raw_queued + n > RAW_QUEUE_BYTES:
+                    self.dropped += 1
+                    return
+                self._raw_queued += n
+            if not self._put(("raw", bytes(data), received_s, time.time_ns())):
+                with self._raw_lock:
+                    self._raw_queued -= n
 
     # ------------------------------------------------------------------ the writer thread
     def _channel(self, topic: str) -> int:
@@ -187,6 +205,8 @@ class FlightRecorder:
             self._write(LOOP, item[1], item[2])
         elif kind == "raw":
             _, data, received_s, wall = item
+            with self._raw_lock:
+                self._raw_queued -= len(data)
             cid = self._channels.get(NATNET_RAW)
             if cid is None:
                 cid = self._channels[NATNET_RAW] = self._writer.register_channel(NATNET_RAW, "", 0)

@@ -512,3 +512,13 @@ def test_a_wrong_type_at_any_key_is_a_config_error_never_a_traceback():
 def test_a_fault_for_a_list_of_drones_is_refused_by_name(tmp_path):
     text = drone("cf1") + '[[sim.faults]]\nkind = "land"\nstart_s = 5.0\ndrone = ["cf1"]\n'
     refused(tmp_path, text, "sim.faults[0].drone: expected one drone's name", "['cf1']")
+
+
+def test_the_mocap_interface_must_be_an_address_that_can_reach_the_server(tmp_path):
+    refused(tmp_path, ONE_DRONE + '[mocap]\ninterface = "eth0"\n', "mocap.interface", "IPv4 address")
+    refused(tmp_path, ONE_DRONE + '[mocap]\nserver = "192.168.1.10"\n', "mocap.interface",
+            "127.0.0.1 (loopback) cannot reach the Motive server 192.168.1.10")
+    ok = load_config(write(tmp_path, ONE_DRONE + '[mocap]\nserver = "192.168.1.10"\ninterface = "0.0.0.0"\n'
+                           'accept_only_server = false\n', "ok.toml"))
+    assert ok.mocap.interface == "0.0.0.0" and ok.mocap.accept_only_server is False
+    assert load_config(write(tmp_path, ONE_DRONE, "d.toml")).mocap.accept_only_server is True

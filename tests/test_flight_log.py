@@ -13,6 +13,7 @@ import random
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -206,6 +207,7 @@ def test_a_newer_schema_version_and_a_missing_channel_are_named(flight, tmp_path
         read_flight_log(no_inputs)
 
 
+@pytest.mark.realtime
 def test_kill_9_of_a_running_sim_leaves_a_log_readable_to_within_a_second(tmp_path):
     log_path = tmp_path / "killed.mcap"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
@@ -275,6 +277,44 @@ def test_a_disk_that_fills_up_stops_the_log_with_a_warning_and_the_flight_goes_o
     assert not log.complete and len(log.inputs) > 100
 
 
+class _StalledDisk(io.BytesIO):
+    """A disk that takes writes only once ``go`` is set: the writer thread stalls in its first
+    write after the start, as on a disk that hangs, while the loop keeps queueing."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.go = threading.Event()
+        self.started = False
+
+    def write(self, b) -> int:
+        if self.started:
+            self.go.wait(10.0)
+        return super().write(b)
+
+
+def test_a_flood_of_raw_natnet_datagrams_queues_at_most_its_byte_budget(tmp_path, monkeypatch):
+    """A local process may send the station 64 KiB datagrams as fast as it likes (NatNet has no
+    authentication); the recorder's queue was bounded in items only: 200 000 of them is 13 GB."""
+    from replay import recorder as rec
+
+    monkeypatch.setattr(rec, "RAW_QUEUE_BYTES", 1_000_000)
+    disk = _StalledDisk()
+    recorder = FlightRecorder(tmp_path / "flood.mcap", {"note": "test"}, stream=disk)
+    disk.started = True
+    try:
+        datagram = bytes(60_000)
+        for _ in range(200):                      # 12 MB offered; bounded in count
+            recorder.natnet_datagram(datagram, 0.0, "data")
+        assert recorder._raw_queued <= 1_000_000
+        assert recorder.dropped >= 200 - 1_000_000 // 60_000
+        recorder.input("cf1", "tick", {"t": 0.0})  # other messages still go in
+    finally:
+        disk.go.set()
+        recorder.close()
+    assert recorder._raw_queued == 0 and recorder.written > 0
+
+
+@pytest.mark.realtime
 def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path):
     from groundstation.realtime_service import run_realtime_sim
 
