@@ -19,9 +19,14 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/groundstation sim
 
+# the suite in two phases (tests/conftest.py): everything not on the wall clock on both cores, then
+# the real-time flights alone, so that a busy core never decides a real-time test; both always run
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	$(PY) -m pytest
+	@status=0; \
+	$(PY) -m pytest -m "not realtime" -n 2 || status=1; \
+	$(PY) -m pytest -m realtime || status=1; \
+	exit $$status
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .

@@ -78,6 +78,7 @@ def test_physics_demo_prints_a_summary():
     assert "hover 10 s" in out.stdout and "static thrust vs Bitcraze" in out.stdout
 
 
+@pytest.mark.realtime
 def test_serve_sim_serves_cflib_and_stops_after_its_duration():
     import contextlib
     import queue
@@ -131,6 +132,7 @@ def test_serve_sim_rejects_bad_values():
     assert out.returncode == 2 and "1 to 10 drones" in out.stderr
 
 
+@pytest.mark.realtime
 def test_mocap_monitor_json_lines_against_the_simulated_motive():
     import json as _json
 
@@ -317,6 +319,7 @@ def test_replay_export_never_replaces_a_file(tiny_log, tmp_path, capsys):
     assert "already holds" in capsys.readouterr().err
 
 
+@pytest.mark.realtime
 def test_a_closed_pipe_ends_the_command_quietly(tmp_path):
     """`groundstation mocap-monitor --json | head -1`: a real pipe whose reader goes away."""
     from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, SimulatedMotive
