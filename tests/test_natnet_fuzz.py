@@ -448,7 +448,12 @@ def test_round_trip_property():
         )
         data = encode_frame(frame, version)
         assert decode_packet(data, version) == frame
-        for other in VERSIONS:  # and no other layout accepts it silently with different content
+        # and no other modern layout accepts it silently with different content. A 2.x layout may:
+        # a frame carries no version, and zero-filled 3.x content (one all-zero rigid body and two
+        # empty force plates) reads as valid 2.6 with other content, which hypothesis finds when its
+        # constants come from the client's module too. The client never guesses: the version is the
+        # SERVERINFO's (or the one asked for), so only the modern layouts are compared
+        for other in (v for v in VERSIONS if v >= (3, 0)):
             try:
                 got = decode_packet(data, other)
             except NatNetDecodeError:
