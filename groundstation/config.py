@@ -32,6 +32,8 @@ from typing import Any
 from planning.obstacles import Ellipsoid
 
 TRAJECTORY_KINDS = ("hover", "helix", "figure8", "waypoints")
+MAX_WAYPOINTS = 500
+"""A waypoints trajectory's points at most (an API request is checked inside the control loop)."""
 ESTIMATORS = ("kf",)
 MAX_OBSTACLES = 4
 """The obstacle MPC's ellipsoid slots (planning/obstacle_mpc.py, ObstacleMpcConfig.max_ellipsoids)."""
@@ -491,7 +493,9 @@ def _trajectory(t: _Table) -> TrajectoryConfig:
     if kind == "waypoints":
         raw = t.raw("points", None)
         if not isinstance(raw, list) or not raw:
-            raise t.fail("points", f"waypoints need a non-empty list of [x, y, z] points, got {raw!r}")
+            raise t.fail("points", f"waypoints need a non-empty list of [x, y, z] points, got {_short(raw)}")
+        if len(raw) > MAX_WAYPOINTS:
+            raise t.fail("points", f"at most {MAX_WAYPOINTS} waypoints, got {len(raw)}")
         pts = _Table({f"points[{i}]": p for i, p in enumerate(raw)}, t.where, t.source)
         points = tuple(pts.vec3(f"points[{i}]", None) for i in range(len(raw)))
     position = t.vec3("position", None) if t.has("position") else None

@@ -22,7 +22,7 @@ Why sampled per piece. A reference is a timeline of pieces (hover, minimum-jerk 
 a figure-eight, waypoints); an API request is checked inside the 100 Hz loop, so checking an hour
 of helix at 20 samples a second (0.3 s) would stall it. Each piece is sampled where its extremes
 are: a hover at its ends, a minimum-jerk segment (monotone along its line, speed and acceleration
-peaking inside) at ``SEGMENT_SAMPLES`` points, a periodic trajectory over its first two periods
+peaking inside) at those five points (``MIN_JERK_TAUS``), a periodic trajectory over its first two periods
 and its last (position, speed and acceleration repeat each period; the helix's climb is linear, so
 its extremes are at the ends), at ``SAMPLES_PER_PERIOD`` a period. An hour-long request costs the
 same few hundred samples as a minute.
@@ -52,7 +52,10 @@ REFERENCE_TILT_SHARE = 0.8
 controller's feedback."""
 MIN_VERTICAL_SHARE = 0.3
 """g + a_z of the reference must be at least this share of g (the rotors push, they cannot pull)."""
-SEGMENT_SAMPLES = 65
+MIN_JERK_TAUS = (0.0, (3.0 - 3.0**0.5) / 6.0, 0.5, (3.0 + 3.0**0.5) / 6.0, 1.0)
+"""Where a minimum-jerk segment's extremes are, as fractions of its duration: its ends (the path is
+a straight line, so position and height are extreme there), its speed peak (τ = 1/2) and its
+acceleration peaks (s''(τ) = 60 τ (1 − 3τ + 2τ²) is extreme at τ = (3 ± √3)/6)."""
 SAMPLES_PER_PERIOD = 48
 MAX_GENERIC_SAMPLES = 4000
 SPEED_TOLERANCE = 1e-6
@@ -111,11 +114,11 @@ def _piece_times(piece: Callable, span: float) -> np.ndarray:
         return np.array([0.0])
     if isinstance(piece, Hover):
         return np.array([0.0, span])
+    taus = np.asarray(MIN_JERK_TAUS)
     if isinstance(piece, MinimumJerkSegment):
-        return np.linspace(0.0, min(span, piece.duration_s), SEGMENT_SAMPLES)
+        return np.append(taus[taus * piece.duration_s < span] * piece.duration_s, span)
     if isinstance(piece, Waypoints):
-        parts = [np.linspace(s, s + seg.duration_s, SEGMENT_SAMPLES)
-                 for s, seg in zip(piece.starts, piece.segments, strict=True)]
+        parts = [s + taus * seg.duration_s for s, seg in zip(piece.starts, piece.segments, strict=True)]
         times = np.concatenate([*parts, np.array([span])])
         return times[times <= span]
     period = None
@@ -134,25 +137,40 @@ def _piece_times(piece: Callable, span: float) -> np.ndarray:
     return np.linspace(0.0, span, n)
 
 
+def _piece_rows(piece: Callable, span: float) -> list[tuple[float, object]]:
+    """(time [s from the piece's start], reference) at the piece's extremes. A waypoints piece is
+    evaluated segment by segment (its own dispatch costs 20 µs a call: 500 waypoints took 56 ms)."""
+    if isinstance(piece, Waypoints) and span > 0.0 and math.isfinite(span):
+        rows = []
+        for start, seg in zip(piece.starts, piece.segments, strict=True):
+            for tau in MIN_JERK_TAUS:
+                t = start + tau * seg.duration_s
+                if t <= span:
+                    rows.append((t, seg(tau * seg.duration_s)))
+        rows.append((span, piece(span)))
+        return rows
+    return [(float(t), piece(float(t))) for t in _piece_times(piece, span)]
+
+
 def sample_timeline(timeline, end_s: float | None = None) -> ReferenceSamples:
     """Samples of a :class:`groundstation.mission.MissionTimeline` from 0 to ``end_s`` (default its
-    ``end_s``), piece by piece (module docstring)."""
+    ``end_s``), piece by piece (module docstring): each piece is evaluated on its own clock, as the
+    timeline does; a joint is sampled as the end of one piece and the start of the next."""
     end = float(timeline.end_s if end_s is None else end_s)
     pieces = timeline.pieces
-    rows_t: list[np.ndarray] = []
+    rows: list[tuple[float, object]] = []
     for k, (start, piece) in enumerate(pieces):
         if start > end:
             break
-        stop = pieces[k + 1][0] if k + 1 < len(pieces) else end
-        stop = min(stop, end)
-        rows_t.append(start + _piece_times(piece, stop - start))
-    times = np.unique(np.concatenate([*rows_t, np.array([end])]))
-    pos = np.empty((times.size, 3))
-    vel = np.empty((times.size, 3))
-    acc = np.empty((times.size, 3))
-    for i, t in enumerate(times):
-        r = timeline(float(t))
-        pos[i], vel[i], acc[i] = r.position, r.velocity, r.acceleration
+        stop = min(pieces[k + 1][0] if k + 1 < len(pieces) else end, end)
+        rows.extend((start + t, r) for t, r in _piece_rows(piece, stop - start))
+    if not rows or rows[-1][0] < end:
+        rows.append((end, timeline(end)))
+    rows.sort(key=lambda row: row[0])
+    times = np.array([t for t, _ in rows])
+    pos = np.array([r.position for _, r in rows], dtype=float)
+    vel = np.array([r.velocity for _, r in rows], dtype=float)
+    acc = np.array([r.acceleration for _, r in rows], dtype=float)
     return ReferenceSamples(times, pos, vel, acc)
 
 

@@ -126,3 +126,19 @@ def test_only_the_obstacles_asked_for_must_keep_clear():
     here = [("drone 'cf1' (now)", (0.0, 0.0, 1.0))]
     assert obstacle_problems(ENV, (old, new), here, clear_of=(1,)) == []
     assert obstacle_problems(ENV, (old, new), here) != []
+
+
+def test_the_largest_waypoints_request_is_checked_from_five_samples_a_segment():
+    """500 waypoints (the most a trajectory takes), the slowest speed and the longest dwell: the
+    check costs a tick, not seconds; a 501st point is refused when the trajectory is read."""
+    import math
+
+    from groundstation.config import MAX_WAYPOINTS, ConfigError, parse_trajectory
+
+    points = [[1.5 * math.cos(k), 1.5 * math.sin(k), 1.0] for k in range(MAX_WAYPOINTS)]
+    traj = parse_trajectory({"kind": "waypoints", "points": points, "max_speed_mps": 0.05, "dwell_s": 60.0})
+    samples = sample_timeline(commanded_timeline((0.0, 0.0, 1.0), traj, None, 0.4))
+    assert samples.t.size <= 5 * MAX_WAYPOINTS + 20
+    assert reference_problems(ENV, samples) == []
+    with pytest.raises(ConfigError, match="at most 500 waypoints, got 501"):
+        parse_trajectory({"kind": "waypoints", "points": [*points, [0.0, 0.0, 1.0]]})
