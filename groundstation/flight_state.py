@@ -72,6 +72,9 @@ FAST_LANDING_FACTOR = 2.0
 FAST_LANDING_MAX_MPS = 0.6
 """... but not faster than this [m/s] (a touchdown at 0.6 m/s with the thrust cut 6 cm up meets
 the floor at about 1.2 m/s, under the fault campaign's 1.5 m/s hard-touchdown bound)."""
+GEOFENCE_MOCAP_SLACK_M = 0.05
+"""Fresh mocap this far outside the geofence [m] is a breach in the blind descent (the estimate's
+check, in the pipeline, has the same allowance)."""
 LINK_BACK_ON_FLOOR_M = 0.15
 """Mocap height above the start [m] at or below which a drone whose radio link comes back is on
 the floor: the firmware's watchdog has levelled it, then stopped its motors."""
@@ -355,7 +358,12 @@ class FlightStateMachine:
             self._go(h, FlightState.EMERGENCY, f"{h.mocap_outside_m:.2f} m outside the geofence (cut-off "
                      f"{sf.geofence_cutoff_m:g} m): motors cut", out, "geofence_cutoff")
             return
-        breach = self._geofence_onset(h)
+        # blind, the estimate is dead-reckoned (it drifts by decimetres a second): a breach in the
+        # descent is judged on fresh mocap only (measured: a drone on the floor "left" the fence as
+        # its estimate sank through it)
+        blind = s is FlightState.DESCENT
+        inside = h.mocap_outside_m <= GEOFENCE_MOCAP_SLACK_M if blind else h.inside_geofence
+        breach = self._geofence_onset(inside)
         if s is FlightState.DESCENT:
             if h.mocap_age_s <= sf.mocap_timeout_s and h.estimator_healthy:
                 if h.mocap_height_m is not None and h.mocap_height_m <= MOCAP_BACK_ON_FLOOR_M:
@@ -415,10 +423,10 @@ class FlightStateMachine:
                 "planner_fallback",
             )
 
-    def _geofence_onset(self, h: HealthSample) -> bool:
+    def _geofence_onset(self, inside: bool) -> bool:
         """True on the tick the drone leaves the geofence (it was inside on the tick before)."""
-        onset = self._was_inside and not h.inside_geofence
-        self._was_inside = h.inside_geofence
+        onset = self._was_inside and not inside
+        self._was_inside = inside
         if onset:
             self.geofence_breaches += 1
         return onset

@@ -547,7 +547,10 @@ def test_geofence_breach_during_the_blind_descent_is_an_event_and_the_descent_go
     t = to_mission(m)
     m.step(fly(t + 0.5, estimator_healthy=False))
     assert m.state is S.DESCENT
-    tr = one(m.step(fly(t + 0.6, estimator_healthy=False, inside_geofence=False)))
+    # the dead-reckoned estimate leaving the fence is not a breach (blind, it drifts)
+    assert m.step(fly(t + 0.55, estimator_healthy=False, inside_geofence=False)) == []
+    # fresh mocap seeing the drone out is
+    tr = one(m.step(fly(t + 0.6, estimator_healthy=False, inside_geofence=False, mocap_outside_m=0.1)))
     assert (tr.old, tr.new, tr.failsafe) == (S.DESCENT, S.DESCENT, "geofence")
     assert m.failsafes == ["estimator_unhealthy", "geofence"]
 
