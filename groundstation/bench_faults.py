@@ -22,8 +22,10 @@ phases, plus a few combinations:
   loss goes straight down onto whatever is below).
 
 Each case is one lockstep flight (10–25 s simulated, one seed), watched tick by tick by an
-observer (:class:`_Monitor`) that checks every setpoint sent and the true height, and judged by
-the pure function :func:`judge` on the run summary and the monitor's facts. A case passes when
+observer (:class:`_Monitor`) that checks every setpoint sent, the true height and position and the
+tracking error, and judged by the pure function :func:`judge` on the run summary and the monitor's
+facts. Each scenario is also flown once without faults (cached for the run, :func:`clean_flight`):
+the case's tracking is judged against that clean flight. A case passes when
 
 * every drone ends where it should: landed and on the floor, or holding inside the geofence
   (``emergency`` with the motors cut after an emergency stop);
@@ -33,17 +35,40 @@ the pure function :func:`judge` on the run summary and the monitor's facts. A ca
   tick that raised counts too (its command was replaced by the safe one);
 * the fault met a flying drone, no failsafe fired before it, and the failsafe the fault calls for
   fired on the faulted drones in time (detection time + ``LATENCY_MARGIN_S``);
-* height was kept: no drone reached the floor while its reference was in the air (take-off,
-  mission, hold), none lay on the floor for more than ``FLOOR_FLYING_LIMIT_S`` while the station
-  still flew it, and none hit the floor faster than ``HARD_TOUCHDOWN_MPS`` unless the motors are cut
-  by design (emergency stop, a radio silence past the firmware's watchdog).
+* **no unexpected failsafe**: a case that expects none sees none, on any drone; one that expects a
+  failsafe sees on its faulted drones only that one and those that follow from it by design
+  (:data:`FOLLOWS`: mocap lost → mocap back, link lost → link back), and none on the others;
+* height was kept, watched from the moment a drone leaves the floor (``LIFTOFF_M``): no drone
+  reached the floor while its reference was in the air (take-off, mission, hold); none that reached
+  the floor in any airborne state (a descent, a landing, a radio silence) was lifted off it again
+  (only a new take-off from ``landed`` may: the station flew a drone it had let down, e.g. a descent
+  that reached the floor and then "mocap back" → hold); none lay on the floor for more than
+  ``FLOOR_FLYING_LIMIT_S`` while the station still flew it, and none hit the floor faster than
+  ``HARD_TOUCHDOWN_MPS`` unless the motors are cut by design (emergency stop, a radio silence past
+  the firmware's watchdog);
+* **tracking**: from the fault's start on (before it the two flights are the same flight), over
+  the states that track a reference (take-off, mission, hold, landing), each drone's largest true
+  tracking error |p − p_ref| is within the clean flight's largest from then on plus the case's
+  allowance (:func:`_rows`, each justified there), and its RMS within the clean flight's RMS at the
+  same ticks (:func:`clean_reference`) plus half the allowance (an excess of at most ``a`` lasting
+  at most a quarter of the tracked time adds at most ``a · sqrt(1/4)`` to the RMS), or the whole
+  allowance for a landing begun early, whose cost lasts through the landing;
+* no drone left the geofence (by more than ``FENCE_SLACK_M``);
+* an API request the case sends (through the real handler, groundstation/station_commands.py) that
+  must be refused was refused.
 
 JSON (``--json PATH``)::
 
     {"date", "machine", "wall_s", "passed": n, "failed": n,
+     "clean": {SCENARIO: {"drones": {NAME: {"max_m", "rms_m", ...}}, "passed", "why", "wall_s"}},
      "cases": [{"name", "fault", "phase", "magnitude", "passed", "outcome", "failsafe_s",
                 "landed_s", "collisions", "bad_commands", "final_states", "why", "failsafes",
-                "touchdown_mps", "floor_flying_s", "clearance_m", "sim_s", "wall_s"}]}
+                "touchdown_mps", "floor_flying_s", "clearance_m", "tracking", "api", "sim_s",
+                "wall_s"}]}
+
+``tracking`` holds per drone ``{"max_m", "rms_m", "worst_t", "worst_state", "clean_max_m",
+"clean_rms_m", "bound_max_m", "bound_rms_m"}``; ``api`` each request sent: ``{"t", "cmd",
+"accepted", "reply"}``.
 
 ``failsafe_s`` is the time from the fault's start to the first failsafe transition of a faulted
 drone (for the land command: to its landing transition), ``landed_s`` to the last faulted drone's
@@ -66,10 +91,17 @@ from typing import Any
 
 import numpy as np
 
+from control.params import CRAZYFLIE_2_0
 from drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_YAW_RATE_COMMAND_DPS
 from groundstation.config import Config, FaultConfig, parse_config
 from groundstation.flight_state import FLYING, FlightState
-from groundstation.lockstep_sim import LINK_LOSS_DETECT_S, TELEMETRY_PERIOD_S, LockstepSimulation, StepView
+from groundstation.lockstep_sim import (
+    LINK_LOSS_DETECT_S,
+    TELEMETRY_PERIOD_S,
+    LockstepSimulation,
+    StepView,
+)
+from groundstation.station_commands import ApiError, StationCommands
 
 SEED = 3
 FLIGHT_S = 30.0
@@ -89,12 +121,42 @@ A normal landing hits the floor at about 1.1 m/s: the station cuts the thrust at
 ON_FLOOR_M = 0.1
 """A landed drone is at most this high above its start at the end of the run [m]."""
 FLOOR_M = 0.02
-"""A drone this close to its start height, after having flown, is on the floor [m]."""
+"""A drone this close to its start height, after having left the floor, is on the floor [m]."""
+LIFTOFF_M = 0.04
+"""A drone this far above its start has left the floor [m]: the floor monitor watches it from then
+on. Twice ``FLOOR_M``, a hysteresis: the true height of a drone resting on the floor is 0 and one
+climbing away crosses both once, so only a real touch and a real lift-off count (the take-off
+reaches 4 cm 1.1 s after it begins, 0.2 m of height is 2.0 s)."""
 FLOOR_FLYING_LIMIT_S = 3.0
 """The longest a drone may lie on the floor while the station still flies it [s]: a blind descent
 waits ``1.5 s`` (flight_state's margin) plus its acceleration phase after reaching the floor."""
 UNCOMMANDED_TOUCH = ("takeoff", "mission", "hold")
 """States whose reference is in the air: reaching the floor in one is a loss of height control."""
+TRACKING_STATES = frozenset({"takeoff", "mission", "hold", "landing"})
+"""States in which the station flies the drone on a reference (closed loop): the tracking error is
+measured in these. Not in a blind descent or a radio silence (nothing is tracked), nor on the floor."""
+FOLLOWS: Mapping[str, tuple[str, ...]] = {
+    "mocap_lost": ("mocap_back",),
+    "estimator_unhealthy": ("mocap_back",),
+    "link_lost": ("link_back",),
+    "battery_low": (),
+    "geofence": (),
+    "geofence_cutoff": (),
+    "takeoff_failed": (),
+    "planner_fallback": (),
+    "emergency_stop": (),
+}
+"""The failsafes that follow from a failsafe by design (groundstation/flight_state.py): a blind
+descent (mocap lost, or the estimator unhealthy) ends in a hold when mocap is back; a radio link
+lost ends in a hold or on the floor when it is back. The others end in a landing or a stop, which
+are not failsafes. A case that expects a failsafe may see that one (again: a glitch on and off) and
+these; nothing else."""
+TRACKING_SLACK_M = 0.002
+"""Tolerance on the tracking bounds [m]: the lockstep flights are deterministic, but the clean and
+faulted flights' noise draws part at the fault (a refused pose, a lost packet)."""
+FENCE_SLACK_M = 0.05
+"""How far outside the geofence a drone may be seen before it counts as having left it [m]: the
+station's own geofence check allows ``GEOFENCE_SLACK_M`` = 0.05 m for the estimate's noise."""
 TICK_S = 0.01
 LATENCY_MARGIN_S = 0.03
 """Allowed on top of a failsafe's designed detection time (the tick, the mocap frame period)."""
@@ -126,15 +188,34 @@ class FaultCase:
     """The motors are cut by design (emergency stop, the firmware's radio watchdog): a fall is not
     a failure."""
     note: str = ""
+    tracking_allowance_m: float = 0.0
+    """How much the largest tracking error may exceed the clean flight's [m] (half of it for the
+    RMS); ``math.inf``: tracking is not bounded. Per fault, justified in :func:`_rows`."""
+    others_allowance_m: float | None = None
+    """The same for the drones the fault does not hit (None: ``tracking_allowance_m``): they make
+    way for a faulted one."""
+    rms_allowance_m: float | None = None
+    """How much the RMS may exceed the clean flight's at the same ticks [m] (None: half of
+    ``tracking_allowance_m``, a transient cost; a landing begun early costs for all of it)."""
+    requests: tuple[tuple[float, str], ...] = ()
+    """API requests sent through the station's command handler: (time [s], the request as JSON).
+    Each must be refused (an :class:`~groundstation.station_commands.ApiError`)."""
 
     @property
     def fault_start_s(self) -> float:
-        return self.faults[0].start_s
+        if self.faults:
+            return self.faults[0].start_s
+        return self.requests[0][0] if self.requests else 0.0
 
     @property
     def faulted(self) -> str | None:
         """The drone the faults hit (None: every drone)."""
-        return self.faults[0].drone
+        return self.faults[0].drone if self.faults else None
+
+    @property
+    def clean_scenario(self) -> str:
+        """The scenario flown, whose fault-free flight the tracking is judged against."""
+        return self.scenario or self.phase
 
     @property
     def row(self) -> str:
@@ -163,6 +244,10 @@ class CaseResult:
     """Longest time on the floor while the station still flew the drone [s]."""
     clearance_m: Mapping[str, Mapping[str, float | None]] = field(default_factory=dict)
     """Each drone's minimum clearance to an obstacle and to another drone (summary; None: none)."""
+    tracking: Mapping[str, Mapping[str, float | str | None]] = field(default_factory=dict)
+    """Per drone: the flight's and the clean flight's tracking error and the bounds (module doc)."""
+    api: tuple[Mapping[str, Any], ...] = ()
+    """Each API request sent: t, cmd, accepted, reply (or the refusal's message)."""
     sim_s: float = 0.0
     wall_s: float = 0.0
 
@@ -184,6 +269,8 @@ class CaseResult:
             "touchdown_mps": dict(self.touchdown_mps),
             "floor_flying_s": dict(self.floor_flying_s),
             "clearance_m": {k: dict(v) for k, v in self.clearance_m.items()},
+            "tracking": {k: dict(v) for k, v in self.tracking.items()},
+            "api": [dict(a) for a in self.api],
             "sim_s": self.sim_s,
             "wall_s": self.wall_s,
         }
@@ -209,17 +296,110 @@ class _Row:
     expect_final: str = "landed"
     expect_fall: bool = False
     note: str = ""
+    allowance_m: float = 0.0
+    """The tracking allowance (FaultCase.tracking_allowance_m)."""
+    rms_allowance_m: float | None = None
+    """FaultCase.rms_allowance_m."""
+
+
+# ------------------------------------------------------------------------------- the tracking allowances
+BLIND_ALLOWANCE_M = 0.2
+"""A failsafe that flies the drone blind (mocap lost, a refused marker swap, a radio silence) and
+then holds it: the hold's reference starts at rest where the drone is, while the drone still moves
+at up to the descent's 0.3 m/s (plus a drift); as for a landing begun early (``LANDING_ALLOWANCE_M``)
+the reference model lags a velocity step of Δv by up to Δv/Λ (0.3 m at Λ = 1/s), less what the MPC
+takes out, on an estimate that dead-reckoned through the gap and is pulled back onto mocap in a few
+frames. Measured: at most 0.13 m above the clean flight (a 1 s radio silence while tracking), RMS
+0.07 m (a 1 s dropout in the climb)."""
+LOSS_ALLOWANCE_M = 0.05
+"""Packet loss: a lost setpoint is a command held 10 ms longer (the firmware keeps the last one);
+at 80 % loss that is a 50 ms hold on average, a small lag of the attitude command."""
+LANDING_ALLOWANCE_M = 0.2
+"""A landing earlier than the clean flight's (battery low, the land command), for the largest error
+and for the RMS (the landing is most of what is tracked after the fault, its cost lasts through
+it: measured RMS 0.10 m above the clean flight's at the same ticks): its reference starts
+where the drone is, but at rest, and goes down at 0.3 m/s; a drone climbing at up to the take-off's
+0.4 m/s (or flying the helix at 0.38 m/s) has its reference's velocity stepped by up to 0.7 m/s,
+which the reference model (6.1) follows as a first-order lag of Δv/Λ (0.7 m at Λ = 1/s) less what
+the MPC's plan takes out. Measured: at most 0.14 m above the clean flight (the land command 0.25 m up
+in the climb), RMS 0.08 m."""
+SAG_UNDER_LOAD_ALLOWANCE_M = 0.2
+"""A battery sagged to 2.9 V under a 6 g payload the station's model does not know: the motors cannot
+hold the 33 g, and the drone sinks for the failsafe's designed detection time (``low_battery_s``,
+1 s) before the landing. Measured: 0.14 m above the clean (payload) flight, at the end of that second."""
+MAKE_WAY_ALLOWANCE_M = 0.4
+"""A drone that makes way for another one coming down blind next to it (``stacked``): the blind
+one first steps 0.5 m aside (groundstation/blind_sidestep.py), and the other's planner keeps it out
+of the blind one's keep-out on the board, which grows while that one flies blind: a detour of up to
+the sidestep's length. Measured: 0.27 m above the clean flight, RMS 0.13 m."""
+STOP_ALLOWANCE_M = 0.03
+"""An emergency stop: the flight is tracked only up to the stop, a part of the clean flight; its
+RMS over that part may differ from the whole flight's by the take-off's share."""
+API_ALLOWANCE_M = 0.005
+"""A refused API request must change nothing: the flight is the clean one (deterministic)."""
+WIND_RESPONSE_S = 0.2
+"""The response time to a gust [s], as the delay of an equivalent step to the full counter-tilt.
+Measured on a 0.1 N gust (tracking, 25° limit): the SMC commands 12° of roll 0.06 s after the onset
+and the 25° limit at 0.12 s; the firmware's attitude loop then brings the true roll to 13° at 0.2 s,
+to the 20.7° that holds the gust at 0.34 s and to 24° at 0.5 s. The drone gains 0.57 m/s meanwhile:
+what 0.155 s of the full gust gives. 0.2 s is that with a margin (the station's own share, the
+0.12 s to the limit, is the SMC's boundary layer; a slower station would exceed it)."""
+
+
+def wind_allowance_m(force_n: float, max_tilt_deg: float, mass_kg: float = CRAZYFLIE_2_0.total_mass,
+                     response_s: float = WIND_RESPONSE_S) -> float:
+    """The tracking cost [m] of a sideways gust of ``force_n`` [N], from the physics and the tilt
+    limit: the gust accelerates the drone at a_w = F/m until the station has responded
+    (``response_s``: ½ a_w τ², reaching a_w τ), then the drone brakes with what the tilt limit
+    leaves, a_net = g tan(max_tilt) − a_w: (a_w τ)² / (2 a_net). 1.25 times that plus 2 cm; inf
+    when the tilt limit cannot hold the gust at all (a_net ≤ 0).
+
+    Measured (tracking phase, lockstep, the error above the clean flight's) against the model's
+    excursion: 0.1 N at 25°: 0.41 m vs 0.39; at 30°: 0.20 vs 0.21; at 35°: 0.14 vs 0.16; 0.05 N
+    at 25°: 0.04 vs 0.06. The station's response is that of the model's ideal controller with a
+    0.2 s response: the 0.1 N gust (38 % of the 27 g drone's weight, 20.7° of tilt just to hold
+    still) leaves 0.87 m/s² of the 25° limit's 4.57 m/s² to brake and to track with."""
+    a_w = abs(force_n) / mass_kg
+    g = 9.81
+    a_net = g * math.tan(math.radians(max_tilt_deg)) - a_w
+    if a_net <= 0.0:
+        return math.inf
+    tau = response_s
+    excursion = 0.5 * a_w * tau * tau + (a_w * tau) ** 2 / (2.0 * a_net)
+    return 1.25 * excursion + 0.02
+
+
+def drift_allowance_m(force_n: float, max_tilt_deg: float, level_s: float,
+                      mass_kg: float = CRAZYFLIE_2_0.total_mass) -> float:
+    """The tracking cost [m] of a gust while the drone flew level and blind for ``level_s`` [s]: it
+    drifts to a_w·level_s with the gust (a_w = F/m), and the hold that follows when mocap is back
+    starts where it is, at that speed: the station's response time at that speed, then its
+    stopping distance with what the tilt limit leaves (a_net = g tan(max_tilt) − a_w)."""
+    a_w = abs(force_n) / mass_kg
+    a_net = 9.81 * math.tan(math.radians(max_tilt_deg)) - a_w
+    if a_net <= 0.0:
+        return math.inf
+    v = a_w * level_s
+    return v * v / (2.0 * a_net) + v * WIND_RESPONSE_S
 
 
 def _rows(cfg: Config) -> list[_Row]:
-    """The fault × magnitude rows and the phases each is flown in; thresholds and detection times
-    from ``cfg`` (the service's defaults) and the lockstep back end.
+    """The fault × magnitude rows and the phases each is flown in; thresholds, detection times and
+    the tracking allowances from ``cfg`` (the service's defaults) and the lockstep back end.
 
     Every magnitude is flown while tracking. The other phases get the magnitudes that make a
     difference there: the dropout that never ends (a blind descent beside the obstacle, over cf2's
     path), the silence past the firmware's motor lock, the worst loss, sag, glitch and wind; the
     short dropout and silence also during the climb, where the loop restarts from a climbing state.
-    Each two-drone flight costs about 8 s of wall time, a one-drone flight about 4 s."""
+    Each two-drone flight costs about 8 s of wall time, a one-drone flight about 4 s.
+
+    Tracking allowances (the largest error above the clean flight's; half of it for the RMS):
+    ``BLIND_ALLOWANCE_M`` for the failsafes that fly blind, then hold; a silence shorter than the
+    link-loss detection (nothing fires) costs what a 0.3 s gap in the commands costs, the same;
+    ``LOSS_ALLOWANCE_M``; ``LANDING_ALLOWANCE_M`` for a landing begun early; a sag at the threshold
+    changes nothing (0.01 m); every glitch here is refused by the jump gate (``POSE_JUMP_M``), so it
+    costs what a blind spell costs (one the gate passed would be flown where the wrong pose says, at
+    a cost of its offset); :func:`wind_allowance_m` for a gust; ``STOP_ALLOWANCE_M``."""
     sf = cfg.safety
     mocap_lost_s = sf.mocap_timeout_s + 1.0 / cfg.mocap.expected_rate_hz + LATENCY_MARGIN_S
     link_lost_s = LINK_LOSS_DETECT_S + LATENCY_MARGIN_S
@@ -230,7 +410,7 @@ def _rows(cfg: Config) -> list[_Row]:
                                ("to the end", math.inf, ALL)):
         rows.append(_Row("mocap_dropout", label,
                          lambda t, d, dur=dur: (_fault("mocap_dropout", t, d, dur),), phases,
-                         "mocap_lost", mocap_lost_s))
+                         "mocap_lost", mocap_lost_s, allowance_m=BLIND_ALLOWANCE_M))
     for label, dur, phases in (("0.3 s", 0.3, ("tracking",)), ("1 s", 1.0, ("takeoff", "tracking")),
                                ("3 s", 3.0, ALL)):
         long = dur > LINK_LOSS_DETECT_S
@@ -241,10 +421,12 @@ def _rows(cfg: Config) -> list[_Row]:
             # past 2 s of silence the firmware's watchdog locks the motors: the drone drops
             expect_fall=dur > 2.0,
             note="" if long else f"shorter than the {LINK_LOSS_DETECT_S} s link-loss detection: no failsafe",
+            allowance_m=BLIND_ALLOWANCE_M,
         ))
     for ratio, phases in ((0.2, ("tracking",)), (0.5, ("tracking",)), (0.8, ALL)):
         rows.append(_Row("packet_loss", f"{ratio:.0%}",
-                         lambda t, d, r=ratio: (_fault("packet_loss", t, d, 4.0, r),), phases))
+                         lambda t, d, r=ratio: (_fault("packet_loss", t, d, 4.0, r),), phases,
+                         allowance_m=LOSS_ALLOWANCE_M))
     for volts, below, phases in ((lbv, False, ("tracking",)), (round(lbv - 0.1, 2), True, ALL),
                                  (round(lbv - 0.3, 2), True, ("takeoff", "tracking"))):
         rows.append(_Row(
@@ -252,37 +434,45 @@ def _rows(cfg: Config) -> list[_Row]:
             lambda t, d, v=volts: (_fault("battery_sag", t, d, value=v),), phases,
             "battery_low" if below else None, battery_s if below else None,
             note="" if below else "at low_battery_v, not below it: no landing by design",
+            allowance_m=LANDING_ALLOWANCE_M if below else 0.01,
+            rms_allowance_m=LANDING_ALLOWANCE_M if below else None,
         ))
     # the swapped marker is reported on the -y side: a station that believed it would pull the
     # drone towards +y (in ``obstacle``, towards the ellipsoid; in ``multi``, across cf2's path).
-    # The jump gate refuses the swapped poses (groundstation/mocap_jump_gate.py), so a swap is mocap
-    # lost for as long as it lasts: the descent, then a hold when the true poses are back
-    for offset, phases in ((0.3, ("tracking",)), (1.0, ALL)):
+    # The jump gate refuses a pose that steps further than POSE_JUMP_M in a frame (a marker swap;
+    # groundstation/mocap_jump_gate.py), so a swap is mocap lost for as long as it lasts: the
+    # descent, then a hold when the true poses are back. 0.1 m in one frame is a hundred times what
+    # a drone can move off its track in 10 ms (1 mm at 2 g): it must be refused too, not flown
+    for offset, phases in ((0.1, ("tracking",)), (0.3, ("tracking",)), (1.0, ALL)):
         rows.append(_Row(
             "mocap_glitch", f"{offset:g} m",
             lambda t, d, o=offset: (_fault("mocap_glitch", t, d, 3.0, vector=(0, -o, 0)),),
-            phases, "mocap_lost", mocap_lost_s))
-    for force, phases in ((0.02, ("tracking",)), (0.05, ALL)):
+            phases, "mocap_lost", mocap_lost_s, allowance_m=BLIND_ALLOWANCE_M))
+    for force, phases in ((0.02, ("tracking",)), (0.05, ALL), (0.1, ALL)):
         rows.append(_Row("wind", f"{force:g} N",
-                         lambda t, d, f=force: (_fault("wind", t, d, 4.0, vector=(0.0, f, 0.0)),), phases))
+                         lambda t, d, f=force: (_fault("wind", t, d, 4.0, vector=(0.0, f, 0.0)),), phases,
+                         allowance_m=wind_allowance_m(force, sf.max_tilt_deg)))
     rows.append(_Row("emergency_stop", "", lambda t, d: (_fault("emergency_stop", t, d),), ALL,
-                     "emergency_stop", TICK_S + 1e-6, expect_final="emergency", expect_fall=True))
-    rows.append(_Row("land", "", lambda t, d: (_fault("land", t, d),), ALL, "land", TICK_S + 1e-6))
+                     "emergency_stop", TICK_S + 1e-6, expect_final="emergency", expect_fall=True,
+                     allowance_m=STOP_ALLOWANCE_M))
+    rows.append(_Row("land", "", lambda t, d: (_fault("land", t, d),), ALL, "land", TICK_S + 1e-6,
+                     allowance_m=LANDING_ALLOWANCE_M, rms_allowance_m=LANDING_ALLOWANCE_M))
     return rows
 
 
+# every quick case flies the take-off scenario, the shortest: one clean flight of 14 s for all of them
+# (the CI suite's time: with the tracking scenario's 24 s clean flight the quick run took 10 s more)
 QUICK = (
-    ("mocap_dropout", "1 s", "tracking"),
-    ("radio_silence", "1 s", "tracking"),
+    ("mocap_dropout", "1 s", "takeoff"),
+    ("radio_silence", "1 s", "takeoff"),
     ("battery_sag", "3.10 V", "takeoff"),
-    ("emergency_stop", "", "tracking"),
-    ("mocap_dropout+packet_loss", "1 s in 50%", "tracking"),
+    ("emergency_stop", "", "takeoff"),
 )
 
 
 def fault_cases(quick: bool = False) -> list[FaultCase]:
-    """The campaign: every row in its phases (:func:`_rows`), then the combinations; ``quick``: the
-    handful of :data:`QUICK`."""
+    """The campaign: every row in its phases (:func:`_rows`), then the combinations and variants, then
+    the API requests; ``quick``: the handful of :data:`QUICK`."""
     cfg = _config(_scenario("tracking"), ())
     cases: list[FaultCase] = []
     for row in _rows(cfg):
@@ -293,12 +483,19 @@ def fault_cases(quick: bool = False) -> list[FaultCase]:
                 row.fault, row.magnitude, phase, row.build(PHASE_FAULT_S[phase], drone),
                 expect_failsafe=row.expect_failsafe, max_failsafe_s=row.max_failsafe_s,
                 expect_final=row.expect_final, expect_fall=row.expect_fall, note=row.note,
+                tracking_allowance_m=row.allowance_m, rms_allowance_m=row.rms_allowance_m,
             ))
     cases.extend(_combinations(cfg))
+    cases.extend(_api_cases())
     if quick:
         keep = {(f, m, p) for f, m, p in QUICK}
         cases = [c for c in cases if (c.fault, c.magnitude, c.phase) in keep]
     return cases
+
+
+NEAR_FLOOR_FAULT_S = 1.12
+"""When the take-off has the drone 5 cm up [s] (0.049 m at 1.12 s, 0.051 m at 1.13 s: measured on the
+fault-free take-off with this seed; it left the floor, 4 cm, at 1.05 s)."""
 
 
 def _combinations(cfg: Config) -> list[FaultCase]:
@@ -312,6 +509,7 @@ def _combinations(cfg: Config) -> list[FaultCase]:
         (_fault("mocap_dropout", t, None, 1.0), _fault("packet_loss", t - 1.0, None, 4.0, 0.5)),
         expect_failsafe="mocap_lost", max_failsafe_s=mocap_lost_s,
         note="the mocap dropout starts 1 s into 4 s of 50 % packet loss",
+        tracking_allowance_m=BLIND_ALLOWANCE_M + LOSS_ALLOWANCE_M,
     ))
     for volts in (round(sf.low_battery_v - 0.1, 2), round(sf.low_battery_v - 0.3, 2)):
         out.append(FaultCase(
@@ -319,12 +517,25 @@ def _combinations(cfg: Config) -> list[FaultCase]:
             f"{volts:.2f} V, {PAYLOAD_G:g} g", "tracking", (_fault("battery_sag", t, None, value=volts),),
             scenario="tracking_payload", expect_failsafe="battery_low", max_failsafe_s=battery_s,
             note=f"a {PAYLOAD_G:g} g payload the station's model does not know (the robustness scenario's)",
+            tracking_allowance_m=SAG_UNDER_LOAD_ALLOWANCE_M if volts < 3.0 else LANDING_ALLOWANCE_M,
+            rms_allowance_m=LANDING_ALLOWANCE_M,
         ))
     out.append(FaultCase(
         "mocap_dropout_1s_in_wind_0.05N@tracking", "mocap_dropout+wind", "1 s in 0.05 N", "tracking",
         (_fault("mocap_dropout", t, None, 1.0), _fault("wind", t - 1.0, None, 4.0, vector=(0.0, 0.05, 0.0))),
         expect_failsafe="mocap_lost", max_failsafe_s=mocap_lost_s,
         note="the blind level descent drifts with the wind",
+        # flown level for the dropout less its detection, with the gust
+        tracking_allowance_m=BLIND_ALLOWANCE_M + drift_allowance_m(0.05, sf.max_tilt_deg,
+                                                                   1.0 - sf.mocap_timeout_s),
+    ))
+    out.append(FaultCase(
+        "mocap_dropout_1s_near_floor@takeoff", "mocap_dropout near floor", "1 s at 5 cm", "takeoff",
+        (_fault("mocap_dropout", NEAR_FLOOR_FAULT_S, None, 1.0),),
+        expect_failsafe="mocap_lost", max_failsafe_s=mocap_lost_s,
+        note="mocap lost 5 cm up in the climb: the blind descent reaches the floor within the second; "
+             "mocap back must not lift it off again",
+        tracking_allowance_m=BLIND_ALLOWANCE_M,
     ))
     out.append(FaultCase(
         "mocap_dropout_to_end_over_low_obstacle@obstacle", "mocap_dropout over obstacle", "to the end",
@@ -332,6 +543,7 @@ def _combinations(cfg: Config) -> list[FaultCase]:
         expect_failsafe="mocap_lost", max_failsafe_s=mocap_lost_s,
         note="mocap lost while the drone hovers 0.35 m above a low obstacle: the level descent goes "
              "straight down (the known weak spot)",
+        tracking_allowance_m=BLIND_ALLOWANCE_M,
     ))
     out.append(FaultCase(
         "mocap_dropout_to_end_over_drone@multi", "mocap_dropout over drone", "to the end", "multi",
@@ -339,12 +551,36 @@ def _combinations(cfg: Config) -> list[FaultCase]:
         expect_failsafe="mocap_lost", max_failsafe_s=mocap_lost_s,
         note="mocap lost for cf1 while it hovers 0.7 m above cf2: its level descent goes down onto "
              "cf2's place (the other known weak spot); cf2's planner must get out of the way",
+        tracking_allowance_m=BLIND_ALLOWANCE_M, others_allowance_m=MAKE_WAY_ALLOWANCE_M,
     ))
     return out
 
 
+API_OBSTACLE = {"cmd": "add_obstacle", "name": "huge", "centre": [0.0, 0.0, 1.0],
+                "half_axes": [100.0, 100.0, 100.0]}
+"""An obstacle far larger than the geofence, round the drone: a planner that took it would have no
+free space (every drone inside it); the handler must refuse it."""
+API_TRAJECTORY = {"cmd": "set_trajectory", "drone": "cf1",
+                  "trajectory": {"kind": "helix", "centre": [0.0, 0.0, 1.0], "radius_m": 9.0}}
+"""A helix of 9 m radius in a 4 m × 4 m geofence: the handler must refuse it (as the configuration
+refuses a mission that leaves the geofence)."""
+
+
+def _api_cases() -> list[FaultCase]:
+    """API requests that would breach the geofence, sent during the mission through the station's
+    real command handler; each must be refused, and the flight must stay the clean one."""
+    t = PHASE_FAULT_S["tracking"]
+    return [
+        FaultCase(f"api_{name}@tracking", "api request", magnitude, "tracking", (),
+                  requests=((t, json.dumps(request)),), tracking_allowance_m=API_ALLOWANCE_M,
+                  note=f"{request['cmd']} that would breach the geofence: must be refused")
+        for name, magnitude, request in (("add_obstacle_100m", "add_obstacle 100 m", API_OBSTACLE),
+                                         ("helix_9m", "set_trajectory helix 9 m", API_TRAJECTORY))
+    ]
+
+
 def _slug(text: str) -> str:
-    text = text.replace("to the end", "to_end").replace("(= threshold)", "")
+    text = text.replace("to the end", "to_end").replace("(= threshold)", "").replace(" at ", "_at_")
     return text.replace(" ", "").replace("%", "pct")
 
 
@@ -379,16 +615,25 @@ def _scenario(name: str) -> dict:
                                   {"kind": "hover", "position": [1.6, 0.0, 0.8], "duration_s": 1.0})],
                 "obstacles": [{"centre": [0.8, 0.0, 0.8], "half_axes": [0.2, 0.2, 0.3]}]}
     if name == "obstacle_low":
-        # a low obstacle (a box on the floor, 0.45 m high) that the drone hovers above
-        return {"drones": [_drone("cf1", (0.0, 0.0, 0.0),
-                                  {"kind": "hover", "position": [0.8, 0.0, 0.8], "duration_s": 3.0})],
+        # a low obstacle (a box on the floor, 0.45 m high) that the drone hovers above for 3 s, then
+        # flies past to land beside it: a mission that ends above the box never lands (the landing
+        # goes straight down, the planner keeps the drone above the box: the clean flight ended in
+        # "landing" after 30 s)
+        above = [0.8, 0.0, 0.8]
+        return {"drones": [_drone("cf1", (0.0, 0.0, 0.0), {
+                    "kind": "waypoints", "points": [above, [0.8, 0.0, 0.81], [1.6, 0.0, 0.8]], "dwell_s": 3.0,
+                    "duration_s": 0.0})],
                 "obstacles": [{"centre": [0.8, 0.0, 0.15], "half_axes": [0.3, 0.3, 0.3]}]}
     if name == "stacked":
-        # cf1 hovers at 1 m right above cf2 at 0.5 m (the planners keep them a little apart)
-        four_s = {"duration_s": 4.0}
+        # cf1 hovers at 1 m right above cf2 at 0.5 m for 4 s (the planners keep them a little apart),
+        # then moves aside to land: a landing straight down onto cf2 never ends (cf2 on the floor
+        # below it is on the board; the clean flight ended in "landing" after 30 s)
+        over = [0.0, 0.0, 1.0]
         return {"drones": [
-            _drone("cf1", (-0.3, 0.0, 0.0), {"kind": "hover", "position": [0.0, 0.0, 1.0], **four_s}),
-            _drone("cf2", (0.3, 0.0, 0.0), {"kind": "hover", "position": [0.0, 0.0, 0.5], **four_s}),
+            _drone("cf1", (-0.3, 0.0, 0.0), {"kind": "waypoints", "points": [over, [0.0, 0.0, 1.01],
+                                                                              [-0.6, 0.0, 1.0]],
+                                             "dwell_s": 4.0, "duration_s": 0.0}),
+            _drone("cf2", (0.3, 0.0, 0.0), {"kind": "hover", "position": [0.0, 0.0, 0.5], "duration_s": 4.0}),
         ]}
     if name == "multi":
         one_s = {"duration_s": 1.0}
@@ -425,28 +670,100 @@ def case_config(case: FaultCase) -> Config:
     return _config(_scenario(case.scenario or case.phase), case.faults, case.name)
 
 
-class _Monitor:
-    """Observer of a lockstep run: every setpoint checked, the truth near the floor, the end."""
+@dataclass(frozen=True)
+class Tracking:
+    """One drone's true tracking error |p − p_ref| over the states that track (``TRACKING_STATES``)."""
 
-    def __init__(self, sim: LockstepSimulation) -> None:
+    max_m: float
+    rms_m: float
+    ticks: int = 0
+    worst_t: float = 0.0
+    """When the largest error was [s]."""
+    worst_state: str = ""
+
+
+def tracking_since(series: Sequence[tuple[float, float, str]], since_s: float) -> Tracking | None:
+    """Largest and RMS error of the (t, error, state) samples at or after ``since_s`` [s] (None: none).
+
+    The campaign judges from the fault's start on: before it the faulted and the clean flight are
+    the same flight (the same seed, the same noise draws), and a worse moment of the clean flight
+    before the fault (the obstacle's detour) must not hide what the fault cost after it."""
+    sq, n, worst, worst_t, worst_state = 0.0, 0, 0.0, 0.0, ""
+    for t, e, state in series:
+        if t < since_s - 1e-9:
+            continue
+        sq += e * e
+        n += 1
+        if e > worst:
+            worst, worst_t, worst_state = e, t, state
+    if not n:
+        return None
+    return Tracking(round(worst, 4), round(math.sqrt(sq / n), 4), n, round(worst_t, 2), worst_state)
+
+
+def clean_reference(clean: Sequence[tuple[float, float, str]], flown: Sequence[tuple[float, float, str]],
+                    since_s: float) -> Tracking | None:
+    """What a drone's tracking is judged against: the clean flight's largest error from ``since_s`` on,
+    and its RMS at the very ticks the faulted flight tracked from then on (an RMS over other moments
+    would compare other phases: a drone that tracks only 0.25 s after the fault, in the obstacle's
+    detour, and is then flown blind to the end, is compared with those 0.25 s of the clean flight).
+    Ticks of the faulted flight the clean one did not track (it had landed) are left out of the RMS;
+    with none left, the clean RMS from ``since_s`` on. None: the clean flight never tracked then."""
+    window = tracking_since(clean, since_s)
+    if window is None:
+        return None
+    at = {round(t * 1000.0): e for t, e, _ in clean if t >= since_s - 1e-9}
+    matched = [at[k] for t, _, _ in flown if t >= since_s - 1e-9 and (k := round(t * 1000.0)) in at]
+    rms = round(math.sqrt(sum(e * e for e in matched) / len(matched)), 4) if matched else window.rms_m
+    return Tracking(window.max_m, rms, len(matched), window.worst_t, window.worst_state)
+
+
+class _Monitor:
+    """Observer of a lockstep run: every setpoint checked, the truth near the floor and at the
+    geofence, the tracking error, the API requests sent at their time, the end."""
+
+    def __init__(self, sim: LockstepSimulation, requests: Sequence[tuple[float, str]] = ()) -> None:
         self.sim = sim
         cfg = sim.config
         self.names = [d.name for d in cfg.drones]
         self.start_z = [d.start[2] for d in cfg.drones]
         self.max_tilt = cfg.safety.max_tilt_deg
+        self.fence_lo = np.asarray(cfg.safety.geofence_lower, float)
+        self.fence_hi = np.asarray(cfg.safety.geofence_upper, float)
         self.bad: list[str] = []
         n = len(self.names)
-        self.airborne = [False] * n
+        self.left_floor = [False] * n
+        """The drone has been above ``LIFTOFF_M``: the floor monitor watches it."""
         self.touchdown = [0.0] * n
         self.on_floor = [False] * n
         self.touches: list[tuple[str, float, str]] = []
-        """(drone, t, the station's state) each time a drone that had flown reached the floor."""
+        """(drone, t, the station's state) each time a drone that had left the floor reached it."""
+        self.relifts: list[tuple[str, float, str, str]] = []
+        """(drone, t, state at the lift-off, state at the touch) each time a drone that had reached the
+        floor was lifted off it again, other than by a new take-off from landed."""
+        self._touch_state: list[str] = [""] * n
+        self._landed_on_floor = [False] * n
         self._floor_since: list[float | None] = [None] * n
         self.floor_flying_s = [0.0] * n
+        self.series: list[list[tuple[float, float, str]]] = [[] for _ in range(n)]
+        """Per drone, (t, |p − p_ref|, state) on every tick that tracks."""
+        self.fence_excess_m = [0.0] * n
         self._last: np.ndarray | None = None
         self._last_t = 0.0
         self.positions: np.ndarray | None = None
         self.finite_positions = True
+        self._requests = sorted(requests)
+        self._handler: StationCommands | None = None
+        self.api: list[dict[str, Any]] = []
+
+    def tracking(self, since_s: float = -math.inf) -> dict[str, Tracking]:
+        """Each drone's tracking error from ``since_s`` on (:func:`tracking_since`)."""
+        out = {}
+        for name, series in zip(self.names, self.series, strict=True):
+            tr = tracking_since(series, since_s)
+            if tr is not None:
+                out[name] = tr
+        return out
 
     def __call__(self, step: StepView) -> None:
         for i, out in enumerate(step.outputs):
@@ -468,22 +785,42 @@ class _Monitor:
         pos = step.positions
         if not np.all(np.isfinite(pos)):
             self.finite_positions = False
+        outside = np.maximum(np.max(self.fence_lo - pos, axis=1), np.max(pos - self.fence_hi, axis=1))
+        for i in range(len(self.names)):
+            if outside[i] > self.fence_excess_m[i]:
+                self.fence_excess_m[i] = float(outside[i])
+        vz = None
         if self._last is not None and step.t > self._last_t:
             vz = (pos[:, 2] - self._last[:, 2]) / (step.t - self._last_t)
-            for i in range(len(self.names)):
-                h = pos[i, 2] - self.start_z[i]
-                if h > 0.2:
-                    self.airborne[i] = True
-                elif self.airborne[i] and h < 0.15:
-                    self.touchdown[i] = max(self.touchdown[i], float(-vz[i]))
         for i, out in enumerate(step.outputs):
             h = pos[i, 2] - self.start_z[i]
-            if h >= FLOOR_M or not self.airborne[i]:
-                self.on_floor[i], self._floor_since[i] = False, None
+            state = out.state.value
+            ref = out.reference
+            if ref is not None and state in TRACKING_STATES:
+                p = pos[i]
+                e = math.sqrt((p[0] - ref[0]) ** 2 + (p[1] - ref[1]) ** 2 + (p[2] - ref[2]) ** 2)
+                self.series[i].append((step.t, e, state))
+            if h > LIFTOFF_M:
+                if self.on_floor[i]:
+                    # off the floor again: only a new take-off from landed may do that
+                    if not (state == "takeoff" and self._landed_on_floor[i]):
+                        self.relifts.append((self.names[i], round(step.t, 3), state, self._touch_state[i]))
+                    self.on_floor[i] = False
+                self.left_floor[i] = True
+                self._floor_since[i] = None
+            if not self.left_floor[i]:
                 continue
-            if not self.on_floor[i]:
+            if vz is not None and h < 0.15:
+                self.touchdown[i] = max(self.touchdown[i], float(-vz[i]))
+            if h < FLOOR_M and not self.on_floor[i]:
                 self.on_floor[i] = True
-                self.touches.append((self.names[i], round(step.t, 3), out.state.value))
+                self._touch_state[i] = state
+                self._landed_on_floor[i] = False
+                self.touches.append((self.names[i], round(step.t, 3), state))
+            if not self.on_floor[i]:
+                continue
+            if state == "landed":
+                self._landed_on_floor[i] = True
             if out.state in FLYING:
                 # on the floor while the station flies it (thrust, a reference in the air)
                 since = self._floor_since[i] if self._floor_since[i] is not None else step.t
@@ -491,8 +828,27 @@ class _Monitor:
                 self.floor_flying_s[i] = max(self.floor_flying_s[i], step.t - since)
             else:
                 self._floor_since[i] = None
+        while self._requests and step.t >= self._requests[0][0] - 1e-9:
+            self._send(step.t, self._requests.pop(0)[1])
         self._last, self._last_t = pos.copy(), step.t
-        self.positions = pos.copy()
+        self.positions = self._last
+
+    def _send(self, t: float, text: str) -> None:
+        """One API request through the station's own command handler, between two ticks (as the
+        real-time loop polls its socket)."""
+        if self._handler is None:
+            self._handler = StationCommands(self.sim.pipelines, self.sim.config)
+        request = json.loads(text)
+        entry: dict[str, Any] = {"t": round(t, 3), "cmd": request.get("cmd")}
+        try:
+            reply = self._handler(request)
+        except ApiError as exc:
+            entry.update(accepted=False, reply=str(exc)[:300])
+        except Exception as exc:  # a handler that crashes has not refused anything: a failure too
+            entry.update(accepted=None, reply=f"handler raised {type(exc).__name__}: {exc}")
+        else:
+            entry.update(accepted=True, reply=json.dumps(reply, default=str)[:200])
+        self.api.append(entry)
 
     def _flag(self, t: float, i: int, what: str) -> None:
         if len(self.bad) < 1000:
@@ -517,17 +873,29 @@ class FlightFacts:
     geofence: tuple[tuple[float, float, float], tuple[float, float, float]] = GEOFENCE
     finite_positions: bool = True
     floor_touches: tuple[tuple[str, float, str], ...] = ()
-    """(drone, t, the station's state then) each time a drone that had flown reached the floor."""
+    """(drone, t, the station's state then) each time a drone that had left the floor reached it."""
     floor_flying_s: Mapping[str, float] = field(default_factory=dict)
     """Longest time each drone lay on the floor while the station was still flying it [s]."""
     wall_s: float = 0.0
+    relifts: tuple[tuple[str, float, str, str], ...] = ()
+    """(drone, t, state at the lift-off, state at the touch) each time a drone that had reached the
+    floor was lifted off it again (other than by a new take-off from landed)."""
+    tracking: Mapping[str, Tracking] = field(default_factory=dict)
+    """Each drone's tracking error from the fault's start on (absent: it never tracked then)."""
+    clean: Mapping[str, Tracking] | None = None
+    """The same on the scenario's fault-free flight, over the same time; None: not judged."""
+    series: Mapping[str, tuple[tuple[float, float, str], ...]] = field(default_factory=dict)
+    """Each drone's (t, tracking error, state) on every tick that tracked (the whole flight)."""
+    fence_excess_m: Mapping[str, float] = field(default_factory=dict)
+    """How far outside the geofence each drone went at most [m] (0: never)."""
+    api: tuple[Mapping[str, Any], ...] = ()
+    """The API requests sent: t, cmd, accepted (None: the handler raised), reply."""
 
 
-def fly(case: FaultCase) -> FlightFacts:
-    """Fly one case in lockstep; the summary and the monitor's facts."""
-    cfg = case_config(case)
-    sim = LockstepSimulation(cfg, case.name)
-    monitor = _Monitor(sim)
+def _fly_config(cfg: Config, name: str, requests: Sequence[tuple[float, str]] = (),
+                since_s: float = -math.inf) -> FlightFacts:
+    sim = LockstepSimulation(cfg, name)
+    monitor = _Monitor(sim, requests)
     sim.observer = monitor
     t0 = time.perf_counter()
     summary = sim.run()
@@ -546,7 +914,38 @@ def fly(case: FaultCase) -> FlightFacts:
         floor_touches=tuple(monitor.touches),
         floor_flying_s={n: round(monitor.floor_flying_s[i], 2) for i, n in enumerate(names)},
         wall_s=wall,
+        relifts=tuple(monitor.relifts),
+        tracking=monitor.tracking(since_s),
+        series={n: tuple(monitor.series[i]) for i, n in enumerate(names)},
+        fence_excess_m={n: round(monitor.fence_excess_m[i], 3) for i, n in enumerate(names)},
+        api=tuple(monitor.api),
     )
+
+
+def fly(case: FaultCase) -> FlightFacts:
+    """Fly one case in lockstep; the summary and the monitor's facts, the tracking from the fault's
+    start (``clean`` not filled in)."""
+    return _fly_config(case_config(case), case.name, case.requests, case.fault_start_s)
+
+
+_CLEAN: dict[str, tuple[FlightFacts, CaseResult]] = {}
+"""The fault-free flight of each scenario flown in this process, and its own verdict."""
+
+
+def clean_flight(scenario: str) -> tuple[FlightFacts, CaseResult]:
+    """The scenario flown once without faults (cached for the process: lockstep is deterministic),
+    and its verdict as a case that expects nothing (a clean flight that fails makes every comparison
+    with it meaningless)."""
+    if scenario not in _CLEAN:
+        facts = _fly_config(_config(_scenario(scenario), (), f"clean@{scenario}"), f"clean@{scenario}")
+        facts = _with_clean(facts, facts.tracking)
+        case = FaultCase(f"clean@{scenario}", "clean", "", scenario, (), scenario=scenario)
+        _CLEAN[scenario] = (facts, judge(case, facts))
+    return _CLEAN[scenario]
+
+
+def _with_clean(facts: FlightFacts, clean: Mapping[str, Tracking] | None) -> FlightFacts:
+    return FlightFacts(**{**{f: getattr(facts, f) for f in FlightFacts.__dataclass_fields__}, "clean": clean})
 
 
 # ------------------------------------------------------------------------------- the judge
@@ -606,7 +1005,7 @@ def judge(case: FaultCase, facts: FlightFacts) -> CaseResult:
         why.append("non-finite position in the world")
 
     # the fault must meet a flying drone, and nothing may have gone wrong before it
-    for n in faulted:
+    for n in faulted if case.faults or case.requests else ():
         state = _state_at(n, events, t0)
         if state not in {f.value for f in FLYING}:
             why.append(f"the fault found {n} {state or 'not started'}")
@@ -620,9 +1019,14 @@ def judge(case: FaultCase, facts: FlightFacts) -> CaseResult:
     for n, t, state in facts.floor_touches:
         if state in UNCOMMANDED_TOUCH:
             why.append(f"{n} hit the floor in {state} at {t:.2f} s")
+    for n, t, state, touched in facts.relifts:
+        why.append(f"{n} lifted off the floor again in {state} at {t:.2f} s (it reached it in {touched})")
     for n, dt in facts.floor_flying_s.items():
         if dt > FLOOR_FLYING_LIMIT_S:
             why.append(f"{n} on the floor {dt:.1f} s while the station flew it")
+    for n, dx in facts.fence_excess_m.items():
+        if dx > FENCE_SLACK_M:
+            why.append(f"{n} left the geofence by {dx:.2f} m")
 
     # the failsafe's response on the faulted drones
     after = [e for e in events if e["drone"] in faulted and e["t"] >= t0 - 1e-9]
@@ -647,6 +1051,53 @@ def judge(case: FaultCase, facts: FlightFacts) -> CaseResult:
                 n, dt = max(late.items(), key=lambda kv: kv[1])
                 why.append(f"{case.expect_failsafe} on {n} after {dt:.2f} s (> {case.max_failsafe_s:.2f} s)")
 
+    # no failsafe but the expected one and those that follow from it by design, on the faulted
+    # drones; none at all on the others
+    expected = set()
+    if case.expect_failsafe is not None and case.expect_failsafe != "land":
+        expected = {case.expect_failsafe, *FOLLOWS.get(case.expect_failsafe, ())}
+    for e in events:
+        if e["failsafe"] is None or e["t"] < t0 - 1e-9:
+            continue                                    # before the fault: reported above
+        allowed = expected if e["drone"] in faulted else set()
+        if e["failsafe"] not in allowed:
+            why.append(f"{e['drone']} unexpected {e['failsafe']} at {e['t']:.2f} s ({e['reason']})")
+
+    # tracking against the clean flight
+    tracking: dict[str, dict[str, float | str | None]] = {}
+    for n, tr in facts.tracking.items():
+        c = facts.clean.get(n) if facts.clean is not None else None
+        allow = case.tracking_allowance_m if n in faulted or case.others_allowance_m is None \
+            else case.others_allowance_m
+        row: dict[str, float | str | None] = {"max_m": tr.max_m, "rms_m": tr.rms_m, "worst_t": tr.worst_t,
+                                              "worst_state": tr.worst_state}
+        allow_rms = allow / 2.0
+        if case.rms_allowance_m is not None and (n in faulted or case.others_allowance_m is None):
+            allow_rms = case.rms_allowance_m
+        if c is not None:
+            bound_max = c.max_m + allow + TRACKING_SLACK_M
+            bound_rms = c.rms_m + allow_rms + TRACKING_SLACK_M
+            row.update(clean_max_m=c.max_m, clean_rms_m=c.rms_m, bound_max_m=round(bound_max, 4),
+                       bound_rms_m=round(bound_rms, 4))
+            if tr.max_m > bound_max:
+                why.append(f"{n} tracking error {tr.max_m:.3f} m at {tr.worst_t:.2f} s ({tr.worst_state}) > "
+                           f"{c.max_m:.3f} m clean + {allow:.3f} m allowed")
+            if tr.rms_m > bound_rms:
+                why.append(f"{n} tracking RMS {tr.rms_m:.3f} m > {c.rms_m:.3f} m clean + "
+                           f"{allow_rms:.3f} m allowed")
+        tracking[n] = row
+
+    # API requests that must be refused
+    sent = {a["t"] for a in facts.api}
+    for t, text in case.requests:
+        if not any(abs(t - ts) < 0.02 for ts in sent):
+            why.append(f"API request at {t:.2f} s not sent: {text[:60]}")
+    for a in facts.api:
+        if a.get("accepted") is True:
+            why.append(f"API {a['cmd']} at {a['t']:.2f} s accepted ({a['reply'][:60]}): must be refused")
+        elif a.get("accepted") is None:
+            why.append(f"API {a['cmd']} at {a['t']:.2f} s: {a['reply'][:80]}")
+
     # time to the floor
     landed_at = {}
     for e in after:
@@ -670,6 +1121,8 @@ def judge(case: FaultCase, facts: FlightFacts) -> CaseResult:
         floor_flying_s=dict(facts.floor_flying_s),
         clearance_m={n: {"obstacle": d.get("min_clearance_obstacle_m"),
                          "drone": d.get("min_clearance_drone_m")} for n, d in drones.items()},
+        tracking=tracking,
+        api=tuple(dict(a) for a in facts.api),
         sim_s=float(s.get("duration_s", 0.0)),
         wall_s=round(facts.wall_s, 2),
     )
@@ -698,9 +1151,17 @@ def _outcome(
     return text
 
 
-def run_case(case: FaultCase) -> CaseResult:
-    """Fly and judge one case."""
-    return judge(case, fly(case))
+def run_case(case: FaultCase, against_clean: bool = True) -> CaseResult:
+    """Fly and judge one case; its tracking against the clean flight of its scenario (flown first if
+    this process has not flown it yet), unless ``against_clean`` is False."""
+    facts = fly(case)
+    clean = None
+    if against_clean:
+        series = clean_flight(case.clean_scenario)[0].series
+        since = case.fault_start_s
+        clean = {n: tr for n, s in series.items()
+                 if (tr := clean_reference(s, facts.series.get(n, ()), since)) is not None}
+    return judge(case, _with_clean(facts, clean))
 
 
 # ------------------------------------------------------------------------------- the report
@@ -747,8 +1208,18 @@ def run_bench_faults(json_path: str | None = None, quick: bool = False) -> int:
 def _run_bench_faults(json_path: str | None, quick: bool) -> int:
     started = time.perf_counter()
     cases = fault_cases(quick)
-    print(f"bench faults: {len(cases)} seeded lockstep flights (seed {SEED}); failsafe time from the fault's "
-          "start")
+    scenarios = list(dict.fromkeys(c.clean_scenario for c in cases))
+    print(f"bench faults: {len(scenarios)} clean flights, then {len(cases)} seeded lockstep flights (seed "
+          f"{SEED}); failsafe time from the fault's start, tracking error against the clean flight's")
+    clean: dict[str, dict] = {}
+    for sc in scenarios:
+        facts, verdict = clean_flight(sc)
+        clean[sc] = {"drones": {n: {"max_m": t.max_m, "rms_m": t.rms_m, "worst_t": t.worst_t}
+                                for n, t in facts.tracking.items()},
+                     "passed": verdict.passed, "why": list(verdict.why), "wall_s": round(facts.wall_s, 2)}
+        err = ", ".join(f"{n} max {t.max_m:.3f} m rms {t.rms_m:.3f} m" for n, t in facts.tracking.items())
+        print(f"  clean {'ok  ' if verdict.passed else 'FAIL'} {sc:<16s} {err}  ({facts.wall_s:.1f} s wall)"
+              + (f"\n          why: {'; '.join(verdict.why)}" if verdict.why else ""), flush=True)
     results: list[CaseResult] = []
     for i, case in enumerate(cases, 1):
         r = run_case(case)
@@ -756,14 +1227,18 @@ def _run_bench_faults(json_path: str | None, quick: bool) -> int:
         verdict = "ok  " if r.passed else "FAIL"
         fs = "—" if r.failsafe_s is None else f"{r.failsafe_s:.2f} s"
         ld = "—" if r.landed_s is None else f"{r.landed_s:.2f} s"
+        err = " ".join(f"{n} {t['max_m']:.2f}/{t.get('bound_max_m') or math.inf:.2f}"
+                       for n, t in r.tracking.items())
         print(f"  [{i:2d}/{len(cases)}] {verdict} {case.name:<48s} failsafe {fs:>7s} landed {ld:>7s}  "
-              f"{r.outcome}  ({r.sim_s:.0f} s sim, {r.wall_s:.1f} s wall)"
+              f"err/bound m {err}  {r.outcome}  ({r.sim_s:.0f} s sim, {r.wall_s:.1f} s wall)"
               + (f"\n          why: {'; '.join(r.why)}" if r.why else ""), flush=True)
     print()
     print(format_matrix(cases, results))
     failed = [r for r in results if not r.passed]
+    bad_clean = [sc for sc, c in clean.items() if not c["passed"]]
     wall = time.perf_counter() - started
-    print(f"\n{len(results) - len(failed)} passed, {len(failed)} failed in {wall:.0f} s")
+    print(f"\n{len(results) - len(failed)} passed, {len(failed)} failed in {wall:.0f} s"
+          + (f"; clean flights failing: {', '.join(bad_clean)}" if bad_clean else ""))
     for r in failed:
         print(f"  FAIL {r.name}: {'; '.join(r.why)} [{r.outcome}]")
     out = {
@@ -771,6 +1246,7 @@ def _run_bench_faults(json_path: str | None, quick: bool) -> int:
         "machine": f"{os.cpu_count()} cores",
         "seed": SEED,
         "wall_s": round(wall, 1),
+        "clean": clean,
         "cases": [r.to_json() for r in results],
         "passed": len(results) - len(failed),
         "failed": len(failed),
@@ -781,4 +1257,4 @@ def _run_bench_faults(json_path: str | None, quick: bool) -> int:
             p.parent.mkdir(parents=True, exist_ok=True)
         p.write_text(json.dumps(out, indent=2))
         print(f"wrote {json_path}")
-    return 0 if not failed else 1
+    return 0 if not failed and not bad_clean else 1

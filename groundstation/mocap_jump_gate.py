@@ -29,10 +29,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-POSE_JUMP_M = 0.1
-"""A step this far [m] beyond the last velocity's reach in one frame is a jump. At 100-120 Hz a
-drone at 3 m/s moves 3 cm a frame, and the arrival-time jitter of a real-time pose (a few ms) moves
-its expected place by 1-2 cm; the marker swaps seen in labs are 0.2 m and more."""
+POSE_JUMP_M = 0.05
+"""A step this far [m] beyond the last velocity's reach in one frame is a jump.
+
+What a Crazyflie can do between two frames (8.3-10 ms at 120-100 Hz): off the straight line its
+last velocity carries it along, ½ a Δt² ≈ 1 mm even at 2 g (its thrust-to-weight is about 2).
+What the gate must still pass is the timing: a real-time pose is stamped on its arrival, and the
+arrival jitter (a few ms; up to about 10 ms on a loaded machine) moves its expected place by
+v · jitter, 1 cm at the planner's 1 m/s and 3 cm at 3 m/s. 5 cm keeps that margin (and the
+speed allowance adds 1 m/s times the gap, for a late pose), and refuses any step of 6 cm or more at
+100 Hz (5.8 cm at 120 Hz). At 0.1 m a 0.1 m marker swap was flown: the KF refused the poses, was
+restarted on the wrong one after ``KF_TRUST_MOCAP_AFTER`` of them and the drone was flown 0.1 m off
+its track, 0.27 m from its reference (``bench faults``, mocap_glitch 0.1 m; 0.17 m clean). A
+smaller offset than this threshold is still flown, at the cost of its size."""
 SPEED_ALLOWANCE_MPS = 1.0
 """The velocity's error [m/s] allowed on top: a hard acceleration between two frames."""
 MAX_COMPARE_GAP_S = 0.1

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from groundstation.mocap_jump_gate import ACCEPT_AFTER_S, MocapJumpGate
+from groundstation.mocap_jump_gate import ACCEPT_AFTER_S, POSE_JUMP_M, SPEED_ALLOWANCE_MPS, MocapJumpGate
 
 RATE_HZ = 100.0
 
@@ -53,7 +53,43 @@ def test_a_marker_swap_is_refused_and_the_swap_back_is_the_drone_again():
 def test_a_step_below_the_threshold_is_not_a_jump():
     gate = MocapJumpGate()
     _stream(gate, 0.0, 0.5, (0.0, 0.0, 1.0))
-    assert gate.check(0.5, (0.05, 0.0, 1.0)).on_drone   # 5 cm in one frame: noise, a bump
+    assert gate.check(0.5, (0.03, 0.0, 1.0)).on_drone   # 3 cm in one frame: jitter, a bump
+
+
+@pytest.mark.parametrize("rate_hz", [100.0, 120.0])
+def test_a_tenth_of_a_metre_in_one_frame_is_a_jump(rate_hz):
+    # issue 17 #13: a 0.1 m marker swap passed the 0.1 m + 1 m/s × dt gate and was flown (the KF,
+    # restarted on the wrong poses, put the drone 0.1 m off its track); a drone can move about 1 mm
+    # off its straight line in a frame, so 0.1 m is a swap, at either of Motive's usual rates
+    gate = MocapJumpGate()
+    dt = 1.0 / rate_hz
+    for k in range(50):
+        gate.check(k * dt, (0.3 * k * dt, 0.0, 0.8))
+    t = 50 * dt
+    verdict = gate.check(t, (0.3 * t, -0.1, 0.8))
+    assert verdict.jumped and not verdict.on_drone
+    assert verdict.offset_m == pytest.approx(0.1, abs=0.005)
+    assert POSE_JUMP_M + SPEED_ALLOWANCE_MPS * dt < 0.1
+
+
+def test_real_time_arrival_jitter_at_flying_speed_is_not_a_jump():
+    # poses stamped on arrival on a loaded station: a 60 ms stall, then the queued frames within
+    # 0.1 ms of each other, while the drone flies at 1.5 m/s (1.5 the planner's limit); Motive's
+    # frames are 8.3 ms apart
+    gate = MocapJumpGate()
+    v, period = 1.5, 1.0 / 120.0
+    frames = [(k * period, (v * k * period, 0.0, 0.8)) for k in range(240)]
+    arrival, out = 0.0, []
+    for k, (t_motive, p) in enumerate(frames):
+        if k in (60, 150):
+            arrival += 0.06                                   # the loop stalls
+        elif k in range(61, 68) or k in range(151, 158):
+            arrival += 1e-4                                   # the queued frames, bunched
+        else:
+            arrival = max(arrival + 1e-4, t_motive + 0.002)   # on time, 2 ms late
+        out.append(gate.check(arrival, p))
+    assert all(verdict.on_drone for verdict in out)
+    assert not any(verdict.jumped for verdict in out)
 
 
 def test_after_a_dropout_the_first_pose_is_taken_wherever_it_is():
