@@ -467,6 +467,7 @@ QUICK = (
     ("radio_silence", "1 s", "takeoff"),
     ("battery_sag", "3.10 V", "takeoff"),
     ("emergency_stop", "", "takeoff"),
+    ("mocap_dropout near floor", "1 s at 5 cm", "takeoff"),
 )
 
 
