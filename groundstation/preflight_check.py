@@ -317,20 +317,25 @@ async def run_checks(cfg: Config, uris: list[str] | None = None, natnet_port: in
             await client.close()
 
 
-def check_simulated(cfg: Config, *, window_s: float = WINDOW_S, prepare=None,
-                    backend_config: Config | None = None) -> CheckReport:
+def check_simulated(cfg: Config, *, window_s: float = WINDOW_S, backend_config: Config | None = None,
+                    connect_timeout_s: float = 5.0) -> CheckReport:
     """:func:`run_checks` against a simulated back end (the simulated firmwares on UDP and the
     simulated Motive on 127.0.0.1) of ``backend_config`` (default ``cfg``: what the lab should look
-    like), started here and stopped after; ``prepare(backend)`` may change it first (a low battery)."""
-    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
+    like; its ``[[sim.faults]]`` run from the start: a sagged battery, a silent radio), in its own
+    process, as ``sim`` runs it: in this one its threads would share the interpreter lock with the
+    check's and the rates and latencies measured would be this interpreter's (seen: 55 Hz instead
+    of 120, 290 ms latency spikes)."""
+    from groundstation.realtime_service import BackendProcess, free_udp_port
 
-    backend = SimulatedBackEnd(backend_config or cfg, free_udp_port(len(cfg.drones)), free_udp_port(1))
-    if prepare is not None:
-        prepare(backend)
-    backend.start()
+    base, natnet = free_udp_port(len(cfg.drones)), free_udp_port(2)
+    backend = BackendProcess(backend_config or cfg, base, natnet)
     try:
+        backend.wait_ready()
+        backend.start_clock(time.monotonic())
         time.sleep(0.2)  # the firmwares' boot (gyro calibration) before cflib asks for the TOCs
-        return asyncio.run(run_checks(cfg, backend.uris, backend.natnet_port, window_s=window_s))
+        uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(cfg.drones))]
+        return asyncio.run(run_checks(cfg, uris, natnet, window_s=window_s,
+                                      connect_timeout_s=connect_timeout_s))
     finally:
         backend.stop()
 

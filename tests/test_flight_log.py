@@ -483,7 +483,9 @@ def test_bit_flips_and_cuts_never_crash_or_hang_the_reader(tiny, tmp_path):
             assert log.message_count <= full.message_count
             if not log.complete:
                 assert log.notes and "were recovered" in log.notes[-1]
-            if k % 40 == 0 and log.inputs:
+            # the first three damaged logs with inputs, and every 40th case after (which cases give
+            # one depends on the chunks, and those on the machine's speed: flushes are timed)
+            if log.inputs and not log.complete and (outcomes["replayed"] < 3 or k % 40 == 0):
                 with _bounded(60.0):
                     export_csv(log, tmp_path / f"csv{k}")
                     replay(log)

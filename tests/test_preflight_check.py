@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import socket
 
 import pytest
 
@@ -16,10 +15,11 @@ from groundstation.preflight_check import check_simulated, run_checks
 WINDOW_S = 1.5   # the command listens 3 s; half as long is enough for rates and loss here
 
 
-def _config(drones: list[dict], up_axis: str = "z"):
+def _config(drones: list[dict], up_axis: str = "z", faults: list[dict] | None = None):
     return parse_config({
         "mocap": {"up_axis": up_axis},
         "drones": [{"uri": f"sim://{d['name']}", **d} for d in drones],
+        "sim": {"faults": faults or []},
     }, "<test>", name="check-test")
 
 
@@ -42,27 +42,17 @@ def test_a_simulated_lab_as_configured_is_go():
 
 
 def test_missing_rigid_body_low_battery_and_dead_link_are_each_no_go_for_that_drone_only():
+    # the simulated lab: drone b's battery sagged below ready_battery_v (3.6 V), drone c's radio silent
     streamed = _config([{"name": "a", "start": [-0.6, 0.5, 0.0]},
                         {"name": "b", "start": [0.0, 0.5, 0.0]},
-                        {"name": "c", "start": [0.6, 0.5, 0.0]}])
+                        {"name": "c", "start": [0.6, 0.5, 0.0]}],
+                       faults=[{"kind": "battery_sag", "start_s": 0.0, "value": 3.4, "drone": "b"},
+                               {"kind": "radio_silence", "start_s": 0.0, "drone": "c"}])
     # the station's configuration names a rigid body Motive does not stream for drone a
     expected = _config([{"name": "a", "start": [-0.6, 0.5, 0.0], "rigid_body": "ghost"},
                         {"name": "b", "start": [0.0, 0.5, 0.0]},
                         {"name": "c", "start": [0.6, 0.5, 0.0]}])
-    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
-
-    backend = SimulatedBackEnd(streamed, free_udp_port(3), free_udp_port(1))
-    backend.firmwares[1].set_battery_voltage_override(3.4)   # drone b: below ready_battery_v 3.6 V
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        dead_port = s.getsockname()[1]                         # drone c: nobody answers here
-    uris = [*backend.uris[:2], f"udp://127.0.0.1:{dead_port}"]
-    backend.start()
-    try:
-        report = asyncio.run(run_checks(expected, uris, backend.natnet_port, window_s=WINDOW_S,
-                                        connect_timeout_s=1.5))
-    finally:
-        backend.stop()
+    report = check_simulated(expected, window_s=WINDOW_S, backend_config=streamed, connect_timeout_s=1.5)
     assert not report.go
     failed = {(r.subject, r.item) for r in report.no_go}
     # a: no rigid body, hence no pose-based checks
@@ -73,11 +63,11 @@ def test_missing_rigid_body_low_battery_and_dead_link_are_each_no_go_for_that_dr
     # b: only the battery
     b = _by(report, "b")
     assert not b["battery"].go and "3.40 V" in b["battery"].value
-    assert [item for item, r in b.items() if not r.go] == ["battery"]
+    assert [item for item, r in b.items() if not r.go] == ["battery"], [r for r in b.values() if not r.go]
     # c: the link, with the reason; its mocap checks still pass
     c = _by(report, "c")
     assert not c["radio link"].go
-    assert "connection failed" in c["radio link"].value or "no complete answer" in c["radio link"].value
+    assert "connection failed" in c["radio link"].value or "no complete answer" in c["radio link"].value, c
     assert c["rigid body"].go and c["on the floor at its start"].go
     assert report.table().splitlines()[-1].startswith("NO-GO")
 
@@ -101,28 +91,34 @@ def test_the_same_y_up_stream_with_a_y_up_configuration_is_go(up_axis):
     assert "y up puts it at (0.50, 0.40" in _by(report, "cf1")["up axis"].value
 
 
-def _lab_file(tmp_path, backend, drones: list[dict]):
+def _lab_file(tmp_path, base_port: int, natnet_port: int, drones: list[dict]):
     """A lab configuration file whose drones and Motive are the simulated back end's."""
-    lines = ["[mocap]", 'server = "127.0.0.1"', 'up_axis = "z"', f"command_port = {backend.natnet_port}",
+    lines = ["[mocap]", 'server = "127.0.0.1"', 'up_axis = "z"', f"command_port = {natnet_port}",
              "[outputs]", 'rerun = "none"']
-    for d, uri in zip(drones, backend.uris, strict=True):
-        lines += ["[[drones]]", f'name = "{d["name"]}"', f'uri = "{uri}"', f"start = {d['start']}"]
+    for k, d in enumerate(drones):
+        lines += ["[[drones]]", f'name = "{d["name"]}"', f'uri = "udp://127.0.0.1:{base_port + k}"',
+                  f"start = {d['start']}"]
     path = tmp_path / "lab.toml"
     path.write_text("\n".join(lines) + "\n")
     return path
 
 
 def test_fly_refuses_to_take_off_on_a_no_go_and_a_forced_flight_logs_the_reason(tmp_path, capsys):
-    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
+    import time
+
+    from groundstation.realtime_service import BackendProcess, free_udp_port
     from groundstation.sim_command import run_fly_command
     from replay.flight_log import read_flight_log
 
     drones = [{"name": "cf1", "start": [0.3, 0.2, 0.0]}]
-    backend = SimulatedBackEnd(_config(drones), free_udp_port(1), free_udp_port(1))
-    backend.firmwares[0].set_battery_voltage_override(3.4)    # below ready_battery_v: no-go
-    backend.start()
+    # below ready_battery_v: no-go
+    sim = _config(drones, faults=[{"kind": "battery_sag", "start_s": 0.0, "value": 3.4}])
+    base, natnet = free_udp_port(1), free_udp_port(2)
+    backend = BackendProcess(sim, base, natnet)
     try:
-        lab = _lab_file(tmp_path, backend, drones)
+        backend.wait_ready()
+        backend.start_clock(time.monotonic())
+        lab = _lab_file(tmp_path, base, natnet, drones)
         log = tmp_path / "forced.mcap"
         assert run_fly_command(str(lab), 2.0, None, None, record=str(tmp_path / "refused.mcap")) == 1
         err = capsys.readouterr().err
@@ -137,3 +133,26 @@ def test_fly_refuses_to_take_off_on_a_no_go_and_a_forced_flight_logs_the_reason(
     assert info["preflight"]["go"] is False
     assert [r["item"] for r in info["preflight"]["rows"] if not r["go"]] == ["battery"]
     assert info["firmware_protocol"] == {"cf1": 12}
+
+
+def test_a_slow_radio_link_is_no_go():
+    """20 ms each way injected into the simulated radio link: a round trip of 40 ms and more, past the
+    25 ms the check allows, however busy the machine (a busy one only adds to it). In process: a
+    link's latency is not a scenario fault, and this one only needs to be too slow."""
+    from drivers.crazyradio.sim_server import LinkFaults
+    from groundstation.preflight_check import MAX_LINK_LATENCY_MS
+    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
+
+    cfg = _config([{"name": "a", "start": [0.0, 0.5, 0.0]}])
+    backend = SimulatedBackEnd(cfg, free_udp_port(1), free_udp_port(1))
+    backend.server.set_faults(0, LinkFaults(extra_latency_s=0.02))
+    backend.start()
+    try:
+        report = asyncio.run(run_checks(cfg, backend.uris, backend.natnet_port, window_s=WINDOW_S,
+                                        connect_timeout_s=10.0))
+    finally:
+        backend.stop()
+    row = _by(report, "a")["radio link"]
+    assert not row.go and not report.go
+    latency = float(row.value.split("latency ")[1].split(" ms")[0])
+    assert latency > MAX_LINK_LATENCY_MS + 10.0
