@@ -871,11 +871,9 @@ class DronePipeline:
         self._last_brake_t = t
         if self._brake_since is None:
             self._brake_since = t
-        if braked:
-            self._command_u = np.asarray(u, float)
-            self.counters.fence_brakes += 1
-            self._log.warn("fence_brake", f"{self.name}: the plan would not stop inside the geofence: "
-                           "braking")
+        self._command_u = np.asarray(u, float)
+        self.counters.fence_brakes += 1
+        self._log.warn("fence_brake", f"{self.name}: the plan would not stop inside the geofence: braking")
 
     def _update_fence_pull(self, p) -> None:
         """Start the pull back inside when the estimate leaves the geofence (beyond the health check's
