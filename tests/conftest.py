@@ -4,9 +4,9 @@
 (pytest-xdist, ``-n 2``: lockstep flights and unit tests are deterministic whatever the load), then
 the ``realtime`` ones alone, one at a time, so that a real-time flight has the machine to itself as
 it would in the lab. A test is ``realtime`` when it flies or paces something on the wall clock
-(the simulated back end over loopback, the simulated firmware's UDP server, the planner worker's
-one-control-period deadline, socket round trips with timing windows): whole modules below, or
-single tests marked ``@pytest.mark.realtime``. ``pytest`` alone still runs everything, serially.
+(the simulated back end over loopback, the simulated firmware's UDP server, socket round trips with
+timing windows): whole modules below, or single tests marked ``@pytest.mark.realtime``. The planner
+worker's tests are not: they wait for its replies as long as a lockstep flight does. ``pytest`` alone still runs everything, serially.
 """
 
 from __future__ import annotations
@@ -19,8 +19,6 @@ REALTIME_MODULES = frozenset({
     "test_process_faults",
     "test_crazyradio_link_sim",
     "test_preflight_check",
-    "test_planner_worker",
-    "test_two_stations",
 })
 
 
