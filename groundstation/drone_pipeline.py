@@ -235,6 +235,9 @@ class DronePipeline:
         self._planes_in_the_air: tuple[Plane, ...] = self.planes + tuple(
             p for p in geofence(lo, hi) if p.normal[2] > 0.5)
         self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
+        r_d = self_radius()
+        self._brake_lo = tuple(float(x) + r_d for x in lo)
+        self._brake_hi = tuple(float(x) - r_d for x in hi)
         # the health check's bounds as floats, with the slack for the estimate's noise at the walls
         self._inside_lo = tuple(float(x) - GEOFENCE_SLACK_M for x in lo)
         self._inside_hi = tuple(float(x) + GEOFENCE_SLACK_M for x in hi)
@@ -848,9 +851,18 @@ class DronePipeline:
         u = self._command_u.tolist()
         # the planner's own planes: the drone's sphere inside the walls (6.27); its plans respect them
         # with a slower braking (Δu bounded), so a plan it can fly never trips this
-        r_d = self_radius()
-        lo, hi = self.fence_lo + r_d, self.fence_hi - r_d
+        lo, hi = self._brake_lo, self._brake_hi
         floor = state in (FlightState.MISSION, FlightState.HOLD)
+        # most ticks are far from every wall: no stop can reach one (a speed of at most max(|V|, |u|)
+        # for the period, then |V| / Λ of coasting, bounds it) and nothing is computed
+        reach = max(abs(v_r[0]), abs(v_r[1]), abs(v_r[2]), abs(u[0]), abs(u[1]), abs(u[2])) \
+            * (tau + 1.0 / min(lam))
+        if (hi[0] - p_r[0] > reach and p_r[0] - lo[0] > reach and hi[1] - p_r[1] > reach
+                and p_r[1] - lo[1] > reach and hi[2] - p_r[2] > reach
+                and (not floor or p_r[2] - lo[2] > reach)):
+            if self._brake_since is not None and self._t - self._last_brake_t > FENCE_BRAKE_RESET_S:
+                self._brake_since = None
+            return
         braked = False
         for i in range(3):
             decay = math.exp(-lam[i] * tau)
