@@ -6,7 +6,8 @@ the ``realtime`` ones alone, one at a time, so that a real-time flight has the m
 it would in the lab. A test is ``realtime`` when it flies or paces something on the wall clock
 (the simulated back end over loopback, the simulated firmware's UDP server, socket round trips with
 timing windows): whole modules below, or single tests marked ``@pytest.mark.realtime``. The planner
-worker's tests are not: they wait for its replies as long as a lockstep flight does. ``pytest`` alone still runs everything, serially.
+worker's tests are not: they wait for its replies as long as a lockstep flight does. ``pytest``
+alone still runs everything, serially.
 """
 
 from __future__ import annotations
