@@ -9,6 +9,8 @@ the summary then reports.
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 from rrd_read import log_texts, scalar_series
@@ -56,6 +58,11 @@ def test_one_drone_takeoff_helix_land_over_loopback_sockets(tmp_path):
     assert np.isfinite(z).all()
 
 
+@pytest.mark.skipif((os.cpu_count() or 1) < 4, reason=(
+    "needs 4 cores: on 2 the simulated back end of three drones (physics at 1 kHz, three firmwares "
+    "at 500 Hz, Motive) falls 0.24-0.75 s behind real time in every run measured, so the flight "
+    "cannot be judged (it was flown and then skipped, 14 s for nothing); the lockstep test of the "
+    "same crossing (tests/test_sim_flights.py) runs everywhere"))
 def test_three_drones_cross_an_obstacle_over_loopback_without_collision(tmp_path):
     import math
 
