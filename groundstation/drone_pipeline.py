@@ -170,9 +170,9 @@ class PipelineCounters:
     """Poses off the drone's track (a marker swap): groundstation/mocap_jump_gate.py."""
     jumps_accepted: int = 0
     obstacles_ignored: int = 0
+    """Times the drone was found inside an obstacle's own surface (that obstacle then not avoided)."""
     fence_brakes: int = 0
     """Ticks whose plan would not have stopped inside the geofence (braked at the full command)."""
-    """Times the drone was found inside an obstacle's own surface (that obstacle then not avoided)."""
     fallback_reasons: dict[str, int] = field(default_factory=dict)
 
 
@@ -235,9 +235,11 @@ class DronePipeline:
         self._planes_in_the_air: tuple[Plane, ...] = self.planes + tuple(
             p for p in geofence(lo, hi) if p.normal[2] > 0.5)
         self.fence_lo, self.fence_hi = np.asarray(lo, float), np.asarray(hi, float)
+        self._fence_lo_f = tuple(float(x) for x in lo)
+        self._fence_hi_f = tuple(float(x) for x in hi)
         r_d = self_radius()
-        self._brake_lo = tuple(float(x) + r_d for x in lo)
-        self._brake_hi = tuple(float(x) - r_d for x in hi)
+        self._brake_lo = tuple(x + r_d for x in self._fence_lo_f)
+        self._brake_hi = tuple(x - r_d for x in self._fence_hi_f)
         # the health check's bounds as floats, with the slack for the estimate's noise at the walls
         self._inside_lo = tuple(float(x) - GEOFENCE_SLACK_M for x in lo)
         self._inside_hi = tuple(float(x) + GEOFENCE_SLACK_M for x in hi)
@@ -291,7 +293,10 @@ class DronePipeline:
         self._brake_since: float | None = None
         """Since when the fence brake has overruled the plans (until ``FENCE_BRAKE_RESET_S`` without)."""
         self._last_brake_t = -math.inf
-        self._kept_obstacles: tuple[tuple[Ellipsoid, ...]] | None = None
+        self._brake_horizon_s = self.ts + 1.0 / min(self._lambda_r)
+        """How long a drone moving at its speed can go on before the brake stops it [s] (the reach's
+        time in :meth:`_brake_at_the_fence`: the planner period, then the coast of (6.1))."""
+        self._kept_obstacles: tuple[Ellipsoid, ...] | None = None
 
     # --------------------------------------------------------------------------------- inputs
     def on_pose(self, pose: PoseSample) -> None:
@@ -595,9 +600,8 @@ class DronePipeline:
         mocap_age = t - self.pose.t if self.pose is not None else math.inf
         mocap_outside = 0.0
         if self.pose is not None and mocap_age <= self.config.safety.mocap_timeout_s:
-            q = self.pose.position
-            lo, hi = self.fence_lo, self.fence_hi
-            mocap_outside = max(0.0, max(lo[k] - q[k] for k in range(3)), max(q[k] - hi[k] for k in range(3)))
+            (x, y, z), lo, hi = self.pose.position, self._fence_lo_f, self._fence_hi_f
+            mocap_outside = max(0.0, lo[0] - x, lo[1] - y, lo[2] - z, x - hi[0], y - hi[1], z - hi[2])
         kf_state = self._kf_state
         healthy = (
             kf_state is not None
@@ -810,13 +814,14 @@ class DronePipeline:
         planner's soft constraint drove it out along the nearest way, into the floor, at full speed.
         Inside its inflation only (a soft tick beside a real obstacle), it stays: the slack (6.29)
         pushes the drone out gently."""
-        inside = [e for e in self.obstacles if _inside_ellipsoid(e, p)]
+        inside = tuple(e for e in self.obstacles if _inside_ellipsoid(e, p))
         if not inside:
             self._obstacles_ignored = ()
             return self.obstacles
         kept = tuple(e for e in self.obstacles if not any(e is x for x in inside))
-        if tuple(inside) != self._obstacles_ignored:
-            self._obstacles_ignored = tuple(inside)
+        # compared by identity: an Ellipsoid's == compares numpy arrays, which has no truth value
+        if not _same_objects(inside, self._obstacles_ignored):
+            self._obstacles_ignored = inside
             self.counters.obstacles_ignored += 1
             self._log.warn("obstacle_ignored", f"{self.name}: inside obstacle(s) "
                            + ", ".join(f"centre {tuple(round(float(x), 2) for x in e.centre)}"
@@ -824,9 +829,9 @@ class DronePipeline:
                            + ": a drone cannot be inside a real one, so it is not avoided while the drone is",
                            level=logging.WARNING)
         # the same tuple object while the set is unchanged (the planner caches its arrays on it)
-        if self._kept_obstacles is None or self._kept_obstacles[0] != kept:
-            self._kept_obstacles = (kept,)
-        return self._kept_obstacles[0]
+        if self._kept_obstacles is None or not _same_objects(self._kept_obstacles, kept):
+            self._kept_obstacles = kept
+        return self._kept_obstacles
 
     def _landing_overdue(self, t: float) -> bool:
         """The landing has run ``LANDING_OVERRUN_S`` past its reference's end without touching down."""
@@ -856,12 +861,12 @@ class DronePipeline:
         # most ticks are far from every wall: no stop can reach one (a speed of at most max(|V|, |u|)
         # for the period, then |V| / Λ of coasting, bounds it) and nothing is computed
         reach = max(abs(v_r[0]), abs(v_r[1]), abs(v_r[2]), abs(u[0]), abs(u[1]), abs(u[2])) \
-            * (tau + 1.0 / min(lam))
+            * self._brake_horizon_s
+        t = self._t
         if (hi[0] - p_r[0] > reach and p_r[0] - lo[0] > reach and hi[1] - p_r[1] > reach
                 and p_r[1] - lo[1] > reach and hi[2] - p_r[2] > reach
                 and (not floor or p_r[2] - lo[2] > reach)):
-            if self._brake_since is not None and self._t - self._last_brake_t > FENCE_BRAKE_RESET_S:
-                self._brake_since = None
+            self._end_brake_spell(t)
             return
         braked = False
         for i in range(3):
@@ -875,10 +880,8 @@ class DronePipeline:
             if (stop > hi[i] and v_r[i] > 0.0) or (stop < low and v_r[i] < 0.0):
                 u[i] = -math.copysign(limit, v_r[i])
                 braked = True
-        t = self._t
         if not braked:
-            if self._brake_since is not None and t - self._last_brake_t > FENCE_BRAKE_RESET_S:
-                self._brake_since = None
+            self._end_brake_spell(t)
             return
         self._last_brake_t = t
         if self._brake_since is None:
@@ -886,6 +889,11 @@ class DronePipeline:
         self._command_u = np.asarray(u, float)
         self.counters.fence_brakes += 1
         self._log.warn("fence_brake", f"{self.name}: the plan would not stop inside the geofence: braking")
+
+    def _end_brake_spell(self, t: float) -> None:
+        """A tick without a brake: the spell is over once ``FENCE_BRAKE_RESET_S`` has passed without."""
+        if self._brake_since is not None and t - self._last_brake_t > FENCE_BRAKE_RESET_S:
+            self._brake_since = None
 
     def _update_fence_pull(self, p) -> None:
         """Start the pull back inside when the estimate leaves the geofence (beyond the health check's
@@ -1065,6 +1073,11 @@ class DronePipeline:
             return None
         self.counters.extposes += 1
         return pose
+
+
+def _same_objects(a: Sequence, b: Sequence) -> bool:
+    """The same objects in the same order."""
+    return len(a) == len(b) and all(x is y for x, y in zip(a, b, strict=True))
 
 
 def _inside_ellipsoid(e: Ellipsoid, p) -> bool:

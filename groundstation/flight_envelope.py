@@ -234,16 +234,21 @@ def goal_problems(env: FlightEnvelope, goal: Sequence[float], obstacles: Sequenc
     g = np.asarray(goal, float).reshape(3)
     problems = []
     for k, e in enumerate(obstacles):
-        m = e.shape_matrix(env.self_radius_m, SF_CONSTRAINT)
-        d = g - np.asarray(e.centre, float)
-        with np.errstate(over="ignore", invalid="ignore"):
-            phi = float(d @ m @ d)
+        phi = _hard_phi(env, e, g)
         if not phi >= 1.0:
             problems.append(f"{what} {_fmt(g)} m is inside obstacle {k} (centre {_fmt(e.centre)} m, "
                             f"half-axes {_fmt(e.half_axes)} m, inflated for the hard constraint by sf "
                             f"{SF_CONSTRAINT:g} × (r_d {env.self_radius_m:.3f} + half-axis)): "
                             f"φ = {phi:.3f}, expected φ >= 1; move the {what} outside the inflated obstacle")
     return problems
+
+
+def _hard_phi(env: FlightEnvelope, e: Ellipsoid, point: Sequence[float]) -> float:
+    """φ = dᵀ M d of ``point`` [m] for ``e`` inflated as the MPC's hard constraint (6.24)-(6.26): < 1
+    inside. "Not >= 1" is the test, so that a NaN from an absurd size reads as inside."""
+    d = np.asarray(point, float) - np.asarray(e.centre, float)
+    with np.errstate(over="ignore", invalid="ignore"):
+        return float(d @ e.shape_matrix(env.self_radius_m, SF_CONSTRAINT) @ d)
 
 
 def _bounding_half_extent(e: Ellipsoid) -> np.ndarray:
@@ -285,16 +290,12 @@ def obstacle_problems(env: FlightEnvelope, obstacles: Sequence[Ellipsoid],
     for k, e in enumerate(obstacles):
         if clear_of is not None and k not in clear_of:
             continue
-        m = e.shape_matrix(env.self_radius_m, SF_CONSTRAINT)
-        c = np.asarray(e.centre, float)
         for what, point in keep_clear:
-            d = np.asarray(point, float) - c
-            with np.errstate(over="ignore", invalid="ignore"):
-                phi = float(d @ m @ d)
+            phi = _hard_phi(env, e, point)
             if not phi >= 1.0:
                 problems.append(
-                    f"{label[k]} (centre {_fmt(c)} m, half-axes {_fmt(e.half_axes)} m) would contain or "
-                    f"touch "
-                    f"{what} at {_fmt(point)} m (φ = {phi:.3f} once inflated for the hard constraint, sf "
-                    f"{SF_CONSTRAINT:g} × (r_d {env.self_radius_m:.3f} m + half-axis), expected >= 1)")
+                    f"{label[k]} (centre {_fmt(e.centre)} m, half-axes {_fmt(e.half_axes)} m) would "
+                    f"contain or touch {what} at {_fmt(point)} m (φ = {phi:.3f} once inflated for the hard "
+                    f"constraint, sf {SF_CONSTRAINT:g} × (r_d {env.self_radius_m:.3f} m + half-axis), "
+                    "expected >= 1)")
     return problems

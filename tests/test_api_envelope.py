@@ -230,3 +230,18 @@ def test_the_geofence_holds_in_every_closed_loop_state_against_a_planner_that_pu
         # overruled for planner_fallback_s (1 s): landed without the planner (a hold or a landing
         # is over before that)
         assert d["failsafes"] == ["planner_fallback"]
+
+
+def test_obstacles_holding_the_drone_are_compared_by_identity_not_by_value():
+    """Two equal obstacles in turn around the drone (an API replace of the same name): the pipeline's
+    memo of the obstacles it leaves out must not compare Ellipsoids by value (numpy arrays: no truth
+    value, a ValueError in the planner tick)."""
+    from planning.obstacles import Ellipsoid
+
+    sim = LockstepSimulation(_config(), "api")
+    p = sim.pipelines[0]
+    here = np.array([0.0, 0.0, 1.0])
+    for _ in range(2):
+        p.set_obstacles((Ellipsoid((0.0, 0.0, 1.0), (0.5, 0.5, 0.5)),))
+        assert p._obstacles_to_avoid(here) == ()
+    assert p.counters.obstacles_ignored == 2
