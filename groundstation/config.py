@@ -10,10 +10,12 @@ real hardware)::
     [station]   control_rate_hz, planner_rate_hz, extpose_rate_hz
     [mocap]     server, interface, multicast, multicast_group, command_port, up_axis, version,
                 expected_rate_hz
+    [radio]     connect_timeout_s, reconnect
     [safety]    geofence_lower/upper [m], mocap_timeout_s, descent_speed_mps, low_battery_v, ...
     [mission]   takeoff_height_m, takeoff_speed_mps, landing_speed_mps, hover_before_s, ...
     [planner]   response_lambda [1/s] (Λ of (6.1)), estimate_lambda (Algorithm 3)
-    [[drones]]  name, uri, rigid_body, start, estimator, trajectory = {kind = ...}
+    [[drones]]  name, uri, rigid_body, start, estimator, trajectory = {kind = ...}, payload_grams,
+                firmware
     [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
     [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
     [sim]       duration_s, seed, mocap_noise_m, [[sim.faults]] (simulation only)
@@ -37,6 +39,12 @@ MAX_WAYPOINTS = 500
 ESTIMATORS = ("kf",)
 MAX_OBSTACLES = 4
 """The obstacle MPC's ellipsoid slots (planning/obstacle_mpc.py, ObstacleMpcConfig.max_ellipsoids)."""
+FIRMWARE_BUILDS = ("release", "uncompensated")
+"""``[[drones]] firmware``: ``release`` is Bitcraze's build with ``CONFIG_ENABLE_THRUST_BAT_COMPENSATED``
+on (its default, ``Kconfig``: the thrust command is linear in force and the firmware corrects for the
+battery itself, ``motors.c``); ``uncompensated`` is a build with it off (the command is a raw PWM
+ratio: the thrust falls with the battery and the station corrects for it)."""
+MOCAP_VERSIONS = ("3.0", "3.1", "4.0", "4.1", "4.2")
 RERUN_OUTPUTS = ("none", "save", "spawn", "connect", "serve")
 FAULT_KINDS = (
     "mocap_dropout",
@@ -198,6 +206,18 @@ class MocapConfig:
 
 
 @dataclass(frozen=True)
+class RadioConfig:
+    """The Crazyflie links (cflib), every drone alike."""
+
+    connect_timeout_s: float = 30.0
+    """The longest wait [s] for a connect to complete (TOCs and parameter values): a first connect
+    over radio to current firmware fetches about 1000 TOC entries one request at a time; a cached
+    one (``groundstation check`` fills the cache) takes well under a second."""
+    reconnect: bool = True
+    """Open a link again at once when cflib closes it (its radio driver gives up after a dropout)."""
+
+
+@dataclass(frozen=True)
 class SafetyConfig:
     geofence_lower: tuple[float, float, float] = (-2.0, -2.0, 0.0)
     geofence_upper: tuple[float, float, float] = (2.0, 2.0, 2.5)
@@ -280,6 +300,8 @@ class DroneConfig:
     trajectory: TrajectoryConfig = field(default_factory=TrajectoryConfig)
     payload_grams: float = 0.0
     """Simulation only: extra mass carried (the robustness scenario)."""
+    firmware: str = "release"
+    """The firmware build it runs (:data:`FIRMWARE_BUILDS`); the simulator builds its firmware so."""
 
 
 @dataclass(frozen=True)
@@ -334,6 +356,7 @@ class Config:
     outputs: OutputsConfig
     sim: SimConfig
     api: ApiConfig = field(default_factory=ApiConfig)
+    radio: RadioConfig = field(default_factory=RadioConfig)
     source: str = "<defaults>"
     name: str = ""
 
@@ -373,8 +396,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", name: str = 
     outputs = _outputs(root.table("outputs"))
     sim = _sim(root.table("sim"), {d.name for d in drones})
     api = _api(root.table("api"))
+    radio = _radio(root.table("radio"))
     root.done()
-    cfg = Config(station, mocap, safety, mission, planner, drones, obstacles, outputs, sim, api, source, name)
+    cfg = Config(station, mocap, safety, mission, planner, drones, obstacles, outputs, sim, api, radio,
+                 source, name)
     _cross_checks(cfg)
     return cfg
 
@@ -399,8 +424,8 @@ def _station(t: _Table) -> StationConfig:
 
 def _mocap(t: _Table) -> MocapConfig:
     version = t.raw("version", None)
-    if version is not None and version not in ("3.0", "3.1", "4.0", "4.1"):
-        raise t.fail("version", f"expected one of 3.0, 3.1, 4.0, 4.1, got {version!r}")
+    if version is not None and version not in MOCAP_VERSIONS:
+        raise t.fail("version", f"expected one of {', '.join(MOCAP_VERSIONS)} (a string), got {version!r}")
     c = MocapConfig(
         t.string("server", "127.0.0.1"),
         t.string("interface", "127.0.0.1"),
@@ -427,6 +452,15 @@ def _mocap(t: _Table) -> MocapConfig:
     if interface.is_loopback and server is not None and not server.is_loopback:
         raise t.fail("interface", f"{c.interface} (loopback) cannot reach the Motive server {c.server}: "
                                   "set it to this computer's address on Motive's network, or 0.0.0.0")
+    return c
+
+
+def _radio(t: _Table) -> RadioConfig:
+    c = RadioConfig(
+        t.number("connect_timeout_s", 30.0, low=1.0, high=300.0),
+        t.boolean("reconnect", True),
+    )
+    t.done()
     return c
 
 
@@ -541,6 +575,7 @@ def _drone(t: _Table) -> DroneConfig:
         t.string("estimator", "kf", choices=ESTIMATORS),
         traj,
         t.number("payload_grams", 0.0, low=0.0, high=15.0),
+        t.string("firmware", "release", choices=FIRMWARE_BUILDS),
     )
     t.done()
     return c
