@@ -17,6 +17,7 @@ from groundstation.config import (
     MocapConfig,
     OutputsConfig,
     PlannerConfig,
+    RadioConfig,
     SafetyConfig,
     SimConfig,
     StationConfig,
@@ -124,7 +125,7 @@ def test_sim_toml_documents_the_defaults():
     """configs/sim.toml says its values are the defaults: it must agree with an almost-empty file."""
     annotated = load_config(ROOT / "configs" / "sim.toml")
     bare = parse_config({"drones": [{"name": "cf1", "uri": "sim://"}]})
-    for section in ("station", "mocap", "safety", "mission", "planner", "outputs", "sim"):
+    for section in ("station", "mocap", "radio", "safety", "mission", "planner", "outputs", "sim"):
         assert getattr(annotated, section) == getattr(bare, section), section
 
 
@@ -155,6 +156,8 @@ def test_an_almost_empty_config_gets_the_documented_defaults(tmp_path: Path):
     assert d.start == (0.0, 0.0, 0.0)
     assert d.estimator == "kf"
     assert d.payload_grams == 0.0
+    assert d.firmware == "release"
+    assert cfg.radio.connect_timeout_s == 30.0 and cfg.radio.reconnect is True
     assert d.trajectory == TrajectoryConfig()
     assert d.trajectory.kind == "hover" and d.trajectory.position is None
 
@@ -169,6 +172,7 @@ def test_parser_defaults_equal_the_dataclass_defaults():
     assert cfg.planner == PlannerConfig()
     assert cfg.outputs == OutputsConfig()
     assert cfg.sim == SimConfig()
+    assert cfg.radio == RadioConfig()
 
 
 def test_values_given_override_the_defaults(tmp_path: Path):
@@ -186,6 +190,17 @@ def test_values_given_override_the_defaults(tmp_path: Path):
 
 
 # ------------------------------------------------------------------------------ refused inputs
+def test_radio_firmware_and_natnet_42_keys(tmp_path: Path):
+    text = ('[radio]\nconnect_timeout_s = 8.0\nreconnect = false\n[mocap]\nversion = "4.2"\n'
+            + ONE_DRONE + 'firmware = "uncompensated"\n')
+    cfg = load_config(write(tmp_path, text))
+    assert cfg.radio.connect_timeout_s == 8.0 and cfg.radio.reconnect is False
+    assert cfg.mocap.version == "4.2" and cfg.drones[0].firmware == "uncompensated"
+    refused(tmp_path, ONE_DRONE + 'firmware = "custom"\n', "drones[0].firmware", "release", "uncompensated")
+    refused(tmp_path, "[radio]\nconnect_timeout_s = 0.1\n" + ONE_DRONE, "radio.connect_timeout_s")
+    refused(tmp_path, '[mocap]\nversion = "5.0"\n' + ONE_DRONE, "mocap.version", "4.2", "'5.0'")
+
+
 def test_unknown_top_level_key(tmp_path: Path):
     message = refused(tmp_path, ONE_DRONE + "[statoin]\ncontrol_rate_hz = 100\n", "unknown key", "statoin")
     assert "station." not in message
