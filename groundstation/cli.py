@@ -30,6 +30,10 @@ from pathlib import Path
 from control.params import ParameterError
 from groundstation import __version__
 
+NATNET_VERSIONS = ("3.0", "3.1", "4.0", "4.1", "4.2")
+"""The NatNet versions the client decodes (drivers/optitrack_natnet/client.py SUPPORTED_STREAM_VERSIONS;
+not imported here: the command line starts without loading the NatNet modules)."""
+
 #: Subcommands that exist in the interface but are not built yet, with what they will do.
 NOT_BUILT: dict[str, str] = {}
 """Subcommands announced but not built yet (none now)."""
@@ -262,7 +266,7 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--status-period", type=positive_seconds, default=5.0,
                        help="seconds between status lines (default 5)")
     serve.add_argument("--no-natnet", action="store_true", help="do not run the simulated Motive")
-    serve.add_argument("--natnet-version", default="4.1", choices=("3.0", "3.1", "4.0", "4.1"),
+    serve.add_argument("--natnet-version", default="4.1", choices=NATNET_VERSIONS,
                        help="NatNet version the simulated Motive streams (default 4.1)")
     serve.add_argument("--natnet-multicast", metavar="GROUP", default=None,
                        help="stream to this multicast group instead of unicast (e.g. 239.255.42.99)")
@@ -283,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     mon.add_argument("--interface", default="0.0.0.0",
                      help="local interface address to join the multicast group on")
     mon.add_argument("--version", dest="natnet_version", default=None,
-                     choices=("3.0", "3.1", "4.0", "4.1"),
+                     choices=NATNET_VERSIONS,
                      help="ask the server to stream this NatNet version (default: its own)")
     mon.add_argument("--up-axis", choices=("y", "z"), default="y",
                      help="Motive's streaming up axis (default y)")
@@ -349,7 +353,7 @@ def build_parser() -> argparse.ArgumentParser:
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
     bnat.add_argument("--version", dest="natnet_version", default="4.1",
-                      choices=("3.0", "3.1", "4.0", "4.1"))
+                      choices=NATNET_VERSIONS)
     _output(bnat, "--json", "file", "also write the figures as JSON to PATH")
     return parser
 

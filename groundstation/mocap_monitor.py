@@ -2,7 +2,9 @@
 
 A live table of rigid bodies (name, id, position and yaw in the ground station's Z-up frame, rate,
 latency, drops, tracking), refreshed in place; with ``--json`` one JSON object per refresh on its
-own line, for scripts.
+own line, for scripts. A Motive that cannot be reached, refuses the pinned ``--version``, or streams a
+NatNet version the client cannot decode is one error line and exit status 1
+(:class:`~drivers.optitrack_natnet.client.UnsupportedVersionError` says what to set).
 """
 
 from __future__ import annotations
@@ -66,7 +68,9 @@ async def _monitor(config: NatNetClientConfig, duration: float | None, as_json: 
         return 1
     mode = "multicast" if config.multicast else "unicast"
     if not as_json:
-        print(f"connected to {info.app_name} {info.app_version}, NatNet {info.natnet_version}, "
+        # the stream's version, which a pinned version (Bitstream,x.y) changes from SERVERINFO's
+        pinned = "" if client.version == info.natnet_version else f" (server announced {info.natnet_version})"
+        print(f"connected to {info.app_name} {info.app_version}, NatNet {client.version}{pinned}, "
               f"{client.frame_rate_hz or '?'} Hz", flush=True)
     t0 = time.monotonic()
     interactive = sys.stdout.isatty() and not as_json

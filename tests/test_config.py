@@ -537,3 +537,12 @@ def test_the_mocap_interface_must_be_an_address_that_can_reach_the_server(tmp_pa
                            'accept_only_server = false\n', "ok.toml"))
     assert ok.mocap.interface == "0.0.0.0" and ok.mocap.accept_only_server is False
     assert load_config(write(tmp_path, ONE_DRONE, "d.toml")).mocap.accept_only_server is True
+
+
+def test_the_natnet_versions_accepted_are_the_ones_the_client_decodes():
+    """mocap.version, the command line's --version choices and the client's set must not drift."""
+    from drivers.optitrack_natnet.client import SUPPORTED_STREAM_VERSIONS
+    from groundstation.cli import NATNET_VERSIONS
+    from groundstation.config import MOCAP_VERSIONS
+
+    assert tuple(MOCAP_VERSIONS) == tuple(NATNET_VERSIONS) == tuple(SUPPORTED_STREAM_VERSIONS)

@@ -772,6 +772,8 @@ def rich_definitions(version: NatNetVersion | tuple[int, int]) -> ModelDefinitio
             marker_positions=tuple((f32(0.01 * k), f32(0.02), f32(-0.03)) for k in range(n)),
             marker_labels=tuple(range(10, 10 + n)),
             marker_names=tuple(f"{name}_{k}" for k in range(n)) if v >= (4, 0) else (),
+            # 4.2: every RBDesc (bones and asset bodies too) carries a rotation offset
+            rotation_offset_xyzw=(0.0, f32(0.6), 0.0, f32(0.8)) if v >= (4, 2) else None,
         )
 
     return ModelDefinitions(
@@ -1014,8 +1016,9 @@ def test_header_checks():
         decode_packet(b"\x4d\x00\x00\x00", V30)
     with pytest.raises(NatNetDecodeError, match="need the stream's NatNet version"):
         decode_packet(frame, None)
-    with pytest.raises(NatNetDecodeError, match="not supported"):
-        decode_frame(frame, (4, 2))
+    for unknown in ((4, 3), (5, 0), (2, 4)):  # layouts no SDK sample describes: never guessed at
+        with pytest.raises(NatNetDecodeError, match="not supported"):
+            decode_frame(frame, unknown)
     with pytest.raises(NatNetDecodeError, match="expected a FRAMEOFDATA"):
         decode_frame(encode_keepalive(), V30)
     with pytest.raises(NatNetDecodeError, match="ends at offset"):
@@ -1076,7 +1079,8 @@ def test_versions():
     for bad in ("x", "4.1.0.0.0", "256.0"):
         with pytest.raises(ValueError):
             NatNetVersion.parse(bad)
-    assert is_supported_version("4.1") and is_supported_version((2, 5)) and not is_supported_version((4, 2))
+    assert is_supported_version("4.1") and is_supported_version((2, 5)) and is_supported_version("4.2")
+    assert not is_supported_version((4, 3)) and not is_supported_version((5, 0))
     assert [int(m) for m in MessageId] == [0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 10, 11, 12, 13, 14, 100]
 
 

@@ -8,6 +8,15 @@ unicast address does not receive group traffic, so this one listens on every int
 on the source filter below. The stream's NatNet version comes from SERVERINFO (or the version asked
 for with ``Bitstream,x.y``) and chooses the layout, never Motive's version.
 
+Stream versions: NatNet 3.0, 3.1, 4.0, 4.1 and 4.2 (:data:`SUPPORTED_STREAM_VERSIONS`). A pinned
+version (``NatNetClientConfig.version``, the station's ``mocap.version``) is asked for with the
+``Bitstream,x.y`` request, which the SDK samples allow in unicast only (SDK 4.2 PacketClient.cpp
+@a4627eb: ``gCanChangeBitstream`` only when not multicast; SDK 4.3 PythonSample.py @c9d37e4: "Can only
+change bitstream in Unicast Mode"), so in multicast it is never sent. A server that streams a version
+outside the set (NatNet 5.0, 4.3, 2.x) is refused at :meth:`NatNetClient.connect` with
+:class:`UnsupportedVersionError`, one line that says what to set, and its frames are never decoded
+(the layout of an unknown version is unknowable: decoding it with a known one would read garbage).
+
 Every datagram is untrusted. With ``accept_only_server`` (default) a datagram whose source is not the
 server's address (the name resolved once at connect), or a reply that is not from its command port,
 is counted and dropped; a MODELDEF nobody asked for is dropped unread. A malformed datagram is
@@ -70,7 +79,10 @@ from drivers.rate_limited_log import RateLimitedLog
 
 log = logging.getLogger(__name__)
 
-_SUPPORTED = ((3, 0), (3, 1), (4, 0), (4, 1))
+_SUPPORTED = ((3, 0), (3, 1), (4, 0), (4, 1), (4, 2))
+SUPPORTED_STREAM_VERSIONS: tuple[str, ...] = tuple(f"{a}.{b}" for a, b in _SUPPORTED)
+"""The NatNet stream versions this client decodes, as ``mocap.version`` spells them."""
+_SUPPORTED_TEXT = f"{SUPPORTED_STREAM_VERSIONS[0]}-{SUPPORTED_STREAM_VERSIONS[-1]}"
 #: A frame number this far behind the last one is a new numbering (restart), not a late frame.
 _RESYNC_FRAMES = 1000
 _MAX_FRAME_JUMP = 100
@@ -97,6 +109,29 @@ class MocapError(RuntimeError):
     """The NatNet server could not be reached or configured; the message says what to check."""
 
 
+class UnsupportedVersionError(MocapError):
+    """The server streams a NatNet version this client cannot decode (``version``, e.g. "5.0");
+    the message is the one line a user needs (:func:`unsupported_version_message`)."""
+
+    def __init__(self, version: str, multicast: bool) -> None:
+        super().__init__(unsupported_version_message(version, multicast))
+        self.version = version
+
+
+def unsupported_version_message(version: str, multicast: bool) -> str:
+    """The no-go line for a stream in NatNet ``version`` that this station cannot decode."""
+    newest = SUPPORTED_STREAM_VERSIONS[-1]
+    fix = (f'pin a version it decodes with mocap.version = "{newest}", which works in unicast only '
+           f'(mocap.multicast = false and Motive\'s Transmission Type Unicast)' if multicast else
+           f'pin a version it decodes with mocap.version = "{newest}" (unicast: the station asks '
+           f'Motive for it with Bitstream,{newest})')
+    return f"Motive streams NatNet {version}; this station decodes NatNet {_SUPPORTED_TEXT}: {fix}"
+
+
+def _short_version(v: NatNetVersion) -> str:
+    return f"{v.major}.{v.minor}"
+
+
 @dataclass(frozen=True)
 class NatNetClientConfig:
     """Where Motive is and how it streams."""
@@ -116,7 +151,8 @@ class NatNetClientConfig:
     up_axis: str = "y"
     """Motive's streaming Up Axis setting: ``"y"`` (default) or ``"z"``."""
     version: str | None = None
-    """NatNet version to ask for with ``Bitstream,x.y`` (unicast); None: the server's."""
+    """NatNet version to ask for with ``Bitstream,x.y`` (unicast only; in multicast it is not sent,
+    and a server streaming another decodable version is decoded as it announces); None: the server's."""
     connect_timeout_s: float = 2.0
     keepalive_period_s: float = 1.0
     echo_period_s: float = 0.2
@@ -175,7 +211,8 @@ class NatNetClientConfig:
         if self.version is not None:
             v = NatNetVersion.parse(self.version)
             if (v.major, v.minor) not in _SUPPORTED:
-                raise ValueError(f"version must be one of 3.0, 3.1, 4.0, 4.1, got {self.version!r}")
+                raise ValueError(f"version must be one of {', '.join(SUPPORTED_STREAM_VERSIONS)}, "
+                                 f"got {self.version!r}")
 
 
 @dataclass(frozen=True)
@@ -229,6 +266,9 @@ class MocapHealth:
     """Datagrams dropped because they did not come from the server's address (or its command port)."""
     unsolicited_modeldefs: int = 0
     """MODELDEF datagrams dropped unread because no request of ours was waiting for one."""
+    unsupported_version: str | None = None
+    """The NatNet version the server streams when this client cannot decode it ("5.0"; its frames
+    are dropped undecoded and :meth:`NatNetClient.connect` refused it); None otherwise."""
 
 
 class _Protocol(asyncio.DatagramProtocol):
@@ -315,12 +355,24 @@ class NatNetClient:
         self.foreign_datagrams = 0
         self.unsolicited_modeldefs = 0
         self.duplicate_model_names = 0
+        self.unsupported_version: str | None = None
 
     # ------------------------------------------------------------------ lifecycle
 
     async def connect(self) -> ServerInfo:
         """CONNECT, wait for SERVERINFO, fetch the model definitions and the frame rate, start
-        keep-alives and clock sync, and (multicast) join the group."""
+        keep-alives and clock sync, and (multicast) join the group.
+
+        Raises :class:`MocapError` when the server cannot be reached or refuses the pinned version,
+        and :class:`UnsupportedVersionError` when it streams a version this client cannot decode
+        (``health().unsupported_version`` says which); the sockets are closed then."""
+        try:
+            return await self._connect()
+        except BaseException:
+            await self.close()
+            raise
+
+    async def _connect(self) -> ServerInfo:
         cfg = self.config
         loop = asyncio.get_running_loop()
         self._server_addr = (await _resolve(loop, cfg.server), cfg.command_port)
@@ -345,12 +397,14 @@ class NatNetClient:
             raise MocapError("the NatNet server answered CONNECT with something else")
         self.server_info = info
         self.version = info.natnet_version
-        if not self._supported(self.version):
-            self.log.warn("version", f"NatNet server {cfg.server} streams version {self.version}, "
-                                     "which this client does not decode (3.0, 3.1, 4.0, 4.1)")
         if info.clock_frequency_hz:
             self._clock_sync = ClockSync(info.clock_frequency_hz)
-        if wanted is not None and (wanted.major, wanted.minor) != (self.version.major, self.version.minor):
+        if wanted is not None and (wanted.major, wanted.minor) != (self.version.major, self.version.minor) \
+                and cfg.multicast:
+            # Bitstream,x.y is unicast only (module docstring): the multicast stream is what it is
+            self.log.warn("version-multicast", f"NatNet: mocap.version {cfg.version} is not asked for in "
+                                               f"multicast; the server streams {self.version}")
+        elif wanted is not None and (wanted.major, wanted.minor) != (self.version.major, self.version.minor):
             reply = await self._ask("response", encode_request(f"Bitstream,{wanted.major}.{wanted.minor}"))
             if isinstance(reply, Response) and len(reply.raw) == 4 and reply.as_int() == 0:
                 # Frames already on their way keep the old layout until one carries the
@@ -360,6 +414,11 @@ class NatNetClient:
             else:
                 raise MocapError(f"the NatNet server refused to stream version {cfg.version} "
                                  f"(it streams {info.natnet_version})")
+        if not self._supported(self.version):
+            # never decoded: an unknown layout read with a known one is garbage (module docstring)
+            # raised, not logged: the caller shows it (a no-go row, the monitor's error line)
+            self.unsupported_version = _short_version(self.version)
+            raise UnsupportedVersionError(self.unsupported_version, cfg.multicast)
         with contextlib.suppress(MocapError):
             models = await self._ask("modeldef", encode_request_modeldef())
             if isinstance(models, ModelDefinitions):
@@ -562,7 +621,8 @@ class NatNetClient:
             bodies=tuple(t.snapshot(now) for t in self._trackers.values()),
             ignored_bodies=self.ignored_bodies, table_full=self.table_full,
             evicted_bodies=self.evicted_bodies, foreign_datagrams=self.foreign_datagrams,
-            unsolicited_modeldefs=self.unsolicited_modeldefs)
+            unsolicited_modeldefs=self.unsolicited_modeldefs,
+            unsupported_version=self.unsupported_version)
 
     # ------------------------------------------------------------------ receive
 
@@ -592,9 +652,11 @@ class NatNetClient:
         try:
             msg = decode_packet(data, self.version)
         except NatNetDecodeError as exc:
-            self.malformed += 1
-            self.log.warn("malformed-command", f"NatNet: malformed reply from {addr}: {exc}")
-            return
+            msg = self._decode_in_old_layout(data, msg_id)
+            if msg is None:
+                self.malformed += 1
+                self.log.warn("malformed-command", f"NatNet: malformed reply from {addr}: {exc}")
+                return
         if isinstance(msg, ServerInfo):
             if self.version is None:
                 # Set it here, not after connect() resumes: frames can follow in the same batch.
@@ -610,6 +672,18 @@ class NatNetClient:
             sent = self._echo_sent.pop(msg.client_stamp, None)
             if sent is not None and self._clock_sync is not None:
                 self._clock_sync.add(sent, now, msg.server_ticks)
+
+    def _decode_in_old_layout(self, data: bytes, msg_id: int) -> object | None:
+        """A MODELDEF that does not decode in the version just switched to, read in the one switched
+        from, or None: the reply to our request can still be in the old layout, as frames are until
+        one is flagged (natnet.md §5.6). Between 4.1 and 4.2 only the MODELDEF differs (the 4.2
+        rotation offset), so this is where that switch can show."""
+        if msg_id != MessageId.MODELDEF or self._switching_from is None:
+            return None
+        try:
+            return decode_packet(data, self._switching_from)
+        except NatNetDecodeError:
+            return None
 
     def _from_server(self, addr: tuple[str, int], is_frame: bool) -> bool:
         """Whether a datagram from ``addr`` may be the server's: its address; for a reply also its

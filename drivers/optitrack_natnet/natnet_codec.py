@@ -6,11 +6,24 @@ Motive captures in ``shared/fixtures/natnet/``. No socket, no clock, no state: t
 **stream's** NatNet version (from SERVERINFO or the ``Bitstream`` reply, natnet.md §1) to every
 version-dependent call, never the Motive version.
 
-Supported versions: NatNet 3.0, 3.1, 4.0 and 4.1 fully (decode and encode); 2.5-2.11 frames, server
-info and model definitions as far as the version gates of natnet.md §5 and §8 describe them (tested on
-the 2.5, 2.6, 2.7, 2.9 and 2.10 captures). Other versions (< 2.5, 3.2+, 4.2+) raise
-:class:`NatNetDecodeError` for frames and model definitions: ask the server for 4.1 with the
-CONNECT BitstreamVersion (:func:`encode_connect`) instead.
+Supported versions: NatNet 3.0, 3.1, 4.0, 4.1 and 4.2 fully (decode and encode); 2.5-2.11 frames,
+server info and model definitions as far as the version gates of natnet.md §5 and §8 describe them
+(tested on the 2.5, 2.6, 2.7, 2.9 and 2.10 captures). Other versions (< 2.5, 3.2+, 4.3+, 5.x) raise
+:class:`NatNetDecodeError` for frames and model definitions: ask the server for 4.2 (unicast:
+``Bitstream,4.2``) instead.
+
+NatNet 4.2 against 4.1 (``git diff 5a803c7 a4627eb -- samples/ include/`` in
+whoenig/NatNetSDKCrossplatform: SDK 4.1.1 -> 4.2.0; PacketClient.cpp compared with its print
+statements removed, which leaves only one new version gate): the **frame** layout is unchanged (no
+frame-path gate mentions 4.2, the section byte counts, assets and precision stamps are the 4.1 ones),
+and the **MODELDEF** gains one field, the f32[4] rotation offset after the position offset of every
+rigid-body description (``UnpackRigidBodyDescription``, gate ``major > 4 || (major == 4 && minor >= 2)``),
+which skeleton bones (``UnpackSkeletonDescription``) and asset bodies (``UnpackAssetDescription``)
+share because they are parsed by the same function. Marker set, force plate, device, camera and asset
+marker descriptions are unchanged. SDK 4.3 (c9d37e4) leaves PacketClient.cpp byte for byte as in 4.2
+and ``include/NatNetTypes.h`` still says "version 4.2.0.0": 4.2 is the newest bitstream the SDK
+samples know, and the 4.3 Python sample asks for 4.2 in its CONNECT (``NatNetClient.py``
+``send_request``: ``tmp_version = [4, 2, 0, 0]``).
 
 Robustness (natnet.md §1, §10 items 1 and 7): every malformed datagram raises
 :class:`NatNetDecodeError` naming the field and the byte offset from the start of the datagram.
@@ -128,6 +141,7 @@ SUPPORTED_VERSIONS: tuple[tuple[int, int], ...] = (
     (3, 1),
     (4, 0),
     (4, 1),
+    (4, 2),
 )
 """(major, minor) stream versions whose frame and MODELDEF layouts this codec knows."""
 
@@ -150,6 +164,7 @@ _LM26 = Struct("<i4fHf")  # >= 3.0 labeled marker: id, pos, size, params, residu
 _LM22 = Struct("<i4fH")  # 2.6 .. 2.x: no residual
 _LM20 = Struct("<i4f")  # 2.3 .. 2.5: no params
 _RBDESC_HEAD = Struct("<ii3f")  # id, parent id, offset (natnet.md §6 RBDesc)
+_QUAT = Struct("<4f")  # the 4.2 RBDesc rotation offset qx, qy, qz, qw (C42 UnpackRigidBodyDescription)
 _CAMERA = Struct("<7f")
 _ASSET_MARKER_DESC = Struct("<i3ffH")
 _FORCE_PLATE_DESC = Struct("<2f3f144f12f")  # width, length, origin, 12x12 calibration, 4x3 corners
@@ -187,6 +202,7 @@ class _Layout:
         "assets",
         "desc_marker_names",
         "desc_markers",
+        "desc_rotation",
         "desc_types",
         "devices",
         "empty_section",
@@ -252,6 +268,9 @@ class _Layout:
         self.suffix = Struct("<" + "".join(fmt for _, fmt in fields))
         self.desc_markers = v >= (3, 0)  # marker positions and active labels in RBDesc (§6)
         self.desc_marker_names = v >= (4, 0)
+        # 4.2: RBDesc rotation offset after the position offset (PacketClient.cpp @a4627eb); the
+        # frame layout of 4.2 is the 4.1 one, so no frame gate changes.
+        self.desc_rotation = v >= (4, 2)
         types = {DescriptionType.MARKER_SET, DescriptionType.RIGID_BODY, DescriptionType.SKELETON}
         if v >= (3, 0):
             # Force plate/device bodies are gated on >= 3.0 in C41; cameras appear in 3.0 streams
@@ -291,7 +310,7 @@ def _layout(version: Any) -> _Layout:
     if (v.major, v.minor) not in SUPPORTED_VERSIONS:
         raise NatNetDecodeError(
             f"NatNet {v.major}.{v.minor} streams are not supported (supported: 2.5-2.11, 3.0, 3.1, "
-            "4.0, 4.1); request 4.1 with the CONNECT BitstreamVersion"
+            "4.0, 4.1, 4.2); request 4.2 with Bitstream,4.2 (unicast)"
         )
     lay = _Layout(v)
     if isinstance(version, NatNetVersion | tuple | str):  # immutable keys only
@@ -775,7 +794,7 @@ def decode_model_definitions(
 
 
 def _rb_description_min(lay: _Layout) -> int:
-    return 1 + _RBDESC_HEAD.size + (4 if lay.desc_markers else 0)
+    return 1 + _RBDESC_HEAD.size + (_QUAT.size if lay.desc_rotation else 0) + (4 if lay.desc_markers else 0)
 
 
 def _rb_description(
@@ -786,6 +805,12 @@ def _rb_description(
         raise _short(f"{what} id, parent and offset", _RBDESC_HEAD.size, off, end)
     rb_id, parent, ox, oy, oz = _RBDESC_HEAD.unpack_from(data, off)
     off += _RBDESC_HEAD.size
+    rotation = None
+    if lay.desc_rotation:
+        if end - off < _QUAT.size:
+            raise _short(f"{what} rotation offset", _QUAT.size, off, end)
+        rotation = _QUAT.unpack_from(data, off)
+        off += _QUAT.size
     positions: tuple = ()
     labels: tuple = ()
     names: tuple = ()
@@ -801,7 +826,7 @@ def _rb_description(
                 marker_name, off = _cstr(data, off, end, f"{what} marker name")
                 marker_names.append(marker_name)
             names = tuple(marker_names)
-    return RigidBodyDescription(name, rb_id, parent, (ox, oy, oz), positions, labels, names), off
+    return RigidBodyDescription(name, rb_id, parent, (ox, oy, oz), positions, labels, names, rotation), off
 
 
 def _names(data: bytes, off: int, end: int, n: int, what: str) -> tuple[tuple[str, ...], int]:
@@ -1374,6 +1399,11 @@ def encode_frame(frame: FrameOfData, version: NatNetVersion | tuple[int, ...] | 
 
 def _enc_rb_description(desc: RigidBodyDescription, lay: _Layout) -> bytes:
     body = _enc_cstr(desc.name) + _RBDESC_HEAD.pack(desc.id, desc.parent_id, *desc.offset)
+    if lay.desc_rotation:
+        rotation = desc.rotation_offset_xyzw
+        body += _QUAT.pack(*((0.0, 0.0, 0.0, 1.0) if rotation is None else rotation))
+    elif desc.rotation_offset_xyzw is not None:
+        raise ValueError(f"rigid body description {desc.name!r}: a rotation offset needs NatNet >= 4.2")
     m = len(desc.marker_positions)
     if not lay.desc_markers:
         if m or desc.marker_labels or desc.marker_names:

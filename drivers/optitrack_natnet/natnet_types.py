@@ -683,6 +683,15 @@ class RigidBodyDescription:
     ``offset`` [m] is from the parent (``parent_id`` -1 = none). ``marker_positions`` [m, body
     frame] and ``marker_labels`` (required active labels, 0 = none) exist from NatNet 3.0,
     ``marker_names`` from 4.0; they are empty before.
+
+    ``rotation_offset_xyzw`` (qx, qy, qz, qw, wire order) exists from NatNet 4.2, where it follows
+    ``offset`` in every RBDesc, the bones of a skeleton and the bodies of an asset included: the SDK
+    4.2 ``UnpackRigidBodyDescription`` reads it behind the gate "major > 4 or (4 and minor >= 2)"
+    (whoenig/NatNetSDKCrossplatform a4627eb ``samples/PacketClient/PacketClient.cpp``; unchanged in
+    SDK 4.3, c9d37e4, whose Python sample ``samples/PythonClient/NatNetClient.py`` reads it in
+    ``__unpack_rigid_body_descript_4_2_to_current``), and ``include/NatNetTypes.h`` @a4627eb
+    documents it as the "Quaternion rotational offset relative to parent for skeleton bones".
+    ``None`` before 4.2 (absent on the wire, not the identity).
     """
 
     name: str
@@ -692,6 +701,7 @@ class RigidBodyDescription:
     marker_positions: tuple[Vec3, ...] = ()
     marker_labels: tuple[int, ...] = ()
     marker_names: tuple[str, ...] = ()
+    rotation_offset_xyzw: QuatXYZW | None = None
 
 
 @dataclass(frozen=True)

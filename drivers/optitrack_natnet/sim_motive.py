@@ -70,8 +70,12 @@ SUPPORTED_RATES_HZ = (100.0, 120.0, 240.0, 360.0)
 DEFAULT_COMMAND_PORT = 1510
 DEFAULT_DATA_PORT = 1511
 DEFAULT_MULTICAST_GROUP = "239.255.42.99"
-#: Motive version reported for each NatNet stream version (app version field of SERVERINFO).
-_MOTIVE_FOR = {(3, 0): (2, 1, 0, 0), (3, 1): (2, 3, 0, 0), (4, 0): (3, 0, 0, 0), (4, 1): (3, 1, 0, 0)}
+#: Motive version reported for each NatNet stream version (app version field of SERVERINFO). Only
+#: Motive 2.1 -> NatNet 3.0 is seen in a capture (natnet.md §4.1, CAP); the others are plausible
+#: pairings, not documented ones (4.2 <- Motive 3.3: the Motive 3.3 MODELDEF that broke a 4.1-only
+#: decoder in python-natnet-client PR #5, natnet.md §6). The client never reads this field.
+_MOTIVE_FOR = {(3, 0): (2, 1, 0, 0), (3, 1): (2, 3, 0, 0), (4, 0): (3, 0, 0, 0), (4, 1): (3, 1, 0, 0),
+               (4, 2): (3, 3, 0, 0)}
 
 
 @dataclass(frozen=True)
@@ -154,12 +158,25 @@ class MotiveConfig:
     unicast_timeout_s: float = 5.0
     """Unicast clients that sent nothing for this long stop receiving frames."""
     seed: int = 0
+    announce_version: str | None = None
+    """Bad input: the NatNet version SERVERINFO announces and the ``Bitstream`` query answers instead
+    of ``natnet_version`` (e.g. ``"5.0"``, a Motive newer than the station, or ``"2.10"``). Frames and
+    model definitions stay in ``natnet_version``'s layout (an unknown version's cannot be built): a
+    client that trusts the announcement cannot decode them and must not. A ``Bitstream,x.y`` request
+    for a version this simulator streams switches to it and ends the announcement, as pinning the
+    bitstream does."""
 
     def __post_init__(self) -> None:
         if not is_supported_version(self.natnet_version) or NatNetVersion.parse(
                 self.natnet_version) < NatNetVersion(3, 0):
-            raise ValueError(f"simulated Motive streams NatNet 3.0, 3.1, 4.0 or 4.1, "
+            raise ValueError(f"simulated Motive streams NatNet 3.0, 3.1, 4.0, 4.1 or 4.2, "
                              f"got {self.natnet_version!r}")
+        if self.announce_version is not None:
+            try:
+                NatNetVersion.parse(self.announce_version)
+            except ValueError:
+                raise ValueError(f"announce_version must be a NatNet version such as \"5.0\", got "
+                                 f"{self.announce_version!r}") from None
         if self.rate_hz not in SUPPORTED_RATES_HZ:
             raise ValueError(f"rate_hz must be one of {SUPPORTED_RATES_HZ}, got {self.rate_hz!r}")
         AxisConvention(self.up_axis)
@@ -273,6 +290,10 @@ class SimulatedMotive:
         self.static_bodies = tuple(static_bodies)
         self.clock = clock
         self.version = NatNetVersion.parse(self.config.natnet_version)
+        """The layout frames and model definitions are encoded in."""
+        announce = self.config.announce_version
+        self.announced: NatNetVersion | None = None if announce is None else NatNetVersion.parse(announce)
+        """What SERVERINFO and the ``Bitstream`` query say instead (MotiveConfig.announce_version)."""
         self.builder = MotiveFrameBuilder(self.config, np.random.default_rng(self.config.seed), events)
         self.stats = MotiveStats()
         self.log = RateLimitedLog(log)
@@ -316,10 +337,11 @@ class SimulatedMotive:
 
     def server_info(self) -> ServerInfo:
         cfg = self.config
+        announced = self.announced or self.version
         return ServerInfo(
             app_name="Motive", app_version=NatNetVersion(*_MOTIVE_FOR.get(
-                (self.version.major, self.version.minor), (3, 1, 0, 0))),
-            natnet_version=self.version, clock_frequency_hz=cfg.clock_frequency_hz,
+                (announced.major, announced.minor), (3, 1, 0, 0))),
+            natnet_version=announced, clock_frequency_hz=cfg.clock_frequency_hz,
             data_port=self.data_port, is_multicast=cfg.multicast,
             multicast_group=cfg.multicast_group)
 
@@ -479,7 +501,7 @@ class SimulatedMotive:
             return encode_response_int(0)  # live
         if key == "bitstream":
             if not arg:
-                v = self.version
+                v = self.announced or self.version
                 return encode_response_string(f"Bitstream,{v.major}.{v.minor}.{v.build}.{v.revision}")
             try:
                 new = NatNetVersion.parse(arg)
@@ -488,6 +510,7 @@ class SimulatedMotive:
             if not is_supported_version(new) or new < NatNetVersion(3, 0):
                 return encode_response_int(1)
             self.version = new
+            self.announced = None
             self._bitstream_changed = True
             return encode_response_int(0)
         if key in ("subscribetodata", "subscribebyid", "subscribeddataonly", "timelineplay",
