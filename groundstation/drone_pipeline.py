@@ -23,6 +23,7 @@ rate-limited, and the tick sends the level descent command of the mocap-lost fai
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import math
 from collections.abc import Callable, Sequence
@@ -33,7 +34,7 @@ import numpy as np
 from control.command_conversion import thrust_vector_to_attitude_command
 from control.params import CRAZYFLIE_2_0, CrazyflieParams
 from control.position_kf import PositionKf, PositionKfNoise, PositionKfState
-from control.position_smc import PositionReference, PositionSmc, PositionSmcGains
+from control.position_smc import FALLBACK_WEIGHT_FRACTION, PositionReference, PositionSmc, PositionSmcGains
 from control.quaternion import yaw_of_unit
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
@@ -115,6 +116,17 @@ FLOOR_AGENT_COVARIANCE.setflags(write=False)
 """The covariance [m², m²/s²] a drone on the floor is shared with: mocap's millimetre, at rest."""
 MAX_TRIM_DEG = 3.0
 """The largest attitude drift [deg] the blind descent takes off (a wrong estimate cannot tilt it far)."""
+HOVER_LEARN_TAU_S = 0.5
+"""Time constant [s] of the low-pass that learns the hover thrust from the position SMC in flight
+(:meth:`DronePipeline.hover_thrust_n`): the SMC's boundary layer settles in ε/β = 0.05 s (Table 3.1
+z), so 0.5 s averages its chatter and the mocap noise and still learns within a take-off."""
+HOVER_LEARN_MIN_HEIGHT_M = 0.15
+"""Learned only this high above the start [m]: on the floor its reaction, and near it the ground
+effect, carry part of the weight."""
+HOVER_THRUST_BOUNDS = (0.5, 2.0)
+"""The learned hover thrust is kept within these multiples of the nominal m̄ g: the SMC's mass box
+(×1..1.8, control/position_smc.py UncertaintyBounds) times a map gain error of ±25 % (the release
+build's CF2.1+ curve on a CF2.0 hovers at ~0.8 m̄ g of its map), and within the thrust limit (~2 m̄ g)."""
 
 
 @dataclass(frozen=True)
@@ -265,6 +277,9 @@ class DronePipeline:
         self._command_u = np.zeros(3)
         self._shaper = np.zeros(6)
         self._last_cmd = (0.0, 0.0, params.total_mass * GRAVITY)  # roll, pitch [rad], thrust [N] for the KF
+        self._last_cmd_from_smc = False
+        """``_last_cmd``'s thrust is the SMC's, in the map's newtons (else a physical one: m̄ g on the
+        floor, a fraction of the weight in the blind descent)."""
         self._flight_t0: float | None = None  # when the take-off began
         self._reference: Reference | None = None
         self._reference_t0 = 0.0
@@ -273,6 +288,15 @@ class DronePipeline:
         """When the level descent begins [s] (after a sidestep, if there is one)."""
         self._sidestep: Sidestep | None = None
         self._descent_trim = (0.0, 0.0)
+        self._thrust_z_mean = params.total_mass * GRAVITY
+        """Low-passed vertical thrust command T̄_z [N, the map's units] (:meth:`_learn_hover_thrust`):
+        m̄ g until the SMC has flown; kept from flight to flight (the airframe, payload and map stay)."""
+        self._velocity_z_mean: float | None = None
+        """Low-passed vertical velocity v̄_z [m/s] of the estimate, over the same ticks."""
+        self._accel_z_mean = 0.0
+        """The low-passed vertical acceleration ā_z [m/s²] at the last learning tick."""
+        self.hover_learned_s = 0.0
+        """Seconds of flight the hover thrust was learned over (0: nothing learned, nominal m̄ g)."""
         self._notify_stopped = False
         self._emergency_sent = False
         self._last_plan: ObstacleSolution | None = None
@@ -479,6 +503,7 @@ class DronePipeline:
             # on the floor: the floor's reaction holds the weight, so the KF's model (5.2) is told
             # "level, thrust = m g" (with 0 N it would predict a free fall into the floor)
             self._last_cmd = (0.0, 0.0, self.params.total_mass * GRAVITY)
+            self._last_cmd_from_smc = False
             return TickOutput(
                 t,
                 state,
@@ -528,6 +553,12 @@ class DronePipeline:
                 else:
                     self.counters.poses_late_for_kf += 1
             elif t - kf.time > KF_DEAD_RECKON_AFTER_S:
+                if self._last_cmd_from_smc:
+                    # the SMC's command is in the map's newtons; alone on its model (5.2), the filter
+                    # must be told the force it gives, m̄ g T/T̂_h: with the map's error it dead-reckoned
+                    # the drone falling (or climbing) and the SMC made it climb (measured: +0.16 m/s
+                    # within the 0.25 s before a blind descent, the release map on the simulated CF2.0)
+                    thrust *= self.params.total_mass * GRAVITY / self.hover_thrust_n
                 kf.predict(t, roll, pitch, thrust)   # no pose for a while: dead-reckon to now
         if not self._kf_updates:
             self._kf_state = None
@@ -780,6 +811,13 @@ class DronePipeline:
         a_r = (lam[0] * (u[0] - v_r[0]), lam[1] * (u[1] - v_r[1]), lam[2] * (u[2] - v_r[2]))
         ref = PositionReference(tuple(p_r), tuple(v_r), a_r, 0.0)
         out = self.smc.update(t, p, v, ref)
+        if out.safe_fallback:
+            # the SMC's level fallback is a fraction of the nominal m̄ g; the fraction of the hover
+            # thrust learned in flight is what the map needs to give that fraction of the weight
+            tz = FALLBACK_WEIGHT_FRACTION * self.hover_thrust_n
+            out = dataclasses.replace(out, thrust_vector_n=(0.0, 0.0, tz), thrust_n=tz)
+        else:
+            self._learn_hover_thrust(t, out, p, v)
         yaw = self._pose_yaw() if self.pose is not None else 0.0
         battery = self.telemetry.battery_v if self.telemetry else None
         cmd = thrust_vector_to_attitude_command(
@@ -789,9 +827,11 @@ class DronePipeline:
             self.thrust_map,
             battery_voltage=battery,
             max_tilt_deg=self.config.safety.max_tilt_deg,
+            fallback_thrust_n=FALLBACK_WEIGHT_FRACTION * self.hover_thrust_n,
         )
         sp = RpytSetpoint(float(cmd.roll_deg), float(cmd.pitch_deg), float(cmd.yaw_rate_dps), int(cmd.thrust))
         self._last_cmd = (math.radians(cmd.roll_deg), math.radians(cmd.pitch_deg), float(out.thrust_n))
+        self._last_cmd_from_smc = True
         ref_now = self._reference(self._ref_time(t)).position
         return TickOutput(
             t,
@@ -1007,34 +1047,100 @@ class DronePipeline:
     def _shared_covariance(self) -> np.ndarray:
         return self._kf_state.covariance[0:6, 0:6]
 
+    # --------------------------------------------------------------------------------- hover thrust
+    @property
+    def hover_thrust_n(self) -> float:
+        """The thrust [N, in the thrust map's units] that carries the drone, learned in flight from
+        the position SMC (:meth:`_learn_hover_thrust`); the nominal m̄ g before anything is learned;
+        within ``HOVER_THRUST_BOUNDS`` of m̄ g.
+
+        Every open-loop thrust is a fraction of it sent through the map at the current battery
+        voltage (``command_for_thrust(f·T̂_h, V)``): the blind descent and its sidestep, the safe
+        command, the SMC's fallback. Being in the map's own newtons, the map's gain error (a payload,
+        the release build's CF2.1+ curve on another airframe, the (5.1) fit's 60000/255 scaling)
+        cancels; the battery is then accounted for where the build needs it: by the firmware on
+        ``release``, by the map's ``(V_nominal/V)²`` on ``uncompensated``
+        (groundstation/firmware_build.py)."""
+        w = self.params.total_mass * GRAVITY
+        lo, hi = HOVER_THRUST_BOUNDS
+        h = self._thrust_z_mean * GRAVITY / (GRAVITY + self._accel_z_mean)
+        if not math.isfinite(h):
+            return w
+        return min(max(h, lo * w), hi * w)
+
+    def _learn_hover_thrust(self, t: float, out, p, v) -> None:
+        """One sample of the hover thrust, from the thrust the position SMC settles on (SPEC §2.5).
+
+        The SMC's learned state is its steady thrust: with the thrust law (3.54)
+        ``T_z = m̄ (g − γ̄₁ v_z + V̇_dz − Λ_p V_ez − Λ_I P_ez + u_pz)`` and the sliding variable (3.49)
+        ``s_z = V_ez + Λ_p P_ez + Λ_I P_GI,z``, ``ṡ_z = u_pz + Δ_z`` on the real plant (``u_pz`` alone on
+        the nominal one, (3.55)); on the surface the switching input (3.59) takes the value that
+        cancels the unmodelled ``Δ_z`` (the equivalent control). The integral ``P_GI,z`` (3.48) is part
+        of ``s_z``, but with Table 3.1's ``Λ_I,z = 0.0025`` and ``Λ_p,z = 10`` it takes over with a time
+        constant ``Λ_p/Λ_I = 4000 s``: within a flight the offset is held by ``u_pz`` at a small steady
+        ``P_ez``. ``u_pz`` cannot be read alone, though: the KF predicts (5.2) with the commanded
+        thrust in the map's newtons, so a map error biases its velocity, and ``Λ_p V_ez`` holds part
+        of the offset (measured: 1.2 m/s² of 5.4 with a linear map on raw-PWM firmware).
+
+        So the thrust command itself is read against the acceleration it gives: with the map's gain
+        error and the unknown mass as one factor ``κ`` (the drone accelerates at ``κ T_z/m̄ − g``),
+        low-passing both sides over ``HOVER_LEARN_TAU_S`` gives ``κ T̄_z/m̄ = g + ā_z``, and the command
+        that hovers is ``T̂_h = m̄ g/κ = T̄_z g/(g + ā_z)``; ``ā_z = (v_z − v̄_z)/τ`` is the low-passed
+        acceleration (the derivative of the low-passed velocity; a constant velocity bias cancels).
+        Learned on ticks with a fresh pose (not dead reckoning), an unlimited command and the drone
+        ``HOVER_LEARN_MIN_HEIGHT_M`` up."""
+        pose = self.pose
+        if out.saturated or pose is None or t - pose.t > KF_DEAD_RECKON_AFTER_S:
+            return
+        if p[2] - self.drone.start[2] < HOVER_LEARN_MIN_HEIGHT_M:
+            return
+        t_z, v_z = float(out.thrust_vector_n[2]), float(v[2])
+        if not (math.isfinite(t_z) and math.isfinite(v_z)):
+            return
+        k = min(1.0, self.dt / HOVER_LEARN_TAU_S)
+        if self._velocity_z_mean is None:
+            self._velocity_z_mean = v_z
+        self._thrust_z_mean += (t_z - self._thrust_z_mean) * k
+        self._velocity_z_mean += (v_z - self._velocity_z_mean) * k
+        self._accel_z_mean = (v_z - self._velocity_z_mean) / HOVER_LEARN_TAU_S
+        self.hover_learned_s += self.dt
+
     # --------------------------------------------------------------------------------- open loop
     def _hover_command(self, factor: float) -> int:
+        """The command for ``factor`` × the learned hover thrust (:meth:`hover_thrust_n`) through the
+        map at the current battery voltage (used by the map only where the build needs it)."""
         battery = self.telemetry.battery_v if self.telemetry else None
-        thrust = factor * self.params.total_mass * GRAVITY
+        thrust = factor * self.hover_thrust_n
         return int(min(max(self.thrust_map.command_for_thrust(thrust, battery), 0), 60000))
 
     def _descent_setpoint(self, t: float) -> RpytSetpoint:
         """Level attitude; thrust below hover for v_d / a_d seconds (accelerate down to v_d), then at
-        hover (the descent speed kept, drag slowing it slightly)."""
+        hover (the descent speed kept, drag slowing it slightly). "Hover" is the hover thrust learned
+        in flight (:meth:`hover_thrust_n`): ``(1 − a_d/g) T̂_h`` then ``0.99 T̂_h``, which is
+        ``(1 − a_d/g)`` and ``0.99`` of the weight whatever the map's error and the payload."""
         side = self._sidestep
         if side is not None and t < self._descent_t0:
             # the blind sidestep first (groundstation/blind_sidestep.py): tilted, height kept
             ax, ay = side.acceleration(t - (self._descent_t0 - side.duration_s))
             m = self.params.total_mass
             yaw = self._pose_yaw() if self.pose is not None else 0.0
+            # the tilted thrust whose vertical part is the learned hover thrust (height kept)
+            k = self.hover_thrust_n / (m * GRAVITY)
             cmd = thrust_vector_to_attitude_command(
-                (m * ax, m * ay, m * GRAVITY), yaw, yaw, self.thrust_map,
+                (k * m * ax, k * m * ay, k * m * GRAVITY), yaw, yaw, self.thrust_map,
                 battery_voltage=self.telemetry.battery_v if self.telemetry else None,
                 max_tilt_deg=self.config.safety.max_tilt_deg)
             roll, pitch = self._trimmed(cmd.roll_deg, cmd.pitch_deg)
             # the KF is told what is sent: its drift states add the rest (true = sent + drift)
             self._last_cmd = (math.radians(roll), math.radians(pitch),
                               m * math.sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY))
+            self._last_cmd_from_smc = False
             return RpytSetpoint(roll, pitch, 0.0, int(cmd.thrust))
         accel_time = self.config.safety.descent_speed_mps / DESCENT_ACCEL_MPS2
         factor = 1.0 - DESCENT_ACCEL_MPS2 / GRAVITY if t - self._descent_t0 < accel_time else 0.99
         roll, pitch = self._trimmed(0.0, 0.0)
         self._last_cmd = (math.radians(roll), math.radians(pitch), factor * self.params.total_mass * GRAVITY)
+        self._last_cmd_from_smc = False
         return RpytSetpoint(roll, pitch, 0.0, self._hover_command(factor))
 
     def _attitude_trim(self) -> tuple[float, float]:
@@ -1057,7 +1163,8 @@ class DronePipeline:
         return (min(max(roll_deg - trim[0], -lim), lim) + 0.0, min(max(pitch_deg - trim[1], -lim), lim) + 0.0)
 
     def _safe_setpoint(self) -> RpytSetpoint:
-        """The command sent when the tick cannot compute one: level, a slow descent's thrust."""
+        """The command sent when the tick cannot compute one: level, 0.97 of the learned hover thrust
+        (a slow sink, -0.3 m/s²)."""
         if self.fsm.state in FLYING:
             return RpytSetpoint(0.0, 0.0, 0.0, self._hover_command(0.97))
         return ZERO_SETPOINT

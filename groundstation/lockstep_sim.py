@@ -32,11 +32,12 @@ from drivers.crazyradio.command_packets import (
     notify_stop_packet,
     setpoint_packet,
 )
-from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
+from drivers.crazyradio.sim_firmware import SimulatedCrazyflie
 from drivers.crazyradio.sim_server import advance
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
-from groundstation.config import Config, FaultConfig
+from groundstation.config import Config, DroneConfig, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, TelemetrySample, TickOutput, world_truth_pose
+from groundstation.firmware_build import SIM_CALIBRATION_V, sim_firmware_config_for, simulated_thrust_map_for
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.operator_commands import OperatorCommands
 from groundstation.planner_worker import InlinePlanner, PlannerProcess
@@ -52,18 +53,14 @@ LINK_BACK_S = 0.2
 TELEMETRY_PERIOD_S = 0.1
 BOOT_S = 0.7
 """Firmware time before the first tick: gyro calibration and pre-flight checks."""
-SIM_BATTERY_V = 3.8
-_THRUST_MAP_CACHE: dict[float, object] = {}
+SIM_BATTERY_V = SIM_CALIBRATION_V
 
 
-def simulated_thrust_map(battery_v: float = SIM_BATTERY_V):
-    """The thrust map of the simulated vehicle, refitted from one simulated hover as a lab would
-    from a logged hover (groundstation/bench_control.py); computed once per process."""
-    from groundstation.bench_control import hover_calibrated_map
-
-    if battery_v not in _THRUST_MAP_CACHE:
-        _THRUST_MAP_CACHE[battery_v] = hover_calibrated_map(CRAZYFLIE_2_0_SIMULATED, True, battery_v)
-    return _THRUST_MAP_CACHE[battery_v]
+def simulated_thrust_map(battery_v: float = SIM_BATTERY_V, drone: DroneConfig | None = None):
+    """The station's thrust map of the simulated vehicle for ``drone``'s declared firmware build
+    (default: the release build), refitted from one simulated hover as a lab would from a logged
+    hover (groundstation/firmware_build.py ``simulated_thrust_map_for``); computed once per process."""
+    return simulated_thrust_map_for(drone, battery_v)
 
 
 def simulated_vehicles(config: Config) -> list:
@@ -127,20 +124,21 @@ class LockstepSimulation:
             disturbances=wind,
             initial_positions=[list(d.start) for d in config.drones],
         )
+        # each firmware built as its drone declares (release: battery-compensated; uncompensated:
+        # raw PWM), and the station's map calibrated for that build
         self.firmwares = [
-            SimulatedCrazyflie(self.world, i, SimFirmwareConfig(battery_compensated=True)) for i in range(n)
+            SimulatedCrazyflie(self.world, i, sim_firmware_config_for(d)) for i, d in enumerate(config.drones)
         ]
         for fw in self.firmwares:
             fw.set_battery_voltage_override(None)
         self.board = AgentBoard()
-        tmap = simulated_thrust_map()
         # lockstep has no real-time budget: the worker's reply is awaited however long it takes
         self.planner = (PlannerProcess(self.board, timeout_s=60.0) if planner_process
                         else InlinePlanner(self.board))
         # the station's model of the vehicle is the nominal one: payloads are unknown to it
         self.pipelines = [
-            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,
-                          planner=self.planner)
+            DronePipeline(config, d, i, simulated_thrust_map(drone=d), self.board,
+                          planner_time_limit_s=planner_time_limit_s, planner=self.planner)
             for i, d in enumerate(config.drones)
         ]
         self.records = [DroneRecord(d.name) for d in config.drones]
