@@ -268,8 +268,10 @@ def attach(recorder: FlightRecorder, loop) -> None:
 
 
 def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s: float,
-             natnet_version: str | None = None) -> dict:
-    """The ``/run_info`` message for a run of ``config``."""
+             natnet_version: str | None = None, thrust_maps: dict | None = None) -> dict:
+    """The ``/run_info`` message for a run of ``config``. ``thrust_maps``: each drone's map by name
+    (drones may fly different firmware builds, groundstation/firmware_build.py); ``thrust_map``
+    is the first drone's, kept for readers of older logs."""
     import importlib.metadata
 
     from groundstation import __version__
@@ -290,6 +292,7 @@ def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s:
         "planner_time_limit_s": planner_time_limit_s,
         "config": config_to_data(config),
         "thrust_map": thrust_map.to_dict(),
+        "thrust_maps": {name: m.to_dict() for name, m in (thrust_maps or {}).items()},
     }
 
 
@@ -298,7 +301,8 @@ def record_loop(path: str | Path, config, mode: str, scenario: str, loop,
     """A recorder on ``path`` for ``loop`` (a LockstepSimulation or RealtimeStation of ``config``),
     attached: the one way the commands and the bench start a flight log. ``extra``: more
     ``/run_info`` members (``fly``'s preflight check, the firmware protocol versions it read)."""
-    info = run_info(config, mode, scenario, loop.pipelines[0].thrust_map, planner_time_limit_s)
+    info = run_info(config, mode, scenario, loop.pipelines[0].thrust_map, planner_time_limit_s,
+                    thrust_maps={p.name: p.thrust_map for p in loop.pipelines})
     info.update(extra or {})
     recorder = FlightRecorder(path, info)
     attach(recorder, loop)

@@ -70,11 +70,15 @@ def build_pipelines(config: Config, log: FlightLog, planner_process: bool = Fals
     waits for the plan anyway, and one drone replays slower that way (measured 9.7x against 16.6x
     real time)."""
     tmap = thrust_map_from_dict(log.run_info["thrust_map"])
+    # each drone's own map (a fleet may mix firmware builds); older logs hold the first drone's only
+    per_drone = log.run_info.get("thrust_maps") or {}
+    maps = [thrust_map_from_dict(per_drone[d.name]) if isinstance(per_drone, dict) and d.name in per_drone
+            else tmap for d in config.drones]
     board = AgentBoard()
     # no real-time budget here: the worker's reply is awaited however long a plan takes
     planner = PlannerProcess(board, timeout_s=60.0) if planner_process else InlinePlanner(board)
     limit = float(log.run_info.get("planner_time_limit_s", 1.0))
-    return [DronePipeline(config, d, i, tmap, board, planner_time_limit_s=limit, planner=planner)
+    return [DronePipeline(config, d, i, maps[i], board, planner_time_limit_s=limit, planner=planner)
             for i, d in enumerate(config.drones)]
 
 

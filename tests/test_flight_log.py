@@ -531,3 +531,28 @@ def test_export_file_names_stay_in_the_directory_and_never_collide(tmp_path):
     values = sorted(next(csv.DictReader(f.read_text().splitlines()))["a"] for f in files
                     if f.name not in ("inputs.csv", "run_info.csv"))
     assert values == ["1", "2", "3", "4"]           # every channel kept, none written over another
+
+
+def test_a_fleet_mixing_firmware_builds_replays_each_drone_on_its_own_map(tmp_path):
+    """Each drone's thrust map is recorded and replayed (one map for all made the second drone's
+    replayed commands those of the other build)."""
+    from replay.recorder import record_loop
+
+    cfg = parse_config({
+        "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [-0.5, 0.0, 0.0],
+                    "trajectory": {"kind": "hover", "duration_s": 0.5}},
+                   {"name": "cf2", "uri": "sim://cf2", "start": [0.5, 0.0, 0.0], "firmware": "uncompensated",
+                    "trajectory": {"kind": "hover", "duration_s": 0.5}}],
+        "mission": {"takeoff_height_m": 0.3, "hover_before_s": 0.2},
+        "sim": {"duration_s": 2.0, "seed": 5},
+    }, "<test>", name="builds")
+    sim = LockstepSimulation(cfg, "builds")
+    maps = [p.thrust_map.to_dict() for p in sim.pipelines]
+    assert maps[0] != maps[1]
+    recorder = record_loop(tmp_path / "builds.mcap", cfg, "lockstep", "builds", sim, 1.0)
+    sim.run()
+    recorder.close()
+    log = read_flight_log(tmp_path / "builds.mcap")
+    assert log.run_info["thrust_maps"] == {"cf1": maps[0], "cf2": maps[1]}
+    result = replay(log)
+    assert result.compared > 300 and result.mismatched_ticks == 0 and result.max_command_diff == 0.0
