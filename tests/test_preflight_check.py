@@ -1,6 +1,8 @@
 """``groundstation check`` against the simulated back end over loopback (stock cflib on UDP, real
 NatNet datagrams): go when the lab is as configured, no-go naming the drone and the check for a
-missing rigid body, a Y-up mismatch, a low battery and a dead link."""
+missing rigid body, a Y-up mismatch, an up axis the drones' starts cannot tell, a low battery, a dead
+link, a link that answers no ping and a firmware build other than the declared one. The judgments
+themselves are tested without a back end in tests/test_check_rows.py."""
 
 from __future__ import annotations
 
@@ -32,9 +34,12 @@ def test_a_simulated_lab_as_configured_is_go():
     report = check_simulated(cfg, window_s=WINDOW_S)
     assert report.go, report.table()
     rows = _by(report, "cf1")
-    assert set(rows) == {"radio link", "firmware protocol", "battery", "onboard estimator", "rigid body",
-                         "up axis", "geofence", "on the floor at its start", "yaw: mocap vs onboard"}
+    assert set(rows) == {"radio link", "firmware protocol", "firmware build", "battery", "onboard estimator",
+                         "rigid body", "up axis", "geofence", "on the floor at its start",
+                         "yaw: mocap vs onboard"}
     assert "CRTP protocol 12" in rows["firmware protocol"].value
+    assert "sim.batComp = 1" in rows["firmware build"].value
+    assert "not reported over udp" in rows["radio link"].value
     assert "complementary" in rows["onboard estimator"].value
     assert {r.item for r in report.rows if r.subject == "motive"} == {"NatNet stream", "clock sync"}
     assert json.loads(json.dumps(report.to_dict()))["go"] is True
@@ -72,15 +77,60 @@ def test_missing_rigid_body_low_battery_and_dead_link_are_each_no_go_for_that_dr
     assert report.table().splitlines()[-1].startswith("NO-GO")
 
 
-def test_motive_streaming_y_up_against_a_z_up_configuration_is_no_go():
-    drone = {"name": "cf1", "start": [0.5, 0.4, 0.0]}
-    report = check_simulated(_config([drone], up_axis="z"), window_s=WINDOW_S,
-                             backend_config=_config([drone], up_axis="y"))
-    rows = _by(report, "cf1")
+def test_drones_on_y_0_are_no_go_for_an_ambiguous_up_axis_and_x_0_alone_tells_the_axes_apart():
+    """Motive streams Y up to a station configured Z up. On y = 0 (the origin too) both axes put the
+    drones at their starts and, level and facing +x, at the same attitude: no-go, asking to move
+    them. On x = 0 off y = 0 the axes differ (the conversion keeps x): the mismatch is named."""
+    drones = [{"name": "on_y0", "start": [0.6, 0.0, 0.0]}, {"name": "origin", "start": [0.0, 0.0, 0.0]},
+              {"name": "on_x0", "start": [0.0, 0.6, 0.0]}]
+    report = check_simulated(_config(drones, up_axis="z"), window_s=1.0,
+                             backend_config=_config(drones, up_axis="y"))
+    for name in ("on_y0", "origin"):
+        row = _by(report, name)["up axis"]
+        assert not row.go and row.value.startswith("ambiguous"), row
+        assert "off y = 0" in row.need
+        assert _by(report, name)["on the floor at its start"].go   # the row the old check relied on
+    on_x0 = _by(report, "on_x0")
+    assert not on_x0["up axis"].go and on_x0["up axis"].value.startswith("Motive streams Y up"), on_x0
+    assert not on_x0["on the floor at its start"].go
     assert not report.go
-    assert not rows["up axis"].go and "Motive streams Y up" in rows["up axis"].value
-    assert not rows["on the floor at its start"].go
-    assert rows["radio link"].go and rows["rigid body"].go
+
+
+def test_a_link_that_answers_no_ping_and_a_firmware_build_other_than_declared_are_no_go():
+    """Drone a's firmware answers every CRTP request but the link-control echo cflib pings with
+    (cflib's latency then stays 0, which the old row passed); drone b runs firmware without battery
+    compensation while the configuration declares the release build. In process, as the slow link
+    below: the faults are the firmware's, not a scenario's."""
+    from dataclasses import replace
+
+    from drivers.crazyradio.sim_firmware import LINK_ECHO
+    from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
+
+    cfg = _config([{"name": "a", "start": [0.0, 0.5, 0.0]}, {"name": "b", "start": [0.6, 0.5, 0.0]}])
+    backend = SimulatedBackEnd(cfg, free_udp_port(2), free_udp_port(1))
+    deaf = backend.firmwares[0]
+    answer = deaf._link
+
+    def no_echo(ch: int, data: bytes, now: int) -> None:
+        if ch != LINK_ECHO:
+            answer(ch, data, now)
+    deaf._link = no_echo  # type: ignore[method-assign]
+    uncompensated = backend.firmwares[1]
+    uncompensated.config = replace(uncompensated.config, battery_compensated=False)
+    backend.start()
+    try:
+        report = asyncio.run(run_checks(cfg, backend.uris, backend.natnet_port, window_s=1.0,
+                                        connect_timeout_s=10.0))
+    finally:
+        backend.stop()
+    a, b = _by(report, "a"), _by(report, "b")
+    # (latencies and rates are left alone: a busy machine can push loopback past their bounds)
+    assert not a["radio link"].go and a["radio link"].value.startswith("no ping answered in the window")
+    assert a["firmware build"].go and a["up axis"].go
+    assert "no ping answered" not in b["radio link"].value and "pings answered" in b["radio link"].value
+    assert not b["firmware build"].go and "sim.batComp = 0" in b["firmware build"].value
+    assert "'release'" in b["firmware build"].need
+    assert not report.go
 
 
 @pytest.mark.parametrize("up_axis", ["y"])
