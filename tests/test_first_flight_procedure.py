@@ -10,6 +10,8 @@ import json
 import re
 from pathlib import Path
 
+import pytest
+
 from groundstation.config import load_config
 from groundstation.preflight_check import FLOOR_TOLERANCE_M, run_check_command
 
