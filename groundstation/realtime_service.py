@@ -36,7 +36,7 @@ import numpy as np
 
 from drivers.crazyradio.async_link import AsyncCrazyflieLink
 from drivers.crazyradio.link import LinkConfig
-from drivers.crazyradio.messages import AttitudeTelemetry, LinkEvent
+from drivers.crazyradio.messages import AttitudeTelemetry, LinkEvent, LinkHealth
 from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
 from drivers.crazyradio.sim_server import SimServer
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
@@ -44,8 +44,14 @@ from drivers.optitrack_natnet.client import MocapPose, NatNetClient, NatNetClien
 from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, SimulatedMotive
 from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.firmware_build import sim_firmware_config_for
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
+from groundstation.onboard_estimator_setup import (
+    EstimatorSetupError,
+    setup_onboard_estimator,
+    yaw_from_quaternion,
+)
 from groundstation.operator_commands import OperatorCommands
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, end_with_parent
 from groundstation.recent_samples import RecentSamples
@@ -121,6 +127,8 @@ class SimulatedBackEnd:
     config: Config
     base_port: int
     natnet_port: int
+    firmware_configs: tuple[SimFirmwareConfig, ...] | None = None
+    """Per drone; default: each built like its declared firmware (``[[drones]] firmware``)."""
     world: SimWorld = field(init=False)
     server: SimServer = field(init=False)
     motive: SimulatedMotive = field(init=False)
@@ -131,10 +139,10 @@ class SimulatedBackEnd:
         self.world = SimWorld(
             vehicles, WorldConfig(seed=cfg.sim.seed), initial_positions=[list(d.start) for d in cfg.drones]
         )
-        firmwares = [
-            SimulatedCrazyflie(self.world, i, SimFirmwareConfig(battery_compensated=True))
-            for i in range(len(cfg.drones))
-        ]
+        configs = self.firmware_configs or tuple(sim_firmware_config_for(d) for d in cfg.drones)
+        if len(configs) != len(cfg.drones):
+            raise ValueError(f"firmware_configs: one per drone ({len(cfg.drones)}), got {len(configs)}")
+        firmwares = [SimulatedCrazyflie(self.world, i, configs[i]) for i in range(len(cfg.drones))]
         self.firmwares = firmwares
         self.server = SimServer(self.world, firmwares, base_port=self.base_port, seed=cfg.sim.seed)
         names = [str(d.rigid_body) for d in cfg.drones]
@@ -324,6 +332,13 @@ class RealtimeStation:
         self.publisher = None
         self.on_clock_start: Callable[[float], None] | None = None
         self._frame: asyncio.Event | None = None
+        self.connect_progress: Callable[[str], None] | None = _say_progress
+        """Gets the links' connect progress lines (TOC download, parameter values); None: quiet."""
+        self.link_health: list[LinkHealth | None] = [None] * len(config.drones)
+        """The newest LinkHealth of each drone's link (about once a second)."""
+        self.link_log = [_LinkLog(d.name) for d in config.drones]
+        self.estimator_setups: list = []
+        self._link_up_next_tick = [False] * len(config.drones)
 
     def interrupt(self) -> None:
         self.operator.interrupt()
@@ -398,8 +413,12 @@ class RealtimeStation:
             await self.mocap.connect()
             await self._check_rigid_bodies()
             self._start_api()
-            self.links = [AsyncCrazyflieLink(uri, LinkConfig(motor_period_ms=100)) for uri in self.uris]
-            await asyncio.gather(*(link.connect() for link in self.links))
+            radio = cfg.radio
+            link_config = LinkConfig(motor_period_ms=100, connect_timeout_s=radio.connect_timeout_s,
+                                     reconnect=radio.reconnect)
+            self.links = [AsyncCrazyflieLink(uri, link_config) for uri in self.uris]
+            await asyncio.gather(*(link.connect(self.connect_progress) for link in self.links))
+            await self._setup_onboard_estimators()
             for link, p in zip(self.links, self.pipelines, strict=True):
                 link.unlock_thrust()
                 p.set_link(True)
@@ -415,6 +434,58 @@ class RealtimeStation:
             if self.api is not None:
                 self.api.close()
             self.planner.close()
+
+    async def _setup_onboard_estimators(self) -> None:
+        """Every drone's onboard estimator set up from mocap, before anything can take off
+        (groundstation/onboard_estimator_setup.py): a firmware that refuses a write stops the start
+        with its one line (EstimatorSetupError, a RuntimeError: ``fly`` exits 1 with it)."""
+        loop = asyncio.get_running_loop()
+
+        def one(link: AsyncCrazyflieLink, p: DronePipeline):
+            if p.pose is None:
+                raise EstimatorSetupError(f"{p.name}: no mocap pose to reset the onboard estimator with; "
+                                          "the drone does not take off")
+            return setup_onboard_estimator(link.link, p.name, yaw_from_quaternion(p.pose.quaternion))
+
+        results = await asyncio.gather(*(loop.run_in_executor(None, one, link, p)
+                                         for link, p in zip(self.links, self.pipelines, strict=True)),
+                                       return_exceptions=True)
+        failures = [r for r in results if isinstance(r, BaseException)]
+        if failures:
+            first = failures[0]
+            if isinstance(first, EstimatorSetupError):
+                raise EstimatorSetupError("; ".join(str(f) for f in failures)) from None
+            raise first
+        self.estimator_setups = list(results)
+        for r in results:
+            _log.info("%s", r.line())
+
+    def _link_events(self, i: int, p: DronePipeline, t: float, msgs, link=None) -> None:
+        """One tick's messages of drone ``i``'s link. A link that went down and came back within one
+        tick (a reopen takes milliseconds) still shows the state machine the loss: the "up" waits for
+        the next tick, so link_lost, then link back, are both on record."""
+        if self._link_up_next_tick[i]:
+            self._link_up_next_tick[i] = False
+            p.set_link(True)
+        went_down = False
+        for msg in msgs:
+            if isinstance(msg, AttitudeTelemetry):
+                p.on_telemetry(TelemetrySample(t, msg.battery_voltage))
+            elif isinstance(msg, LinkHealth):
+                self.link_health[i] = msg
+            elif isinstance(msg, LinkEvent):
+                self.link_log[i].event(t, msg, None if link is None else link.link.last_reconnect_ms)
+                if msg.kind in ("link_lost", "disconnected", "connection_failed"):
+                    p.set_link(False)
+                    went_down = True
+                    self._link_up_next_tick[i] = False
+                elif msg.kind in ("connected", "reconnected", "link_restored"):
+                    # link_restored: telemetry flows again after a silence (link.py _watch); the
+                    # state machine then holds an airborne drone or lands one on the floor
+                    if went_down:
+                        self._link_up_next_tick[i] = True
+                    else:
+                        p.set_link(True)
 
     async def _loop(self, duration_s: float, progress) -> dict:
         period = 1.0 / self.config.station.control_rate_hz
@@ -468,16 +539,7 @@ class RealtimeStation:
                 self.api.poll()
             outputs = []
             for i, (p, link) in enumerate(zip(self.pipelines, self.links, strict=True)):
-                for msg in link.latest_nowait():
-                    if isinstance(msg, AttitudeTelemetry):
-                        p.on_telemetry(TelemetrySample(t, msg.battery_voltage))
-                    elif isinstance(msg, LinkEvent):
-                        if msg.kind in ("link_lost", "disconnected", "connection_failed"):
-                            p.set_link(False)
-                        elif msg.kind in ("connected", "reconnected", "link_restored"):
-                            # link_restored: telemetry flows again after a silence (link.py _watch);
-                            # the state machine then holds an airborne drone or lands one on the floor
-                            p.set_link(True)
+                self._link_events(i, p, t, link.latest_nowait(), link)
                 c0 = time.perf_counter()
                 out = p.tick(t)
                 self._send(link, out, i)
@@ -556,9 +618,41 @@ class RealtimeStation:
             "deadline_misses": self.stats.misses,
         }
         summary["ended_by"] = self.watch.cause.to_dict() if self.watch.cause is not None else None
+        self._link_summary(summary, flown)
         if isinstance(self.planner, PlannerProcess) and not self.planner.alive and self.planner.dead_reason:
             summary["planner_worker"] = {"error": self.planner.dead_reason}
         return summary
+
+    def _link_summary(self, summary: dict, flown: float) -> None:
+        """Each drone's radio link in the summary (``drones.<name>.link``), and a line for a link
+        that never came back: the drone was left to its firmware's failsafe, and the station knows."""
+        for i, (p, link) in enumerate(zip(self.pipelines, self.links, strict=True)):
+            h = self.link_health[i]
+            inner = link.link
+            entry = self.link_log[i].to_dict()
+            entry.update({
+                "up_at_end": bool(p.link_up),
+                "reconnect_attempts_failed": inner.reconnect_attempts_failed,
+                "last_close_after_s": _round(inner.last_close_after_s, 3),
+                "packet_loss": _round(h.packet_loss if h else None, 4),
+                "latency_ms": _round(h.latency_ms if h else None, 2),
+                "pings_sent": inner.pings_sent,
+                "pings_answered": inner.pings_answered,
+                "link_quality": _round(inner.link_quality, 1),
+                "uplink_rssi_dbm": _round(inner.uplink_rssi_dbm, 1),
+                "uplink_congestion": _round(inner.uplink_congestion, 3),
+            })
+            drone = summary.get("drones", {}).get(p.name)
+            if drone is not None:
+                drone["link"] = entry
+            if not p.link_up:
+                lost = entry["lost_at"][-1] if entry["lost_at"] else None
+                when = "" if lost is None else f" at t = {lost:.2f} s"
+                line = (f"{p.name}: the radio link was lost{when} and never came back "
+                        f"({inner.reconnect_attempts_failed} reopen attempts failed): the drone was left to "
+                        "its firmware's failsafe (level at 0.5 s, motors cut at 2 s)")
+                entry["never_back"] = line
+                _log.error("%s", line)
 
     def _check_backend(self, t: float) -> None:
         """The back end died: its radios went with it (every link down, the drones' link-lost
@@ -593,6 +687,63 @@ class RealtimeStation:
             self.records[i].setpoints_lost += 1
             _log.warning("%s: send failed: %s", link.uri, exc)
 
+
+
+def _say_progress(line: str) -> None:
+    """A connect progress line on stderr (a first connect over radio can take tens of seconds)."""
+    import sys
+
+    print(f"connecting: {line}", file=sys.stderr, flush=True)
+
+
+def _round(x: float | None, digits: int) -> float | None:
+    return None if x is None or not math.isfinite(x) else round(float(x), digits)
+
+
+class _LinkLog:
+    """One drone's link losses and reopens on the run clock, and their log lines: one per event,
+    at most :data:`LINK_LOG_PER_S` a second (a link that flaps must not flood the terminal; the
+    suppressed ones are counted in the next line)."""
+
+    LINK_LOG_PER_S = 1.0
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+        self.lost_at: list[float] = []
+        self.reconnected_at: list[float] = []
+        self.reconnect_ms: list[float] = []
+        self._said_at = -math.inf
+        self._quiet = 0
+
+    def event(self, t: float, msg: LinkEvent, reconnect_ms: float | None = None) -> None:
+        """``reconnect_ms``: the link's own measure of a reopen (cflib's close to the first answer)."""
+        if msg.kind == "link_lost":
+            self.lost_at.append(t)
+            self._say(t, f"radio link lost at t = {t:.2f} s: {msg.detail}")
+        elif msg.kind == "reconnected":
+            self.reconnected_at.append(t)
+            if reconnect_ms is not None and math.isfinite(reconnect_ms):
+                self.reconnect_ms.append(float(reconnect_ms))
+            self._say(t, f"radio link back at t = {t:.2f} s: {msg.detail}")
+        elif msg.kind == "link_restored":
+            self._say(t, f"radio link back at t = {t:.2f} s (packets flow again)")
+
+    def _say(self, t: float, text: str) -> None:
+        if t - self._said_at < 1.0 / self.LINK_LOG_PER_S:
+            self._quiet += 1
+            return
+        more = f" ({self._quiet} more link events not shown)" if self._quiet else ""
+        self._said_at, self._quiet = t, 0
+        _log.warning("%s: %s%s", self.name, text, more)
+
+    def to_dict(self) -> dict:
+        return {
+            "losses": len(self.lost_at),
+            "reconnects": len(self.reconnected_at),
+            "lost_at": [round(x, 3) for x in self.lost_at],
+            "reconnected_at": [round(x, 3) for x in self.reconnected_at],
+            "reconnect_ms": [round(x, 1) for x in self.reconnect_ms],
+        }
 
 
 def _send_quietly(conn, msg: tuple) -> bool:
@@ -775,8 +926,9 @@ class BackendProcess:
 
 
 class _FaultInjector:
-    """The scenario's back-end faults in real time: radio silence and packet loss on the UDP links,
-    battery sag in the firmware, mocap dropout in the simulated Motive (``wind`` is lockstep only)."""
+    """The scenario's back-end faults in real time: radio silence, packet loss and a link the driver
+    closes (``link_close``) on the UDP links, battery sag in the firmware, mocap dropout in the
+    simulated Motive (``wind`` is lockstep only)."""
 
     def __init__(self, config: Config, backend: SimulatedBackEnd) -> None:
         from drivers.crazyradio.sim_server import LinkFaults
@@ -784,7 +936,7 @@ class _FaultInjector:
         self.config, self.backend = config, backend
         self.link_faults = LinkFaults
         self.names = [d.name for d in config.drones]
-        self._link_state: list[tuple] = [(False, 0.0)] * len(self.names)
+        self._link_state: list[tuple] = [(False, 0.0, False)] * len(self.names)
         self._battery: list[float | None] = [None] * len(self.names)
         self._mocap_set = False
 
@@ -818,9 +970,12 @@ class _FaultInjector:
             self._mocap_set = True
         for i in range(len(self.names)):
             loss = self._active("packet_loss", i, t)
-            state = (self._active("radio_silence", i, t) is not None, loss.value if loss else 0.0)
+            # link_close: the driver closes the link (sim_server.LinkFaults.closed), as cflib's radio
+            # driver does after a dropout
+            state = (self._active("radio_silence", i, t) is not None, loss.value if loss else 0.0,
+                     self._active("link_close", i, t) is not None)
             if state != self._link_state[i]:
-                b.server.set_faults(i, self.link_faults(loss=state[1], silent=state[0]))
+                b.server.set_faults(i, self.link_faults(loss=state[1], silent=state[0], closed=state[2]))
                 self._link_state[i] = state
             sag = self._active("battery_sag", i, t)
             want = sag.value if sag else None

@@ -11,7 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 from collections import deque
-from collections.abc import AsyncIterator
+from collections.abc import AsyncIterator, Callable
 
 from drivers.crazyradio.link import CrazyflieLink, LinkConfig
 from drivers.crazyradio.messages import ExternalPose, RpytSetpoint, TelemetryMessage
@@ -33,9 +33,15 @@ class AsyncCrazyflieLink:
     def uri(self) -> str:
         return self.link.uri
 
-    async def connect(self) -> None:
+    async def connect(self, progress: Callable[[str], None] | None = None) -> None:
+        """Connect in the default executor; ``progress`` gets the link's progress lines (from that
+        thread: it must be thread-safe, as ``print`` or a logger is)."""
         self._loop = asyncio.get_running_loop()
-        await self._loop.run_in_executor(None, self.link.connect)
+        await self._loop.run_in_executor(None, self.link.connect, progress)
+
+    @property
+    def toc_cached(self) -> bool | None:
+        return self.link.toc_cached
 
     async def close(self) -> None:
         loop = asyncio.get_running_loop()

@@ -15,16 +15,32 @@ for that lock: the link thread never returns, and a watchdog on it would never s
 Connect. cflib's ``open_link`` never times out by itself (and over UDP never resends), so
 :meth:`CrazyflieLink.connect` waits for "fully connected" (TOCs and parameter values) at most
 ``connect_timeout_s`` and fails with a message that says what to check. TOCs are cached on disk
-(keyed by CRC), so a second connect skips the TOC download.
+(keyed by CRC), so a second connect skips the TOC download. A first connect over radio fetches
+every TOC entry (current firmware: about 626 log and 403 parameter entries, one request each) and
+then every parameter value one by one: it can take tens of seconds, so ``connect(progress=...)``
+reports how far it got (counted from the packets themselves: cflib has no callback for it).
+
+Dropouts. cflib's radio driver counts packets the Crazyflie did not acknowledge; after
+``radio_retries_before_disconnect`` in a row it reports a link error, and ``Crazyflie`` closes the
+link: from then on ``send_packet`` silently does nothing (shared/reference/crtp-firmware.md §14).
+The budget is matched to the firmware's watchdog (:data:`RADIO_RETRIES_BEFORE_DISCONNECT`), and
+with ``reconnect`` the link reopens at once on a fresh ``Crazyflie`` object (not the closed one:
+its packet thread may sleep 1 s on a closed link, and a send error can leave its send lock held
+for good), from a thread of its own (the link thread may be stuck in cflib). Setpoints need no
+TOC, so they flow as soon as the Crazyflie answers the reopened link ("reconnected"); the log
+blocks restart once the (cached) TOCs are in, and parameter values follow in the background.
 
 Health. Packet loss is measured on the 100 Hz IMU block from the Crazyflie's own timestamps
 (expected samples versus received ones), which works the same over radio and UDP; latency is
-cflib's ping (95th percentile); "link_lost" fires when nothing at all arrived for
+cflib's ping (95th percentile), with the pings sent and answered counted (cflib's latency reads 0
+until the first answer, so only ``pings_answered`` says whether any came back); over radio also
+cflib's link quality, uplink RSSI and congestion. "link_lost" fires when nothing at all arrived for
 ``link_lost_timeout_s``, or when cflib reports the link lost (it then has closed it), and
-:meth:`CrazyflieLink.reconnect` opens the link again. "link_restored" fires only when packets flow
-again after a silence: received after the loss, over at least :data:`RESTORE_SPAN_S` (a backlog
-handed over at once shows the link was up, not that it is), and never after cflib closed the link
-(nothing arrives on a closed link until a reconnect).
+:meth:`CrazyflieLink.reconnect` opens the link again by hand (``reconnect`` does it by itself after
+cflib closed the link). "link_restored" fires only when packets flow again after a silence:
+received after the loss, over at least :data:`RESTORE_SPAN_S` (a backlog handed over at once shows
+the link was up, not that it is), and never after cflib closed the link (nothing arrives on a
+closed link until it is reopened: then "reconnected").
 """
 
 from __future__ import annotations
@@ -80,13 +96,73 @@ class _NoTracebackInCflibWarnings(logging.Filter):
         return True
 
 
+class _QuietReopenNoise(logging.Filter):
+    """While a link is reopened, cflib warns for every failed attempt ("Got link error callback ...
+    in state [1]": the drone still out of reach) and for log packets of the previous session's
+    blocks, which the firmware streams until cflib's log RESET arrives ("Error no LogEntry to handle
+    id=..."). Both are expected then, and the link reports the loss and the reopen itself (rate
+    limited): they are demoted to DEBUG."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno == logging.WARNING:
+            msg = record.msg if isinstance(record.msg, str) else ""
+            if (msg.startswith("Error no LogEntry to handle id")
+                    or (msg.startswith("Got link error callback") and record.args
+                        and str(record.args[-1]) == "1")):
+                record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return True
+
+
 logging.getLogger("cflib.crazyflie").addFilter(_NoTracebackInCflibWarnings())
+logging.getLogger("cflib.crazyflie").addFilter(_QuietReopenNoise())
+logging.getLogger("cflib.crazyflie.log").addFilter(_QuietReopenNoise())
 
 _DRIVERS_LOCK = threading.Lock()
 _DRIVERS_READY = False
 RESTORE_SPAN_S = 0.1
 """After a silence, packets must keep arriving over this long [s] before the link counts as back:
 ten 100 Hz IMU samples, while a backlog cflib hands over at once spans a few milliseconds."""
+
+# --- The radio driver's retry budget, matched to the firmware's watchdog --------------------------
+# cflib's radio thread resends an unacknowledged packet at once, and after N failures in a row calls
+# the link error callback (crtp/radiodriver.py lines 612-622; N = _nr_of_retries, 100 by default,
+# set by set_retries_before_disconnect, read when a link opens). One failed attempt is one USB
+# write + read to the Crazyradio (drivers/crazyradio.py send_packet) in which the dongle transmits
+# 1 + ARC = 4 times (cflib sets ARC 3, and ARD "long enough for a 32-byte ack", set_ard_bytes(32);
+# ARD is 250 us steps up to 4 ms, set_ard_time): about 4 x (0.13 ms settling + 0.17 ms packet at
+# 2 Mbit/s + 0.25-0.5 ms ARD) + 1 ms of USB frame = 2.2-4 ms; the reference puts cflib's default 100
+# at 0.1-0.3 s (shared/reference/crtp-firmware.md §14), i.e. 1-3 ms. So 1 ms <= t_attempt <= 4 ms.
+# The firmware levels out after 500 ms without a setpoint and cuts the motors at 2 s
+# (COMMANDER_WDT_TIMEOUT_STABILIZE / _SHUTDOWN, src/modules/src/supervisor.c lines 58-59; the
+# reference §7.5). The budget must
+#   1. let cflib give up, and the link reopen (REOPEN_BUDGET_S: a fresh driver thread, its 10
+#      safelink probes, the first answer) and the next 100 Hz tick send a setpoint, inside the 500 ms:
+#      N x 4 ms + 50 ms + 10 ms <= 500 ms  ->  N <= 110;
+#   2. ride out a blip without closing: N x 1 ms >= 100 ms (ten setpoint periods)  ->  N >= 100;
+#   3. stay far below the radio driver's 2 s send timeout (RadioDriver.send_packet, out_queue.put(...,
+#      2)): past it the error is reported from the SENDING thread with cflib's send lock held, whose
+#      "disconnected" callbacks then wait for that lock (the stuck-link case above).
+# N = 110 (0.11-0.44 s): the largest that meets 1, as cflib's default nearly does, set explicitly so
+# that nothing else in the process (another cflib user) changes it under the station.
+FIRMWARE_LEVEL_OUT_S = 0.5
+RADIO_ATTEMPT_MIN_S = 1e-3
+RADIO_ATTEMPT_MAX_S = 4e-3
+REOPEN_BUDGET_S = 0.05
+CONTROL_PERIOD_S = 0.01
+RADIO_RETRIES_BEFORE_DISCONNECT = int(
+    (FIRMWARE_LEVEL_OUT_S - REOPEN_BUDGET_S - CONTROL_PERIOD_S) / RADIO_ATTEMPT_MAX_S + 1e-9)
+assert RADIO_RETRIES_BEFORE_DISCONNECT * RADIO_ATTEMPT_MIN_S >= 0.1 - 1e-9
+
+UDP_STUCK_SEND_S = 0.1
+"""A ``udp://`` link whose send has been inside cflib this long while nothing arrived is reopened:
+cflib's UDP driver reports a send error (ECONNREFUSED) from the SENDING thread, with cflib's send
+lock held, and its close then waits up to 1 s for its receive thread before "connection_lost" (if
+ever: its "disconnected" callbacks then wait for that lock). A UDP send never blocks otherwise. Not
+for radio links: there a blocked send is the driver retrying, which its retry budget bounds."""
+
+_PORT_PARAM, _PORT_LOG, _PORT_LINKCTRL = 0x02, 0x05, 0x0F
+_TOC_ITEM_V2, _TOC_INFO_V2 = 2, 3
+_PARAM_READ_CHANNEL = 1
 
 
 class LinkError(RuntimeError):
@@ -108,6 +184,8 @@ class LinkConfig:
     """Settings of one link."""
 
     connect_timeout_s: float = 5.0
+    """How long a connect may take; the station sets it from ``[radio] connect_timeout_s`` (about
+    30 s covers an uncached first connect over radio)."""
     link_lost_timeout_s: float = 0.5
     """Nothing received for this long -> a ``link_lost`` event."""
     cache_dir: str | None = None
@@ -116,19 +194,33 @@ class LinkConfig:
     attitude_period_ms: int = 10
     motor_period_ms: int = 100
     health_period_s: float = 1.0
-    auto_reconnect: bool = False
-    """Reopen the link by itself after a ``link_lost`` event."""
+    reconnect: bool = True
+    """Reopen the link at once, by itself, whenever cflib closes it (``[radio] reconnect``)."""
+    reconnect_retry_s: float = 0.05
+    """Pause between reopen attempts that failed (the Crazyflie still out of reach; over radio an
+    attempt itself lasts until the driver's retry budget runs out). An attempt costs about 1 ms of
+    CPU (a ``Crazyflie`` object: 0.7 ms measured), so 20 a second cost nothing."""
+    radio_retries_before_disconnect: int = RADIO_RETRIES_BEFORE_DISCONNECT
+    """Unacknowledged packets in a row after which cflib's radio driver closes a ``radio://`` link
+    (module comment above: the arithmetic)."""
 
     def __post_init__(self) -> None:
-        for name in ("connect_timeout_s", "link_lost_timeout_s", "health_period_s"):
+        for name in ("connect_timeout_s", "link_lost_timeout_s", "health_period_s", "reconnect_retry_s"):
             v = getattr(self, name)
-            if not isinstance(v, int | float) or not math.isfinite(v) or v <= 0:
+            if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"LinkConfig.{name} must be a positive number of seconds, got {v!r}")
         for name in ("imu_period_ms", "attitude_period_ms", "motor_period_ms"):
             v = getattr(self, name)
             # cflib sends the period in 10 ms units, 1..254 (reference §4).
             if not isinstance(v, int) or v % 10 != 0 or not 10 <= v <= 2540:
                 raise ValueError(f"LinkConfig.{name} must be a multiple of 10 ms in 10..2540, got {v!r}")
+        if not isinstance(self.reconnect, bool):
+            raise ValueError(f"LinkConfig.reconnect must be true or false, got {self.reconnect!r}")
+        n = self.radio_retries_before_disconnect
+        # 400 x 4 ms = 1.6 s: below the radio driver's 2 s send timeout (point 3 above)
+        if not isinstance(n, int) or isinstance(n, bool) or not 10 <= n <= 400:
+            raise ValueError(f"LinkConfig.radio_retries_before_disconnect must be an integer in 10..400, "
+                             f"got {n!r}")
 
 
 class OneSlotMailbox:
@@ -166,6 +258,63 @@ MOTOR_BLOCK = ("motors", "motor_period_ms", [
     ("motor.m4", "uint16_t"), ("baro.asl", "float"), ("pm.state", "int8_t")])
 
 
+class _ConnectProgress:
+    """How far cflib got in the connect sequence, counted from the packets it receives (cflib has no
+    callback for it): the TOC sizes (TOC_INFO_V2 replies), TOC entries fetched (TOC_ITEM_V2 replies)
+    and parameter values read (PARAM READ replies). Written by cflib's packet thread, read by the
+    thread waiting for the connect; plain ints, so a torn read is at worst one packet behind."""
+
+    def __init__(self) -> None:
+        self.log_total: int | None = None
+        self.param_total: int | None = None
+        self.log_items = 0
+        self.param_items = 0
+        self.param_values = 0
+
+    def count(self, pk: Any) -> None:
+        port, channel, data = pk.port, pk.channel, pk.data
+        if not data:
+            return
+        if channel == 0 and port in (_PORT_LOG, _PORT_PARAM):
+            if data[0] == _TOC_INFO_V2 and len(data) >= 3:
+                total = int(data[1]) | int(data[2]) << 8
+                if port == _PORT_LOG:
+                    self.log_total = total
+                else:
+                    self.param_total = total
+            elif data[0] == _TOC_ITEM_V2:
+                if port == _PORT_LOG:
+                    self.log_items += 1
+                else:
+                    self.param_items += 1
+        elif port == _PORT_PARAM and channel == _PARAM_READ_CHANNEL:
+            self.param_values += 1
+
+    def line(self) -> str:
+        """Where the connect is, in words."""
+        parts = []
+        if self.log_total is None:
+            return "waiting for the Crazyflie's first answer"
+        parts.append("log TOC " + ("from the cache" if self.log_items == 0 and self.param_total is not None
+                                   else f"{self.log_items}/{self.log_total}"))
+        if self.param_total is not None:
+            parts.append("parameter TOC " + ("from the cache" if self.param_items == 0
+                                             and self.param_values > 0
+                                             else f"{self.param_items}/{self.param_total}"))
+            if self.param_values:
+                parts.append(f"parameter values {self.param_values}/{self.param_total}")
+        return ", ".join(parts)
+
+
+def _close_abandoned(cf: Any) -> None:
+    """Close a ``Crazyflie`` whose link cflib already closed, on a throwaway daemon thread: its
+    "disconnected" callbacks may wait for ever on a send lock a stuck thread holds."""
+    def run() -> None:
+        with contextlib.suppress(Exception):
+            cf.close_link()
+    threading.Thread(target=run, name="cflib-abandoned-close", daemon=True).start()
+
+
 class CrazyflieLink:
     """One Crazyflie over cflib, on its own thread."""
 
@@ -198,28 +347,64 @@ class CrazyflieLink:
         self._first_rx_after_loss: float | None = None
         self._state_lock = threading.Lock()   # lost/restored from the watchdog and cflib's threads
         self._generation = 0
-        """Counts connections: a watchdog ends when a newer connection replaced its own."""
+        """Counts ``Crazyflie`` objects: callbacks and the send loop of a replaced one are ignored."""
+        self._session = 0
+        """Counts connects: a watchdog ends when a newer connect replaced its own."""
+        self._progress = _ConnectProgress()
+        self._progress_cb: Callable[[str], None] | None = None
+        self._toc_cached: bool | None = None
+        # reopen after cflib closed the link
+        self._reopen_lock = threading.Lock()
+        self._reopening = False
+        self._reopen_thread: threading.Thread | None = None
+        self._logs_due = threading.Event()
+        self._closed_mono: float | None = None
+        self._shut_generation = -1
+        self.reconnects = 0
+        self.reconnect_attempts_failed = 0
+        self.last_reconnect_ms: float | None = None
+        """From cflib closing the link to the first answer on the reopened one [ms]."""
+        self.last_close_after_s: float | None = None
+        """How long cflib's driver went without an answer before it closed the link [s]: over radio
+        ``radio_retries_before_disconnect`` x the time of one attempt (measure it in the lab)."""
         self.setpoints_sent = 0
         self.poses_sent = 0
         self.latency_ms = 0.0
+        self.pings_sent = 0
+        self.pings_answered = 0
+        self.link_quality: float | None = None
+        self.uplink_rssi_dbm: float | None = None
+        self.uplink_congestion: float | None = None
         self._imu_times: deque[tuple[float, float]] = deque()  # (receive time, cf time) window
         self._imu_expected = 0
         self._imu_received = 0
         self._last_imu_cf_ms: int | None = None
         self._health_due = 0.0
+        self._callback_errors = 0
+        self._in_cflib_since: float | None = None
+        """(link clock) When the send loop entered cflib, while it is inside."""
 
     # ------------------------------------------------------------------ lifecycle
 
-    def connect(self) -> None:
-        """Open the link and start telemetry; blocks at most ``connect_timeout_s``."""
+    def connect(self, progress: Callable[[str], None] | None = None) -> None:
+        """Open the link and start telemetry; blocks at most ``connect_timeout_s``. ``progress``
+        gets a line now and then while the TOCs and parameter values come in (from this thread's
+        wait; an exception it raises is logged and ignored)."""
         if self._thread is not None and self._thread.is_alive():
             raise LinkError(f"{self.uri}: already connected")
+        if progress is not None and not callable(progress):
+            raise LinkError(f"progress must be a callable taking a line of text, got {progress!r}")
+        self._session += 1
         self._generation += 1
         self._stop.clear()
         self._connected.clear()
         self._connect_done.clear()
         self._connect_error = None
-        self._thread = threading.Thread(target=self._run, name=f"cflib-link {self.uri}", daemon=True)
+        self._progress = _ConnectProgress()
+        self._progress_cb = progress
+        self._toc_cached = None
+        self._thread = threading.Thread(target=self._run, args=(self._generation,),
+                                        name=f"cflib-link {self.uri}", daemon=True)
         self._thread.start()
         # The link thread gives up after connect_timeout_s itself; the margin covers its clean-up.
         if not self._connect_done.wait(self.config.connect_timeout_s + 2.0):
@@ -231,9 +416,18 @@ class CrazyflieLink:
             raise self._connect_error
 
     def _timeout_message(self) -> str:
-        return (f"{self.uri}: no complete answer within {self.config.connect_timeout_s:g} s (is the "
-                "Crazyflie switched on and in range, on this channel and address, or is "
-                "`groundstation serve-sim` running?)")
+        got = self._progress.line()
+        return (f"{self.uri}: no complete answer within {self.config.connect_timeout_s:g} s (got: {got}). "
+                "Is the Crazyflie switched on and in range, on this channel and address, or is "
+                "`groundstation serve-sim` running? A first connect over radio downloads every log and "
+                "parameter TOC entry (current firmware: about 626 and 403) and can take tens of seconds: "
+                "run `groundstation check` once to fill the TOC cache, or raise [radio] connect_timeout_s")
+
+    @property
+    def toc_cached(self) -> bool | None:
+        """Whether the last connect found both TOCs in the cache (no TOC entry was downloaded);
+        None before a connect completed."""
+        return self._toc_cached
 
     def close(self) -> None:
         """Stop sending, close the link (cflib sends a zero setpoint on close) and end the thread.
@@ -241,6 +435,9 @@ class CrazyflieLink:
         and its thread may be stuck in cflib for good: it is a daemon, left behind)."""
         self._stop.set()
         self._wake.set()
+        reopen = self._reopen_thread
+        if reopen is not None and reopen is not threading.current_thread():
+            reopen.join(1.0)
         if self._thread is not None:
             self._thread.join(1.0 if self._lost else 5.0)
             if self._thread.is_alive():
@@ -366,13 +563,19 @@ class CrazyflieLink:
         def updated(complete_name: str, new_value: str) -> None:
             result.append(new_value)
             done.set()
-        self._cf.param.add_update_callback(group=group, name=short, cb=updated)
+        cf = self._cf
+        cf.param.add_update_callback(group=group, name=short, cb=updated)
         try:
-            self._cf.param.set_value(name, value)
+            try:
+                cf.param.set_value(name, value)
+            except Exception as exc:  # cflib: KeyError, AttributeError, "Connection timed out"
+                raise LinkError(f"{self.uri}: cflib refused the write of {name}: "
+                                f"{exc or type(exc).__name__}") from None
             if not done.wait(timeout):
                 raise LinkError(f"{self.uri}: no answer to the write of {name} within {timeout:g} s")
         finally:
-            self._cf.param.remove_update_callback(group=group, name=short, cb=updated)
+            with contextlib.suppress(Exception):
+                cf.param.remove_update_callback(group=group, name=short, cb=updated)
         return result[-1]
 
     def _check_param_name(self, name: str) -> Any:
@@ -392,11 +595,17 @@ class CrazyflieLink:
         if len(times) >= 2 and times[-1][0] > times[0][0]:
             rate = (len(times) - 1) / (times[-1][0] - times[0][0])
         return LinkHealth(self.uri, self.clock(), self.is_connected, loss, self.latency_ms, rate,
-                          self.setpoints_sent, self._setpoints.superseded)
+                          self.setpoints_sent, self._setpoints.superseded,
+                          pings_sent=self.pings_sent, pings_answered=self.pings_answered,
+                          link_quality=self.link_quality, uplink_rssi_dbm=self.uplink_rssi_dbm,
+                          uplink_congestion=self.uplink_congestion, reconnects=self.reconnects,
+                          last_reconnect_ms=self.last_reconnect_ms)
 
     def reset_loss_counters(self) -> None:
+        """Start a new measuring window: loss and the ping counts."""
         with self._lock:
             self._imu_expected = self._imu_received = 0
+            self.pings_sent = self.pings_answered = 0
 
     # ------------------------------------------------------------------ the link thread
 
@@ -406,9 +615,24 @@ class CrazyflieLink:
         except Exception:  # a consumer's bug must not kill cflib's threads
             log.exception("%s: message handler raised", self.uri)
 
-    def _run(self) -> None:
+    def _guard(self, generation: int, fn: Callable[..., None]) -> Callable[..., None]:
+        """A cflib callback: ignored once a newer ``Crazyflie`` replaced the one it was made for, and
+        never raising into cflib's threads (cflib's Caller does not catch: the exception would end
+        its packet thread, or leave its send lock held)."""
+        def callback(*args: Any) -> None:
+            if generation != self._generation:
+                return
+            try:
+                fn(*args)
+            except Exception:
+                self._callback_errors += 1
+                if self._callback_errors <= 3 or self._callback_errors % 1000 == 0:
+                    log.exception("%s: a cflib callback failed (%d so far)", self.uri, self._callback_errors)
+        return callback
+
+    def _run(self, generation: int) -> None:
         try:
-            self._open()
+            self._open(generation)
         except LinkError as exc:
             self._connect_error = exc
             self._connect_done.set()
@@ -418,24 +642,36 @@ class CrazyflieLink:
             self._connect_done.set()
             return
         ended = threading.Event()
-        threading.Thread(target=self._watch_loop, args=(ended, self._generation),
+        threading.Thread(target=self._watch_loop, args=(ended, self._session),
                          name=f"link-watch {self.uri}", daemon=True).start()
         try:
-            self._send_loop()
+            self._send_loop(generation)
         finally:
-            ended.set()
-            self._shutdown()
+            if self._generation == generation:
+                ended.set()
+                self._shutdown(generation)
 
-    def _watch_loop(self, ended: threading.Event, generation: int) -> None:
-        """The watchdog, every 20 ms, until this connection's thread ends, the link is closed, or a
-        new connection replaced this one (whose thread may be stuck in cflib, never to end)."""
-        while not ended.wait(0.02) and not self._stop.is_set() and self._generation == generation:
+    def _run_reopened(self, generation: int, ended_on_stop: threading.Event) -> None:
+        """The send loop of a reopened link; the watchdog of the connect goes on watching it."""
+        try:
+            self._send_loop(generation)
+        finally:
+            if self._generation == generation and self._stop.is_set():
+                self._shutdown(generation)
+            ended_on_stop.set()
+
+    def _watch_loop(self, ended: threading.Event, session: int) -> None:
+        """The watchdog, every 20 ms, until the link is closed or a new connect replaced this one
+        (a reopen after a dropout keeps it: same session)."""
+        while not ended.wait(0.02) and not self._stop.is_set() and self._session == session:
             try:
                 self._watch()
             except Exception:  # a consumer's or a clock's bug must not end the watchdog
                 log.exception("%s: link watchdog failed", self.uri)
 
-    def _open(self) -> None:
+    def _new_crazyflie(self, generation: int) -> Any:
+        """A ``Crazyflie`` with this link's callbacks, each bound to ``generation``; the radio
+        driver's retry budget set before its link opens (cflib reads it then)."""
         global _DRIVERS_READY
         import cflib.crtp
         from cflib.crazyflie import Crazyflie
@@ -444,12 +680,30 @@ class CrazyflieLink:
             if not _DRIVERS_READY:
                 cflib.crtp.init_drivers()
                 _DRIVERS_READY = True
+            if self.uri.startswith("radio://"):
+                from cflib.crtp import radiodriver
+                radiodriver.set_retries_before_disconnect(self.config.radio_retries_before_disconnect)
         cache = self.config.cache_dir
         if cache is None:
             cache = str(default_cache_dir())
         if cache:
             Path(cache).mkdir(parents=True, exist_ok=True)
         cf = Crazyflie(rw_cache=cache or None)
+        g = generation
+        cf.connection_lost.add_callback(self._guard(g, self._on_connection_lost))
+        cf.packet_received.add_callback(self._guard(g, self._on_packet))
+        cf.packet_sent.add_callback(self._guard(g, self._on_packet_sent))
+        cf.console.receivedChar.add_callback(
+            self._guard(g, lambda text: self._emit(ConsoleText(self.uri, self.clock(), text))))
+        stats = cf.link_statistics
+        stats.latency.latency_updated.add_callback(self._guard(g, self._on_latency))
+        stats.link_quality_updated.add_callback(self._guard(g, self._on_link_quality))
+        stats.uplink_rssi_updated.add_callback(self._guard(g, self._on_rssi))
+        stats.uplink_congestion_updated.add_callback(self._guard(g, self._on_congestion))
+        return cf
+
+    def _open(self, generation: int) -> None:
+        cf = self._new_crazyflie(generation)
         self._cf = cf
         fully = threading.Event()
         failure: list[str] = []
@@ -458,17 +712,29 @@ class CrazyflieLink:
             failure.append(msg.splitlines()[0] if msg else "unknown error")
             fully.set()
 
+        progress = self._progress
+        counting = self._guard(generation, progress.count)
         cf.fully_connected.add_callback(lambda uri: fully.set())
         cf.connection_failed.add_callback(failed)
-        cf.connection_lost.add_callback(self._on_connection_lost)
-        cf.packet_received.add_callback(self._on_packet)
-        cf.console.receivedChar.add_callback(
-            lambda text: self._emit(ConsoleText(self.uri, self.clock(), text)))
-        cf.link_statistics.latency.latency_updated.add_callback(self._on_latency)
+        cf.packet_received.add_callback(counting)
         self._last_rx = self.clock()
         cf.open_link(self.uri)
-        deadline = self.config.connect_timeout_s
-        if not fully.wait(deadline) or failure:
+        deadline = time.monotonic() + self.config.connect_timeout_s
+        said, said_at = "", time.monotonic()
+        while not fully.wait(0.1):
+            now = time.monotonic()
+            if now >= deadline:
+                break
+            line = progress.line()
+            if self._progress_cb is not None and line != said and now - said_at >= 0.5:
+                said, said_at = line, now
+                try:
+                    self._progress_cb(f"{self.uri}: {line}")
+                except Exception:
+                    log.exception("%s: the connect progress callback raised", self.uri)
+        with contextlib.suppress(ValueError):
+            cf.packet_received.remove_callback(counting)
+        if not fully.is_set() or failure:
             with contextlib.suppress(Exception):
                 cf.close_link()
             if failure:
@@ -478,6 +744,14 @@ class CrazyflieLink:
                             "your user open it)")
                 raise LinkError(f"{self.uri}: connection failed: {failure[0]}{hint}")
             raise ConnectTimeoutError(self._timeout_message())
+        self._toc_cached = progress.log_items == 0 and progress.param_items == 0
+        if self._progress_cb is not None and said:      # a connect long enough to have said something
+            with contextlib.suppress(Exception):
+                self._progress_cb(f"{self.uri}: connected ("
+                                  + ("TOCs from the cache" if self._toc_cached else
+                                     f"downloaded {progress.log_items} log and {progress.param_items} "
+                                     "parameter TOC entries, now cached")
+                                  + f", {progress.param_values} parameter values read)")
         self._start_logs(cf)
         self._connected.set()
         with self._state_lock:
@@ -499,33 +773,46 @@ class CrazyflieLink:
                     raise LinkError(f"the Crazyflie has no log variable {var} (firmware too old?)")
                 conf.add_variable(var, ctype)
             cf.log.add_config(conf)
-            conf.data_received_cb.add_callback(self._on_log)
-            conf.error_cb.add_callback(
-                lambda logconf, msg: self._emit(LinkEvent(self.uri, self.clock(), "log_error",
-                                                          f"{logconf.name}: {msg}")))
+            g = self._generation
+            conf.data_received_cb.add_callback(self._guard(g, self._on_log))
+            conf.error_cb.add_callback(self._guard(
+                g, lambda logconf, msg: self._emit(LinkEvent(self.uri, self.clock(), "log_error",
+                                                             f"{logconf.name}: {msg}"))))
             conf.start()
 
-    def _send_loop(self) -> None:
+    def _send_loop(self, generation: int) -> None:
         cf = self._cf
-        while not self._stop.is_set():
+        while not self._stop.is_set() and self._generation == generation:
             self._wake.wait(0.02)
             self._wake.clear()
-            try:
-                while True:
-                    self._commands.get_nowait()(cf)
-            except queue.Empty:
-                pass
-            sp = self._setpoints.take()
-            if sp is not None:
-                cf.commander.send_setpoint(sp.roll_deg, sp.pitch_deg, sp.yaw_rate_dps, sp.thrust)
-                self.setpoints_sent += 1
-            pose = self._poses.take()
-            if pose is not None:
-                w, x, y, z = pose.quaternion
-                cf.extpos.send_extpose(*pose.position, x, y, z, w)
-                self.poses_sent += 1
-            if self._lost and self.config.auto_reconnect:
+            if self._generation != generation:
                 return
+            if self._logs_due.is_set():
+                # a reopened link's TOCs are in (cached: a few round trips): telemetry again
+                self._logs_due.clear()
+                try:
+                    self._start_logs(cf)
+                except Exception as exc:
+                    log.warning("%s: the log blocks did not restart on the reopened link: %s", self.uri, exc)
+            self._in_cflib_since = self.clock()
+            try:
+                try:
+                    while True:
+                        self._commands.get_nowait()(cf)
+                except queue.Empty:
+                    pass
+                sp = self._setpoints.take()
+                if sp is not None:
+                    cf.commander.send_setpoint(sp.roll_deg, sp.pitch_deg, sp.yaw_rate_dps, sp.thrust)
+                    self.setpoints_sent += 1
+                pose = self._poses.take()
+                if pose is not None:
+                    w, x, y, z = pose.quaternion
+                    cf.extpos.send_extpose(*pose.position, x, y, z, w)
+                    self.poses_sent += 1
+            finally:
+                if self._generation == generation:
+                    self._in_cflib_since = None
 
     def _watch(self) -> None:
         now = self.clock()
@@ -541,6 +828,25 @@ class CrazyflieLink:
                 event = LinkEvent(self.uri, now, "link_restored")
         if event is not None:
             self._emit(event)
+        since = self._in_cflib_since
+        cf = self._cf
+        if (not self._lost and cf is not None and self._connected.is_set() and not self._stop.is_set()
+                and getattr(cf, "link", True) is None):
+            # cflib closed the link: its error callback drops the driver before it calls anyone
+            # back, and its "connection_lost" comes only after the ping thread's join (up to 0.1 s)
+            self._closed_under_us(now, f"cflib closed the link (its driver reported an error; nothing "
+                                       f"received for {now - self._last_rx:.2f} s)")
+        elif (not self._lost and since is not None and self.uri.startswith("udp://")
+                and now - since >= UDP_STUCK_SEND_S and now - self._last_rx >= UDP_STUCK_SEND_S):
+            self._closed_under_us(now, f"cflib's UDP driver stuck in a send error for {now - since:.2f} s "
+                                       "(nothing received): the link is closed")
+        if self._lost and cf is not None and getattr(cf, "link", True) is None and not self._reopening:
+            # cflib closed the link without a "connection_lost" (its callbacks stuck on a send lock)
+            with self._state_lock:
+                self._closed_by_cflib = True
+            if self._closed_mono is None:
+                self._closed_mono = time.monotonic()
+            self._request_reopen()
         if now >= self._health_due:
             self._health_due = now + self.config.health_period_s
             self._emit(self.health())
@@ -559,7 +865,10 @@ class CrazyflieLink:
                 and now - self._last_rx < self.config.link_lost_timeout_s
                 and self._last_rx - first >= RESTORE_SPAN_S)
 
-    def _shutdown(self) -> None:
+    def _shutdown(self, generation: int) -> None:
+        if self._shut_generation == generation:
+            return
+        self._shut_generation = generation
         cf = self._cf
         self._connected.clear()
         if cf is not None:
@@ -568,20 +877,105 @@ class CrazyflieLink:
             except Exception:
                 log.debug("%s: close_link failed", self.uri, exc_info=True)
         self._emit(LinkEvent(self.uri, self.clock(), "disconnected"))
-        if self._lost and self.config.auto_reconnect and not self._stop.is_set():
-            threading.Thread(target=self._auto_reconnect, args=(threading.current_thread(),),
-                             daemon=True).start()
 
-    def _auto_reconnect(self, old: threading.Thread) -> None:
-        old.join()
-        while not self._stop.is_set():
-            try:
-                self.connect()
-                self._emit(LinkEvent(self.uri, self.clock(), "reconnected"))
+    def _closed_under_us(self, now: float, detail: str) -> None:
+        """(watchdog) cflib closed the link, seen before its "connection_lost" (or without one: a
+        UDP send stuck in its error path, :data:`UDP_STUCK_SEND_S`): lost, and reopened now."""
+        with self._state_lock:
+            if self._lost:
                 return
-            except LinkError as exc:
-                self._emit(LinkEvent(self.uri, self.clock(), "connection_failed", str(exc)))
-                time.sleep(1.0)
+            self._mark_lost(now)
+            self._closed_by_cflib = True
+        self._closed_mono = time.monotonic()
+        self.last_close_after_s = max(0.0, now - self._last_rx)
+        self._emit(LinkEvent(self.uri, now, "link_lost", detail))
+        self._request_reopen()
+
+    # ------------------------------------------------------------------ reopening after cflib closed it
+
+    def _request_reopen(self) -> None:
+        """Start reopening (once: a reopen already under way carries on), if this link reopens."""
+        if not self.config.reconnect or self._stop.is_set() or not self._connected.is_set():
+            return
+        with self._reopen_lock:
+            if self._reopening:
+                return
+            self._reopening = True
+        self._reopen_thread = threading.Thread(target=self._reopen_loop, name=f"cflib-reopen {self.uri}",
+                                               daemon=True)
+        self._reopen_thread.start()
+
+    def _reopen_loop(self) -> None:
+        attempts = 0
+        try:
+            while not self._stop.is_set():
+                attempts += 1
+                if self._reopen_once(attempts):
+                    return
+                self.reconnect_attempts_failed += 1
+                if attempts == 1 or attempts % 50 == 0:
+                    log.warning("%s: the link cflib closed does not reopen yet (%d attempts); still "
+                                "trying every %g s", self.uri, attempts, self.config.reconnect_retry_s)
+                self._stop.wait(self.config.reconnect_retry_s)
+        except Exception:
+            log.exception("%s: reopening the link failed; it stays lost", self.uri)
+        finally:
+            with self._reopen_lock:
+                self._reopening = False
+
+    def _reopen_once(self, attempt: int) -> bool:
+        """One attempt: a fresh ``Crazyflie`` on the same URI, its send loop started at once (the
+        mailboxes emptied: what was queued before the loss is stale). True once the Crazyflie
+        answered; False when cflib reports the attempt failed (nothing answered, or the UDP port
+        refused), so the next one starts."""
+        old = self._cf
+        self._generation += 1
+        generation = self._generation
+        self._setpoints.clear()
+        self._poses.clear()
+        self._logs_due.clear()
+        self._in_cflib_since = None      # the old send loop may stay stuck in there: not this link's
+        if old is not None:
+            _close_abandoned(old)
+        cf = self._new_crazyflie(generation)
+        answered = threading.Event()
+        failure: list[str] = []
+
+        def failed(uri: str, msg: str) -> None:
+            failure.append(msg.splitlines()[0] if msg else "unknown error")
+            answered.set()
+
+        cf.link_established.add_callback(self._guard(generation, lambda uri: answered.set()))
+        cf.connection_failed.add_callback(self._guard(generation, failed))
+        cf.connected.add_callback(self._guard(generation, lambda uri: (self._logs_due.set(),
+                                                                       self._wake.set())))
+        self._cf = cf
+        cf.open_link(self.uri)
+        ended = threading.Event()
+        thread = threading.Thread(target=self._run_reopened, args=(generation, ended),
+                                  name=f"cflib-link {self.uri} #{generation}", daemon=True)
+        self._thread = thread
+        thread.start()
+        while not answered.wait(0.05):
+            if self._stop.is_set():
+                return True
+        if failure or self._generation != generation:
+            return False
+        now = self.clock()
+        with self._state_lock:
+            self._lost = False
+            self._closed_by_cflib = False
+            self._first_rx_after_loss = None
+            self._last_rx = now
+        closed, self._closed_mono = self._closed_mono, None
+        ms = None if closed is None else (time.monotonic() - closed) * 1e3
+        self.reconnects += 1
+        self.last_reconnect_ms = ms
+        took = "" if ms is None else f" {ms:.0f} ms after cflib closed it"
+        log.warning("%s: link reopened%s (attempt %d)", self.uri, took, attempt)
+        self._emit(LinkEvent(self.uri, now, "reconnected", f"link reopened{took} (attempt {attempt})"))
+        self._wake.set()
+        return True
 
     # ------------------------------------------------------------------ cflib callbacks
 
@@ -596,24 +990,46 @@ class CrazyflieLink:
                         first is None or now - previous > self.config.link_lost_timeout_s):
                     self._first_rx_after_loss = now
 
+    def _on_packet_sent(self, pk: Any) -> None:
+        data = pk.data
+        if pk.port == _PORT_LINKCTRL and pk.channel == 0 and len(data) == 9 and data[0] == 0:
+            self.pings_sent += 1       # cflib's Latency.ping: LINKCTRL echo, [PING_HEADER 0, time:f64]
+
     def _on_latency(self, latency_ms: float) -> None:
         self.latency_ms = float(latency_ms)
+        self.pings_answered += 1       # cflib calls it once per answered ping
+
+    def _on_link_quality(self, percent: float) -> None:
+        self.link_quality = float(percent)
+
+    def _on_rssi(self, rssi: float) -> None:
+        self.uplink_rssi_dbm = -float(rssi)   # the nRF51 reports the magnitude: N means -N dBm
+
+    def _on_congestion(self, fraction: float) -> None:
+        self.uplink_congestion = float(fraction)
 
     def _on_connection_lost(self, uri: str, msg: str) -> None:
-        """cflib lost the link and closed it (its driver reported an error): lost until a
-        reconnect, whatever arrived just before (the old code left ``_last_rx`` fresh here, and
-        the next ``_watch`` reported a false "link_restored")."""
+        """cflib lost the link and closed it (its driver reported an error): lost until it is
+        reopened, whatever arrived just before (the old code left ``_last_rx`` fresh here, and the
+        next ``_watch`` reported a false "link_restored"). With ``reconnect`` it reopens at once."""
         detail = msg.splitlines()[0] if msg else "cflib reported the link lost"
         now = self.clock()
+        silent = max(0.0, now - self._last_rx)
         with self._state_lock:
+            if not self._lost:
+                self.last_close_after_s = silent
+            if self._closed_mono is None:       # reopen times count from cflib's close
+                self._closed_mono = time.monotonic()
             already = self._lost
             self._closed_by_cflib = True
             if not already:
                 self._mark_lost(now)
+        detail = f"{detail} (cflib closed the link after {silent:.2f} s without an answer)"
         if already:   # declared lost on silence first: one event per loss, cflib's reason logged
             log.info("%s: cflib closed the lost link: %s", self.uri, detail)
         else:
             self._emit(LinkEvent(self.uri, now, "link_lost", detail))
+        self._request_reopen()
 
     def _on_log(self, timestamp: int, data: dict[str, float], logconf: Any) -> None:
         now = self.clock()

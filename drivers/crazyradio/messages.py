@@ -159,12 +159,31 @@ class LinkHealth:
     setpoints_sent: int
     setpoints_superseded: int
     """Setpoints replaced in the one-slot mailbox before the sender got to them."""
+    pings_sent: int = 0
+    """cflib ping requests (LINKCTRL echo, 10 Hz) sent since connect or the last counter reset."""
+    pings_answered: int = 0
+    """Ping answers received over the same span: 0 means no ping ever came back, whatever
+    ``latency_ms`` reads (cflib's latency is 0 until the first answer)."""
+    link_quality: float | None = None
+    """cflib's ``link_statistics.link_quality_updated``, 0..100 % (from the Crazyradio's ARC retry
+    counts over the last 100 packets); None where the driver reports none (``udp://``)."""
+    uplink_rssi_dbm: float | None = None
+    """Received signal strength at the Crazyflie [dBm] (cflib's ``uplink_rssi_updated`` reports the
+    nRF51's RSSI sample, a positive magnitude N meaning -N dBm); None where not reported."""
+    uplink_congestion: float | None = None
+    """Fraction 0..1 of uplink packets that carried data (cflib's ``uplink_congestion_updated``:
+    1 - null packets / packets); None where not reported."""
+    reconnects: int = 0
+    """Times the link was reopened after cflib closed it, since this link object was made."""
+    last_reconnect_ms: float | None = None
+    """From cflib closing the link to the Crazyflie's first answer on the reopened one [ms]."""
 
 
 @dataclass(frozen=True)
 class LinkEvent:
-    """A connection event: ``"connected"``, ``"link_lost"``, ``"reconnected"``, ``"disconnected"``,
-    ``"connection_failed"``, with a human-readable detail."""
+    """A connection event: ``"connected"``, ``"link_lost"``, ``"link_restored"``, ``"reconnected"``
+    (cflib closed the link and it was reopened), ``"disconnected"``, ``"connection_failed"``,
+    ``"log_error"``, with a human-readable detail."""
 
     uri: str
     receive_time: float

@@ -104,11 +104,30 @@ class SimFirmwareConfig:
     barometer: BarometerParams = field(default_factory=BarometerParams)
     battery: BatteryParams = field(default_factory=BatteryParams)
     tumble_check: bool = True
+    toc_request_delay_ms: int = 0
+    """Each reply of the connect sequence's one-by-one requests (a TOC entry, a parameter value) is
+    held this long [ms of firmware time]: a radio link's round trip, or a slow firmware, so that a
+    first connect takes as long as over radio (current firmware: ~1030 TOC entries + 403 values)."""
+    param_refusals: tuple[tuple[str, str], ...] = ()
+    """Parameters this firmware refuses, as ``(group.name, how)``: ``"silent"`` (a write gets no
+    answer), ``"other"`` (a write is ignored and the old value echoed), ``"read_only"`` (RONLY in the
+    TOC) or ``"missing"`` (not in the TOC: an older or differently built firmware)."""
 
     def __post_init__(self) -> None:
         if self.estimator not in (ESTIMATOR_COMPLEMENTARY, ESTIMATOR_KALMAN):
             raise ParameterError(f"estimator must be 1 (complementary) or 2 (Kalman), "
                                  f"got {self.estimator!r}")
+        d = self.toc_request_delay_ms
+        if not isinstance(d, int) or isinstance(d, bool) or not 0 <= d <= 1000:
+            raise ParameterError(f"toc_request_delay_ms must be an integer 0..1000 ms, got {d!r}")
+        for item in self.param_refusals:
+            if (not isinstance(item, tuple) or len(item) != 2 or not isinstance(item[0], str)
+                    or "." not in item[0] or item[1] not in PARAM_REFUSALS):
+                raise ParameterError(f"param_refusals entries must be (\"group.name\", how) with how one "
+                                     f"of {', '.join(PARAM_REFUSALS)}; got {item!r}")
+
+
+PARAM_REFUSALS = ("silent", "other", "read_only", "missing")
 
 
 @dataclass
@@ -182,6 +201,13 @@ class SimulatedCrazyflie:
         self.ext_pose = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
         self.ext_pos_std = 0.01
         self.ext_quat_std = 4.5e-3
+        self.kalman_initial_yaw = 0.0
+        """``kalman.initialYaw`` [rad]: the yaw the Kalman filter starts from at its next reset."""
+        self.reset_estimation = 0
+        """``kalman.resetEstimation``: set by a write, cleared by the estimator task when it resets
+        (``estimator_kalman.c``: ``resetEstimation = false``, no VALUE_UPDATED sent)."""
+        self._refusals = dict(self.config.param_refusals)
+        self._delayed: list[tuple[int, bytes]] = []
         self.en_high_level = 0
         self.stab_mode = [1, 1, 0]
         self.yaw_mode = 2
@@ -193,7 +219,7 @@ class SimulatedCrazyflie:
         self.gyro_bias_estimate_dps: np.ndarray | None = None
         self._console_sent = False
         self.log_toc = Toc(self._log_specs(), "log")
-        self.param_toc = Toc(self._param_specs(), "param")
+        self.param_toc = Toc(self._refused(self._param_specs()), "param")
         if self.log_toc.crc == self.param_toc.crc:
             raise RuntimeError("log and parameter TOC CRCs collide; cflib's cache would mix them")
         self.logs = LogBlocks(self.log_toc)
@@ -286,7 +312,9 @@ class SimulatedCrazyflie:
                     self._set_stop),
             TocSpec("commander", "enHighLevel", u8c, lambda: self.en_high_level,
                     setter("en_high_level")),
-            TocSpec("kalman", "resetEstimation", u8c, lambda: 0, self._reset_kalman),
+            TocSpec("kalman", "resetEstimation", u8c, lambda: self.reset_estimation, self._reset_kalman),
+            TocSpec("kalman", "initialYaw", fc, lambda: self.kalman_initial_yaw,
+                    setter("kalman_initial_yaw", float)),
             TocSpec("locSrv", "extPosStdDev", fc, lambda: self.ext_pos_std,
                     setter("ext_pos_std", float)),
             TocSpec("locSrv", "extQuatStdDev", fc, lambda: self.ext_quat_std,
@@ -303,6 +331,24 @@ class SimulatedCrazyflie:
             TocSpec("sim", "batComp", PARAM_UINT8 | PARAM_RONLY,
                     lambda: 1 if self.config.battery_compensated else 0),
         ]
+
+    def _refused(self, specs: list[TocSpec]) -> list[TocSpec]:
+        """The parameter TOC as this firmware declares it: ``missing`` ones left out, ``read_only``
+        ones flagged RONLY (``SimFirmwareConfig.param_refusals``)."""
+        names = {f"{sp.group}.{sp.name}" for sp in specs}
+        unknown = sorted(set(self._refusals) - names)
+        if unknown:
+            raise ParameterError(f"param_refusals name parameters the simulated firmware does not have: "
+                                 f"{', '.join(unknown)}")
+        out = []
+        for sp in specs:
+            how = self._refusals.get(f"{sp.group}.{sp.name}")
+            if how == "missing":
+                continue
+            if how == "read_only":
+                sp = TocSpec(sp.group, sp.name, sp.type_byte | PARAM_RONLY, sp.getter, None)
+            out.append(sp)
+        return out
 
     def _set_estimator(self, v: float) -> None:
         value = int(v)
@@ -331,8 +377,9 @@ class SimulatedCrazyflie:
             self.supervisor.emergency_stop("stabilizer.stop parameter")
 
     def _reset_kalman(self, v: float) -> None:
-        if int(v) != 0:
-            self.kalman.reset()
+        # stored as written (the echo says what was written); the estimator task resets the filter
+        # and clears it on its next run, silently (tick)
+        self.reset_estimation = 1 if int(v) != 0 else 0
 
     def _set_tumble_check(self, v: float) -> None:
         self.supervisor.tumble_check = int(v) != 0
@@ -386,6 +433,15 @@ class SimulatedCrazyflie:
     def _reply(self, port: int, channel: int, data: bytes) -> None:
         self._outbox.append(encode(port, channel, data))
 
+    def _reply_later(self, port: int, channel: int, data: bytes) -> None:
+        """A reply to one of the connect sequence's one-by-one requests, after
+        ``toc_request_delay_ms`` (released by :meth:`tick`, in order)."""
+        delay = self.config.toc_request_delay_ms
+        if delay <= 0:
+            self._reply(port, channel, data)
+        else:
+            self._delayed.append((self.uptime_ms + delay, encode(port, channel, data)))
+
     def _link(self, ch: int, data: bytes, now: int) -> None:
         if ch == LINK_ECHO:
             self._reply(Port.LINK, LINK_ECHO, data)
@@ -428,7 +484,7 @@ class SimulatedCrazyflie:
             ident = struct.unpack_from("<H", data, 1)[0]
             item = toc.item_payload(ident)
             if item is not None:
-                self._reply(port, 0, item)
+                self._reply_later(port, 0, item)
             # Unknown ids get no reply, as the firmware (cflib ignores other ids anyway).
         else:
             self.stats.malformed += 1
@@ -447,7 +503,7 @@ class SimulatedCrazyflie:
             if e is None:
                 self._reply(Port.PARAM, PARAM_READ, struct.pack("<HB", ident, 2))  # ENOENT
             else:
-                self._reply(Port.PARAM, PARAM_READ, struct.pack("<HB", ident, 0) + toc.pack_param(e))
+                self._reply_later(Port.PARAM, PARAM_READ, struct.pack("<HB", ident, 0) + toc.pack_param(e))
         elif ch == PARAM_WRITE:
             ident = struct.unpack_from("<H", data)[0]
             e = toc.get(ident)
@@ -460,8 +516,12 @@ class SimulatedCrazyflie:
             if value is None:
                 self.stats.malformed += 1
                 return
+            how = self._refusals.get(e.complete_name)
+            if how == "silent":
+                return
             assert e.setter is not None
-            e.setter(value)
+            if how != "other":
+                e.setter(value)
             self._reply(Port.PARAM, PARAM_WRITE, struct.pack("<H", ident) + toc.pack_param(e))
         elif ch == PARAM_MISC and data[:1] == b"\x00":
             self._param_set_by_name(data)
@@ -584,6 +644,12 @@ class SimulatedCrazyflie:
         calibrated = self.gyro_bias_estimate_dps is not None
         if calibrated and now % 4 == 0:
             self.complementary.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), 0.004)
+        if self.reset_estimation and self.estimator_type == ESTIMATOR_KALMAN:
+            # the estimator task's reset (estimator_kalman.c: estimatorKalmanInit, then
+            # resetEstimation = false without VALUE_UPDATED), from kalman.initialYaw
+            # (kalman_core.c kalmanCoreInit: the initial quaternion from initialYaw)
+            self.kalman.reset(yaw_rad=self.kalman_initial_yaw)
+            self.reset_estimation = 0
         if calibrated and self.estimator_type == ESTIMATOR_KALMAN:
             self.kalman.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), 0.001,
                                    flying=self.supervisor.is_flying)
@@ -610,6 +676,8 @@ class SimulatedCrazyflie:
             self.stats.log_resets_on_inactivity += 1
         for payload in self.logs.due(now):
             self._outbox.append(encode(Port.LOG, LOG_DATA, payload))
+        while self._delayed and self._delayed[0][0] <= now:
+            self._outbox.append(self._delayed.pop(0)[1])
         return self._flush()
 
     def _control_step(self) -> None:

@@ -7,7 +7,14 @@ firmwares advance in real time (or ``speed`` times it) on the monotonic clock th
 :class:`~drivers.crazyradio.sim_world.RealTimePacer`; datagrams are handled between 1 ms steps.
 
 Link faults can be injected per drone while it runs: a loss probability (both directions, from a
-seeded generator), an extra one-way latency, or a link that goes silent.
+seeded generator), an extra one-way latency, a link that goes silent, or a link the DRIVER closes:
+``LinkFaults(closed=True)`` closes that drone's socket, so the client's datagrams draw ICMP "port
+unreachable" and its connected UDP socket gets ECONNREFUSED. cflib's UDP receive thread then calls
+the link error callback and ``Crazyflie`` closes the link: the very path of the radio driver's "Too
+many packets lost" (crtp/udpdriver.py ``_UdpReceiveThread.run``; crtp/radiodriver.py lines 612-622),
+which a silent UDP link never takes (the UDP driver has no retry counter). The firmware keeps
+running meanwhile (its watchdog levels the drone out at 500 ms and cuts the motors at 2 s), and the
+port answers again, at the same number, once the fault is cleared.
 """
 
 from __future__ import annotations
@@ -45,8 +52,14 @@ class LinkFaults:
     """Added one-way delay [s] in each direction."""
     silent: bool = False
     """The drone neither receives nor answers (out of range, or its radio died)."""
+    closed: bool = False
+    """The drone's port is closed: the client's driver reports a link error and cflib closes the
+    link (module docstring), as the radio driver does after a dropout."""
 
     def validate(self) -> None:
+        for name in ("silent", "closed"):
+            if not isinstance(getattr(self, name), bool):
+                raise ParameterError(f"link fault {name} must be true or false, got {getattr(self, name)!r}")
         if not (0.0 <= self.loss < 1.0):
             raise ParameterError(f"packet loss must be in [0, 1), got {self.loss!r}")
         if not math.isfinite(self.extra_latency_s) or self.extra_latency_s < 0.0:
@@ -60,12 +73,15 @@ class LinkCounters:
     dropped_in: int = 0
     dropped_out: int = 0
     client: tuple[str, int] | None = None
+    closures: int = 0
+    """Times the port was closed by a ``closed`` fault."""
 
 
 @dataclass
 class _Drone:
     firmware: SimulatedCrazyflie
-    sock: socket.socket
+    sock: socket.socket | None
+    """None while a ``closed`` fault holds the port closed."""
     port: int
     faults: LinkFaults = field(default_factory=LinkFaults)
     counters: LinkCounters = field(default_factory=LinkCounters)
@@ -108,6 +124,7 @@ class SimServer:
         self.lock = threading.Lock()
         """Held while the world steps: take it to read a consistent snapshot from another thread."""
         self.error: BaseException | None = None
+        self._socket_check = False
 
     # ------------------------------------------------------------------ public
 
@@ -120,8 +137,11 @@ class SimServer:
         return self.drones[index].faults
 
     def set_faults(self, index: int, faults: LinkFaults) -> None:
+        """Any thread. A ``closed`` change takes effect on the server thread's next pass (within
+        about a millisecond): the socket is closed or bound again there, never under its select."""
         faults.validate()
         self.drones[index].faults = faults
+        self._socket_check = True
 
     def counters(self, index: int) -> LinkCounters:
         return self.drones[index].counters
@@ -143,9 +163,12 @@ class SimServer:
 
     def close(self) -> None:
         for d in self.drones:
+            if d.sock is None:
+                continue
             with contextlib.suppress(KeyError, ValueError):
                 self._selector.unregister(d.sock)
             d.sock.close()
+            d.sock = None
         self.drones_closed = True
 
     def __enter__(self) -> SimServer:
@@ -171,6 +194,8 @@ class SimServer:
             log.exception("simulated Crazyflie server stopped on an error")
 
     def _serve_once(self) -> None:
+        if self._socket_check:
+            self._apply_closed_faults()
         due = self.pacer.due_steps()
         timeout = 0.0 if due > 0 else max(0.0, min(0.001, self._next_delayed() - time.monotonic()))
         for key, _ in self._selector.select(timeout):
@@ -178,12 +203,41 @@ class SimServer:
         self._release_delayed()
         self.pacer.poll()
 
+    def _apply_closed_faults(self) -> None:
+        """(server thread) Close the sockets of drones whose link is ``closed``, bind the others'
+        again (at the same port: the client's URI stays valid). A port someone else took meanwhile
+        is retried on the next pass."""
+        pending = False
+        for i, d in enumerate(self.drones):
+            if d.faults.closed and d.sock is not None:
+                with contextlib.suppress(KeyError, ValueError):
+                    self._selector.unregister(d.sock)
+                d.sock.close()
+                d.sock = None
+                d.counters.closures += 1
+                log.info("simulated link %d: port %d closed (link_close fault)", i, d.port)
+            elif not d.faults.closed and d.sock is None:
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                try:
+                    sock.bind((self.host, d.port))
+                except OSError:
+                    sock.close()
+                    pending = True
+                    continue
+                sock.setblocking(False)
+                self._selector.register(sock, selectors.EVENT_READ, i)
+                d.sock = sock
+                log.info("simulated link %d: port %d open again", i, d.port)
+        self._socket_check = pending
+
     def _next_delayed(self) -> float:
         return self._delayed[0][0] if self._delayed else math.inf
 
     def _receive(self, index: int) -> None:
         d = self.drones[index]
         for _ in range(64):  # bounded: never starve the physics
+            if d.sock is None:
+                return
             try:
                 data, addr = d.sock.recvfrom(256)
             except (BlockingIOError, InterruptedError):
@@ -219,6 +273,9 @@ class SimServer:
 
     def _transmit(self, index: int, data: bytes) -> None:
         d = self.drones[index]
+        if d.sock is None:
+            d.counters.dropped_out += 1     # the port is closed (a ``closed`` fault)
+            return
         try:
             d.sock.sendto(data, d.counters.client)
             d.counters.sent += 1
