@@ -49,6 +49,7 @@ RERUN_OUTPUTS = ("none", "save", "spawn", "connect", "serve")
 FAULT_KINDS = (
     "mocap_dropout",
     "radio_silence",
+    "link_close",
     "packet_loss",
     "battery_sag",
     "wind",

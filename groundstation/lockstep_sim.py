@@ -10,7 +10,11 @@ Faults a scenario can schedule (``[[sim.faults]]``): ``mocap_dropout`` (no poses
 (the body reported ``vector`` [m] away, 0.6 s on, 0.6 s off: a marker swap), ``radio_silence``
 (nothing reaches the drone and no telemetry comes back; the station notices after
 ``LINK_LOSS_DETECT_S``, as cflib's link-lost event does after 0.25–0.8 s, and sees the link again
-``LINK_BACK_S`` after the silence ends), ``packet_loss`` (each datagram to the drone lost with
+``LINK_BACK_S`` after the silence ends), ``link_close`` (the driver closes the link, as cflib's
+radio driver does after a dropout: over sockets the simulated server closes the drone's port; here,
+with no sockets, nothing gets through while it lasts, the station is told at once, as cflib tells it
+when it closes the link, and its reopen is the link seen again ``LINK_BACK_S`` after it ends),
+``packet_loss`` (each datagram to the drone lost with
 probability ``value``), ``battery_sag`` (the battery held at ``value`` V), ``wind`` (a constant
 force ``vector`` [N, world]), and the commands ``emergency_stop`` and ``land`` at ``start_s``.
 """
@@ -285,13 +289,14 @@ class LockstepSimulation:
     # ----------------------------------------------------------------------------------- faults
     def _update_link(self, i: int, t: float) -> bool:
         """Radio silence now? Also moves the station's view of the link (detection delays)."""
-        silent = self._active("radio_silence", i, t) is not None
+        silent = self._radio_out(i, t)
         p = self.pipelines[i]
         if silent:
             self._silence_end[i] = None
             if self._silence_since[i] is None:
                 self._silence_since[i] = t
-            if p.link_up and t - self._silence_since[i] >= LINK_LOSS_DETECT_S:
+            closed = self._active("link_close", i, t) is not None   # cflib says so when it closes
+            if p.link_up and (closed or t - self._silence_since[i] >= LINK_LOSS_DETECT_S):
                 p.set_link(False)
         else:
             if self._silence_since[i] is not None:
@@ -302,6 +307,10 @@ class LockstepSimulation:
                 p.set_link(True)
                 self._silence_end[i] = None
         return silent
+
+    def _radio_out(self, i: int, t: float) -> bool:
+        """Nothing gets through to or from drone ``i`` now (a radio silence, or a link closed)."""
+        return self._active("radio_silence", i, t) is not None or self._active("link_close", i, t) is not None
 
     def _battery_fault(self, i: int, t: float) -> None:
         f = self._active("battery_sag", i, t)
@@ -319,7 +328,7 @@ class LockstepSimulation:
         return self.operator.interrupts
 
     def _deliver(self, i: int, t: float, out: TickOutput) -> None:
-        if self._active("radio_silence", i, t) is not None:
+        if self._radio_out(i, t):
             if out.setpoint is not None:
                 self.records[i].setpoints_lost += 1
             return

@@ -83,12 +83,6 @@ class EstimatorSetup:
                 f"extQuatStdDev {self.ext_quat_std_dev:g} rad")
 
 
-def yaw_from_quaternion(q: tuple[float, float, float, float]) -> float:
-    """Yaw [rad] about world +z of a unit quaternion [w, x, y, z] (Z-up world), in (-π, π]."""
-    w, x, y, z = (float(v) for v in q)
-    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
 def _as_float32(value: float) -> float:
     return struct.unpack("<f", struct.pack("<f", value))[0]
 

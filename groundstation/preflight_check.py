@@ -63,6 +63,7 @@ from drivers.optitrack_natnet.axes import AxisConvention
 from drivers.optitrack_natnet.client import MocapError, NatNetClient
 from groundstation.config import MOCAP_VERSIONS, Config, DroneConfig
 from groundstation.drone_pipeline import GEOFENCE_SLACK_M
+from groundstation.onboard_estimator_setup import SETUP_PARAMETERS
 from groundstation.realtime_service import natnet_client_config
 
 WINDOW_S = 3.0
@@ -81,7 +82,7 @@ MAX_UPLINK_CONGESTION = 0.9
 are empty polls); near 1 the out queue never empties and setpoints wait in it."""
 MIN_PROTOCOL_VERSION = 10
 ESTIMATORS = {1: "complementary", 2: "Kalman"}
-KALMAN_SETUP_PARAMETERS = ("locSrv.extQuatStdDev", "kalman.initialYaw", "kalman.resetEstimation")
+KALMAN_SETUP_PARAMETERS = SETUP_PARAMETERS
 """What the station writes to a Kalman estimator once mocap flows (docs/hardware.md §5.3; cflib's
 ``utils/reset_estimator.py`` resets it the same way): each must be in the TOC and writable."""
 FIRMWARE_BUILD_PARAMETER = "sim.batComp"
@@ -321,12 +322,6 @@ def firmware_build_judgment(declared: str, battery_compensated: bool | None,
     """``drones[].firmware`` (``declared``) against the build. ``battery_compensated`` is what the
     firmware reports (only the simulator's ``sim.batComp``; None where it reports nothing);
     ``identity`` the ``firmware.*`` parameters (None where absent)."""
-    if battery_compensated is not None:
-        build = "release" if battery_compensated else "uncompensated"
-        what = "battery-compensated thrust" if battery_compensated else "raw PWM thrust"
-        return Judgment(build == declared, f"{FIRMWARE_BUILD_PARAMETER} = {int(battery_compensated)}: {what} "
-                                           f"({build!r})",
-                        f"drones[].firmware ({declared!r}) = the build the drone runs")
     r0, r1, modified = (identity.get(k) for k in FIRMWARE_IDENTITY_PARAMETERS)
     if r0 is None or r1 is None:
         ident = "revision not reported"
@@ -336,6 +331,12 @@ def firmware_build_judgment(declared: str, battery_compensated: bool | None,
         ident = f"revision {r0:08x}{r1:04x}"
     if modified:
         ident += ", with local changes"
+    if battery_compensated is not None:
+        build = "release" if battery_compensated else "uncompensated"
+        what = "battery-compensated thrust" if battery_compensated else "raw PWM thrust"
+        return Judgment(build == declared, f"{FIRMWARE_BUILD_PARAMETER} = {int(battery_compensated)}: {what} "
+                                           f"({build!r}); {ident}",
+                        f"drones[].firmware ({declared!r}) = the build the drone runs")
     flag = "y" if declared == "release" else "n"
     return Judgment(True, f"{ident}; the build does not report its thrust compensation",
                     f"confirm by hand that this build has CONFIG_ENABLE_THRUST_BAT_COMPENSATED = {flag} "
@@ -445,35 +446,23 @@ def _pose_rows(cfg: Config, drone: DroneConfig, client: NatNetClient | None,
     return rows, yaw
 
 
-def _param_element(link: CrazyflieLink, name: str) -> Any:
-    """``name``'s entry in the connected firmware's parameter TOC, None where it has none. Looked up
-    with cflib's ``Toc.get_element``, which (unlike the lookups behind ``get_param``) does not log a
-    warning for a parameter that is absent: the check asks for some that only the simulator or only
-    real firmware has."""
-    group, _, short = name.partition(".")
-    try:
-        return link._cf.param.toc.get_element(group, short)
-    except (AttributeError, KeyError):
-        return None
-
-
 def _param_int(link: CrazyflieLink, name: str) -> int | None:
-    """An integer parameter's value, None where the firmware does not have it."""
-    if _param_element(link, name) is None:
-        return None
+    """An integer parameter's value, None where the firmware does not have it (the check asks for
+    some that only the simulator or only real firmware has)."""
     try:
+        if link.param_access(name) == "missing":
+            return None
         return int(float(link.get_param(name)))
     except (LinkError, KeyError, ValueError):
         return None
 
 
 def _param_access(link: CrazyflieLink, name: str) -> str:
-    """"rw", "ro" or "missing": ``name`` in the firmware's parameter TOC, and whether it is writable
-    (cflib's ``RO_ACCESS`` is 1, as ``CrazyflieLink.set_param`` checks it)."""
-    element = _param_element(link, name)
-    if element is None:
+    """"rw", "ro" or "missing" (:meth:`CrazyflieLink.param_access`); "missing" on a link lost."""
+    try:
+        return link.param_access(name)
+    except LinkError:
         return "missing"
-    return "ro" if getattr(element, "access", 0) == 1 else "rw"
 
 
 def _radio_rows(drone: DroneConfig, listener: _Listener, cfg: Config,

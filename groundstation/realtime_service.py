@@ -34,6 +34,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from control.quaternion import yaw_of_unit
 from drivers.crazyradio.async_link import AsyncCrazyflieLink
 from drivers.crazyradio.link import LinkConfig
 from drivers.crazyradio.messages import AttitudeTelemetry, LinkEvent, LinkHealth
@@ -47,11 +48,7 @@ from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySam
 from groundstation.firmware_build import sim_firmware_config_for
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
-from groundstation.onboard_estimator_setup import (
-    EstimatorSetupError,
-    setup_onboard_estimator,
-    yaw_from_quaternion,
-)
+from groundstation.onboard_estimator_setup import EstimatorSetupError, setup_onboard_estimator
 from groundstation.operator_commands import OperatorCommands
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, end_with_parent
 from groundstation.recent_samples import RecentSamples
@@ -283,19 +280,28 @@ class RealtimeStation:
         thrust_map=None,
         planner: InlinePlanner | PlannerProcess | None = None,
         fault_schedule: Sequence[FaultConfig] = (),
+        thrust_maps: Sequence | None = None,
     ) -> None:
-        """``planner``: a planner already started on this station's board (``planner.board``);
-        default: one started here as ``station.planner_process`` says. ``fault_schedule``: the
-        simulation's ``[[sim.faults]]`` whose ``land`` and ``emergency_stop`` the station requests
-        on their time (``run_realtime_sim`` passes them); none by default, and never in ``fly``:
-        a simulation's schedule must not cut a real drone's motors."""
+        """``thrust_maps``: each drone's map (``fly``: the declared firmware build's,
+        groundstation/firmware_build.py); else ``thrust_map`` for every drone; else each drone's
+        simulated build's calibrated map. ``planner``: a planner already started on this station's
+        board (``planner.board``); default: one started here as ``station.planner_process`` says.
+        ``fault_schedule``: the simulation's ``[[sim.faults]]`` whose ``land`` and ``emergency_stop``
+        the station requests on their time (``run_realtime_sim`` passes them); none by default, and
+        never in ``fly``: a simulation's schedule must not cut a real drone's motors."""
         self.config = config
         self.scenario = scenario or config.name or "sim"
         self.uris = uris
         self.natnet_port = natnet_port
         self.observer = observer
         self.board = AgentBoard()
-        tmap = thrust_map if thrust_map is not None else simulated_thrust_map()
+        if thrust_maps is not None:
+            maps = list(thrust_maps)
+            if len(maps) != len(config.drones):
+                raise ValueError(f"thrust_maps: {len(maps)} maps for {len(config.drones)} drones")
+        else:
+            maps = [thrust_map if thrust_map is not None else simulated_thrust_map(drone=d)
+                    for d in config.drones]
         # one control period to answer, on top of the tick since the submit (planner_worker.py)
         if planner is not None:
             self.board = planner.board
@@ -304,7 +310,7 @@ class RealtimeStation:
             self.planner = (PlannerProcess(self.board, timeout_s=1.0 / config.station.control_rate_hz)
                             if config.station.planner_process else InlinePlanner(self.board))
         self.pipelines = [
-            DronePipeline(config, d, i, tmap, self.board, planner_time_limit_s=planner_time_limit_s,
+            DronePipeline(config, d, i, maps[i], self.board, planner_time_limit_s=planner_time_limit_s,
                           planner=self.planner)
             for i, d in enumerate(config.drones)
         ]
@@ -445,7 +451,7 @@ class RealtimeStation:
             if p.pose is None:
                 raise EstimatorSetupError(f"{p.name}: no mocap pose to reset the onboard estimator with; "
                                           "the drone does not take off")
-            return setup_onboard_estimator(link.link, p.name, yaw_from_quaternion(p.pose.quaternion))
+            return setup_onboard_estimator(link.link, p.name, yaw_of_unit(p.pose.quaternion))
 
         results = await asyncio.gather(*(loop.run_in_executor(None, one, link, p)
                                          for link, p in zip(self.links, self.pipelines, strict=True)),
@@ -1003,7 +1009,8 @@ def run_realtime_sim(
     # the planner worker and the thrust map's calibration hover first: their CPU (imports,
     # compiling, a simulated hover) must not be taken from a back end whose world already runs in
     # real time (measured: 267 ms behind, and mocap-lost failsafes, in a clean-clone run)
-    simulated_thrust_map()
+    for d in config.drones:
+        simulated_thrust_map(drone=d)
     board = AgentBoard()
     planner = (PlannerProcess(board, timeout_s=1.0 / config.station.control_rate_hz)
                if config.station.planner_process else InlinePlanner(board))
@@ -1076,22 +1083,22 @@ def run_fly(
     the simulation's schedule: ``[[sim.faults]]`` never reach a real drone (the station gets no
     fault schedule, and the configuration it holds has none either, whatever the file says). A
     radio or a Motive that goes silent ends the session as :class:`SessionWatch` says."""
-    from control.params import CRAZYFLIE_2_0
-    from control.thrust_map import PolynomialThrustMap
+    from groundstation.firmware_build import thrust_map_for
 
     if config.sim.faults:
         _log.warning("fly: the configuration's %d [[sim.faults]] are ignored (simulation only)",
                      len(config.sim.faults))
     config = dataclasses.replace(config, sim=dataclasses.replace(config.sim, faults=()))
-    # the thesis's fitted polynomial (2.3) with the battery correction: a real Crazyflie 2.0's map
-    tmap = PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map, voltage_correction=True)
+    # each drone's map for the firmware build it declares: release firmware compensates for the
+    # battery itself (a station correction on top made the blind descent climb at 3.3 V)
+    maps = [thrust_map_for(d) for d in config.drones]
     station = RealtimeStation(
         config,
         [d.uri for d in config.drones],
         config.mocap.command_port,
         name,
         observer=observer,
-        thrust_map=tmap,
+        thrust_maps=maps,
         fault_schedule=(),
     )
     try:

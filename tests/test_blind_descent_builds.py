@@ -151,3 +151,32 @@ def test_nothing_learned_falls_back_to_the_nominal_weight_and_learning_is_bounde
     assert p.hover_thrust_n == pytest.approx(HOVER_THRUST_BOUNDS[1] * w)
     p._thrust_z_mean = 0.01 * w
     assert p.hover_thrust_n == pytest.approx(HOVER_THRUST_BOUNDS[0] * w)
+
+
+def test_fly_gives_each_drone_the_map_of_the_firmware_build_it_declares():
+    """``fly`` built one polynomial map with the station's battery correction for every drone, on
+    release firmware that corrects for the battery itself (the climbing blind descent)."""
+    from groundstation.realtime_service import run_fly
+
+    cfg = parse_config({
+        "station": {"planner_process": False},
+        "drones": [{"name": "cf1", "uri": "radio://0/80/2M/E7E7E7E701", "start": [-0.5, 0.5, 0.0]},
+                   {"name": "cf2", "uri": "radio://0/83/2M/E7E7E7E702", "start": [0.5, -0.5, 0.0],
+                    "firmware": "uncompensated"}],
+    }, "<test>", name="lab")
+    seen = []
+
+    class _StopError(Exception):
+        pass
+
+    def hook(station):
+        seen.extend(p.thrust_map for p in station.pipelines)
+        raise _StopError          # before anything connects
+
+    with pytest.raises(_StopError):
+        run_fly(cfg, "lab", 1.0, station_hook=hook)
+    release, raw = seen
+    assert isinstance(release, LinearThrustMap)
+    assert release.command_for_thrust(0.3, 3.3) == release.command_for_thrust(0.3, 4.1)
+    assert isinstance(raw, PolynomialThrustMap)
+    assert raw.command_for_thrust(0.3, 3.3) > raw.command_for_thrust(0.3, 4.1)

@@ -16,6 +16,7 @@ import time
 
 import pytest
 
+from control.quaternion import yaw_of_unit
 from drivers.crazyradio.link import (
     RADIO_ATTEMPT_MAX_S,
     RADIO_ATTEMPT_MIN_S,
@@ -34,7 +35,6 @@ from groundstation.onboard_estimator_setup import (
     EXT_QUAT_STD_DEV,
     EstimatorSetupError,
     setup_onboard_estimator,
-    yaw_from_quaternion,
 )
 
 FIRMWARE_WATCHDOG_LEVEL_OUT_S = 0.5   # supervisor.c COMMANDER_WDT_TIMEOUT_STABILIZE
@@ -267,7 +267,7 @@ def test_the_kalman_estimator_is_reset_at_the_mocap_yaw_each_write_echo_confirme
     link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc")))
     try:
         link.connect()
-        yaw = yaw_from_quaternion((math.cos(0.6), 0.0, 0.0, math.sin(0.6)))   # 1.2 rad about +z
+        yaw = yaw_of_unit((math.cos(0.6), 0.0, 0.0, math.sin(0.6)))   # 1.2 rad about +z
         done = setup_onboard_estimator(link, "cf1", yaw)
         time.sleep(0.05)
         est_yaw = math.radians(sim.fw.estimate().yaw_deg)

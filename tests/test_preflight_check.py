@@ -39,6 +39,8 @@ def test_a_simulated_lab_as_configured_is_go():
                          "yaw: mocap vs onboard"}
     assert "CRTP protocol 12" in rows["firmware protocol"].value
     assert "sim.batComp = 1" in rows["firmware build"].value
+    build = rows["firmware build"].value
+    assert "revision 2a18fc299d7b" in build and "local changes" not in build
     assert "not reported over udp" in rows["radio link"].value
     assert "complementary" in rows["onboard estimator"].value
     assert {r.item for r in report.rows if r.subject == "motive"} == {"NatNet stream", "clock sync"}
@@ -103,18 +105,12 @@ def test_a_link_that_answers_no_ping_and_a_firmware_build_other_than_declared_ar
     below: the faults are the firmware's, not a scenario's."""
     from dataclasses import replace
 
-    from drivers.crazyradio.sim_firmware import LINK_ECHO
     from groundstation.realtime_service import SimulatedBackEnd, free_udp_port
 
     cfg = _config([{"name": "a", "start": [0.0, 0.5, 0.0]}, {"name": "b", "start": [0.6, 0.5, 0.0]}])
     backend = SimulatedBackEnd(cfg, free_udp_port(2), free_udp_port(1))
     deaf = backend.firmwares[0]
-    answer = deaf._link
-
-    def no_echo(ch: int, data: bytes, now: int) -> None:
-        if ch != LINK_ECHO:
-            answer(ch, data, now)
-    deaf._link = no_echo  # type: ignore[method-assign]
+    deaf.config = replace(deaf.config, answer_pings=False)
     uncompensated = backend.firmwares[1]
     uncompensated.config = replace(uncompensated.config, battery_compensated=False)
     backend.start()

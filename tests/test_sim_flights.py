@@ -339,3 +339,18 @@ def watch_state(watch: _Watch, t: float) -> str:
         if abs(ts - t) < 1e-9:
             return states[0]
     return ""
+
+
+def test_a_link_the_driver_closes_is_seen_at_once_and_back_after_the_reopen(tmp_path):
+    """``link_close`` in lockstep: the station is told when the link closes (not after a silence),
+    holds once it is back, and lands; 0.3 s is inside the firmware's 0.5 s level-out."""
+    close = {"kind": "link_close", "start_s": 5.0, "duration_s": 0.3}
+    cfg = _config([_drone(duration_s=6.0)], faults=[close], duration=16.0)
+    summary, sim, watch, _ = _fly(cfg, tmp_path)
+    d = summary["drones"]["cf1"]
+    assert d["failsafes"][:2] == ["link_lost", "link_back"]
+    assert d["final_state"] == "landed"
+    lost = next(t for t, _, states, _ in watch.samples if states[0] == "link_lost")
+    assert 5.0 <= lost <= 5.02
+    assert not any(fw[0] in ("WARNING_LEVEL_OUT", "LOCKED") for _, _, _, fw in watch.samples)
+    assert not sim.firmwares[0].supervisor.locked

@@ -578,6 +578,20 @@ class CrazyflieLink:
                 cf.param.remove_update_callback(group=group, name=short, cb=updated)
         return result[-1]
 
+    def param_access(self, name: str) -> str:
+        """``"rw"``, ``"ro"`` or ``"missing"``: ``group.name`` in the connected firmware's parameter
+        TOC, and whether it can be written. Looked up with cflib's ``Toc.get_element``, which (unlike
+        the lookup behind :meth:`get_param`) logs nothing for a parameter the firmware lacks."""
+        self._require_connected()
+        group, _, short = name.partition(".")
+        try:
+            element = self._cf.param.toc.get_element(group, short)
+        except (AttributeError, KeyError):
+            element = None
+        if element is None:
+            return "missing"
+        return "ro" if element.access == 1 else "rw"  # cflib's RO_ACCESS
+
     def _check_param_name(self, name: str) -> Any:
         element = self._cf.param.toc.get_element_by_complete_name(name) if "." in name else None
         if element is None:

@@ -59,6 +59,7 @@ from drivers.crazyradio.sim_toc import (
     PARAM_RONLY,
     PARAM_UINT8,
     PARAM_UINT16,
+    PARAM_UINT32,
     Toc,
     TocSpec,
 )
@@ -66,6 +67,9 @@ from drivers.crazyradio.sim_world import SimWorld
 
 CRTP_PROTOCOL_VERSION = 12
 FIRMWARE_VERSION = "2026.08-sim"
+FIRMWARE_REVISION = (0x2A18FC29, 0x9D7B)
+"""``firmware.revision0/revision1``: the first 8 and next 4 hex digits of the firmware commit the
+simulation follows (2a18fc299d7b, Aug 2026; src/utils/src/version.vtpl); ``firmware.modified`` 0."""
 DEVICE_TYPE = "Crazyflie 2.0 (simulated)"
 LINK_INACTIVITY_MS = 1000
 """No datagram for this long resets the log blocks (RADIO_ACTIVITY_TIMEOUT_MS, reference §4)."""
@@ -112,6 +116,9 @@ class SimFirmwareConfig:
     """Parameters this firmware refuses, as ``(group.name, how)``: ``"silent"`` (a write gets no
     answer), ``"other"`` (a write is ignored and the old value echoed), ``"read_only"`` (RONLY in the
     TOC) or ``"missing"`` (not in the TOC: an older or differently built firmware)."""
+    answer_pings: bool = True
+    """Answer the link-control echo cflib pings with (False: every other request is answered, the
+    pings never, so cflib's latency never updates: the case a link check must not pass)."""
 
     def __post_init__(self) -> None:
         if self.estimator not in (ESTIMATOR_COMPLEMENTARY, ESTIMATOR_KALMAN):
@@ -328,6 +335,11 @@ class SimulatedCrazyflie:
             TocSpec("supervisor", "crashDetectGs", PARAM_FLOAT, lambda: self.crash_detect_gs,
                     setter("crash_detect_gs", float)),
             TocSpec("cpu", "flash", PARAM_UINT16 | PARAM_RONLY | PARAM_CORE, lambda: 1024),
+            TocSpec("firmware", "revision0", PARAM_UINT32 | PARAM_RONLY | PARAM_CORE,
+                    lambda: FIRMWARE_REVISION[0]),
+            TocSpec("firmware", "revision1", PARAM_UINT16 | PARAM_RONLY | PARAM_CORE,
+                    lambda: FIRMWARE_REVISION[1]),
+            TocSpec("firmware", "modified", PARAM_UINT8 | PARAM_RONLY | PARAM_CORE, lambda: 0),
             TocSpec("sim", "batComp", PARAM_UINT8 | PARAM_RONLY,
                     lambda: 1 if self.config.battery_compensated else 0),
         ]
@@ -444,7 +456,8 @@ class SimulatedCrazyflie:
 
     def _link(self, ch: int, data: bytes, now: int) -> None:
         if ch == LINK_ECHO:
-            self._reply(Port.LINK, LINK_ECHO, data)
+            if self.config.answer_pings:
+                self._reply(Port.LINK, LINK_ECHO, data)
         elif ch == LINK_SOURCE and data[:1] == b"\x00":
             self._reply(Port.LINK, LINK_SOURCE, b"Bitcraze Crazyflie".ljust(30, b"\0"))
             if not self._console_sent:
