@@ -349,6 +349,12 @@ def build_parser() -> argparse.ArgumentParser:
     bsoak.add_argument("--drones", type=int, default=4, choices=(1, 2, 3, 4), help="drones (default 4)")
     _output(bsoak, "--log", "log", "keep the flight log here (a new file; default: a temporary file)")
     _output(bsoak, "--json", "file", "also write the figures as JSON to PATH")
+    brec = bench_sub.add_parser("reconnect", help="a link the driver closes: how fast cflib's link comes "
+                                                  "back (the simulated Crazyflie's port closed, real UDP)")
+    brec.add_argument("--closures", type=int, default=10, help="port closures (1..100, default 10)")
+    brec.add_argument("--close-ms", type=int, default=300, help="each closure's length (20..1900 ms, "
+                      "default 300)")
+    _output(brec, "--json", "file", "also write the figures as JSON to PATH")
     bnat = bench_sub.add_parser("natnet", help="NatNet frame decode throughput")
     bnat.add_argument("--frames", type=int, default=200_000, help="frames to decode (default 200000)")
     bnat.add_argument("--rigid-bodies", type=int, default=10, help="rigid bodies per frame (default 10)")
@@ -494,6 +500,10 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_bench_soak(minutes=args.minutes, drones=args.drones, json_path=args.json,
                                   log_path=args.log)
+        if args.command == "bench" and args.bench == "reconnect":
+            from groundstation.bench_reconnect import run_bench_reconnect
+
+            return run_bench_reconnect(closures=args.closures, close_ms=args.close_ms, json_path=args.json)
         if args.command == "bench" and args.bench == "natnet":
             from groundstation.bench_natnet import run_bench_natnet
 

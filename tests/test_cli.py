@@ -72,6 +72,27 @@ def test_bench_sim_rejects_bad_drone_counts():
     assert out.returncode == 2 and "between 1 and 1000" in out.stderr
 
 
+@pytest.mark.realtime
+def test_bench_reconnect_closes_the_port_and_the_link_comes_back_before_the_motor_cut(tmp_path):
+    path = tmp_path / "reconnect.json"
+    out = run_cli("bench", "reconnect", "--closures", "2", "--close-ms", "100", "--json", str(path))
+    assert out.returncode == 0, out.stderr
+    assert "reconnected after the port opens" in out.stdout
+    report = json.loads(path.read_text())
+    assert report["failed"] == 0 and len(report["rows"]) == 2
+    for row in report["rows"]:
+        assert row["detect_ms"] is not None and row["back_ms"] is not None
+        # the firmware really went without setpoints for the closure, and got them back in time
+        assert 100 <= row["setpoint_age_max_ms"] < 2000, row
+
+
+def test_bench_reconnect_rejects_bad_arguments():
+    out = run_cli("bench", "reconnect", "--closures", "0")
+    assert out.returncode == 2 and "closures must be within 1..100" in out.stderr
+    out = run_cli("bench", "reconnect", "--close-ms", "5000")
+    assert out.returncode == 2 and "close_ms must be within 20..1900" in out.stderr
+
+
 def test_physics_demo_prints_a_summary():
     out = run_cli("physics-demo")
     assert out.returncode == 0, out.stderr

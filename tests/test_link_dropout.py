@@ -159,6 +159,30 @@ def test_a_link_that_cannot_be_reopened_stays_lost_and_keeps_trying(tmp_path):
         sim.stop()
 
 
+def test_reopen_attempts_nobody_answers_are_abandoned_and_the_next_one_gets_through(tmp_path):
+    """Attempts on an open port that answers nothing (a drone still out of range) are given up
+    after a wait that doubles (REOPEN_ATTEMPT_TIMEOUT_S), never waited on for good: once the drone
+    answers, the link is back."""
+    sim = Sim()
+    got: list = []
+    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc")), on_message=got.append)
+    try:
+        link.connect()
+        sim.server.set_faults(0, LinkFaults(closed=True))
+        link.send_setpoint(RpytSetpoint(0.0, 0.0, 0.0, 0))
+        assert wait_for(lambda: "link_lost" in kinds(got), 2.0)
+        sim.server.set_faults(0, LinkFaults(silent=True))      # the port open, nothing answers
+        failed = link.reconnect_attempts_failed
+        assert wait_for(lambda: link.reconnect_attempts_failed >= failed + 2, 3.0)
+        assert "reconnected" not in kinds(got)
+        sim.server.set_faults(0, LinkFaults())
+        assert wait_for(lambda: "reconnected" in kinds(got), 3.0), kinds(got)
+        assert link.is_connected
+    finally:
+        link.close()
+        sim.stop()
+
+
 def test_reconnect_false_leaves_a_closed_link_closed(tmp_path):
     sim = Sim()
     got: list = []

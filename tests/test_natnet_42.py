@@ -394,26 +394,3 @@ def test_the_realtime_station_never_contacts_a_drone_when_motive_streams_an_unde
         backend.stop()
     assert station.links == []                                      # no drone was ever connected
     assert station.mocap.health().unsupported_version == "5.0"
-
-
-@pytest.mark.realtime
-def test_a_realtime_flight_with_mocap_version_4_2_against_the_simulated_motive():
-    from groundstation.config import parse_config
-    from groundstation.realtime_service import run_realtime_sim
-
-    cfg = parse_config({
-        "mission": {"takeoff_height_m": 0.3, "hover_before_s": 0.2},
-        "mocap": {"version": "4.2"},
-        "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
-                    "trajectory": {"kind": "hover", "duration_s": 0.5}}],
-        "sim": {"duration_s": 6.0},
-    }, "<test>", name="natnet42")
-    stations = []
-    summary = run_realtime_sim(cfg, "natnet42", 6.0, station_hook=stations.append)
-    mocap = stations[0].mocap
-    assert mocap.version == V42                                 # Bitstream,4.2 asked and streamed
-    assert mocap.models.rigid_bodies[0].rotation_offset_xyzw == (0.0, 0.0, 0.0, 1.0)
-    d = summary["drones"]["cf1"]
-    assert d["final_state"] == "landed", summary["events"]
-    assert d["failsafes"] == [] and summary["collisions"] == 0
-    assert d["mocap_rate_hz"] >= 100.0 and mocap.health().malformed == 0

@@ -24,9 +24,10 @@ HELIX = {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2, "frequency
          "climb_mps": 0.0, "duration_s": 5.0}
 
 
-def _config(faults=(), trajectory=None, drones=None, obstacles=()):
+def _config(faults=(), trajectory=None, drones=None, obstacles=(), natnet_version=None):
     return parse_config({
         "mission": {"takeoff_height_m": 0.7, "hover_before_s": 0.5},
+        "mocap": {} if natnet_version is None else {"version": natnet_version},
         "drones": drones or [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
                               "trajectory": trajectory or HELIX}],
         "obstacles": list(obstacles),
@@ -35,14 +36,23 @@ def _config(faults=(), trajectory=None, drones=None, obstacles=()):
     }, "<test>", name="realtime")
 
 
-def test_one_drone_takeoff_helix_land_over_loopback_sockets(tmp_path):
-    cfg = _config()
+def test_one_drone_takeoff_helix_land_over_loopback_sockets_at_natnet_4_2(tmp_path):
+    """The helix, with the station pinning NatNet 4.2 in unicast (``mocap.version``; the simulated
+    Motive announces 4.1 and switches on ``Bitstream,4.2``): frames and the 4.2 model definitions
+    (with the rigid-body rotation offset) decoded as current Motive streams them."""
+    from drivers.optitrack_natnet.natnet_types import NatNetVersion
+
+    cfg = _config(natnet_version="4.2")
     rrd = tmp_path / "rt.rrd"
     view = RunView(cfg, "save", rrd)
+    stations = []
     try:
-        summary = run_realtime_sim(cfg, "realtime", 40.0, observer=view.observe)
+        summary = run_realtime_sim(cfg, "realtime", 40.0, observer=view.observe, station_hook=stations.append)
     finally:
         view.close()
+    mocap = stations[0].mocap
+    assert mocap.version == NatNetVersion(4, 2) and mocap.health().malformed == 0
+    assert mocap.models.rigid_bodies[0].rotation_offset_xyzw == (0.0, 0.0, 0.0, 1.0)
     assert summary["mode"] == "realtime" and summary["backend"]["error"] is None
     d = summary["drones"]["cf1"]
     assert d["final_state"] == "landed", d

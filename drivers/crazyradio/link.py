@@ -105,16 +105,20 @@ class _QuietReopenNoise(logging.Filter):
 
     def filter(self, record: logging.LogRecord) -> bool:
         if record.levelno == logging.WARNING:
-            msg = record.msg if isinstance(record.msg, str) else ""
-            if (msg.startswith("Error no LogEntry to handle id")
-                    or (msg.startswith("Got link error callback") and record.args
-                        and str(record.args[-1]) == "1")):
+            try:
+                text = record.getMessage()
+            except Exception:  # a record cflib formatted wrongly: leave it to the handler
+                return True
+            # cflib's State.INITIALIZED is 1: a connect attempt that failed (the drone not back yet)
+            failed_attempt = text.startswith("Got link error callback") and text.endswith("state [1]")
+            if failed_attempt or text.startswith("Error no LogEntry to handle id"):
                 record.levelno, record.levelname = logging.DEBUG, "DEBUG"
         return True
 
 
-logging.getLogger("cflib.crazyflie").addFilter(_NoTracebackInCflibWarnings())
+# the noise filter first: the traceback filter rewrites the message (its text is what both read)
 logging.getLogger("cflib.crazyflie").addFilter(_QuietReopenNoise())
+logging.getLogger("cflib.crazyflie").addFilter(_NoTracebackInCflibWarnings())
 logging.getLogger("cflib.crazyflie.log").addFilter(_QuietReopenNoise())
 
 _DRIVERS_LOCK = threading.Lock()
@@ -147,6 +151,11 @@ ten 100 Hz IMU samples, while a backlog cflib hands over at once spans a few mil
 FIRMWARE_LEVEL_OUT_S = 0.5
 RADIO_ATTEMPT_MIN_S = 1e-3
 RADIO_ATTEMPT_MAX_S = 4e-3
+REOPEN_ATTEMPT_TIMEOUT_S = (0.15, 2.0)
+"""A reopen attempt with no answer from the Crazyflie after the first value [s] is abandoned for a
+fresh one (the next starts ``reconnect_retry_s`` later; the abandoned one is closed on a throwaway
+thread); each abandoned attempt doubles the next one's wait, up to the second value, so that a
+radio whose reopen is slow (the Crazyradio's USB opened again) still gets there."""
 REOPEN_BUDGET_S = 0.05
 CONTROL_PERIOD_S = 0.01
 RADIO_RETRIES_BEFORE_DISCONNECT = int(
@@ -921,11 +930,15 @@ class CrazyflieLink:
 
     def _reopen_loop(self) -> None:
         attempts = 0
+        wait_s = REOPEN_ATTEMPT_TIMEOUT_S[0]
         try:
             while not self._stop.is_set():
                 attempts += 1
-                if self._reopen_once(attempts):
+                outcome = self._reopen_once(attempts, wait_s)
+                if outcome == "answered":
                     return
+                if outcome == "no answer":
+                    wait_s = min(2.0 * wait_s, REOPEN_ATTEMPT_TIMEOUT_S[1])
                 self.reconnect_attempts_failed += 1
                 if attempts == 1 or attempts % 50 == 0:
                     log.warning("%s: the link cflib closed does not reopen yet (%d attempts); still "
@@ -937,11 +950,11 @@ class CrazyflieLink:
             with self._reopen_lock:
                 self._reopening = False
 
-    def _reopen_once(self, attempt: int) -> bool:
+    def _reopen_once(self, attempt: int, wait_s: float) -> str:
         """One attempt: a fresh ``Crazyflie`` on the same URI, its send loop started at once (the
-        mailboxes emptied: what was queued before the loss is stale). True once the Crazyflie
-        answered; False when cflib reports the attempt failed (nothing answered, or the UDP port
-        refused), so the next one starts."""
+        mailboxes emptied: what was queued before the loss is stale). ``"answered"`` once the
+        Crazyflie answered (or the link is being closed); ``"failed"`` when cflib reports the attempt
+        failed (the UDP port refused, the radio gave up); ``"no answer"`` after ``wait_s``."""
         old = self._cf
         self._generation += 1
         generation = self._generation
@@ -970,11 +983,17 @@ class CrazyflieLink:
                                   name=f"cflib-link {self.uri} #{generation}", daemon=True)
         self._thread = thread
         thread.start()
-        while not answered.wait(0.05):
+        deadline = time.monotonic() + wait_s
+        while not answered.wait(0.01):
             if self._stop.is_set():
-                return True
+                return "answered"
+            if time.monotonic() >= deadline:
+                # a reachable Crazyflie answers within milliseconds; an attempt whose failure cflib
+                # reports from inside its close path can take a second more (UDP: the send error
+                # joins the receive thread and its 1 s socket timeout; `bench reconnect` saw 1 in 10)
+                return "no answer"
         if failure or self._generation != generation:
-            return False
+            return "failed"
         now = self.clock()
         with self._state_lock:
             self._lost = False
@@ -989,7 +1008,7 @@ class CrazyflieLink:
         log.warning("%s: link reopened%s (attempt %d)", self.uri, took, attempt)
         self._emit(LinkEvent(self.uri, now, "reconnected", f"link reopened{took} (attempt {attempt})"))
         self._wake.set()
-        return True
+        return "answered"
 
     # ------------------------------------------------------------------ cflib callbacks
 
