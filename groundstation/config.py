@@ -18,7 +18,7 @@ real hardware)::
                 firmware
     [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
     [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
-    [sim]       duration_s, seed, mocap_noise_m, [[sim.faults]] (simulation only)
+    [sim]       duration_s, seed, mocap_noise_m, onboard_estimator, [[sim.faults]] (simulation only)
 """
 
 from __future__ import annotations
@@ -44,6 +44,7 @@ FIRMWARE_BUILDS = ("release", "uncompensated")
 on (its default, ``Kconfig``: the thrust command is linear in force and the firmware corrects for the
 battery itself, ``motors.c``); ``uncompensated`` is a build with it off (the command is a raw PWM
 ratio: the thrust falls with the battery and the station corrects for it)."""
+SIM_ONBOARD_ESTIMATORS = ("complementary", "kalman")
 MOCAP_VERSIONS = ("3.0", "3.1", "4.0", "4.1", "4.2")
 RERUN_OUTPUTS = ("none", "save", "spawn", "connect", "serve")
 FAULT_KINDS = (
@@ -343,6 +344,9 @@ class SimConfig:
     seed: int = 1
     mocap_noise_m: float = 5e-4
     faults: tuple[FaultConfig, ...] = ()
+    onboard_estimator: str = "complementary"
+    """The simulated firmwares' ``stabilizer.estimator`` at boot: ``complementary`` (1) or ``kalman`` (2:
+    the station then sets it up and resets it from mocap, as on a real Crazyflie)."""
 
 
 @dataclass(frozen=True)
@@ -655,6 +659,7 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
         t.integer("seed", 1),
         t.number("mocap_noise_m", 5e-4, low=0.0, high=0.05),
         tuple(faults),
+        t.string("onboard_estimator", "complementary", choices=SIM_ONBOARD_ESTIMATORS),
     )
     t.done()
     return c

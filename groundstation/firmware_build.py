@@ -104,7 +104,16 @@ def simulated_thrust_map_for(drone: DroneConfig | None = None, battery_v: float 
     return _SIM_MAP_CACHE[key]
 
 
-def sim_firmware_config_for(drone: DroneConfig, **settings: Any) -> SimFirmwareConfig:
-    """A :class:`SimFirmwareConfig` built like the declared firmware (``battery_compensated``), with
-    any other ``settings`` of it passed through."""
+def sim_firmware_config_for(drone: DroneConfig, onboard_estimator: str = "complementary",
+                            **settings: Any) -> SimFirmwareConfig:
+    """A :class:`SimFirmwareConfig` built like the declared firmware (``battery_compensated``),
+    booting with ``onboard_estimator`` (``[sim] onboard_estimator``), with any other ``settings``
+    of it passed through."""
+    from drivers.crazyradio.sim_firmware import ESTIMATOR_COMPLEMENTARY, ESTIMATOR_KALMAN
+
+    estimators = {"complementary": ESTIMATOR_COMPLEMENTARY, "kalman": ESTIMATOR_KALMAN}
+    if onboard_estimator not in estimators:
+        raise ValueError(f"onboard_estimator must be one of {', '.join(estimators)}, "
+                         f"got {onboard_estimator!r}")
+    settings.setdefault("estimator", estimators[onboard_estimator])
     return SimFirmwareConfig(battery_compensated=battery_compensated(drone), **settings)

@@ -131,7 +131,10 @@ class LockstepSimulation:
         # each firmware built as its drone declares (release: battery-compensated; uncompensated:
         # raw PWM), and the station's map calibrated for that build
         self.firmwares = [
-            SimulatedCrazyflie(self.world, i, sim_firmware_config_for(d)) for i, d in enumerate(config.drones)
+            # (lockstep has no parameter path for the station's Kalman set-up; a simulated drone
+            # stands at yaw 0, where the Kalman filter boots, which is what the set-up would give it)
+            SimulatedCrazyflie(self.world, i, sim_firmware_config_for(d, config.sim.onboard_estimator))
+            for i, d in enumerate(config.drones)
         ]
         for fw in self.firmwares:
             fw.set_battery_voltage_override(None)

@@ -136,7 +136,8 @@ class SimulatedBackEnd:
         self.world = SimWorld(
             vehicles, WorldConfig(seed=cfg.sim.seed), initial_positions=[list(d.start) for d in cfg.drones]
         )
-        configs = self.firmware_configs or tuple(sim_firmware_config_for(d) for d in cfg.drones)
+        configs = self.firmware_configs or tuple(sim_firmware_config_for(d, cfg.sim.onboard_estimator)
+                                                 for d in cfg.drones)
         if len(configs) != len(cfg.drones):
             raise ValueError(f"firmware_configs: one per drone ({len(cfg.drones)}), got {len(configs)}")
         firmwares = [SimulatedCrazyflie(self.world, i, configs[i]) for i in range(len(cfg.drones))]

@@ -199,6 +199,9 @@ def test_radio_firmware_and_natnet_42_keys(tmp_path: Path):
     refused(tmp_path, ONE_DRONE + 'firmware = "custom"\n', "drones[0].firmware", "release", "uncompensated")
     refused(tmp_path, "[radio]\nconnect_timeout_s = 0.1\n" + ONE_DRONE, "radio.connect_timeout_s")
     refused(tmp_path, '[mocap]\nversion = "5.0"\n' + ONE_DRONE, "mocap.version", "4.2", "'5.0'")
+    kalman = load_config(write(tmp_path, '[sim]\nonboard_estimator = "kalman"\n' + ONE_DRONE))
+    assert kalman.sim.onboard_estimator == "kalman"
+    refused(tmp_path, '[sim]\nonboard_estimator = "ekf"\n' + ONE_DRONE, "sim.onboard_estimator", "kalman")
 
 
 def test_unknown_top_level_key(tmp_path: Path):

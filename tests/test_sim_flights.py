@@ -8,6 +8,7 @@ and the physics world; each asserts on the run summary and on the Rerun recordin
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -354,3 +355,15 @@ def test_a_link_the_driver_closes_is_seen_at_once_and_back_after_the_reopen(tmp_
     assert 5.0 <= lost <= 5.02
     assert not any(fw[0] in ("WARNING_LEVEL_OUT", "LOCKED") for _, _, _, fw in watch.samples)
     assert not sim.firmwares[0].supervisor.locked
+
+
+def test_a_drone_whose_firmware_runs_the_kalman_estimator_flies_the_hover(tmp_path):
+    """``[sim] onboard_estimator = "kalman"``: the simulated firmware's attitude comes from its
+    Kalman filter fed with the station's extpose (a wrong set-up would tilt or drift it)."""
+    cfg = _config([_drone(duration_s=3.0)], duration=12.0)
+    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, onboard_estimator="kalman"))
+    summary, sim, _, _ = _fly(cfg, tmp_path)
+    assert sim.firmwares[0].estimator_type == 2
+    d = summary["drones"]["cf1"]
+    assert d["final_state"] == "landed" and d["failsafes"] == []
+    assert d["rmse_m"] < 0.05

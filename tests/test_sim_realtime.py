@@ -24,14 +24,15 @@ HELIX = {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2, "frequency
          "climb_mps": 0.0, "duration_s": 5.0}
 
 
-def _config(faults=(), trajectory=None, drones=None, obstacles=(), natnet_version=None):
+def _config(faults=(), trajectory=None, drones=None, obstacles=(), natnet_version=None,
+            onboard_estimator="complementary"):
     return parse_config({
         "mission": {"takeoff_height_m": 0.7, "hover_before_s": 0.5},
         "mocap": {} if natnet_version is None else {"version": natnet_version},
         "drones": drones or [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
                               "trajectory": trajectory or HELIX}],
         "obstacles": list(obstacles),
-        "sim": {"duration_s": 40.0, "faults": list(faults)},
+        "sim": {"duration_s": 40.0, "faults": list(faults), "onboard_estimator": onboard_estimator},
         "api": {"command_endpoint": "tcp://127.0.0.1:*", "publish_endpoint": "tcp://127.0.0.1:*"},
     }, "<test>", name="realtime")
 
@@ -208,8 +209,15 @@ def test_a_rigid_body_that_never_appears_stops_the_run_before_any_drone_is_conta
 
 def test_a_session_whose_time_runs_out_mid_flight_lands_the_drone_before_closing_the_link():
     # a 20 s hover in a 9 s session: the link must not close (a zero setpoint, motors stopped by the
-    # firmware's watchdog) while the drone is in the air
-    summary = run_realtime_sim(_config(trajectory={"kind": "hover", "duration_s": 20.0}), "realtime", 9.0)
+    # firmware's watchdog) while the drone is in the air. The firmware runs the Kalman estimator: the
+    # station sets it up and resets it at the mocap yaw before the take-off, as on a real Crazyflie
+    stations = []
+    summary = run_realtime_sim(_config(trajectory={"kind": "hover", "duration_s": 20.0},
+                                       onboard_estimator="kalman"), "realtime", 9.0,
+                               station_hook=stations.append)
+    (setup,) = stations[0].estimator_setups
+    assert setup.applied and setup.estimator == 2 and setup.ext_quat_std_dev == 0.05
+    assert abs(setup.initial_yaw_rad) < 0.05                # the simulated drone stands at yaw 0
     d = summary["drones"]["cf1"]
     assert d["final_state"] == "landed", summary["events"]
     landing = next(e for e in summary["events"] if e["to"] == "landing")
