@@ -449,3 +449,15 @@ def test_a_link_closed_mid_flight_reconnects_and_flies_on_and_one_closed_for_goo
           f"answered again, {one['link']['reconnect_ms']} ms after cflib closed it "
           f"(lost at t = {one['link']['lost_at'][0]:.3f} s); cf2 {two['link']['reconnect_attempts_failed']} "
           f"reopen attempts failed")
+
+
+def test_close_racing_a_reopen_that_has_not_started_yet_does_not_raise():
+    """close() found a reopen thread created but not yet started (the reopen requested as the link
+    closed): Thread.join raised "cannot join thread before it is started" out of close()."""
+    import threading
+
+    link = CrazyflieLink("udp://127.0.0.1:9", LinkConfig(cache_dir=""))
+    link._reopen_thread = threading.Thread(target=lambda: None)        # created, never started
+    link._thread = threading.Thread(target=lambda: None)
+    link.close()                                                       # must not raise
+    assert link._thread is None

@@ -315,6 +315,15 @@ class _ConnectProgress:
         return ", ".join(parts)
 
 
+def _join(thread: threading.Thread | None, timeout_s: float) -> None:
+    """Join ``thread`` for at most ``timeout_s`` [s]; nothing for None, the calling thread itself,
+    or a thread not started (a reopen racing with close: its stop flag is already set)."""
+    if thread is None or thread is threading.current_thread():
+        return
+    with contextlib.suppress(RuntimeError):
+        thread.join(timeout_s)
+
+
 def _close_abandoned(cf: Any) -> None:
     """Close a ``Crazyflie`` whose link cflib already closed, on a throwaway daemon thread: its
     "disconnected" callbacks may wait for ever on a send lock a stuck thread holds."""
@@ -444,12 +453,11 @@ class CrazyflieLink:
         and its thread may be stuck in cflib for good: it is a daemon, left behind)."""
         self._stop.set()
         self._wake.set()
-        reopen = self._reopen_thread
-        if reopen is not None and reopen is not threading.current_thread():
-            reopen.join(1.0)
-        if self._thread is not None:
-            self._thread.join(1.0 if self._lost else 5.0)
-            if self._thread.is_alive():
+        _join(self._reopen_thread, 1.0)
+        thread = self._thread
+        if thread is not None:
+            _join(thread, 1.0 if self._lost else 5.0)
+            if thread.is_alive():
                 log.warning("%s: the link thread did not end (stuck in cflib); left behind", self.uri)
         self._thread = None
 
@@ -924,9 +932,10 @@ class CrazyflieLink:
             if self._reopening:
                 return
             self._reopening = True
-        self._reopen_thread = threading.Thread(target=self._reopen_loop, name=f"cflib-reopen {self.uri}",
-                                               daemon=True)
-        self._reopen_thread.start()
+        # started before it is published: close() on another thread joins what it finds here
+        reopen = threading.Thread(target=self._reopen_loop, name=f"cflib-reopen {self.uri}", daemon=True)
+        reopen.start()
+        self._reopen_thread = reopen
 
     def _reopen_loop(self) -> None:
         attempts = 0
@@ -981,8 +990,8 @@ class CrazyflieLink:
         ended = threading.Event()
         thread = threading.Thread(target=self._run_reopened, args=(generation, ended),
                                   name=f"cflib-link {self.uri} #{generation}", daemon=True)
+        thread.start()                   # then published: close() joins what it finds in _thread
         self._thread = thread
-        thread.start()
         deadline = time.monotonic() + wait_s
         while not answered.wait(0.01):
             if self._stop.is_set():
