@@ -93,7 +93,7 @@ import numpy as np
 
 from control.params import CRAZYFLIE_2_0
 from drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_YAW_RATE_COMMAND_DPS
-from groundstation.config import Config, FaultConfig, parse_config
+from groundstation.config import FAULT_KEYS, Config, FaultConfig, parse_config
 from groundstation.flight_state import FLYING, FlightState
 from groundstation.lockstep_sim import (
     LINK_LOSS_DETECT_S,
@@ -647,8 +647,14 @@ def _scenario(name: str) -> dict:
 
 
 def _fault_data(f: FaultConfig) -> dict:
-    d: dict[str, Any] = {"kind": f.kind, "start_s": f.start_s, "value": f.value, "vector": list(f.vector)}
-    if math.isfinite(f.duration_s):
+    """A fault as the TOML-shaped data the parser reads (only its kind's keys: config.FAULT_KEYS)."""
+    d: dict[str, Any] = {"kind": f.kind, "start_s": f.start_s}
+    own = FAULT_KEYS[f.kind]
+    if "value" in own:
+        d["value"] = f.value
+    if "vector" in own:
+        d["vector"] = list(f.vector)
+    if "duration_s" in own and math.isfinite(f.duration_s):
         d["duration_s"] = f.duration_s
     if f.drone is not None:
         d["drone"] = f.drone

@@ -34,6 +34,14 @@ from typing import Any
 from planning.obstacles import Ellipsoid
 
 TRAJECTORY_KINDS = ("hover", "helix", "figure8", "waypoints")
+TRAJECTORY_KEYS: dict[str, tuple[str, ...]] = {
+    "hover": ("position", "duration_s"),
+    "helix": ("centre", "radius_m", "frequency_hz", "climb_mps", "duration_s"),
+    "figure8": ("centre", "half_length_m", "half_width_m", "period_s", "duration_s"),
+    "waypoints": ("points", "max_speed_mps", "dwell_s", "duration_s"),
+}
+"""The keys each trajectory kind reads (groundstation/mission.py): any other is an error, not a
+default flown in its place (a figure-eight given ``radius_m`` flew its own size)."""
 MAX_WAYPOINTS = 500
 """A waypoints trajectory's points at most (an API request is checked inside the control loop)."""
 ESTIMATORS = ("kf",)
@@ -47,6 +55,20 @@ ratio: the thrust falls with the battery and the station corrects for it)."""
 SIM_ONBOARD_ESTIMATORS = ("complementary", "kalman")
 MOCAP_VERSIONS = ("3.0", "3.1", "4.0", "4.1", "4.2")
 RERUN_OUTPUTS = ("none", "save", "spawn", "connect", "serve")
+FAULT_KEYS: dict[str, tuple[str, ...]] = {
+    "mocap_dropout": ("duration_s",),
+    "radio_silence": ("duration_s",),
+    "link_close": ("duration_s",),
+    "packet_loss": ("duration_s", "value"),
+    "battery_sag": ("duration_s", "value"),
+    "wind": ("duration_s", "vector"),
+    "mocap_glitch": ("duration_s", "vector"),
+    "emergency_stop": (),
+    "land": (),
+}
+"""Each fault kind's own keys besides ``kind``, ``start_s`` and ``drone`` (the commands happen at
+``start_s``: they have no duration). Any other is an error (a ``wind`` given ``value`` flew with no
+force)."""
 FAULT_KINDS = (
     "mocap_dropout",
     "radio_silence",
@@ -528,6 +550,7 @@ def _planner(t: _Table) -> PlannerConfig:
 
 def _trajectory(t: _Table) -> TrajectoryConfig:
     kind = t.string("kind", "hover", choices=TRAJECTORY_KINDS)
+    _only_keys(t, ("kind", *TRAJECTORY_KEYS[kind]), f"a {kind!r} trajectory")
     points: tuple[tuple[float, float, float], ...] = ()
     if kind == "waypoints":
         raw = t.raw("points", None)
@@ -633,6 +656,10 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
     faults = []
     for f in t.tables("faults"):
         kind = f.string("kind", None, choices=FAULT_KINDS)
+        _only_keys(f, ("kind", "start_s", "drone", *FAULT_KEYS[kind]), f"a {kind!r} fault")
+        if "vector" in FAULT_KEYS[kind] and not any(f.vec3("vector", (0.0, 0.0, 0.0))):
+            unit = "[N, world]" if kind == "wind" else "[m]"
+            raise f.fail("vector", f"{kind} needs a non-zero vector {unit}, e.g. vector = [0.05, 0.0, 0.0]")
         drone = f.raw("drone", None)
         if drone is not None and not isinstance(drone, str):
             raise f.fail("drone", f"expected one drone's name (a string; leave it out for every drone), "
@@ -663,6 +690,13 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
     )
     t.done()
     return c
+
+
+def _only_keys(t: _Table, allowed: Sequence[str], what: str) -> None:
+    """Refuse a key ``what`` does not read, naming the keys it does."""
+    for key in t.data:
+        if key not in allowed:
+            raise t.fail(key, f"not a key of {what} (its keys: {', '.join(allowed)})")
 
 
 def validate(cfg: Config) -> None:
@@ -780,6 +814,35 @@ def _check_missions(cfg: Config) -> None:
         raise ConfigError(f"{cfg.source}: obstacles: {'; '.join(problems)}")
 
 
+def without_unread_keys(data: Mapping[str, Any]) -> dict[str, Any]:
+    """TOML-shaped ``data`` with each trajectory's and fault's keys that its kind does not read left
+    out: what a flight log recorded before they were refused (they were never flown: the kind did
+    not read them), so that its replay parses. Anything malformed is left for the parser to name."""
+    out = dict(data)
+    drones = out.get("drones")
+    if isinstance(drones, list):
+        out["drones"] = [_prune(d, "trajectory", TRAJECTORY_KEYS) if isinstance(d, dict) else d
+                         for d in drones]
+    sim = out.get("sim")
+    if isinstance(sim, dict) and isinstance(sim.get("faults"), list):
+        keep = {k: ("start_s", "drone", *v) for k, v in FAULT_KEYS.items()}
+        out["sim"] = {**sim, "faults": [_only(f, keep) for f in sim["faults"]]}
+    return out
+
+
+def _prune(table: dict, key: str, keys: Mapping[str, tuple[str, ...]]) -> dict:
+    inner = table.get(key)
+    return {**table, key: _only(inner, keys)} if isinstance(inner, dict) else table
+
+
+def _only(table: Any, keys: Mapping[str, tuple[str, ...]]) -> Any:
+    """``table`` with only ``kind`` and the keys of its kind (as it was where the kind is unknown)."""
+    if not isinstance(table, dict) or table.get("kind", "hover") not in keys:
+        return table
+    own = ("kind", *keys[table.get("kind", "hover")])
+    return {k: v for k, v in table.items() if k in own}
+
+
 def config_to_data(cfg: Config) -> dict[str, Any]:
     """``cfg`` as the TOML-shaped data :func:`parse_config` reads back into an equal configuration
     (the flight log stores it so that a replay flies the recorded configuration). None and
@@ -789,10 +852,15 @@ def config_to_data(cfg: Config) -> dict[str, Any]:
         if isinstance(v, Ellipsoid):
             return {"centre": [float(x) for x in v.centre], "half_axes": [float(x) for x in v.half_axes]}
         if dataclasses.is_dataclass(v):
+            # a trajectory or a fault: only the keys its kind reads (the parser refuses others)
+            own = (("kind", *TRAJECTORY_KEYS[v.kind]) if isinstance(v, TrajectoryConfig) else
+                   ("kind", "start_s", "drone", *FAULT_KEYS[v.kind]) if isinstance(v, FaultConfig) else None)
             out = {}
             for f in dataclasses.fields(v):
                 x = getattr(v, f.name)
                 if x is None or (isinstance(x, float) and math.isinf(x)) or (x == () and f.default == ()):
+                    continue
+                if own is not None and f.name not in own:
                     continue
                 out[f.name] = value(x)
             return out

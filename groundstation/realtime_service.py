@@ -47,7 +47,13 @@ from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
 from groundstation.firmware_build import sim_firmware_config_for
 from groundstation.flight_state import FLYING, FlightState, Transition
-from groundstation.lockstep_sim import DONE_GRACE_S, StepView, simulated_thrust_map, simulated_vehicles
+from groundstation.lockstep_sim import (
+    DONE_GRACE_S,
+    GLITCH_PERIOD_S,
+    StepView,
+    simulated_thrust_map,
+    simulated_vehicles,
+)
 from groundstation.onboard_estimator_setup import EstimatorSetupError, setup_onboard_estimator
 from groundstation.operator_commands import OperatorCommands
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, end_with_parent
@@ -126,6 +132,9 @@ class SimulatedBackEnd:
     natnet_port: int
     firmware_configs: tuple[SimFirmwareConfig, ...] | None = None
     """Per drone; default: each built like its declared firmware (``[[drones]] firmware``)."""
+    mocap_glitches: tuple[tuple[float, float, int | None, tuple[float, float, float]], ...] = ()
+    """Marker swaps the simulated Motive reports, ``(start, stop [s of world time], drone index or
+    None for all, offset [m])``: on for ``GLITCH_PERIOD_S``, off as long, as in lockstep."""
     world: SimWorld = field(init=False)
     server: SimServer = field(init=False)
     motive: SimulatedMotive = field(init=False)
@@ -148,8 +157,12 @@ class SimulatedBackEnd:
         def poses() -> list[MotiveBody]:
             with self.server.lock:
                 positions, quaternions = self.world.poses()
+                now = self.world.time
+            offsets = self.mocap_offsets_at(now) if self.mocap_glitches else None
             return [
-                MotiveBody(i + 1, names[i], tuple(positions[i]), tuple(quaternions[i]))
+                MotiveBody(i + 1, names[i],
+                           tuple(positions[i] + offsets[i]) if offsets is not None else tuple(positions[i]),
+                           tuple(quaternions[i]))
                 for i in range(len(names))
             ]
 
@@ -164,6 +177,17 @@ class SimulatedBackEnd:
                 rate_hz=rate, up_axis=cfg.mocap.up_axis, command_port=self.natnet_port, seed=cfg.sim.seed
             ),
         )
+
+    def mocap_offsets_at(self, world_t: float) -> np.ndarray:
+        """Each body's reported offset [m] at world time ``world_t`` (the active marker swaps)."""
+        out = np.zeros((len(self.config.drones), 3))
+        for start, stop, index, vector in self.mocap_glitches:
+            if start <= world_t < stop and int((world_t - start) / GLITCH_PERIOD_S) % 2 == 0:
+                if index is None:
+                    out += np.asarray(vector)
+                else:
+                    out[index] += np.asarray(vector)
+        return out
 
     @property
     def uris(self) -> list[str]:
@@ -934,8 +958,9 @@ class BackendProcess:
 
 class _FaultInjector:
     """The scenario's back-end faults in real time: radio silence, packet loss and a link the driver
-    closes (``link_close``) on the UDP links, battery sag in the firmware, mocap dropout in the
-    simulated Motive (``wind`` is lockstep only)."""
+    closes (``link_close``) on the UDP links, battery sag in the firmware, wind in the physics world,
+    mocap dropout and marker swaps (``mocap_glitch``) in the simulated Motive. Times are the
+    station's run clock; the world's own clock is mapped to it at the first call."""
 
     def __init__(self, config: Config, backend: SimulatedBackEnd) -> None:
         from drivers.crazyradio.sim_server import LinkFaults
@@ -957,11 +982,36 @@ class _FaultInjector:
                 return f
         return None
 
+    def _schedule_in_world(self, t: float) -> None:
+        """Wind (a ConstantWrench, as lockstep's) and marker swaps, in the world's time: the world
+        runs from the back end's start, the run clock from the station's."""
+        from control.disturbances import ConstantWrench
+
+        b = self.backend
+        with b.server.lock:
+            offset = b.world.time - t
+
+            def window(f) -> tuple[float, float]:
+                return offset + f.start_s, offset + f.start_s + min(f.duration_s, 1e6)
+
+            def drones(f) -> tuple[int, ...]:
+                return () if f.drone is None else (self.names.index(f.drone),)
+
+            wind = tuple(ConstantWrench(drones=drones(f), start=window(f)[0], stop=window(f)[1],
+                                        force=f.vector)
+                         for f in self.config.sim.faults if f.kind == "wind")
+            if wind:
+                b.world.disturbances = tuple(b.world.disturbances) + wind
+            b.mocap_glitches = tuple(
+                (*window(f), None if f.drone is None else self.names.index(f.drone), tuple(f.vector))
+                for f in self.config.sim.faults if f.kind == "mocap_glitch")
+
     def apply(self, t: float, t0: float) -> None:
         from drivers.optitrack_natnet.sim_motive import MocapEvent
 
         b = self.backend
         if not self._mocap_set:
+            self._schedule_in_world(t)
             # the simulated Motive counts seconds since its own start: translate the station's times
             offset = t0 - b.motive_started_at
             b.motive.builder.events = tuple(

@@ -20,7 +20,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from control.thrust_map import thrust_map_from_dict
-from groundstation.config import Config, parse_config, parse_trajectory
+from groundstation.config import Config, parse_config, parse_trajectory, without_unread_keys
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
 from groundstation.planner_worker import InlinePlanner, PlannerProcess
 from planning.agent_board import AgentBoard
@@ -60,8 +60,12 @@ class ReplayResult:
 
 
 def recorded_config(log: FlightLog) -> Config:
-    return parse_config(log.run_info["config"], f"{log.path} (recorded configuration)",
-                        name=log.run_info.get("scenario", ""))
+    """The configuration the log recorded (keys its kinds never read, which older logs hold, left
+    out: they did not fly)."""
+    data = log.run_info["config"]
+    if isinstance(data, dict):
+        data = without_unread_keys(data)
+    return parse_config(data, f"{log.path} (recorded configuration)", name=log.run_info.get("scenario", ""))
 
 
 def build_pipelines(config: Config, log: FlightLog, planner_process: bool = False) -> list[DronePipeline]:

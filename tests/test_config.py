@@ -3,6 +3,7 @@ a message naming the file and the key, and an almost-empty file gets the documen
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from pathlib import Path
@@ -549,3 +550,39 @@ def test_the_natnet_versions_accepted_are_the_ones_the_client_decodes():
     from groundstation.config import MOCAP_VERSIONS
 
     assert tuple(MOCAP_VERSIONS) == tuple(NATNET_VERSIONS) == tuple(SUPPORTED_STREAM_VERSIONS)
+
+
+def test_a_key_the_trajectory_kind_or_the_fault_does_not_read_is_an_error(tmp_path: Path):
+    """A figure-eight given ``radius_m`` flew its default size, and a ``wind`` given ``value`` flew
+    with no force: a key the kind does not read is refused, naming the keys it does."""
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "figure8", radius_m = 0.3 }\n',
+            "drones[0].trajectory.radius_m", "not a key of a 'figure8' trajectory", "half_length_m")
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "hover", centre = [0.0, 0.0, 1.0] }\n',
+            "trajectory.centre", "'hover'", "position")
+    refused(tmp_path, ONE_DRONE + '[[sim.faults]]\nkind = "wind"\nstart_s = 1.0\nvalue = 0.1\n',
+            "sim.faults[0].value", "not a key of a 'wind' fault", "vector")
+    refused(tmp_path, ONE_DRONE + '[[sim.faults]]\nkind = "wind"\nstart_s = 1.0\n',
+            "sim.faults[0].vector", "non-zero")
+    refused(tmp_path, ONE_DRONE + '[[sim.faults]]\nkind = "land"\nstart_s = 1.0\nduration_s = 2.0\n',
+            "sim.faults[0].duration_s", "'land' fault")
+    fault = '[[sim.faults]]\nkind = "mocap_dropout"\nstart_s = 1.0\nvector = [1, 0, 0]\n'
+    refused(tmp_path, ONE_DRONE + fault, "sim.faults[0].vector", "'mocap_dropout' fault")
+    text = (ONE_DRONE + 'trajectory = { kind = "figure8", half_length_m = 0.5 }\n'
+            '[[sim.faults]]\nkind = "wind"\nstart_s = 1.0\nvector = [0.05, 0.0, 0.0]\n')
+    ok = load_config(write(tmp_path, text))
+    assert ok.drones[0].trajectory.half_length_m == 0.5 and ok.sim.faults[0].vector == (0.05, 0.0, 0.0)
+
+
+def test_a_configuration_recorded_with_every_key_still_parses_for_replay():
+    """Flight logs written before kinds refused foreign keys hold every trajectory and fault key
+    (config_to_data wrote all of them): replay leaves out the ones the kind never read."""
+    from groundstation.config import config_to_data, without_unread_keys
+
+    old = {"drones": [{"name": "cf1", "uri": "sim://", "trajectory": {
+               "kind": "hover", "centre": [0.0, 0.0, 1.0], "radius_m": 0.5, "duration_s": 4.0}}],
+           "sim": {"faults": [{"kind": "land", "start_s": 3.0, "value": 0.0, "vector": [0, 0, 0]}]}}
+    with pytest.raises(ConfigError, match="not a key of a 'hover' trajectory"):
+        parse_config(old)
+    cfg = parse_config(without_unread_keys(old))
+    assert cfg.drones[0].trajectory.duration_s == 4.0 and cfg.sim.faults[0].kind == "land"
+    assert parse_config(config_to_data(cfg)) == dataclasses.replace(cfg, source="<config>")

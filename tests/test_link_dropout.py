@@ -237,21 +237,23 @@ def test_a_link_lost_and_reopened_within_one_tick_still_shows_the_loss_to_the_st
 
 def test_the_link_close_fault_of_a_scenario_closes_the_simulated_port():
     from groundstation.config import FaultConfig, parse_config
-    from groundstation.realtime_service import _FaultInjector
+    from groundstation.realtime_service import SimulatedBackEnd, _FaultInjector, free_udp_port
 
     cfg = parse_config({"drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0, 0, 0]}]},
                        "<test>")
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(
         cfg.sim, faults=(FaultConfig("link_close", 1.0, 0.5, "cf1"),)))
-    applied: list = []
-    backend = type("B", (), {})()
-    backend.server = type("Srv", (), {"set_faults": lambda self, i, f: applied.append((i, f.closed))})()
+    backend = SimulatedBackEnd(cfg, free_udp_port(1), free_udp_port(1))   # its sockets, not started
     backend.motive_started_at = 0.0
-    backend.motive = type("M", (), {"builder": type("Bd", (), {"events": ()})()})()
-    injector = _FaultInjector(cfg, backend)
-    for t in (0.5, 1.0, 1.2, 1.6):
-        injector.apply(t, 0.0)
-    assert applied == [(0, True), (0, False)]
+    try:
+        injector = _FaultInjector(cfg, backend)
+        closed = []
+        for t in (0.5, 1.0, 1.2, 1.6):
+            injector.apply(t, 0.0)
+            closed.append(backend.server.faults(0).closed)
+    finally:
+        backend.server.close()
+    assert closed == [False, True, True, False]
 
 
 # ------------------------------------------------------------------------------ connect progress

@@ -367,3 +367,34 @@ def test_a_drone_whose_firmware_runs_the_kalman_estimator_flies_the_hover(tmp_pa
     d = summary["drones"]["cf1"]
     assert d["final_state"] == "landed" and d["failsafes"] == []
     assert d["rmse_m"] < 0.05
+
+
+def test_wind_and_marker_swaps_reach_the_real_time_back_end_on_the_run_clock():
+    """``sim`` in real time ignored ``wind`` and ``mocap_glitch`` (lockstep only): the scenario flew
+    without them and said nothing. The back end's fault injector puts them in its world and its
+    simulated Motive, mapped from the run clock (checked here without sockets running)."""
+    from groundstation.lockstep_sim import GLITCH_PERIOD_S
+    from groundstation.realtime_service import SimulatedBackEnd, _FaultInjector, free_udp_port
+
+    cfg = _config([_drone(), _drone("cf2", start=(0.6, 0.0, 0.0))], faults=[
+        {"kind": "wind", "start_s": 2.0, "duration_s": 3.0, "vector": [0.05, 0.0, 0.0], "drone": "cf2"},
+        {"kind": "mocap_glitch", "start_s": 1.0, "duration_s": 2.0, "vector": [0.0, 0.3, 0.0]}])
+    backend = SimulatedBackEnd(cfg, free_udp_port(2), free_udp_port(1))
+    try:
+        backend.world.step(500)                        # the world has run 0.5 s when the run starts
+        backend.motive_started_at = 0.0               # (set by start(), which this test does not run)
+        _FaultInjector(cfg, backend).apply(0.0, 0.0)
+        (wind,) = backend.world.disturbances
+        assert wind.force == (0.05, 0.0, 0.0) and wind.drones == (1,)
+        assert (wind.start, wind.stop) == pytest.approx((2.5, 5.5))
+        before = backend.mocap_offsets_at(1.4)         # run clock 0.9 s: not yet
+        on = backend.mocap_offsets_at(1.6)             # 0.1 s into the swap: both bodies, 0.3 m in y
+        off = backend.mocap_offsets_at(1.5 + GLITCH_PERIOD_S + 0.1)
+        assert not before.any() and off.tolist() == [[0.0] * 3] * 2
+        assert on.tolist() == [[0.0, 0.3, 0.0]] * 2
+        backend.world.step(1200)                       # world 1.7 s: the Motive reports the swap
+        truth, _ = backend.world.poses()
+        reported = [b.position for b in backend.motive.pose_source()]
+        assert reported[0][1] - truth[0][1] == pytest.approx(0.3)
+    finally:
+        backend.server.close()
