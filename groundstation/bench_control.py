@@ -17,11 +17,9 @@ import datetime
 import json
 import math
 import struct
-import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -38,6 +36,7 @@ from drivers.crazyradio.crtp import Port, encode
 from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
 from drivers.crazyradio.sim_server import advance
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
+from groundstation.bench_sim import write_bench_json
 from planning.reference_trajectories import Helix, Hover
 
 
@@ -291,15 +290,9 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
         "wall_s": round(time.perf_counter() - t0, 1),
     }
     print(f"  ({report['wall_s']} s of wall time)")
-    if json_path:
-        try:
-            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-            Path(json_path).write_text(json.dumps(_json_safe(report), indent=2, allow_nan=False) + "\n",
-                                       encoding="utf-8")
-        except OSError as exc:
-            print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
-            return 2
-        print(f"  wrote {json_path}")
+    if json_path and not write_bench_json(json_path,
+                                          json.dumps(_json_safe(report), indent=2, allow_nan=False)):
+        return 2
     return 0
 
 

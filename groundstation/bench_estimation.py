@@ -13,9 +13,7 @@ from __future__ import annotations
 import datetime
 import json
 import math
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 from scipy.stats import chi2
@@ -25,6 +23,7 @@ from control.desired_attitude import desired_attitude
 from control.esekf import Esekf, EsekfNoise
 from control.params import CRAZYFLIE_2_0, GRAVITY
 from control.position_kf import PositionKf
+from groundstation.bench_sim import write_bench_json
 
 TS = 0.01
 RADIUS, FREQ, CLIMB = 0.2, 0.2, 0.1
@@ -303,12 +302,6 @@ def run_bench_estimation(json_path: str | None, seeds: int = 4) -> int:
         "per_seed": summaries,
         "wall_s": round(time.perf_counter() - t0, 1),
     }
-    if json_path:
-        try:
-            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-            Path(json_path).write_text(json.dumps(report, indent=2, default=float) + "\n", encoding="utf-8")
-        except OSError as exc:
-            print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
-            return 2
-        print(f"  wrote {json_path}")
+    if json_path and not write_bench_json(json_path, json.dumps(report, indent=2, default=float)):
+        return 2
     return 0

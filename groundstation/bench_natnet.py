@@ -5,10 +5,9 @@ from __future__ import annotations
 import datetime
 import json
 import sys
-from pathlib import Path
 
 from drivers.optitrack_natnet.natnet_codec import bench_decode
-from groundstation.bench_sim import machine_description, one_core
+from groundstation.bench_sim import machine_description, one_core, write_bench_json
 
 
 def run_bench_natnet(frames: int, rigid_bodies: int, version: str, json_path: str | None) -> int:
@@ -31,11 +30,6 @@ def run_bench_natnet(frames: int, rigid_bodies: int, version: str, json_path: st
         report = {"benchmark": "natnet", "date": datetime.datetime.now(datetime.UTC).isoformat(
             timespec="seconds"), "version": version, "rigid_bodies": rigid_bodies, "frames": frames,
             "pinning": pinning, "machine": machine, **result}
-        try:
-            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-            Path(json_path).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-        except OSError as exc:
-            print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
+        if not write_bench_json(json_path, json.dumps(report, indent=2)):
             return 2
-        print(f"  wrote {json_path}")
     return 0

@@ -25,12 +25,11 @@ import sys
 import tempfile
 import threading
 import time
-from pathlib import Path
 
 from drivers.crazyradio.link import CrazyflieLink, LinkConfig, LinkError
 from drivers.crazyradio.messages import LinkEvent, RpytSetpoint
 from drivers.crazyradio.sim_server import LinkFaults, SimServer, build_simulation
-from groundstation.bench_sim import machine_description
+from groundstation.bench_sim import machine_description, write_bench_json
 
 WATCHDOG_LEVEL_OUT_MS = 500
 MAX_CLOSURES = 100
@@ -147,12 +146,6 @@ def run_bench_reconnect(closures: int = 10, close_ms: int = 300, json_path: str 
     report = {"benchmark": "reconnect", "date": datetime.datetime.now(datetime.UTC).isoformat(
         timespec="seconds"), "machine": machine, "detect_ms": detect, "back_ms": back,
         "setpoint_age_max_ms": age, "reopen_added_ms": extra, **result}
-    if json_path:
-        try:
-            Path(json_path).parent.mkdir(parents=True, exist_ok=True)
-            Path(json_path).write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-        except OSError as exc:
-            print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
-            return 2
-        print(f"  wrote {json_path}")
+    if json_path and not write_bench_json(json_path, json.dumps(report, indent=2)):
+        return 2
     return 1 if result["failed"] or result["server_error"] else 0

@@ -77,6 +77,20 @@ def measure_real_time_factor(n: int, config: WorldConfig, seconds: float) -> dic
             "backend": world.fleet.backend}  # type: ignore[dict-item]
 
 
+def write_bench_json(json_path: str, text: str) -> bool:
+    """Write a bench's JSON ``text`` to ``json_path`` (its folder made), printing "wrote PATH";
+    False, with one error line, where it cannot be written (the bench then exits 2)."""
+    path = Path(json_path)
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text + "\n", encoding="utf-8")
+    except OSError as exc:
+        print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
+        return False
+    print(f"  wrote {path}")
+    return True
+
+
 def machine_description() -> dict[str, object]:
     model = platform.processor() or platform.machine()
     try:
@@ -117,13 +131,6 @@ def run_bench_sim(drone_counts: Sequence[int], step: float, seconds: float, inte
         "real_time_factor": {k: round(v["real_time_factor"], 2) for k, v in results.items()},
         "details": results,
     }
-    if json_path:
-        path = Path(json_path)
-        try:
-            path.parent.mkdir(parents=True, exist_ok=True)
-            path.write_text(json.dumps(report, indent=2) + "\n", encoding="utf-8")
-        except OSError as exc:
-            print(f"groundstation: error: cannot write {json_path}: {exc.strerror}", file=sys.stderr)
-            return 2
-        print(f"  wrote {path}")
+    if json_path and not write_bench_json(json_path, json.dumps(report, indent=2)):
+        return 2
     return 0

@@ -56,9 +56,9 @@ _SIM_MAP_CACHE: dict[tuple[bool, float], ThrustMap] = {}
 
 def firmware_build(drone: DroneConfig) -> str:
     """The declared build of ``drone``; :class:`ValueError` naming the value if it is not one."""
-    build = getattr(drone, "firmware", "release")
+    build = drone.firmware
     if build not in BATTERY_COMPENSATED:
-        raise ValueError(f"drone {getattr(drone, 'name', '?')!r}: firmware = {build!r} is not a known build "
+        raise ValueError(f"drone {drone.name!r}: firmware = {build!r} is not a known build "
                          f"(expected one of {', '.join(repr(b) for b in FIRMWARE_BUILDS)})")
     return build
 

@@ -58,7 +58,7 @@ from typing import Any
 
 from control.quaternion import yaw_of_unit
 from drivers.crazyradio.link import CrazyflieLink, LinkConfig, LinkError
-from drivers.crazyradio.messages import AttitudeTelemetry
+from drivers.crazyradio.messages import AttitudeTelemetry, LinkHealth
 from drivers.optitrack_natnet.axes import AxisConvention
 from drivers.optitrack_natnet.client import MocapError, NatNetClient
 from groundstation.config import MOCAP_VERSIONS, Config, DroneConfig
@@ -269,35 +269,31 @@ def up_axis_judgment(configured: str, position: Sequence[float], quaternion: Seq
                     f"(or pitch it {TILT_DISTINCT_DEG:.0f}°) so that the two up axes differ")
 
 
-def radio_link_judgment(health: Any, window_s: float) -> Judgment:
+def radio_link_judgment(health: LinkHealth, window_s: float) -> Judgment:
     """The radio link row from the link's :class:`~drivers.crazyradio.messages.LinkHealth` over the
     window. No ping answered is a no-go whatever else the link shows: cflib's latency reads 0 until
     the first answer. Link quality, RSSI and congestion are judged where the driver reports them
     (cflib's radio driver; its UDP driver reports none)."""
-    uri = str(getattr(health, "uri", ""))
+    uri = str(health.uri)
     scheme = uri.split(":", 1)[0] if ":" in uri else "this link"
     loss, latency = float(health.packet_loss), float(health.latency_ms)
-    sent = getattr(health, "pings_sent", None)
-    answered = getattr(health, "pings_answered", None)
-    # without the ping counters, a latency of exactly 0 is cflib's "never measured"
-    no_answer = latency == 0.0 if answered is None else answered == 0
+    sent, answered = health.pings_sent, health.pings_answered
+    no_answer = answered == 0
     parts = [f"{uri}: loss {loss * 100:.1f} % over {window_s:g} s"]
     problems: list[str] = []
     if no_answer:
-        problems.append(f"no ping answered in the window ({sent} sent)" if sent is not None
-                        else "no ping answered in the window")
+        problems.append(f"no ping answered in the window ({sent} sent)")
     else:
-        parts.append(f"latency {latency:.1f} ms" + (f" ({answered}/{sent} pings answered)"
-                                                    if answered is not None and sent is not None else ""))
+        parts.append(f"latency {latency:.1f} ms ({answered}/{sent} pings answered)")
     if loss > MAX_LINK_LOSS:
         problems.append(f"loss {loss * 100:.1f} %")
     if not no_answer and latency > MAX_LINK_LATENCY_MS:
         problems.append(f"latency {latency:.1f} ms")
-    stats = (("link quality", getattr(health, "link_quality", None), "{:.0f} %",
+    stats = (("link quality", health.link_quality, "{:.0f} %",
               lambda v: v >= MIN_LINK_QUALITY),
-             ("RSSI", getattr(health, "uplink_rssi_dbm", None), "{:.0f} dBm",
+             ("RSSI", health.uplink_rssi_dbm, "{:.0f} dBm",
               lambda v: v >= MIN_UPLINK_RSSI_DBM),
-             ("congestion", getattr(health, "uplink_congestion", None), "{:.2f}",
+             ("congestion", health.uplink_congestion, "{:.2f}",
               lambda v: v <= MAX_UPLINK_CONGESTION))
     missing = [label for label, v, _, _ in stats if v is None]
     for label, v, fmt, ok in stats:
@@ -475,7 +471,7 @@ def _radio_rows(drone: DroneConfig, listener: _Listener, cfg: Config,
                          "an uncached first connect over radio takes up to about 30 s)")], None
     rows = [radio_link_judgment(link.health(), window_s).row(name, "radio link")]
     version = link.protocol_version
-    cached = getattr(link, "toc_cached", None)
+    cached = link.toc_cached
     toc = ("" if cached is None else "; TOCs from the cache" if cached
            else "; TOCs downloaded (cached for the next connect)")
     rows.append(CheckRow(name, "firmware protocol", version is not None and version >= MIN_PROTOCOL_VERSION,

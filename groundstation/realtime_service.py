@@ -45,13 +45,12 @@ from drivers.optitrack_natnet.client import MocapPose, NatNetClient, NatNetClien
 from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, SimulatedMotive
 from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
-from groundstation.firmware_build import sim_firmware_config_for
+from groundstation.firmware_build import sim_firmware_config_for, simulated_thrust_map_for
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import (
     DONE_GRACE_S,
     GLITCH_PERIOD_S,
     StepView,
-    simulated_thrust_map,
     simulated_vehicles,
 )
 from groundstation.onboard_estimator_setup import EstimatorSetupError, setup_onboard_estimator
@@ -325,7 +324,7 @@ class RealtimeStation:
             if len(maps) != len(config.drones):
                 raise ValueError(f"thrust_maps: {len(maps)} maps for {len(config.drones)} drones")
         else:
-            maps = [thrust_map if thrust_map is not None else simulated_thrust_map(drone=d)
+            maps = [thrust_map if thrust_map is not None else simulated_thrust_map_for(d)
                     for d in config.drones]
         # one control period to answer, on top of the tick since the submit (planner_worker.py)
         if planner is not None:
@@ -1061,7 +1060,7 @@ def run_realtime_sim(
     # compiling, a simulated hover) must not be taken from a back end whose world already runs in
     # real time (measured: 267 ms behind, and mocap-lost failsafes, in a clean-clone run)
     for d in config.drones:
-        simulated_thrust_map(drone=d)
+        simulated_thrust_map_for(d)
     board = AgentBoard()
     planner = (PlannerProcess(board, timeout_s=1.0 / config.station.control_rate_hz)
                if config.station.planner_process else InlinePlanner(board))

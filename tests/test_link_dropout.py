@@ -10,6 +10,7 @@ flights at the end are real time (marked), one session of two drones: cf1's link
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import math
 import time
@@ -143,34 +144,36 @@ def test_a_link_the_driver_closes_is_reopened_and_setpoints_and_telemetry_flow_a
           f"({1e3 * (t_back - t_closed):.0f} ms after the dropout began)")
 
 
-def test_a_link_that_cannot_be_reopened_stays_lost_and_keeps_trying(tmp_path):
+@contextlib.contextmanager
+def closed_link(tmp_path, **config):
+    """A connected link whose simulated port was then closed, once the link reported it lost:
+    (sim, link, the messages it got); closed and stopped afterwards."""
     sim = Sim()
     got: list = []
-    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc")), on_message=got.append)
+    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc"), **config),
+                         on_message=got.append)
     try:
         link.connect()
         sim.server.set_faults(0, LinkFaults(closed=True))
         link.send_setpoint(RpytSetpoint(0.0, 0.0, 0.0, 0))
         assert wait_for(lambda: "link_lost" in kinds(got), 2.0)
-        assert wait_for(lambda: link.reconnect_attempts_failed >= 3, 3.0)
-        assert not link.is_connected and "reconnected" not in kinds(got)
+        yield sim, link, got
     finally:
         link.close()
         sim.stop()
+
+
+def test_a_link_that_cannot_be_reopened_stays_lost_and_keeps_trying(tmp_path):
+    with closed_link(tmp_path) as (_, link, got):
+        assert wait_for(lambda: link.reconnect_attempts_failed >= 3, 3.0)
+        assert not link.is_connected and "reconnected" not in kinds(got)
 
 
 def test_reopen_attempts_nobody_answers_are_abandoned_and_the_next_one_gets_through(tmp_path):
     """Attempts on an open port that answers nothing (a drone still out of range) are given up
     after a wait that doubles (REOPEN_ATTEMPT_TIMEOUT_S), never waited on for good: once the drone
     answers, the link is back."""
-    sim = Sim()
-    got: list = []
-    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc")), on_message=got.append)
-    try:
-        link.connect()
-        sim.server.set_faults(0, LinkFaults(closed=True))
-        link.send_setpoint(RpytSetpoint(0.0, 0.0, 0.0, 0))
-        assert wait_for(lambda: "link_lost" in kinds(got), 2.0)
+    with closed_link(tmp_path) as (sim, link, got):
         sim.server.set_faults(0, LinkFaults(silent=True))      # the port open, nothing answers
         failed = link.reconnect_attempts_failed
         assert wait_for(lambda: link.reconnect_attempts_failed >= failed + 2, 3.0)
@@ -178,28 +181,14 @@ def test_reopen_attempts_nobody_answers_are_abandoned_and_the_next_one_gets_thro
         sim.server.set_faults(0, LinkFaults())
         assert wait_for(lambda: "reconnected" in kinds(got), 3.0), kinds(got)
         assert link.is_connected
-    finally:
-        link.close()
-        sim.stop()
 
 
 def test_reconnect_false_leaves_a_closed_link_closed(tmp_path):
-    sim = Sim()
-    got: list = []
-    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc"), reconnect=False),
-                         on_message=got.append)
-    try:
-        link.connect()
-        sim.server.set_faults(0, LinkFaults(closed=True))
-        link.send_setpoint(RpytSetpoint(0.0, 0.0, 0.0, 0))
-        assert wait_for(lambda: "link_lost" in kinds(got), 2.0)
+    with closed_link(tmp_path, reconnect=False) as (sim, link, got):
         sim.server.set_faults(0, LinkFaults())
         time.sleep(0.5)
         assert not link.is_connected and "reconnected" not in kinds(got)
         assert link.reconnects == 0 and link.reconnect_attempts_failed == 0
-    finally:
-        link.close()
-        sim.stop()
 
 
 # ----------------------------------------------------------- the station: lost, then back, in order
