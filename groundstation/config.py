@@ -14,8 +14,8 @@ real hardware)::
     [safety]    geofence_lower/upper [m], mocap_timeout_s, descent_speed_mps, low_battery_v, ...
     [mission]   takeoff_height_m, takeoff_speed_mps, landing_speed_mps, hover_before_s, ...
     [planner]   response_lambda [1/s] (Λ of (6.1)), estimate_lambda (Algorithm 3)
-    [[drones]]  name, uri, rigid_body, start, estimator, trajectory = {kind = ...}, payload_grams,
-                firmware
+    [[drones]]  name, uri, rigid_body, start, start_yaw_deg, estimator ("kf" | "esekf"),
+                trajectory = {kind = ..., yaw_deg, yaw_mode}, payload_grams, firmware
     [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
     [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
     [sim]       duration_s, seed, mocap_noise_m, onboard_estimator, [[sim.faults]] (simulation only)
@@ -41,10 +41,20 @@ TRAJECTORY_KEYS: dict[str, tuple[str, ...]] = {
     "waypoints": ("points", "max_speed_mps", "dwell_s", "duration_s"),
 }
 """The keys each trajectory kind reads (groundstation/mission.py): any other is an error, not a
-default flown in its place (a figure-eight given ``radius_m`` flew its own size)."""
+default flown in its place (a figure-eight given ``radius_m`` flew its own size). Every kind also
+reads the yaw keys :data:`YAW_KEYS`."""
+YAW_KEYS = ("yaw_deg", "yaw_mode")
+"""A trajectory's yaw reference: ``yaw_deg`` a constant heading [deg, −180..180] (left out: the
+heading the drone took off with), ``yaw_mode`` ``constant`` (default) or ``along_path`` (facing the
+path's horizontal velocity; not with ``yaw_deg``, not for a hover)."""
+YAW_MODES = ("constant", "along_path")
+for _kind in TRAJECTORY_KEYS:
+    TRAJECTORY_KEYS[_kind] = (*TRAJECTORY_KEYS[_kind], *YAW_KEYS)
 MAX_WAYPOINTS = 500
 """A waypoints trajectory's points at most (an API request is checked inside the control loop)."""
-ESTIMATORS = ("kf",)
+ESTIMATORS = ("kf", "esekf")
+"""``[[drones]] estimator``: ``kf`` the position/attitude-drift KF (Algorithm 2, driven by the
+commanded thrust and attitude), ``esekf`` the ESEKF (Algorithm 1, driven by the IMU telemetry)."""
 MAX_OBSTACLES = 4
 """The obstacle MPC's ellipsoid slots (planning/obstacle_mpc.py, ObstacleMpcConfig.max_ellipsoids)."""
 FIRMWARE_BUILDS = ("release", "uncompensated")
@@ -310,6 +320,10 @@ class TrajectoryConfig:
     dwell_s: float = 0.0
     duration_s: float = 10.0
     """How long the trajectory (or the hover) is flown [s]."""
+    yaw_deg: float | None = None
+    """A constant heading [deg] (None: the heading the drone took off with); :data:`YAW_KEYS`."""
+    yaw_mode: str = "constant"
+    """``constant`` or ``along_path`` (facing the path's horizontal velocity)."""
 
 
 @dataclass(frozen=True)
@@ -326,6 +340,9 @@ class DroneConfig:
     """Simulation only: extra mass carried (the robustness scenario)."""
     firmware: str = "release"
     """The firmware build it runs (:data:`FIRMWARE_BUILDS`); the simulator builds its firmware so."""
+    start_yaw_deg: float = 0.0
+    """Simulation: the heading [deg, −180..180] the drone stands at before take-off (the lab reads it
+    from mocap; the station flies from whatever heading it finds)."""
 
 
 @dataclass(frozen=True)
@@ -575,7 +592,14 @@ def _trajectory(t: _Table) -> TrajectoryConfig:
         t.number("max_speed_mps", 0.5, low=0.05, high=3.0),
         t.number("dwell_s", 0.0, low=0.0, high=60.0),
         t.number("duration_s", 10.0, low=0.0, high=3600.0),
+        t.number("yaw_deg", 0.0, low=-180.0, high=180.0) if t.has("yaw_deg") else None,
+        t.string("yaw_mode", "constant", choices=YAW_MODES),
     )
+    if c.yaw_mode == "along_path" and c.yaw_deg is not None:
+        raise t.fail("yaw_deg", "a heading along the path leaves no room for a constant yaw_deg: give "
+                                "one or the other")
+    if c.yaw_mode == "along_path" and kind == "hover":
+        raise t.fail("yaw_mode", "a hover has no path to face along: use yaw_deg for its heading")
     t.done()
     return c
 
@@ -604,6 +628,7 @@ def _drone(t: _Table) -> DroneConfig:
         traj,
         t.number("payload_grams", 0.0, low=0.0, high=15.0),
         t.string("firmware", "release", choices=FIRMWARE_BUILDS),
+        t.number("start_yaw_deg", 0.0, low=-180.0, high=180.0),
     )
     t.done()
     return c

@@ -30,7 +30,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from groundstation.config import Config, ConfigError, DroneConfig, load_config
+from groundstation.config import Config, ConfigError, load_config
 from groundstation.run_summary import format_table, write_summary
 from replay.recorder import default_log_path
 
@@ -239,9 +239,9 @@ def with_drone_count(cfg: Config, n: int) -> Config:
             points=tuple((p[0] + dx, p[1] + dy, p[2]) for p in traj.points),
         )
         uri = f"udp://127.0.0.1:{19850 + k}" if first.uri.startswith("udp://") else f"{first.uri}-{k}"
-        drones.append(
-            DroneConfig(f"cf{k + 1}", uri, f"cf{k + 1}", start, first.estimator, shift, first.payload_grams)
-        )
+        # everything else as the first drone's (estimator, payload, firmware build, heading)
+        drones.append(dataclasses.replace(first, name=f"cf{k + 1}", uri=uri, rigid_body=f"cf{k + 1}",
+                                          start=start, trajectory=shift))
     from groundstation.config import validate
 
     out = dataclasses.replace(cfg, drones=tuple(drones))

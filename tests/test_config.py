@@ -586,3 +586,28 @@ def test_a_configuration_recorded_with_every_key_still_parses_for_replay():
     cfg = parse_config(without_unread_keys(old))
     assert cfg.drones[0].trajectory.duration_s == 4.0 and cfg.sim.faults[0].kind == "land"
     assert parse_config(config_to_data(cfg)) == dataclasses.replace(cfg, source="<config>")
+
+
+def test_yaw_references_and_the_start_heading_are_checked_at_the_edge(tmp_path: Path):
+    """Issue 19: a NaN or out-of-range yaw is refused, naming the key; ``along_path`` refuses a
+    constant yaw_deg beside it and a hover (no path to face); the start heading and the ESEKF parse."""
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "helix", yaw_deg = nan }\n',
+            "drones[0].trajectory.yaw_deg", "finite number")
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "helix", yaw_deg = 270.0 }\n',
+            "drones[0].trajectory.yaw_deg", "<= 180")
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "helix", yaw_mode = "spin" }\n',
+            "drones[0].trajectory.yaw_mode", "along_path")
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "helix", yaw_mode = "along_path", yaw_deg = 10.0 }\n',
+            "drones[0].trajectory.yaw_deg", "one or the other")
+    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "hover", yaw_mode = "along_path" }\n',
+            "drones[0].trajectory.yaw_mode", "no path")
+    refused(tmp_path, ONE_DRONE + "start_yaw_deg = -181.0\n", "drones[0].start_yaw_deg", ">= -180")
+    refused(tmp_path, ONE_DRONE + 'estimator = "ukf"\n', "drones[0].estimator", "esekf")
+    text = (ONE_DRONE + 'start_yaw_deg = -135.0\nestimator = "esekf"\n'
+            'trajectory = { kind = "figure8", half_length_m = 0.5, yaw_mode = "along_path" }\n')
+    cfg = load_config(write(tmp_path, text))
+    d = cfg.drones[0]
+    assert (d.start_yaw_deg, d.estimator, d.trajectory.yaw_mode, d.trajectory.yaw_deg) == \
+        (-135.0, "esekf", "along_path", None)
+    from groundstation.config import config_to_data
+    assert parse_config(config_to_data(cfg)).drones == cfg.drones
