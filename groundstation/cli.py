@@ -326,6 +326,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                    "alternatives, in the lockstep simulator")
     best.add_argument("--seeds", type=int, default=4, help="number of seeds (default 4)")
     _output(best, "--json", "file", "also write the figures as JSON to PATH")
+    btrk = bench_sub.add_parser("tracking", help="trajectories, headings, a yaw step and the scenarios "
+                                                 "through the full pipeline, both estimators")
+    btrk.add_argument("--estimator", choices=("kf", "esekf", "both"), default="both",
+                      help="which estimator flies (default both)")
+    btrk.add_argument("--no-realtime", action="store_true", help="lockstep only (skip the real-time helix)")
+    _output(btrk, "--json", "file", "also write the figures as JSON to PATH")
     bloop = bench_sub.add_parser("loop", help="the service loop: per-drone tick for 1/4/10 drones, real-time "
                                               "lateness and mocap-to-setpoint latency over loopback")
     bloop.add_argument("--quick", action="store_true", help="shorter flights, 1 and 4 drones")
@@ -479,6 +485,11 @@ def _main(argv: Sequence[str] | None) -> int:
             if not 1 <= args.seeds <= 50:
                 parser.error(f"--seeds must be within 1..50, got {args.seeds}")
             return run_bench_estimation(json_path=args.json, seeds=args.seeds)
+        if args.command == "bench" and args.bench == "tracking":
+            from groundstation.bench_tracking import ESTIMATORS, run_bench_tracking
+
+            chosen = ESTIMATORS if args.estimator == "both" else (args.estimator,)
+            return run_bench_tracking(json_path=args.json, estimators=chosen, realtime=not args.no_realtime)
         if args.command == "bench" and args.bench == "loop":
             from groundstation.bench_loop import run_bench_loop
 
