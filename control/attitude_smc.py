@@ -39,7 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from control.mixer import mixer_inverse
 from control.motor_model import MotorInputMap, drive_ratio_for_speed
-from control.params import CrazyflieParams
+from control.params import SIMULATED_ROTOR_TIME_CONSTANT_S, CrazyflieParams
 
 FloatArray = NDArray[np.float64]
 
@@ -77,6 +77,14 @@ class AttitudeSmcGains:
     (3.40)-(3.41), ``a_i,max = max|α_i/ᾱ_i − 1|`` and ``r_i,max = max|γ_i − α_i γ̄_i/ᾱ_i|`` over the
     parameter box (2.23); the thesis gives no box [A-5], so they default to 0 and the switching gain
     is then ``β = β0``. ``beta_max`` optionally caps the computed gain (None: no cap).
+
+    Presets: the thesis's own gains, :meth:`cascade` (Table 3.1, the default) and
+    :meth:`attitude_only` ((3.47)), designed on the ideal-torque model of §2.4; and
+    :meth:`for_rotor_lag` / :meth:`simulated_rotors`, which respect the rotors' bandwidth. Inside the
+    boundary layer (3.37) the law is linear: ``u_q = −(β/ε) s_q``, a pole at β/ε [1/s], and the
+    sliding surface (3.25) adds one at Λ/2 (``q̇_ev ≈ ½ ω_Be``). The thesis's β/ε = 3500-4000 1/s
+    and Λ/2 = 25-50 1/s are far beyond a real rotor's 1/τ ≈ 14 1/s (τ ≈ 70 ms,
+    docs/MODEL_NOTES.md N-9): on such rotors they do not hold attitude at all.
     """
 
     lambda_q: Vec3 = (50.0, 50.0, 10.0)
@@ -101,14 +109,56 @@ class AttitudeSmcGains:
 
     @staticmethod
     def attitude_only() -> AttitudeSmcGains:
-        """(3.47), the attitude loop alone: Λ_q = diag(100, 100, 80), β_0q = 350, ε_q = 0.1."""
+        """The thesis's (3.47), the attitude loop alone: Λ_q = diag(100, 100, 80), β_0q = 350,
+        ε_q = 0.1 (β/ε = 3500 1/s: needs rotors far faster than a real Crazyflie's, see the class)."""
         return AttitudeSmcGains(lambda_q=(100.0, 100.0, 80.0), beta0=(350.0, 350.0, 350.0),
                                 epsilon=(0.1, 0.1, 0.1))
 
     @staticmethod
     def cascade() -> AttitudeSmcGains:
-        """Table 3.1 (cascade): Λ_q = diag(50, 50, 10), β_0q = diag(350, 350, 400), ε_q = 0.1."""
+        """The thesis's Table 3.1 (cascade): Λ_q = diag(50, 50, 10), β_0q = diag(350, 350, 400),
+        ε_q = 0.1 (β/ε = 3500-4000 1/s: needs rotors far faster than a real Crazyflie's)."""
         return AttitudeSmcGains()
+
+    @staticmethod
+    def for_rotor_lag(rotor_time_constant_s: float, beta0: Sequence[float] = (350.0, 350.0, 400.0),
+                      fraction: float = 0.5) -> AttitudeSmcGains:
+        """Gains whose boundary layer respects rotors of time constant τ = ``rotor_time_constant_s``
+        [s]: both design poles at ``fraction``/τ [1/s] (default half the rotor bandwidth 1/τ).
+
+        Inside the boundary layer, on the nominal model and with ideal torque, (3.31) with (3.37)
+        gives ``(s + Λ/2)(s + β/ε)`` per axis (small angles, ``q_ev ≈ θ/2``), an angle PD with
+        ``K_d = Λ/2 + β/ε`` and ``K_p = Λ β/(2ε)``. A first-order rotor lag 1/(τs + 1) then costs
+        ``atan(ω_c τ)`` of phase at the crossover ω_c ≈ K_d, so both poles must stay below 1/τ;
+        for a given K_d, K_p is largest with the two equal, hence ``Λ = 2 fraction/τ`` and
+        ``ε = β0 τ/fraction`` (β0 keeps the thesis's reaching rate outside the layer).
+
+        With τ = 70 ms and ``fraction`` 0.5 (Λ = 14.3, β/ε = 7.1 1/s, ε = 49-56 rad/s): linearised
+        on the (2.35) rotor response with a 1.5-3 ms delay and the plant's inertia 1.0-1.35 times the
+        nominal model's (Förster's is 1.19, 1.15, 1.35 times it), crossover 9.5-11.6 rad/s, phase
+        margin 31-34°, gain margin 22-29 dB on every axis (the stock firmware's roll rate loop on
+        the same rotors: 34°). ``fraction`` 0.7 gives 22-26°, 0.35 gives 40-43° but about 1.4 times
+        the tracking error (tests/test_attitude_smc.py). The thesis's gains are unstable on these
+        rotors (closed-loop poles in the right half-plane). The price of a boundary
+        layer this wide: the law is linear for |s_q| < ε, so it no longer rejects model error the
+        way the thesis's switching does (its β only acts outside the layer)."""
+        tau = rotor_time_constant_s
+        if isinstance(tau, bool) or not isinstance(tau, int | float) or not math.isfinite(tau) or tau <= 0:
+            raise ValueError(f"rotor_time_constant_s must be a finite time > 0 s, got {tau!r}")
+        if (isinstance(fraction, bool) or not isinstance(fraction, int | float)
+                or not math.isfinite(fraction) or not 0.0 < fraction <= 1.0):
+            raise ValueError(f"fraction must be in (0, 1] (of the rotor bandwidth 1/τ), got {fraction!r}")
+        b = _positive_triple("beta0", beta0)
+        pole = float(fraction) / float(tau)
+        return AttitudeSmcGains(lambda_q=(2.0 * pole,) * 3, beta0=b,
+                                epsilon=tuple(v / pole for v in b))  # type: ignore[arg-type]
+
+    @staticmethod
+    def simulated_rotors() -> AttitudeSmcGains:
+        """:meth:`for_rotor_lag` for the simulated vehicle's rotors
+        (:data:`control.params.SIMULATED_ROTOR_TIME_CONSTANT_S`, 70 ms), Table 3.1's β0:
+        Λ_q = 14.3, β_0q = diag(350, 350, 400), ε_q = diag(49, 49, 56) rad/s."""
+        return AttitudeSmcGains.for_rotor_lag(SIMULATED_ROTOR_TIME_CONSTANT_S)
 
 
 @dataclass(frozen=True)
@@ -179,7 +229,8 @@ class AttitudeSmc:
 
     Args:
         nominal: the controller's model ᾱ, γ̄, M, motor (the thesis keeps the nominal vehicle).
-        gains: :class:`AttitudeSmcGains` (default Table 3.1; (3.47) via ``attitude_only()``).
+        gains: :class:`AttitudeSmcGains` (default Table 3.1; (3.47) via ``attitude_only()``; on
+            rotors with a realistic lag ``AttitudeSmcGains.for_rotor_lag(τ)``).
         rate_filter_tau_s: time constant [s] of the first-order low-pass on the finite-difference
             estimates of ω_Bd and ω̇_Bd [A-18]; 0 disables the filter.
         feedforward: ``"filtered"`` (default [A-18]) estimates the ω_Bd, ω̇_Bd not passed to

@@ -115,3 +115,23 @@ def static_thrust_grams(params: CrazyflieParams, duty: float,
     u = MotorInputMap(params).drive_ratio(duty)
     omega = params.motor.steady_state_speed(voltage * u)
     return 4.0 * params.k_l * omega * omega * 1000.0 / params.gravity
+
+
+def motor_time_constants(motor: DCMotorParams, accelerating: bool) -> tuple[float, float]:
+    """Time constants [s] of the two poles of (2.35) for I_r⁺ (``accelerating``) or I_r⁻, slowest
+    first: ``−1/Re(λ)`` of the eigenvalues λ of ``A(I_r)``. Both poles are real for the simulated
+    motor (rotor and armature well apart); Table 2.1's accelerating pair is complex (−11.2 ± 10.4j),
+    in which case both entries are the same ``−1/Re(λ)``."""
+    a, _ = system_matrices(motor, accelerating)
+    real = sorted(float(np.real(lam)) for lam in np.linalg.eigvals(a))
+    return (-1.0 / real[1], -1.0 / real[0])
+
+
+def small_signal_speed_response(motor: DCMotorParams, accelerating: bool,
+                                s: complex | NDArray[np.complex128]) -> complex | NDArray[np.complex128]:
+    """Ω(s)/Ω_ss of (2.35) linearised around any speed (it is linear): the rotor-speed response to a
+    drive-voltage change, normalised to a DC gain of 1,
+    ``(b_m R_m + K_I K_E) / ((I_r s + b_m)(L_m s + R_m) + K_I K_E)``."""
+    inertia = motor.I_r_plus if accelerating else motor.I_r_minus
+    dc = motor.b_m * motor.R_m + motor.K_I * motor.K_E
+    return dc / ((inertia * s + motor.b_m) * (motor.L_m * s + motor.R_m) + motor.K_I * motor.K_E)

@@ -282,22 +282,63 @@ class CrazyflieParams:
 CRAZYFLIE_2_0 = CrazyflieParams()
 """The nominal Crazyflie 2.0 of the thesis."""
 
-SIMULATED_MOTOR_SPEEDUP = 20.0
-"""How much faster the SIMULATED vehicle's rotors are than Table 2.1 (see :data:`SIMULATED_MOTOR`)."""
+#: Small-signal time constant [s] of the SIMULATED rotors, accelerating and decelerating alike
+#: (docs/MODEL_NOTES.md N-9). Published figures for the Crazyflie 2.x brushed motor span about
+#: 50-140 ms: Bitcraze, blog "Measuring propeller RPM part 3" (2015): 0 to 25k rpm in about 180 ms,
+#: rising and falling slopes "quite similar"; rotorpy's Crazyflie ``tau_m`` = 0.072 s;
+#: utiasDSL/drone-models ``first_principles`` ``rotor_dyn_coef``: about 136 ms accelerating and
+#: 108 ms decelerating at hover. 70 ms is the middle of the small-signal figures.
+SIMULATED_ROTOR_TIME_CONSTANT_S = 0.070
 
-SIMULATED_MOTOR = DCMotorParams(I_r_plus=0.031 / SIMULATED_MOTOR_SPEEDUP,
-                                I_r_minus=0.13 / SIMULATED_MOTOR_SPEEDUP,
-                                L_m=0.12 / SIMULATED_MOTOR_SPEEDUP)
-"""Table 2.1 with the rotor inertias and the armature inductance divided by 20.
+#: Armature time constant L_m/R_m [s] of the SIMULATED motor: far faster than the rotor, so that
+#: it does not shape the loop (Table 2.1's 52 ms is what made the stock PID diverge, N-9).
+SIMULATED_ELECTRICAL_TIME_CONSTANT_S = 0.001
 
-Same static speed and thrust map (neither depends on I_r or L_m), same I_r⁺/I_r⁻ asymmetry, but
-small-signal time constants of about 4.5 ms accelerating and 15 ms decelerating instead of 90 ms
-and 300 ms. Why: Table 2.1 reproduces a large step from standstill (Bitcraze: 0 to 25k rpm in
-about 180 ms), which hides the motors' bandwidth around hover; with it the stock firmware PID,
-tuned on the real vehicle, diverges at about 4 Hz on roll, pitch and yaw (shown in
-tests/test_sim_onboard_control.py). With the 20x faster rotors it holds attitude. The thesis's
-controllers keep the nominal :data:`CRAZYFLIE_2_0` as their model.
+
+def motor_with_time_constants(base: DCMotorParams, rotor_time_constant_s: float,
+                              electrical_time_constant_s: float) -> DCMotorParams:
+    """``base`` with I_r⁺ = I_r⁻ and L_m chosen so that (2.35) has its slow pole at exactly
+    −1/``rotor_time_constant_s`` and L_m/R_m = ``electrical_time_constant_s`` [s].
+
+    R_m, K_E, K_I and b_m are kept, so the static speed map Ω_ss(V) (and with it the thrust map)
+    does not change. The characteristic polynomial of (2.35) is (I_r s + b_m)(L_m s + R_m) + K_I K_E;
+    with s = −a, a = 1/τ_rotor, it vanishes for I_r = (b_m + K_I K_E / (R_m − L_m a)) / a, which
+    needs the electrical time constant shorter than the rotor's.
+    """
+    _check("motor_with_time_constants", "rotor_time_constant_s", rotor_time_constant_s)
+    _check("motor_with_time_constants", "electrical_time_constant_s", electrical_time_constant_s)
+    if electrical_time_constant_s >= rotor_time_constant_s:
+        raise ParameterError(
+            f"motor_with_time_constants: the electrical time constant {electrical_time_constant_s} s "
+            f"must be shorter than the rotor's {rotor_time_constant_s} s")
+    a = 1.0 / rotor_time_constant_s
+    inductance = electrical_time_constant_s * base.R_m
+    inertia = (base.b_m + base.K_I * base.K_E / (base.R_m - inductance * a)) / a
+    return replace(base, I_r_plus=inertia, I_r_minus=inertia, L_m=inductance)
+
+
+SIMULATED_MOTOR = motor_with_time_constants(DCMotorParams(), SIMULATED_ROTOR_TIME_CONSTANT_S,
+                                            SIMULATED_ELECTRICAL_TIME_CONSTANT_S)
+"""Table 2.1's motor with symmetric rotor inertia I_r⁺ = I_r⁻ ≈ 0.0267 and L_m ≈ 2.3 mH: rotor
+time constant 70 ms rising and falling, electrical pole at 1 ms (:func:`motor_with_time_constants`).
+
+Same static speed and thrust map as Table 2.1 (neither depends on I_r or L_m). Why not Table 2.1
+as printed: its electrical pole L_m/R_m = 52 ms sits next to the mechanical one and costs the stock
+firmware rate loop about 65° of phase, so the PID tuned on the real vehicle diverges at about 4 Hz
+(control/rate_loop_margins.py; tests/test_rate_loop_margins.py). Why not faster (the earlier 20x
+speed-up, 4.5 ms / 15 ms): a real Crazyflie's rotors are 50-140 ms, and a plant that is 10-20 times
+too fast makes every tracking figure optimistic. With these rotors the stock roll/pitch rate loop
+crosses over at about 6.4 Hz with about 34° of phase margin, as a real one does (near 7 Hz).
 """
 
-CRAZYFLIE_2_0_SIMULATED = CrazyflieParams(motor=SIMULATED_MOTOR)
-"""The vehicle the simulated back end flies: the thesis's Crazyflie 2.0 with :data:`SIMULATED_MOTOR`."""
+#: Inertia diagonal [kg·m²] of the Crazyflie 2.0 identified by J. Förster, "System identification
+#: of the Crazyflie 2.0 nano quadrocopter", ETH Zürich, 2015 (I_xx = I_yy; the thesis's Table values
+#: are about 16 % lower on x/y and 26 % lower on z).
+FORSTER_INERTIA = (1.657e-5, 1.657e-5, 2.9262e-5)
+
+CRAZYFLIE_2_0_SIMULATED = CrazyflieParams(motor=SIMULATED_MOTOR, I_xx=FORSTER_INERTIA[0],
+                                          I_yy=FORSTER_INERTIA[1], I_zz=FORSTER_INERTIA[2])
+"""The vehicle the simulated back end flies: the thesis's Crazyflie 2.0 with :data:`SIMULATED_MOTOR`
+and Förster's identified inertia :data:`FORSTER_INERTIA`. Mass, arm, k_l, b, drag and the thrust
+map are the thesis's. The thesis's controllers keep the nominal :data:`CRAZYFLIE_2_0` as their
+model, so the simulated plant differs from the controller's model the way a real drone does."""

@@ -1,7 +1,9 @@
 """``groundstation bench control``: the thesis's control results, reproduced in the lockstep simulator.
 
 (a) §3.5 cascade: position SMC + attitude SMC (1 kHz, ZOH) on the physics with +80 % mass, +5 %
-    inertia, 0.1 cos(3t) N on all axes and the rotor dynamics; constant reference and helix.
+    inertia, 0.1 cos(3t) N on all axes and the rotor dynamics; constant reference and helix. The
+    attitude SMC flies the gains for the simulated rotors (``AttitudeSmcGains.simulated_rotors``);
+    the thesis's Table 3.1 attitude gains are run too, to show they do not hold on 70 ms rotors.
 (b) Chapter 5 set-up: position SMC on the ground at 100 Hz -> RPYT setpoints -> the simulated
     firmware (PID attitude, its own estimator, yaw starting at 0) for every initial heading.
 (c) Table 5.1 robustness: +3 g payload and a 2.5 V battery, no retuning, SMC versus integral LQR,
@@ -64,8 +66,12 @@ def _errors(errors: list[np.ndarray]) -> TrackingResult:
 
 def run_cascade(reference: Callable[[float], PositionReference], duration: float = 12.0,
                 plant: CrazyflieParams | None = None, settle_s: float = 2.0,
-                seed: int = 1, battery_voltage: float = 3.7) -> TrackingResult:
-    """Position SMC + attitude SMC at 1 kHz on the perturbed plant (thesis §3.5, Table 3.1).
+                seed: int = 1, battery_voltage: float = 3.7,
+                attitude_gains: AttitudeSmcGains | None = None) -> TrackingResult:
+    """Position SMC + attitude SMC at 1 kHz on the perturbed plant (thesis §3.5; position gains
+    Table 3.1). ``attitude_gains`` default :meth:`AttitudeSmcGains.simulated_rotors` (the boundary
+    layer within the simulated rotors' bandwidth); ``AttitudeSmcGains.cascade()`` is the thesis's
+    Table 3.1, which loses attitude on the simulated 70 ms rotors.
 
     At the thesis's 3.7 V the +80 % mass needs 89 % of the rotors' maximum thrust (0.477 of
     0.538 N), so the 0.1 N disturbance and any attitude correction saturate the rotors; the bench
@@ -81,7 +87,8 @@ def run_cascade(reference: Callable[[float], PositionReference], duration: float
     hover = math.sqrt(true.weight / (4 * true.k_l))
     world.fleet.set_state(0, position=reference(0.0).position, rotor_speed=[hover] * 4)
     position = PositionSmc(nominal, PositionSmcGains.cascade(), limits=PositionLimits.for_params(nominal))
-    attitude = AttitudeSmc(nominal, AttitudeSmcGains.cascade(), battery_voltage=battery_voltage)
+    attitude = AttitudeSmc(nominal, attitude_gains or AttitudeSmcGains.simulated_rotors(),
+                           battery_voltage=battery_voltage)
     errors = []
     dt = world.dt
     for k in range(round(duration / dt)):
@@ -254,10 +261,16 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
         constant = run_cascade(Hover((0.2, 0.2, 0.5)), duration=dur, battery_voltage=volts)
         helix = run_cascade(Helix(centre=(0.0, 0.0, 0.5)), duration=dur, battery_voltage=volts)
         cascade[volts] = (constant, helix)
-        print(f"  (a) cascade SMC at {volts} V, +80 % mass, +5 % inertia, 0.1 cos 3t N:\n"
+        print(f"  (a) cascade SMC at {volts} V, +80 % mass, +5 % inertia, 0.1 cos 3t N, attitude gains "
+              f"for the 70 ms rotors:\n"
               f"      constant RMSE {_fmt(constant.rmse_m)} m, max {_fmt(constant.max_error_m)} m\n"
               f"      helix    RMSE {_fmt(helix.rmse_m)} m, max {_fmt(helix.max_error_m)} m", flush=True)
     constant, helix = cascade[4.2]
+    thesis_gains = run_cascade(Hover((0.2, 0.2, 0.5)), duration=dur, battery_voltage=4.2,
+                               attitude_gains=AttitudeSmcGains.cascade())
+    print(f"      with the thesis's Table 3.1 attitude gains (beta/eps = 3500 1/s) at 4.2 V: constant RMSE "
+          f"{_fmt(thesis_gains.rmse_m)} m, max {_fmt(thesis_gains.max_error_m)} m"
+          f"{', diverged' if thesis_gains.diverged else ''}", flush=True)
     sweep = heading_sweep(duration=8.0 if quick else 10.0)
     print(f"  (b) ground SMC -> RPYT -> firmware PID, headings -180..180: max RMSE "
           f"{sweep['max_rmse_m'] * 100:.2f} cm, diverged {sweep['diverged']}", flush=True)
@@ -282,6 +295,9 @@ def run_bench_control(json_path: str | None, quick: bool = False) -> int:
         "date": datetime.datetime.now(datetime.UTC).isoformat(timespec="seconds"),
         "cascade_constant": constant.as_dict(), "cascade_helix": helix.as_dict(),
         "cascade_at_3_7_v": {"constant": cascade[3.7][0].as_dict(), "helix": cascade[3.7][1].as_dict()},
+        "cascade_attitude_gains": {"preset": "simulated_rotors",
+                                   **_gains_dict(AttitudeSmcGains.simulated_rotors())},
+        "cascade_thesis_table_3_1_attitude_gains": {"battery_v": 4.2, "constant": thesis_gains.as_dict()},
         "hover_heading_sweep": sweep,
         "robustness": {"battery_v": 3.3, "smc": smc, "lqr": lqr},
         "robustness_thesis_2_5_v": {"battery_v": 2.5, **robust[2.5]},
@@ -310,3 +326,8 @@ def _json_safe(value):
 
 def _fmt(v: tuple[float, float, float]) -> str:
     return "[" + ", ".join(f"{x:.4f}" for x in v) + "]"
+
+
+def _gains_dict(gains: AttitudeSmcGains) -> dict:
+    return {"lambda_q": [round(v, 4) for v in gains.lambda_q], "beta0": list(gains.beta0),
+            "epsilon": [round(v, 4) for v in gains.epsilon]}

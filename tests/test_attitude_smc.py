@@ -10,7 +10,7 @@ import pytest
 from control import quaternion as quat
 from control.attitude_smc import AttitudeSmc, AttitudeSmcGains, AttitudeSmcOutput
 from control.mixer import mixer_matrix
-from control.motor_model import MotorInputMap, duty_for_rotor_speed
+from control.motor_model import MotorInputMap, duty_for_rotor_speed, small_signal_speed_response
 from control.params import CRAZYFLIE_2_0 as P
 from control.params import CRAZYFLIE_2_0_SIMULATED
 from control.quadrotor_fleet import QuadrotorFleet
@@ -27,6 +27,65 @@ def test_gain_presets_are_table_3_1_and_3_47():
     assert (c.lambda_q, c.beta0, c.epsilon) == ((50, 50, 10), (350, 350, 400), (0.1, 0.1, 0.1))
     a = AttitudeSmcGains.attitude_only()
     assert (a.lambda_q, a.beta0, a.epsilon) == ((100, 100, 80), (350, 350, 350), (0.1, 0.1, 0.1))
+
+
+def test_rotor_lag_gains_put_both_poles_at_half_the_rotor_bandwidth():
+    """for_rotor_lag(τ): Λ/2 = β/ε = fraction/τ on every axis, β0 kept (Table 3.1's by default)."""
+    g = AttitudeSmcGains.for_rotor_lag(0.070)
+    np.testing.assert_allclose(g.lambda_q, [1 / 0.070] * 3, rtol=1e-12)  # Λ/2 = 0.5/τ
+    assert g.beta0 == (350, 350, 400)
+    np.testing.assert_allclose(np.array(g.beta0) / np.array(g.epsilon), [0.5 / 0.070] * 3, rtol=1e-12)
+    assert AttitudeSmcGains.simulated_rotors() == g  # the simulated vehicle's 70 ms rotors
+    f = AttitudeSmcGains.for_rotor_lag(0.1, beta0=(100, 200, 300), fraction=0.25)
+    np.testing.assert_allclose(f.lambda_q, [5.0] * 3)
+    np.testing.assert_allclose(f.epsilon, [40.0, 80.0, 120.0])
+    for bad in (0.0, -0.07, math.nan, math.inf, True, "0.07"):
+        with pytest.raises(ValueError, match="rotor_time_constant_s"):
+            AttitudeSmcGains.for_rotor_lag(bad)
+    for bad in (0.0, 1.5, math.nan):
+        with pytest.raises(ValueError, match="fraction"):
+            AttitudeSmcGains.for_rotor_lag(0.07, fraction=bad)
+    with pytest.raises(ValueError, match="beta0"):
+        AttitudeSmcGains.for_rotor_lag(0.07, beta0=(350.0, -1.0, 400.0))
+
+
+def _boundary_layer_loop(gains, axis, inertia_ratio, w, delay_s=0.0):
+    """Open loop of one axis inside the boundary layer, linearised at hover (small angles,
+    q_ev ≈ θ/2): ``L = r G_m(s) e^{−s·delay} ((Λ/2 + k) s + k Λ/2) / s²`` with k = β0/ε, G_m the
+    simulated rotors' (2.35) response (DC gain 1) and r = I_nominal/I_plant; also the closed-loop
+    poles without the delay, from the characteristic polynomial s² D(s) + r N (K_d s + K_p)."""
+    m = CRAZYFLIE_2_0_SIMULATED.motor
+    lam, k = gains.lambda_q[axis], gains.beta0[axis] / gains.epsilon[axis]
+    kd, kp = lam / 2 + k, k * lam / 2
+    s = 1j * w
+    loop = (inertia_ratio * small_signal_speed_response(m, True, s) * np.exp(-s * delay_s)
+            * (kd * s + kp) / s**2)
+    dc = m.b_m * m.R_m + m.K_I * m.K_E
+    den = np.polymul([m.I_r_plus, m.b_m], [m.L_m, m.R_m])
+    den[-1] += m.K_I * m.K_E
+    poles = np.roots(np.polyadd(np.polymul([1.0, 0.0, 0.0], den), inertia_ratio * dc * np.array([kd, kp])))
+    return loop, poles
+
+
+def test_rotor_lag_gains_keep_phase_margin_on_the_simulated_rotors_and_the_thesis_gains_do_not():
+    """Linear check of for_rotor_lag's design on the 70 ms rotors, every axis, the plant's inertia
+    equal to the nominal model's or Förster's (1.15-1.35 times it), 1.5 or 3 ms of delay: measured
+    crossover 9.5-11.6 rad/s, phase margin 31.1-34.4°, gain margin 22-29 dB. Table 3.1 and (3.47)
+    have closed-loop poles in the right half-plane on the same rotors (even without the delay)."""
+    w = np.logspace(-1, 3.3, 20000)
+    sim = AttitudeSmcGains.simulated_rotors()
+    for axis in range(3):
+        for r in (1.0, P.inertia[axis] / CRAZYFLIE_2_0_SIMULATED.inertia[axis]):
+            for delay in (0.0015, 0.003):
+                loop, poles = _boundary_layer_loop(sim, axis, r, w, delay)
+                mag, phase = np.abs(loop), np.degrees(np.unwrap(np.angle(loop)))
+                i, j = np.argmax(mag < 1.0), np.argmax(phase < -180.0)
+                assert 8.0 < w[i] < 14.0  # crossover below the rotor bandwidth 1/τ = 14.3 rad/s
+                assert 180.0 + phase[i] > 30.0
+                assert -20.0 * np.log10(mag[j]) > 20.0
+                assert np.all(poles.real < 0)
+            for thesis in (AttitudeSmcGains.cascade(), AttitudeSmcGains.attitude_only()):
+                assert np.any(_boundary_layer_loop(thesis, axis, r, w)[1].real > 0)
 
 
 @pytest.mark.parametrize(("name", "value"), [
@@ -282,25 +341,30 @@ def test_scenario_1_ideal_torque_converges_with_the_3_47_gains():
 
 
 def test_scenario_1_with_the_simulated_rotors():
-    """Same with CRAZYFLIE_2_0_SIMULATED's rotors (duty → (2.35) 20x faster), thrust = weight.
+    """Same with CRAZYFLIE_2_0_SIMULATED (70 ms rotors both ways, Förster's inertia), thrust = weight.
 
-    Measured with (3.47): < 0.1 rad at 0.145 s, < 0.02 rad at 0.19 s, then a ±1.5 rad/s limit
-    cycle (rotor lag against β/ε = 3500 1/s), error 0.008-0.017 rad. With ε = 3 (β/ε within the
-    rotor bandwidth) it converges asymptotically (1e-8 rad after 1.5 s).
+    The thesis's (3.47) gains never hold attitude on these rotors: β/ε = 3500 1/s against a rotor
+    bandwidth of 14 1/s; measured, the error swings between 0.24 and 0.8 rad and never settles.
+    With :meth:`AttitudeSmcGains.simulated_rotors` (both poles at 1/(2τ) = 7.1 1/s) it converges,
+    but a real rotor sets the pace, not the thesis's 0.2 s: measured, error < 0.1 rad at 0.445 s,
+    < 0.02 rad at 0.924 s, at most 9.1e-3 rad on [1.0, 1.5] s and 1.4e-3 rad at 1.5 s (the bounds
+    below leave about 10-40 % over these; on the old 20x faster rotors (3.47) settled in 0.15 s).
     """
-    errors = _fly(CRAZYFLIE_2_0_SIMULATED, AttitudeSmcGains.attitude_only(), lambda t: SCENARIO_1, 1.5)
-    assert _settling_time(errors, 0.1) < 0.2
-    assert errors[500:].max() < 0.025
-    wide = AttitudeSmcGains(lambda_q=(100.0, 100.0, 80.0), beta0=(350.0, 350.0, 350.0),
-                            epsilon=(3.0, 3.0, 3.0))
-    errors = _fly(CRAZYFLIE_2_0_SIMULATED, wide, lambda t: SCENARIO_1, 1.0)
-    assert _settling_time(errors, 0.1) < 0.2
-    assert errors[-1] < 1e-5
+    thesis = _fly(CRAZYFLIE_2_0_SIMULATED, AttitudeSmcGains.attitude_only(), lambda t: SCENARIO_1, 0.6)
+    assert thesis[300:].min() > 0.2
+    errors = _fly(CRAZYFLIE_2_0_SIMULATED, AttitudeSmcGains.simulated_rotors(), lambda t: SCENARIO_1, 1.5)
+    assert errors[0] > 1.2
+    assert _settling_time(errors, 0.1) < 0.5
+    assert _settling_time(errors, 0.02) < 1.0
+    assert errors[1000:].max() < 0.012
+    assert errors[-1] < 2e-3
 
 
 def test_scenario_1_fails_with_the_table_2_1_motors():
     """Honest negative result: with the thesis's own slow DC motors (Table 2.1, 90/300 ms) the
-    (3.47) gains do not hold attitude; the vehicle tumbles (error reaches ~π)."""
+    (3.47) gains do not hold attitude; the vehicle tumbles (error reaches ~π). The same holds on
+    the simulated vehicle's realistic 70 ms rotors (test_scenario_1_with_the_simulated_rotors):
+    the thesis's gains need rotors many times faster than a real Crazyflie's."""
     errors = _fly(P, AttitudeSmcGains.attitude_only(), lambda t: SCENARIO_1, 1.5)
     assert errors[500:].max() > 1.0
 
@@ -331,8 +395,15 @@ def test_tracking_sinusoidal_references_ideal_torque():
 
 
 def test_tracking_sinusoidal_references_with_the_simulated_rotors():
-    """Measured on t ∈ [1, 3] s: max 1.6e-2 rad (rms 1.4e-2) with the given kinematics; the error
-    is the rotor-lag limit cycle of the constant case."""
-    errors = _fly(CRAZYFLIE_2_0_SIMULATED, AttitudeSmcGains.attitude_only(), _scenario_4_ref, 1.5,
+    """Scenario 4 on CRAZYFLIE_2_0_SIMULATED with :meth:`AttitudeSmcGains.simulated_rotors` and the
+    reference's kinematics, measured on t ∈ [1, 2] s (after the start-up transient, whose 0.2 s
+    time constant is the rotors'): max 2.7e-2 rad. Why more than the 0.025 rad the thesis's gains
+    held on the old 20x faster rotors: the feed-forward torque arrives through the 70 ms rotor lag,
+    and the plant's inertia (Förster's) is 15-35 % above the controller's nominal model, which a
+    boundary layer this wide (linear for |s_q| < 49 rad/s) no longer rejects. Measured with these
+    gains: 1.4e-2 rad with the nominal inertia (the lag alone), 2.1e-2 rad on the old fast rotors
+    with Förster's inertia, 2.4e-3 rad on the old rotors with the nominal inertia. The thesis's
+    (3.47) gains lose the reference entirely on these rotors (1.25 rad)."""
+    errors = _fly(CRAZYFLIE_2_0_SIMULATED, AttitudeSmcGains.simulated_rotors(), _scenario_4_ref, 2.0,
                   ff=_scenario_4_rates)
-    assert errors[500:].max() < 0.025
+    assert errors[1000:].max() < 0.035

@@ -36,6 +36,9 @@ def test_hover_calibration_finds_the_command_that_carries_the_weight():
 
 
 def test_cascade_smc_holds_a_constant_reference_with_a_full_battery():
+    """run_cascade's default attitude gains (AttitudeSmcGains.simulated_rotors) on the 70 ms rotors:
+    measured max error 0.097, 0.097, 0.059 m (the old 20x rotors with Table 3.1: 0.11 m); with
+    the thesis's Table 3.1 attitude gains on these rotors 0.57 m (they lose attitude)."""
     r = run_cascade(Hover((0.2, 0.2, 0.5)), duration=4.0, battery_voltage=4.2)
     assert not r.diverged and max(r.max_error_m) < 0.2
 

@@ -6,11 +6,13 @@ import pytest
 from control.motor_model import (
     MotorInputMap,
     duty_for_rotor_speed,
+    motor_time_constants,
     static_thrust_grams,
     zoh_discretization,
 )
 from control.params import BITCRAZE_THRUST_TABLE
 from control.params import CRAZYFLIE_2_0 as P
+from control.params import CRAZYFLIE_2_0_SIMULATED as SIM
 from control.quadrotor_fleet import QuadrotorFleet
 
 
@@ -61,3 +63,60 @@ def test_zoh_discretization_composes_over_time():
         v = 3.0
         x_ss = np.array([P.motor.steady_state_speed(v), P.motor.steady_state_current(v)])
         np.testing.assert_allclose(phi1 @ x_ss + gam1 * v, x_ss, rtol=1e-12)
+
+
+# --- the simulated vehicle's rotors (docs/MODEL_NOTES.md N-9) -------------------------------------
+
+RPM = 60.0 / (2.0 * np.pi)
+
+
+def test_simulated_rotor_time_constant_is_70_ms_both_ways_with_a_fast_electrical_pole():
+    for accelerating in (True, False):
+        rotor, electrical = motor_time_constants(SIM.motor, accelerating)
+        assert rotor == pytest.approx(0.070, rel=1e-6)  # 50-140 ms published; 70 ms chosen
+        assert electrical < 0.003  # L/R about 1 ms: does not shape the loop
+    assert SIM.motor.L_m / SIM.motor.R_m == pytest.approx(0.001)
+
+
+def test_simulated_vehicle_keeps_the_static_speed_and_thrust_maps():
+    assert SIM.max_rotor_speed == P.max_rotor_speed
+    for d in (0.2, 0.54, 0.8, 1.0):
+        assert static_thrust_grams(SIM, d) == pytest.approx(static_thrust_grams(P, d), rel=1e-12)
+        assert duty_for_rotor_speed(SIM, 1500.0) == pytest.approx(duty_for_rotor_speed(P, 1500.0), rel=1e-12)
+
+
+def _rotor_run(params, duty_from, duty_to, seconds, voltage):
+    p = params.perturbed(battery_voltage=voltage)
+    fleet = QuadrotorFleet([p])
+    w0 = p.motor.steady_state_speed(voltage * MotorInputMap(p).drive_ratio(duty_from))
+    fleet.set_state(0, position=(0.0, 0.0, 1000.0), rotor_speed=[w0] * 4,
+                    motor_current=[w0 * p.motor.b_m / p.motor.K_I] * 4)
+    fleet.set_motor_duty(np.full((1, 4), duty_to))
+    omega = []
+    for _ in range(round(seconds / 1e-3)):
+        fleet.step(1)
+        omega.append(fleet.rotor_speeds[0, 0])
+    return np.arange(1, len(omega) + 1) * 1e-3, np.array(omega)
+
+
+def test_full_duty_step_from_rest_reaches_25k_rpm_in_about_180_ms_and_falls_as_fast():
+    """Bitcraze (blog "Measuring propeller RPM part 3", 2015): 0 to 25k rpm in about 180 ms on a
+    full battery, falling slope "quite similar". At 4.2 V full duty settles at 26.8k rpm here."""
+    t, omega = _rotor_run(SIM, 0.0, 1.0, 0.6, 4.2)
+    assert omega[-1] * RPM == pytest.approx(26800.0, rel=0.01)
+    t25k = t[np.argmax(omega * RPM >= 25000.0)]
+    assert 0.150 <= t25k <= 0.230  # 0.19 s
+    rise = t[np.argmax(omega >= 0.9 * omega[-1])] - t[np.argmax(omega >= 0.1 * omega[-1])]
+    t, down = _rotor_run(SIM, 1.0, 0.0, 0.6, 4.2)
+    fall = t[np.argmax(down <= 0.1 * down[0])] - t[np.argmax(down <= 0.9 * down[0])]
+    assert fall == pytest.approx(rise, rel=0.05)  # symmetric: 154 ms each
+
+
+def test_table_2_1_as_printed_falls_three_times_slower_than_it_rises():
+    """What the simulated vehicle replaced: I_r⁻ = 4.2 I_r⁺ makes the fall far slower than the rise,
+    where Bitcraze measured them alike."""
+    t, up = _rotor_run(P, 0.0, 1.0, 1.5, 4.2)
+    rise = t[np.argmax(up >= 0.9 * up[-1])] - t[np.argmax(up >= 0.1 * up[-1])]
+    t, down = _rotor_run(P, 1.0, 0.0, 1.5, 4.2)
+    fall = t[np.argmax(down <= 0.1 * down[0])] - t[np.argmax(down <= 0.9 * down[0])]
+    assert fall > 3.0 * rise

@@ -127,6 +127,16 @@ def test_log_blocks_reset_after_a_second_of_silence_but_boot_state_stays():
 
 
 def test_onboard_attitude_smc_flies_level_when_selected_by_parameter():
+    """The onboard SMC (ONBOARD_SMC_GAINS, the boundary layer within the 70 ms rotors' bandwidth)
+    takes off, holds level and tracks a roll command.
+
+    Thrust 40000: the SMC reads the command through the firmware's linear map (0.12 N per motor at
+    full scale), so 37000 is 0.271 N, 2 % over the 27 g weight (measured: 0.21 m in 2 s); on the
+    old 20x faster, asymmetric rotors it climbed 3 m only because the chattering of the thesis's
+    gains rectified into extra thrust (rotors averaged 1920 rad/s against 1755 commanded). 40000
+    (0.293 N) climbs 1.07 m in 2 s, measured. The roll average starts 1.0 s after the command (was
+    0.5 s): the attitude loop's time constant is now about 0.2 s, the rotors', not 20 ms; measured
+    9.36 deg estimated, 12.45 deg true."""
     world, fw = booted()
     ident = fw.param_toc.by_name("stabilizer.controller").ident
     reply = fw.handle(encode(Port.PARAM, 2, struct.pack("<HB", ident, 6)))
@@ -134,16 +144,16 @@ def test_onboard_attitude_smc_flies_level_when_selected_by_parameter():
     assert fw.controller_type == 6
     tilts = []
     for _ in range(200):
-        fly(world, fw, 0.01, thrust=37000)
+        fly(world, fw, 0.01, thrust=40000)
         roll, pitch, _ = fw.true_attitude_deg()
         tilts.append(max(abs(roll), abs(pitch)))
     assert world.state(0).position[2] > 0.3  # it took off on the SMC
     assert max(tilts) < 5.0  # and held attitude
     # Roll command 10 deg: the SMC tracks it (right-handed roll = cflib roll).
-    fly(world, fw, 0.5, thrust=37000, roll=10.0)
+    fly(world, fw, 1.0, thrust=40000, roll=10.0)
     rolls, estimated = [], []
     for _ in range(30):
-        fly(world, fw, 0.01, thrust=37000, roll=10.0)
+        fly(world, fw, 0.01, thrust=40000, roll=10.0)
         rolls.append(fw.true_attitude_deg()[0])
         estimated.append(fw.estimate().roll_deg)
     # The SMC tracks its onboard estimate; the complementary filter itself reads a sustained,

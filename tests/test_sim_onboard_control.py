@@ -446,28 +446,32 @@ def faster_motors(params: CrazyflieParams, factor: float) -> CrazyflieParams:
 
 
 #: The vehicle the simulated back end flies (control.params.CRAZYFLIE_2_0_SIMULATED): the nominal
-#: model with 20x faster rotors (see test_nominal_plant_is_unstable_with_the_firmware_gains). Mass,
-#: arm, inertia, yaw drag b and thrust map are the nominal ones.
+#: model with realistic rotors (70 ms both ways, 1 ms electrical pole; see
+#: test_nominal_plant_is_unstable_with_the_firmware_gains) and Förster's identified inertia. Mass,
+#: arm, yaw drag b and thrust map are the nominal ones.
 FIRMWARE_LIKE = CRAZYFLIE_2_0_SIMULATED
 
 
 def fly(params: CrazyflieParams, sp: AttitudeSetpoint, seconds: float,
-        angular_velocity_dps=(0.0, 0.0, 0.0)) -> dict[str, np.ndarray]:
-    """Close the loop at 500 Hz: ideal attitude and gyro from the physics, raw PWM, vbat 3.7 V."""
+        angular_velocity_dps=(0.0, 0.0, 0.0), compensated: bool = False) -> dict[str, np.ndarray]:
+    """Close the loop at 500 Hz: ideal attitude and gyro from the physics, vbat 3.7 V, raw PWM
+    (default) or the battery-compensated power distribution the simulated firmware runs by
+    default (its voltage filter started at 3.7 V); motors updated at 1 kHz as the stabilizer does."""
     fleet = QuadrotorFleet([params])
     fleet.set_state(0, position=(0.0, 0.0, 1.0), rotor_speed=[HOVER_ROTOR_SPEED] * 4,
                     angular_velocity=np.radians(angular_velocity_dps))
     ctl = OnboardPidController()
-    pd = PowerDistribution(RAW)
+    pd = PowerDistribution(PowerDistributionConfig(vbat_initial=3.7) if compensated else RAW)
     rows = []
     for k in range(round(seconds / DT)):
         s = fleet.state(0)
         roll, pitch, yaw = (math.degrees(float(a)) for a in quat.to_euler_zyx(s.quaternion))
         gyro = tuple(math.degrees(float(w)) for w in s.angular_velocity)
         out = ctl.update(sp, roll, -pitch, yaw, gyro)  # legacy pitch = -RH pitch
-        motors = pd.update(out, 3.7)
-        fleet.set_motor_duty(np.array([motors], dtype=float) / 65535.0)
-        fleet.step(2)  # physics at 1 kHz, controller output held for 2 ms
+        for _ in range(2):  # physics at 1 kHz, controller output held for 2 ms
+            motors = pd.update(out, 3.7)
+            fleet.set_motor_duty(np.array([motors], dtype=float) / 65535.0)
+            fleet.step(1)
         rows.append((k * DT, roll, pitch, yaw, *gyro, out.roll, out.pitch, out.yaw))
     a = np.array(rows)
     return {"t": a[:, 0], "roll": a[:, 1], "pitch_rh": a[:, 2], "yaw": a[:, 3], "gyro": a[:, 4:7],
@@ -509,17 +513,20 @@ def test_nominal_plant_is_unstable_with_the_firmware_gains():
     project's nominal Crazyflie 2.0 model.
 
     * Roll/pitch: from a 0.01 deg setpoint step the roll oscillates at about 3.8 Hz and grows about
-      2.8x every half period, saturating the int16 outputs and tumbling within about 1 s. The
-      model's rotors are far slower than a real CF2's (thesis Table 2.1 constants: rotor poles
-      -11.2 ± 10.4j 1/s accelerating, -3.4 and -16.6 1/s decelerating, docs/MODEL_NOTES.md N-3);
-      the loop becomes stable once the motors are about 4.5x faster.
+      2.8x every half period, saturating the int16 outputs and tumbling within about 1 s. Table
+      2.1's rotor poles are -11.2 ± 10.4j 1/s accelerating, -3.4 and -16.6 1/s decelerating
+      (docs/MODEL_NOTES.md N-3): its armature pole L_m/R_m = 52 ms sits next to the mechanical
+      one and costs the loop its phase margin (-35°, control/rate_loop_margins.py); with the
+      inductance divided by 1000 and the inertias as printed the linear margin is positive.
     * Yaw: it oscillates at about 4 Hz and grows 3x every half period. Besides the slow motors,
       the model's drag-to-thrust ratio b/k_l = 0.045 m is 6.5x the firmware's THRUST2TORQUE
       (0.007 m), so the yaw loop gain is several times the design's; with 5x faster motors alone it
-      still oscillates at about 10 Hz.
-    The simulated back end therefore flies CRAZYFLIE_2_0_SIMULATED, whose rotors are 20x faster
-    (control/params.py), with the thesis's b kept. If this test fails, the plant or the controller
-    changed: update these notes and the closed-loop tests below.
+      still oscillates at about 10 Hz (Table 2.1's 52 ms electrical pole, scaled by 1/5, is still
+      there); the simulated vehicle's yaw loop has a 19° margin (tests/test_rate_loop_margins.py).
+    The simulated back end therefore flies CRAZYFLIE_2_0_SIMULATED, whose rotors have a 70 ms time
+    constant both ways and a 1 ms electrical pole (control/params.py), with the thesis's b kept.
+    If this test fails, the plant or the controller changed: update these notes and the
+    closed-loop tests below.
     """
     run = fly(NOMINAL, setpoint(roll=0.01, thrust=THRUST_COMMAND), 1.2)
     error = run["roll"] - 0.01
@@ -544,8 +551,8 @@ def test_nominal_plant_is_unstable_with_the_firmware_gains():
 
 
 def test_firmware_like_plant_level_hover_recovers_from_a_kick():
-    """(a) on the simulated vehicle (20x faster rotors): a 100 deg/s roll and pitch
-    kick (2 deg of tilt at most) is absorbed, back within 0.5 deg of level in 0.15 s, and stays."""
+    """(a) on the simulated vehicle: a 100 deg/s roll and pitch kick (2.5 deg of tilt at most with
+    70 ms rotors) is absorbed, back within 0.5 deg of level in 0.09 s, and stays."""
     run = fly(FIRMWARE_LIKE, setpoint(thrust=THRUST_COMMAND), 1.5, angular_velocity_dps=(100.0, -100.0, 0.0))
     assert np.abs(run["roll"]).max() > 1.0  # the kick did tilt it
     assert settle_time(run["t"], run["roll"], 0.0, 0.5) < 0.3
@@ -555,7 +562,7 @@ def test_firmware_like_plant_level_hover_recovers_from_a_kick():
 
 
 def test_firmware_like_plant_roll_step_settles_within_a_second():
-    """(b) a 10 deg roll step: right side down, within 1 deg in under 1 s (0.32 s), no divergence.
+    """(b) a 10 deg roll step: right side down, within 1 deg in under 1 s (0.29 s), no divergence.
 
     After a 0.6 deg overshoot the last fraction of a degree creeps back slowly (10.37 deg at 2 s):
     with a fast inner loop the angle PI (kp 6, ki 3) has a closed-loop pole at -3 + √6 ≈ -0.55 1/s,
@@ -584,3 +591,27 @@ def test_firmware_like_plant_positive_stored_yaw_rate_turns_ccw():
     assert run["gyro"][late, 2].mean() == pytest.approx(90.0, rel=0.1)
     assert run["gyro"][:, 2].min() > -1.0
     assert np.unwrap(np.radians(run["yaw"]))[-1] > math.radians(120.0)
+
+
+def so_rpy_fit(run: dict[str, np.ndarray], command_deg: float) -> tuple[float, float]:
+    """(ω_n [rad/s], ζ) of the second-order attitude model of utiasDSL/drone-models (``so_rpy``:
+    φ̈ = c_φ φ + c_φ̇ φ̇ + c_u u) fitted by least squares on the roll acceleration, ω_n² = −c_φ and
+    2ζω_n = −c_φ̇."""
+    t = run["t"]
+    roll = np.radians(run["roll"])
+    rate = np.radians(run["gyro"][:, 0])
+    regressors = np.column_stack([roll, rate, np.full_like(roll, math.radians(command_deg))])
+    c, *_ = np.linalg.lstsq(regressors, np.gradient(rate, t), rcond=None)
+    wn = math.sqrt(-c[0])
+    return wn, -c[1] / (2.0 * wn)
+
+
+def test_simulated_plant_roll_step_matches_the_published_second_order_fit():
+    """drone-models' ``so_rpy`` fit of a real Crazyflie: ω_n about 15.7 rad/s, ζ about 0.55. A 2 deg
+    roll step through the stock attitude+rate PID (compensated power distribution, as the simulated
+    firmware runs) fitted the same way over 1 s gives ω_n 11.5 rad/s, ζ 0.66 on the simulated
+    vehicle; the earlier 20x-fast rotors gave ζ 1.33 (over-damped: the real one rings)."""
+    run = fly(FIRMWARE_LIKE, setpoint(roll=2.0, thrust=28764.0), 1.0, compensated=True)
+    wn, zeta = so_rpy_fit(run, 2.0)
+    assert 9.0 < wn < 20.0
+    assert 0.4 < zeta < 0.8

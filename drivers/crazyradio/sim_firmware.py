@@ -33,8 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from control import quaternion as quat
-from control.attitude_smc import AttitudeSmc, AttitudeSmcGains
-from control.params import CRAZYFLIE_2_0, ParameterError
+from control.params import ParameterError
 from drivers.crazyradio.crtp import MAX_PAYLOAD, CrtpError, Port, decode, encode
 from drivers.crazyradio.sim_battery import BatteryModel, BatteryParams, motor_current_estimate
 from drivers.crazyradio.sim_commander import Commander
@@ -45,8 +44,9 @@ from drivers.crazyradio.sim_onboard_control import (
     OnboardPidController,
     PowerDistribution,
     PowerDistributionConfig,
+    onboard_attitude_smc,
 )
-from drivers.crazyradio.sim_onboard_estimator import ComplementaryEstimator, KalmanEstimator
+from drivers.crazyradio.sim_onboard_estimator import ComplementaryEstimator, KalmanEstimator, KalmanParams
 from drivers.crazyradio.sim_sensors import Barometer, BarometerParams, ImuModel, ImuNoise
 from drivers.crazyradio.sim_supervisor import Supervisor
 from drivers.crazyradio.sim_toc import (
@@ -183,14 +183,18 @@ class SimulatedCrazyflie:
         self.commander = Commander()
         self.supervisor = Supervisor(tumble_check=self.config.tumble_check)
         self.controller = OnboardPidController()
-        self.smc = AttitudeSmc(CRAZYFLIE_2_0,  # the thesis nominal model, as its controller
-                               AttitudeSmcGains.cascade())
+        self.smc = onboard_attitude_smc()  # the thesis's law on its nominal model
         self._smc_yaw_deg = 0.0
         self._smc_duty: list[float] | None = None
         self.power = PowerDistribution(PowerDistributionConfig(
             battery_compensated=self.config.battery_compensated))
-        self.complementary = ComplementaryEstimator()
-        self.kalman = KalmanEstimator()
+        # the estimators start at the heading the drone was switched on with (the world's initial
+        # yaw): as if it had been switched on facing +x and turned there by hand, its gyro followed.
+        # The firmware's own boot heading is 0 (the preflight check's yaw row and the station's
+        # Kalman set-up are what a real lab relies on); kalman.initialYaw keeps its default 0.
+        yaw0 = float(world.initial_yaws_rad[index])
+        self.complementary = ComplementaryEstimator(initial_yaw_rad=yaw0)
+        self.kalman = KalmanEstimator(KalmanParams(initial_yaw_rad=yaw0))
         self.imu = ImuModel(self.config.imu_noise, self.rng)
         self.baro = Barometer(self.config.barometer, self.rng)
         self.battery = BatteryModel(self.config.battery)

@@ -20,11 +20,14 @@ in the last float32 digit; every float-to-integer conversion (int16 saturation, 
 casts, int32 motor values, uint16 PWM) is reproduced with C's truncation toward zero.
 
 Known mismatch (measured in tests/test_sim_onboard_control.py): with these default gains the
-project's nominal Crazyflie 2.0 model (control.params, thesis motor constants) is unstable; roll,
-pitch and yaw oscillate at about 4 Hz and diverge within about a second. Its rotors respond several
-times more slowly than the gains assume, and its yaw torque per thrust is 6.5 times the firmware's
-THRUST2TORQUE. With 5x faster motors and the firmware's yaw ratio the same code settles a 10 deg
-step in about 0.3 s. The gains are the firmware's on purpose: this module mirrors the firmware.
+project's nominal Crazyflie 2.0 model (control.params, Table 2.1 motor constants as printed) is
+unstable; roll, pitch and yaw oscillate at about 4 Hz and diverge within about a second. The cause
+is Table 2.1's armature pole (L_m/R_m = 52 ms), which costs the rate loop its phase margin
+(control/rate_loop_margins.py). The simulated vehicle (control.params.CRAZYFLIE_2_0_SIMULATED:
+70 ms rotors both ways, 1 ms electrical pole, Förster's inertia) gives the stock rate loop a 6.4 Hz
+crossover with 34° of phase margin (yaw: 5.3 Hz, 19°; its yaw torque per thrust is still 6.5 times
+the firmware's THRUST2TORQUE), and the same code settles a 10 deg step within 1 deg in 0.29 s.
+The gains are the firmware's on purpose: this module mirrors the firmware.
 """
 
 from __future__ import annotations
@@ -32,6 +35,9 @@ from __future__ import annotations
 import math
 import numbers
 from dataclasses import dataclass, field, fields
+
+from control.attitude_smc import AttitudeSmc, AttitudeSmcGains
+from control.params import CRAZYFLIE_2_0
 
 #: Largest magnitude of a controller output. The firmware saturates to ±INT16_MAX, not INT16_MIN,
 #: so that the output can be negated safely (``saturateSignedInt16``, attitude_pid_controller.c).
@@ -550,3 +556,20 @@ class PowerDistribution:
         excess = max(0, max(requested) - PWM_MAX)
         m1, m2, m3, m4 = (min(max(m - excess, c.idle_thrust), PWM_MAX) for m in requested)
         return (m1, m2, m3, m4)
+
+
+# ----------------------------------------------------------------------------------- onboard SMC
+
+ONBOARD_SMC_GAINS = AttitudeSmcGains.simulated_rotors()
+"""Gains of the simulation-only onboard attitude SMC (``stabilizer.controller = 6``): both design
+poles at half the simulated rotors' bandwidth (``AttitudeSmcGains.for_rotor_lag(0.070)``: Λ_q =
+14.3, ε_q = 49-56 rad/s, Table 3.1's β_0q). The thesis's Table 3.1 attitude gains
+(``AttitudeSmcGains.cascade()``, β/ε = 3500-4000 1/s) do not hold attitude on 70 ms rotors: the
+drone never leaves the floor."""
+
+
+def onboard_attitude_smc() -> AttitudeSmc:
+    """The onboard attitude SMC the simulated firmware runs for ``stabilizer.controller = 6``: the
+    thesis's law (3.31) on its nominal model :data:`control.params.CRAZYFLIE_2_0` with
+    :data:`ONBOARD_SMC_GAINS`."""
+    return AttitudeSmc(CRAZYFLIE_2_0, ONBOARD_SMC_GAINS)

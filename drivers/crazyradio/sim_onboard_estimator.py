@@ -7,9 +7,10 @@ Two estimators, selected in the firmware by the parameter ``stabilizer.estimator
 * :class:`ComplementaryEstimator`: Mahony attitude filter on gyro + accelerometer
   (``sensfusion6.c``, run at 250 Hz by ``estimator_complementary.c``) and the altitude-only
   position estimator (``position_estimator_altitude.c``, 100 Hz). There is no magnetometer, so
-  **yaw is unobserved**: it starts at 0 at boot whatever the true heading and drifts with the
-  gyro's z bias. x = y = 0 and z is the IIR-filtered barometer altitude above SEA LEVEL (not
-  zeroed at boot). External position/pose packets are dropped.
+  **yaw is unobserved**: it starts at 0 at boot (the heading the drone was switched on with; the
+  simulator passes the world's start heading, as if the gyro had followed the drone turned by hand)
+  and drifts with the gyro's z bias. x = y = 0 and z is the IIR-filtered barometer altitude
+  above SEA LEVEL (not zeroed at boot). External position/pose packets are dropped.
 * :class:`KalmanEstimator`: the error-state EKF of ``kalman_core.c`` / ``estimator_kalman.c``
   (state: world position, body-frame velocity, attitude error; attitude kept as a quaternion),
   IMU prediction at 100 Hz, fusing ``extpos`` (position, σ = ``locSrv.extPosStdDev``) and
@@ -198,8 +199,8 @@ class ComplementaryParams:
 class ComplementaryEstimator:
     """The firmware's default estimator: Mahony attitude (sensfusion6) + baro altitude.
 
-    The attitude quaternion is the identity at boot, so the yaw starts at 0 whatever the true
-    heading; the accelerometer corrects roll and pitch only.
+    The attitude quaternion starts level at ``initial_yaw_rad`` (0 in the firmware), and nothing
+    corrects the yaw later: the accelerometer corrects roll and pitch only.
 
     Call :meth:`update_imu` at the attitude rate (250 Hz in the firmware) and :meth:`update_baro`
     at the position rate (100 Hz). Other rates work: the per-step constants of the firmware
@@ -209,13 +210,17 @@ class ComplementaryEstimator:
 
     accepts_external_pose: ClassVar[bool] = False
 
-    def __init__(self, params: ComplementaryParams | None = None) -> None:
+    def __init__(self, params: ComplementaryParams | None = None, initial_yaw_rad: float = 0.0) -> None:
+        """``initial_yaw_rad``: the heading the attitude starts at [rad]. The firmware starts at 0,
+        i.e. at the heading it was switched on with; a simulated drone placed at another heading
+        starts here so that its yaw is the one its gyro would have followed since power-up."""
         if params is None:
             params = ComplementaryParams()
         if not isinstance(params, ComplementaryParams):
             raise ValueError(f"params must be ComplementaryParams, got {params!r}")
+        half = 0.5 * _finite("initial_yaw_rad", initial_yaw_rad)
         self.params = params
-        self._qw, self._qx, self._qy, self._qz = 1.0, 0.0, 0.0, 0.0
+        self._qw, self._qx, self._qy, self._qz = math.cos(half), 0.0, 0.0, math.sin(half)
         self._integral = [0.0, 0.0, 0.0]
         self._base_z_acc = 1.0
         self._calibrated = False
@@ -691,14 +696,16 @@ class KalmanEstimator:
                               velocity=(float(v_world[0]), float(v_world[1]), float(v_world[2])))
 
 
-def make_estimator(estimator_type: int) -> ComplementaryEstimator | KalmanEstimator:
+def make_estimator(estimator_type: int, initial_yaw_rad: float = 0.0
+                   ) -> ComplementaryEstimator | KalmanEstimator:
     """A fresh estimator for a value of the ``stabilizer.estimator`` parameter (0 auto → the
-    firmware's default, complementary; 1 complementary; 2 Kalman). Other values raise."""
+    firmware's default, complementary; 1 complementary; 2 Kalman), its attitude starting at
+    ``initial_yaw_rad`` [rad]. Other values raise."""
     if isinstance(estimator_type, bool) or not isinstance(estimator_type, int | np.integer):
         raise ValueError(f"estimator_type must be an integer, got {estimator_type!r}")
     if estimator_type in (ESTIMATOR_AUTO_SELECT, ESTIMATOR_COMPLEMENTARY):
-        return ComplementaryEstimator()
+        return ComplementaryEstimator(initial_yaw_rad=initial_yaw_rad)
     if estimator_type == ESTIMATOR_KALMAN:
-        return KalmanEstimator()
+        return KalmanEstimator(KalmanParams(initial_yaw_rad=_finite("initial_yaw_rad", initial_yaw_rad)))
     raise ValueError("estimator_type must be 0 (auto), 1 (complementary) or 2 (Kalman), got "
                      f"{estimator_type!r}")

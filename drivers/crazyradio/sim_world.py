@@ -71,11 +71,15 @@ class SimWorld:
         config: step, integrator, seed and kernel.
         disturbances: external forces/torques over time (deep-copied, so they can be reused).
         initial_positions: (N, 3) start positions [m]; default: on the floor, 0.5 m apart in x.
+        initial_yaws_rad: (N,) start headings [rad] about world z (level, at rest); default all 0
+            (body x along world +x). Kept in :attr:`initial_yaws_rad` so that a simulated firmware
+            can start its estimators at the heading it was switched on with.
     """
 
     def __init__(self, drones: Sequence[CrazyflieParams], config: WorldConfig | None = None,
                  disturbances: Sequence[Disturbance] = (),
-                 initial_positions: ArrayLike | None = None) -> None:
+                 initial_positions: ArrayLike | None = None,
+                 initial_yaws_rad: ArrayLike | None = None) -> None:
         self.config = config or WorldConfig()
         self.fleet = QuadrotorFleet(drones, step=self.config.step,
                                     integrator=self.config.integrator,
@@ -100,8 +104,23 @@ class SimWorld:
             if start.shape != (self.n, 3) or not np.all(np.isfinite(start)):
                 raise ParameterError(
                     f"initial_positions must be {self.n}x3 finite numbers, got shape {start.shape}")
+        if initial_yaws_rad is None:
+            yaws = np.zeros(self.n)
+        else:
+            try:
+                yaws = np.asarray(initial_yaws_rad, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ParameterError(f"initial_yaws_rad must be {self.n} finite numbers [rad], "
+                                     f"got {initial_yaws_rad!r}") from None
+            if yaws.shape != (self.n,) or not np.all(np.isfinite(yaws)):
+                raise ParameterError(f"initial_yaws_rad must be {self.n} finite numbers [rad], "
+                                     f"got {initial_yaws_rad!r}")
+        self.initial_yaws_rad: tuple[float, ...] = tuple(float(y) for y in yaws)
+        """Start heading of each drone [rad] about world z (what its onboard estimators start at)."""
         for i in range(self.n):
-            self.fleet.set_state(i, position=start[i])
+            half = 0.5 * self.initial_yaws_rad[i]
+            self.fleet.set_state(i, position=start[i],
+                                 quaternion=(math.cos(half), 0.0, 0.0, math.sin(half)))
 
     # ------------------------------------------------------------------ time
 
