@@ -168,7 +168,8 @@ def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), durati
                         mpcs[i].set_model(ekfs[i].lambda_c)
                 target = np.asarray(task.start if t < task.depart_s else task.goal, float)
                 preds = board.predictions(t, task.name, cfg.sample_time_s, cfg.horizon, r_d,
-                                          ocfg.safety_factor, ocfg.cost_safety_factor)
+                                          ocfg.safety_factor, ocfg.cost_safety_factor,
+                                          velocity_memory_s=ocfg.agent_velocity_memory_s)
                 t0 = time.perf_counter()
                 sol = mpcs[i].solve(np.concatenate([p, v]), commands[i], _reference(target, cfg.horizon),
                                     ellipsoids=ellipsoids, agents=preds, self_radius_m=r_d)
@@ -363,6 +364,48 @@ def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
     return {"ms": ms, "ours_ms": ours_ms, "diff": float(np.max(np.abs(zc[:nu] - z_ours[:nu]))),
             "obj_rel": abs(objective(zc) - objective(z_ours)) / max(1.0, abs(objective(zc))),
             "diff_tight": float(np.max(np.abs(zc[:nu] - z_tight[:nu])))}
+
+
+# ----------------------------------------------------------------------------------- accuracy
+
+
+def record_qps(pipelines) -> list[list]:
+    """Switch on the QP log of every pipeline's planner (lockstep, planning inline): one list per
+    drone, filled as they fly; give them to :func:`planning.qp_reference.mpc_accuracy`."""
+    logs = []
+    for p in pipelines:
+        p.mpc.qp_log = []
+        logs.append(p.mpc.qp_log)
+    return logs
+
+
+def scenario_accuracy(config_path: str, duration_s: float | None = None,
+                      input_reference: str | None = None) -> dict:
+    """Fly a scenario file (configs/scenarios/obstacle.toml, swap4.toml) in lockstep through the full
+    pipeline with the planners' QP log on; the MPC accuracy of every applied plan against Clarabel
+    (planning/qp_reference.py), and the flight's outcome. ``input_reference`` overrides the
+    pipeline's MPC input reference (for before/after measurements)."""
+    import dataclasses
+
+    from groundstation.config import load_config
+    from groundstation.lockstep_sim import LockstepSimulation
+    from planning.qp_reference import mpc_accuracy
+
+    sim = LockstepSimulation(load_config(config_path))
+    if input_reference is not None:
+        for p in sim.pipelines:
+            p.mpc_config = dataclasses.replace(p.mpc_config, input_reference=input_reference)
+            p.mpc = ObstacleMpc(p.mpc_config, p.obstacle_config, tuple(p.mpc.lambda_c))
+            p.planner.register(p.name, p.mpc)
+    logs = record_qps(sim.pipelines)
+    summary = sim.run(duration_s)
+    acc = mpc_accuracy(r for log in logs for r in log)
+    drones = summary["drones"]
+    acc["collisions"] = summary["collisions"]
+    acc["drones"] = {name: {k: d.get(k) for k in ("final_state", "rmse_m", "min_clearance_obstacle_m",
+                                                  "min_clearance_drone_m", "planner_fallbacks")}
+                     for name, d in drones.items()}
+    return acc
 
 
 # ----------------------------------------------------------------------------------- command

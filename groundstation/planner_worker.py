@@ -147,7 +147,8 @@ class _DronePlanner:
         agents = board.predictions(req.t, req.drone, c.sample_time_s, c.horizon, req.self_radius_m,
                                    oc.safety_factor, oc.cost_safety_factor,
                                    # the planner has slots for the nearest few; the others are farther
-                                   nearest_to=p, limit=oc.max_agents)
+                                   nearest_to=p, limit=oc.max_agents,
+                                   velocity_memory_s=oc.agent_velocity_memory_s)
         ellipsoids, agents, planes = within_reach(p, v, req.self_radius_m, agents, self.obstacles,
                                                   self.planes, c, oc)
         # the same tuple object while the set is unchanged: the planner keeps its cached arrays

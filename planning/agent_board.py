@@ -257,7 +257,8 @@ class AgentBoard:
     def predictions(self, now_s: float, exclude: str | None, sample_time_s: float, horizon: int,
                     self_radius_m: float, sf_con: float = SF_CONSTRAINT,
                     sf_cost: float = SF_COST, nearest_to: np.ndarray | None = None,
-                    limit: int | None = None) -> list[AgentPrediction]:
+                    limit: int | None = None,
+                    velocity_memory_s: float | None = None) -> list[AgentPrediction]:
         """The fresh agents' constant-velocity predictions over ``horizon`` samples of
         ``sample_time_s`` [s], index 0 brought forward to ``now_s`` by each message's age, sorted by
         name (the MPC's slot filling then does not depend on arrival order). A stamp slightly ahead
@@ -265,7 +266,8 @@ class AgentBoard:
 
         With ``nearest_to`` (a position [m]) and ``limit``, only the ``limit`` agents nearest to it
         now are predicted, nearest first: a planner has slots for so many, and predicting the
-        others would be work thrown away."""
+        others would be work thrown away. ``velocity_memory_s``: how the uncertainty grows
+        (planning.obstacles.velocity_growth; None: (6.21) as printed)."""
         now = _check_now(now_s)
         states = self.agents(now, exclude)
         if nearest_to is not None and limit is not None and len(states) > limit:
@@ -278,7 +280,8 @@ class AgentBoard:
             states = sorted(states, key=distance2)[:limit]
         ages = [now - s.stamp_s for s in states]
         try:
-            preds = predict_agents(states, ages, sample_time_s, horizon, self_radius_m, sf_con, sf_cost)
+            preds = predict_agents(states, ages, sample_time_s, horizon, self_radius_m, sf_con, sf_cost,
+                                   velocity_memory_s)
             errors = ["not finite over the horizon"] * len(states)
         except (ValueError, ArithmeticError):
             # the batch failed as a whole (a LAPACK error on a non-finite matrix): one by one, so
@@ -287,7 +290,8 @@ class AgentBoard:
             for s, age in zip(states, ages, strict=True):
                 try:
                     preds.append(AgentPrediction.from_state(s, sample_time_s, horizon, self_radius_m,
-                                                            sf_con, sf_cost, age_s=age))
+                                                            sf_con, sf_cost, age_s=age,
+                                                            velocity_memory_s=velocity_memory_s))
                     errors.append("")
                 except (ValueError, ArithmeticError) as exc:
                     preds.append(None)

@@ -11,7 +11,9 @@ The sparsity pattern of P and A does not depend on Λ_c (every entry is a positi
 OSQP value update on a fixed pattern, never a new setup. Per tick only q, l and u change.
 
 Cost (6.7): Σ_{i=0}^{H_p} (r_i − X_pa(k+i|k))ᵀ Q_s (r_i − X_pa(k+i|k)) + Σ_j Δu_jᵀ R_Δ Δu_j, with
-r_i = [Tr_d(k+i); 0_3]. The i = 0 term does not depend on ΔU and is dropped.
+r_i = [Tr_d(k+i); 0_3] (MpcConfig.input_reference "zero"; "velocity" puts V_d(k+i) in the u part,
+"model" the input u_ref(k+i−1) that makes the (6.1) model follow the window's velocities). The
+i = 0 term does not depend on ΔU and is dropped.
 Constraints: |Δu_j| ≤ a_max T_s per axis ([A-35] default), u_min ≤ u(k+j) ≤ u_max for
 j = 0..H_u−1 (u is held after H_u), V_min ≤ V(k+i) ≤ V_max for i = 1..H_p (6.6), as rows only when
 u_max > V_max (otherwise implied: MpcConfig.velocity_rows_needed).
@@ -30,6 +32,8 @@ import scipy.sparse as sp
 from planning.mpc_model import Prediction, augment, discretise, predict
 
 FloatArray = np.ndarray
+INPUT_REFERENCES = ("zero", "velocity", "model")
+"""What u is penalised against in (6.7) (:attr:`MpcConfig.input_reference`)."""
 
 
 @dataclass(frozen=True)
@@ -51,14 +55,24 @@ class MpcConfig:
     max_iter: int = 200
     time_limit_s: float = 4e-3
     input_reference: str = "zero"
-    """The reference of u in (6.7): ``"zero"`` as the thesis writes it (Q_s's lower block then
-    penalises the input's magnitude), or ``"velocity"``: u's reference is the reference velocity
-    V_d, the input that holds (6.1) at V_d in steady state, so that a moving reference is tracked
-    without the lag the zero reference pulls in (the ground station's choice)."""
+    """The reference of u in (6.7). ``"zero"`` as the thesis writes it (Q_s's lower block then
+    penalises the input's magnitude); ``"velocity"``: u's reference is the reference velocity V_d,
+    the input that holds (6.1) at V_d in steady state; ``"model"``: the input under which the
+    discretised (6.1) model, with the MPC's current Λ_c, follows the window's velocities,
+    u_ref(k+i) = (V_d(k+i+1) − a V_d(k+i)) / (1 − a), a = e^{−λ T_s} per axis (the ground
+    station's choice).
+
+    Why "model": (6.1) is a first-order lag, so it reaches a moving V_d only with the input
+    V_d + Λ⁻¹ V̇_d; penalising u against V_d (or zero) pulls the plan towards a lagging, shrunken
+    copy of the reference. Measured in issue 19 with "velocity": the reference model's state lagged
+    the mission reference by 27-29° at 0.74 of its amplitude at 0.2 Hz (thesis helix 9 cm RMSE).
+    With "model", the unconstrained plan's model trajectory is the reference itself (to the ZOH
+    position term), so with no active constraint nothing in the cost opposes following it.
+    Λ_c is the one :meth:`LinearMpc.set_model` last set (Algorithm 3's estimate carries through)."""
 
     def __post_init__(self) -> None:
-        if self.input_reference not in ("zero", "velocity"):
-            raise ValueError("MPC input_reference must be 'zero' or 'velocity', got "
+        if self.input_reference not in INPUT_REFERENCES:
+            raise ValueError("MPC input_reference must be 'zero', 'velocity' or 'model', got "
                              f"{self.input_reference!r}")
         def positive(name: str, v: float) -> None:
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -165,6 +179,16 @@ class LinearMpc:
             # r_i = [P_d; V_d; V_d]: the u rows take the reference velocity too
             u_rows = np.pad(gq[:, 6:9, :], ((0, 0), (3, 0), (0, 0)))        # under V_d's columns
             self._q_ref = self._q_ref + 2.0 * u_rows.reshape(-1, self._nu)
+        # "model": r_i's u part is u_ref(k+i−1), X_pa(k+i)'s last block being u(k+i−1); it needs
+        # V_d(k+i−1) as well as V_d(k+i), so it is formed per tick in qp_vectors (one product)
+        self._q_uref = 2.0 * gq[:, 6:9, :].reshape(-1, self._nu)
+        e = np.exp(-self.lambda_c * c.sample_time_s)
+        self._uref_a, self._uref_gain = e, 1.0 / (1.0 - e)
+        # "model" beyond H_u: u follows u_ref with the deviation held, i.e. the known steps
+        # Δu_ref(k+j) = u_ref(k+j) − u_ref(k+j−1), j = H_u..H_p−1, act as Δu there. Their response
+        # (H_p+1, 9, 3 (H_p − H_u)) is the tail of the full-horizon Γ (see reference_offset)
+        self.tail_gamma = predict(self.a_da, self.b_da, c.horizon, c.horizon).gamma[:, :, self._nu:]
+        self._tail_gamma = self.tail_gamma.reshape(-1, self.tail_gamma.shape[2])
         bound_map = [np.zeros((self._nu, 9)), np.tile(np.eye(3, 9, 6), (c.control_horizon, 1))]
         lower = [np.full(self._nu, -c.delta_u_max), np.full(self._nu, -c.max_command_mps)]
         upper = [np.full(self._nu, c.delta_u_max), np.full(self._nu, c.max_command_mps)]
@@ -218,7 +242,45 @@ class LinearMpc:
         |Δu| ≤ a_max T_s, |u(k−1) + S_j ΔU| ≤ u_max and, when needed, |V| ≤ V_max."""
         q = x0 @ self._q_x0 - reference[1:].reshape(-1) @ self._q_ref
         moved = self._bound_map @ x0
+        if self.config.input_reference == "model":
+            u_ref = self.input_reference(reference)
+            offset = self.reference_offset(u_ref)
+            # the tail's known response moves the free prediction: 2 Σ Γ_iᵀ Q_s offset_i
+            q += offset[1:].reshape(-1) @ (2.0 * self._gq_flat) - u_ref.reshape(-1) @ self._q_uref
+            # R_Δ against the reference's own steps, R_Δ (Δu − Δu_ref)²: against zero it bends a
+            # moving reference's plan (measured: 2 mm on a 0.2 Hz, 0.2 m circle at λ = 1).
+            # Δu_ref(k) needs u_ref(k−1), before the window: the next step stands in for it
+            steps = np.diff(u_ref[:self.config.control_horizon], axis=0)
+            first = u_ref[1] - u_ref[0] if len(u_ref) > 1 else np.zeros(3)
+            q -= 2.0 * self._r_bar * np.concatenate((first, steps.reshape(-1)))
+            if self.config.velocity_rows_needed:
+                moved = moved.copy()
+                moved[2 * self._nu:] += offset[1:, 3:6].reshape(-1)
         return q, self._lower_const - moved, self._upper_const - moved
+
+    def reference_offset(self, u_ref: FloatArray) -> FloatArray:
+        """(H_p+1, 9): what the input beyond H_u adds to Φ_i x0 + Γ_i ΔU under the "model" input
+        reference, where u(k+j) = u(k+H_u−1) + u_ref(k+j) − u_ref(k+H_u−1) for j ≥ H_u instead of
+        being held (zeros otherwise, and for i ≤ H_u). Why: a held u cannot follow a moving
+        reference, and the tail's mismatch, weighted in the cost, bent the first moves (measured on
+        a 0.2 Hz circle at λ = 2: 1.5 % amplitude, 6 mm). ``u_ref`` from :meth:`input_reference`."""
+        c = self.config
+        if c.input_reference != "model" or c.control_horizon == c.horizon:
+            return np.zeros((c.horizon + 1, 9))
+        return (self._tail_gamma @ self.tail_steps(u_ref)).reshape(c.horizon + 1, 9)
+
+    def tail_steps(self, u_ref: FloatArray) -> FloatArray:
+        """Δu_ref(k+j) = u_ref(k+j) − u_ref(k+j−1), j = H_u..H_p−1, stacked (3 (H_p − H_u),): the
+        known input steps beyond H_u under the "model" input reference (:meth:`reference_offset`)."""
+        return np.diff(u_ref[self.config.control_horizon - 1:], axis=0).reshape(-1)
+
+    def input_reference(self, reference: FloatArray) -> FloatArray:
+        """u_ref(k+i), i = 0..H_p−1 (H_p, 3) [m/s] for ``reference`` (H_p+1, 6) [P_d; V_d]: the
+        input under which the ZOH (6.1) model with the current Λ_c goes from V_d(k+i) to
+        V_d(k+i+1) in one sample, (V_d(k+i+1) − a V_d(k+i)) / (1 − a), a = e^{−λ T_s} per axis.
+        A constant V_d gives u_ref = V_d (the "velocity" reference's steady state)."""
+        v = reference[:, 3:6]
+        return (v[1:] - self._uref_a * v[:-1]) * self._uref_gain
 
     def solve(self, state: Sequence[float], previous_command: Sequence[float],
               reference: FloatArray) -> MpcSolution:
@@ -250,6 +312,8 @@ class LinearMpc:
         x = delta_u.reshape(-1)
         predicted = np.einsum("iab,b->ia", self.prediction.phi, x0) + np.einsum(
             "iak,k->ia", self.prediction.gamma, x)
+        if c.input_reference == "model":
+            predicted = predicted + self.reference_offset(self.input_reference(ref))
         return MpcSolution(True, delta_u, x0[6:9] + delta_u[0], predicted, int(res.info.iter),
                            float(res.info.solve_time), status, objective=float(res.info.obj_val))
 

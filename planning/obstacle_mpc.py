@@ -41,11 +41,18 @@ Per tick: update q, l, u (and Px/Ax values on the fixed pattern when they change
 from that instance's previous primal and dual solution. The hard QP runs without OSQP's Ruiz
 scaling, which OSQP redoes on every matrix update (more than half of the update's cost; its rows
 are metres and m/s of order one, and its iterations stayed the same); the soft QP keeps it. OSQP's
-``time_limit`` counts its update (the refactorisation) and the iterations; an inaccurate solution,
-or an iterate cut short by that limit or by ``max_iter``, is kept only when it satisfies every row
-to ``iterate_tolerance`` (a feasible if not optimal plan), and the commands are clipped to their
-bounds in any case (ADMM meets bounds only to within eps). A previous command beyond |u| ≤ u_max is
-clipped to it first.
+``time_limit`` counts its update (the refactorisation) and the iterations.
+
+Answers that are right (issue 19). ADMM's answer, solved at eps = 1e-3, inaccurate, or cut short by
+the time limit or ``max_iter``, is never applied as it is: it seeds planning/qp_polish.py, which
+solves the QP on the active set it suggests and applies the result only with its KKT certificate
+(every row met to 1e-7, every multiplier of the right sign: the optimum). Measured before on the
+swap4 scenario against Clarabel at 1e-10: "solved" answers up to 0.19 m/s from the optimum's first
+move, inaccurate and iteration-limited ones up to 0.38 m/s and 5 mm outside their rows. With no
+certified answer from the hard or the soft QP, the fallbacks are, in order: the last plan shifted
+by one sample when it meets every row of this tick's hard QP (at most ``MAX_SHIFTED_PLANS`` in a
+row; ``shifted`` says so), then the brake below. The commands are clipped to their bounds in any
+case. A previous command beyond |u| ≤ u_max is clipped to it first.
 
 Fallback: when the QP fails (solver status, time limit without a usable iterate, non-finite
 output) or the input is unusable, the result is ``fallback`` with a ``reason``: brake to hover,
@@ -58,6 +65,7 @@ for the soft one.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -75,13 +83,21 @@ from planning.obstacles import (
     Ellipsoid,
     Plane,
     agent_radius,
+    velocity_growth,
 )
+from planning.qp_polish import feasible, polish
+from planning.qp_reference import QpRecord
 
 FloatArray = np.ndarray
 _INF = 1e30         # OSQP_INFTY: what OSQP reads as no bound
+MAX_SHIFTED_PLANS = 3
+"""Shifted previous plans applied in a row at most before the planner brakes (0.3 s at T_s 0.1)."""
 _FAR = 1e6          # the lower bound of an unused slot row: an inequality that never binds, so
                     # that OSQP's row type (and its ρ, whose change means a refactorisation) stays
 _ELLIPSOID, _AGENT, _PLANE = 0, 1, 2
+#: OSQP outcomes whose iterate can seed the certified polish (qp_polish.py)
+_ITERATE_STATUSES = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
+                     osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
 
 
 @dataclass(frozen=True)
@@ -105,8 +121,21 @@ class ObstacleMpcConfig:
     cost_weight: float = 2.0
     cost_steepness: float = 6.0
     soft_slack_tol_m: float = 1e-3
-    iterate_tolerance: float = 5e-3
     hard_max_iter: int = 100
+    agent_velocity_memory_s: float | None = 0.5
+    """Time constant [s] of another drone's velocity error in its predicted uncertainty
+    (planning.obstacles.velocity_growth); None: the thesis's (6.21), the error kept over the whole
+    horizon. Measured in hover and take-off: the KF's velocity error is white (autocorrelation
+    under 0.01 s; 1.5 cm/s, the KF claims 2.7), not a velocity the drone has, so half a second of
+    it is kept (a velocity change the board has not seen yet: the state's age and the planner's
+    period). Two drones 0.3 m apart off their columns during take-off: 14 cm with None, 5 cm with
+    1 s (1/λ of the (6.1) response), 2.3 cm with 0.5 s, 1.1 cm with 0.3 s (lockstep)."""
+    agent_cost_normalised: bool = True
+    """The agent cost (6.15) on the argument the ellipsoid cost (6.23) uses, z = d²/r_th² − 1
+    (the agent is the sphere of radius r_th), so that κ = 6 means the same for both; False: as
+    printed, z = d − r_th in metres, where κ = 6 /m makes the cost live 0.5 m beyond r_th (for
+    an ellipsoid of 0.4 m half-axes it is about 0.1 m): two drones 0.3 m apart (r_th 0.17 m)
+    were pushed 0.2 m apart by it during take-off (issue 19)."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.hard_max_iter, int) and self.hard_max_iter >= 10):
@@ -121,7 +150,7 @@ class ObstacleMpcConfig:
             if not (isinstance(v, int) and 0 <= v <= 64):
                 raise ValueError(f"obstacle MPC {name} must be an integer in 0..64, got {v!r}")
         for name in ("slack_weight", "slack_linear_weight", "relinearise_tol_m", "soft_slack_tol_m",
-                     "activation_distance_m", "iterate_tolerance",
+                     "activation_distance_m",
                      "cost_steepness"):
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
@@ -130,6 +159,10 @@ class ObstacleMpcConfig:
             v = getattr(self, name)
             if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
                 raise ValueError(f"obstacle MPC {name} must be a finite number >= 0, got {v!r}")
+        m = self.agent_velocity_memory_s
+        if m is not None and not (isinstance(m, (int, float)) and math.isfinite(m) and m > 0):
+            raise ValueError("obstacle MPC agent_velocity_memory_s must be None or a positive number of "
+                             f"seconds, got {m!r}")
         if not (1.0 <= self.safety_factor <= self.cost_safety_factor):
             raise ValueError("safety factors must satisfy 1 <= sf_con <= sf_cost (SPEC §5.4), got "
                              f"sf_con={self.safety_factor!r}, sf_cost={self.cost_safety_factor!r}")
@@ -179,17 +212,19 @@ class AgentPrediction:
     @classmethod
     def from_state(cls, agent: AgentState, sample_time_s: float, horizon: int, self_radius_m: float,
                    sf_con: float = SF_CONSTRAINT, sf_cost: float = SF_COST,
-                   age_s: float = 0.0) -> AgentPrediction:
+                   age_s: float = 0.0, velocity_memory_s: float | None = None) -> AgentPrediction:
         """Constant-velocity prediction (6.20)–(6.21) from ``agent``, first brought forward by
-        ``age_s`` (the message's age) so that index 0 is now."""
-        pos, sig3 = agent.predict(sample_time_s, horizon, max(float(age_s), 0.0))
+        ``age_s`` (the message's age) so that index 0 is now; ``velocity_memory_s``: see
+        planning.obstacles.velocity_growth (None: the thesis's growth)."""
+        pos, sig3 = agent.predict(sample_time_s, horizon, max(float(age_s), 0.0), velocity_memory_s)
         return cls(pos, agent_radius(sig3, agent.half_size_m, self_radius_m, sf_con),
                    agent_radius(sig3, agent.half_size_m, self_radius_m, sf_cost))
 
 
 def predict_agents(agents: Sequence[AgentState], ages_s: Sequence[float], sample_time_s: float,
                    horizon: int, self_radius_m: float, sf_con: float = SF_CONSTRAINT,
-                   sf_cost: float = SF_COST) -> list[AgentPrediction | None]:
+                   sf_cost: float = SF_COST,
+                   velocity_memory_s: float | None = None) -> list[AgentPrediction | None]:
     """:meth:`AgentPrediction.from_state` for many agents at once (one numpy chain instead of one
     per agent: the per-agent calls were a third of a plan with eight neighbours). Each state is
     brought forward by its age (clipped at 0). An agent whose prediction is not finite gets None
@@ -204,8 +239,9 @@ def predict_agents(agents: Sequence[AgentState], ages_s: Sequence[float], sample
     half = np.array([a.half_size_m for a in agents], float)
     tau = ages[:, None] + sample_time_s * np.arange(horizon + 1)[None, :]            # (k, H+1)
     pos = p0[:, None, :] + tau[:, :, None] * v0[:, None, :]                            # (k, H+1, 3)
-    cpp = (c[:, None, 0:3, 0:3] + tau[:, :, None, None] * (c[:, 0:3, 3:6] + c[:, 3:6, 0:3])[:, None]
-           + (tau**2)[:, :, None, None] * c[:, None, 3:6, 3:6])                          # (6.21)
+    g = velocity_growth(tau, velocity_memory_s)                                         # τ in (6.21)
+    cpp = (c[:, None, 0:3, 0:3] + g[:, :, None, None] * (c[:, 0:3, 3:6] + c[:, 3:6, 0:3])[:, None]
+           + (g**2)[:, :, None, None] * c[:, None, 3:6, 3:6])                            # (6.21)
     sig3 = 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cpp)[..., -1], 0.0))            # (k, H+1)
     base = half[:, None] + sig3 + self_radius_m
     con, cost = sf_con * base, sf_cost * base                                          # (6.18), (6.16)
@@ -235,6 +271,9 @@ class ObstacleSolution:
     active_rows: int = field(default=0)
     osqp_time_s: float = 0.0
     """OSQP's run time: its updates (the refactorisations) and solves, summed over the passes."""
+    shifted: bool = False
+    """No certified optimum this tick: the previous plan shifted by one sample, feasible on this
+    tick's constraints (``reason`` says why); ``fallback`` stays False, the plan is a safe one."""
 
     @property
     def command(self) -> FloatArray:
@@ -276,6 +315,11 @@ class ObstacleMpc:
         self._point_index = np.arange(self._npts)[None, :]
         self._zero_block = np.zeros((self._npts, self._k, self._nu))
         self._far_lower = np.full(self._n_slot, -_FAR)
+        self._last_du: FloatArray | None = None
+        self._shifts = 0
+        self.qp_log: list[QpRecord] | None = None
+        """Opt-in (a bench's): set to a list and every tick appends its QP and what it applied
+        (planning/qp_reference.py: :func:`~planning.qp_reference.mpc_accuracy` judges them)."""
 
     @property
     def lambda_c(self) -> FloatArray:
@@ -310,6 +354,15 @@ class ObstacleMpc:
                 # X_p(k+i+(m+1)/N_c) = A_f^(m+1) X_p(k+i) + S_(m+1) u(k+i), u(k+i) = X_pa(k+i+1)[6:9]
                 phi[k] = (powers[m] @ pred.phi[i][0:6] + sums[m] @ pred.phi[i + 1][6:9])[0:3]
                 gam[k] = (powers[m] @ pred.gamma[i][0:6] + sums[m] @ pred.gamma[i + 1][6:9])[0:3]
+        # the same for the known input steps beyond H_u ("model" input reference)
+        pred_tail = self.base.tail_gamma
+        n_tail = pred_tail.shape[2]
+        tail_map = np.empty((self._npts, 3, n_tail))
+        for i in range(c.horizon):
+            for m in range(oc.substeps):
+                k = i * oc.substeps + m
+                tail_map[k] = (powers[m] @ pred_tail[i][0:6] + sums[m] @ pred_tail[i + 1][6:9])[0:3]
+        self._pos_tail_flat = tail_map.reshape(-1, n_tail)
         self._pos_phi, self._pos_gamma = phi, gam
         self._node_gamma = np.ascontiguousarray(gam[oc.substeps - 1::oc.substeps])   # (H_p, 3, nu)
         self._pos_phi_flat, self._pos_gamma_flat = phi.reshape(-1, 9), gam.reshape(-1, self._nu)
@@ -378,17 +431,25 @@ class ObstacleMpc:
         c, oc = self.config, self.oc
         q_base, l_base, u_base = self.base.qp_vectors(x0, ref)
         free = (self._pos_phi_flat @ x0).reshape(-1, 3)
+        offset = None
+        if c.input_reference == "model" and c.control_horizon < c.horizon:
+            # beyond H_u the input follows u_ref (LinearMpc.reference_offset): the points' free
+            # motion includes it, so the constraints judge the plan that the cost judges
+            u_ref = self.base.input_reference(ref)
+            free = free + (self._pos_tail_flat @ self.base.tail_steps(u_ref)).reshape(-1, 3)
+            offset = self.base.reference_offset(u_ref)
         if self._last_points is not None:
             last = self._last_points
             lin = np.concatenate((last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)))
         else:
             lin = free
-        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, self._interpolation)
+        scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, self._interpolation,
+                             oc.agent_cost_normalised)
         total_time, run_time, iterations, passes = 0.0, 0.0, 0, 0
         res = None
         z = None
         used = self._hard
-        hard_failed = False
+        hard_failed = hard_tried = False
         for _ in range(oc.convexification_passes):
             slots = self._slot_rows(lin, free, scene)
             p_sig, q_sig = self._sigmoid_model(lin, free, scene)
@@ -400,6 +461,7 @@ class ObstacleMpc:
             q_du = q_base + q_sig if q_sig is not None else q_base
             for qp in order:
                 res, good = qp.solve(slots, p_sig, q_du, l_base, u_base)
+                hard_tried = hard_tried or qp is self._hard
                 passes += 1
                 total_time += res.solve_time
                 run_time += res.run_time
@@ -414,8 +476,14 @@ class ObstacleMpc:
                     for qp in order:     # a poisoned iterate must not seed the next tick
                         qp.cold_start()
                 # otherwise keep the iterate: it is the best warm start the next tick can have
-                return self._fallback(x0, f"OSQP status {res.status} after {iterations} iterations",
-                                      passes=passes, solve_time_s=total_time, osqp_time_s=run_time)
+                why = f"OSQP status {res.status} after {iterations} iterations, no certified optimum"
+                out = self._shifted_plan(x0, free, offset, why, passes, total_time, run_time, hard_tried)
+                if out is None:
+                    out = self._fallback(x0, why, passes=passes, solve_time_s=total_time,
+                                         osqp_time_s=run_time)
+                    if self.qp_log is not None:
+                        self._record(order[-1], None, out.solution.delta_u[0], res.status, "brake")
+                return out
             z = res.x
             new_lin = free + (self._pos_gamma_flat @ z[:self._nu]).reshape(-1, 3)
             step = new_lin - lin
@@ -427,13 +495,58 @@ class ObstacleMpc:
         self._last_qp_owner = used
         dmat = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c)
         predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ dmat.reshape(-1)).reshape(-1, 9)
+        if offset is not None:
+            predicted = predicted + offset
         slack = float(z[self._nu:].max()) if used.ns else 0.0
         soft = slack > oc.soft_slack_tol_m
         result = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, iterations, total_time,
                              res.status, objective=res.objective)
         self._last_points = lin
+        self._last_du, self._shifts = dmat, 0
+        if self.qp_log is not None:
+            self._record(used, np.concatenate((dmat.reshape(-1), z[self._nu:])), dmat[0], res.status, "qp",
+                         soft)
         return ObstacleSolution(result, soft, lin, max(slack, 0.0), passes=passes,
                                 solve_time_s=total_time, active_rows=slots.active, osqp_time_s=run_time)
+
+    def _shifted_plan(self, x0: FloatArray, free: FloatArray, offset: FloatArray | None, why: str,
+                      passes: int, solve_time: float, run_time: float,
+                      hard_tried: bool) -> ObstacleSolution | None:
+        """The fallback before braking: the last applied plan one sample on (Δu(k+1..), then 0),
+        if it satisfies every row of this tick's hard QP (tangent half-spaces, wherever they were
+        taken, are conservative: a plan that meets them keeps its clearance) and fewer than
+        :data:`MAX_SHIFTED_PLANS` plans in a row were shifted ones. None otherwise."""
+        if self._last_du is None or self._shifts >= MAX_SHIFTED_PLANS or not hard_tried:
+            return None
+        dmat = np.vstack((self._last_du[1:], np.zeros((1, 3))))
+        hard = self._hard
+        _, lower, upper, _ = hard.tried
+        _, a = hard.matrices()
+        if not feasible(a, lower, upper, dmat.reshape(-1)):
+            return None
+        du = dmat.reshape(-1)
+        predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ du).reshape(-1, 9)
+        if offset is not None:
+            predicted = predicted + offset
+        points = free + (self._pos_gamma_flat @ du).reshape(-1, 3)
+        self._last_points, self._last_du = points, dmat
+        self._shifts += 1
+        reason = f"previous plan shifted ({why})"
+        if self.qp_log is not None:
+            self._record(hard, du, dmat[0], "shifted", "shifted")
+        sol = MpcSolution(True, dmat, x0[6:9] + dmat[0], predicted, 0, solve_time, "shifted", reason)
+        return ObstacleSolution(sol, False, points, 0.0, passes=passes, solve_time_s=solve_time,
+                                osqp_time_s=run_time, reason=reason, shifted=True)
+
+    def _record(self, qp: _SlotQp, z: FloatArray | None, first_move: FloatArray, status: str, kind: str,
+                soft: bool = False) -> None:
+        """Append this tick's QP (the one ``qp`` last solved) to :attr:`qp_log`."""
+        assert self.qp_log is not None
+        q, lower, upper, _ = qp.tried
+        p, a = qp.matrices()
+        self.qp_log.append(QpRecord(sp.csc_matrix(p), q.copy(), sp.csc_matrix(a), lower.copy(), upper.copy(),
+                                    None if z is None else z.copy(), np.asarray(first_move, float).copy(),
+                                    self._nu, status, kind, soft))
 
     def _static_scene(self, ellipsoids: Sequence[Ellipsoid], planes: Sequence[Plane], r_d: float) -> _Static:
         """The ellipsoids and planes as arrays, rebuilt only when the lists change."""
@@ -557,7 +670,7 @@ class ObstacleMpc:
                   osqp_time_s: float = 0.0) -> ObstacleSolution:
         """Brake to hover: u(k+j) ramps to 0 at the Δu limit; predicted on the (6.1) model."""
         c = self.config
-        self._last_points = None
+        self._last_points = self._last_du = None
         if not np.all(np.isfinite(x0)):
             # no usable state: a zero velocity command and no prediction
             n = c.horizon + 1
@@ -614,12 +727,13 @@ class _Osqp:
     def solve(self) -> _QpResult:
         if self._ext is None:
             res = self.public.solve(raise_error=False)
-            info, x = res.info, res.x
+            info, x, y = res.info, res.x, res.y
         else:
             self._ext.solve()
-            info, x = self._ext.info, self._ext.solution.x
+            info, x, y = self._ext.info, self._ext.solution.x, self._ext.solution.y
         return _QpResult(None if x is None else np.array(x), info.status_val, str(info.status),
-                         int(info.iter), float(info.solve_time), float(info.run_time), float(info.obj_val))
+                         int(info.iter), float(info.solve_time), float(info.run_time), float(info.obj_val),
+                         None if y is None else np.array(y))
 
     def warm_start(self, x: FloatArray, y: FloatArray) -> None:
         self.public.warm_start(x=x, y=y)
@@ -634,6 +748,9 @@ class _QpResult:
     solve_time: float
     run_time: float
     objective: float
+    y: FloatArray | None = None
+    certified: bool = False
+    """x is the QP's optimum with its KKT certificate (planning/qp_polish.py), not ADMM's iterate."""
 
 
 @dataclass(frozen=True)
@@ -722,6 +839,7 @@ class _SlotQp:
         self.last_ax: FloatArray | None = None
         self.last_px: FloatArray | None = None
         self.last_qp: tuple = ()
+        self.tried: tuple = ()
         self.slack_q = np.full(ns, oc.slack_linear_weight)
 
     def refresh_templates(self) -> None:
@@ -777,29 +895,21 @@ class _SlotQp:
             self.last_px = px
         self.solver.update(q, lower, upper, send_px, ax)
         res = self.solver.solve()
-        good = (res.x is not None and bool(np.isfinite(res.x).all())
-                and (res.status_val == osqp.SolverStatus.OSQP_SOLVED
-                     or self._usable_iterate(res, lower, upper)))
-        if good:
-            self.last_qp = (q, lower, upper, res.x)
-        return res, good
-
-    def _usable_iterate(self, res: _QpResult, lower: FloatArray, upper: FloatArray) -> bool:
-        """An inaccurate solution, or an iterate cut short by the iteration or time limit, is kept
-        when it satisfies every row within ``iterate_tolerance`` (m, m/s): a plan that keeps the
-        (linearised) clearance, if not quite the optimal one. The soft problem's iterate must also
-        have its slacks closed, or it could trade clearance for speed."""
-        if res.status_val not in (osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
-                                  osqp.SolverStatus.OSQP_MAX_ITER_REACHED,
-                                  osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED):
-            return False
-        assert self.last_ax is not None and res.x is not None
-        a = sp.csc_matrix((self.last_ax, self.a_pattern.indices, self.a_pattern.indptr),
-                          shape=self.a_pattern.shape)
-        az = a @ res.x
-        tol = self.mpc.oc.iterate_tolerance
-        feasible = bool(np.all(az >= lower - tol) and np.all(az <= upper + tol))
-        return feasible and (self.ns == 0 or float(np.max(res.x[self.nu:])) <= self.mpc.oc.soft_slack_tol_m)
+        self.tried = (q, lower, upper, res.x)
+        if not (res.x is not None and res.y is not None and bool(np.isfinite(res.x).all())
+                and bool(np.isfinite(res.y).all()) and res.status_val in _ITERATE_STATUSES):
+            return res, False
+        # ADMM's answer at eps 1e-3 (solved or not) is only the guess of the active set: what is
+        # applied is the certified optimum of this QP, or nothing (module docstring)
+        p_dense, a_dense = self.matrices()
+        pol = polish(p_dense, q, a_dense, lower, upper, res.x, res.y)
+        if pol is None:
+            return res, False
+        res = dataclasses.replace(res, x=pol.x, y=pol.y, certified=True)
+        # the next tick starts from the optimum rather than from ADMM's last iterate
+        self.solver.warm_start(x=pol.x, y=pol.y)
+        self.tried = self.last_qp = (q, lower, upper, res.x)
+        return res, True
 
     def cold_start(self) -> None:
         self.solver.warm_start(x=np.zeros(self.nu + self.ns), y=np.zeros(self.m))
@@ -856,9 +966,11 @@ class _Scene:
     cost_beta: FloatArray            # (R, H_p) z = α φ + β ρ + γ: ellipsoids α = ratio, β = 0,
     cost_gamma: FloatArray           # γ = −1 (6.23); agents α = 0, β = r_omin, γ = −r_th (6.15)
     work: dict = field(default_factory=dict)   # halfspaces' intermediates, reused by the cost
+    normalised: bool = True                     # the agents' cost argument (ObstacleMpcConfig)
 
     @classmethod
-    def build(cls, static: _Static, agents: Sequence[AgentPrediction], interpolation: FloatArray) -> _Scene:
+    def build(cls, static: _Static, agents: Sequence[AgentPrediction], interpolation: FloatArray,
+              normalised: bool = True) -> _Scene:
         """``interpolation`` (npts, H_p+1) maps values at the nodes k..k+H_p to the constraint points."""
         n_e, n_p, n_a = static.n_e, static.n_p, len(agents)
         n_r = n_e + n_a
@@ -872,7 +984,7 @@ class _Scene:
             # holds the self radius
             return cls(static, n_r, n_r + n_p, types, centres, at_points[:, :, 3] ** -2.0,
                        np.concatenate((static.ell_cost_beta, table[:, 1:, 3])),
-                       np.concatenate((static.ell_cost_offset, -table[:, 1:, 4])))
+                       np.concatenate((static.ell_cost_offset, -table[:, 1:, 4])), normalised=normalised)
         return cls(static, n_r, n_r + n_p, types, static.ell_centres, np.zeros((0, interpolation.shape[0])),
                    static.ell_cost_beta, static.ell_cost_offset)
 
@@ -928,8 +1040,9 @@ class _Scene:
     def cost_arguments(self, nodes: slice) -> tuple[FloatArray, FloatArray]:
         """Sigmoid arguments z and their gradients ∂z/∂P at the nodes, from :meth:`halfspaces`'
         intermediates: z = ratio φ − 1 (6.23) and gradient ratio g for the ellipsoids (the cost
-        ellipsoid is the constraint one scaled by sf_cost / sf_con), z = d − r_th (6.15), d = ρ r,
-        and gradient n for the agents. (R, H_p), (R, H_p, 3)."""
+        ellipsoid is the constraint one scaled by sf_cost / sf_con); for the agents the same on their
+        sphere, z = d² / r_th² − 1 (``normalised``, ObstacleMpcConfig.agent_cost_normalised), or
+        z = d − r_th (6.15) as printed, d = ρ r, gradient n. (R, H_p), (R, H_p, 3)."""
         st = self.static
         n_e = st.n_e
         w = self.work
@@ -940,5 +1053,11 @@ class _Scene:
             z[:n_e] += st.cost_ratio * w["phi"][:n_e, nodes]
             grad[:n_e] = st.cost_ratio * g[:n_e]
         if self.n_round > n_e:
-            grad[n_e:] = g[n_e:] / np.maximum(w["gn"][n_e:, nodes], 1e-12)[:, :, None]
+            if self.normalised:
+                # (r_omin / r_th)² per agent and node: d² / r_th² = ratio φ, as for an ellipsoid
+                ratio = (self.cost_beta[n_e:] / self.cost_gamma[n_e:]) ** 2
+                z[n_e:] = ratio * w["phi"][n_e:, nodes] - 1.0
+                grad[n_e:] = ratio[:, :, None] * g[n_e:]
+            else:
+                grad[n_e:] = g[n_e:] / np.maximum(w["gn"][n_e:, nodes], 1e-12)[:, :, None]
         return z, grad

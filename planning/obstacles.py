@@ -178,21 +178,41 @@ class AgentState:
         if not (math.isfinite(self.half_size_m) and self.half_size_m > 0):
             raise ValueError(f"agent {self.name!r} half size must be > 0 m, got {self.half_size_m!r}")
 
-    def predict(self, sample_time_s: float, steps: int,
-                offset_s: float = 0.0) -> tuple[FloatArray, FloatArray]:
+    def predict(self, sample_time_s: float, steps: int, offset_s: float = 0.0,
+                velocity_memory_s: float | None = None) -> tuple[FloatArray, FloatArray]:
         """Constant-velocity prediction (6.20)–(6.21), recursive over i [A-30]:
         positions (steps+1, 3) and the position std-dev margins 3σ_oa(i) (steps+1,) at
         ``offset_s`` + i T_s after the stamp.
         The recursion C(i+1) = A C(i) Aᵀ has the closed form of A^i = [[I, i T_s I], [0, I]]:
         C_pp(i) = C_pp + iT (C_pv + C_vp) + (iT)² C_vv, evaluated for all i at once; bringing the
-        state forward by ``offset_s`` first is the same closed form at τ = offset + iT."""
+        state forward by ``offset_s`` first is the same closed form at τ = offset + iT.
+        ``velocity_memory_s`` T_m: the velocity error decays at 1/T_m instead of persisting, so the
+        covariance grows with g(τ) = T_m (1 − e^{−τ/T_m}) in place of τ (:func:`velocity_growth`)."""
         tau = offset_s + sample_time_s * np.arange(steps + 1)
         pos = self.position[None, :] + tau[:, None] * self.velocity[None, :]
         c = self.covariance
-        cpp = (c[0:3, 0:3][None] + tau[:, None, None] * (c[0:3, 3:6] + c[3:6, 0:3])[None]
-               + (tau**2)[:, None, None] * c[3:6, 3:6][None])
+        g = velocity_growth(tau, velocity_memory_s)
+        cpp = (c[0:3, 0:3][None] + g[:, None, None] * (c[0:3, 3:6] + c[3:6, 0:3])[None]
+               + (g**2)[:, None, None] * c[3:6, 3:6][None])
         lam = np.linalg.eigvalsh(cpp)[:, -1]
         return pos, 3.0 * np.sqrt(np.maximum(lam, 0.0))
+
+
+def velocity_growth(tau: FloatArray, velocity_memory_s: float | None) -> FloatArray:
+    """How far [s × m/s] a velocity error carries a drone in τ [s]: τ itself for the thesis's
+    constant-velocity model (6.21) (``velocity_memory_s`` None), T_m (1 − e^{−τ/T_m}) for an error
+    that decays with time constant T_m.
+
+    Why not τ: another drone of the station is position-controlled; its estimate's velocity error
+    (3σ_v = 9 cm/s from the KF in hover) does not carry it 18 cm in the planner's 2 s horizon, its
+    (6.1) loop brings it back at λ ≈ 1/s. Grown with τ, two drones 0.3 m apart (the closest
+    spacing the configuration allows) saw each other's constraint radius grow to 0.43 m at the
+    horizon's end and pushed each other 0.2 m apart during take-off (issue 19)."""
+    tau = np.asarray(tau, dtype=float)
+    if velocity_memory_s is None:
+        return tau
+    t_m = float(velocity_memory_s)
+    return t_m * -np.expm1(-tau / t_m)
 
 
 def agent_radius(agent_margin_3sigma: float, agent_half_size_m: float, self_radius_m: float,

@@ -176,3 +176,64 @@ def test_a_model_only_mpc_has_no_solver_and_says_so():
     assert not sol.ok and "with_solver=False" in sol.reason
     _, q, _, lower, upper = mpc.qp_terms(np.zeros(6), np.zeros(3), np.zeros((21, 6)))
     assert np.all(lower <= upper) and q.shape == (30,)
+
+
+def _sinusoid_window(t0: float, cfg: MpcConfig, radius: float, freq: float) -> np.ndarray:
+    w = 2 * np.pi * freq
+    t = t0 + cfg.sample_time_s * np.arange(cfg.horizon + 1)
+    ref = np.zeros((cfg.horizon + 1, 6))
+    ref[:, 0], ref[:, 1] = radius * np.cos(w * t), radius * np.sin(w * t)
+    ref[:, 3], ref[:, 4] = -radius * w * np.sin(w * t), radius * w * np.cos(w * t)
+    ref[:, 2] = 1.0
+    return ref
+
+
+def _track_sinusoid(input_reference: str, lam=(1.0, 1.0, 1.0), initial_lam=None,
+                    radius=0.2, freq=0.2, periods=2):
+    """Closed loop on the MPC's own (6.1) model: amplitude ratio and phase lag [deg] of x."""
+    cfg = MpcConfig(input_reference=input_reference, eps=1e-6, max_iter=4000, time_limit_s=1.0)
+    mpc = LinearMpc(cfg, lambda_c=initial_lam or lam)
+    if initial_lam is not None:
+        mpc.set_model(lam)          # Algorithm 3's re-discretisation must carry to u_ref
+    a_d, b_d = discretise(lam, cfg.sample_time_s)
+    ref0 = _sinusoid_window(0.0, cfg, radius, freq)
+    x = ref0[0].copy()
+    u = ref0[0, 3:6].copy()
+    n = round(periods / freq / cfg.sample_time_s)
+    xs, ts = [], []
+    for k in range(n):
+        t = k * cfg.sample_time_s
+        sol = mpc.solve(x, u, _sinusoid_window(t, cfg, radius, freq))
+        assert sol.ok
+        u = sol.command
+        x = a_d @ x + b_d @ u
+        xs.append(x[0])
+        ts.append(t + cfg.sample_time_s)
+    w = 2 * np.pi * freq
+    ts, xs = np.asarray(ts), np.asarray(xs)
+    basis = np.column_stack([np.cos(w * ts), np.sin(w * ts), np.ones_like(ts)])
+    c, s, _ = np.linalg.lstsq(basis, xs, rcond=None)[0]
+    return float(np.hypot(c, s) / radius), float(np.degrees(np.arctan2(s, c)))
+
+
+@pytest.mark.parametrize("initial_lam", [None, (0.7, 0.7, 0.7)])
+def test_model_input_reference_makes_the_model_follow_a_moving_reference(initial_lam):
+    # issue 19: with u_ref = V_d the (6.1) model (λ = 1, the station's) lags a 0.2 Hz circle of
+    # 0.2 m; with the model's own input (after a set_model too) it reproduces it (measured 0.986,
+    # 0.5°: the ZOH position term)
+    amplitude, lag = _track_sinusoid("model", initial_lam=initial_lam)
+    assert abs(amplitude - 1.0) < 0.02
+    assert abs(lag) < 1.0
+
+
+def test_velocity_input_reference_lags_a_moving_reference():
+    # the issue's figure: 0.74 of the amplitude, 27-29° late (measured here 0.78, 30°)
+    amplitude, lag = _track_sinusoid("velocity")
+    assert amplitude < 0.85 and lag > 20.0
+
+
+def test_model_input_reference_is_the_velocity_for_a_constant_velocity():
+    mpc = LinearMpc(MpcConfig(input_reference="model"), lambda_c=(0.5, 1.0, 3.0))
+    ref = np.zeros((21, 6))
+    ref[:, 3:6] = (0.3, -0.2, 0.1)
+    assert np.allclose(mpc.input_reference(ref), ref[1:, 3:6])

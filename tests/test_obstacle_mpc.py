@@ -282,3 +282,33 @@ def test_a_previous_command_beyond_the_bound_starts_from_the_bound():
     sol = mpc.solve(np.zeros(6), np.array([6.0, 0.0, 0.0]), ref)
     assert sol.solution.ok and not sol.fallback
     assert sol.command[0] <= mpc.config.max_command_mps + 1e-9
+
+
+def _circle_window(cfg: MpcConfig, t0: float) -> np.ndarray:
+    w = 2 * np.pi * 0.2
+    t = t0 + cfg.sample_time_s * np.arange(cfg.horizon + 1)
+    ref = np.zeros((cfg.horizon + 1, 6))
+    ref[:, 0], ref[:, 1], ref[:, 2] = 0.2 * np.cos(w * t), 0.2 * np.sin(w * t), 1.0
+    ref[:, 3], ref[:, 4] = -0.2 * w * np.sin(w * t), 0.2 * w * np.cos(w * t)
+    return ref
+
+
+def test_model_input_reference_plans_the_reference_and_its_points_follow_the_plan():
+    # issue 19: with no active constraint the obstacle MPC's plan is the linear MPC's, which under
+    # the "model" input reference is the moving reference itself; its constraint points lie on
+    # the predicted path beyond H_u too (where u follows u_ref), so constraints judge that plan
+    from planning.linear_mpc import LinearMpc
+
+    cfg = MpcConfig(input_reference="model", eps=1e-7, max_iter=20000, time_limit_s=1.0)
+    mpc = ObstacleMpc(cfg, lambda_c=(1.2, 1.2, 1.2))
+    lin = LinearMpc(cfg, lambda_c=(1.2, 1.2, 1.2))
+    far = Ellipsoid((5.0, 5.0, 5.0), (0.1, 0.1, 0.1))
+    ref = _circle_window(cfg, 0.7)
+    x, u = ref[0].copy(), lin.input_reference(ref)[0]
+    sol = mpc.solve(x, u, ref, ellipsoids=[far])
+    expect = lin.solve(x, u, ref)
+    assert sol.solution.ok and expect.ok
+    assert np.allclose(sol.command, expect.command, atol=1e-4)
+    assert np.abs(sol.predicted[:, 0:6] - ref).max() < 3e-3        # "velocity": 0.17 (m, m/s)
+    nodes = sol.points[mpc.oc.substeps - 1::mpc.oc.substeps]
+    assert np.abs(nodes - sol.predicted[1:, 0:3]).max() < 1e-9
