@@ -129,3 +129,32 @@ def test_takeoff_and_landing_are_vertical():
 def test_bad_parameters_are_rejected_with_a_message_naming_them(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_a_join_takes_both_end_states_exactly_and_keeps_within_its_limits():
+    from control.position_smc import PositionReference
+    from planning.reference_trajectories import come_to_rest, join
+
+    a = PositionReference((0.0, 0.0, 1.0), (0.1, 0.0, 0.0), (0.0, 0.2, 0.0), 3.0, 0.2)
+    b = PositionReference((0.6, 0.4, 1.2), (0.0, 0.3, 0.1), (-0.3, 0.0, 0.0), -3.0, 1.0)
+    j = join(a, b, max_speed_mps=0.4, max_accel_mps2=0.5)
+    for t, want in ((1e-12, a), (j.duration_s - 1e-12, b)):
+        got = j(t)
+        for field in ("position", "velocity", "acceleration"):
+            assert getattr(got, field) == pytest.approx(getattr(want, field), abs=1e-6)
+        assert math.remainder(got.yaw_rad - want.yaw_rad, 2 * math.pi) == pytest.approx(0.0, abs=1e-6)
+        assert got.yaw_rate_rps == pytest.approx(want.yaw_rate_rps, abs=1e-6)
+    _ts, _p, v, acc = _sample(j, j.duration_s)
+    assert np.linalg.norm(v, axis=1).max() <= 0.4 * 1.002
+    assert np.linalg.norm(acc, axis=1).max() <= 0.5 * 1.002
+    # 3.0 → −3.0 rad is 0.28 rad the short way (through ±π), not 6 rad back
+    yaws = [j(float(t)).yaw_rad for t in np.linspace(0.0, j.duration_s, 200)]
+    assert min(abs(y) for y in yaws) > 2.0                       # the long way passes through 0
+    # from rest to rest it is the minimum-jerk segment, with the same duration
+    rest = join(PositionReference((0, 0, 1)), PositionReference((1, 0, 1)), max_speed_mps=0.4,
+                max_accel_mps2=1.0)
+    segment = MinimumJerkSegment((0, 0, 1), (1, 0, 1), 0.4)
+    assert rest.duration_s == pytest.approx(segment.duration_s, rel=1e-4)
+    stop = come_to_rest(b)
+    assert stop.end.velocity == (0.0, 0.0, 0.0) and stop.end.yaw_rate_rps == 0.0
+    assert stop(stop.duration_s - 1e-9).velocity == pytest.approx((0.0, 0.0, 0.0), abs=1e-6)
