@@ -20,9 +20,13 @@ to ``max_tilt_deg`` keeping the horizontal direction and the VERTICAL component 
 priority; the magnitude only shrinks). A thrust with ``T_z <= 0`` cannot be flown: it gives
 thrust 0 at the maximum tilt towards its horizontal direction (level if it has none).
 
+Yaw rate (right-handed, then negated for cflib): ``ψ̇_d + k·wrap(ψ_d − ψ)``, the reference's yaw-rate
+feedforward plus a first-order pull towards the reference yaw, clamped to ``±max_yaw_rate_dps``.
+
 Non-finite thrust vector or yaws → :attr:`AttitudeCommand.safe_fallback`: level, yaw rate 0,
-thrust for ``fallback_thrust_n`` (the caller passes hover or less; default 0). A non-finite
-battery voltage only disables the battery correction (see :mod:`control.thrust_map`).
+thrust for ``fallback_thrust_n`` (the caller passes hover or less; default 0). A non-finite yaw-rate
+feedforward is left out (the yaw is still pulled to its reference; noted in ``reason``). A
+non-finite battery voltage only disables the battery correction (see :mod:`control.thrust_map`).
 """
 
 from __future__ import annotations
@@ -122,13 +126,15 @@ def thrust_vector_to_attitude_command(
         thrust_vector_world_n: ArrayLike, desired_yaw_rad: float, current_yaw_rad: float,
         thrust_map: ThrustMap, *, yaw_rate_gain: float = DEFAULT_YAW_RATE_GAIN,
         max_tilt_deg: float = DEFAULT_MAX_TILT_DEG, max_yaw_rate_dps: float = DEFAULT_MAX_YAW_RATE_DPS,
-        battery_voltage: float | None = None, fallback_thrust_n: float = 0.0) -> AttitudeCommand:
+        battery_voltage: float | None = None, fallback_thrust_n: float = 0.0,
+        yaw_rate_feedforward_rps: float = 0.0) -> AttitudeCommand:
     """The command that points the body z axis along ``thrust_vector_world_n`` [N, world, z up].
 
     ``current_yaw_rad`` is the yaw the vehicle flies at (the frame the onboard roll/pitch act
-    in); the yaw rate is ``−deg(yaw_rate_gain·wrap(desired − current))`` (cflib sign), clamped
-    to ``±max_yaw_rate_dps``. ``max_tilt_deg`` ≤ 60 and ``max_yaw_rate_dps`` ≤ 720 (the driver's
-    limits); bad limits or a thrust vector not of shape (3,) raise :class:`ValueError`.
+    in); the yaw rate is ``−deg(ψ̇_d + yaw_rate_gain·wrap(desired − current))`` (cflib sign) with
+    ψ̇_d = ``yaw_rate_feedforward_rps`` [rad/s, right-handed], clamped to ``±max_yaw_rate_dps``.
+    ``max_tilt_deg`` ≤ 60 and ``max_yaw_rate_dps`` ≤ 720 (the driver's limits); bad limits or a
+    thrust vector not of shape (3,) raise :class:`ValueError`.
     """
     max_tilt, max_rate, gain = _checked_limits(max_tilt_deg, max_yaw_rate_dps, yaw_rate_gain)
     t_world = thrust_vector_world_n
@@ -181,7 +187,12 @@ def thrust_vector_to_attitude_command(
 
     roll = math.asin(min(max(-uy, -1.0), 1.0))
     pitch = math.atan2(ux, uz)
-    yaw_rate_rh = gain * wrap_angle(float(desired_yaw_rad) - psi)
+    feedforward = 0.0
+    if _finite(yaw_rate_feedforward_rps):
+        feedforward = float(yaw_rate_feedforward_rps)
+    else:
+        reasons.append("non-finite yaw-rate feedforward left out")
+    yaw_rate_rh = feedforward + gain * wrap_angle(float(desired_yaw_rad) - psi)
     yaw_rate_raw = -math.degrees(yaw_rate_rh)
     yaw_rate_cflib = min(max(yaw_rate_raw, -max_rate), max_rate)
     if yaw_rate_cflib != yaw_rate_raw:

@@ -374,6 +374,17 @@ class Esekf:
         e = np.concatenate((pt - p, vt - v, dth))
         return float(e @ np.linalg.solve(C[:9, :9], e))
 
+    def inflate_velocity(self, std_mps: float) -> None:
+        """Add ``std_mps²`` to the velocity variances: an unmodelled shock (a touchdown, a bump) that
+        the IMU samples missed between them. Not an event of the history: a late measurement
+        replayed across it does not see it."""
+        t, p, v, q, ab, wb, C = self._require()
+        if not (math.isfinite(std_mps) and std_mps > 0.0):
+            raise ValueError(f"inflate_velocity: std must be finite and > 0, got {std_mps!r}")
+        C = C.copy()
+        C[V_IDX, V_IDX] += np.eye(3) * std_mps * std_mps
+        self._snap = (t, p, v, q, ab, wb, C)
+
     # ------------------------------------------------------------------ prediction
     def predict(self, t: float, gyro_rad_s: ArrayLike, specific_force_mps2: ArrayLike) -> None:
         """Propagate from the state time to ``t`` with one IMU sample held over the interval.
@@ -555,10 +566,12 @@ class Esekf:
         tail = [ev for _, ev in self._log[idx:]]
         self._log = self._log[:idx]
         self._snap = snap_before
+        # the late measurement itself counts (accepted, gated) and mends the health like one in
+        # order; only the re-run of the later events is silent (they were counted when they came)
+        self._record(event)
+        accepted = self._apply(event)
         self._replaying = True
         try:
-            self._record(event)
-            accepted = self._apply(event)
             for ev in tail:
                 self._record(ev)
                 if ev[0] == "imu":

@@ -234,6 +234,9 @@ class PositionReference:
     velocity: Sequence[float] = (0.0, 0.0, 0.0)
     acceleration: Sequence[float] = (0.0, 0.0, 0.0)
     yaw_rad: float = 0.0
+    yaw_rate_rps: float = 0.0
+    """Yaw-rate feedforward ψ̇_d [rad/s] (world z); the command conversion adds it to its yaw
+    feedback within the configured yaw-rate limit."""
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,8 @@
 Per control tick (``tick(t)``, 100 Hz by default), with the newest mocap pose and telemetry handed
 in before it:
 
-1. the position KF (Algorithm 2) predicts with the last command and, on a new pose, updates (5.4);
+1. the estimation stage (groundstation/estimation_stage.py: the position KF, Algorithm 2, predicting
+   with the last command; or the ESEKF, Algorithm 1, driven by the IMU telemetry) takes a new pose;
 2. the flight state machine (groundstation/flight_state.py) steps on the tick's health;
 3. on every ``control_rate / planner_rate``-th tick (staggered per drone, so that N drones do not
    all plan on the same tick) the obstacle MPC (Algorithm 4) plans from the estimate against the
@@ -33,7 +34,7 @@ import numpy as np
 
 from control.command_conversion import thrust_vector_to_attitude_command
 from control.params import CRAZYFLIE_2_0, CrazyflieParams
-from control.position_kf import PositionKf, PositionKfNoise, PositionKfState
+from control.position_kf import PositionKf, PositionKfNoise
 from control.position_smc import FALLBACK_WEIGHT_FRACTION, PositionReference, PositionSmc, PositionSmcGains
 from control.quaternion import yaw_of_unit
 from control.thrust_map import ThrustMap
@@ -41,6 +42,18 @@ from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoin
 from drivers.rate_limited_log import RateLimitedLog
 from groundstation.blind_sidestep import SIDESTEP_TILT_DEG, Sidestep, plan_sidestep
 from groundstation.config import Config, DroneConfig, TrajectoryConfig, config_to_data
+from groundstation.esekf_estimate import EsekfEstimate
+from groundstation.estimation_stage import (
+    GATED,
+    LATE,
+    RESTARTED,
+    USED,
+    EsekfStage,
+    EstimateSnapshot,
+    KfStage,
+    estimator_kind,
+    finite_vec3,
+)
 from groundstation.flight_state import (
     FAST_LANDING_FACTOR,
     FAST_LANDING_MAX_MPS,
@@ -60,6 +73,7 @@ from groundstation.mission import (
 )
 from groundstation.mocap_jump_gate import MocapJumpGate
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, PlanRequest
+from planning import linear_mpc
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
@@ -69,10 +83,26 @@ from planning.reference_trajectories import Hover
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
 _log = logging.getLogger(__name__)
+PIPELINE_INPUT_REFERENCE = "model" if "model" in getattr(linear_mpc, "INPUT_REFERENCES", ()) else "velocity"
+"""What the MPC penalises u against (planning/linear_mpc.py): ``"model"``, the input that makes the
+discretised (6.1) model with the current Λ̂_c follow the reference window's velocities, so that with no
+active constraint the reference model reproduces the mission reference and the SMC gets its position,
+velocity and acceleration (a_r = Λ(u − V_r)) as feedforward (issue 19 item 1; measured: the thesis
+helix 8.8 → 1.1 cm RMSE in lockstep). ``"velocity"`` (V_d) where the planner does not offer it."""
 GRAVITY = 9.81
 ESTIMATOR_READY_UPDATES = 20
 """Mocap updates the KF needs before the drone counts as ready (0.2 s at 100 Hz)."""
 LANDED_HEIGHT_M = 0.06
+TOUCHDOWN_SPEED_MPS = 0.05
+"""A landing is done when the estimate is below ``LANDED_HEIGHT_M`` *and* sinks slower than this [m/s]:
+it is on the floor (the landing's descent has stopped), so the motors stop without a drop."""
+FLOOR_CONTACT_M = 0.01
+"""Mocap within this height [m] of where the drone stood before its take-off: it is on the floor."""
+TOUCHDOWN_M = 0.002
+"""... with mocap or the landing's reference at the floor (within this [m] of it)."""
+TOUCHDOWN_SETTLE_S = 1.0
+"""... or has been below ``LANDED_HEIGHT_M`` this long [s] (a floor mocap puts higher than the
+configured start, a drone rocking on its legs)."""
 DESCENT_ACCEL_MPS2 = 0.8
 KF_ACCEL_PROCESS_STD = 2.0
 """[m/s²]: the KF's model (5.2) predicts the acceleration from the *commanded* thrust and attitude,
@@ -140,8 +170,18 @@ class PoseSample:
 
 @dataclass(frozen=True)
 class TelemetrySample:
+    """One telemetry packet in the pipeline's clock.
+
+    IMU fields are the body frame (x forward, y left, z up), SI units (the driver converts deg/s
+    and g); None when the drone's log block does not carry them. ``accel_mps2`` is the specific
+    force (+9.81 on z at rest)."""
+
     t: float
     battery_v: float
+    gyro_rad_s: tuple[float, float, float] | None = None
+    """Body angular rate [rad/s]."""
+    accel_mps2: tuple[float, float, float] | None = None
+    """Body specific force [m/s²]."""
 
 
 @dataclass(frozen=True)
@@ -222,7 +262,7 @@ class DronePipeline:
             max_speed_mps=pl.max_speed_mps,
             max_command_mps=pl.max_speed_mps,
             time_limit_s=planner_time_limit_s,
-            input_reference="velocity",
+            input_reference=PIPELINE_INPUT_REFERENCE,
         )
         self.obstacle_config = ObstacleMpcConfig()
         self.mpc = ObstacleMpc(self.mpc_config, self.obstacle_config, initial)
@@ -233,7 +273,14 @@ class DronePipeline:
         self._pending_plan: tuple[PlanRequest, int] | None = None
         """The plan request submitted and not yet applied, with its tick index."""
         self.lambda_ekf: TimeConstantEkf | None = None
-        self.kf = PositionKf(params.total_mass, PositionKfNoise(accel_process_std=KF_ACCEL_PROCESS_STD))
+        self.estimator_kind = estimator_kind(drone)
+        self.kf: PositionKf | None = None
+        """The position KF when the drone's estimator is ``"kf"`` (None for the ESEKF)."""
+        if self.estimator_kind == "esekf":
+            self.estimation: KfStage | EsekfStage = EsekfStage(EsekfEstimate())
+        else:
+            self.kf = PositionKf(params.total_mass, PositionKfNoise(accel_process_std=KF_ACCEL_PROCESS_STD))
+            self.estimation = KfStage(self.kf, KF_DEAD_RECKON_AFTER_S)
         self.smc = PositionSmc(params, PositionSmcGains.cascade())
         self.fsm = FlightStateMachine(drone.name, config.safety, config.mission.autostart)
         self.timeline: MissionTimeline = build_timeline(drone, config.mission)
@@ -267,7 +314,8 @@ class DronePipeline:
         self.link_up = False
         self._kf_updates = 0
         self._kf_resets: list[float] = []
-        self._kf_state: PositionKfState | None = None
+        self._kf_state: EstimateSnapshot | None = None
+        """This tick's estimate snapshot (either estimator), for the health check and the planner."""
         self._yaw_pose: PoseSample | None = None
         self._yaw = 0.0
         self._last_velocity: tuple[float, float, float] = (0.0, 0.0, 0.0)
@@ -277,6 +325,8 @@ class DronePipeline:
         self._command_u = np.zeros(3)
         self._shaper = np.zeros(6)
         self._last_cmd = (0.0, 0.0, params.total_mass * GRAVITY)  # roll, pitch [rad], thrust [N] for the KF
+        self._last_yaw_rate = 0.0
+        """The yaw rate last sent [rad/s, right-handed], for the KF's yaw row ([AnyYaw])."""
         self._last_cmd_from_smc = False
         """``_last_cmd``'s thrust is the SMC's, in the map's newtons (else a physical one: m̄ g on the
         floor, a fraction of the weight in the blind descent)."""
@@ -314,6 +364,10 @@ class DronePipeline:
         the drone lands (it took the drone out, or could not keep it in, twice)."""
         self._obstacles_ignored: tuple[Ellipsoid, ...] = ()
         self._landing_without_planner = False
+        self._floor_z = float(drone.start[2])
+        """The floor's height [m]: mocap's at the last take-off (the configured start before it)."""
+        self._low_since: float | None = None
+        """Since when a landing drone has been below ``LANDED_HEIGHT_M`` [s] (None: it is not)."""
         self._brake_since: float | None = None
         """Since when the fence brake has overruled the plans (until ``FENCE_BRAKE_RESET_S`` without)."""
         self._last_brake_t = -math.inf
@@ -361,10 +415,23 @@ class DronePipeline:
         self.counters.poses += 1
 
     def on_telemetry(self, sample: TelemetrySample) -> None:
+        """Battery voltage (kept if plausible) and, when the log block carries them, the IMU sample
+        (to the ESEKF; the KF's model does not read it)."""
         if self.recorder is not None:
-            self.recorder(self.name, "telemetry", {"t": sample.t, "battery_v": sample.battery_v})
+            fields: dict[str, object] = {"t": sample.t, "battery_v": sample.battery_v}
+            if sample.gyro_rad_s is not None and sample.accel_mps2 is not None:
+                fields["gyro_rad_s"] = list(sample.gyro_rad_s)
+                fields["accel_mps2"] = list(sample.accel_mps2)
+            self.recorder(self.name, "telemetry", fields)
         if math.isfinite(sample.battery_v) and 0.0 < sample.battery_v < 6.0:
             self.telemetry = sample
+        if sample.gyro_rad_s is not None and sample.accel_mps2 is not None:
+            gyro, accel = finite_vec3(sample.gyro_rad_s), finite_vec3(sample.accel_mps2)
+            if gyro is None or accel is None or not math.isfinite(sample.t):
+                self._log.warn("bad_imu", f"{self.name}: IMU sample rejected (not three finite numbers "
+                               f"each): gyro {sample.gyro_rad_s!r}, accel {sample.accel_mps2!r}")
+            else:
+                self.estimation.on_imu(sample.t, gyro, accel)
 
     def set_link(self, up: bool) -> None:
         if self.recorder is not None:
@@ -410,12 +477,15 @@ class DronePipeline:
         if self.fsm.state is not FlightState.MISSION or self._reference is None:
             raise ValueError(f"{self.name} is {self.fsm.state.value}: {kind} needs the mission state")
         t = self._t if t is None else t
-        current = tuple(float(x) for x in self._reference(self._ref_time(t)).position)
+        # from the current reference's full state (position, velocity, acceleration, yaw and its
+        # rate): the joint is continuous, a goto during a turn or a move does not jerk
+        now = self._reference(self._ref_time(t))
+        if not math.isfinite(now.yaw_rad):
+            now = dataclasses.replace(now, yaw_rad=self._heading(), yaw_rate_rps=0.0)
         if kind == "goto":
             target, speed = payload
-            return commanded_timeline(current, None, target, speed)  # type: ignore[arg-type]
-        return commanded_timeline(current, payload, None,  # type: ignore[arg-type]
-                                  self.config.mission.transfer_speed_mps)
+            return commanded_timeline(now, None, target, speed)
+        return commanded_timeline(now, payload, None, self.config.mission.transfer_speed_mps)
 
     def _apply_commands(self, t: float) -> None:
         while self._pending_commands:
@@ -503,6 +573,7 @@ class DronePipeline:
             # on the floor: the floor's reaction holds the weight, so the KF's model (5.2) is told
             # "level, thrust = m g" (with 0 N it would predict a free fall into the floor)
             self._last_cmd = (0.0, 0.0, self.params.total_mass * GRAVITY)
+            self._last_yaw_rate = 0.0
             self._last_cmd_from_smc = False
             return TickOutput(
                 t,
@@ -526,60 +597,80 @@ class DronePipeline:
 
     # --------------------------------------------------------------------------------- estimation
     def _estimate(self, t: float) -> tuple[tuple[float, float, float], tuple[float, float, float]] | None:
-        kf = self.kf
-        if self.pose is not None and self._kf_updates == 0 and self._pose_fresh:
-            kf.initialize(t, self.pose.position)
+        """This tick's (position, velocity) from the estimation stage (groundstation/estimation_stage.py,
+        the same rules for both estimators), or None while it is not initialised or not healthy."""
+        st = self.estimation
+        pose = self.pose
+        if pose is not None and self._kf_updates == 0 and self._pose_fresh:
+            st.initialize(t, pose.position, pose.quaternion, self._pose_yaw())
             self._kf_updates = 1
             self._pose_fresh = False
         elif self._kf_updates:
             roll, pitch, thrust = self._last_cmd
-            pose = self.pose
+            weight = self.params.total_mass * GRAVITY
+            floor_holds = pose is not None and pose.position[2] - self._floor_z < FLOOR_CONTACT_M \
+                and thrust < (self.hover_thrust_n if self._last_cmd_from_smc else weight)
+            if floor_holds:
+                # on the floor with less than hover thrust (a landing's last moments under the SMC, a
+                # take-off's first, the blind descent's end): the floor holds the rest of the weight.
+                # Told the thrust alone, the model (5.2) predicted a fall through the floor and refused
+                # the poses (measured: the estimate 5 cm below the floor, a geofence breach)
+                thrust = weight
+            elif self._last_cmd_from_smc:
+                # the SMC's command is in the map's newtons; the model (5.2) must be told the force it
+                # gives, m̄ g T/T̂_h (T̂_h the hover thrust learned in flight). Told the map's newtons,
+                # the map's gain error and an unknown payload were a constant acceleration error that
+                # biased the velocity, and the SMC held the drone off its reference by it (measured
+                # in lockstep: the thesis helix 1.10 → 0.72 cm RMSE; with a 6 g payload 6.8 → 1.3 cm);
+                # alone (dead reckoning) it made the drone fall or climb (+0.16 m/s within the 0.25 s
+                # before a blind descent, the release map on the simulated CF2.0)
+                thrust *= weight / self.hover_thrust_n
             if self._pose_fresh and pose is not None:
                 self._pose_fresh = False
-                # the measurement at its own time (its arrival on the station clock), not the
-                # tick's: in real time a pose is 0-10 ms old when the tick runs, and at 1 m/s that
-                # age alone put the innovation 5-10 sigma out, so the filter rejected good poses.
-                # A pose older than the filter (it arrived after a dead-reckoning step) is skipped.
-                if pose.t >= kf.time:
-                    kf.predict(pose.t, roll, pitch, thrust)
-                    if kf.update(pose.t, pose.position, self._pose_yaw()):
-                        self._kf_updates += 1
-                        self._kf_gated_in_row = 0
-                    elif kf.last_nis > kf.gate_chi2:
-                        self._kf_gated_in_row += 1
-                        if self._kf_gated_in_row >= KF_TRUST_MOCAP_AFTER:
-                            why = f"refused {self._kf_gated_in_row} poses in a row, continuous with the track"
-                            self._restart_kf_from_mocap(why)
-                else:
+                verdict = st.on_pose(pose.t, pose.position, pose.quaternion, self._pose_yaw(),
+                                     (roll, pitch, thrust, self._last_yaw_rate))
+                if verdict == USED:
+                    self._kf_updates += 1
+                    self._kf_gated_in_row = 0
+                elif verdict == GATED:
+                    self._kf_gated_in_row += 1
+                    if self._kf_gated_in_row >= KF_TRUST_MOCAP_AFTER:
+                        why = f"refused {self._kf_gated_in_row} poses in a row, continuous with the track"
+                        self._restart_kf_from_mocap(why)
+                elif verdict == RESTARTED:
+                    # the ESEKF restarted itself from this pose (it refused a run of them)
+                    self.counters.estimator_resets += 1
+                    self._log.warn("kf_reset", f"{self.name}: {st.kind} restarted from mocap (it refused "
+                                   "poses continuous with the track)")
+                    self._kf_gated_in_row = 0
+                elif verdict == LATE:
                     self.counters.poses_late_for_kf += 1
-            elif t - kf.time > KF_DEAD_RECKON_AFTER_S:
-                if self._last_cmd_from_smc:
-                    # the SMC's command is in the map's newtons; alone on its model (5.2), the filter
-                    # must be told the force it gives, m̄ g T/T̂_h: with the map's error it dead-reckoned
-                    # the drone falling (or climbing) and the SMC made it climb (measured: +0.16 m/s
-                    # within the 0.25 s before a blind descent, the release map on the simulated CF2.0)
-                    thrust *= self.params.total_mass * GRAVITY / self.hover_thrust_n
-                kf.predict(t, roll, pitch, thrust)   # no pose for a while: dead-reckon to now
+            else:
+                st.advance(t, (roll, pitch, thrust, self._last_yaw_rate))   # no pose: dead-reckon
         if not self._kf_updates:
             self._kf_state = None
             return None
-        s = kf.state()
-        if not s.healthy and self.pose is not None and t - self.pose.t <= self.config.safety.mocap_timeout_s:
-            # the KF refuses fresh, plausible mocap (a touchdown its free-flight model (5.2) cannot
-            # explain, a bump): restart it from the pose; only a filter that keeps failing is unhealthy
+        s = st.snapshot(t)
+        if not s.healthy and s.restartable and pose is not None \
+                and t - pose.t <= self.config.safety.mocap_timeout_s:
+            # the estimator refuses fresh, plausible mocap (a bump the KF's model (5.2) cannot
+            # explain, a gap): restart it from the pose; only one that keeps failing is unhealthy
             self._kf_resets = [r for r in self._kf_resets if t - r < KF_RESET_WINDOW_S] + [t]
             self.counters.estimator_resets += 1
-            touchdown = self.pose.position[2] - self.drone.start[2] < 0.15
+            touchdown = pose.position[2] - self.drone.start[2] < 0.15
             self._log.warn(
                 "kf_reset",
-                f"{self.name}: position KF re-initialised from mocap ({s.reason})",
+                f"{self.name}: {self._estimator_name} re-initialised from mocap ({s.reason})",
                 level=logging.INFO if touchdown else logging.WARNING,
             )
-            kf.initialize(t, self.pose.position, self._last_velocity)
+            st.initialize(t, pose.position, pose.quaternion, self._pose_yaw(), self._last_velocity)
             self._kf_gated_in_row = 0
-            s = kf.state()
+            s = st.snapshot(t)
         self._kf_state = s          # this tick's snapshot, for the health check and the planner
         if not s.healthy:
+            if not s.restartable and self.fsm.state is FlightState.CONNECTED:
+                self._log.warn("estimator_not_ready", f"{self.name}: {self._estimator_name} not ready: "
+                               f"{s.reason}")
             return None
         self._last_velocity = s.velocity
         dt = t - s.time
@@ -588,6 +679,10 @@ class DronePipeline:
             p, v = s.position, s.velocity
             return (p[0] + v[0] * dt, p[1] + v[1] * dt, p[2] + v[2] * dt), v
         return s.position, s.velocity
+
+    @property
+    def _estimator_name(self) -> str:
+        return "position KF" if self.estimator_kind == "kf" else "ESEKF"
 
     def _offer_floor_state(self, t: float) -> None:
         """A drone on the floor is on the board too, where mocap sees it, at rest: the others' planners
@@ -608,8 +703,10 @@ class DronePipeline:
         drone at full thrust, sinking, was switched to the descent's lower thrust and hit the floor at
         1.7 m/s)."""
         self.counters.estimator_resets += 1
-        self._log.warn("kf_reset", f"{self.name}: position KF re-initialised from mocap ({why})")
-        self.kf.initialize(self.pose.t, self.pose.position, self._mocap_velocity())
+        self._log.warn("kf_reset", f"{self.name}: {self._estimator_name} re-initialised from mocap ({why})")
+        pose = self.pose
+        self.estimation.initialize(pose.t, pose.position, pose.quaternion, self._pose_yaw(),
+                                   self._mocap_velocity())
         self._kf_gated_in_row = 0
 
     def _mocap_velocity(self) -> tuple[float, float, float]:
@@ -619,6 +716,15 @@ class DronePipeline:
             return (0.0, 0.0, 0.0)
         dt = b.t - a.t
         return tuple((b.position[i] - a.position[i]) / dt for i in range(3))  # type: ignore[return-value]
+
+    def _heading(self) -> float:
+        """The drone's yaw now [rad]: the newest pose's (0 before the first)."""
+        return self._pose_yaw() if self.pose is not None else 0.0
+
+    def _timeline_from(self, yaw_rad: float) -> MissionTimeline:
+        """The mission timeline starting at the heading ``yaw_rad`` [rad] (take-off and hover hold it;
+        groundstation/mission.py turns smoothly to the trajectory's yaw)."""
+        return build_timeline(self.drone, self.config.mission, initial_yaw_rad=yaw_rad)
 
     def _pose_yaw(self) -> float:
         """Yaw [rad] of the newest pose, computed once per pose (the KF and the command both use it)."""
@@ -659,14 +765,28 @@ class DronePipeline:
             last = self._mission_end_point
             near = est is not None and math.dist(est[0], last) < MISSION_ARRIVAL_M
             mission_done = near or flight_t >= self.timeline.end_s + MISSION_OVERRUN_S
-        landing_done = (
-            self.fsm.state is FlightState.LANDING
-            and est is not None
+        ref_height = math.inf
+        if self.fsm.state is FlightState.LANDING and self._reference is not None:
+            ref_height = self._reference(self._ref_time(t)).position[2] - self.drone.start[2]
+        low = (
+            est is not None
             and est[0][2] - self.drone.start[2] < LANDED_HEIGHT_M
-            and self._reference is not None
             # the drone touches down a little before the descent's reference does
-            and self._reference(self._ref_time(t)).position[2] - self.drone.start[2] < 0.1
+            and ref_height < 0.1
         )
+        if not low:
+            self._low_since = None
+        elif self._low_since is None:
+            self._low_since = t
+        # down when it has stopped on the floor, not when it is low: cutting the thrust at 6 cm while
+        # it still sank at the landing speed dropped it onto the floor at ~1 m/s, and the KF, told the
+        # drone was on the floor, refused the fall (the touchdown restart, issue 19 item 7); stopped
+        # with mocap or the descent's reference at the floor (the reference slows down to rest
+        # there: stopped before, the drone is still a centimetre up)
+        at_floor = ref_height < TOUCHDOWN_M or (
+            self.pose is not None and self.pose.position[2] - self._floor_z < TOUCHDOWN_M)
+        landing_done = low and ((at_floor and abs(est[1][2]) < TOUCHDOWN_SPEED_MPS)  # type: ignore[index]
+                                or t - self._low_since >= TOUCHDOWN_SETTLE_S)
         fallback_s = t - self._fallback_since if self._fallback_since is not None else 0.0
         if self._brake_since is not None:
             # plans the fence brake has to overrule are no better than a planner braking to hover
@@ -710,6 +830,11 @@ class DronePipeline:
             self._flight_t0 = tr.t
             self._fence_recoveries = 0
             self._fence_pull = False
+            if self.pose is not None:
+                self._floor_z = float(self.pose.position[2])   # where it stands: the floor for the KF
+            # the mission from the heading the drone stands at (mocap's): take-off and hover hold it
+            self.timeline = self._timeline_from(self._heading())
+            self._mission_end_point = tuple(float(x) for x in self.timeline(self.timeline.end_s).position)
             self._reference, self._reference_t0 = self.timeline, tr.t
             self._shaper = np.concatenate([p, np.zeros(3)])
             self._command_u = np.zeros(3)
@@ -725,12 +850,16 @@ class DronePipeline:
                 # climb, during a take-off), not what the firmware did, and its gate refused the
                 # poses; hold where mocap says the drone is, at the velocity mocap shows
                 v0 = self._mocap_velocity()
-                self.kf.initialize(tr.t, self.pose.position, v0)
+                self.estimation.initialize(tr.t, self.pose.position, self.pose.quaternion,
+                                           self._pose_yaw(), v0)
                 self.counters.estimator_resets += 1
                 p, v = np.asarray(self.pose.position, float), np.asarray(v0, float)
             target = np.clip(p, self.fence_lo + 0.1, self.fence_hi - 0.1)
-            self._reference, self._reference_t0 = Hover(tuple(target)), tr.t
-            if tr.old not in FLYING:  # back from link_lost: restart the loop from the estimate
+            self._reference, self._reference_t0 = Hover(tuple(target), yaw_rad=self._heading()), tr.t
+            if tr.old not in FLYING or tr.old is FlightState.DESCENT:
+                # back from link_lost or a blind descent (the closed loop did not run): restart the
+                # reference model from the estimate. Kept, its state from before the descent (a
+                # climb's 0.29 m/s and u = 0.56 m/s, measured) flew the hold 0.2 m up first
                 self._shaper = np.concatenate([p, v])
                 self._command_u = np.zeros(3)
         elif tr.new is FlightState.LANDING:
@@ -745,7 +874,8 @@ class DronePipeline:
             start = (float(np.clip(p[0], inner_lo[0], inner_hi[0])),
                      float(np.clip(p[1], inner_lo[1], inner_hi[1])),
                      float(min(max(p[2], self.fence_lo[2]), inner_hi[2])))
-            self._reference = landing_reference(start, floor, speed)
+            # at the heading the drone has now: a landing does not turn
+            self._reference = landing_reference(start, floor, speed, yaw_rad=self._heading())
             self._reference_t0 = tr.t
             self._landing_without_planner = False
         elif tr.new is FlightState.DESCENT:
@@ -818,21 +948,25 @@ class DronePipeline:
             out = dataclasses.replace(out, thrust_vector_n=(0.0, 0.0, tz), thrust_n=tz)
         else:
             self._learn_hover_thrust(t, out, p, v)
-        yaw = self._pose_yaw() if self.pose is not None else 0.0
+        yaw = self._heading()
+        ref_now = self._reference(self._ref_time(t))
+        yaw_d, yaw_ff = self._yaw_reference(ref_now, yaw)
         battery = self.telemetry.battery_v if self.telemetry else None
         cmd = thrust_vector_to_attitude_command(
             out.thrust_vector_n,
-            0.0,
+            yaw_d,
             yaw,
             self.thrust_map,
             battery_voltage=battery,
             max_tilt_deg=self.config.safety.max_tilt_deg,
             fallback_thrust_n=FALLBACK_WEIGHT_FRACTION * self.hover_thrust_n,
+            yaw_rate_feedforward_rps=yaw_ff,
         )
         sp = RpytSetpoint(float(cmd.roll_deg), float(cmd.pitch_deg), float(cmd.yaw_rate_dps), int(cmd.thrust))
         self._last_cmd = (math.radians(cmd.roll_deg), math.radians(cmd.pitch_deg), float(out.thrust_n))
+        self._last_yaw_rate = -math.radians(cmd.yaw_rate_dps)   # cflib's sign is −(right-handed)
         self._last_cmd_from_smc = True
-        ref_now = self._reference(self._ref_time(t)).position
+        ref_now = ref_now.position
         return TickOutput(
             t,
             state,
@@ -846,6 +980,21 @@ class DronePipeline:
             sliding=out.sliding,
             plan=plan,
         )
+
+    def _yaw_reference(self, ref: PositionReference, yaw: float) -> tuple[float, float]:
+        """(ψ_d [rad], ψ̇_d [rad/s]) for the command: the reference's yaw and yaw-rate feedforward. A
+        non-finite yaw holds the current heading ``yaw`` (never a NaN to the command, whose fallback
+        would drop the drone level at part thrust); a non-finite rate is left out."""
+        yaw_d, rate = ref.yaw_rad, getattr(ref, "yaw_rate_rps", 0.0)
+        if not (isinstance(yaw_d, int | float) and math.isfinite(yaw_d)):
+            self._log.warn("bad_yaw_reference", f"{self.name}: non-finite reference yaw {yaw_d!r}: "
+                           "the current heading is held", level=logging.WARNING)
+            return yaw, 0.0
+        if not (isinstance(rate, int | float) and math.isfinite(rate)):
+            self._log.warn("bad_yaw_reference", f"{self.name}: non-finite reference yaw rate {rate!r}: "
+                           "left out", level=logging.WARNING)
+            rate = 0.0
+        return float(yaw_d), float(rate)
 
     def _obstacles_to_avoid(self, p: np.ndarray) -> tuple[Ellipsoid, ...]:
         """The obstacles the planner gets: all, except one whose own surface (not inflated) holds the
@@ -1078,9 +1227,10 @@ class DronePipeline:
         cancels the unmodelled ``Δ_z`` (the equivalent control). The integral ``P_GI,z`` (3.48) is part
         of ``s_z``, but with Table 3.1's ``Λ_I,z = 0.0025`` and ``Λ_p,z = 10`` it takes over with a time
         constant ``Λ_p/Λ_I = 4000 s``: within a flight the offset is held by ``u_pz`` at a small steady
-        ``P_ez``. ``u_pz`` cannot be read alone, though: the KF predicts (5.2) with the commanded
-        thrust in the map's newtons, so a map error biases its velocity, and ``Λ_p V_ez`` holds part
-        of the offset (measured: 1.2 m/s² of 5.4 with a linear map on raw-PWM firmware).
+        ``P_ez``. ``u_pz`` cannot be read alone, though: until the hover thrust is learned the KF
+        predicts (5.2) with the map's error in its thrust (it is told m̄ g T/T̂_h), so its velocity is
+        biased, and ``Λ_p V_ez`` holds part of the offset (measured, when the KF was told the map's
+        newtons: 1.2 m/s² of 5.4 with a linear map on raw-PWM firmware).
 
         So the thrust command itself is read against the acceleration it gives: with the map's gain
         error and the unknown mass as one factor ``κ`` (the drone accelerates at ``κ T_z/m̄ − g``),
@@ -1134,24 +1284,26 @@ class DronePipeline:
             # the KF is told what is sent: its drift states add the rest (true = sent + drift)
             self._last_cmd = (math.radians(roll), math.radians(pitch),
                               m * math.sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY))
+            self._last_yaw_rate = 0.0
             self._last_cmd_from_smc = False
             return RpytSetpoint(roll, pitch, 0.0, int(cmd.thrust))
         accel_time = self.config.safety.descent_speed_mps / DESCENT_ACCEL_MPS2
         factor = 1.0 - DESCENT_ACCEL_MPS2 / GRAVITY if t - self._descent_t0 < accel_time else 0.99
         roll, pitch = self._trimmed(0.0, 0.0)
         self._last_cmd = (math.radians(roll), math.radians(pitch), factor * self.params.total_mass * GRAVITY)
+        self._last_yaw_rate = 0.0
         self._last_cmd_from_smc = False
         return RpytSetpoint(roll, pitch, 0.0, self._hover_command(factor))
 
     def _attitude_trim(self) -> tuple[float, float]:
         """The KF's attitude drift (φ̂_b, θ̂_b) [deg], clamped to ``MAX_TRIM_DEG``: what a truly level
         attitude needs on top of the command (SPEC §4.3: send φ_r − φ̂_b). (0, 0) from a filter that
-        has not converged."""
+        has not converged, and with the ESEKF (which estimates no drift of the onboard estimator)."""
         s = self._kf_state
         if s is None or self._kf_updates < ESTIMATOR_READY_UPDATES:
             return (0.0, 0.0)
-        b = s.attitude_bias
-        if not (math.isfinite(b[0]) and math.isfinite(b[1])):
+        b = s.attitude_drift
+        if b is None or not (math.isfinite(b[0]) and math.isfinite(b[1])):
             return (0.0, 0.0)
         lim = MAX_TRIM_DEG
         return (min(max(math.degrees(b[0]), -lim), lim), min(max(math.degrees(b[1]), -lim), lim))

@@ -22,6 +22,7 @@ force ``vector`` [N, world]), and the commands ``emergency_stop`` and ``land`` a
 from __future__ import annotations
 
 import math
+import struct
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -36,8 +37,12 @@ from drivers.crazyradio.command_packets import (
     notify_stop_packet,
     setpoint_packet,
 )
+from drivers.crazyradio.link import IMU_BLOCK
+from drivers.crazyradio.messages import imu_to_si
 from drivers.crazyradio.sim_firmware import SimulatedCrazyflie
+from drivers.crazyradio.sim_log import pack_value
 from drivers.crazyradio.sim_server import advance
+from drivers.crazyradio.sim_toc import LOG_FLOAT, LOG_TYPES
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
 from groundstation.config import Config, DroneConfig, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, TelemetrySample, TickOutput, world_truth_pose
@@ -55,6 +60,10 @@ DONE_GRACE_S = 1.5
 """The run goes on this long after every drone has landed or stopped (to see it settle)."""
 LINK_BACK_S = 0.2
 TELEMETRY_PERIOD_S = 0.1
+"""The battery reading's period [s] (the IMU samples carry the newest one)."""
+IMU_PERIOD_S = 0.01
+"""The IMU log block's period [s] (drivers/crazyradio/link.py ``imu_period_ms``): one sample per tick."""
+_LOG_TYPE_CODE = {"float": LOG_FLOAT}
 BOOT_S = 0.7
 """Firmware time before the first tick: gyro calibration and pre-flight checks."""
 SIM_BATTERY_V = SIM_CALIBRATION_V
@@ -72,6 +81,29 @@ def simulated_vehicles(config: Config) -> list:
     (the station's own model stays the nominal vehicle: a payload is unknown to it)."""
     return [CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams) if d.payload_grams
             else CRAZYFLIE_2_0_SIMULATED for d in config.drones]
+
+
+def initial_yaws_rad(config: Config) -> list[float]:
+    """Each simulated drone's heading at switch-on [rad] (``[[drones]] start_yaw_deg``)."""
+    return [math.radians(getattr(d, "start_yaw_deg", 0.0)) for d in config.drones]
+
+
+def _imu_entries(fw: SimulatedCrazyflie) -> list:
+    """The firmware's log variables of the link's IMU block (by the names the link asks for), with
+    their log types."""
+    out = []
+    for name, type_name in IMU_BLOCK[2]:
+        entry = fw.log_toc.by_name(name)
+        if entry is None:
+            raise RuntimeError(f"the simulated firmware has no log variable {name}")
+        out.append((entry, _LOG_TYPE_CODE[type_name]))
+    return out
+
+
+def _imu_sample(entries) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """One IMU block sample as the link decodes it (each value through its log type: float32), in SI."""
+    v = [struct.unpack(LOG_TYPES[code][0], pack_value(entry.getter(), code))[0] for entry, code in entries]
+    return imu_to_si(v[0:3], v[3:6])
 
 
 @dataclass(frozen=True)
@@ -127,17 +159,19 @@ class LockstepSimulation:
             WorldConfig(seed=sim.seed),
             disturbances=wind,
             initial_positions=[list(d.start) for d in config.drones],
+            initial_yaws_rad=initial_yaws_rad(config),
         )
         # each firmware built as its drone declares (release: battery-compensated; uncompensated:
         # raw PWM), and the station's map calibrated for that build
         self.firmwares = [
-            # (lockstep has no parameter path for the station's Kalman set-up; a simulated drone
-            # stands at yaw 0, where the Kalman filter boots, which is what the set-up would give it)
+            # (lockstep has no parameter path for the station's Kalman set-up; a simulated drone's
+            # estimators start at its start_yaw_deg, which is what the set-up would give it)
             SimulatedCrazyflie(self.world, i, sim_firmware_config_for(d, config.sim.onboard_estimator))
             for i, d in enumerate(config.drones)
         ]
         for fw in self.firmwares:
             fw.set_battery_voltage_override(None)
+        self._imu_entries = [_imu_entries(fw) for fw in self.firmwares]
         self.board = AgentBoard()
         # lockstep has no real-time budget: the worker's reply is awaited however long it takes
         self.planner = (PlannerProcess(self.board, timeout_s=60.0) if planner_process
@@ -194,6 +228,8 @@ class LockstepSimulation:
         mocap_period = 1.0 / self.config.mocap.expected_rate_hz
         next_pose = [0.0] * self.n
         next_telemetry = 0.0
+        next_imu = 0.0
+        battery_v: list[float | None] = [None] * self.n
         done_since: float | None = None
         k = 0
         total_ticks = round(duration / dt)
@@ -202,9 +238,19 @@ class LockstepSimulation:
             self.t = t
             self.operator.apply(t)
             positions, quats = self.world.poses()
+            imu_due = t >= next_imu - 1e-9
             for i, p in enumerate(self.pipelines):
                 self._battery_fault(i, t)
                 silent = self._update_link(i, t)
+                if t >= next_telemetry and not silent:
+                    battery_v[i] = self.firmwares[i].battery_voltage
+                    p.on_telemetry(TelemetrySample(t, battery_v[i]))
+                if imu_due and not silent and battery_v[i] is not None:
+                    # the IMU log block's sample, as the link gets it; the firmware took it on its
+                    # last millisecond, before the last physics step
+                    gyro, acc = _imu_sample(self._imu_entries[i])
+                    p.on_telemetry(TelemetrySample(t - self.world.dt, battery_v[i], gyro_rad_s=gyro,
+                                                   accel_mps2=acc))
                 if t >= next_pose[i]:
                     next_pose[i] += mocap_period * max(1, math.floor((t - next_pose[i]) / mocap_period) + 1)
                     if self._active("mocap_dropout", i, t) is None:
@@ -217,10 +263,10 @@ class LockstepSimulation:
                             world_truth_pose(t, position, quats[i], self.config.sim.mocap_noise_m, self.rng)
                         )
                         self.records[i].poses += 1
-                if t >= next_telemetry and not silent:
-                    p.on_telemetry(TelemetrySample(t, self.firmwares[i].battery_voltage))
             if t >= next_telemetry:
                 next_telemetry += TELEMETRY_PERIOD_S
+            if imu_due:
+                next_imu += IMU_PERIOD_S
             outputs = []
             for i, p in enumerate(self.pipelines):
                 t0 = time.perf_counter()

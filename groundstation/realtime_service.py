@@ -37,7 +37,7 @@ import numpy as np
 from control.quaternion import yaw_of_unit
 from drivers.crazyradio.async_link import AsyncCrazyflieLink
 from drivers.crazyradio.link import LinkConfig
-from drivers.crazyradio.messages import AttitudeTelemetry, LinkEvent, LinkHealth
+from drivers.crazyradio.messages import AttitudeTelemetry, ImuTelemetry, LinkEvent, LinkHealth
 from drivers.crazyradio.sim_firmware import SimFirmwareConfig, SimulatedCrazyflie
 from drivers.crazyradio.sim_server import SimServer
 from drivers.crazyradio.sim_world import SimWorld, WorldConfig
@@ -46,11 +46,13 @@ from drivers.optitrack_natnet.sim_motive import MotiveBody, MotiveConfig, Simula
 from groundstation.config import Config, FaultConfig
 from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
 from groundstation.firmware_build import sim_firmware_config_for, simulated_thrust_map_for
+from groundstation.firmware_clock import FirmwareClock
 from groundstation.flight_state import FLYING, FlightState, Transition
 from groundstation.lockstep_sim import (
     DONE_GRACE_S,
     GLITCH_PERIOD_S,
     StepView,
+    initial_yaws_rad,
     simulated_vehicles,
 )
 from groundstation.onboard_estimator_setup import EstimatorSetupError, setup_onboard_estimator
@@ -142,7 +144,8 @@ class SimulatedBackEnd:
         cfg = self.config
         vehicles = simulated_vehicles(cfg)
         self.world = SimWorld(
-            vehicles, WorldConfig(seed=cfg.sim.seed), initial_positions=[list(d.start) for d in cfg.drones]
+            vehicles, WorldConfig(seed=cfg.sim.seed), initial_positions=[list(d.start) for d in cfg.drones],
+            initial_yaws_rad=initial_yaws_rad(cfg),
         )
         configs = self.firmware_configs or tuple(sim_firmware_config_for(d, cfg.sim.onboard_estimator)
                                                  for d in cfg.drones)
@@ -369,6 +372,10 @@ class RealtimeStation:
         self.link_log = [_LinkLog(d.name) for d in config.drones]
         self.estimator_setups: list = []
         self._link_up_next_tick = [False] * len(config.drones)
+        self._imu_clocks = [FirmwareClock() for _ in config.drones]
+        """Each link's log timestamps on the station clock (the IMU samples' times)."""
+        self._battery_v: list[float | None] = [None] * len(config.drones)
+        """The newest ``pm.vbat`` of each drone, carried by its IMU samples."""
 
     def interrupt(self) -> None:
         self.operator.interrupt()
@@ -499,7 +506,17 @@ class RealtimeStation:
             p.set_link(True)
         went_down = False
         for msg in msgs:
-            if isinstance(msg, AttitudeTelemetry):
+            if isinstance(msg, ImuTelemetry):
+                # every IMU sample, at its own time: the firmware's timestamp on the station clock
+                # (a tick can drain two or none of them). Carried with the newest battery reading;
+                # none before the first one (a few ms after connect), so that no sample has no voltage.
+                battery = self._battery_v[i]
+                t_imu = self._imu_clocks[i].to_receive_clock(msg.cf_time_s, msg.receive_time) - self._t0
+                if battery is not None:
+                    p.on_telemetry(TelemetrySample(t_imu, battery, gyro_rad_s=msg.angular_velocity,
+                                                   accel_mps2=msg.specific_force))
+            elif isinstance(msg, AttitudeTelemetry):
+                self._battery_v[i] = msg.battery_voltage
                 p.on_telemetry(TelemetrySample(t, msg.battery_voltage))
             elif isinstance(msg, LinkHealth):
                 self.link_health[i] = msg

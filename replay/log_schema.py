@@ -77,6 +77,11 @@ SCHEMAS: dict[str, dict] = {
             "position": {**_VEC3, "description": "pose: world, z up [m]"},
             "quaternion": {**_QUAT, "description": "pose: [w, x, y, z] body to world"},
             "battery_v": {"type": "number"},
+            "gyro_rad_s": {**_VEC3, "description": "telemetry with an IMU sample: body rate [rad/s], "
+                                                   "body frame x forward, y left, z up (absent in logs "
+                                                   "before issue 19 and in battery-only samples)"},
+            "accel_mps2": {**_VEC3, "description": "telemetry with an IMU sample: specific force [m/s²], "
+                                                   "body frame (+9.81 on z at rest)"},
             "up": {"type": "boolean"},
             "command": {"type": "string"},
             "target": _VEC3,

@@ -86,6 +86,15 @@ def build_pipelines(config: Config, log: FlightLog, planner_process: bool = Fals
             for i, d in enumerate(config.drones)]
 
 
+def _vec3_or_none(value) -> tuple[float, float, float] | None:
+    """A recorded 3-vector as floats; None when absent. A malformed one is an error naming it."""
+    if value is None:
+        return None
+    if not isinstance(value, list | tuple) or len(value) != 3:
+        raise ValueError(f"a recorded IMU vector must be 3 numbers, got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
+
+
 def _apply(p: DronePipeline, m: dict):
     kind = m["kind"]
     if kind == "tick":
@@ -93,7 +102,10 @@ def _apply(p: DronePipeline, m: dict):
     if kind == "pose":
         p.on_pose(PoseSample(float(m["t"]), tuple(m["position"]), tuple(m["quaternion"])))
     elif kind == "telemetry":
-        p.on_telemetry(TelemetrySample(float(m["t"]), float(m["battery_v"])))
+        # the IMU fields are in logs since issue 19; older logs' telemetry is the battery alone
+        p.on_telemetry(TelemetrySample(float(m["t"]), float(m["battery_v"]),
+                                       gyro_rad_s=_vec3_or_none(m.get("gyro_rad_s")),
+                                       accel_mps2=_vec3_or_none(m.get("accel_mps2"))))
     elif kind == "link":
         p.set_link(bool(m["up"]))
     elif kind == "request":

@@ -371,3 +371,24 @@ def test_barometer_and_magnetometer_updates_correct_height_and_yaw():
     assert not e.update_barometer(2.01, 41.2 + 5.0, std=0.05, offset_m=40.0)  # 5 m jump: gated
     assert not e.update_barometer(2.01, _m.nan)
     assert not e.update_magnetometer(2.01, (_m.inf, 0.0, 0.0), b_world)
+
+
+def test_a_late_measurement_counts_and_mends_the_health_like_one_in_order():
+    """A late pose was applied with the re-run's silence: not counted as accepted or gated, and it
+    never set ``healthy`` back after a fault, so a filter fed only late poses (real time: the pose
+    is older than the newest IMU sample) stayed unhealthy after a fault."""
+    d = make_data(21, 3.0)
+    f = new_filter(d)
+    for k in range(100):
+        f.predict(d.t[k + 1], d.gyro[k], d.accel[k])
+        f.update_pose(d.t[k + 1], d.mocap_p[k + 1], d.mocap_q[k + 1])
+    f.predict(d.t[101], (float("nan"), 0.0, 0.0), d.accel[100])    # a refused sample: a fault
+    assert not f.state().healthy
+    for k in range(100, 103):                                       # three samples, then a late pose
+        f.predict(d.t[k + 1], d.gyro[k], d.accel[k])
+    assert f.update_pose(d.t[102], d.mocap_p[102], d.mocap_q[102])
+    assert f.state().healthy
+    s = f.stats()
+    assert s["late_applied"] == 1 and s["meas_accepted"] == 101
+    assert not f.update_pose(d.t[102] + 0.001, d.mocap_p[102] + 1.0, d.mocap_q[102])   # late, 1 m off
+    assert f.stats()["gated_position"] == s["gated_position"] + 1

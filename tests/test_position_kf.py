@@ -119,8 +119,8 @@ def test_constant_attitude_bias_converges(sim, nominal) -> None:
     k3 = round(3.0 / DT)
     err = np.abs(b_est[k3:, :2] - b_true[:2])
     assert np.max(err) < 3e-3, np.max(err, axis=0)
-    # Yaw drift is measured directly.
-    assert abs(b_est[-1, 2] - b_true[2]) < 2e-3
+    # The yaw is measured directly (and followed closely: [AnyYaw]'s yaw-rate noise); unbiased.
+    assert abs(float(np.mean(b_est[-100:, 2])) - b_true[2]) < 2e-3
     # The estimate started at 0: it really had to move.
     assert np.all(np.abs(b_est[0, :2] - b_true[:2]) > 0.5 * np.abs(b_true[:2]))
 

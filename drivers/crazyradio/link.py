@@ -59,7 +59,6 @@ from pathlib import Path
 from typing import Any
 
 from drivers.crazyradio.messages import (
-    G_TO_MPS2,
     AttitudeTelemetry,
     ConsoleText,
     ExternalPose,
@@ -70,6 +69,7 @@ from drivers.crazyradio.messages import (
     RpytSetpoint,
     SetpointError,
     TelemetryMessage,
+    imu_to_si,
 )
 
 log = logging.getLogger(__name__)
@@ -256,7 +256,17 @@ class OneSlotMailbox:
             self._item = None
 
 
-# Log blocks: (name, period attribute, variables with their log types). Each within 26 bytes.
+# Log blocks: (name, period attribute, variables with their log types). Each within 26 bytes: a log
+# data packet is the block id and a 24-bit millisecond timestamp (firmware 2a18fc299d7b,
+# src/modules/src/log.c lines 571-575), then at most LOG_MAX_LEN = 26 bytes of values (log.c line
+# 88), LOG_FLOAT taking 4 and LOG_FP16 / LOG_INT16 / LOG_UINT16 2 (log.c typeLength[]). The IMU block's
+# six floats are 24 bytes: full precision, no need for FP16 (whose 0.1 % steps would be 1.8 °/s at
+# 2000 °/s). It runs at 100 Hz whatever the estimator: its timestamps are the link's loss and rate
+# clock (LinkHealth), and flight logs stay uniform (a KF flight can be replayed with the ESEKF).
+# Over the radio each packet rides in the ack of one of the station's packets (the 100 Hz setpoints,
+# 50 Hz extpose and cflib's null-packet polling): 100 + 100 + 10 log packets/s, with one Crazyradio
+# per drone as the station plans (shared/reference/libraries.md, "Capacity at 100 Hz per drone").
+# The IMU block was already there for the loss clock: logging it for the ESEKF costs no extra packet.
 IMU_BLOCK = ("imu", "imu_period_ms", [("gyro.x", "float"), ("gyro.y", "float"), ("gyro.z", "float"),
                                       ("acc.x", "float"), ("acc.y", "float"), ("acc.z", "float")])
 ATTITUDE_BLOCK = ("attitude", "attitude_period_ms", [
@@ -1079,11 +1089,9 @@ class CrazyflieLink:
         try:
             if logconf.name == "imu":
                 self._count_imu(timestamp, now)
-                self._emit(ImuTelemetry(
-                    self.uri, t, now,
-                    (math.radians(data["gyro.x"]), math.radians(data["gyro.y"]),
-                     math.radians(data["gyro.z"])),
-                    (data["acc.x"] * G_TO_MPS2, data["acc.y"] * G_TO_MPS2, data["acc.z"] * G_TO_MPS2)))
+                gyro, acc = imu_to_si((data["gyro.x"], data["gyro.y"], data["gyro.z"]),
+                                      (data["acc.x"], data["acc.y"], data["acc.z"]))
+                self._emit(ImuTelemetry(self.uri, t, now, gyro, acc))
             elif logconf.name == "attitude":
                 self._emit(AttitudeTelemetry(
                     self.uri, t, now, math.radians(data["stabilizer.roll"]),

@@ -82,9 +82,22 @@ class ExternalPose:
             raise SetpointError(f"external pose position {self.position} m is not in a lab")
 
 
+def imu_to_si(gyro_dps: tuple[float, float, float] | list[float],
+              acc_g: tuple[float, float, float] | list[float],
+              ) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """The firmware's ``gyro.x/y/z`` [deg/s] and ``acc.x/y/z`` [g] as (body rate [rad/s], specific
+    force [m/s²]), in the firmware's body frame, which is the station's (x forward, y left, z up):
+    ``sensorData.gyro`` and ``sensorData.acc``, logged by ``stabilizer.c`` (firmware 2a18fc299d7b,
+    src/modules/src/stabilizer.c, log groups ``acc`` and ``gyro``: "[Gs]" and "after filtering
+    [deg/s]"). The one conversion of these units: the link and the lockstep simulation both use it."""
+    k = math.pi / 180.0
+    return ((float(gyro_dps[0]) * k, float(gyro_dps[1]) * k, float(gyro_dps[2]) * k),
+            (float(acc_g[0]) * G_TO_MPS2, float(acc_g[1]) * G_TO_MPS2, float(acc_g[2]) * G_TO_MPS2))
+
+
 @dataclass(frozen=True)
 class ImuTelemetry:
-    """Gyroscope and accelerometer from one log sample (``gyro.*``, ``acc.*``)."""
+    """Gyroscope and accelerometer from one log sample (``gyro.*``, ``acc.*``; :func:`imu_to_si`)."""
 
     uri: str
     cf_time_s: float

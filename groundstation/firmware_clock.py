@@ -1,0 +1,54 @@
+"""The Crazyflie's log timestamps on the station's clock (for the IMU samples the ESEKF integrates).
+
+A log packet carries the firmware's milliseconds since boot (24 bits, log.c), exact to the
+millisecond at the sensor, while its arrival on this computer varies with the radio and the USB
+scheduling by milliseconds. The ESEKF integrates each IMU sample over the interval since the last
+one, so it wants the firmware's spacing; and it compares them with mocap poses stamped on the
+station's clock. So: ``station = cf + offset``, ``offset`` the smallest ``receive − cf`` seen over the
+last ``window_s`` (the packets that came through fastest; a sliding minimum follows the two crystals'
+drift, some 50 ppm, and a lost or queued packet only ever makes ``receive − cf`` larger). A sample is
+then placed at most the link's smallest latency before it really was, never after its arrival.
+"""
+
+from __future__ import annotations
+
+import math
+from collections import deque
+
+WRAP_S = (1 << 24) / 1000.0
+"""The log timestamp wraps at 2^24 ms (4.66 h)."""
+
+
+class FirmwareClock:
+    """Maps one Crazyflie's log timestamps [s] to the receive clock [s] (module doc)."""
+
+    def __init__(self, window_s: float = 2.0) -> None:
+        if not (isinstance(window_s, int | float) and math.isfinite(window_s) and window_s > 0.0):
+            raise ValueError(f"FirmwareClock window_s must be a positive number of seconds, got {window_s!r}")
+        self.window_s = float(window_s)
+        self._offsets: deque[tuple[float, float]] = deque()   # (receive, offset), offsets increasing
+        self._last_raw: float | None = None
+        self._wraps = 0
+        self.restarts = 0
+        """Times the firmware's clock went back (a reboot): the mapping started over."""
+
+    def to_receive_clock(self, cf_time_s: float, receive_time: float) -> float:
+        """The firmware time ``cf_time_s`` of a packet received at ``receive_time`` on the receive clock."""
+        raw = float(cf_time_s)
+        if self._last_raw is not None and raw < self._last_raw:
+            if self._last_raw - raw > WRAP_S / 2:
+                self._wraps += 1
+            else:   # back by less than half a wrap: the firmware restarted
+                self._wraps = 0
+                self._offsets.clear()
+                self.restarts += 1
+        self._last_raw = raw
+        cf = raw + self._wraps * WRAP_S
+        offset = receive_time - cf
+        q = self._offsets
+        while q and q[-1][1] >= offset:
+            q.pop()
+        q.append((receive_time, offset))
+        while q[0][0] < receive_time - self.window_s:
+            q.popleft()
+        return cf + q[0][1]
