@@ -820,19 +820,26 @@ def _check_missions(cfg: Config) -> None:
         reference_problems,
         sample_timeline,
     )
-    from groundstation.mission import build_timeline  # mission imports this module
+    from groundstation.mission import build_timeline, flight_limits, trajectory_problem  # imports this module
 
     env = FlightEnvelope.of(cfg)
+    limits = flight_limits(cfg)
     keep_clear: list[tuple[str, tuple[float, float, float]]] = []
     for i, d in enumerate(cfg.drones):
         timeline = build_timeline(d, cfg.mission)
+        hover_point = tuple(float(x) for x in timeline(timeline.takeoff_end_s).position)
         samples = sample_timeline(timeline)
         # the path may cross an obstacle (the planner goes round it); its goal may not
         problems = reference_problems(env, samples, timeline.takeoff_end_s, cfg.obstacles)
+        # what the planner's bounds and the drone allow, with the figure that fits (planning/
+        # trajectory_feasibility.py); the same check as the API's set_trajectory
+        problem = trajectory_problem(d.trajectory, limits, hover_point)  # type: ignore[arg-type]
+        if problem:
+            problems.append(problem)
         if problems:
             raise ConfigError(f"{cfg.source}: drones[{i}].trajectory: {drone_label(d)}: the mission "
                               f"cannot be flown as written: {'; '.join(problems)}")
-        hover = tuple(float(x) for x in timeline(timeline.takeoff_end_s).position)
+        hover = hover_point
         keep_clear += [(f"{drone_label(d)}'s start", d.start), (f"{drone_label(d)}'s take-off point", hover)]
     problems = obstacle_problems(env, cfg.obstacles, keep_clear)
     if problems:

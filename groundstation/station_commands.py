@@ -174,6 +174,14 @@ class StationCommands:
         except ValueError as exc:
             raise ApiError(f"{kind} refused: {exc}") from None
         problems = reference_problems(self.envelope, sample_timeline(timeline), 0.0, self._obstacle_tuple())
+        if kind != "goto":
+            from groundstation.mission import flight_limits, trajectory_problem
+
+            # the configuration's feasibility check too: what the planner's bounds allow, with the
+            # figure that fits (planning/trajectory_feasibility.py)
+            problem = trajectory_problem(payload, flight_limits(self.config))
+            if problem:
+                problems.append(problem)
         if problems:
             raise ApiError(f"{kind} refused for {p.name}: the reference cannot be flown as asked: "
                            + "; ".join(problems))

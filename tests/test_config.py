@@ -597,17 +597,33 @@ def test_yaw_references_and_the_start_heading_are_checked_at_the_edge(tmp_path: 
             "drones[0].trajectory.yaw_deg", "<= 180")
     refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "helix", yaw_mode = "spin" }\n',
             "drones[0].trajectory.yaw_mode", "along_path")
-    refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "helix", yaw_mode = "along_path", yaw_deg = 10.0 }\n',
+    both = 'trajectory = { kind = "helix", yaw_mode = "along_path", yaw_deg = 10.0 }\n'
+    refused(tmp_path, ONE_DRONE + both,
             "drones[0].trajectory.yaw_deg", "one or the other")
     refused(tmp_path, ONE_DRONE + 'trajectory = { kind = "hover", yaw_mode = "along_path" }\n',
             "drones[0].trajectory.yaw_mode", "no path")
     refused(tmp_path, ONE_DRONE + "start_yaw_deg = -181.0\n", "drones[0].start_yaw_deg", ">= -180")
     refused(tmp_path, ONE_DRONE + 'estimator = "ukf"\n', "drones[0].estimator", "esekf")
-    text = (ONE_DRONE + 'start_yaw_deg = -135.0\nestimator = "esekf"\n'
-            'trajectory = { kind = "figure8", half_length_m = 0.5, yaw_mode = "along_path" }\n')
+    eight = 'kind = "figure8", half_length_m = 0.5, period_s = 20.0, yaw_mode = "along_path"'
+    text = ONE_DRONE + f'start_yaw_deg = -135.0\nestimator = "esekf"\ntrajectory = {{ {eight} }}\n'
     cfg = load_config(write(tmp_path, text))
     d = cfg.drones[0]
     assert (d.start_yaw_deg, d.estimator, d.trajectory.yaw_mode, d.trajectory.yaw_deg) == \
         (-135.0, "esekf", "along_path", None)
     from groundstation.config import config_to_data
     assert parse_config(config_to_data(cfg)).drones == cfg.drones
+
+
+def test_a_trajectory_faster_than_the_planner_allows_is_refused_with_what_fits(tmp_path: Path):
+    """Issue 19 item 2: the helix r 0.5 m at 0.4 Hz needs 1.26 m/s where the planner allows 1.0, and
+    the input (6.1) needs to follow it (u = V + Λ⁻¹ V̇) is larger still: refused, naming the
+    frequency that fits, never flown smaller; that frequency is accepted."""
+    import re as _re
+
+    fast = 'trajectory = { kind = "helix", radius_m = 0.5, frequency_hz = 0.4 }\n'
+    message = refused(tmp_path, ONE_DRONE + fast, "drones[0].trajectory", "needs 1.26 m/s",
+                      "planner.max_speed_mps", "at most")
+    fits = float(_re.search(r"at most ([0-9.]+) Hz", message).group(1))
+    assert 0.1 < fits < 0.4
+    ok = load_config(write(tmp_path, ONE_DRONE + fast.replace("0.4 }", f"{fits} }}"), "ok.toml"))
+    assert ok.drones[0].trajectory.frequency_hz == fits
