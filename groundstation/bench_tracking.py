@@ -42,9 +42,11 @@ ROOT = Path(__file__).resolve().parents[1]
 ESTIMATORS = ("kf", "esekf")
 HEADINGS_DEG = tuple(float(x) for x in np.linspace(-165.0, 180.0, 12))
 """12 initial yaws from −165° to 180° (issue 19)."""
-GOAL_REACHED_M = 0.15
-"""A drone's mission counts as reached when it was this close to its goal when the landing began
-(the pipeline's own arrival test, MISSION_ARRIVAL_M)."""
+GOAL_REACHED_M = 0.2
+"""A drone's mission counts as reached when it was this close to its goal (truth) when the landing
+began. The pipeline ends a mission late from a detour once its estimate is within
+MISSION_ARRIVAL_M = 0.15 m of the goal, so the truth at that tick is up to a few millimetres
+beyond it (swap4: 0.12-0.155 m); a mission that ran out (MISSION_OVERRUN_S) lands far off."""
 
 
 def _base(drone: dict, *, duration_s: float = 45.0, mission: dict | None = None) -> dict:

@@ -816,6 +816,7 @@ def _check_missions(cfg: Config) -> None:
     the air."""
     from groundstation.flight_envelope import (
         FlightEnvelope,
+        is_speed_or_tilt_problem,
         obstacle_problems,
         reference_problems,
         sample_timeline,
@@ -835,7 +836,8 @@ def _check_missions(cfg: Config) -> None:
         # trajectory_feasibility.py); the same check as the API's set_trajectory
         problem = trajectory_problem(d.trajectory, limits, hover_point)  # type: ignore[arg-type]
         if problem:
-            problems.append(problem)
+            # it names the figure that fits: the envelope's own speed and tilt lines say less
+            problems = [problem] + [p for p in problems if not is_speed_or_tilt_problem(p)]
         if problems:
             raise ConfigError(f"{cfg.source}: drones[{i}].trajectory: {drone_label(d)}: the mission "
                               f"cannot be flown as written: {'; '.join(problems)}")

@@ -228,6 +228,13 @@ def reference_problems(env: FlightEnvelope, samples: ReferenceSamples, airborne_
     return problems
 
 
+def is_speed_or_tilt_problem(problem: str) -> bool:
+    """A :func:`reference_problems` line about the reference's speed or tilt: the trajectory
+    feasibility check (planning/trajectory_feasibility.py) covers both for a trajectory, with the
+    figure that fits, so its message replaces these."""
+    return "planner.max_speed_mps" in problem or "safety.max_tilt_deg" in problem
+
+
 def goal_problems(env: FlightEnvelope, goal: Sequence[float], obstacles: Sequence[Ellipsoid],
                   what: str = "goal") -> list[str]:
     """The goal [m] inside an obstacle inflated as the hard constraint: [the problem], else []."""

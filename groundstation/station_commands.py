@@ -167,7 +167,11 @@ class StationCommands:
 
     def _check_reference(self, p, kind: str, payload) -> None:
         """The reference ``p`` would fly for this request, through the flight envelope's checks."""
-        from groundstation.flight_envelope import reference_problems, sample_timeline
+        from groundstation.flight_envelope import (
+            is_speed_or_tilt_problem,
+            reference_problems,
+            sample_timeline,
+        )
 
         try:
             timeline = p.commanded_timeline("goto" if kind == "goto" else "trajectory", payload)
@@ -181,7 +185,7 @@ class StationCommands:
             # figure that fits (planning/trajectory_feasibility.py)
             problem = trajectory_problem(payload, flight_limits(self.config))
             if problem:
-                problems.append(problem)
+                problems = [problem] + [x for x in problems if not is_speed_or_tilt_problem(x)]
         if problems:
             raise ApiError(f"{kind} refused for {p.name}: the reference cannot be flown as asked: "
                            + "; ".join(problems))

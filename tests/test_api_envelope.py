@@ -92,7 +92,8 @@ HOSTILE_TRAJECTORIES = [
     ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 0.3, "climb_mps": 1.0, "duration_s": 3600},
      "outside plane 4"),
     ({"kind": "figure8", "centre": [0, 0, 1], "half_length_m": 10.0}, "outside plane"),
-    ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 0.4, "frequency_hz": 0.5}, "velocity bound"),
+    # issue 19: flown as a 0.135 m circle, 0.23 s late, with no warning; now refused with what fits
+    ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 0.4, "frequency_hz": 0.5}, "at most 0.227 Hz"),
 ]
 
 
