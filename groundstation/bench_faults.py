@@ -116,8 +116,8 @@ PHASE_DRONE = {"multi": "cf1"}
 """The drone the faults hit (absent: every drone)."""
 HARD_TOUCHDOWN_MPS = 1.5
 """Faster than this towards the floor in the last 0.15 m: the drone fell (a free drop of 11 cm).
-A normal landing hits the floor at about 1.1 m/s: the station cuts the thrust at 6 cm
-(drone_pipeline.LANDED_HEIGHT_M) while descending at 0.2 m/s."""
+A normal landing touches the floor at about 0.2 m/s, its descent speed: the thrust is cut on the
+floor, once the drone has stopped there (drone_pipeline.LANDED_HEIGHT_M, TOUCHDOWN_SPEED_MPS)."""
 ON_FLOOR_M = 0.1
 """A landed drone is at most this high above its start at the end of the run [m]."""
 FLOOR_M = 0.02
@@ -126,10 +126,12 @@ LIFTOFF_M = 0.04
 """A drone this far above its start has left the floor [m]: the floor monitor watches it from then
 on. Twice ``FLOOR_M``, a hysteresis: the true height of a drone resting on the floor is 0 and one
 climbing away crosses both once, so only a real touch and a real lift-off count (the take-off
-reaches 4 cm 1.1 s after it begins, 0.2 m of height is 2.0 s)."""
+reaches 4 cm 0.72 s after it begins and 0.2 m 1.37 s after, measured on ``clean@takeoff``)."""
 FLOOR_FLYING_LIMIT_S = 3.0
-"""The longest a drone may lie on the floor while the station still flies it [s]: a blind descent
-waits ``1.5 s`` (flight_state's margin) plus its acceleration phase after reaching the floor."""
+"""The longest a drone may lie on the floor while the station still flies it [s]: a blind descent on
+the IMU ends once its integrated height is ``FLOOR_MARGIN_M`` below the floor (~0.35 s there,
+groundstation/blind_descent.py); without IMU telemetry its timer waits ``1.5 s`` (flight_state's
+margin) plus its acceleration phase after the floor."""
 UNCOMMANDED_TOUCH = ("takeoff", "mission", "hold")
 """States whose reference is in the air: reaching the floor in one is a loss of height control."""
 TRACKING_STATES = frozenset({"takeoff", "mission", "hold", "landing"})
@@ -494,9 +496,10 @@ def fault_cases(quick: bool = False) -> list[FaultCase]:
     return cases
 
 
-NEAR_FLOOR_FAULT_S = 1.12
-"""When the take-off has the drone 5 cm up [s] (0.049 m at 1.12 s, 0.051 m at 1.13 s: measured on the
-fault-free take-off with this seed; it left the floor, 4 cm, at 1.05 s)."""
+NEAR_FLOOR_FAULT_S = 0.98
+"""When the take-off has the drone 5 cm up [s] (0.0497 m at 0.98 s, 0.0512 m at 0.99 s: measured on the
+bench's own fault-free take-off, ``clean@takeoff``, on the 70 ms-rotor plant; it left the floor, 4 cm,
+at 0.92 s; the take-off begins at 0.2 s)."""
 
 
 def _combinations(cfg: Config) -> list[FaultCase]:

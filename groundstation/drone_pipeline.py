@@ -40,6 +40,13 @@ from control.quaternion import yaw_of_unit
 from control.thrust_map import ThrustMap
 from drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
 from drivers.rate_limited_log import RateLimitedLog
+from groundstation.blind_descent import (
+    FLOOR_MARGIN_M,
+    SPIKE_HEIGHT_M,
+    SinkRateLoop,
+    VerticalImu,
+    reference_step,
+)
 from groundstation.blind_sidestep import SIDESTEP_TILT_DEG, Sidestep, plan_sidestep
 from groundstation.config import Config, DroneConfig, TrajectoryConfig, config_to_data
 from groundstation.esekf_estimate import EsekfEstimate
@@ -104,6 +111,11 @@ TOUCHDOWN_SETTLE_S = 1.0
 """... or has been below ``LANDED_HEIGHT_M`` this long [s] (a floor mocap puts higher than the
 configured start, a drone rocking on its legs)."""
 DESCENT_ACCEL_MPS2 = 0.8
+"""The blind descent's acceleration [m/s²] from the speed it starts with to the descent speed."""
+DESCENT_HOLD_FRACTION = 0.97
+"""Without IMU telemetry only: the open-loop descent's thrust, this fraction of the learned hover
+thrust, once at the descent speed (with the IMU the sink rate is a closed loop:
+groundstation/blind_descent.py)."""
 KF_ACCEL_PROCESS_STD = 2.0
 """[m/s²]: the KF's model (5.2) predicts the acceleration from the *commanded* thrust and attitude,
 which in flight differs from the achieved one by up to ~1–2 m/s² (thrust-map error, motor lag, an
@@ -334,10 +346,22 @@ class DronePipeline:
         self._reference: Reference | None = None
         self._reference_t0 = 0.0
         self._fallback_since: float | None = None
+        self._descent_vz0 = 0.0
+        """The estimate's vertical speed when the blind descent began [m/s, up], within ±1."""
         self._descent_t0 = 0.0
         """When the level descent begins [s] (after a sidestep, if there is one)."""
         self._sidestep: Sidestep | None = None
         self._descent_trim = (0.0, 0.0)
+        self._vertical = VerticalImu()
+        """Height and vertical speed from the accelerometer, corrected by mocap: the blind descent's
+        measurement (groundstation/blind_descent.py)."""
+        self._sink_loop = SinkRateLoop()
+        self._descent_v_ref = 0.0
+        """The blind descent's reference vertical speed [m/s, up]: from the speed it starts with to 0
+        (sidestep), then to −v_d, at ``DESCENT_ACCEL_MPS2``."""
+        self._descent_ref_t: float | None = None
+        self._descent_began = 0.0
+        """When this blind descent began [s] (its sidestep, if any, included)."""
         self._thrust_z_mean = params.total_mass * GRAVITY
         """Low-passed vertical thrust command T̄_z [N, the map's units] (:meth:`_learn_hover_thrust`):
         m̄ g until the SMC has flown; kept from flight to flight (the airframe, payload and map stay)."""
@@ -412,6 +436,7 @@ class DronePipeline:
         self._previous_pose = self.pose
         self.pose = pose
         self._pose_fresh = True
+        self._vertical.on_pose(pose.t, pose.position[2], pose.quaternion)
         self.counters.poses += 1
 
     def on_telemetry(self, sample: TelemetrySample) -> None:
@@ -432,6 +457,7 @@ class DronePipeline:
                                f"each): gyro {sample.gyro_rad_s!r}, accel {sample.accel_mps2!r}")
             else:
                 self.estimation.on_imu(sample.t, gyro, accel)
+                self._vertical.on_imu(sample.t, gyro, accel)
 
     def set_link(self, up: bool) -> None:
         if self.recorder is not None:
@@ -807,6 +833,8 @@ class DronePipeline:
             (self.pose.position[2] - self.drone.start[2]) if self.pose is not None else None,
             overdue,
             mocap_outside,
+            descent_closed_loop=self.fsm.state is FlightState.DESCENT and self._sink_closed_loop(t),
+            descent_floor=self._descent_floor(t),
         )
 
     # --------------------------------------------------------------------------------- transitions
@@ -882,6 +910,16 @@ class DronePipeline:
             self._descent_t0 = tr.t
             self._sidestep = None
             self._descent_trim = self._attitude_trim()
+            # the vertical speed it starts with (a dropout in the climb: +0.39 m/s): the acceleration
+            # phase first takes that off, then accelerates down to v_d
+            self._descent_vz0 = min(max(float(est[1][2]), -1.0), 1.0) if est else 0.0
+            # the closed loop starts from the speed the accelerometer and mocap say (not the KF's,
+            # which rests on the thrust model), and from nothing integrated
+            self._sink_loop.reset()
+            self._descent_began = tr.t
+            self._descent_ref_t = tr.t
+            vz = self._vertical.velocity(tr.t) if self._vertical.usable(tr.t) else self._descent_vz0
+            self._descent_v_ref = min(max(vz, -1.0), 1.0)
             where = tuple(p) if est else None
             if where is None and self.pose is not None and tr.t - self.pose.t <= SIDESTEP_POSE_AGE_S:
                 where = self.pose.position
@@ -1264,36 +1302,76 @@ class DronePipeline:
         return int(min(max(self.thrust_map.command_for_thrust(thrust, battery), 0), 60000))
 
     def _descent_setpoint(self, t: float) -> RpytSetpoint:
-        """Level attitude; thrust below hover for v_d / a_d seconds (accelerate down to v_d), then at
-        hover (the descent speed kept, drag slowing it slightly). "Hover" is the hover thrust learned
-        in flight (:meth:`hover_thrust_n`): ``(1 − a_d/g) T̂_h`` then ``0.99 T̂_h``, which is
-        ``(1 − a_d/g)`` and ``0.99`` of the weight whatever the map's error and the payload."""
+        """Level attitude (after the blind sidestep, if there is one) and a controlled descent at
+        ``safety.descent_speed_mps``.
+
+        With the IMU (:meth:`_sink_closed_loop`): the thrust is a PI loop on the vertical speed the
+        accelerometer and mocap give (groundstation/blind_descent.py), the learned hover thrust
+        (:meth:`hover_thrust_n`) its feedforward, within ``THRUST_BAND`` of it; the reference speed
+        goes from the speed the descent starts with to 0 in the sidestep, then to −v_d, at
+        ``DESCENT_ACCEL_MPS2``. Without (no IMU telemetry, samples missing since mocap was lost):
+        open loop, ``(1 − a_d/g) T̂_h`` for (v_d + v_z0)/a_d seconds, then ``DESCENT_HOLD_FRACTION``
+        × T̂_h."""
         side = self._sidestep
-        if side is not None and t < self._descent_t0:
+        closed = self._sink_closed_loop(t)
+        sidestepping = side is not None and t < self._descent_t0
+        fz = 1.0
+        if closed:
+            target = 0.0 if sidestepping else -self.config.safety.descent_speed_mps
+            dt = t - self._descent_ref_t if self._descent_ref_t is not None else 0.0
+            self._descent_ref_t = t
+            self._descent_v_ref, a_ff = reference_step(self._descent_v_ref, target, DESCENT_ACCEL_MPS2, dt)
+            fz = self._sink_loop.factor(t, self._descent_v_ref, a_ff, self._vertical.velocity(t))
+        if sidestepping:
             # the blind sidestep first (groundstation/blind_sidestep.py): tilted, height kept
             ax, ay = side.acceleration(t - (self._descent_t0 - side.duration_s))
             m = self.params.total_mass
             yaw = self._pose_yaw() if self.pose is not None else 0.0
-            # the tilted thrust whose vertical part is the learned hover thrust (height kept)
+            # the tilted thrust whose vertical part is the learned hover thrust (height kept), times
+            # the sink-rate loop's factor with the IMU (its reference: no vertical speed)
             k = self.hover_thrust_n / (m * GRAVITY)
             cmd = thrust_vector_to_attitude_command(
-                (k * m * ax, k * m * ay, k * m * GRAVITY), yaw, yaw, self.thrust_map,
+                (k * m * ax, k * m * ay, k * fz * m * GRAVITY), yaw, yaw, self.thrust_map,
                 battery_voltage=self.telemetry.battery_v if self.telemetry else None,
                 max_tilt_deg=self.config.safety.max_tilt_deg)
             roll, pitch = self._trimmed(cmd.roll_deg, cmd.pitch_deg)
             # the KF is told what is sent: its drift states add the rest (true = sent + drift)
             self._last_cmd = (math.radians(roll), math.radians(pitch),
-                              m * math.sqrt(ax * ax + ay * ay + GRAVITY * GRAVITY))
+                              m * math.sqrt(ax * ax + ay * ay + (fz * GRAVITY) ** 2))
             self._last_yaw_rate = 0.0
             self._last_cmd_from_smc = False
             return RpytSetpoint(roll, pitch, 0.0, int(cmd.thrust))
-        accel_time = self.config.safety.descent_speed_mps / DESCENT_ACCEL_MPS2
-        factor = 1.0 - DESCENT_ACCEL_MPS2 / GRAVITY if t - self._descent_t0 < accel_time else 0.99
+        if closed:
+            factor = fz
+        else:
+            v_d = self.config.safety.descent_speed_mps
+            accel_time = max(v_d + self._descent_vz0, 0.0) / DESCENT_ACCEL_MPS2
+            factor = 1.0 - DESCENT_ACCEL_MPS2 / GRAVITY if t - self._descent_t0 < accel_time \
+                else DESCENT_HOLD_FRACTION
         roll, pitch = self._trimmed(0.0, 0.0)
         self._last_cmd = (math.radians(roll), math.radians(pitch), factor * self.params.total_mass * GRAVITY)
         self._last_yaw_rate = 0.0
         self._last_cmd_from_smc = False
         return RpytSetpoint(roll, pitch, 0.0, self._hover_command(factor))
+
+    def _sink_closed_loop(self, t: float) -> bool:
+        """The blind descent's sink rate is a closed loop on the IMU at ``t``: the vertical filter is
+        usable (IMU samples arriving, none missing since mocap last corrected it)."""
+        return self._vertical.usable(t)
+
+    def _descent_floor(self, t: float) -> str:
+        """Why the blind descent is on the floor at ``t`` ("" while it is not, or cannot tell): the
+        integrated height ``FLOOR_MARGIN_M`` below the floor, or the touchdown spike near it."""
+        if self.fsm.state is not FlightState.DESCENT or not self._sink_closed_loop(t) \
+                or t < self._descent_t0:
+            return ""
+        above = self._vertical.height(t) - self._floor_z
+        if above <= -FLOOR_MARGIN_M:
+            return f"the integrated height {FLOOR_MARGIN_M:g} m below the floor"
+        spike = self._vertical.spike_t
+        if spike is not None and spike >= self._descent_began and above < SPIKE_HEIGHT_M:
+            return f"touchdown at {above:+.2f} m by the integrated height"
+        return ""
 
     def _attitude_trim(self) -> tuple[float, float]:
         """The KF's attitude drift (φ̂_b, θ̂_b) [deg], clamped to ``MAX_TRIM_DEG``: what a truly level

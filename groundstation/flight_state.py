@@ -5,9 +5,11 @@
 
 Failsafes while flying (takeoff, mission, hold, landing, descent):
 
-* mocap lost for more than ``mocap_timeout_s`` → **descent**: level attitude and an open-loop
-  controlled descent at ``descent_speed_mps`` (the pipeline holds the thrust map's hover thrust
-  less a small margin); when it has had time to reach the floor → landed;
+* mocap lost for more than ``mocap_timeout_s`` → **descent**: level attitude and a controlled
+  descent at ``descent_speed_mps`` (the pipeline closes the sink rate on the onboard accelerometer,
+  groundstation/blind_descent.py; open loop at a fraction of the learned hover thrust without IMU
+  telemetry); → landed when the pipeline says it is on the floor, or when its timer runs out
+  (height / speed + margin open loop; at half the speed as a backstop closed loop);
 * mocap back during a descent → **hold** at the current position, then landing;
 * radio link lost → **link_lost**: nothing can be sent, the firmware's watchdog takes over (level
   after 0.5 s, motors locked after 2 s); when the link returns, landed if on the floor, else hold;
@@ -78,10 +80,17 @@ check, in the pipeline, has the same allowance)."""
 LINK_BACK_ON_FLOOR_M = 0.15
 """Mocap height above the start [m] at or below which a drone whose radio link comes back is on
 the floor: the firmware's watchdog has levelled it, then stopped its motors."""
+DESCENT_MARGIN_S = 1.5
+"""The blind descent's timer: height / speed plus this [s] (its acceleration phase and a margin)."""
+DESCENT_BACKSTOP_SPEED_FRACTION = 0.5
+"""With the sink rate a closed loop, the descent ends on the floor; its timer is then a backstop for
+a descent at half the nominal speed: the loop holds v_d (±0.05 m/s measured), and a timer that ran
+out at v_d cut the motors in mid-air whenever the drone came down slower (the open-loop descent hit
+the floor at 2.0 m/s that way)."""
 MOCAP_BACK_ON_FLOOR_M = 0.06
 """... and at or below which a drone whose mocap comes back during a blind descent is landed
-rather than held (the height at which a normal landing cuts the thrust,
-drone_pipeline.LANDED_HEIGHT_M): a hold would lift it off the floor again."""
+rather than held (the height below which a landing may end, drone_pipeline.LANDED_HEIGHT_M; the
+thrust is cut on the floor): a hold would lift it off the floor again."""
 
 
 @dataclass(frozen=True)
@@ -110,6 +119,12 @@ class HealthSample:
     """How long past the climb's planned end the take-off is without reaching its height [s]."""
     mocap_outside_m: float = 0.0
     """How far outside the geofence the newest fresh pose is [m] (0 inside, or without one)."""
+    descent_closed_loop: bool = False
+    """The blind descent's sink rate is a closed loop on the IMU (groundstation/blind_descent.py):
+    it ends on the floor (``descent_floor``), its timer is only a backstop at
+    ``DESCENT_BACKSTOP_SPEED_FRACTION`` of the descent speed. False: open loop, the nominal timer."""
+    descent_floor: str = ""
+    """Why the blind descent is on the floor ("" while it is not, or the pipeline cannot tell)."""
 
 
 @dataclass(frozen=True)
@@ -137,6 +152,9 @@ class FlightStateMachine:
         self._pending: list[str] = []
         self._low_battery_since: float | None = None
         self._descent_end: float = math.inf
+        """The open-loop descent's end [s] (height / speed + margin)."""
+        self._descent_backstop: float = math.inf
+        """The closed-loop descent's backstop [s] (height / (fraction × speed) + margin)."""
         self._hold_end: float = math.inf
         self._landed_at: float | None = None
         self._notify_sent = False
@@ -248,7 +266,10 @@ class FlightStateMachine:
             self._go(h, FlightState.LANDING, "hold over: landing", out)
         elif s is FlightState.LANDING and h.landing_done:
             self._go(h, FlightState.LANDED, "on the floor", out)
-        elif s is FlightState.DESCENT and h.t >= self._descent_end:
+        elif s is FlightState.DESCENT and h.descent_floor:
+            self._go(h, FlightState.LANDED, f"blind descent complete: on the floor ({h.descent_floor})", out)
+        elif s is FlightState.DESCENT and h.t >= (self._descent_backstop if h.descent_closed_loop
+                                                  else self._descent_end):
             self._go(h, FlightState.LANDED, "blind descent complete", out)
         return out
 
@@ -256,6 +277,7 @@ class FlightStateMachine:
         """Let the blind descent in progress last ``seconds`` [s] longer (a sidestep before it)."""
         if self.state is FlightState.DESCENT and math.isfinite(seconds) and seconds > 0.0:
             self._descent_end += seconds
+            self._descent_backstop += seconds
 
     def notify_stop_due(self, t: float) -> bool:
         """True once, ``landed_zero_thrust_s`` after landing (the pipeline then sends notify-stop)."""
@@ -438,7 +460,10 @@ class FlightStateMachine:
     def _descent(self, h: HealthSample, reason: str, out: list[Transition], failsafe: str) -> None:
         height = h.height_m if h.height_m is not None else 2.0
         # the descent's acceleration phase and a margin on top of height / speed
-        self._descent_end = h.t + max(height, 0.0) / self.safety.descent_speed_mps + 1.5
+        v_d = self.safety.descent_speed_mps
+        self._descent_end = h.t + max(height, 0.0) / v_d + DESCENT_MARGIN_S
+        self._descent_backstop = h.t + max(height, 0.0) / (DESCENT_BACKSTOP_SPEED_FRACTION * v_d) \
+            + DESCENT_MARGIN_S
         self._go(h, FlightState.DESCENT, reason, out, failsafe)
 
     def _go(

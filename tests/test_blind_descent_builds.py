@@ -3,8 +3,8 @@
 Each flight: one drone takes off to 0.7 m, the battery is held at 4.1 V or 3.3 V from 2 s, in the
 climb (the ``battery_sag`` fault: ``set_battery_voltage_override``, motors and ``pm.vbat``; a drone
 below ``ready_battery_v`` would not take off), mocap drops out for good at 4.5 s, in the hover, and
-the drone comes down blind. The sink rate is measured on the simulated truth
-(the world's state), not on anything the station computes.
+the drone comes down blind. The sink rate and the touchdown speed are measured on the simulated
+truth (the world's state), not on anything the station computes.
 """
 
 from __future__ import annotations
@@ -17,13 +17,14 @@ import pytest
 from control.params import CRAZYFLIE_2_0
 from control.thrust_map import LinearThrustMap, PolynomialThrustMap
 from groundstation.config import parse_config
+from groundstation.flight_state import FlightState
 from groundstation.lockstep_sim import LockstepSimulation
 
 TAKEOFF_M = 0.7
 DROPOUT_S = 4.5
 
 
-def _config(firmware: str, volts: float, duration: float = 7.6):
+def _config(firmware: str, volts: float, duration: float = 8.3):
     faults = [{"kind": "battery_sag", "start_s": 2.0, "duration_s": 60.0, "value": volts},
               {"kind": "mocap_dropout", "start_s": DROPOUT_S, "duration_s": 60.0}]
     drone = {"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0], "firmware": firmware,
@@ -69,18 +70,30 @@ def test_the_blind_descent_descends_on_both_builds_at_full_and_low_battery(firmw
     rows = _fly(sim)
     rate, vz, _ = _descent(rows)
     v_d = cfg.safety.descent_speed_mps
-    print(f"{firmware} {volts} V: sink {rate:.3f} m/s, vz {vz.min():+.2f}..{vz.max():+.2f}")
+    impact = float(sim.world.fleet.max_impact_speed[0])
+    print(f"{firmware} {volts} V: sink {rate:.3f} m/s, vz {vz.min():+.2f}..{vz.max():+.2f}, "
+          f"touchdown {impact:.3f} m/s")
     assert np.all(vz < 0.0), f"{firmware} at {volts} V: not strictly downwards (vz up to {vz.max():+.2f} m/s)"
-    assert 0.6 * v_d <= rate <= 1.8 * v_d, f"{firmware} at {volts} V: sink rate {rate:.3f} m/s, v_d {v_d}"
-    # it came down before the descent's timer cut the motors: on the floor at the end
-    assert rows[-1][1] < 0.05, f"{firmware} at {volts} V: motors cut at {rows[-1][1]:.2f} m"
+    # the sink rate is a closed loop on the accelerometer (groundstation/blind_descent.py): at the
+    # descent speed within 15 %, whatever the build and the battery (open loop: 0.15..0.48 m/s)
+    assert 0.85 * v_d <= rate <= 1.15 * v_d, f"{firmware} at {volts} V: sink rate {rate:.3f} m/s, v_d {v_d}"
+    # it came down before the motors were cut: a soft touchdown, the descent over on the floor
+    assert impact < 1.0, f"{firmware} at {volts} V: hit the floor at {impact:.2f} m/s"
+    _landed_on_the_floor(rows, sim)
     assert sim.pipelines[0].hover_learned_s > 1.0
+
+
+def _landed_on_the_floor(rows, sim) -> None:
+    landed = [r for r in rows if r[3] == "landed"]
+    assert landed, "the descent did not end"
+    assert landed[0][1] < 0.005, f"motors cut {landed[0][1]:.3f} m above the floor"
+    assert any("on the floor" in tr.reason for tr in sim.events if tr.new is FlightState.LANDED)
 
 
 def test_fly_s_uncompensated_map_on_release_firmware_hovers_and_still_descends_blind():
     """The issue's case: a station that declares (or assumes) the uncompensated build, so applies
     the battery correction of its polynomial on top of the release firmware's own, at 3.3 V."""
-    cfg = _config("release", 3.3, duration=8.2)
+    cfg = _config("release", 3.3)
     sim = LockstepSimulation(cfg, "mismatch")
     # what `fly` has used for every drone: the thesis's polynomial with the station's correction
     sim.pipelines[0].thrust_map = PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map,
@@ -91,8 +104,9 @@ def test_fly_s_uncompensated_map_on_release_firmware_hovers_and_still_descends_b
           f"sink {rate:.3f} m/s")
     assert all(abs(z - TAKEOFF_M) < 0.15 for z in hover), (min(hover), max(hover))
     assert np.all(vz < 0.0), f"not strictly downwards (vz up to {vz.max():+.2f} m/s)"
-    assert 0.5 * cfg.safety.descent_speed_mps <= rate <= 2.0 * cfg.safety.descent_speed_mps, rate
-    assert rows[-1][1] < 0.05, f"motors cut at {rows[-1][1]:.2f} m"
+    assert 0.85 * cfg.safety.descent_speed_mps <= rate <= 1.15 * cfg.safety.descent_speed_mps, rate
+    assert float(sim.world.fleet.max_impact_speed[0]) < 1.0
+    _landed_on_the_floor(rows, sim)
 
 
 # ------------------------------------------------------------------------------ unit level
