@@ -10,7 +10,8 @@ per estimator (``kf``: Algorithm 2; ``esekf``: Algorithm 1 on the IMU telemetry)
 * ``fast_helix``: r 0.5 m at 0.4 Hz (1.26 m/s), flown if the configuration accepts it, else the
   refusal and the figure it names;
 * ``headings``: a take-off, a hover and a landing from each of 12 initial yaws from −165° to 180°;
-* ``yaw_step``: a 90° heading change in mid-hover;
+* ``yaw_step``: the reference's heading stepped by 90° in mid-hover (the yaw-rate command
+  saturates); ``yaw_turn``: the same change configured (``yaw_deg``), turned by the timeline;
 * ``obstacle`` and ``swap4``: the shipped scenarios (configs/scenarios/): goals reached, clearance,
   collisions, and the MPC's accuracy on their QPs against a reference solver (clarabel at 1e-10).
 
@@ -78,12 +79,45 @@ def heading_config(yaw_deg: float) -> dict:
                  duration_s=25.0)
 
 
-def yaw_step_config() -> dict:
+def yaw_turn_config() -> dict:
     """Take off at yaw 0, hover 2 s, then a hover at the same point with the heading 90°: the
-    reference's yaw steps (no move, so no transfer to turn in), and the drone turns at the command
-    conversion's yaw-rate limit."""
+    mission timeline turns the reference's heading in a minimum-jerk join (at most 45°/s)."""
     return _base({"trajectory": {"kind": "hover", "position": [0.0, 0.0, 1.0], "yaw_deg": 90.0,
                                  "duration_s": 6.0}}, duration_s=30.0, mission={"hover_before_s": 2.0})
+
+
+def yaw_step_config() -> dict:
+    """A hover of 8 s at yaw 0; :class:`_YawStep` steps its reference's heading by 90° mid-hover."""
+    return _base({"trajectory": {"kind": "hover", "duration_s": 8.0}}, duration_s=30.0)
+
+
+YAW_STEP_AFTER_S = 3.0
+"""The step comes this long [s] into the mission (the hover)."""
+
+
+class _YawStep:
+    """Steps the hovering drone's reference heading by +90° at once, ``YAW_STEP_AFTER_S`` into the
+    mission: a bench's fault injection, past the mission timeline (which would turn it smoothly),
+    so that the yaw-rate command saturates (90°/s) and the KF's yaw-rotated model turns with it."""
+
+    def __init__(self, sim: LockstepSimulation, watch: _Watch) -> None:
+        self.sim, self.watch, self.mission_t0, self.done = sim, watch, None, False
+
+    def __call__(self, view: StepView) -> None:
+        self.watch(view)
+        out = view.outputs[0]
+        if out.state is not FlightState.MISSION or self.done:
+            return
+        if self.mission_t0 is None:
+            self.mission_t0 = view.t
+        if view.t - self.mission_t0 >= YAW_STEP_AFTER_S:
+            from planning.reference_trajectories import Hover
+
+            p = self.sim.pipelines[0]
+            ref = p._reference(p._ref_time(view.t))
+            p._reference = Hover(tuple(float(x) for x in ref.position), yaw_rad=ref.yaw_rad + math.pi / 2)
+            p._reference_t0 = view.t
+            self.done = True
 
 
 def _with_estimator(cfg: Config, estimator: str) -> Config:
@@ -210,14 +244,20 @@ def run_estimator(estimator: str, say: Callable[[str], None], *, realtime: bool 
                        "max_hover_rmse_m": max(hover) if hover else None, "flights": rows}
     say(f"  headings: {len(took)} of {len(rows)} took off, {out['headings']['landed']} landed, "
         f"hover RMSE at most {_cm(out['headings']['max_hover_rmse_m'])}")
-    summary, watch, _ = fly_lockstep(parsed(yaw_step_config(), "yaw-step"), "yaw-step")
-    d = summary["drones"]["cf1"]
-    final_yaw = watch.mission_yaws[0][-1] if watch.mission_yaws[0] else None
-    out["yaw_step"] = {"max_position_error_m": d["max_error_m"], "rmse_m": d["rmse_m"],
-                       "final_yaw_deg": None if final_yaw is None else round(final_yaw, 2),
-                       "final_state": d["final_state"]}
-    say(f"  yaw step 90° mid-hover: position error at most {_cm(d['max_error_m'])}, heading at the "
-        f"end {out['yaw_step']['final_yaw_deg']}°")
+    for key, data, label in (("yaw_step", yaw_step_config(), "yaw step 90° mid-hover (raw step)"),
+                             ("yaw_turn", yaw_turn_config(), "yaw turn 90° configured (yaw_deg)")):
+        cfg = parsed(data, key)
+        watch = _Watch(cfg)
+        sim = LockstepSimulation(cfg, key, planner_time_limit_s=4e-3)
+        sim.observer = _YawStep(sim, watch) if key == "yaw_step" else watch
+        summary = sim.run()
+        d = summary["drones"]["cf1"]
+        final_yaw = watch.mission_yaws[0][-1] if watch.mission_yaws[0] else None
+        out[key] = {"max_position_error_m": d["max_error_m"], "rmse_m": d["rmse_m"],
+                    "final_yaw_deg": None if final_yaw is None else round(final_yaw, 2),
+                    "final_state": d["final_state"]}
+        say(f"  {label}: position error at most {_cm(d['max_error_m'])}, heading at the end "
+            f"{out[key]['final_yaw_deg']}°, {d['final_state']}")
     records: list = []
     for name in ("obstacle", "swap4"):
         cfg = _with_estimator(load_config(ROOT / "configs" / "scenarios" / f"{name}.toml"), estimator)

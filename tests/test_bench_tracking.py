@@ -12,6 +12,7 @@ from groundstation.bench_tracking import (
     heading_config,
     helix_config,
     yaw_step_config,
+    yaw_turn_config,
 )
 from groundstation.config import ConfigError, parse_config
 
@@ -24,8 +25,9 @@ def test_the_flights_are_issue_19s_and_parse():
     assert len(HEADINGS_DEG) == 12 and HEADINGS_DEG[0] == -165.0 and HEADINGS_DEG[-1] == 180.0
     for yaw in HEADINGS_DEG:
         assert parse_config(heading_config(yaw)).drones[0].start_yaw_deg == yaw
-    step = parse_config(yaw_step_config()).drones[0]
-    assert step.start_yaw_deg == 0.0 and step.trajectory.yaw_deg == 90.0
+    turn = parse_config(yaw_turn_config()).drones[0]
+    assert turn.start_yaw_deg == 0.0 and turn.trajectory.yaw_deg == 90.0
+    assert parse_config(yaw_step_config()).drones[0].trajectory.kind == "hover"
 
 
 def test_the_fast_helix_is_refused_with_the_frequency_that_fits():
