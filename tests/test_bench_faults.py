@@ -14,6 +14,8 @@ import pytest
 from groundstation.bench_faults import (
     API_OBSTACLE,
     API_TRAJECTORY,
+    CLEAN_FLOOR_M,
+    CLEAN_RMS_FLOOR_M,
     FOLLOWS,
     HARD_TOUCHDOWN_MPS,
     LIFTOFF_M,
@@ -399,6 +401,42 @@ def test_the_judge_bounds_tracking_by_the_clean_flight_and_the_allowance():
     assert judge(dataclasses.replace(DROPOUT, rms_allowance_m=0.15), _facts(good, tracking=spread)).passed
     # without a clean flight tracking is reported, not judged
     assert judge(DROPOUT, _facts(good, tracking=worse, clean=None)).passed
+
+
+def test_a_failsafes_absolute_cost_is_judged_on_the_clean_floor_it_was_measured_against():
+    # issue 19 follow-up: the 'model' input reference brought the clean helix from 0.169 m to 0.015 m;
+    # a 1 s dropout's hold still costs what a hold costs (0.255 m, the reference at rest while the
+    # drone sinks at 0.3 m/s), which failed against 0.015 m clean + 0.2 m allowed
+    cases = {c.name: c for c in fault_cases()}
+    dropout = cases["mocap_dropout_1s@tracking"]
+    good = _summary(failsafes=("mocap_lost", "mocap_back"), events=GOOD_EVENTS)
+    clean = {"cf1": Tracking(0.015, 0.009, 1400, 11.9, "mission")}
+    hold = {"cf1": Tracking(0.255, 0.131, 1400, 9.37, "hold")}
+    r = judge(dropout, _facts(good, tracking=hold, clean=clean))
+    assert r.passed, r.why
+    assert r.tracking["cf1"]["bound_max_m"] == pytest.approx(CLEAN_FLOOR_M + 0.2 + 0.002)
+    assert r.tracking["cf1"]["bound_rms_m"] == pytest.approx(CLEAN_RMS_FLOOR_M + 0.1 + 0.002)
+    # the floor does not hide a worse hold: past it plus the allowance still fails
+    far = {"cf1": Tracking(0.45, 0.131, 1400, 9.6, "hold")}
+    r = judge(dropout, _facts(good, tracking=far, clean=clean))
+    assert not r.passed
+    assert r.why[0].startswith("cf1 tracking error 0.450 m at 9.60 s (hold) > max(0.015, 0.17)")
+    # a clean flight worse than the floor is its own base
+    worse_clean = {"cf1": Tracking(0.3, 0.2, 1400, 11.9, "mission")}
+    assert judge(dropout, _facts(good, tracking=far, clean=worse_clean)).tracking["cf1"]["bound_max_m"] \
+        == pytest.approx(0.3 + 0.2 + 0.002)
+    # packet loss, wind, a stop and refused API requests cost relative to the clean flight: no floor
+    loss = cases["packet_loss_80pct@tracking"]
+    plain = (_ev(0.2, "ready", "takeoff"), _ev(3.95, "takeoff", "mission"), _ev(9.8, "mission", "landing"),
+             _ev(13.8, "landing", "landed"))
+    lag = {"cf1": Tracking(0.2, 0.05, 1400, 9.2, "mission")}
+    r = judge(loss, _facts(_summary(events=plain), tracking=lag, clean=clean))
+    assert not r.passed and r.tracking["cf1"]["bound_max_m"] == pytest.approx(0.015 + 0.05 + 0.002)
+    floored = {n for n, c in cases.items() if c.clean_floor}
+    absolute = ("mocap_dropout", "radio_silence", "mocap_glitch", "land")
+    assert all(c.clean_floor == (c.fault.startswith(absolute)
+                                 or (c.fault.startswith("battery_sag") and c.expect_failsafe is not None))
+               for c in cases.values()), sorted(floored)
 
 
 def test_the_judge_fails_an_unexpected_failsafe():
