@@ -86,7 +86,7 @@ from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
 from planning.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
 from planning.obstacles import AgentState, Ellipsoid, Plane, flight_planes, geofence, self_radius
-from planning.reference_trajectories import Hover
+from planning.reference_trajectories import Hover, come_to_rest
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
 _log = logging.getLogger(__name__)
@@ -121,6 +121,13 @@ KF_ACCEL_PROCESS_STD = 2.0
 which in flight differs from the achieved one by up to ~1–2 m/s² (thrust-map error, motor lag, an
 unknown payload); at the filter's default 0.3 the 0.5 mm mocap then looks like outliers (measured:
 50 rejections in a row on every payload take-off and touchdown)."""
+HOLD_STOP_ACCEL_MPS2 = 1.0
+"""Deceleration [m/s²] of the stop a hold begins with when the drone still moves (:meth:`DronePipeline.
+_hold_reference`): 0.4 m/s stops in about 0.15 m; a tenth of g, well inside the tilt limit."""
+HOLD_STOP_MIN_SPEED_MPS = 0.02
+"""Below this speed [m/s] the hold is a plain hover where it began."""
+HOLD_NO_SINK_M = 0.3
+"""Within this height [m] of the floor a hold's stop does not continue downwards."""
 LANDING_OVERRUN_S = 5.0
 """A landing not down this long after its reference reached the floor [s] goes on without the planner
 (a planner that holds the drone up: a scene that blocks the way down, a solver gone wrong)."""
@@ -882,8 +889,7 @@ class DronePipeline:
                                            self._pose_yaw(), v0)
                 self.counters.estimator_resets += 1
                 p, v = np.asarray(self.pose.position, float), np.asarray(v0, float)
-            target = np.clip(p, self.fence_lo + 0.1, self.fence_hi - 0.1)
-            self._reference, self._reference_t0 = Hover(tuple(target), yaw_rad=self._heading()), tr.t
+            self._reference, self._reference_t0 = self._hold_reference(p, v), tr.t
             if tr.old not in FLYING or tr.old is FlightState.DESCENT:
                 # back from link_lost or a blind descent (the closed loop did not run): restart the
                 # reference model from the estimate. Kept, its state from before the descent (a
@@ -1033,6 +1039,29 @@ class DronePipeline:
                            "left out", level=logging.WARNING)
             rate = 0.0
         return float(yaw_d), float(rate)
+
+    def _hold_reference(self, p: np.ndarray, v: np.ndarray) -> Reference:
+        """Where a hold holds: a drone still moving (after a blind spell or a radio silence it moves
+        at 0.3-0.4 m/s) is brought to rest by a velocity- and acceleration-continuous stop
+        (planning/reference_trajectories.py ``come_to_rest``, at HOLD_STOP_ACCEL_MPS2) and held
+        where that stops. A hover at the point where the hold began asked the reference model to
+        turn back from 0.3 m/s at once: it overshot by about V/Λ and the drone sat 0.25 m off the
+        hold point for 1.5 s (measured in ``bench faults``). No stop downwards within
+        HOLD_NO_SINK_M of the floor, and the stop must end inside the geofence with 0.1 m to
+        spare, else the hold is at the (clipped) point where it began, as before."""
+        lo, hi = self.fence_lo + 0.1, self.fence_hi - 0.1
+        here = np.clip(p, lo, hi)
+        v = np.array(v, dtype=float)
+        if p[2] - self.drone.start[2] < HOLD_NO_SINK_M:
+            v[2] = max(v[2], 0.0)
+        if float(np.linalg.norm(v)) > HOLD_STOP_MIN_SPEED_MPS and np.all(here == p):
+            stop = come_to_rest(PositionReference(tuple(p), tuple(v), (0.0, 0.0, 0.0), self._heading()),
+                                max_accel_mps2=HOLD_STOP_ACCEL_MPS2)
+            end = np.asarray(stop.end.position, float)
+            if np.all(end >= lo) and np.all(end <= hi) and end[2] - self.drone.start[2] >= HOLD_NO_SINK_M:
+                rest = Hover(tuple(end), yaw_rad=self._heading())
+                return MissionTimeline(((0.0, stop), (stop.duration_s, rest)), 0.0, 0.0, stop.duration_s)
+        return Hover(tuple(here), yaw_rad=self._heading())
 
     def _obstacles_to_avoid(self, p: np.ndarray) -> tuple[Ellipsoid, ...]:
         """The obstacles the planner gets: all, except one whose own surface (not inflated) holds the

@@ -549,3 +549,17 @@ def test_tracking_is_compared_from_the_fault_on_and_the_rms_at_the_same_ticks():
     # ticks the clean flight did not track (it had landed) are left out
     assert clean_reference(clean, [*flown, (20.0, 0.3, "hold")], 9.0).ticks == 2
     assert clean_reference(clean, flown, 16.0) is None
+
+
+def test_a_hold_begun_while_moving_stops_smoothly_instead_of_turning_back():
+    """After a 1 s blind spell (and after a 1 s radio silence) the drone still moves at 0.3-0.4 m/s
+    when the hold begins. Held at the point where it began, the reference model overshot by about
+    V/Λ and the drone sat 0.25 m (0.45 m) off its hold point for 1.5 s; the hold now begins with a
+    velocity-continuous stop and holds where that ends: within 8 cm of its reference throughout."""
+    from groundstation.bench_faults import fault_cases, run_case
+
+    for name in ("mocap_dropout_1s@tracking", "radio_silence_1s@tracking"):
+        case = next(c for c in fault_cases() if c.name == name)
+        result = run_case(case, against_clean=False)     # the bound here is absolute
+        assert result.final_states == {"cf1": "landed"} and not result.collisions, result
+        assert result.tracking["cf1"]["max_m"] < 0.09, (name, result.tracking["cf1"])
