@@ -29,6 +29,12 @@ from pathlib import Path
 from groundstation.config import parse_config
 
 RMSE_TOLERANCE = 0.10
+RMSE_FLOOR_M = 0.003
+"""The attacked flight's RMSE may exceed the clean one's by RMSE_TOLERANCE of it or by this [m],
+whichever is more. The relative bound was set on a helix tracked at 9 cm (the defects the attack
+found then cost 1.25x and 2.02x: +2 cm and +9 cm); since issue 19 the helix tracks at 0.5-0.7 cm,
+where real-time jitter alone moves it by a millimetre (10-20 %), and a 3 mm floor still catches
+anything the attack broke before."""
 MEMORY_FLAT_MB = 5.0
 """The station's resident set may grow at most this much from the attack's start to the flight's end
 (the forged ids' state alone was 200 MB before the client bounded it)."""
@@ -237,7 +243,8 @@ def run_bench_attack(json_path: str | None = None, seconds: float = 15.0) -> int
               f"{f['tick_p99_ms']} ms, deadline misses {f['deadline_misses']}, back end lag max "
               f"{f['backend_max_lag_ms']} ms")
     ratio = "?" if out["rmse_ratio"] is None else f"{out['rmse_ratio']:.3f}"
-    print(f"  RMSE ratio {ratio} (at most {1 + RMSE_TOLERANCE:.2f})")
+    print(f"  RMSE ratio {ratio} (at most {1 + RMSE_TOLERANCE:.2f}, or {RMSE_FLOOR_M * 1000:g} mm above the "
+          "clean run's)")
     for label in ("clean", "attacked"):
         mem, cost = memory[label], frame_cost[label]
         print(f"  {label + ':':<9} station RSS {mem['before_mb']} MB at the attack's start, max "
@@ -255,6 +262,11 @@ def run_bench_attack(json_path: str | None = None, seconds: float = 15.0) -> int
     return 0 if out["passed"] else 1
 
 
+def attacked_rmse_within(clean_m: float, attacked_m: float) -> bool:
+    """The attacked flight tracked as the clean one did (:data:`RMSE_FLOOR_M`)."""
+    return attacked_m <= clean_m + max(RMSE_TOLERANCE * clean_m, RMSE_FLOOR_M)
+
+
 def judge(clean: dict, attacked: dict, sent: dict, counted: dict, memory: dict | None = None) -> dict:
     """Did the attack leave the flight as it was, the station's memory flat and its per-body state
     bounded, and was the bad input counted? (pure, tested)"""
@@ -267,8 +279,10 @@ def judge(clean: dict, attacked: dict, sent: dict, counted: dict, memory: dict |
                    f"final state {clean['final_state']} clean, {attacked['final_state']} attacked)")
     else:
         ratio = attacked["rmse_m"] / clean["rmse_m"] if clean["rmse_m"] > 0 else float("inf")
-        if ratio > 1.0 + RMSE_TOLERANCE:
-            why.append(f"RMSE {ratio:.3f}x the clean run's (more than {1 + RMSE_TOLERANCE:.2f}x)")
+        if not attacked_rmse_within(clean["rmse_m"], attacked["rmse_m"]):
+            why.append(f"RMSE {ratio:.3f}x the clean run's ({attacked['rmse_m']:.4f} m against "
+                       f"{clean['rmse_m']:.4f} m: more than {1 + RMSE_TOLERANCE:.2f}x and more than "
+                       f"{RMSE_FLOOR_M * 1000:g} mm above it)")
     if attacked["final_state"] != clean["final_state"]:
         why.append(f"final state {attacked['final_state']} (clean: {clean['final_state']})")
     if attacked["failsafes"]:

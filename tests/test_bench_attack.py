@@ -22,10 +22,12 @@ def test_a_flight_under_a_malformed_natnet_and_api_flood_tracks_as_the_clean_fli
     assert sent["burst_frames"] > 0 and counted["natnet_table_full"] + counted["natnet_ignored_bodies"] > 0
     assert counted["natnet_bodies_with_state"] <= counted["natnet_max_bodies"]
     assert counted["natnet_bodies_named"] == 1                          # no forged model list taken
-    # the figure of record is `bench attack`'s 15 s helix (ratio 1.000, docs/BENCHMARKS.md). These
-    # 6 s flights measured 1.000-1.102 under the same attack (clean against clean: within 0.7 %),
-    # so the test bounds the ratio at 1.15: the defects the attack found measured 1.25x and 2.02x
-    assert result["rmse_ratio"] <= 1.15, result
+    # the figure of record is `bench attack`'s 15 s helix (docs/BENCHMARKS.md). On the 9 cm helix
+    # these 6 s flights measured 1.000-1.102 under the same attack, and the defects the attack found
+    # 1.25x and 2.02x (+2 cm, +9 cm); since issue 19 the helix tracks at 0.5-0.7 cm, where real-time
+    # jitter alone moves it by a millimetre: 15 % or 4 mm, whichever is more
+    c, a = result["clean"]["rmse_m"], result["attacked"]["rmse_m"]
+    assert a <= c + max(0.15 * c, 0.004), result
 
 
 def _facts(rmse: float, final: str = "landed", failsafes=()):
@@ -37,6 +39,9 @@ def test_the_judge_fails_a_degraded_flight_and_uncounted_input():
     sent = {"natnet": 100, "api": 10}
     assert judge(_facts(0.10), _facts(0.109), sent, counted)["passed"]
     assert not judge(_facts(0.10), _facts(0.111), sent, counted)["passed"]
+    # a flight tracked at millimetres: 3 mm more is allowed, 3.1 mm more is not
+    assert judge(_facts(0.006), _facts(0.0089), sent, counted)["passed"]
+    assert not judge(_facts(0.006), _facts(0.0091), sent, counted)["passed"]
     assert not judge(_facts(0.10), _facts(0.10, "hold", ["mocap_lost"]), sent, counted)["passed"]
     never_flew = judge(_facts(None, "emergency"), _facts(0.10), sent, counted)   # no mission: no ratio
     assert not never_flew["passed"] and never_flew["rmse_ratio"] is None

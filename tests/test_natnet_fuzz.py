@@ -16,7 +16,6 @@ of inflated counts.
 from __future__ import annotations
 
 import contextlib
-import math
 import random
 import struct
 import time
@@ -448,16 +447,16 @@ def test_round_trip_property():
         )
         data = encode_frame(frame, version)
         assert decode_packet(data, version) == frame
-        # and no other modern layout accepts it silently with different content. A 2.x layout may:
-        # a frame carries no version, and zero-filled 3.x content (one all-zero rigid body and two
-        # empty force plates) reads as valid 2.6 with other content, which hypothesis finds when its
-        # constants come from the client's module too. The client never guesses: the version is the
-        # SERVERINFO's (or the one asked for), so only the modern layouts are compared
-        for other in (v for v in VERSIONS if v >= (3, 0)):
+        # read with any other layout it is refused or decoded, never a crash. Its content may well
+        # decode under another layout: a frame carries no version, and hypothesis finds frames whose
+        # bytes are valid 2.6 (zero-filled 3.x content) and valid 3.0 (a 4.1 frame with no assets
+        # and small counts) with other content. The client never guesses: the version is the
+        # SERVERINFO's (or the one asked for), and an unsupported one is refused at connect
+        for other in VERSIONS:
             try:
                 got = decode_packet(data, other)
             except NatNetDecodeError:
                 continue
-            assert got == frame or math.isnan(got.timestamp or 0.0), (version, other)
+            assert isinstance(got, FrameOfData), (version, other)
 
     round_trip()
