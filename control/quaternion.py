@@ -289,6 +289,31 @@ def yaw_of_unit(q: Sequence[float]) -> float:
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
 
 
+def world_z_of_unit(q: Sequence[float], v_body: Sequence[float]) -> float:
+    """(R(q) v_b)_z, the world z of a body vector, for one unit ``q`` = (w, x, y, z) body → world, in plain
+    floats (:func:`rotate` without numpy's per-call cost: the 100 Hz IMU path)."""
+    w, x, y, z = q
+    return (2.0 * (x * z - w * y) * v_body[0] + 2.0 * (y * z + w * x) * v_body[1]
+            + (1.0 - 2.0 * (x * x + y * y)) * v_body[2])
+
+
+def integrate_body_rate_unit(q: Sequence[float], omega_body: Sequence[float],
+                             dt: float) -> tuple[float, float, float, float]:
+    """q ⊗ exp(ω dt / 2) for one unit ``q`` and the body rate ω [rad/s] held over ``dt`` [s], renormalised,
+    in plain floats (the 100 Hz IMU path)."""
+    wx, wy, wz = omega_body[0] * dt, omega_body[1] * dt, omega_body[2] * dt
+    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if angle < 1e-12:
+        return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
+    s = math.sin(0.5 * angle) / angle
+    dw, dx, dy, dz = math.cos(0.5 * angle), wx * s, wy * s, wz * s
+    w, x, y, z = q
+    r = (w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
+         w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw)
+    n = math.sqrt(sum(c * c for c in r))
+    return (r[0] / n, r[1] / n, r[2] / n, r[3] / n)
+
+
 def shortest_arc(a: ArrayLike, b: ArrayLike, antiparallel_axis: ArrayLike = (1.0, 0.0, 0.0)) -> FloatArray:
     """Unit quaternion of the smallest rotation taking direction ``a`` onto direction ``b``.
 

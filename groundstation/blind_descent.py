@@ -34,6 +34,8 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from control.quaternion import integrate_body_rate_unit, world_z_of_unit
+
 GRAVITY = 9.81
 FILTER_POLE_RAD_S = 2.0
 """The complementary filter's triple pole [rad/s]: the bias settles in a few seconds (a hover is
@@ -70,28 +72,6 @@ THRUST_BAND = (0.85, 1.06)
 down, and at most 0.6 m/s² up, whatever the loop asks (a dead-reckoned v_z gone wrong cannot climb the
 drone far); 1.06 still holds a hover thrust learned 5 % too low at the descent speed (1.034 needed:
 1.05 less the air drag's 1.5 % at 0.3 m/s)."""
-
-
-def world_z_specific_force(q: Sequence[float], f_body: Sequence[float]) -> float:
-    """(R(q) f_b)_z [m/s²] for a unit quaternion q = [w, x, y, z] body → world."""
-    w, x, y, z = q
-    return (2.0 * (x * z - w * y) * f_body[0] + 2.0 * (y * z + w * x) * f_body[1]
-            + (1.0 - 2.0 * (x * x + y * y)) * f_body[2])
-
-
-def propagate(q: Sequence[float], gyro: Sequence[float], dt: float) -> tuple[float, float, float, float]:
-    """q ⊗ exp(ω dt / 2), ω the body rate [rad/s], renormalised."""
-    wx, wy, wz = gyro[0] * dt, gyro[1] * dt, gyro[2] * dt
-    angle = math.sqrt(wx * wx + wy * wy + wz * wz)
-    if angle < 1e-12:
-        return (float(q[0]), float(q[1]), float(q[2]), float(q[3]))
-    s = math.sin(0.5 * angle) / angle
-    dw, dx, dy, dz = math.cos(0.5 * angle), wx * s, wy * s, wz * s
-    w, x, y, z = q
-    r = (w * dw - x * dx - y * dy - z * dz, w * dx + x * dw + y * dz - z * dy,
-         w * dy - x * dz + y * dw + z * dx, w * dz + x * dy - y * dx + z * dw)
-    n = math.sqrt(sum(c * c for c in r))
-    return (r[0] / n, r[1] / n, r[2] / n, r[3] / n)
 
 
 class VerticalImu:
@@ -137,9 +117,9 @@ class VerticalImu:
         if self._q is None:
             return       # no attitude yet: nothing to project the specific force with
         if t > self._q_t:
-            self._q = propagate(self._q, gyro, t - self._q_t)
+            self._q = integrate_body_rate_unit(self._q, gyro, t - self._q_t)
             self._q_t = t
-        raw = world_z_specific_force(self._q, accel) - GRAVITY
+        raw = world_z_of_unit(self._q, accel) - GRAVITY
         self._last_raw = raw
         self.samples += 1
         if self._t is None:

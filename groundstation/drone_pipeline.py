@@ -80,7 +80,6 @@ from groundstation.mission import (
 )
 from groundstation.mocap_jump_gate import MocapJumpGate
 from groundstation.planner_worker import InlinePlanner, PlannerProcess, PlanRequest
-from planning import linear_mpc
 from planning.agent_board import AgentBoard
 from planning.linear_mpc import MpcConfig
 from planning.mpc_model import discretise
@@ -90,12 +89,12 @@ from planning.reference_trajectories import Hover, come_to_rest
 from planning.time_constant_ekf import TimeConstantEkf, TimeConstantEkfConfig, lambda_changed_enough
 
 _log = logging.getLogger(__name__)
-PIPELINE_INPUT_REFERENCE = "model" if "model" in getattr(linear_mpc, "INPUT_REFERENCES", ()) else "velocity"
+PIPELINE_INPUT_REFERENCE = "model"
 """What the MPC penalises u against (planning/linear_mpc.py): ``"model"``, the input that makes the
 discretised (6.1) model with the current Λ̂_c follow the reference window's velocities, so that with no
 active constraint the reference model reproduces the mission reference and the SMC gets its position,
 velocity and acceleration (a_r = Λ(u − V_r)) as feedforward (issue 19 item 1; measured: the thesis
-helix 8.8 → 1.1 cm RMSE in lockstep). ``"velocity"`` (V_d) where the planner does not offer it."""
+helix 8.8 → 1.1 cm RMSE in lockstep); ``"velocity"`` (V_d) lagged it by 27-29° at 0.2 Hz."""
 GRAVITY = 9.81
 ESTIMATOR_READY_UPDATES = 20
 """Mocap updates the KF needs before the drone counts as ready (0.2 s at 100 Hz)."""
@@ -1029,7 +1028,7 @@ class DronePipeline:
         """(ψ_d [rad], ψ̇_d [rad/s]) for the command: the reference's yaw and yaw-rate feedforward. A
         non-finite yaw holds the current heading ``yaw`` (never a NaN to the command, whose fallback
         would drop the drone level at part thrust); a non-finite rate is left out."""
-        yaw_d, rate = ref.yaw_rad, getattr(ref, "yaw_rate_rps", 0.0)
+        yaw_d, rate = ref.yaw_rad, ref.yaw_rate_rps
         if not (isinstance(yaw_d, int | float) and math.isfinite(yaw_d)):
             self._log.warn("bad_yaw_reference", f"{self.name}: non-finite reference yaw {yaw_d!r}: "
                            "the current heading is held", level=logging.WARNING)

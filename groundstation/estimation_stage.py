@@ -152,9 +152,9 @@ class EsekfStage:
 
 def estimator_kind(drone) -> str:
     """The drone's configured estimator (``"kf"`` by default); ValueError naming it if unknown."""
-    kind = getattr(drone, "estimator", "kf")
+    kind = drone.estimator
     if kind not in ESTIMATORS:
-        raise ValueError(f"drone {getattr(drone, 'name', '?')!r}: estimator {kind!r} is not one of "
+        raise ValueError(f"drone {drone.name!r}: estimator {kind!r} is not one of "
                          f"{', '.join(ESTIMATORS)}")
     return kind
 

@@ -85,7 +85,7 @@ def simulated_vehicles(config: Config) -> list:
 
 def initial_yaws_rad(config: Config) -> list[float]:
     """Each simulated drone's heading at switch-on [rad] (``[[drones]] start_yaw_deg``)."""
-    return [math.radians(getattr(d, "start_yaw_deg", 0.0)) for d in config.drones]
+    return [math.radians(d.start_yaw_deg) for d in config.drones]
 
 
 def _imu_entries(fw: SimulatedCrazyflie) -> list:

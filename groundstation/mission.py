@@ -65,9 +65,8 @@ class MissionTimeline:
 def trajectory_yaw(cfg: TrajectoryConfig, default_yaw_rad: float) -> tuple[float, str]:
     """(constant yaw [rad], yaw mode) of ``cfg``: ``yaw_deg`` if given, else ``default_yaw_rad``
     (the heading the drone has); "along_path" keeps that as the heading to fall back on."""
-    yaw_deg = getattr(cfg, "yaw_deg", None)
-    mode = getattr(cfg, "yaw_mode", "constant")
-    return (wrap_angle(math.radians(yaw_deg)) if yaw_deg is not None else wrap_angle(default_yaw_rad)), mode
+    yaw = math.radians(cfg.yaw_deg) if cfg.yaw_deg is not None else default_yaw_rad
+    return wrap_angle(yaw), cfg.yaw_mode
 
 
 def trajectory_for(cfg: TrajectoryConfig, hover_point: tuple[float, float, float],
@@ -142,7 +141,7 @@ def build_timeline(drone: DroneConfig, mission: MissionConfig,
     take-off [rad] (the pipeline rebuilds the timeline with the mocap yaw); default the
     configuration's ``start_yaw_deg``."""
     if initial_yaw_rad is None:
-        initial_yaw_rad = math.radians(float(getattr(drone, "start_yaw_deg", 0.0)))
+        initial_yaw_rad = math.radians(drone.start_yaw_deg)
     if not math.isfinite(initial_yaw_rad):
         raise ValueError(f"initial yaw must be a finite number of radians, got {initial_yaw_rad!r}")
     psi = wrap_angle(initial_yaw_rad)
@@ -187,7 +186,7 @@ def commanded_timeline(
     else:
         assert target is not None
         goal_yaw = here.yaw_rad
-        if abs(float(getattr(here, "yaw_rate_rps", 0.0))) > 1e-9:
+        if abs(here.yaw_rate_rps) > 1e-9:
             # the turn under way is brought to a stop, not reversed: where a free-end stop ends
             goal_yaw = come_to_rest(here).end.yaw_rad
         ref, duration = Hover(target, yaw_rad=goal_yaw), 0.0

@@ -396,7 +396,7 @@ class JoinSegment:
         rows = []
         for name, ref in (("join start", self.start), ("join end", self.end)):
             vals = [*ref.position, *ref.velocity, *ref.acceleration, ref.yaw_rad,
-                    getattr(ref, "yaw_rate_rps", 0.0)]
+                    ref.yaw_rate_rps]
             if len(vals) != 11 or not all(math.isfinite(float(x)) for x in vals):
                 raise ValueError(f"{name} must be a finite position, velocity, acceleration and yaw, "
                                  f"got {ref!r}")
@@ -407,8 +407,8 @@ class JoinSegment:
                                  float(e.position[k]), float(e.velocity[k]), float(e.acceleration[k]), T))
         y0 = float(s.yaw_rad)
         y1 = y0 + wrap_angle(float(e.yaw_rad) - y0)
-        rows.append(_quintic(y0, float(getattr(s, "yaw_rate_rps", 0.0)), float(self.start_yaw_accel),
-                             y1, float(getattr(e, "yaw_rate_rps", 0.0)), float(self.end_yaw_accel), T))
+        rows.append(_quintic(y0, float(s.yaw_rate_rps), float(self.start_yaw_accel),
+                             y1, float(e.yaw_rate_rps), float(self.end_yaw_accel), T))
         object.__setattr__(self, "coefficients", tuple(rows))
 
     def __call__(self, t: float) -> PositionReference:
@@ -464,7 +464,7 @@ def join(start: PositionReference, end: PositionReference, max_speed_mps: float,
     vmax = _positive("join speed limit", max_speed_mps, "m/s")
     amax = _positive("join acceleration limit", max_accel_mps2, "m/s²")
     wmax = _positive("join yaw-rate limit", max_yaw_rate_rps, "rad/s")
-    rate0, rate1 = float(getattr(start, "yaw_rate_rps", 0.0)), float(getattr(end, "yaw_rate_rps", 0.0))
+    rate0, rate1 = float(start.yaw_rate_rps), float(end.yaw_rate_rps)
     p0, v0, a0 = (np.asarray(x, float) for x in (start.position, start.velocity, start.acceleration))
     p1, v1, a1 = (np.asarray(x, float) for x in (end.position, end.velocity, end.acceleration))
     y0 = float(start.yaw_rad)
@@ -535,12 +535,12 @@ def come_to_rest(state: PositionReference, max_accel_mps2: float = JOIN_ACCEL_MP
 def is_at_rest(ref: PositionReference, tol: float = 1e-9) -> bool:
     """Velocity, acceleration and yaw rate all (numerically) zero."""
     return (max(abs(float(x)) for x in (*ref.velocity, *ref.acceleration)) <= tol
-            and abs(float(getattr(ref, "yaw_rate_rps", 0.0))) <= tol)
+            and abs(float(ref.yaw_rate_rps)) <= tol)
 
 
 def yaw_acceleration(reference, t: float, h: float = 1e-4) -> float:
     """ψ̈ [rad/s²] of ``reference`` at ``t`` by a one-sided difference of its yaw rate (forward:
     the start of a trajectory is its first instant)."""
-    r0 = float(getattr(reference(t), "yaw_rate_rps", 0.0))
-    r1 = float(getattr(reference(t + h), "yaw_rate_rps", 0.0))
+    r0 = float(reference(t).yaw_rate_rps)
+    r1 = float(reference(t + h).yaw_rate_rps)
     return (r1 - r0) / h

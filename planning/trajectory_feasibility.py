@@ -166,7 +166,7 @@ def _yaw_rates(reference: Callable, t: np.ndarray, v: np.ndarray, a: np.ndarray)
         return np.array([abs(reference.yaw(float(x))[1]) for x in t])
     if isinstance(reference, MinimumJerkSegment):
         return np.zeros_like(t)
-    return np.array([abs(float(getattr(reference(float(x)), "yaw_rate_rps", 0.0))) for x in t])
+    return np.array([abs(float(reference(float(x)).yaw_rate_rps)) for x in t])
 
 
 def _times(reference: Callable, duration_s: float, ts: float) -> np.ndarray:
