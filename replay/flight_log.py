@@ -34,7 +34,7 @@ from mcap.exceptions import McapError
 from mcap.opcode import Opcode
 from mcap.records import Channel, Chunk, DataEnd, Footer, Message, Schema
 
-from replay.log_schema import INPUTS, RUN_INFO, SCHEMA_VERSION
+from groundstation.replay.log_schema import INPUTS, RUN_INFO, SCHEMA_VERSION
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 MAX_CHUNK_BYTES = 256 * 2**20

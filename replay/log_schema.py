@@ -55,8 +55,9 @@ SCHEMAS: dict[str, dict] = {
             "scenario": {"type": "string"},
             "started_utc": {"type": "string"},
             "planner_time_limit_s": {"type": "number"},
-            "config": {"type": "object", "description": "groundstation.config.config_to_data"},
-            "thrust_map": {"type": "object", "description": "control.thrust_map to_dict (the first drone's)"},
+            "config": {"type": "object", "description": "groundstation.config.station_config.config_to_data"},
+            "thrust_map": {"type": "object", "description":
+                           "groundstation.control.vehicle.thrust_map to_dict (the first drone's)"},
             "thrust_maps": {"type": "object", "description": "each drone's thrust map by name",
                             "additionalProperties": {"type": "object"}},
         },

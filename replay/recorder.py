@@ -26,7 +26,7 @@ from pathlib import Path
 
 from mcap.writer import CompressionType, IndexType, Writer
 
-from replay.log_schema import (
+from groundstation.replay.log_schema import (
     EVENTS,
     INPUTS,
     LOOP,
@@ -64,7 +64,7 @@ def _finite_or_none(x: float | None) -> float | None:
 
 
 def tick_output_fields(out) -> dict:
-    """A :class:`groundstation.drone_pipeline.TickOutput` as its log message."""
+    """A :class:`groundstation.core.drone_pipeline.TickOutput` as its log message."""
     sp = out.setpoint
     ep = out.extpose
     plan = out.plan
@@ -270,12 +270,12 @@ def attach(recorder: FlightRecorder, loop) -> None:
 def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s: float,
              natnet_version: str | None = None, thrust_maps: dict | None = None) -> dict:
     """The ``/run_info`` message for a run of ``config``. ``thrust_maps``: each drone's map by name
-    (drones may fly different firmware builds, groundstation/firmware_build.py); ``thrust_map``
+    (drones may fly different firmware builds, groundstation/station/firmware_build.py); ``thrust_map``
     is the first drone's, kept for readers of older logs."""
     import importlib.metadata
 
     from groundstation import __version__
-    from groundstation.config import config_to_data
+    from groundstation.config.station_config import config_to_data
 
     try:
         cflib_version = importlib.metadata.version("cflib")

@@ -1,7 +1,7 @@
 """``groundstation replay LOG.mcap [--config FILE] [--info] [--export DIR] [--realtime] [--rrd PATH]
 [--summary-json PATH]``.
 
-The output paths were checked before the log was read (groundstation/cli.py); a write that still
+The output paths were checked before the log was read (groundstation/cli/main.py); a write that still
 fails (a full disk) is said in one line after the comparison was printed, the summary JSON goes to
 stderr instead, and the exit status is 1.
 """
@@ -12,9 +12,9 @@ import json
 import sys
 from pathlib import Path
 
-from groundstation.config import ConfigError, load_config
-from replay.flight_log import FlightLogError, read_flight_log
-from replay.replayer import (
+from groundstation.config.station_config import ConfigError, load_config
+from groundstation.replay.flight_log import FlightLogError, read_flight_log
+from groundstation.replay.replayer import (
     FIELDS,
     ExportError,
     export_csv,
@@ -82,7 +82,7 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
                   file=sys.stderr)
             status = 1
     if summary_json:
-        from groundstation.sim_command import save_json_output
+        from groundstation.cli.sim_command import save_json_output
 
         if save_json_output(lambda: Path(summary_json).write_text(json.dumps(s, indent=2)), s,
                             summary_json, "--summary-json", "replay"):

@@ -2,7 +2,7 @@
 
 The recorded configuration (or another, e.g. with retuned gains) builds the pipelines exactly as
 the run did (same drones, same thrust map, one agent board, planners inline: the same plans as
-the run's worker, groundstation/planner_worker.py); the recorded inputs are fed in their recorded
+the run's worker, groundstation/station/planner_worker.py); the recorded inputs are fed in their recorded
 order, and each tick's setpoint is compared with the recorded one. With the recording's own
 configuration a simulated flight replays bit for bit (a real-time run whose OSQP solves hit their
 time limit may differ on those plans: the limit is wall-clock).
@@ -19,14 +19,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from control.thrust_map import thrust_map_from_dict
-from groundstation.config import Config, parse_config, parse_trajectory, without_unread_keys
-from groundstation.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
-from groundstation.planner_worker import InlinePlanner, PlannerProcess
-from planning.agent_board import AgentBoard
-from planning.obstacles import Ellipsoid
-from replay.flight_log import FlightLog
-from replay.log_schema import INPUTS
+from groundstation.config.station_config import Config, parse_config, parse_trajectory, without_unread_keys
+from groundstation.control.vehicle.thrust_map import thrust_map_from_dict
+from groundstation.core.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.planning.scene.agent_board import AgentBoard
+from groundstation.planning.scene.obstacles import Ellipsoid
+from groundstation.replay.flight_log import FlightLog
+from groundstation.replay.log_schema import INPUTS
+from groundstation.station.planner_worker import InlinePlanner, PlannerProcess
 
 FIELDS = ("roll_deg", "pitch_deg", "yaw_rate_dps", "thrust")
 

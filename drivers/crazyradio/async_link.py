@@ -1,4 +1,4 @@
-"""asyncio adapter of :class:`~drivers.crazyradio.link.CrazyflieLink`.
+"""asyncio adapter of :class:`~groundstation.drivers.crazyradio.link.CrazyflieLink`.
 
 cflib's threads hand each message to the event loop with ``call_soon_threadsafe``; the loop keeps
 them in a bounded queue that drops the OLDEST message when full (counted), so a stalled consumer
@@ -13,8 +13,8 @@ import contextlib
 from collections import deque
 from collections.abc import AsyncIterator, Callable
 
-from drivers.crazyradio.link import CrazyflieLink, LinkConfig
-from drivers.crazyradio.messages import ExternalPose, RpytSetpoint, TelemetryMessage
+from groundstation.drivers.crazyradio.link import CrazyflieLink, LinkConfig
+from groundstation.drivers.crazyradio.messages import ExternalPose, RpytSetpoint, TelemetryMessage
 
 
 class AsyncCrazyflieLink:

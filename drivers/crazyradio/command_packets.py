@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import struct
 
-from drivers.crazyradio.crtp import Port, encode
-from drivers.crazyradio.messages import ExternalPose, RpytSetpoint
+from groundstation.drivers.crazyradio.crtp import Port, encode
+from groundstation.drivers.crazyradio.messages import ExternalPose, RpytSetpoint
 
 _EXT_POSE = 0x08
 _META_NOTIFY_SETPOINT_STOP = 0x00

@@ -5,8 +5,9 @@ so each link owns one thread that creates the ``Crazyflie`` object, opens the li
 the newest setpoint and the newest external pose from one-slot mailboxes (a setpoint that is
 superseded before it is sent is dropped and counted, never queued), and commands (stop,
 notify-stop, emergency stop) from a small queue that goes first. Telemetry arrives on cflib's
-threads and is handed to ``on_message`` as typed SI messages (:mod:`drivers.crazyradio.messages`);
-the asyncio adapter (:mod:`drivers.crazyradio.async_link`) forwards them thread-safely. The
+threads and is handed to ``on_message`` as typed SI messages
+(:mod:`groundstation.drivers.crazyradio.messages`);
+the asyncio adapter (:mod:`groundstation.drivers.crazyradio.async_link`) forwards them thread-safely. The
 link's watchdog (link lost and restored, health) runs on a thread of its own: a link thread stuck in
 cflib must not silence it (cflib's UDP driver reports a send error from inside ``send_packet``,
 holding cflib's send lock, and its ``disconnected`` callbacks then join the ping thread, which waits
@@ -58,7 +59,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from drivers.crazyradio.messages import (
+from groundstation.drivers.crazyradio.messages import (
     AttitudeTelemetry,
     ConsoleText,
     ExternalPose,

@@ -51,10 +51,10 @@ from collections import OrderedDict, deque
 from collections.abc import AsyncIterator, Callable
 from dataclasses import dataclass, replace
 
-from drivers.optitrack_natnet.axes import AxisConvention
-from drivers.optitrack_natnet.body_health import BodyHealth, BodyTracker
-from drivers.optitrack_natnet.clock_sync import ClockSync
-from drivers.optitrack_natnet.natnet_codec import (
+from groundstation.drivers.optitrack_natnet.axes import AxisConvention
+from groundstation.drivers.optitrack_natnet.body_health import BodyHealth, BodyTracker
+from groundstation.drivers.optitrack_natnet.clock_sync import ClockSync
+from groundstation.drivers.optitrack_natnet.natnet_codec import (
     decode_frame,
     decode_packet,
     encode_connect,
@@ -64,7 +64,7 @@ from drivers.optitrack_natnet.natnet_codec import (
     encode_request_modeldef,
     is_supported_version,
 )
-from drivers.optitrack_natnet.natnet_types import (
+from groundstation.drivers.optitrack_natnet.natnet_types import (
     EchoResponse,
     FrameOfData,
     MessageId,
@@ -75,7 +75,7 @@ from drivers.optitrack_natnet.natnet_types import (
     ServerInfo,
     UnrecognizedRequest,
 )
-from drivers.rate_limited_log import RateLimitedLog
+from groundstation.drivers.rate_limited_log import RateLimitedLog
 
 log = logging.getLogger(__name__)
 

@@ -52,7 +52,7 @@ from collections.abc import Callable, Iterable, Sequence
 from struct import Struct
 from typing import Any
 
-from drivers.optitrack_natnet.natnet_types import (
+from groundstation.drivers.optitrack_natnet.natnet_types import (
     AnalogData,
     Asset,
     AssetDescription,

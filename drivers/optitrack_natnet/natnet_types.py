@@ -1,4 +1,4 @@
-"""Typed NatNet messages: what :mod:`drivers.optitrack_natnet.natnet_codec` decodes and encodes.
+"""Typed NatNet messages: what :mod:`groundstation.drivers.optitrack_natnet.natnet_codec` decodes and encodes.
 
 Everything here is a frozen dataclass (or an enum) and carries no behaviour beyond small derived
 properties. Conventions, as on the wire (shared/reference/natnet.md §1):
@@ -833,4 +833,4 @@ Message = (
     | EchoResponse
     | UnrecognizedRequest
 )
-"""Every message :func:`~drivers.optitrack_natnet.natnet_codec.decode_packet` can return."""
+"""Every message :func:`~groundstation.drivers.optitrack_natnet.natnet_codec.decode_packet` can return."""

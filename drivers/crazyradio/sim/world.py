@@ -1,0 +1,326 @@
+"""The simulated world: N Crazyflies of the thesis's model, stepped in lockstep or in real time.
+
+:class:`SimWorld` owns simulated time (an integer step count times the step h, so it never
+drifts), the seeded random generator, the disturbances, and a
+:class:`~groundstation.control.vehicle.quadrotor_fleet.
+QuadrotorFleet` with the physics. It is advanced in one of two ways that share every line of the
+physics:
+
+* **lockstep**: :meth:`SimWorld.step` / :meth:`SimWorld.run_for` advance virtual time as fast as
+  the CPU allows; deterministic for a given seed (bit-identical trajectories);
+* **real time**: :class:`RealTimePacer` calls the same :meth:`SimWorld.step` as the monotonic
+  clock advances, catching up in bounded batches when it falls behind.
+
+The simulated Crazyflie firmware (motor outputs, battery) and the simulated Motive (poses) are
+the world's clients; they read and write it through this API only.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from groundstation.control.vehicle.disturbances import Disturbance
+from groundstation.control.vehicle.params import CrazyflieParams, ParameterError
+from groundstation.control.vehicle.quadrotor_fleet import DroneState, QuadrotorFleet
+
+
+@dataclass(frozen=True)
+class WorldConfig:
+    """Settings of the simulated world."""
+
+    step: float = 1e-3
+    """Physics step h [s] (default 1 ms = 1 kHz)."""
+    integrator: str = "rk4"
+    """``"rk4"`` or ``"rk5"`` (the thesis's fixed-step 5th order, [A-21])."""
+    seed: int = 0
+    """Seed of the world's random generator (gusts; later sensor noise)."""
+    backend: str = "auto"
+    """Physics kernel: ``"auto"``, ``"scalar"`` or ``"vector"``."""
+
+    def __post_init__(self) -> None:
+        if (not isinstance(self.step, int | float) or isinstance(self.step, bool)
+                or not math.isfinite(self.step) or self.step <= 0.0):
+            raise ParameterError(
+                f"world step must be a positive finite number of seconds, got {self.step!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
+            raise ParameterError(f"world seed must be a non-negative integer, got {self.seed!r}")
+
+
+@dataclass(frozen=True)
+class Pose:
+    """Ground-truth pose of one drone at one instant (world frame Z up, SI, q scalar-first)."""
+
+    time: float
+    """Simulated time [s]."""
+    index: int
+    position: NDArray[np.float64]
+    quaternion: NDArray[np.float64]
+
+
+class SimWorld:
+    """N simulated Crazyflies sharing one clock.
+
+    Args:
+        drones: the true plant parameters of each drone.
+        config: step, integrator, seed and kernel.
+        disturbances: external forces/torques over time (deep-copied, so they can be reused).
+        initial_positions: (N, 3) start positions [m]; default: on the floor, 0.5 m apart in x.
+        initial_yaws_rad: (N,) start headings [rad] about world z (level, at rest); default all 0
+            (body x along world +x). Kept in :attr:`initial_yaws_rad` so that a simulated firmware
+            can start its estimators at the heading it was switched on with.
+    """
+
+    def __init__(self, drones: Sequence[CrazyflieParams], config: WorldConfig | None = None,
+                 disturbances: Sequence[Disturbance] = (),
+                 initial_positions: ArrayLike | None = None,
+                 initial_yaws_rad: ArrayLike | None = None) -> None:
+        self.config = config or WorldConfig()
+        self.fleet = QuadrotorFleet(drones, step=self.config.step,
+                                    integrator=self.config.integrator,
+                                    backend=self.config.backend)
+        self.n = self.fleet.n
+        for d in disturbances:
+            if not isinstance(d, Disturbance):
+                raise ParameterError(f"disturbance must be a Disturbance, got {d!r}")
+            bad = [i for i in d.drones if not 0 <= i < self.n]
+            if bad:
+                raise ParameterError(f"disturbance acts on drones {bad}, but the world has "
+                                     f"drones 0..{self.n - 1}")
+        self.disturbances = tuple(copy.deepcopy(list(disturbances)))
+        self.rng = np.random.default_rng(self.config.seed)
+        self.step_count = 0
+        self._duty = np.zeros((self.n, 4))
+        if initial_positions is None:
+            start = np.zeros((self.n, 3))
+            start[:, 0] = 0.5 * np.arange(self.n)
+        else:
+            start = np.asarray(initial_positions, dtype=np.float64)
+            if start.shape != (self.n, 3) or not np.all(np.isfinite(start)):
+                raise ParameterError(
+                    f"initial_positions must be {self.n}x3 finite numbers, got shape {start.shape}")
+        if initial_yaws_rad is None:
+            yaws = np.zeros(self.n)
+        else:
+            try:
+                yaws = np.asarray(initial_yaws_rad, dtype=np.float64)
+            except (TypeError, ValueError):
+                raise ParameterError(f"initial_yaws_rad must be {self.n} finite numbers [rad], "
+                                     f"got {initial_yaws_rad!r}") from None
+            if yaws.shape != (self.n,) or not np.all(np.isfinite(yaws)):
+                raise ParameterError(f"initial_yaws_rad must be {self.n} finite numbers [rad], "
+                                     f"got {initial_yaws_rad!r}")
+        self.initial_yaws_rad: tuple[float, ...] = tuple(float(y) for y in yaws)
+        """Start heading of each drone [rad] about world z (what its onboard estimators start at)."""
+        for i in range(self.n):
+            half = 0.5 * self.initial_yaws_rad[i]
+            self.fleet.set_state(i, position=start[i],
+                                 quaternion=(math.cos(half), 0.0, 0.0, math.sin(half)))
+
+    # ------------------------------------------------------------------ time
+
+    @property
+    def dt(self) -> float:
+        """Physics step h [s]."""
+        return self.fleet.step_size
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s] = step count × h (exact, no accumulated rounding)."""
+        return self.step_count * self.fleet.step_size
+
+    def step(self, count: int = 1) -> None:
+        """Advance ``count`` physics steps with the current motor inputs (lockstep)."""
+        if not isinstance(count, int | np.integer) or count < 0:
+            raise ParameterError(f"step count must be a non-negative integer, got {count!r}")
+        if not self.disturbances:
+            self.fleet.step(int(count))
+            self.step_count += int(count)
+            return
+        force = np.zeros((self.n, 3))
+        torque = np.zeros((self.n, 3))
+        h = self.dt
+        for _ in range(int(count)):
+            t = self.time
+            force[:] = 0.0
+            torque[:] = 0.0
+            for d in self.disturbances:
+                f, tau = d.wrench(t, h, self.rng)
+                if not d.active(t):
+                    continue
+                idx = list(d.drones) if d.drones else slice(None)
+                force[idx] += f
+                torque[idx] += tau
+            self.fleet.set_external_wrench(force, torque)
+            self.fleet.step(1)
+            self.step_count += 1
+
+    def run_for(self, seconds: float) -> None:
+        """Advance by ``seconds`` of simulated time, rounded to whole steps (lockstep)."""
+        if not math.isfinite(seconds) or seconds < 0.0:
+            raise ParameterError(f"duration must be a finite number of seconds >= 0, got {seconds!r}")
+        self.step(round(seconds / self.dt))
+
+    # ------------------------------------------------------------------ inputs
+
+    def set_motor_duty(self, duty: ArrayLike, index: int | None = None) -> None:
+        """PWM duty in [0, 1] of the four motors of drone ``index`` (shape (4,)), or of all drones
+        (shape (N, 4)) when ``index`` is None."""
+        if index is None:
+            self.fleet.set_motor_duty(duty)
+            self._duty[:] = np.clip(np.broadcast_to(np.asarray(duty, dtype=np.float64),
+                                                    (self.n, 4)), 0.0, 1.0)
+            return
+        self._check_index(index)
+        d = np.asarray(duty, dtype=np.float64)
+        if d.shape != (4,):
+            raise ParameterError(f"motor duty of one drone must have shape (4,), got {d.shape}")
+        self.fleet.set_drone_motor_duty(int(index), d.tolist())
+        self._duty[index] = np.clip(d, 0.0, 1.0)
+
+    @property
+    def motor_duty(self) -> NDArray[np.float64]:
+        """The PWM duty last set per motor, (N, 4) copy."""
+        return self._duty.copy()
+
+    def set_battery_voltage(self, voltage: float, index: int) -> None:
+        """Battery voltage [V] of drone ``index`` (the firmware's battery model drives this)."""
+        self._check_index(index)
+        self.fleet.set_drone_battery_voltage(int(index), voltage)
+
+    def _check_index(self, index: int) -> None:
+        if not isinstance(index, int | np.integer) or not 0 <= index < self.n:
+            raise ParameterError(f"drone index {index!r} out of range 0..{self.n - 1}")
+
+    # ------------------------------------------------------------------ outputs
+
+    def state(self, index: int) -> DroneState:
+        """Copy of drone ``index``'s full physical state."""
+        self._check_index(index)
+        return self.fleet.state(index)
+
+    def pose(self, index: int) -> Pose:
+        """Ground-truth pose of drone ``index`` now (what a perfect motion-capture system sees)."""
+        s = self.state(index)
+        return Pose(time=self.time, index=index, position=s.position, quaternion=s.quaternion)
+
+    def poses(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Positions (N, 3) [m] and quaternions (N, 4) of all drones now."""
+        return self.fleet.positions, self.fleet.quaternions
+
+
+@dataclass
+class PacerStats:
+    """What the real-time pacer measured (for the service's health view)."""
+
+    steps: int = 0
+    batches: int = 0
+    max_batch: int = 0
+    max_lag_s: float = 0.0
+    skipped_s: float = 0.0
+    """Wall time [s] given up because the simulation could not keep up (never re-simulated)."""
+    lag_samples: list[float] = field(default_factory=list, repr=False)
+
+
+class RealTimePacer:
+    """Advance a world as the wall clock advances (real time, or ``speed`` times real time).
+
+    Each :meth:`poll` runs every step that is due, in batches of at most ``max_batch`` steps; if
+    the simulation is more than ``max_lag_s`` behind, the excess is skipped (counted in
+    :attr:`stats`) rather than letting the lag grow without bound. ``clock`` and ``sleep`` are
+    injectable so tests can drive the pacer with a virtual clock.
+
+    Args:
+        world: the world to advance.
+        step_fn: what advances the simulation by ``n`` steps; default ``world.step``. The
+            simulated firmware passes its own, which interleaves its loops with the physics.
+    """
+
+    def __init__(self, world: SimWorld, *, speed: float = 1.0, max_batch: int = 50,
+                 max_lag_s: float = 0.5, clock: Callable[[], float] = time.monotonic,
+                 sleep: Callable[[float], None] = time.sleep,
+                 step_fn: Callable[[int], None] | None = None) -> None:
+        if not math.isfinite(speed) or speed <= 0.0:
+            raise ParameterError(f"real-time speed must be a positive finite factor, got {speed!r}")
+        if max_batch < 1:
+            raise ParameterError(f"max_batch must be >= 1 step, got {max_batch!r}")
+        if not math.isfinite(max_lag_s) or max_lag_s <= 0.0:
+            raise ParameterError(f"max_lag_s must be a positive number of seconds, got {max_lag_s!r}")
+        self.world = world
+        self.speed = speed
+        self.max_batch = int(max_batch)
+        self.max_lag_s = max_lag_s
+        self.clock = clock
+        self.sleep = sleep
+        self.step_fn = step_fn or world.step
+        self.stats = PacerStats()
+        self._t0: float | None = None
+        self._steps_at_start = 0
+
+    def start(self) -> None:
+        """Anchor simulated time to the clock now."""
+        self._t0 = self.clock()
+        self._steps_at_start = self.world.step_count
+
+    def due_steps(self) -> int:
+        """Steps the simulation is behind the clock."""
+        if self._t0 is None:
+            self.start()
+        assert self._t0 is not None
+        elapsed = (self.clock() - self._t0) * self.speed
+        target = math.floor(elapsed / self.world.dt + 1e-9)
+        return target - (self.world.step_count - self._steps_at_start)
+
+    def poll(self) -> int:
+        """Run the steps that are due now (in batches); returns how many were run."""
+        return self._advance(None)
+
+    def _advance(self, limit: int | None) -> int:
+        due = self.due_steps()
+        if limit is not None:
+            due = min(due, limit)
+        if due <= 0:
+            return 0
+        lag = due * self.world.dt / self.speed
+        self.stats.max_lag_s = max(self.stats.max_lag_s, lag)
+        if lag > self.max_lag_s:
+            # Too far behind: give up the excess instead of spiralling (re-anchor the clock).
+            skip = due - int(self.max_lag_s * self.speed / self.world.dt)
+            assert self._t0 is not None
+            self._t0 += skip * self.world.dt / self.speed
+            self.stats.skipped_s += skip * self.world.dt / self.speed
+            due -= skip
+        ran = 0
+        while ran < due:
+            n = min(self.max_batch, due - ran)
+            self.step_fn(n)
+            ran += n
+            self.stats.batches += 1
+            self.stats.max_batch = max(self.stats.max_batch, n)
+        self.stats.steps += ran
+        return ran
+
+    def run(self, duration: float, on_poll: Callable[[int], None] | None = None) -> None:
+        """Run for ``duration`` seconds of simulated time, paced by the clock."""
+        if not math.isfinite(duration) or duration < 0.0:
+            raise ParameterError(
+                f"duration must be a finite number of seconds >= 0, got {duration!r}")
+        if self._t0 is None:
+            self.start()
+        end_step = self.world.step_count + round(duration / self.world.dt)
+        while self.world.step_count < end_step:
+            ran = self._advance(end_step - self.world.step_count)
+            if ran:
+                if on_poll is not None:
+                    on_poll(ran)
+                continue
+            assert self._t0 is not None
+            next_wall = self._t0 + ((self.world.step_count - self._steps_at_start + 1)
+                                    * self.world.dt / self.speed)
+            self.sleep(max(0.0, next_wall - self.clock()))

@@ -1,0 +1,519 @@
+"""A simulated OptiTrack Motive: a NatNet server that streams real NatNet datagrams.
+
+It answers the command channel as Motive does (natnet.md §3-§4): CONNECT -> SERVERINFO (with a
+clock frequency and the data port/multicast group), REQUEST_MODELDEF -> MODELDEF of every rigid
+body (the simulated drones and any static obstacles), requests (``FrameRate``,
+``UnitsToMillimeters``, ``CurrentMode``, ``Bitstream``, ``Bitstream,x.y`` to switch the stream
+version, ``SubscribeToData``, ...; anything else gets NAT_UNRECOGNIZED_REQUEST), ECHOREQUEST ->
+ECHORESPONSE in its tick clock, KEEPALIVE and DISCONNECT. Frames go either to the multicast group
+from the data port, or unicast to every client whose command packets (keep-alives) arrived in the
+last ``unicast_timeout_s``, from the command socket, where Motive sends them (natnet.md §2).
+
+Poses come from a callback (so this module needs nothing of the radio side): each frame it asks
+for the true world poses (Z up, SI, scalar-first quaternions), converts them to Motive's streaming
+frame (Y-up by default), and adds what a real system adds: measurement noise on position and
+attitude, a mean marker error, the exposure-to-transmit latency (the frame is sent that long after
+its mid-exposure time, and the tick stamps say so), and the occlusions and dropped frames a
+scenario schedules. Frames are paced on the monotonic clock at 100, 120, 240 or 360 Hz; the tick
+clock is the monotonic clock times the clock frequency, the same domain as the echo replies.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import heapq
+import itertools
+import logging
+import math
+import selectors
+import socket
+import threading
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from groundstation.drivers.optitrack_natnet.axes import AxisConvention
+from groundstation.drivers.optitrack_natnet.natnet_codec import (
+    decode_packet,
+    encode_echo_response,
+    encode_frame,
+    encode_model_definitions,
+    encode_response_float,
+    encode_response_int,
+    encode_response_string,
+    encode_server_info,
+    encode_unrecognized_request,
+    is_supported_version,
+)
+from groundstation.drivers.optitrack_natnet.natnet_types import (
+    Connect,
+    Disconnect,
+    EchoRequest,
+    FrameOfData,
+    KeepAlive,
+    ModelDefinitions,
+    NatNetDecodeError,
+    NatNetVersion,
+    Request,
+    RequestModelDef,
+    RigidBody,
+    RigidBodyDescription,
+    ServerInfo,
+)
+from groundstation.drivers.rate_limited_log import RateLimitedLog
+
+log = logging.getLogger(__name__)
+
+SUPPORTED_RATES_HZ = (100.0, 120.0, 240.0, 360.0)
+DEFAULT_COMMAND_PORT = 1510
+DEFAULT_DATA_PORT = 1511
+DEFAULT_MULTICAST_GROUP = "239.255.42.99"
+#: Motive version reported for each NatNet stream version (app version field of SERVERINFO). Only
+#: Motive 2.1 -> NatNet 3.0 is seen in a capture (natnet.md §4.1, CAP); the others are plausible
+#: pairings, not documented ones (4.2 <- Motive 3.3: the Motive 3.3 MODELDEF that broke a 4.1-only
+#: decoder in python-natnet-client PR #5, natnet.md §6). The client never reads this field.
+_MOTIVE_FOR = {(3, 0): (2, 1, 0, 0), (3, 1): (2, 3, 0, 0), (4, 0): (3, 0, 0, 0), (4, 1): (3, 1, 0, 0),
+               (4, 2): (3, 3, 0, 0)}
+
+
+@dataclass(frozen=True)
+class MotiveBody:
+    """One rigid body's true pose in the ground station's world frame."""
+
+    id: int
+    name: str
+    position: tuple[float, float, float]
+    """World position [m], z up."""
+    quaternion: tuple[float, float, float, float]
+    """Body-to-world unit quaternion, scalar first [w, x, y, z]."""
+
+
+@dataclass(frozen=True)
+class MocapNoise:
+    """Measurement noise of the simulated system (OptiTrack with a few cameras: sub-millimetre)."""
+
+    position_std_m: float = 0.0002
+    attitude_std_rad: float = 0.002
+    """Standard deviation of a small random rotation applied to each body, per axis [rad]."""
+    mean_marker_error_m: float = 0.0003
+
+    def __post_init__(self) -> None:
+        for name in ("position_std_m", "attitude_std_rad", "mean_marker_error_m"):
+            v = getattr(self, name)
+            if not math.isfinite(v) or v < 0.0:
+                raise ValueError(f"MocapNoise.{name} must be a finite number >= 0, got {v!r}")
+
+
+NO_NOISE = MocapNoise(0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class MocapEvent:
+    """A scheduled tracking problem, in seconds since the server started.
+
+    ``kind``: ``"drop"`` (no frame is sent at all), ``"invalid"`` (the body is sent with
+    tracking-valid cleared and its last valid pose, as Motive does when it loses it) or
+    ``"missing"`` (the body is absent from the frames). ``body_id`` None means every body.
+    """
+
+    start_s: float
+    end_s: float
+    kind: str
+    body_id: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.kind not in ("drop", "invalid", "missing"):
+            raise ValueError(f"MocapEvent.kind must be 'drop', 'invalid' or 'missing', got {self.kind!r}")
+        if not (math.isfinite(self.start_s) and self.end_s >= self.start_s):
+            raise ValueError(f"MocapEvent needs finite start <= end, got {self.start_s}, {self.end_s}")
+
+    def active(self, t: float, body_id: int | None = None) -> bool:
+        return self.start_s <= t < self.end_s and (self.body_id is None or body_id is None
+                                                     or self.body_id == body_id)
+
+
+@dataclass(frozen=True)
+class MotiveConfig:
+    """Settings of the simulated Motive."""
+
+    natnet_version: str = "4.1"
+    rate_hz: float = 120.0
+    up_axis: str = "y"
+    host: str = "127.0.0.1"
+    command_port: int = DEFAULT_COMMAND_PORT
+    """0 picks a free port (tests)."""
+    data_port: int = DEFAULT_DATA_PORT
+    multicast: bool = False
+    """Stream to the multicast group (Motive's default Transmission Type) instead of unicast to
+    the clients that keep sending keep-alives."""
+    multicast_group: str = DEFAULT_MULTICAST_GROUP
+    clock_frequency_hz: int = 10_000_000
+    noise: MocapNoise = field(default_factory=MocapNoise)
+    latency_s: float = 0.004
+    """Mid-exposure to transmit [s]."""
+    camera_latency_s: float = 0.003
+    """Mid-exposure to the cameras' data reaching Motive [s] (part of ``latency_s``)."""
+    unicast_timeout_s: float = 5.0
+    """Unicast clients that sent nothing for this long stop receiving frames."""
+    seed: int = 0
+    announce_version: str | None = None
+    """Bad input: the NatNet version SERVERINFO announces and the ``Bitstream`` query answers instead
+    of ``natnet_version`` (e.g. ``"5.0"``, a Motive newer than the station, or ``"2.10"``). Frames and
+    model definitions stay in ``natnet_version``'s layout (an unknown version's cannot be built): a
+    client that trusts the announcement cannot decode them and must not. A ``Bitstream,x.y`` request
+    for a version this simulator streams switches to it and ends the announcement, as pinning the
+    bitstream does."""
+
+    def __post_init__(self) -> None:
+        if not is_supported_version(self.natnet_version) or NatNetVersion.parse(
+                self.natnet_version) < NatNetVersion(3, 0):
+            raise ValueError(f"simulated Motive streams NatNet 3.0, 3.1, 4.0, 4.1 or 4.2, "
+                             f"got {self.natnet_version!r}")
+        if self.announce_version is not None:
+            try:
+                NatNetVersion.parse(self.announce_version)
+            except ValueError:
+                raise ValueError(f"announce_version must be a NatNet version such as \"5.0\", got "
+                                 f"{self.announce_version!r}") from None
+        if self.rate_hz not in SUPPORTED_RATES_HZ:
+            raise ValueError(f"rate_hz must be one of {SUPPORTED_RATES_HZ}, got {self.rate_hz!r}")
+        AxisConvention(self.up_axis)
+        if not 0.0 <= self.camera_latency_s <= self.latency_s < 1.0:
+            raise ValueError("latencies must satisfy 0 <= camera_latency_s <= latency_s < 1 s, got "
+                             f"{self.camera_latency_s}, {self.latency_s}")
+        if self.clock_frequency_hz <= 0:
+            raise ValueError(f"clock_frequency_hz must be > 0, got {self.clock_frequency_hz}")
+
+
+@dataclass
+class MotiveStats:
+    frames_built: int = 0
+    frames_sent: int = 0
+    frames_dropped: int = 0
+    commands: int = 0
+    malformed_commands: int = 0
+    unicast_clients: int = 0
+
+
+class MotiveFrameBuilder:
+    """The pure part: true poses and a time -> a FrameOfData in Motive's frame, with noise.
+
+    ``rng`` drives the noise (seeded: the same seed gives the same frames)."""
+
+    def __init__(self, config: MotiveConfig, rng: np.random.Generator,
+                 events: Sequence[MocapEvent] = ()) -> None:
+        self.config = config
+        self.rng = rng
+        self.events = tuple(events)
+        self.axes = AxisConvention(config.up_axis)
+        self._last_valid: dict[int, RigidBody] = {}
+        self.frame_number = 0
+
+    def is_dropped(self, t: float) -> bool:
+        return any(e.kind == "drop" and e.active(t) for e in self.events)
+
+    def build(self, bodies: Sequence[MotiveBody], t: float, mid_exposure_ticks: int,
+              transmit_ticks: int, params: int = 0) -> FrameOfData:
+        cfg = self.config
+        noise = cfg.noise
+        self.frame_number += 1
+        rbs: list[RigidBody] = []
+        for body in bodies:
+            if any(e.kind == "missing" and e.active(t, body.id) for e in self.events):
+                continue
+            if any(e.kind == "invalid" and e.active(t, body.id) for e in self.events):
+                last = self._last_valid.get(body.id)
+                pos, quat_xyzw = (last.position, last.quaternion_xyzw) if last else (
+                    (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
+                rbs.append(RigidBody(body.id, pos, quat_xyzw, 0.0, 0))
+                continue
+            p = np.asarray(body.position, dtype=np.float64)
+            q = np.asarray(body.quaternion, dtype=np.float64)
+            if noise.position_std_m > 0.0:
+                p = p + self.rng.normal(0.0, noise.position_std_m, 3)
+            if noise.attitude_std_rad > 0.0:
+                q = _perturb(q, self.rng.normal(0.0, noise.attitude_std_rad, 3))
+            err = noise.mean_marker_error_m * (1.0 + 0.1 * float(self.rng.standard_normal())) \
+                if noise.mean_marker_error_m > 0.0 else 0.0
+            rb = RigidBody(
+                body.id,
+                _f32(self.axes.position_from_world((float(p[0]), float(p[1]), float(p[2])))),
+                _f32(self.axes.quaternion_from_world((float(q[0]), float(q[1]), float(q[2]),
+                                                      float(q[3])))),
+                float(np.float32(abs(err))), 1)
+            self._last_valid[body.id] = rb
+            rbs.append(rb)
+        received = mid_exposure_ticks + round(cfg.camera_latency_s * cfg.clock_frequency_hz)
+        return FrameOfData(
+            frame_number=self.frame_number, rigid_bodies=tuple(rbs),
+            timecode=0, timecode_subframe=0, timestamp=self.frame_number / cfg.rate_hz,
+            camera_mid_exposure_ticks=mid_exposure_ticks, camera_data_received_ticks=received,
+            transmit_ticks=transmit_ticks, precision_timestamp_secs=0,
+            precision_timestamp_fraction=0, params=params)
+
+
+def _f32(values: tuple[float, ...]) -> tuple[float, ...]:
+    # What goes on the wire is float32: keep the frame equal to what a decoder will read back.
+    return tuple(float(np.float32(v)) for v in values)
+
+
+def _perturb(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """q ⊗ Exp(phi): a small body-frame rotation error."""
+    angle = float(np.linalg.norm(phi))
+    if angle == 0.0:
+        return q
+    h = 0.5 * angle
+    d = np.concatenate(([math.cos(h)], math.sin(h) * phi / angle))
+    w0, x0, y0, z0 = q
+    w1, x1, y1, z1 = d
+    return np.array([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                     w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1])
+
+
+class SimulatedMotive:
+    """The NatNet server, in a background thread (``start``/``stop`` or a ``with`` block).
+
+    Args:
+        pose_source: returns the true world poses of all bodies now (thread-safe for the caller).
+        config: version, rate, axes, ports, noise, latency.
+        events: scheduled occlusions and dropped frames (seconds since :meth:`start`).
+        static_bodies: extra rigid bodies that never move (obstacles), with their world poses.
+    """
+
+    def __init__(self, pose_source: Callable[[], Sequence[MotiveBody]], config: MotiveConfig | None = None,
+                 events: Sequence[MocapEvent] = (), static_bodies: Sequence[MotiveBody] = (),
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        self.config = config or MotiveConfig()
+        self.pose_source = pose_source
+        self.static_bodies = tuple(static_bodies)
+        self.clock = clock
+        self.version = NatNetVersion.parse(self.config.natnet_version)
+        """The layout frames and model definitions are encoded in."""
+        announce = self.config.announce_version
+        self.announced: NatNetVersion | None = None if announce is None else NatNetVersion.parse(announce)
+        """What SERVERINFO and the ``Bitstream`` query say instead (MotiveConfig.announce_version)."""
+        self.builder = MotiveFrameBuilder(self.config, np.random.default_rng(self.config.seed), events)
+        self.stats = MotiveStats()
+        self.log = RateLimitedLog(log)
+        self._unicast: dict[tuple[str, int], float] = {}
+        self._bitstream_changed = False
+        self._outbox: list[tuple[float, int, bytes]] = []  # (send time, seq, datagram) heap
+        self._seq = itertools.count()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+        self.error: BaseException | None = None
+        self._descriptions: ModelDefinitions | None = None
+        self._selector = selectors.DefaultSelector()
+        cfg = self.config
+        self.command_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.data_sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            self.command_sock.bind((cfg.host, cfg.command_port))
+            self.command_sock.setblocking(False)
+            self.data_sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            self.data_sock.bind((cfg.host, 0 if cfg.data_port == 0 else cfg.data_port))
+            if cfg.multicast:
+                self.data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF,
+                                          socket.inet_aton(cfg.host))
+                self.data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+                self.data_sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 1)
+        except OSError as exc:
+            self.close()
+            raise ValueError(f"simulated Motive cannot listen on {cfg.host}:{cfg.command_port}/"
+                             f"{cfg.data_port}: {exc.strerror}") from None
+        self._selector.register(self.command_sock, selectors.EVENT_READ)
+        self.command_port = self.command_sock.getsockname()[1]
+        self.data_port = self.data_sock.getsockname()[1]
+        self._t0 = self.clock()
+        self._next_frame = self._t0
+
+    # ------------------------------------------------------------------ public
+
+    @property
+    def ticks_now(self) -> int:
+        return round(self.clock() * self.config.clock_frequency_hz)
+
+    def server_info(self) -> ServerInfo:
+        cfg = self.config
+        announced = self.announced or self.version
+        return ServerInfo(
+            app_name="Motive", app_version=NatNetVersion(*_MOTIVE_FOR.get(
+                (announced.major, announced.minor), (3, 1, 0, 0))),
+            natnet_version=announced, clock_frequency_hz=cfg.clock_frequency_hz,
+            data_port=self.data_port, is_multicast=cfg.multicast,
+            multicast_group=cfg.multicast_group)
+
+    def model_definitions(self) -> ModelDefinitions:
+        bodies = list(self.pose_source()) + list(self.static_bodies)
+        return ModelDefinitions(rigid_bodies=tuple(
+            RigidBodyDescription(name=b.name, id=b.id) for b in bodies))
+
+    def start(self) -> SimulatedMotive:
+        if self._thread is not None:
+            raise RuntimeError("simulated Motive already started")
+        self._t0 = self.clock()
+        self._next_frame = self._t0
+        self._thread = threading.Thread(target=self._run_guarded, name="sim-motive", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self, timeout: float = 5.0) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout)
+        self.close()
+
+    def close(self) -> None:
+        with contextlib.suppress(KeyError, ValueError):
+            self._selector.unregister(self.command_sock)
+        self.command_sock.close()
+        self.data_sock.close()
+
+    def __enter__(self) -> SimulatedMotive:
+        return self.start()
+
+    def __exit__(self, *exc: object) -> None:
+        self.stop()
+
+    # ------------------------------------------------------------------ loop
+
+    def _run_guarded(self) -> None:
+        try:
+            while not self._stop.is_set():
+                self._serve_once()
+        except BaseException as exc:  # report instead of dying silently in a thread
+            self.error = exc
+            log.exception("simulated Motive stopped on an error")
+
+    def _serve_once(self) -> None:
+        now = self.clock()
+        wake = min(self._next_frame, self._outbox[0][0] if self._outbox else math.inf)
+        if self._selector.select(max(0.0, min(0.005, wake - now))):
+            self._read_commands()
+        now = self.clock()
+        period = 1.0 / self.config.rate_hz
+        if now >= self._next_frame:
+            exposure = self._next_frame
+            self._next_frame += period
+            if now - self._next_frame > 0.5:  # fell far behind (paused process): resync
+                self._next_frame = now + period
+            self._make_frame(exposure)
+        while self._outbox and self._outbox[0][0] <= self.clock():
+            _, _, datagram = heapq.heappop(self._outbox)
+            self._transmit(datagram)
+
+    def _make_frame(self, exposure: float) -> None:
+        cfg = self.config
+        t = exposure - self._t0
+        if self.builder.is_dropped(t):
+            self.builder.frame_number += 1
+            self.stats.frames_dropped += 1
+            return
+        bodies = list(self.pose_source()) + list(self.static_bodies)
+        send_at = exposure + cfg.latency_s
+        f = cfg.clock_frequency_hz
+        params = 0
+        if self._bitstream_changed:
+            params |= 1 << 3  # "bitstream version changed" (natnet.md §5.6)
+            self._bitstream_changed = False
+        frame = self.builder.build(bodies, t, round(exposure * f), round(send_at * f), params)
+        self.stats.frames_built += 1
+        heapq.heappush(self._outbox, (send_at, next(self._seq), encode_frame(frame, self.version)))
+
+    def _transmit(self, datagram: bytes) -> None:
+        cfg = self.config
+        now = self.clock()
+        sent = False
+        if cfg.multicast:
+            try:
+                self.data_sock.sendto(datagram, (cfg.multicast_group, self.data_port))
+                sent = True
+            except OSError as exc:
+                self.log.warn("multicast", f"simulated Motive: multicast send failed: {exc}")
+        for addr, last in list(self._unicast.items()):
+            if cfg.multicast:
+                break  # Motive streams one way or the other
+            if now - last > cfg.unicast_timeout_s:
+                del self._unicast[addr]  # no keep-alive: Motive stops streaming to it
+                continue
+            try:
+                self.command_sock.sendto(datagram, addr)
+                sent = True
+            except OSError:
+                pass
+        self.stats.unicast_clients = len(self._unicast)
+        if sent:
+            self.stats.frames_sent += 1
+
+    def _read_commands(self) -> None:
+        for _ in range(64):
+            try:
+                data, addr = self.command_sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except ConnectionResetError:
+                continue
+            self.stats.commands += 1
+            self._handle(data, addr)
+
+    def _reply(self, datagram: bytes, addr: tuple[str, int]) -> None:
+        try:
+            self.command_sock.sendto(datagram, addr)
+        except OSError as exc:
+            self.log.warn("reply", f"simulated Motive: reply to {addr} failed: {exc}")
+
+    def _handle(self, data: bytes, addr: tuple[str, int]) -> None:
+        try:
+            msg = decode_packet(data, self.version)
+        except NatNetDecodeError as exc:
+            self.stats.malformed_commands += 1
+            self.log.warn("malformed", f"simulated Motive: bad command from {addr}: {exc}")
+            return
+        now = self.clock()
+        if isinstance(msg, Connect):  # also Discovery
+            self._unicast[addr] = now
+            self._reply(encode_server_info(self.server_info()), addr)
+        elif isinstance(msg, KeepAlive):
+            self._unicast[addr] = now
+        elif isinstance(msg, Disconnect):
+            self._unicast.pop(addr, None)
+        elif isinstance(msg, EchoRequest):
+            self._unicast[addr] = now
+            self._reply(encode_echo_response(msg.stamp, self.ticks_now), addr)
+        elif isinstance(msg, RequestModelDef):
+            self._reply(encode_model_definitions(self.model_definitions(), self.version), addr)
+        elif isinstance(msg, Request):
+            self._unicast[addr] = now
+            self._reply(self._request(msg.command), addr)
+        else:
+            self.stats.malformed_commands += 1
+
+    def _request(self, command: str) -> bytes:
+        name, _, arg = command.partition(",")
+        key = name.strip().lower()
+        if key == "framerate":
+            return encode_response_float(self.config.rate_hz)
+        if key == "unitstomillimeters":
+            return encode_response_float(1000.0)
+        if key == "currentmode":
+            return encode_response_int(0)  # live
+        if key == "bitstream":
+            if not arg:
+                v = self.announced or self.version
+                return encode_response_string(f"Bitstream,{v.major}.{v.minor}.{v.build}.{v.revision}")
+            try:
+                new = NatNetVersion.parse(arg)
+            except ValueError:
+                return encode_response_int(1)
+            if not is_supported_version(new) or new < NatNetVersion(3, 0):
+                return encode_response_int(1)
+            self.version = new
+            self.announced = None
+            self._bitstream_changed = True
+            return encode_response_int(0)
+        if key in ("subscribetodata", "subscribebyid", "subscribeddataonly", "timelineplay",
+                   "timelinestop", "livemode"):
+            return encode_response_int(0)
+        return encode_unrecognized_request(command.encode("utf-8", "replace")[:255])

@@ -1,0 +1,41 @@
+"""What an operator (Ctrl-C) or a scenario's schedule asks of every pipeline, applied once per tick.
+
+Ctrl-C: the first lands every flying drone, the second lands at once, the third cuts the motors.
+A scenario's ``emergency_stop`` and ``land`` entries of ``[[sim.faults]]`` are requested when the
+run's clock passes their ``start_s``. Both loops (lockstep and real time) use this one object.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from groundstation.config.station_config import FaultConfig
+
+_PRESSES = {1: "land", 2: "land_now"}
+SCHEDULED = ("emergency_stop", "land")
+
+
+class OperatorCommands:
+    def __init__(self, pipelines: Sequence, faults: Sequence[FaultConfig]) -> None:
+        self.pipelines = list(pipelines)
+        self.scheduled = [(j, f) for j, f in enumerate(faults) if f.kind in SCHEDULED]
+        self.interrupts = 0
+        self._handled = 0
+        self._done: set[int] = set()
+
+    def interrupt(self) -> None:
+        """One Ctrl-C (safe from a signal handler: it only counts; :meth:`apply` acts)."""
+        self.interrupts += 1
+
+    def apply(self, t: float) -> None:
+        while self._handled < self.interrupts:
+            self._handled += 1
+            command = _PRESSES.get(self._handled, "emergency_stop")
+            for p in self.pipelines:
+                p.request(command)
+        for j, f in self.scheduled:
+            if j not in self._done and t >= f.start_s:
+                self._done.add(j)
+                for p in self.pipelines:
+                    if f.drone is None or f.drone == p.name:
+                        p.request(f.kind)

@@ -1,0 +1,352 @@
+"""Where the MPC planners run: inline in the loop, or in a worker process on the second core.
+
+Each pipeline submits a plan request on its planner tick k and applies the solution on its next
+tick k+1, in both modes, so the two give the same commands for the same inputs: the velocity
+command u(k) of (6.1) then starts one control period (10 ms) after the state it was planned from,
+against a planner sample time T_s of 100 ms. Inline, the plan is computed at submit time;
+in the worker, while the loop runs the other drones' ticks, so that ten drones' planners (one plan
+per control tick, staggered) do not share the loop's core with their estimators and controllers.
+
+The worker keeps one :class:`~groundstation.planning.mpc.obstacle_mpc.ObstacleMpc` per drone, built from the
+same
+configuration as the pipeline's own and fed the same sequence of requests, so its warm starts and
+model match, and its own :class:`~groundstation.planning.scene.agent_board.AgentBoard`, fed every state the
+station's
+board accepts in the order it accepts them (one pipe, first in first out), so that the other
+drones' predictions it computes for a plan are the ones the station's board would give. The
+agents' predictions and the choice of what is within reach (:func:`within_reach`) happen in the
+planner, on the worker's core. Obstacles and geofence planes travel once per change (the planner
+caches their arrays while the same objects come back).
+
+Failure is always a plan the pipeline can use: a reply that does not come within
+``timeout_s`` gives a brake-to-hover fallback with the reason (and the late reply is dropped); a
+worker that dies, or stops reading its requests (stopped, hung: its pipe stays full for
+``timeout_s``), is reported once and the pipelines plan inline from then on. Nothing the station
+does waits on the worker without a bound: a send waits at most ``timeout_s`` for room in the pipe,
+a reply at most ``timeout_s``, the start-up :data:`STARTUP_TIMEOUT_S`, the close a few seconds.
+
+The worker ends with the station: it exits at its pipe's end of file (the station gone, however it
+went), and on Linux the kernel kills it when the station dies (:func:`end_with_parent`).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import ctypes
+import logging
+import multiprocessing
+import os
+import select
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from groundstation.planning.mpc.linear_mpc import MpcConfig
+from groundstation.planning.mpc.obstacle_mpc import (
+    AgentPrediction,
+    ObstacleMpc,
+    ObstacleMpcConfig,
+    ObstacleSolution,
+)
+from groundstation.planning.scene.agent_board import AgentBoard, AgentBoardConfig
+from groundstation.planning.scene.obstacles import AgentState, Ellipsoid, Plane
+
+_log = logging.getLogger(__name__)
+
+STARTUP_TIMEOUT_S = 60.0
+"""The worker imports numpy, scipy and OSQP: a few seconds on a cold, busy machine."""
+_PR_SET_PDEATHSIG = 1
+"""prctl(2) option: the signal this process gets when its parent dies (linux/prctl.h)."""
+
+
+def end_with_parent(parent_pid: int | None) -> None:
+    """In a child process, at its start: have the kernel kill it (SIGKILL) when its parent dies,
+    so that a station killed with ``kill -9`` leaves no simulator or planner running (Linux:
+    prctl PR_SET_PDEATHSIG; other platforms skip this and rely on the child noticing its pipe's end
+    of file). If the parent already died before this ran (``os.getppid()`` is no longer
+    ``parent_pid``), the child exits at once.
+
+    Linux counts as the parent the *thread* that started the child: the children here are started
+    and stopped by one call (``run_realtime_sim``) or by the object that owns them, whose thread
+    outlives them. A child started from a thread that then ends is killed with it (a planner worker:
+    the pipelines then plan inline, as after any worker death)."""
+    if sys.platform.startswith("linux"):
+        try:
+            libc = ctypes.CDLL(None, use_errno=True)
+            if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+                _log.warning("prctl(PR_SET_PDEATHSIG) failed: errno %d", ctypes.get_errno())
+        except (OSError, AttributeError) as exc:   # no libc with prctl: the pipe's EOF still ends us
+            _log.warning("prctl(PR_SET_PDEATHSIG) unavailable: %s", exc)
+    if parent_pid is not None and os.getppid() != parent_pid:
+        os._exit(0)
+
+
+def wait_writable(fd: int, timeout_s: float) -> bool:
+    """True when ``fd`` (a pipe or socket) has room to write, waiting at most ``timeout_s`` [s].
+    On Windows a pipe handle cannot be polled: True (the send may then block, as it always did)."""
+    if sys.platform == "win32":
+        return True
+    timeout_s = max(0.0, timeout_s)
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        return bool(poller.poll(timeout_s * 1e3))
+    return bool(select.select([], [fd], [], timeout_s)[1])
+
+
+@dataclass(frozen=True)
+class PlanRequest:
+    """One plan of Algorithm 4 at time ``t`` [s] (the agent board's clock).
+
+    ``state`` [P; V] [m, m/s] and ``previous_command`` u(k−1) [m/s], world frame; ``reference``
+    (H_p+1, 6) [P_d; V_d]; ``self_radius_m`` r_d (6.14); ``lambda_c`` the model the plan must use
+    (6.2); ``sequence`` numbers the drone's requests."""
+
+    drone: str
+    sequence: int
+    t: float
+    state: np.ndarray
+    previous_command: np.ndarray
+    reference: np.ndarray
+    self_radius_m: float
+    lambda_c: tuple[float, float, float]
+
+
+def within_reach(p: np.ndarray, v: np.ndarray, r_d: float, agents: list[AgentPrediction],
+                 obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...], mpc_config: MpcConfig,
+                 obstacle_config: ObstacleMpcConfig):
+    """The obstacles, other drones and planes that can matter to a plan from ``p``, ``v``: within
+    the distance the plan can cover over the horizon (max(|V|, u_max) H_p T_s) plus the
+    constraint's activation distance, or, for the sigmoid costs, where they are still live (2.8×
+    the inflated size: z < 1.4, beyond which the cost's slope is under the planner's threshold).
+    The others would only give zero rows and dead terms, at a price per candidate on every tick."""
+    c, oc = mpc_config, obstacle_config
+    reach = max(float(np.linalg.norm(v)), c.max_command_mps) * c.horizon * c.sample_time_s
+    near = reach + oc.activation_distance_m
+    ellipsoids = tuple(
+        e for e in obstacles
+        if float(np.linalg.norm(p - e.centre))
+        - 2.8 * oc.cost_safety_factor * (float(np.max(e.half_axes)) + r_d) < near
+    )
+    near_planes = tuple(pl for pl in planes if float(np.dot(pl.normal, p - pl.point)) < near + r_d)
+    kept = [a for a in agents
+            if float(np.min(np.linalg.norm(a.positions - p, axis=1) - 1.6 * a.cost_radii)) < near]
+    return ellipsoids, kept, near_planes
+
+
+class _DronePlanner:
+    """One drone's planner and scene, inline or in the worker."""
+
+    def __init__(self, mpc: ObstacleMpc) -> None:
+        self.mpc = mpc
+        self.obstacles: tuple[Ellipsoid, ...] = ()
+        self.planes: tuple[Plane, ...] = ()
+        self._near_planes: tuple[Plane, ...] = ()
+
+    def solve(self, board: AgentBoard, req: PlanRequest) -> ObstacleSolution:
+        mpc, c, oc = self.mpc, self.mpc.config, self.mpc.oc
+        if tuple(float(x) for x in mpc.lambda_c) != req.lambda_c:
+            mpc.set_model(req.lambda_c)
+        p, v = req.state[0:3], req.state[3:6]
+        agents = board.predictions(req.t, req.drone, c.sample_time_s, c.horizon, req.self_radius_m,
+                                   oc.safety_factor, oc.cost_safety_factor,
+                                   # the planner has slots for the nearest few; the others are farther
+                                   nearest_to=p, limit=oc.max_agents,
+                                   velocity_memory_s=oc.agent_velocity_memory_s)
+        ellipsoids, agents, planes = within_reach(p, v, req.self_radius_m, agents, self.obstacles,
+                                                  self.planes, c, oc)
+        # the same tuple object while the set is unchanged: the planner keeps its cached arrays
+        old = self._near_planes
+        if len(planes) != len(old) or any(a is not b for a, b in zip(planes, old, strict=True)):
+            self._near_planes = planes
+        return mpc.solve(req.state, req.previous_command, req.reference, ellipsoids=ellipsoids,
+                         agents=agents, planes=self._near_planes, self_radius_m=req.self_radius_m)
+
+
+class InlinePlanner:
+    """Plans in the caller's thread with the pipeline's own planner object and the station's board
+    (lockstep, or ``station.planner_process = false``)."""
+
+    process = False
+
+    def __init__(self, board: AgentBoard) -> None:
+        self.board = board
+        self._drones: dict[str, _DronePlanner] = {}
+        self._results: dict[str, tuple[int, ObstacleSolution]] = {}
+
+    def register(self, name: str, mpc: ObstacleMpc) -> None:
+        self._drones[name] = _DronePlanner(mpc)
+
+    def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
+        d = self._drones[name]
+        d.obstacles, d.planes = obstacles, planes
+
+    def submit(self, req: PlanRequest) -> bool:
+        self._results[req.drone] = (req.sequence, self._drones[req.drone].solve(self.board, req))
+        return True
+
+    def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
+        seq, sol = self._results.pop(name, (-1, None))
+        return sol if seq == sequence and sol is not None else f"no plan {sequence} was submitted"
+
+    def close(self) -> None:
+        self._results.clear()
+
+
+def _worker_main(conn, board_config: AgentBoardConfig, parent_pid: int | None = None) -> None:
+    """The worker's loop: ("add", name, config, obstacle config, Λ_c), ("scene", name, obstacles,
+    planes), ("agent", state, now) (the station's board accepted it), ("plan", request) answered
+    with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("stop",). It ends
+    at "stop", at the pipe's end of file, or when a reply cannot be sent: the station is gone."""
+    end_with_parent(parent_pid)
+    drones: dict[str, _DronePlanner] = {}
+    board = AgentBoard(board_config)
+    try:
+        conn.send(("ready",))
+    except OSError:
+        return
+    while True:
+        try:
+            msg = conn.recv()
+        except (EOFError, OSError):
+            return
+        kind = msg[0]
+        if kind == "stop":
+            return
+        try:
+            if kind == "agent":
+                board.offer(msg[1], msg[2])
+            elif kind == "plan":
+                req: PlanRequest = msg[1]
+                reply = ("plan", req.drone, req.sequence, drones[req.drone].solve(board, req))
+            elif kind == "add":
+                _, name, config, obstacle_config, lambda_c = msg
+                drones[name] = _DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
+            elif kind == "scene":
+                _, name, obstacles, planes = msg
+                drones[name].obstacles, drones[name].planes = obstacles, planes
+        except Exception as exc:   # a bad message must not end the worker (the loop falls back)
+            if kind != "plan":
+                _log.error("planner worker: %s failed: %s", kind, exc)
+                continue
+            reply = ("error", msg[1].drone, msg[1].sequence, f"{type(exc).__name__}: {exc}")
+        if kind == "plan":
+            try:
+                conn.send(reply)
+            except OSError:      # the station closed its end (or died): nobody to plan for
+                return
+
+
+class PlannerProcess:
+    """Plans in one worker process (module docstring). ``timeout_s`` is how long :meth:`collect`
+    waits for a reply on top of the tick that passed since the submit: one control period in
+    real time; lockstep (no real-time budget) waits as long as a plan takes."""
+
+    process = True
+
+    def __init__(self, board: AgentBoard, timeout_s: float = 0.01) -> None:
+        self.board = board
+        self.timeout_s = float(timeout_s)
+        ctx = multiprocessing.get_context("spawn")
+        self._conn, child = ctx.Pipe(duplex=True)
+        self._proc = ctx.Process(target=_worker_main, args=(child, board.config, os.getpid()),
+                                 name="planner-worker", daemon=True)
+        self._proc.start()
+        child.close()
+        try:
+            if not self._conn.poll(STARTUP_TIMEOUT_S):
+                raise RuntimeError(f"planner worker did not start within {STARTUP_TIMEOUT_S:g} s")
+            self._conn.recv()
+        except (EOFError, OSError, RuntimeError) as exc:
+            self._proc.join(timeout=5.0)
+            self._conn.close()
+            raise RuntimeError(
+                f"planner worker exited (code {self._proc.exitcode}) before it started ({exc!r}); a script "
+                'that flies needs an `if __name__ == "__main__":` guard (multiprocessing spawn)') from None
+        self.alive = True
+        self.late = 0
+        """Plans that missed ``timeout_s`` (a brake-to-hover fallback each)."""
+        self.dead_reason = ""
+        self._replies: dict[str, tuple] = {}
+        # the worker's board mirrors this one: every state accepted from now on, and those held now
+        for state in list(board._states.values()):
+            self._send(("agent", state, state.stamp_s))
+        board.listeners.append(self._on_agent)
+
+    def _on_agent(self, state: AgentState, now_s: float) -> None:
+        self._send(("agent", state, now_s))
+
+    @property
+    def pid(self) -> int | None:
+        """The worker's process id (None before it started)."""
+        return self._proc.pid
+
+    def _send(self, msg: tuple) -> bool:
+        if not self.alive:
+            return False
+        try:
+            # a worker that stopped reading (SIGSTOP, a hang) fills the pipe; a blocking send would
+            # then stop the control loop for good: wait for room at most timeout_s, then give up
+            if not wait_writable(self._conn.fileno(), self.timeout_s):
+                self._died(f"the worker has not read its requests for {self.timeout_s * 1e3:.0f} ms "
+                           "(stopped or hung)")
+                return False
+            self._conn.send(msg)
+            return True
+        except (OSError, ValueError) as exc:
+            self._died(f"send failed: {exc}")
+            return False
+
+    def _died(self, reason: str) -> None:
+        if self.alive:
+            self.alive = False
+            self.dead_reason = reason
+            _log.error("planner worker stopped (%s): the pipelines plan inline from now on", reason)
+
+    def register(self, name: str, mpc: ObstacleMpc) -> None:
+        self._send(("add", name, mpc.config, mpc.oc, tuple(float(x) for x in mpc.lambda_c)))
+
+    def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
+        self._send(("scene", name, obstacles, planes))
+
+    def submit(self, req: PlanRequest) -> bool:
+        """False if the worker is gone (the caller then plans inline)."""
+        return self._send(("plan", req))
+
+    def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
+        """The solution of request ``sequence`` of drone ``name``, or the reason there is none."""
+        deadline = time.monotonic() + self.timeout_s
+        while True:
+            got = self._replies.pop(name, None)
+            if got is not None and got[0] == sequence:
+                return got[1]
+            remaining = deadline - time.monotonic()
+            try:
+                if not self._conn.poll(max(remaining, 0.0)):
+                    self.late += 1
+                    return f"planner worker late: no plan within {self.timeout_s * 1e3:.0f} ms"
+                kind, drone, seq, payload = self._conn.recv()
+            except (EOFError, OSError) as exc:
+                self._died(f"connection lost: {exc!r}")
+                return "planner worker stopped"
+            answer = payload if kind == "plan" else f"planner worker error: {payload}"
+            if drone == name and seq == sequence:
+                return answer
+            if drone != name:
+                self._replies[drone] = (seq, answer)
+            # else: a late reply to an older request of this drone: dropped
+
+    def close(self) -> None:
+        with contextlib.suppress(ValueError):
+            self.board.listeners.remove(self._on_agent)
+        if getattr(self, "alive", False):
+            self._send(("stop",))
+        self.alive = False
+        self._proc.join(timeout=2.0)
+        if self._proc.is_alive():
+            self._proc.kill()
+            self._proc.join(timeout=2.0)
+        self._conn.close()
