@@ -21,7 +21,8 @@ from pathlib import Path
 
 from groundstation.config.station_config import Config, parse_config, parse_trajectory, without_unread_keys
 from groundstation.control.vehicle.thrust_map import thrust_map_from_dict
-from groundstation.core.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.core.drone_pipeline import DronePipeline
+from groundstation.core.pipeline_inputs import PoseSample, TelemetrySample
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.planning.scene.obstacles import Ellipsoid
 from groundstation.replay.flight_log import FlightLog

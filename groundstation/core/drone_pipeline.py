@@ -82,6 +82,17 @@ from groundstation.core.mission import (
     landing_reference,
 )
 from groundstation.core.mocap_jump_gate import MocapJumpGate
+from groundstation.core.pipeline_inputs import (
+    GotoRequest,
+    LinkChange,
+    ObstacleUpdate,
+    OperatorRequest,
+    PipelineInput,
+    PoseSample,
+    TelemetrySample,
+    Tick,
+    TrajectoryRequest,
+)
 from groundstation.drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPose, RpytSetpoint
 from groundstation.drivers.rate_limited_log import RateLimitedLog
 from groundstation.planning.mpc.linear_mpc import MpcConfig
@@ -192,31 +203,6 @@ HOVER_THRUST_BOUNDS = (0.5, 2.0)
 """The learned hover thrust is kept within these multiples of the nominal m̄ g: the SMC's mass box
 (×1..1.8, control/position/position_smc.py UncertaintyBounds) times a map gain error of ±25 % (the release
 build's CF2.1+ curve on a CF2.0 hovers at ~0.8 m̄ g of its map), and within the thrust limit (~2 m̄ g)."""
-
-
-@dataclass(frozen=True)
-class PoseSample:
-    """A mocap pose in the pipeline's clock: world frame, z up [m], q = [w, x, y, z] body → world."""
-
-    t: float
-    position: tuple[float, float, float]
-    quaternion: tuple[float, float, float, float]
-
-
-@dataclass(frozen=True)
-class TelemetrySample:
-    """One telemetry packet in the pipeline's clock.
-
-    IMU fields are the body frame (x forward, y left, z up), SI units (the driver converts deg/s
-    and g); None when the drone's log block does not carry them. ``accel_mps2`` is the specific
-    force (+9.81 on z at rest)."""
-
-    t: float
-    battery_v: float
-    gyro_rad_s: tuple[float, float, float] | None = None
-    """Body angular rate [rad/s]."""
-    accel_mps2: tuple[float, float, float] | None = None
-    """Body specific force [m/s²]."""
 
 
 @dataclass(frozen=True)
@@ -424,6 +410,30 @@ class DronePipeline:
         self._kept_obstacles: tuple[Ellipsoid, ...] | None = None
 
     # --------------------------------------------------------------------------------- inputs
+    def handle(self, msg: PipelineInput) -> TickOutput | None:
+        """The pipeline's one entry: every input of every mode arrives here, typed
+        (groundstation/core/pipeline_inputs.py); a :class:`Tick` returns the tick's output, the others
+        None. A goto or a trajectory outside the mission state raises ValueError (nothing changes)."""
+        if isinstance(msg, Tick):
+            return self.tick(msg.t)
+        if isinstance(msg, PoseSample):
+            self.on_pose(msg)
+        elif isinstance(msg, TelemetrySample):
+            self.on_telemetry(msg)
+        elif isinstance(msg, LinkChange):
+            self.set_link(msg.up)
+        elif isinstance(msg, OperatorRequest):
+            self.request(msg.command)
+        elif isinstance(msg, ObstacleUpdate):
+            self.set_obstacles(msg.obstacles)
+        elif isinstance(msg, GotoRequest):
+            self.goto(msg.target, msg.speed_mps)
+        elif isinstance(msg, TrajectoryRequest):
+            self.set_trajectory(msg.trajectory)
+        else:
+            raise TypeError(f"{self.name}: not a pipeline input: {type(msg).__name__}")
+        return None
+
     def on_pose(self, pose: PoseSample) -> None:
         """The newest mocap pose (checked: finite, a unit quaternion, inside 50 m)."""
         if self.recorder is not None:

@@ -32,8 +32,9 @@ import numpy as np
 from groundstation.config.station_config import Config, DroneConfig, FaultConfig
 from groundstation.control.vehicle.disturbances import ConstantWrench
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
-from groundstation.core.drone_pipeline import DronePipeline, TelemetrySample, TickOutput, world_truth_pose
+from groundstation.core.drone_pipeline import DronePipeline, TickOutput, world_truth_pose
 from groundstation.core.flight_state import FLYING, FlightState, Transition
+from groundstation.core.pipeline_inputs import TelemetrySample
 from groundstation.drivers.crazyradio.command_packets import (
     emergency_stop_packet,
     extpose_packet,

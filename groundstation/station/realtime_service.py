@@ -36,9 +36,10 @@ import numpy as np
 
 from groundstation.config.station_config import Config, FaultConfig
 from groundstation.control.math.quaternion import yaw_of_unit
-from groundstation.core.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.core.drone_pipeline import DronePipeline
 from groundstation.core.firmware_clock import FirmwareClock
 from groundstation.core.flight_state import FLYING, FlightState, Transition
+from groundstation.core.pipeline_inputs import PoseSample, TelemetrySample
 from groundstation.drivers.crazyradio.async_link import AsyncCrazyflieLink
 from groundstation.drivers.crazyradio.link import LinkConfig
 from groundstation.drivers.crazyradio.messages import AttitudeTelemetry, ImuTelemetry, LinkEvent, LinkHealth

@@ -10,8 +10,8 @@ import pytest
 
 from groundstation.config.station_config import parse_config
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
-from groundstation.core.drone_pipeline import TelemetrySample
 from groundstation.core.firmware_clock import WRAP_S, FirmwareClock
+from groundstation.core.pipeline_inputs import TelemetrySample
 from groundstation.drivers.crazyradio.link import IMU_BLOCK
 from groundstation.drivers.crazyradio.messages import imu_to_si
 from groundstation.drivers.crazyradio.sim.firmware import SimulatedCrazyflie

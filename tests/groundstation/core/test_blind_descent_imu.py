@@ -163,7 +163,8 @@ def test_the_closed_loop_descent_ends_on_the_floor_or_at_its_backstop_not_at_the
 
 
 def test_without_imu_telemetry_the_descent_is_the_open_loop_fraction():
-    from groundstation.core.drone_pipeline import DESCENT_HOLD_FRACTION, DronePipeline, PoseSample
+    from groundstation.core.drone_pipeline import DESCENT_HOLD_FRACTION, DronePipeline
+    from groundstation.core.pipeline_inputs import PoseSample
     from groundstation.planning.scene.agent_board import AgentBoard
     from groundstation.station.lockstep_sim import simulated_thrust_map
 

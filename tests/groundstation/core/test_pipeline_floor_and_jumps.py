@@ -7,8 +7,9 @@ from __future__ import annotations
 import numpy as np
 
 from groundstation.config.station_config import parse_config
-from groundstation.core.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.core.drone_pipeline import DronePipeline
 from groundstation.core.flight_state import FlightState
+from groundstation.core.pipeline_inputs import PoseSample, TelemetrySample
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.station.lockstep_sim import simulated_thrust_map
 

@@ -19,8 +19,9 @@ import pytest
 from groundstation.config.station_config import parse_config
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.control.position.position_smc import PositionReference
-from groundstation.core.drone_pipeline import DronePipeline, PoseSample, TelemetrySample
+from groundstation.core.drone_pipeline import DronePipeline
 from groundstation.core.flight_state import FlightState
+from groundstation.core.pipeline_inputs import PoseSample, TelemetrySample
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.station.lockstep_sim import LockstepSimulation, simulated_thrust_map
 
