@@ -326,8 +326,7 @@ Same static speed and thrust map as Table 2.1 (neither depends on I_r or L_m). W
 as printed: its electrical pole L_m/R_m = 52 ms sits next to the mechanical one and costs the stock
 firmware rate loop about 65° of phase, so the PID tuned on the real vehicle diverges at about 4 Hz
 (control/attitude/rate_loop_margins.py; tests/control/attitude/test_rate_loop_margins.py). Why not faster
-(the earlier 20x
-speed-up, 4.5 ms / 15 ms): a real Crazyflie's rotors are 50-140 ms, and a plant that is 10-20 times
+(say 20 times, 4.5 ms / 15 ms): a real Crazyflie's rotors are 50-140 ms, and a plant that is 10-20 times
 too fast makes every tracking figure optimistic. With these rotors the stock roll/pitch rate loop
 crosses over at about 6.4 Hz with about 34° of phase margin, as a real one does (near 7 Hz).
 """

@@ -1,16 +1,18 @@
-"""Rigid-body and rotor physics of N Crazyflies, stepped at a fixed step (SPEC §1.4-§1.6).
+"""Rigid-body and rotor physics of N Crazyflies, stepped at a fixed step (SPEC §1.2-§1.6).
 
 Per drone the state is the thesis's 13-state model (2.22) ``X = [q_GB; ω_B; P_G; V_G]`` plus four
 rotors of the DC-motor model (2.35) ``[Ω_i; i_a,i]``. Inputs, held over a step (ZOH, as the thesis
 does [A-21]): the PWM duty of each motor (mapped to the drive ratio U_m, see
 :mod:`groundstation.control.vehicle.motor_model`), the battery voltage B_e, an external force [N, world
-frame] and an
-external torque [N·m, body frame].
+frame] and an external torque [N·m, body frame].
 
-Dynamics (2.22) with drag (2.13):
+Dynamics (2.22) in the reparametrised form (2.24), (2.27), with the drag (2.13) and the external
+force and torque entering as accelerations ([A-6]):
 
-    q̇ = ½ q ⊗ [0; ω],   ω̇ = I⁻¹(τ + τ_ext − ω × Iω),   Ṗ = V,
-    V̇ = (1/m) R{q} [0, 0, Σ k_l Ω²] − g ẑ − (d_air/m) V + F_ext/m       ([A-6]: F_ext/m)
+    q̇ = ½ q ⊗ [0; ω]                                                     (2.21)
+    ω̇ = α ⊙ τ_m + γ ⊙ (ω_y ω_z, ω_x ω_z, ω_x ω_y) + I⁻¹ τ_ext              (2.27)
+    V̇ = α₁ R{q} [0, 0, Σ Ω²] − g ẑ + γ₁ V + F_ext/m                        (2.24)
+    Ṗ = V
 
 Integration. The rotors do not depend on the rigid body, and (2.35) is linear for a fixed I_r, so
 they are solved exactly over each step (matrix exponential). The inertia switch (2.34) is decided
@@ -26,9 +28,20 @@ with its roll and pitch levelled and its yaw kept (it sits on its four motor mou
 down if it arrived with its body z pointing down (so a crash can leave it on its back, as the
 firmware's tumble detection expects); the vertical speed at contact is recorded as the impact speed.
 
-Two kernels compute the same step: a vectorised numpy kernel, whose cost barely grows with N, and
-a scalar pure-Python kernel, which is faster for one or two drones because numpy's per-call
-overhead dominates there. ``backend="auto"`` picks by N; the tests check that both agree.
+One model, two evaluations. Each equation is written once, as a function of plain arithmetic
+(+, −, ×) on its arguments: :func:`rotor_accelerations` ((2.4), (2.6)), :func:`rigid_body_derivative`
+((2.21), (2.24), (2.27)), :func:`rest_on_floor`, :func:`specific_force`, :func:`drive_ratios`. Two
+kernels evaluate it. The per-drone kernel ("scalar") calls the functions on Python floats, with the
+classical RK4 step written out; for one to three drones it is the fastest, because numpy's per-call
+overhead dominates arrays of four. The fleet kernel ("vector") holds all drones in arrays, and its
+cost barely grows with N: it turns (2.22) into products of state columns with constant
+coefficients and steps any tableau with a few matrix products. Its tables are not typed in: they
+are read off the same functions, run once on symbols instead of floats (:class:`_Polynomial`).
+Only the rotor update (2.34)-(2.35) has a form per kernel (a loop over four rotors; one matrix
+product), both applying the same exact discretisation Φ, Γ of
+:func:`~groundstation.control.vehicle.motor_model.zoh_discretization`. The kernels agree to rounding
+(their sums are ordered differently); the tests check it. ``backend="auto"`` takes the per-drone
+kernel for RK4 and up to :data:`SCALAR_BACKEND_MAX_DRONES` drones, the fleet kernel otherwise.
 """
 
 from __future__ import annotations
@@ -40,52 +53,224 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from groundstation.control.math.runge_kutta import ButcherTableau, tableau
-from groundstation.control.vehicle.mixer import MIXER_SIGNS
+from groundstation.control.math.quaternion import yaw_of_unit
+from groundstation.control.math.runge_kutta import RK4, ButcherTableau, tableau
+from groundstation.control.vehicle.mixer import mixer_row_scale
 from groundstation.control.vehicle.motor_model import zoh_discretization
 from groundstation.control.vehicle.params import CrazyflieParams, ParameterError
 
-#: Up to this many drones the scalar kernel is faster than the vectorised one (measured with
+#: Up to this many drones the per-drone kernel is faster than the fleet kernel (measured with
 #: ``groundstation bench sim``; see docs/BENCHMARKS.md).
 SCALAR_BACKEND_MAX_DRONES = 3
 
+
+# ================================================================== the model, written once
+#
+# rotor_accelerations and rigid_body_derivative use only +, −, × on their arguments, so that they
+# run on floats (the per-drone kernel) and on _Polynomial symbols (the fleet kernel's tables). The
+# other functions run on floats for both kernels.
+
+
+def rotor_accelerations(thrust_gain: float, roll_gain: float, pitch_gain: float, yaw_gain: float,
+                        s1: float, s2: float, s3: float, s4: float,
+                        tx: float, ty: float, tz: float) -> tuple[float, float, float, float]:
+    """Thrust per mass and body angular accelerations of the rotors, from their squared speeds
+    ``s_i = Ω_i²`` [(rad/s)²]: ``(α₁ Σ s_i, α₂ τ_xm + tx, α₃ τ_ym + ty, α₄ τ_zm + tz)``.
+
+    Thrust (2.3)-(2.4) and the (x)-configuration torques (2.6), i.e. M Ω² of (2.9a) with its rows
+    divided by m, I_xx, I_yy, I_zz (the tests check the signs against
+    :data:`~groundstation.control.vehicle.mixer.MIXER_SIGNS`). The gains are ``α₁ = k_l/m``
+    [m/s² per (rad/s)²] and ``k_l l/(√2 I_xx)``, ``k_l l/(√2 I_yy)``, ``b/I_zz`` [rad/s² per
+    (rad/s)²]: α₂..α₄ of (2.27) with τ_m's 1/√2 (2.19) folded in. ``tx, ty, tz`` is the external
+    torque over inertia I⁻¹ τ_ext [rad/s²], added here ([A-6]).
+    """
+    return (thrust_gain * (s1 + s2 + s3 + s4),
+            roll_gain * (-s1 - s2 + s3 + s4) + tx,
+            pitch_gain * (-s1 + s2 + s3 - s4) + ty,
+            yaw_gain * (-s1 + s2 - s3 + s4) + tz)
+
+
+def rigid_body_derivative(q0: float, q1: float, q2: float, q3: float,
+                          wx: float, wy: float, wz: float, vx: float, vy: float, vz: float,
+                          thrust: float, ax: float, ay: float, az: float,
+                          fx: float, fy: float, fz: float,
+                          g2: float, g3: float, g4: float, g1: float) -> tuple[float, ...]:
+    """Ẋ of (2.22) for one drone: ``(q̇ (4), ω̇ (3), V̇ (3), Ṗ (3))``.
+
+    State: ``q = q_GB`` (scalar first), ``ω_B`` [rad/s], ``V_G`` [m/s] (P_G does not enter).
+    Inputs held over the step: ``thrust`` = α₁ ΣΩ² [m/s²] and ``ax, ay, az`` = α ⊙ τ_m + I⁻¹ τ_ext
+    [rad/s²] from :func:`rotor_accelerations`, and ``fx, fy, fz`` = F_ext/m − g ẑ [m/s²] ([A-6]).
+    Constants: ``g2, g3, g4`` = γ₂..γ₄ and ``g1`` = γ₁ = −d/m of (2.24), (2.27) [A-7].
+
+    q̇ = ½ q ⊗ [0; ω] (2.21); ω̇ = a + γ ⊙ (ω_y ω_z, ω_x ω_z, ω_x ω_y) (2.27), the gyroscopic term
+    −I⁻¹ ω × I ω of (2.18); V̇ = thrust · R{q} ẑ + f + γ₁ V (2.24), R{q} ẑ being the third column of
+    R{q} (SPEC §0.2); Ṗ = V.
+    """
+    return (
+        -0.5 * (q1 * wx + q2 * wy + q3 * wz),
+        0.5 * (q0 * wx + q2 * wz - q3 * wy),
+        0.5 * (q0 * wy + q3 * wx - q1 * wz),
+        0.5 * (q0 * wz + q1 * wy - q2 * wx),
+        ax + g2 * wy * wz,
+        ay + g3 * wx * wz,
+        az + g4 * wx * wy,
+        thrust * 2.0 * (q1 * q3 + q0 * q2) + fx + g1 * vx,
+        thrust * 2.0 * (q2 * q3 - q0 * q1) + fy + g1 * vy,
+        thrust * (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) + fz + g1 * vz,
+        vx, vy, vz,
+    )
+
+
+def rest_on_floor(x: Sequence[float]) -> list[float]:
+    """The 14-float state ``[q, ω, V, 1, P]`` of a drone whose step ended below z = 0, put back on
+    the floor at rest: roll and pitch levelled with the yaw kept, or, if it arrived with its body z
+    pointing down (R₃₃ < 0), upside down (q_z(yaw) ⊗ q_x(π)) with the yaw kept; x and y kept."""
+    q0, q1, q2, q3 = x[0], x[1], x[2], x[3]
+    yaw = yaw_of_unit((q0, q1, q2, q3))
+    c, s = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
+    upside_down = q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3 < 0.0
+    attitude = (0.0, c, s, 0.0) if upside_down else (c, 0.0, 0.0, s)
+    return [*attitude, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, x[11], x[12], 0.0]
+
+
+def specific_force(x: Sequence[float], rotor_speed: Sequence[float], force_over_mass: Sequence[float],
+                   k_l: float, inv_mass: float, drag_over_mass: float, gravity: float,
+                   on_ground: bool) -> tuple[float, float, float]:
+    """What an ideal accelerometer measures [m/s²], body frame: ``R{q}ᵀ (V̇ + g ẑ)`` [A-19].
+
+    In flight ``(k_l ΣΩ²/m) ẑ + R{q}ᵀ (F_ext/m − (d/m) V)`` (the thrust (2.4) is along body z;
+    gravity is not felt). On the floor the ground carries the drone: ``R{q}ᵀ g ẑ`` (+g on body z when level).
+    ``x`` is the 14-float state of :func:`rest_on_floor`'s layout.
+    """
+    q0, q1, q2, q3 = x[0], x[1], x[2], x[3]
+    if on_ground:
+        wx, wy, wz = 0.0, 0.0, gravity
+        thrust = 0.0
+    else:
+        om = rotor_speed
+        wx = force_over_mass[0] - drag_over_mass * x[7]
+        wy = force_over_mass[1] - drag_over_mass * x[8]
+        wz = force_over_mass[2] - drag_over_mass * x[9]
+        thrust = k_l * (om[0] * om[0] + om[1] * om[1] + om[2] * om[2] + om[3] * om[3]) * inv_mass
+    # R{q}ᵀ w (SPEC §0.2)
+    sx = ((q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3) * wx + 2 * (q1 * q2 + q0 * q3) * wy
+          + 2 * (q1 * q3 - q0 * q2) * wz)
+    sy = (2 * (q1 * q2 - q0 * q3) * wx + (q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3) * wy
+          + 2 * (q2 * q3 + q0 * q1) * wz)
+    sz = (2 * (q1 * q3 + q0 * q2) * wx + 2 * (q2 * q3 - q0 * q1) * wy
+          + (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) * wz + thrust)
+    return sx, sy, sz
+
+
+def drive_ratios(duty: Sequence[float], a: float, b: float, c: float, pwm_max: float,
+                 speed_scale: float) -> list[float]:
+    """The motor driver's static map ``U_m = h(d)`` ∈ [0, 1] of each PWM duty ``d`` (clipped to [0, 1]).
+
+    ``h(d) = Ω*(d)/Ω_ss(U_m=1)`` with ``4 k_l Ω*² = T_(5.1)(d·pwm_max)·g/1000``, in closed form:
+    ``sqrt(max(T_(5.1), 0)) · speed_scale`` with ``speed_scale = sqrt(g/1000/(4 k_l))/Ω_ss(1)``;
+    ``a, b, c`` are the coefficients of (5.1) [g/PWM², g/PWM, g] (see
+    :class:`groundstation.control.vehicle.motor_model.MotorInputMap`).
+    """
+    ratios = []
+    for d in duty:
+        pwm = min(max(d, 0.0), 1.0) * pwm_max
+        grams = max((a * pwm + b) * pwm + c, 0.0)
+        ratios.append(min(math.sqrt(grams) * speed_scale, 1.0))
+    return ratios
+
+
+# ================================================================== the fleet kernel's tables
+
+
+class _Polynomial:
+    """A polynomial with float coefficients in named symbols, built by running a model function
+    on symbols: ``terms`` maps each monomial (its factors in the order they were multiplied) to
+    its coefficient. The fleet kernel reads its tables off these, so that they hold exactly the
+    terms the per-drone kernel computes."""
+
+    __slots__ = ("terms",)
+
+    def __init__(self, terms: dict[tuple[str, ...], float]) -> None:
+        self.terms = terms
+
+    @classmethod
+    def symbol(cls, name: str) -> _Polynomial:
+        return cls({(name,): 1.0})
+
+    @classmethod
+    def lift(cls, value: _Polynomial | float) -> _Polynomial:
+        if isinstance(value, _Polynomial):
+            return value
+        return cls({(): float(value)} if value != 0.0 else {})
+
+    def __add__(self, other: _Polynomial | float) -> _Polynomial:
+        terms = dict(self.terms)
+        for monomial, coef in _Polynomial.lift(other).terms.items():
+            terms[monomial] = terms.get(monomial, 0.0) + coef
+        return _Polynomial(terms)
+
+    def __radd__(self, other: float) -> _Polynomial:
+        return _Polynomial.lift(other) + self
+
+    def __neg__(self) -> _Polynomial:
+        return _Polynomial({m: -c for m, c in self.terms.items()})
+
+    def __sub__(self, other: _Polynomial | float) -> _Polynomial:
+        return self + -_Polynomial.lift(other)
+
+    def __rsub__(self, other: float) -> _Polynomial:
+        return _Polynomial.lift(other) + -self
+
+    def __mul__(self, other: _Polynomial | float) -> _Polynomial:
+        terms: dict[tuple[str, ...], float] = {}
+        for m1, c1 in self.terms.items():
+            for m2, c2 in _Polynomial.lift(other).terms.items():
+                terms[m1 + m2] = terms.get(m1 + m2, 0.0) + c1 * c2
+        return _Polynomial(terms)
+
+    def __rmul__(self, other: float) -> _Polynomial:
+        return _Polynomial.lift(other) * self
+
+    def ordered_terms(self) -> list[tuple[tuple[str, ...], float]]:
+        """Non-zero terms, highest degree first, else in the order they arose: the order in which
+        the fleet kernel sums them, which fixes its results to the last bit."""
+        return sorted(((m, c) for m, c in self.terms.items() if c != 0.0), key=lambda t: -len(t[0]))
+
+
 # State layout of one drone, shared by both kernels:
 #   [q0..q3, ωx, ωy, ωz, vx, vy, vz, 1, px, py, pz]
-# The vector kernel appends per-stage inputs and per-drone constants as extra columns,
-#   [T/m, τ/I (3), F/m − g ẑ (3), γ₂..γ₄ (3), −d/m],
-# so that every term of (2.22) is a product of at most three columns with a constant coefficient.
+# The fleet kernel appends per-stage inputs and per-drone constants as extra columns, named as the
+# arguments of rigid_body_derivative, so that every term of (2.22) is a product of at most three
+# columns with a constant coefficient.
+_WIDE_COLUMNS = ("q0", "q1", "q2", "q3", "wx", "wy", "wz", "vx", "vy", "vz", "one", "px", "py", "pz",
+                 "thrust", "ax", "ay", "az", "fx", "fy", "fz", "g2", "g3", "g4", "g1")
 _Q, _W, _V, _ONE, _P = slice(0, 4), slice(4, 7), slice(7, 10), 10, slice(11, 14)
 _NSTATE = 14
-_TACC, _ANG, _ACC, _GAM, _NDRAG = 14, slice(15, 18), slice(18, 21), slice(21, 24), 24
-_NWIDE = 25
+_TACC, _ANG, _ACC, _GAM, _G1 = 14, slice(15, 18), slice(18, 21), slice(21, 24), 24
+_NWIDE = len(_WIDE_COLUMNS)
+#: The state rows that the outputs of rigid_body_derivative are the derivatives of.
+_DERIVATIVE_ROWS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 9, 11, 12, 13)
 
 
 def _product_tables() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    """Selection and coefficient matrices of the vector kernel's derivative (2.21), (2.22), (2.27).
+    """Selection and coefficient matrices of the fleet kernel's derivative, read off
+    :func:`rigid_body_derivative` run on symbols.
 
     ``Y = xs @ SELECT`` gives three factor blocks; ``(Y₁ ⊙ Y₂ ⊙ Y₃) @ COEF`` is the derivative in
     the wide layout (zero in the constant columns).
     """
-    q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, one = range(11)
-    t, ax, ay, az, fx, fy, fz, g2, g3, g4, nd = range(14, 25)
-    terms = [
-        # q̇ = ½ q ⊗ [0; ω]
-        (0, q1, wx, one, -0.5), (0, q2, wy, one, -0.5), (0, q3, wz, one, -0.5),
-        (1, q0, wx, one, 0.5), (1, q2, wz, one, 0.5), (1, q3, wy, one, -0.5),
-        (2, q0, wy, one, 0.5), (2, q3, wx, one, 0.5), (2, q1, wz, one, -0.5),
-        (3, q0, wz, one, 0.5), (3, q1, wy, one, 0.5), (3, q2, wx, one, -0.5),
-        # ω̇ = τ/I + γ ⊙ (ωyωz, ωxωz, ωxωy)
-        (4, g2, wy, wz, 1.0), (4, ax, one, one, 1.0),
-        (5, g3, wx, wz, 1.0), (5, ay, one, one, 1.0),
-        (6, g4, wx, wy, 1.0), (6, az, one, one, 1.0),
-        # V̇ = (T/m) R{q} ẑ − (d/m) V + F/m − g ẑ
-        (7, t, q1, q3, 2.0), (7, t, q0, q2, 2.0), (7, nd, vx, one, 1.0), (7, fx, one, one, 1.0),
-        (8, t, q2, q3, 2.0), (8, t, q0, q1, -2.0), (8, nd, vy, one, 1.0), (8, fy, one, one, 1.0),
-        (9, t, q0, q0, 1.0), (9, t, q1, q1, -1.0), (9, t, q2, q2, -1.0), (9, t, q3, q3, 1.0),
-        (9, nd, vz, one, 1.0), (9, fz, one, one, 1.0),
-        # Ṗ = V
-        (11, vx, one, one, 1.0), (12, vy, one, one, 1.0), (13, vz, one, one, 1.0),
-    ]
+    column = {name: i for i, name in enumerate(_WIDE_COLUMNS)}
+    symbols = {name: _Polynomial.symbol(name) for name in _WIDE_COLUMNS[14:]}
+    symbols.update((name, _Polynomial.symbol(name)) for name in _WIDE_COLUMNS[:10])
+    outputs = rigid_body_derivative(**symbols)  # type: ignore[arg-type]
+    terms = []
+    for row, poly in zip(_DERIVATIVE_ROWS, outputs, strict=True):
+        for factors, coef in _Polynomial.lift(poly).ordered_terms():
+            if not 1 <= len(factors) <= 3:
+                raise ValueError(f"rigid_body_derivative: term {factors} of row {row} is not a "
+                                 "product of one to three columns")
+            padded = factors + ("one",) * (3 - len(factors))
+            terms.append((row, *(column[f] for f in padded), coef))
     k = len(terms)
     select = np.zeros((_NWIDE, 3 * k))
     coef = np.zeros((k, _NWIDE))
@@ -97,6 +282,81 @@ def _product_tables() -> tuple[NDArray[np.float64], NDArray[np.float64]]:
 
 _SELECT, _COEF = _product_tables()
 _NTERMS = _COEF.shape[0]
+
+
+def _rotor_matrix(thrust_gain: float, roll_gain: float, pitch_gain: float,
+                  yaw_gain: float) -> NDArray[np.float64]:
+    """The 4×4 matrix of :func:`rotor_accelerations` in Ω² (its external-torque part checked to be
+    the identity), read off the function run on symbols: (2.9a)'s M with rows scaled by 1/m, I⁻¹."""
+    squares = [_Polynomial.symbol(f"s{j}") for j in range(4)]
+    torques = [_Polynomial.symbol(f"t{r}") for r in range(3)]
+    rows = rotor_accelerations(thrust_gain, roll_gain, pitch_gain, yaw_gain,
+                               *squares, *torques)  # type: ignore[arg-type]
+    matrix = np.zeros((4, 4))
+    for r, poly in enumerate(rows):
+        terms = dict(_Polynomial.lift(poly).terms)
+        for j in range(4):
+            matrix[r, j] = terms.pop((f"s{j}",), 0.0)
+        if terms != ({} if r == 0 else {(f"t{r - 1}",): 1.0}):
+            raise ValueError(f"rotor_accelerations: row {r} is not linear in Ω² plus the torque")
+    return matrix
+
+
+# ================================================================== per-drone constants
+
+
+@dataclass(frozen=True)
+class _Constants:
+    """Per-drone constants of the step, precomputed once from :class:`CrazyflieParams`."""
+
+    inv_mass: float
+    drag_over_mass: float
+    gravity: float
+    inv_inertia: tuple[float, float, float]
+    gamma: tuple[float, float, float]
+    gamma1: float
+    k_l: float
+    # rotor_accelerations' gains: (2.9a)'s row scales over m, I_xx, I_yy, I_zz.
+    gains: tuple[float, float, float, float]
+    # Rotor coefficients per mode (0: accelerating I_r⁺, 1: decelerating I_r⁻): for every stage
+    # node τ, Ω(t+τ) = c0 Ω + c1 i + c2 V; then i(t+h) = d0 Ω + d1 i + d2 V.
+    omega_coef: tuple[tuple[tuple[float, float, float], ...], tuple[tuple[float, float, float], ...]]
+    current_coef: tuple[tuple[float, float, float], tuple[float, float, float]]
+    # drive_ratios' arguments after the duties: (5.1)'s a, b, c, its PWM full scale, the speed scale.
+    duty_map: tuple[float, float, float, float, float]
+
+
+def _constants(p: CrazyflieParams, nodes: Sequence[float], step: float) -> _Constants:
+    omega_coef = []
+    current_coef = []
+    for accelerating in (True, False):
+        per_node = []
+        for c in nodes:
+            phi, gamma = zoh_discretization(p.motor, accelerating, c * step)
+            per_node.append((float(phi[0, 0]), float(phi[0, 1]), float(gamma[0])))
+        omega_coef.append(tuple(per_node))
+        phi, gamma = zoh_discretization(p.motor, accelerating, step)
+        current_coef.append((float(phi[1, 0]), float(phi[1, 1]), float(gamma[1])))
+    ixx, iyy, izz = p.inertia
+    inv_mass = 1.0 / p.total_mass
+    inv_inertia = (1.0 / ixx, 1.0 / iyy, 1.0 / izz)
+    k_l, arm_k, _, b = (float(v) for v in mixer_row_scale(p))
+    full_speed = p.motor.steady_state_speed(p.thrust_map.calibration_voltage)
+    tm = p.thrust_map
+    return _Constants(
+        inv_mass=inv_mass,
+        drag_over_mass=p.d_air / p.total_mass,
+        gravity=p.gravity,
+        inv_inertia=inv_inertia,
+        gamma=p.gamma_rot,
+        k_l=p.k_l,
+        gamma1=p.gamma1,
+        gains=(k_l * inv_mass, arm_k * inv_inertia[0], arm_k * inv_inertia[1], b * inv_inertia[2]),
+        omega_coef=(omega_coef[0], omega_coef[1]),
+        current_coef=(current_coef[0], current_coef[1]),
+        duty_map=(tm.a, tm.b, tm.c, tm.pwm_max,
+                  math.sqrt(p.gravity / 1000.0 / (4.0 * p.k_l)) / full_speed),
+    )
 
 
 @dataclass(frozen=True)
@@ -119,66 +379,6 @@ class DroneState:
     """True if the last step ended in contact with the floor."""
 
 
-@dataclass(frozen=True)
-class _Constants:
-    """Per-drone constants of the step, precomputed once from :class:`CrazyflieParams`."""
-
-    inv_mass: float
-    drag_over_mass: float
-    gravity: float
-    inv_inertia: tuple[float, float, float]
-    gamma: tuple[float, float, float]
-    k_l: float
-    arm_k: float  # k_l l / √2
-    b: float
-    K_I: float
-    b_m: float
-    # Rotor coefficients per mode (0: accelerating I_r⁺, 1: decelerating I_r⁻): for every stage
-    # node τ, Ω(t+τ) = c0 Ω + c1 i + c2 V; then i(t+h) = d0 Ω + d1 i + d2 V.
-    omega_coef: tuple[tuple[tuple[float, float, float], ...], tuple[tuple[float, float, float], ...]]
-    current_coef: tuple[tuple[float, float, float], tuple[float, float, float]]
-    # Drive-ratio map h(d) of groundstation.control.vehicle.motor_model, in closed form.
-    map_a: float
-    map_b: float
-    map_c: float
-    map_pwm_max: float
-    map_speed_scale: float  # sqrt(g/1000/(4 k_l)) / Ω_ss(U_m=1, V_cal)
-
-
-def _constants(p: CrazyflieParams, nodes: Sequence[float], step: float) -> _Constants:
-    omega_coef = []
-    current_coef = []
-    for accelerating in (True, False):
-        per_node = []
-        for c in nodes:
-            phi, gamma = zoh_discretization(p.motor, accelerating, c * step)
-            per_node.append((float(phi[0, 0]), float(phi[0, 1]), float(gamma[0])))
-        omega_coef.append(tuple(per_node))
-        phi, gamma = zoh_discretization(p.motor, accelerating, step)
-        current_coef.append((float(phi[1, 0]), float(phi[1, 1]), float(gamma[1])))
-    ixx, iyy, izz = p.inertia
-    full_speed = p.motor.steady_state_speed(p.thrust_map.calibration_voltage)
-    return _Constants(
-        inv_mass=1.0 / p.total_mass,
-        drag_over_mass=p.d_air / p.total_mass,
-        gravity=p.gravity,
-        inv_inertia=(1.0 / ixx, 1.0 / iyy, 1.0 / izz),
-        gamma=p.gamma_rot,
-        k_l=p.k_l,
-        arm_k=p.k_l * p.arm_length / math.sqrt(2.0),
-        b=p.b,
-        K_I=p.motor.K_I,
-        b_m=p.motor.b_m,
-        omega_coef=(omega_coef[0], omega_coef[1]),
-        current_coef=(current_coef[0], current_coef[1]),
-        map_a=p.thrust_map.a,
-        map_b=p.thrust_map.b,
-        map_c=p.thrust_map.c,
-        map_pwm_max=p.thrust_map.pwm_max,
-        map_speed_scale=math.sqrt(p.gravity / 1000.0 / (4.0 * p.k_l)) / full_speed,
-    )
-
-
 class QuadrotorFleet:
     """State and fixed-step physics of N Crazyflies (pure: no clock, no I/O, deterministic).
 
@@ -186,7 +386,8 @@ class QuadrotorFleet:
         params: one :class:`CrazyflieParams` per drone (the TRUE plant, perturbed or not).
         step: integration step h [s] (default 1 ms); positive, finite, at most 10 ms.
         integrator: ``"rk4"`` or ``"rk5"`` (Dormand-Prince 5th-order weights, fixed step).
-        backend: ``"auto"``, ``"scalar"`` or ``"vector"`` (same results, different speed).
+        backend: ``"auto"``, ``"scalar"`` (the per-drone kernel, RK4 only) or ``"vector"`` (the
+            fleet kernel); the same model, evaluated at a different speed.
     """
 
     def __init__(self, params: Sequence[CrazyflieParams], step: float = 1e-3,
@@ -211,8 +412,13 @@ class QuadrotorFleet:
         self.n = len(params)
         self.step_size = float(step)
         self.tableau: ButcherTableau = tableau(integrator)
-        self.backend = (("scalar" if self.n <= SCALAR_BACKEND_MAX_DRONES else "vector")
-                        if backend == "auto" else backend)
+        if backend == "scalar" and self.tableau != RK4:
+            raise ParameterError(f"the scalar backend integrates with rk4 only, not {integrator!r}; "
+                                 "use backend 'vector' or 'auto'")
+        if backend == "auto":
+            small = self.n <= SCALAR_BACKEND_MAX_DRONES and self.tableau == RK4
+            backend = "scalar" if small else "vector"
+        self.backend = backend
         nodes = self.tableau.distinct_nodes
         if nodes[0] != 0.0 or nodes[-1] != 1.0:
             raise ParameterError(f"integrator {integrator!r} must have nodes spanning [0, 1]")
@@ -221,11 +427,10 @@ class QuadrotorFleet:
         h = self.step_size
         self._stage_terms = tuple(tuple((j, h * a) for j, a in enumerate(row) if a != 0.0)
                                   for row in self.tableau.a)
-        self._weights = tuple((j, h * b) for j, b in enumerate(self.tableau.b) if b != 0.0)
         self._consts = [_constants(p, nodes, h) for p in params]
         self.steps_taken = 0
         n = self.n
-        # Canonical state as arrays; the scalar kernel works on lists and syncs on access.
+        # Canonical state as arrays; the per-drone kernel works on lists and syncs on access.
         self._x = np.zeros((n, _NSTATE))
         self._x[:, 0] = 1.0
         self._x[:, _ONE] = 1.0
@@ -249,33 +454,25 @@ class QuadrotorFleet:
 
     def set_motor_duty(self, duty: ArrayLike) -> None:
         """PWM duty [0, 1] per motor, shape (N, 4) (or (4,) for all drones). Clipped to [0, 1];
-        non-finite values raise. The duty is mapped to the drive ratio U_m = h(d)."""
-        d = np.clip(self._checked(duty, (self.n, 4), "motor duty"), 0.0, 1.0)
-        u = np.empty_like(d)
+        non-finite values raise. The duty is mapped to the drive ratio U_m = h(d)
+        (:func:`drive_ratios`)."""
+        d = self._checked(duty, (self.n, 4), "motor duty").tolist()
         for i, c in enumerate(self._consts):
-            pwm = d[i] * c.map_pwm_max
-            grams = np.maximum((c.map_a * pwm + c.map_b) * pwm + c.map_c, 0.0)
-            u[i] = np.minimum(np.sqrt(grams) * c.map_speed_scale, 1.0)
-        self._drive[:] = u
+            self._drive[i] = drive_ratios(d[i], *c.duty_map)
         self._inputs_changed()
 
     def set_drone_motor_duty(self, index: int, duty: Sequence[float]) -> None:
         """Fast path of :meth:`set_motor_duty` for one drone (four floats, same map and clipping),
         for the simulated firmware that sets its motors every millisecond."""
-        c = self._consts[index]
-        u = []
-        for d in duty:
-            d = float(d)
+        values = list(map(float, duty))
+        for d in values:
             if not math.isfinite(d):
                 raise ParameterError(f"motor duty must be finite, got {list(duty)}")
-            d = min(max(d, 0.0), 1.0)
-            pwm = d * c.map_pwm_max
-            grams = max((c.map_a * pwm + c.map_b) * pwm + c.map_c, 0.0)
-            u.append(min(math.sqrt(grams) * c.map_speed_scale, 1.0))
-        if len(u) != 4:
+        if len(values) != 4:
             raise ParameterError(f"motor duty of one drone must be 4 numbers, got {list(duty)}")
-        self._drive[index] = u
-        self._drone_inputs_changed(index)
+        ratios = drive_ratios(values, *self._consts[index].duty_map)
+        self._drive[index] = ratios
+        self._drone_inputs_changed(index, ratios)
 
     def set_drone_battery_voltage(self, index: int, voltage: float) -> None:
         """Fast path of :meth:`set_battery_voltage` for one drone [V], in [0, 5]."""
@@ -285,45 +482,14 @@ class QuadrotorFleet:
         self._voltage[index] = v
         self._drone_inputs_changed(index)
 
-    def _drone_inputs_changed(self, i: int) -> None:
+    def _drone_inputs_changed(self, i: int, ratios: Sequence[float] | None = None) -> None:
+        """Drone ``i``'s applied voltages B_e·U_m, from ``ratios`` (its U_m as floats) if given."""
         v = float(self._voltage[i])
-        applied = [float(u) * v for u in self._drive[i]]
+        applied = [float(u) * v for u in (self._drive[i] if ratios is None else ratios)]
         if self.backend == "vector":
             self._z[i, :, 2] = applied
         else:
             self._s_inputs[i] = (applied, self._s_inputs[i][1])
-
-    def sensor_truth(self, index: int) -> tuple[tuple[float, float, float], tuple[float, float, float],
-                                                float, tuple[float, float, float, float]]:
-        """What the simulated sensors need of drone ``index``, as floats: body rates ω_B [rad/s],
-        specific force in the body frame [m/s²] (see :meth:`specific_force_body`), height z [m],
-        and rotor speeds Ω [rad/s]. Cheaper than :meth:`state` + :meth:`specific_force_body`."""
-        if self.backend == "scalar":
-            x = self._s_x[index]
-            om = self._s_om[index]
-        else:
-            x = self._x[index, :_NSTATE].tolist()
-            om = self._z[index, :, 0].tolist()
-        q0, q1, q2, q3 = x[0], x[1], x[2], x[3]
-        c = self._consts[index]
-        if self.on_ground[index]:
-            wx, wy, wz = 0.0, 0.0, c.gravity
-            thrust = 0.0
-        else:
-            f = self._force[index]
-            dm = c.drag_over_mass
-            wx = float(f[0]) * c.inv_mass - dm * x[7]
-            wy = float(f[1]) * c.inv_mass - dm * x[8]
-            wz = float(f[2]) * c.inv_mass - dm * x[9]
-            thrust = c.k_l * (om[0] * om[0] + om[1] * om[1] + om[2] * om[2] + om[3] * om[3]) * c.inv_mass
-        # R{q}ᵀ w
-        sx = ((q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3) * wx + 2 * (q1 * q2 + q0 * q3) * wy
-              + 2 * (q1 * q3 - q0 * q2) * wz)
-        sy = (2 * (q1 * q2 - q0 * q3) * wx + (q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3) * wy
-              + 2 * (q2 * q3 + q0 * q1) * wz)
-        sz = (2 * (q1 * q3 + q0 * q2) * wx + 2 * (q2 * q3 - q0 * q1) * wy
-              + (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) * wz + thrust)
-        return (x[4], x[5], x[6]), (sx, sy, sz), x[13], (om[0], om[1], om[2], om[3])
 
     def set_drive_ratio(self, drive_ratio: ArrayLike) -> None:
         """Set U_m ∈ [0, 1] of (2.33) directly (bypassing the PWM map), shape (N, 4)."""
@@ -367,6 +533,8 @@ class QuadrotorFleet:
         return a
 
     def _inputs_changed(self) -> None:
+        """The held inputs as the kernels take them: applied voltage B_e·U_m per rotor, the
+        external force as F/m − g ẑ and the external torque as I⁻¹ τ [A-6]."""
         applied = self._drive * self._voltage[:, None]
         inv_m = np.array([[c.inv_mass] for c in self._consts])
         inv_i = np.array([c.inv_inertia for c in self._consts])
@@ -470,39 +638,30 @@ class QuadrotorFleet:
         self._sync_to_arrays()
         return self._z[:, :, 1].copy()
 
-    def specific_force_body(self, index: int | None = None) -> NDArray[np.float64]:
-        """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ);
-        with ``index``, only that drone's (3,).
+    def sensor_truth(self, index: int) -> tuple[tuple[float, float, float], tuple[float, float, float],
+                                                float, tuple[float, float, float, float]]:
+        """What the simulated sensors need of drone ``index``, as floats: body rates ω_B [rad/s],
+        specific force in the body frame [m/s²] (:func:`specific_force`), height z [m], and rotor
+        speeds Ω [rad/s]. Cheaper than :meth:`state` + :meth:`specific_force_body`."""
+        if self.backend == "scalar":
+            x = self._s_x[index]
+            om = self._s_om[index]
+        else:
+            x = self._x[index, :_NSTATE].tolist()
+            om = self._z[index, :, 0].tolist()
+        c = self._consts[index]
+        f = self._force[index]
+        force_over_mass = (float(f[0]) * c.inv_mass, float(f[1]) * c.inv_mass, float(f[2]) * c.inv_mass)
+        acc = specific_force(x, om, force_over_mass, c.k_l, c.inv_mass, c.drag_over_mass, c.gravity,
+                             bool(self.on_ground[index]))
+        return (x[4], x[5], x[6]), acc, x[13], (om[0], om[1], om[2], om[3])
 
-        In flight this is ``(T/m) ẑ + R{q}ᵀ (F_ext − d_air V)/m`` with the current rotor speeds
-        (the thrust is along body z; gravity is not felt). On the floor the ground carries the
-        drone, so it is ``R{q}ᵀ g ẑ`` (+g on body z when level) [A-19].
-        """
-        self._sync_to_arrays()
-        indices = range(self.n) if index is None else (index,)
-        out = np.empty((self.n if index is None else 1, 3))
-        q = self._x[:, _Q]
-        v = self._x[:, _V]
-        om = self._z[:, :, 0]
-        for row, i in enumerate(indices):
-            c = self._consts[i]
-            qi = q[i]
-            if self.on_ground[i]:
-                world = np.array([0.0, 0.0, c.gravity])
-                thrust = 0.0
-            else:
-                world = (self._force[i] - self.params[i].d_air * v[i]) * c.inv_mass
-                thrust = c.k_l * float(np.sum(om[i] * om[i])) * c.inv_mass
-            # R{q}ᵀ w for unit q
-            w0, w1, w2, w3 = qi
-            rt = np.array([
-                [w0 * w0 + w1 * w1 - w2 * w2 - w3 * w3, 2 * (w1 * w2 + w0 * w3), 2 * (w1 * w3 - w0 * w2)],
-                [2 * (w1 * w2 - w0 * w3), w0 * w0 - w1 * w1 + w2 * w2 - w3 * w3, 2 * (w2 * w3 + w0 * w1)],
-                [2 * (w1 * w3 + w0 * w2), 2 * (w2 * w3 - w0 * w1), w0 * w0 - w1 * w1 - w2 * w2 + w3 * w3],
-            ])
-            out[row] = rt @ world
-            out[row, 2] += thrust
-        return out if index is None else out[0]
+    def specific_force_body(self, index: int | None = None) -> NDArray[np.float64]:
+        """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ)
+        (:func:`specific_force`, [A-19]); with ``index``, only that drone's (3,)."""
+        if index is not None:
+            return np.array(self.sensor_truth(index)[1])
+        return np.array([self.sensor_truth(i)[1] for i in range(self.n)])
 
     def state_vector(self) -> NDArray[np.float64]:
         """All states as one (N, 21) array [q, ω, P, V, Ω, i_a] (for logging and determinism)."""
@@ -524,29 +683,27 @@ class QuadrotorFleet:
                 step_one()
         self.steps_taken += count
 
-    @staticmethod
-    def _contact_reset(q: tuple[float, float, float, float]) -> tuple[float, float, float, float]:
-        """Attitude of a drone put back on the floor: level with its yaw kept, or, if it arrived
-        with its body z pointing down, upside down (rolled by 180°) with its yaw kept."""
-        q0, q1, q2, q3 = q
-        yaw = math.atan2(2.0 * (q0 * q3 + q1 * q2), 1.0 - 2.0 * (q2 * q2 + q3 * q3))
-        c, s = math.cos(0.5 * yaw), math.sin(0.5 * yaw)
-        if q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3 < 0.0:  # R33 < 0: upside down
-            return 0.0, c, s, 0.0  # q_z(yaw) ⊗ q_x(π)
-        return c, 0.0, 0.0, s
+    def _touch_floor(self, i: int, vz: float) -> None:
+        """Record drone ``i``'s impact at vertical speed ``vz`` [m/s] as it ends a step on the floor
+        (before :attr:`on_ground` is updated for that step)."""
+        impact = max(-vz, 0.0)
+        if not self.on_ground[i]:
+            self.last_impact_speed[i] = impact
+        if impact > self.max_impact_speed[i]:
+            self.max_impact_speed[i] = impact
 
-    # ---- vector kernel
+    # ---- fleet kernel ("vector")
 
     def _setup_vector(self) -> None:
         c = self._consts
         n = self.n
         s = len(self._nodes)
-        # The vector kernel keeps its state transposed, (25, N): every row is contiguous, which
+        # The fleet kernel keeps its state transposed, (25, N): every row is contiguous, which
         # makes numpy's small-array operations cheaper. self._x stays an (N, 25) view of it.
         wide = np.zeros((_NWIDE, n))
         wide[:_NSTATE] = self._x.T
         wide[_GAM] = np.array([k.gamma for k in c]).T
-        wide[_NDRAG] = [-k.drag_over_mass for k in c]
+        wide[_G1] = [k.gamma1 for k in c]
         self._X = wide
         self._x = wide.T
         # [Ω, i, V] -> [Ω(t + c_j h) for each node, i(t + h)] for I_r⁺, then the same for I_r⁻.
@@ -558,11 +715,7 @@ class QuadrotorFleet:
                     maps[i, :, base + j] = coef
                 maps[i, :, base + s] = k.current_coef[mode]
         self._v_motor_maps = maps
-        # Mixer (2.9a) with rows scaled to accelerations: T/m and τ/I.
-        row_scale = np.array(
-            [[k.k_l * k.inv_mass, k.arm_k * k.inv_inertia[0], k.arm_k * k.inv_inertia[1],
-              k.b * k.inv_inertia[2]] for k in c])
-        self._v_mixer = row_scale[:, :, None] * MIXER_SIGNS[None, :, :]  # (N, 4, 4)
+        self._v_mixer = np.array([_rotor_matrix(*k.gains) for k in c])  # (N, 4, 4)
         self._v_tau_acc = np.zeros((n, 4, 1))  # row 0 (thrust) stays 0
         # Stage algebra on the products P_j: f_s = SELECTᵀ x_node(s) + Σ_j h a_sj (SELECTᵀ COEFᵀ) P_j.
         self._v_select_t = np.ascontiguousarray(_SELECT.T)
@@ -580,12 +733,12 @@ class QuadrotorFleet:
         n = self.n
         s = len(self._nodes)
         z = self._z
-        # Rotors: exact solution of (2.35), I_r chosen by sign(Ω·Ω̇) at the step start (2.34).
+        # Rotors: exact solution of (2.35), I_r chosen by the change over the step (2.34).
         both = z @ self._v_motor_maps
         accelerating = both[..., s - 1] >= z[:, :, 0]
         r = np.where(accelerating[..., None], both[..., :s + 1], both[..., s + 1:])
         om_nodes = np.maximum(r[..., :s], 0.0)
-        acc = np.matmul(self._v_mixer, om_nodes * om_nodes)  # (N, 4, S): T/m, τ/I
+        acc = np.matmul(self._v_mixer, om_nodes * om_nodes)  # (N, 4, S): rotor_accelerations
         acc += self._v_tau_acc
         # Rigid body (2.22): explicit Runge-Kutta driven by the rotor speeds at the stage nodes.
         x = self._X
@@ -615,31 +768,20 @@ class QuadrotorFleet:
         self._x = xn.T
         if xn[13].min() < 0.0:
             below = xn[13] < 0.0
-            self._floor_contact_vector(self._x, np.flatnonzero(below))
+            for i in np.flatnonzero(below).tolist():
+                row = self._x[i]
+                self._touch_floor(i, float(row[9]))
+                row[:_NSTATE] = rest_on_floor(row)
             self.on_ground[:] = below
             self._any_on_ground = True
         elif self._any_on_ground:
             self.on_ground[:] = False
             self._any_on_ground = False
 
-    def _floor_contact_vector(self, x: NDArray, idx: NDArray) -> None:
-        for i in idx.tolist():
-            row = x[i]
-            impact = max(-float(row[9]), 0.0)
-            if not self.on_ground[i]:
-                self.last_impact_speed[i] = impact
-            self.max_impact_speed[i] = max(self.max_impact_speed[i], impact)
-            r0, r1, r2, r3 = self._contact_reset((row[0], row[1], row[2], row[3]))
-            px, py = row[11], row[12]
-            row[:_NSTATE] = 0.0
-            row[0], row[1], row[2], row[3], row[_ONE], row[11], row[12] = r0, r1, r2, r3, 1.0, px, py
-
-    # ---- scalar kernel
+    # ---- per-drone kernel ("scalar")
 
     def _setup_scalar(self) -> None:
-        make = (self._make_scalar_rk4 if self.tableau.name == "rk4"
-                else self._make_scalar_generic)
-        self._s_steppers = [make(c) for c in self._consts]
+        self._s_steppers = [self._make_scalar_rk4(c) for c in self._consts]
         self._sync_from_arrays()
 
     def _sync_from_arrays(self) -> None:
@@ -658,94 +800,61 @@ class QuadrotorFleet:
         self._z[:, :, 1] = self._s_ia
         self._scalar_dirty = False
 
-    def _scalar_rotors(self, c: _Constants):
-        """Closure: exact rotor update; returns (Ω² at every node, new Ω, new i_a)."""
-        omega_plus, omega_minus = c.omega_coef
-        cur_plus, cur_minus = c.current_coef
-        n_nodes = len(self._nodes)
-        last = n_nodes - 1
-        sqrt = math.sqrt
-
-        def rotors(om, ia, volts):
-            nodes_sq = [[0.0, 0.0, 0.0, 0.0] for _ in range(n_nodes)]
-            new_om = [0.0, 0.0, 0.0, 0.0]
-            new_ia = [0.0, 0.0, 0.0, 0.0]
-            for m in range(4):
-                o = om[m]
-                i = ia[m]
-                v = volts[m]
-                a0, a1, a2 = omega_plus[last]
-                if a0 * o + a1 * i + a2 * v >= o:
-                    coefs, cc = omega_plus, cur_plus
-                else:
-                    coefs, cc = omega_minus, cur_minus
-                for k in range(n_nodes):
-                    a0, a1, a2 = coefs[k]
-                    w = a0 * o + a1 * i + a2 * v
-                    if w < 0.0:
-                        w = 0.0
-                    nodes_sq[k][m] = w * w
-                new_om[m] = sqrt(nodes_sq[last][m])
-                new_ia[m] = cc[0] * o + cc[1] * i + cc[2] * v
-            return nodes_sq, new_om, new_ia
-
-        return rotors
-
-    @staticmethod
-    def _node_accelerations(c: _Constants, nodes_sq, tau_acc):
-        """Per node: (T/m, τ_x/I_xx + τext, τ_y/I_yy + τext, τ_z/I_zz + τext) from Ω²."""
-        klm = c.k_l * c.inv_mass
-        akx, aky = c.arm_k * c.inv_inertia[0], c.arm_k * c.inv_inertia[1]
-        bz = c.b * c.inv_inertia[2]
-        tx, ty, tz = tau_acc
-        return [(klm * (s1 + s2 + s3 + s4), akx * (-s1 - s2 + s3 + s4) + tx,
-                 aky * (-s1 + s2 + s3 - s4) + ty, bz * (-s1 + s2 - s3 + s4) + tz)
-                for s1, s2, s3, s4 in nodes_sq]
-
     def _make_scalar_rk4(self, c: _Constants):
-        """Closure: one RK4 step of one drone, unrolled on floats (the fast path for small N)."""
+        """Closure: one step of one drone on floats. Rotors (2.34)-(2.35) exactly, then the
+        classical RK4 step of :func:`rigid_body_derivative` with :func:`rotor_accelerations` at the
+        nodes 0, ½ and 1."""
         h = self.step_size
         hh, h6 = 0.5 * h, h / 6.0
-        dm = c.drag_over_mass
         g2, g3, g4 = c.gamma
-        rotors = self._scalar_rotors(c)
-        node_acc = self._node_accelerations
+        g1 = c.gamma1
+        gains = c.gains
+        omega_plus, omega_minus = c.omega_coef
+        cur_plus, cur_minus = c.current_coef
+        a_end, b_end, c_end = omega_plus[-1]
+        deriv = rigid_body_derivative
+        rotor_acc = rotor_accelerations
         sqrt = math.sqrt
-
-        def deriv(q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, ta, aa, ab, ac, fx, fy, fz):
-            return (
-                -0.5 * (q1 * wx + q2 * wy + q3 * wz),
-                0.5 * (q0 * wx + q2 * wz - q3 * wy),
-                0.5 * (q0 * wy + q3 * wx - q1 * wz),
-                0.5 * (q0 * wz + q1 * wy - q2 * wx),
-                aa + g2 * wy * wz,
-                ab + g3 * wx * wz,
-                ac + g4 * wx * wy,
-                ta * 2.0 * (q1 * q3 + q0 * q2) + fx - dm * vx,
-                ta * 2.0 * (q2 * q3 - q0 * q1) + fy - dm * vy,
-                ta * (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) + fz - dm * vz,
-            )
 
         def stepper(x, om, ia, volts, ext):
             fx, fy, fz, tx, ty, tz = ext
-            nodes_sq, new_om, new_ia = rotors(om, ia, volts)
-            (t0, a0, b0, c0), (t1, a1, b1, c1), (t2, a2, b2, c2) = node_acc(
-                c, nodes_sq, (tx, ty, tz))
+            # Rotors: exact solution of (2.35), I_r chosen by the change over the step (2.34).
+            sq = [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]
+            new_om = [0.0, 0.0, 0.0, 0.0]
+            new_ia = [0.0, 0.0, 0.0, 0.0]
+            for m in range(4):
+                o, i, v = om[m], ia[m], volts[m]
+                if a_end * o + b_end * i + c_end * v >= o:
+                    coefs, cc = omega_plus, cur_plus
+                else:
+                    coefs, cc = omega_minus, cur_minus
+                for node in range(3):
+                    a0, a1, a2 = coefs[node]
+                    w = a0 * o + a1 * i + a2 * v
+                    if w < 0.0:
+                        w = 0.0
+                    sq[node][m] = w * w
+                new_om[m] = sqrt(sq[2][m])
+                new_ia[m] = cc[0] * o + cc[1] * i + cc[2] * v
+            t0, a0, b0, c0 = rotor_acc(*gains, *sq[0], tx, ty, tz)
+            t1, a1, b1, c1 = rotor_acc(*gains, *sq[1], tx, ty, tz)
+            t2, a2, b2, c2 = rotor_acc(*gains, *sq[2], tx, ty, tz)
+            # Rigid body: RK4 on (2.22).
             q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, _, px, py, pz = x
-            k1 = deriv(q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, t0, a0, b0, c0, fx, fy, fz)
-            v1x, v1y, v1z = vx, vy, vz
-            v2x, v2y, v2z = vx + hh * k1[7], vy + hh * k1[8], vz + hh * k1[9]
+            k1 = deriv(q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, t0, a0, b0, c0, fx, fy, fz,
+                       g2, g3, g4, g1)
             k2 = deriv(q0 + hh * k1[0], q1 + hh * k1[1], q2 + hh * k1[2], q3 + hh * k1[3],
-                       wx + hh * k1[4], wy + hh * k1[5], wz + hh * k1[6], v2x, v2y, v2z,
-                       t1, a1, b1, c1, fx, fy, fz)
-            v3x, v3y, v3z = vx + hh * k2[7], vy + hh * k2[8], vz + hh * k2[9]
+                       wx + hh * k1[4], wy + hh * k1[5], wz + hh * k1[6],
+                       vx + hh * k1[7], vy + hh * k1[8], vz + hh * k1[9],
+                       t1, a1, b1, c1, fx, fy, fz, g2, g3, g4, g1)
             k3 = deriv(q0 + hh * k2[0], q1 + hh * k2[1], q2 + hh * k2[2], q3 + hh * k2[3],
-                       wx + hh * k2[4], wy + hh * k2[5], wz + hh * k2[6], v3x, v3y, v3z,
-                       t1, a1, b1, c1, fx, fy, fz)
-            v4x, v4y, v4z = vx + h * k3[7], vy + h * k3[8], vz + h * k3[9]
+                       wx + hh * k2[4], wy + hh * k2[5], wz + hh * k2[6],
+                       vx + hh * k2[7], vy + hh * k2[8], vz + hh * k2[9],
+                       t1, a1, b1, c1, fx, fy, fz, g2, g3, g4, g1)
             k4 = deriv(q0 + h * k3[0], q1 + h * k3[1], q2 + h * k3[2], q3 + h * k3[3],
-                       wx + h * k3[4], wy + h * k3[5], wz + h * k3[6], v4x, v4y, v4z,
-                       t2, a2, b2, c2, fx, fy, fz)
+                       wx + h * k3[4], wy + h * k3[5], wz + h * k3[6],
+                       vx + h * k3[7], vy + h * k3[8], vz + h * k3[9],
+                       t2, a2, b2, c2, fx, fy, fz, g2, g3, g4, g1)
             n0 = q0 + h6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
             n1 = q1 + h6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
             n2 = q2 + h6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
@@ -760,60 +869,10 @@ class QuadrotorFleet:
                 vy + h6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8]),
                 vz + h6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9]),
                 1.0,
-                px + h6 * (v1x + 2.0 * (v2x + v3x) + v4x),
-                py + h6 * (v1y + 2.0 * (v2y + v3y) + v4y),
-                pz + h6 * (v1z + 2.0 * (v2z + v3z) + v4z),
+                px + h6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10]),
+                py + h6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11]),
+                pz + h6 * (k1[12] + 2.0 * (k2[12] + k3[12]) + k4[12]),
             ]
-            return xn, new_om, new_ia
-
-        return stepper
-
-    def _make_scalar_generic(self, c: _Constants):
-        """Closure: one step of any explicit tableau for one drone, on lists of floats."""
-        dm = c.drag_over_mass
-        g2, g3, g4 = c.gamma
-        rotors = self._scalar_rotors(c)
-        node_acc = self._node_accelerations
-        stage_node = self._stage_node
-        stage_terms = self._stage_terms
-        weights = self._weights
-        sqrt = math.sqrt
-
-        def deriv(x, ta, aa, ab, ac, fx, fy, fz):
-            q0, q1, q2, q3, wx, wy, wz, vx, vy, vz = x[:10]
-            return [
-                -0.5 * (q1 * wx + q2 * wy + q3 * wz),
-                0.5 * (q0 * wx + q2 * wz - q3 * wy),
-                0.5 * (q0 * wy + q3 * wx - q1 * wz),
-                0.5 * (q0 * wz + q1 * wy - q2 * wx),
-                aa + g2 * wy * wz, ab + g3 * wx * wz, ac + g4 * wx * wy,
-                ta * 2.0 * (q1 * q3 + q0 * q2) + fx - dm * vx,
-                ta * 2.0 * (q2 * q3 - q0 * q1) + fy - dm * vy,
-                ta * (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) + fz - dm * vz,
-                0.0, vx, vy, vz,
-            ]
-
-        def stepper(x, om, ia, volts, ext):
-            fx, fy, fz, tx, ty, tz = ext
-            nodes_sq, new_om, new_ia = rotors(om, ia, volts)
-            acc = node_acc(c, nodes_sq, (tx, ty, tz))
-            ks: list[list[float]] = []
-            for stage, node in enumerate(stage_node):
-                xs = list(x)
-                for j, ha in stage_terms[stage]:
-                    kj = ks[j]
-                    for e in range(_NSTATE):
-                        xs[e] += ha * kj[e]
-                ta, aa, ab, ac = acc[node]
-                ks.append(deriv(xs, ta, aa, ab, ac, fx, fy, fz))
-            xn = list(x)
-            for j, hb in weights:
-                kj = ks[j]
-                for e in range(_NSTATE):
-                    xn[e] += hb * kj[e]
-            inv = 1.0 / sqrt(xn[0] * xn[0] + xn[1] * xn[1] + xn[2] * xn[2] + xn[3] * xn[3])
-            for e in range(4):
-                xn[e] *= inv
             return xn, new_om, new_ia
 
         return stepper
@@ -824,13 +883,8 @@ class QuadrotorFleet:
             volts, ext = self._s_inputs[i]
             xn, om, ia = stepper(self._s_x[i], self._s_om[i], self._s_ia[i], volts, ext)
             if xn[13] < 0.0:
-                impact = max(-xn[9], 0.0)
-                if not on_ground[i]:
-                    self.last_impact_speed[i] = impact
-                if impact > self.max_impact_speed[i]:
-                    self.max_impact_speed[i] = impact
-                r0, r1, r2, r3 = self._contact_reset((xn[0], xn[1], xn[2], xn[3]))
-                xn = [r0, r1, r2, r3, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0, xn[11], xn[12], 0.0]
+                self._touch_floor(i, xn[9])
+                xn = rest_on_floor(xn)
                 on_ground[i] = True
                 self._any_on_ground = True
             elif self._any_on_ground and on_ground[i]:

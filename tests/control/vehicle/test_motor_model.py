@@ -53,6 +53,21 @@ def test_input_map_is_monotonic_and_inverts():
     assert duty_for_rotor_speed(P, P.hover_rotor_speed) == pytest.approx(137.7 / 255, abs=0.003)
 
 
+def test_the_simulator_applies_the_same_input_map_h():
+    # The fleet maps a duty with a closed form of h; it must be MotorInputMap's h, which the
+    # controllers invert and the station's thrust calibration goes through.
+    duty = np.linspace(-0.1, 1.1, 120).reshape(-1, 4)
+    for p in (P, SIM, P.perturbed(k_l_factor=1.1, battery_voltage=3.1)):
+        fleet = QuadrotorFleet([p])
+        ratios = []
+        for row in duty:
+            fleet.set_motor_duty([row])
+            ratios.append(fleet.drive_ratio[0])
+        expected = [[MotorInputMap(p).drive_ratio(float(d)) for d in row] for row in duty]
+        np.testing.assert_allclose(ratios, expected, rtol=1e-12, atol=1e-15)
+        assert np.min(ratios) == 0.0 and np.max(ratios) == 1.0
+
+
 def test_zoh_discretization_composes_over_time():
     # Φ(2τ) = Φ(τ)², and the steady state is a fixed point.
     for accelerating in (True, False):

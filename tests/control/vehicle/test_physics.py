@@ -7,10 +7,14 @@ import pytest
 
 from groundstation.control.math import quaternion as quat
 from groundstation.control.vehicle.disturbances import Gust, SinusoidalWrench
-from groundstation.control.vehicle.mixer import allocate_rotor_speeds
+from groundstation.control.vehicle.mixer import allocate_rotor_speeds, mixer_matrix
 from groundstation.control.vehicle.motor_model import duty_for_rotor_speed, system_matrices
-from groundstation.control.vehicle.params import CrazyflieParams, ParameterError
-from groundstation.control.vehicle.quadrotor_fleet import QuadrotorFleet
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams, ParameterError
+from groundstation.control.vehicle.quadrotor_fleet import (
+    QuadrotorFleet,
+    rigid_body_derivative,
+    rotor_accelerations,
+)
 from groundstation.drivers.crazyradio.sim.world import SimWorld, WorldConfig
 
 P = CrazyflieParams()
@@ -55,8 +59,8 @@ def test_hover_duty_does_not_hold_a_heavier_drone(backend):
     assert fleet.positions[0, 2] == pytest.approx(1.0, abs=1e-6)
 
 
-@pytest.mark.parametrize("backend", BACKENDS)
-@pytest.mark.parametrize("integrator", ("rk4", "rk5"))
+@pytest.mark.parametrize(("backend", "integrator"),
+                         [("scalar", "rk4"), ("vector", "rk4"), ("vector", "rk5"), ("auto", "rk5")])
 def test_free_fall_from_rest_matches_half_g_t_squared(backend, integrator):
     no_drag = P.perturbed(drag_factor=0.0)
     fleet = QuadrotorFleet([no_drag], backend=backend, integrator=integrator)
@@ -345,6 +349,11 @@ def test_bad_inputs_are_rejected():
         QuadrotorFleet([P], integrator="euler")
     with pytest.raises(ParameterError, match="backend"):
         QuadrotorFleet([P], backend="gpu")
+    # The per-drone kernel writes out the classical RK4 step; other tableaus run on the fleet kernel.
+    with pytest.raises(ParameterError, match="scalar backend integrates with rk4 only, not 'rk5'"):
+        QuadrotorFleet([P], backend="scalar", integrator="rk5")
+    assert QuadrotorFleet([P], integrator="rk5").backend == "vector"
+    assert QuadrotorFleet([P]).backend == "scalar"
     # Duty outside [0, 1] is clipped, not an error: a motor cannot exceed full duty.
     fleet.set_motor_duty([[2.0, -1.0, 1.0, 0.0]])
     np.testing.assert_allclose(fleet.drive_ratio[0, 1], 0.0)
@@ -392,10 +401,79 @@ def test_fast_single_drone_paths_match_the_array_paths(backend):
     np.testing.assert_array_equal(a.state_vector(), b.state_vector())
     for i in range(2):
         w, f, z, om = b.sensor_truth(i)
-        np.testing.assert_allclose(f, b.specific_force_body(i), atol=1e-12)
+        np.testing.assert_array_equal(f, b.specific_force_body(i))
         np.testing.assert_allclose(w, b.angular_velocities[i], atol=0)
         assert z == b.positions[i, 2] and om == tuple(b.rotor_speeds[i])
     with pytest.raises(ParameterError, match="finite"):
         b.set_drone_motor_duty(0, [0.5, math.nan, 0.5, 0.5])
     with pytest.raises(ParameterError, match="battery voltage"):
         b.set_drone_battery_voltage(0, 6.0)
+
+
+def random_drone_state(rng: np.random.Generator) -> dict[str, float]:
+    """A tumbling, moving drone with arbitrary held inputs, as the arguments of rigid_body_derivative."""
+    q = quat.from_euler_zyx(*rng.uniform(-3.0, 3.0, 3))
+    names = ("q0", "q1", "q2", "q3", "wx", "wy", "wz", "vx", "vy", "vz", "thrust", "ax", "ay", "az",
+             "fx", "fy", "fz")
+    values = [*q, *rng.uniform(-8.0, 8.0, 3), *rng.uniform(-3.0, 3.0, 3), rng.uniform(5.0, 20.0),
+              *rng.uniform(-50.0, 50.0, 3), *rng.uniform(-12.0, 2.0, 3)]
+    return dict(zip(names, (float(v) for v in values), strict=True))
+
+
+def test_rotor_accelerations_are_the_mixer_2_9a_over_mass_and_inertia():
+    # (2.4), (2.6): [T, τ] = M Ω²; the kernels use T/m and I⁻¹ τ (+ the external I⁻¹ τ_ext).
+    rng = np.random.default_rng(3)
+    for p in (P, CRAZYFLIE_2_0_SIMULATED, P.perturbed(mass_factor=1.8, inertia_factor=1.05)):
+        fleet = QuadrotorFleet([p])
+        gains = fleet._consts[0].gains
+        for _ in range(20):
+            omega = rng.uniform(0.0, p.max_rotor_speed, 4)
+            ext = rng.uniform(-5.0, 5.0, 3)
+            got = rotor_accelerations(*gains, *(omega * omega), *ext)
+            wrench = mixer_matrix(p) @ (omega * omega)
+            expected = wrench / np.array([p.total_mass, *p.inertia]) + np.array([0.0, *ext])
+            np.testing.assert_allclose(got, expected, rtol=1e-12, atol=1e-9)
+
+
+def test_rigid_body_derivative_is_2_22_written_with_the_quaternion_module():
+    # Independent forms: q̇ = ½ q ⊗ [0; ω] (2.21), Euler's ω̇ = I⁻¹(τ − ω × Iω) (2.18),
+    # V̇ = (T/m) R{q} ẑ − g ẑ − (d/m) V + F/m (2.15), Ṗ = V.
+    rng = np.random.default_rng(4)
+    p = P.perturbed(inertia_factor=1.05, mass_factor=1.3)
+    inertia = np.array(p.inertia)
+    for _ in range(50):
+        a = random_drone_state(rng)
+        out = rigid_body_derivative(**a, g2=p.gamma_rot[0], g3=p.gamma_rot[1], g4=p.gamma_rot[2],
+                                    g1=p.gamma1)
+        q = np.array([a["q0"], a["q1"], a["q2"], a["q3"]])
+        w = np.array([a["wx"], a["wy"], a["wz"]])
+        v = np.array([a["vx"], a["vy"], a["vz"]])
+        np.testing.assert_allclose(out[0:4], quat.kinematics(q, w), rtol=1e-12, atol=1e-12)
+        torque_acc = np.array([a["ax"], a["ay"], a["az"]])
+        euler = torque_acc - np.cross(w, inertia * w) / inertia
+        np.testing.assert_allclose(out[4:7], euler, rtol=1e-12, atol=1e-9)
+        accel = (a["thrust"] * quat.to_rotation_matrix(q)[:, 2] + np.array([a["fx"], a["fy"], a["fz"]])
+                 - p.d_air / p.total_mass * v)
+        np.testing.assert_allclose(out[7:10], accel, rtol=1e-12, atol=1e-12)
+        np.testing.assert_array_equal(out[10:13], v)
+
+
+def test_the_fleet_kernel_tables_evaluate_the_same_derivative():
+    # The fleet kernel reads its product tables off rigid_body_derivative; evaluated on the wide
+    # layout [state, 1, P, inputs, γ₂..γ₄, γ₁] they must give the function's derivative.
+    from groundstation.control.vehicle import quadrotor_fleet as qf
+
+    rng = np.random.default_rng(5)
+    p = CRAZYFLIE_2_0_SIMULATED
+    constants = {"g2": p.gamma_rot[0], "g3": p.gamma_rot[1], "g4": p.gamma_rot[2], "g1": p.gamma1}
+    for _ in range(20):
+        a = random_drone_state(rng)
+        wide = np.array([{**a, **constants, "one": 1.0, "px": 0.3, "py": -0.2, "pz": 1.1}[name]
+                         for name in qf._WIDE_COLUMNS])
+        y = wide @ qf._SELECT
+        k = qf._NTERMS
+        table = (y[:k] * y[k:2 * k] * y[2 * k:]) @ qf._COEF
+        direct = rigid_body_derivative(**a, **constants)
+        np.testing.assert_allclose(table[list(qf._DERIVATIVE_ROWS)], direct, rtol=1e-12, atol=1e-12)
+        assert np.all(table[[qf._ONE, *range(qf._NSTATE, qf._NWIDE)]] == 0.0)  # constants stay
+
