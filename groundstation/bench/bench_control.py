@@ -38,8 +38,10 @@ from groundstation.control.vehicle.thrust_map import LinearThrustMap, Polynomial
 from groundstation.drivers.crazyradio.crtp import Port, encode
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
 from groundstation.drivers.crazyradio.sim.server import advance
+from groundstation.drivers.crazyradio.sim.thrust_calibration import hover_calibrated_map
 from groundstation.drivers.crazyradio.sim.world import SimWorld, WorldConfig
 from groundstation.planning.reference.reference_trajectories import Helix, Hover
+from groundstation.station.sim_firmware_build import SIM_CALIBRATION_V
 
 
 @dataclass(frozen=True)
@@ -110,34 +112,6 @@ def run_cascade(reference: Callable[[float], PositionReference], duration: float
 # ----------------------------------------------------------------------------------- (b) radio path
 
 
-def hover_calibrated_map(vehicle: CrazyflieParams, battery_compensated: bool, battery_voltage: float):
-    """The thrust map refitted from one simulated hover point, as one would from a logged hover:
-    the command whose settled thrust carries the vehicle at ``battery_voltage`` (found through the
-    simulated firmware's power distribution and the motors' static map)."""
-    from groundstation.control.vehicle.motor_model import static_thrust_grams
-    from groundstation.control.vehicle.thrust_map import fit_linear_thrust_map, fit_polynomial_thrust_map
-    from groundstation.drivers.crazyradio.sim.onboard_control import (
-        ControlOutput,
-        PowerDistribution,
-        PowerDistributionConfig,
-    )
-
-    def grams(command: int) -> float:
-        pd = PowerDistribution(PowerDistributionConfig(battery_compensated=battery_compensated))
-        for _ in range(2000):  # let the firmware's battery filter settle
-            ratio = pd.update(ControlOutput(0, 0, 0, float(command)), battery_voltage)[0]
-        return static_thrust_grams(vehicle, ratio / 65535.0, battery_voltage)
-
-    target = vehicle.weight * 1000.0 / vehicle.gravity
-    lo, hi = 1000, 60000
-    while hi - lo > 1:
-        mid = (lo + hi) // 2
-        lo, hi = (mid, hi) if grams(mid) < target else (lo, mid)
-    if battery_compensated:
-        return fit_linear_thrust_map([hi], [vehicle.weight])
-    return fit_polynomial_thrust_map([hi], [vehicle.weight], mode="scale")
-
-
 def _rpyt(roll: float, pitch: float, yaw_rate: float, thrust: int) -> bytes:
     """The datagram cflib's ``send_setpoint(roll, pitch, yawrate, thrust)`` sends: it negates pitch
     (CFL commander.py), which the firmware then reads as its legacy nose-up pitch."""
@@ -164,7 +138,7 @@ def run_ground_loop(heading_deg: float = 0.0, target=(0.0, 0.0, 0.3), duration: 
         fw.set_battery_voltage_override(battery_override_v)
     advance(world, [fw], 700)  # gyro calibration, pre-flight checks
     fw.handle(_rpyt(0.0, 0.0, 0.0, 0))  # release the thrust lock
-    tmap = thrust_map or hover_calibrated_map(vehicle, battery_compensated, 3.8)
+    tmap = thrust_map or hover_calibrated_map(vehicle, battery_compensated, SIM_CALIBRATION_V)
     nominal = CRAZYFLIE_2_0
     ctl = (PositionSmc(nominal, gains or PositionSmcGains.cascade()) if controller == "smc"
            else IntegralLqrPosition(nominal))

@@ -31,6 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from groundstation.planning.reference.trajectory_feasibility import FlightLimits
 from groundstation.planning.scene.obstacles import Ellipsoid
 
 TRAJECTORY_KINDS = ("hover", "helix", "figure8", "waypoints")
@@ -40,7 +41,7 @@ TRAJECTORY_KEYS: dict[str, tuple[str, ...]] = {
     "figure8": ("centre", "half_length_m", "half_width_m", "period_s", "duration_s"),
     "waypoints": ("points", "max_speed_mps", "dwell_s", "duration_s"),
 }
-"""The keys each trajectory kind reads (groundstation/core/mission.py): any other is an error, not a
+"""The keys each trajectory kind reads (planning/reference/mission_timeline.py): any other is an error, not a
 default flown in its place (a figure-eight given ``radius_m`` flew its own size). Every kind also
 reads the yaw keys :data:`YAW_KEYS`."""
 YAW_KEYS = ("yaw_deg", "yaw_mode")
@@ -55,8 +56,7 @@ MAX_WAYPOINTS = 500
 ESTIMATORS = ("kf", "esekf")
 """``[[drones]] estimator``: ``kf`` the position/attitude-drift KF (Algorithm 2, driven by the
 commanded thrust and attitude), ``esekf`` the ESEKF (Algorithm 1, driven by the IMU telemetry)."""
-MAX_OBSTACLES = 4
-"""The obstacle MPC's ellipsoid slots (planning/mpc/obstacle_mpc.py, ObstacleMpcConfig.max_ellipsoids)."""
+MAX_OBSTACLES = 4  # TRANSITIONAL(H3): delete once core/flight_envelope.py reads obstacle_mpc.MAX_ELLIPSOIDS
 FIRMWARE_BUILDS = ("release", "uncompensated")
 """``[[drones]] firmware``: ``release`` is Bitcraze's build with ``CONFIG_ENABLE_THRUST_BAT_COMPENSATED``
 on (its default, ``Kconfig``: the thrust command is linear in force and the firmware corrects for the
@@ -745,9 +745,12 @@ def _cross_checks(cfg: Config) -> None:
         )
     if not cfg.drones:
         raise ConfigError(f"{src}: no drones: add at least one [[drones]] table")
-    if len(cfg.obstacles) > MAX_OBSTACLES:
+    # imported here: the planner (OSQP, scipy) is not needed to read a configuration
+    from groundstation.planning.mpc.obstacle_mpc import MAX_ELLIPSOIDS
+
+    if len(cfg.obstacles) > MAX_ELLIPSOIDS:
         raise ConfigError(f"{src}: obstacles: {len(cfg.obstacles)} ellipsoids, the planner takes at most "
-                          f"{MAX_OBSTACLES} (its fixed QP has slots for that many)")
+                          f"{MAX_ELLIPSOIDS} (its fixed QP has slots for that many)")
     seen_names: dict[str, int] = {}
     seen_bodies: dict[str | int, str] = {}
     seen_uris: dict[str, str] = {}
@@ -821,11 +824,7 @@ def _check_missions(cfg: Config) -> None:
         reference_problems,
         sample_timeline,
     )
-    from groundstation.core.mission import (  # imports this module
-        build_timeline,
-        flight_limits,
-        trajectory_problem,
-    )
+    from groundstation.planning.reference.mission_timeline import build_timeline, trajectory_problem
 
     env = FlightEnvelope.of(cfg)
     limits = flight_limits(cfg)
@@ -850,6 +849,26 @@ def _check_missions(cfg: Config) -> None:
     problems = obstacle_problems(env, cfg.obstacles, keep_clear)
     if problems:
         raise ConfigError(f"{cfg.source}: obstacles: {'; '.join(problems)}")
+
+
+def flight_limits(cfg: Config) -> FlightLimits:
+    """The bounds a trajectory must fit (planning/reference/trajectory_feasibility.py) from a configuration:
+    the MPC's |u| and velocity bound ``planner.max_speed_mps`` (the pipeline sets both to it), its
+    |Δu| bound a_max T_s (MpcConfig's a_max) at ``station.planner_rate_hz``, ``planner.response_lambda``
+    (the (6.1) Λ the input reference uses), ``safety.max_tilt_deg`` and the command conversion's
+    yaw-rate clamp (90 °/s; the pipeline uses its default)."""
+    from groundstation.control.position.command_conversion import DEFAULT_MAX_YAW_RATE_DPS
+    from groundstation.planning.mpc.linear_mpc import MpcConfig
+
+    ts = 1.0 / float(cfg.station.planner_rate_hz)
+    return FlightLimits(
+        max_command_mps=float(cfg.planner.max_speed_mps),
+        delta_u_max_mps=MpcConfig().max_accel_mps2 * ts,
+        planner_sample_s=ts,
+        response_lambda=tuple(float(x) for x in cfg.planner.response_lambda),  # type: ignore[arg-type]
+        max_tilt_deg=float(cfg.safety.max_tilt_deg),
+        max_yaw_rate_rps=math.radians(DEFAULT_MAX_YAW_RATE_DPS),
+    )
 
 
 def without_unread_keys(data: Mapping[str, Any]) -> dict[str, Any]:

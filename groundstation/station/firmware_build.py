@@ -25,34 +25,22 @@ the error, and every open-loop thrust (the blind descent, the safe command) come
 thrust the pipeline learned in flight in the map's own units
 (:meth:`groundstation.core.drone_pipeline.DronePipeline.hover_thrust_n`), so the map's gain error cancels.
 
-In simulation the station's map is calibrated from one simulated hover of the simulated vehicle
-(:func:`simulated_thrust_map_for`), as a lab would refit it from a logged hover, and the simulated
-firmware is built like the declared one (:func:`sim_firmware_config_for`): a configuration that
-declares ``uncompensated`` flies a raw-PWM firmware.
+In simulation the station's map is calibrated from one simulated hover of the simulated vehicle and
+the simulated firmware is built like the declared one (groundstation/station/sim_firmware_build.py):
+this module is the lab's, and imports no simulator.
 """
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any  # TRANSITIONAL(H3): only for __getattr__ below
 
 from groundstation.config.station_config import FIRMWARE_BUILDS, DroneConfig
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0, CRAZYFLIE_2_0_SIMULATED
-from groundstation.control.vehicle.thrust_map import (
-    LinearThrustMap,
-    PolynomialThrustMap,
-    ThrustMap,
-    fit_polynomial_thrust_map,
-)
-from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0
+from groundstation.control.vehicle.thrust_map import LinearThrustMap, PolynomialThrustMap, ThrustMap
 
 BATTERY_COMPENSATED: dict[str, bool] = {"release": True, "uncompensated": False}
 """Per build: does the firmware compensate the thrust for the battery itself."""
 assert set(BATTERY_COMPENSATED) == set(FIRMWARE_BUILDS), "a build without its compensation flag"
-
-SIM_CALIBRATION_V = 3.8
-"""Battery voltage [V] of the simulated calibration hover (a battery in the middle of its curve)."""
-
-_SIM_MAP_CACHE: dict[tuple[bool, float], ThrustMap] = {}
 
 
 def firmware_build(drone: DroneConfig) -> str:
@@ -80,41 +68,12 @@ def thrust_map_for(drone: DroneConfig) -> ThrustMap:
     return PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map, voltage_correction=True)
 
 
-def simulated_thrust_map_for(drone: DroneConfig | None = None, battery_v: float = SIM_CALIBRATION_V
-                             ) -> ThrustMap:
-    """The station's map in simulation: refitted from one simulated hover of the simulated vehicle at
-    ``battery_v`` through the declared build's firmware (computed once per process and build).
+# TRANSITIONAL(H3): the simulated side moved to groundstation/station/sim_firmware_build.py; these
+# names resolve there until lockstep_sim.py, realtime_service.py and test_blind_descent_builds.py
+# import them from it (delete this function then).
+def __getattr__(name: str) -> Any:
+    if name in ("SIM_CALIBRATION_V", "sim_firmware_config_for", "simulated_thrust_map_for"):
+        from groundstation.station import sim_firmware_build
 
-    ``release``: the linear map through that hover point (battery ignored, as on the real build).
-    ``uncompensated``: the polynomial's shape scaled through the hover point, the point referred to
-    the nominal voltage (``·(V_nominal/V)²``), so that the map carries the station's battery correction
-    as the lab's does (the simulated raw-PWM thrust scales as ``(V/3.7 V)²``, MODEL_NOTES N-2)."""
-    compensated = True if drone is None else battery_compensated(drone)
-    key = (compensated, float(battery_v))
-    if key not in _SIM_MAP_CACHE:
-        from groundstation.bench.bench_control import hover_calibrated_map
-
-        vehicle = CRAZYFLIE_2_0_SIMULATED
-        fitted = hover_calibrated_map(vehicle, compensated, battery_v)
-        if not compensated:
-            # the same hover command, now fitted with its voltage: the map gains the correction
-            command = fitted.command_for_thrust(vehicle.weight)
-            fitted = fit_polynomial_thrust_map([command], [vehicle.weight], mode="scale",
-                                               battery_voltages=[battery_v])
-        _SIM_MAP_CACHE[key] = fitted
-    return _SIM_MAP_CACHE[key]
-
-
-def sim_firmware_config_for(drone: DroneConfig, onboard_estimator: str = "complementary",
-                            **settings: Any) -> SimFirmwareConfig:
-    """A :class:`SimFirmwareConfig` built like the declared firmware (``battery_compensated``),
-    booting with ``onboard_estimator`` (``[sim] onboard_estimator``), with any other ``settings``
-    of it passed through."""
-    from groundstation.drivers.crazyradio.sim.firmware import ESTIMATOR_COMPLEMENTARY, ESTIMATOR_KALMAN
-
-    estimators = {"complementary": ESTIMATOR_COMPLEMENTARY, "kalman": ESTIMATOR_KALMAN}
-    if onboard_estimator not in estimators:
-        raise ValueError(f"onboard_estimator must be one of {', '.join(estimators)}, "
-                         f"got {onboard_estimator!r}")
-    settings.setdefault("estimator", estimators[onboard_estimator])
-    return SimFirmwareConfig(battery_compensated=battery_compensated(drone), **settings)
+        return getattr(sim_firmware_build, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -7,15 +7,14 @@ against a planner sample time T_s of 100 ms. Inline, the plan is computed at sub
 in the worker, while the loop runs the other drones' ticks, so that ten drones' planners (one plan
 per control tick, staggered) do not share the loop's core with their estimators and controllers.
 
-The worker keeps one :class:`~groundstation.planning.mpc.obstacle_mpc.ObstacleMpc` per drone, built from the
-same
-configuration as the pipeline's own and fed the same sequence of requests, so its warm starts and
-model match, and its own :class:`~groundstation.planning.scene.agent_board.AgentBoard`, fed every state the
-station's
-board accepts in the order it accepts them (one pipe, first in first out), so that the other
-drones' predictions it computes for a plan are the ones the station's board would give. The
-agents' predictions and the choice of what is within reach (:func:`within_reach`) happen in the
-planner, on the worker's core. Obstacles and geofence planes travel once per change (the planner
+The worker keeps one :class:`~groundstation.planning.mpc.obstacle_mpc.ObstacleMpc` per drone, built
+from the same configuration as the pipeline's own and fed the same sequence of requests, so its warm
+starts and model match, and its own :class:`~groundstation.planning.scene.agent_board.AgentBoard`,
+fed every state the station's board accepts in the order it accepts them (one pipe, first in first
+out), so that the other drones' predictions it computes for a plan are the ones the station's board
+would give. It plans with the inline planner's code (planning/mpc/fleet_planner.py,
+``DronePlanner``): the agents' predictions and the choice of what is within reach happen there, on
+the worker's core. Obstacles and geofence planes travel once per change (the planner
 caches their arrays while the same objects come back).
 
 Failure is always a plan the pipeline can use: a reply that does not come within
@@ -40,17 +39,14 @@ import select
 import signal
 import sys
 import time
-from dataclasses import dataclass
 
-import numpy as np
-
-from groundstation.planning.mpc.linear_mpc import MpcConfig
-from groundstation.planning.mpc.obstacle_mpc import (
-    AgentPrediction,
-    ObstacleMpc,
-    ObstacleMpcConfig,
-    ObstacleSolution,
+from groundstation.planning.mpc.fleet_planner import (  # noqa: F401  TRANSITIONAL(H3)
+    DronePlanner,
+    InlinePlanner,
+    PlanRequest,
+    within_reach,
 )
+from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc, ObstacleSolution
 from groundstation.planning.scene.agent_board import AgentBoard, AgentBoardConfig
 from groundstation.planning.scene.obstacles import AgentState, Ellipsoid, Plane
 
@@ -97,112 +93,13 @@ def wait_writable(fd: int, timeout_s: float) -> bool:
     return bool(select.select([], [fd], [], timeout_s)[1])
 
 
-@dataclass(frozen=True)
-class PlanRequest:
-    """One plan of Algorithm 4 at time ``t`` [s] (the agent board's clock).
-
-    ``state`` [P; V] [m, m/s] and ``previous_command`` u(k−1) [m/s], world frame; ``reference``
-    (H_p+1, 6) [P_d; V_d]; ``self_radius_m`` r_d (6.14); ``lambda_c`` the model the plan must use
-    (6.2); ``sequence`` numbers the drone's requests."""
-
-    drone: str
-    sequence: int
-    t: float
-    state: np.ndarray
-    previous_command: np.ndarray
-    reference: np.ndarray
-    self_radius_m: float
-    lambda_c: tuple[float, float, float]
-
-
-def within_reach(p: np.ndarray, v: np.ndarray, r_d: float, agents: list[AgentPrediction],
-                 obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...], mpc_config: MpcConfig,
-                 obstacle_config: ObstacleMpcConfig):
-    """The obstacles, other drones and planes that can matter to a plan from ``p``, ``v``: within
-    the distance the plan can cover over the horizon (max(|V|, u_max) H_p T_s) plus the
-    constraint's activation distance, or, for the sigmoid costs, where they are still live (2.8×
-    the inflated size: z < 1.4, beyond which the cost's slope is under the planner's threshold).
-    The others would only give zero rows and dead terms, at a price per candidate on every tick."""
-    c, oc = mpc_config, obstacle_config
-    reach = max(float(np.linalg.norm(v)), c.max_command_mps) * c.horizon * c.sample_time_s
-    near = reach + oc.activation_distance_m
-    ellipsoids = tuple(
-        e for e in obstacles
-        if float(np.linalg.norm(p - e.centre))
-        - 2.8 * oc.cost_safety_factor * (float(np.max(e.half_axes)) + r_d) < near
-    )
-    near_planes = tuple(pl for pl in planes if float(np.dot(pl.normal, p - pl.point)) < near + r_d)
-    kept = [a for a in agents
-            if float(np.min(np.linalg.norm(a.positions - p, axis=1) - 1.6 * a.cost_radii)) < near]
-    return ellipsoids, kept, near_planes
-
-
-class _DronePlanner:
-    """One drone's planner and scene, inline or in the worker."""
-
-    def __init__(self, mpc: ObstacleMpc) -> None:
-        self.mpc = mpc
-        self.obstacles: tuple[Ellipsoid, ...] = ()
-        self.planes: tuple[Plane, ...] = ()
-        self._near_planes: tuple[Plane, ...] = ()
-
-    def solve(self, board: AgentBoard, req: PlanRequest) -> ObstacleSolution:
-        mpc, c, oc = self.mpc, self.mpc.config, self.mpc.oc
-        if tuple(float(x) for x in mpc.lambda_c) != req.lambda_c:
-            mpc.set_model(req.lambda_c)
-        p, v = req.state[0:3], req.state[3:6]
-        agents = board.predictions(req.t, req.drone, c.sample_time_s, c.horizon, req.self_radius_m,
-                                   oc.safety_factor, oc.cost_safety_factor,
-                                   # the planner has slots for the nearest few; the others are farther
-                                   nearest_to=p, limit=oc.max_agents,
-                                   velocity_memory_s=oc.agent_velocity_memory_s)
-        ellipsoids, agents, planes = within_reach(p, v, req.self_radius_m, agents, self.obstacles,
-                                                  self.planes, c, oc)
-        # the same tuple object while the set is unchanged: the planner keeps its cached arrays
-        old = self._near_planes
-        if len(planes) != len(old) or any(a is not b for a, b in zip(planes, old, strict=True)):
-            self._near_planes = planes
-        return mpc.solve(req.state, req.previous_command, req.reference, ellipsoids=ellipsoids,
-                         agents=agents, planes=self._near_planes, self_radius_m=req.self_radius_m)
-
-
-class InlinePlanner:
-    """Plans in the caller's thread with the pipeline's own planner object and the station's board
-    (lockstep, or ``station.planner_process = false``)."""
-
-    process = False
-
-    def __init__(self, board: AgentBoard) -> None:
-        self.board = board
-        self._drones: dict[str, _DronePlanner] = {}
-        self._results: dict[str, tuple[int, ObstacleSolution]] = {}
-
-    def register(self, name: str, mpc: ObstacleMpc) -> None:
-        self._drones[name] = _DronePlanner(mpc)
-
-    def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
-        d = self._drones[name]
-        d.obstacles, d.planes = obstacles, planes
-
-    def submit(self, req: PlanRequest) -> bool:
-        self._results[req.drone] = (req.sequence, self._drones[req.drone].solve(self.board, req))
-        return True
-
-    def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
-        seq, sol = self._results.pop(name, (-1, None))
-        return sol if seq == sequence and sol is not None else f"no plan {sequence} was submitted"
-
-    def close(self) -> None:
-        self._results.clear()
-
-
 def _worker_main(conn, board_config: AgentBoardConfig, parent_pid: int | None = None) -> None:
     """The worker's loop: ("add", name, config, obstacle config, Λ_c), ("scene", name, obstacles,
     planes), ("agent", state, now) (the station's board accepted it), ("plan", request) answered
     with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("stop",). It ends
     at "stop", at the pipe's end of file, or when a reply cannot be sent: the station is gone."""
     end_with_parent(parent_pid)
-    drones: dict[str, _DronePlanner] = {}
+    drones: dict[str, DronePlanner] = {}
     board = AgentBoard(board_config)
     try:
         conn.send(("ready",))
@@ -224,7 +121,7 @@ def _worker_main(conn, board_config: AgentBoardConfig, parent_pid: int | None = 
                 reply = ("plan", req.drone, req.sequence, drones[req.drone].solve(board, req))
             elif kind == "add":
                 _, name, config, obstacle_config, lambda_c = msg
-                drones[name] = _DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
+                drones[name] = DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
             elif kind == "scene":
                 _, name, obstacles, planes = msg
                 drones[name].obstacles, drones[name].planes = obstacles, planes
@@ -272,7 +169,7 @@ class PlannerProcess:
         self.dead_reason = ""
         self._replies: dict[str, tuple] = {}
         # the worker's board mirrors this one: every state accepted from now on, and those held now
-        for state in list(board._states.values()):
+        for state in board.stored_states():
             self._send(("agent", state, state.stamp_s))
         board.listeners.append(self._on_agent)
 

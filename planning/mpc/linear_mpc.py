@@ -206,6 +206,25 @@ class LinearMpc:
             self._solver.update(Px=self._hessian[self._p_rows, self._p_cols],
                                 Ax=self._a_dense[self._a_rows, self._a_cols])
 
+    # -------------------------------------------------------------------------------- read-only views
+    @property
+    def hessian(self) -> FloatArray:
+        """P of the QP (dense, symmetric, (3 H_u, 3 H_u)): 2 (Σ_i Γ_iᵀ Q_s Γ_i + R_Δ) for the current
+        Λ_c. A read-only view: the obstacle MPC builds its own QPs on it."""
+        return _read_only(self._hessian)
+
+    @property
+    def constraint_matrix(self) -> FloatArray:
+        """A of the QP's bound rows (dense, (rows, 3 H_u)): the |Δu| rows, the |u| rows and, when
+        needed, the |V| rows (:meth:`qp_vectors` gives their bounds). A read-only view."""
+        return _read_only(self._a_dense)
+
+    def predicted_states(self, x0: FloatArray, delta_u: FloatArray) -> FloatArray:
+        """X_pa(k+i|k), i = 0..H_p (H_p+1, 9), of x0 = [P; V; u(k−1)] (9,) and ΔU (3 H_u,) by
+        (6.4)–(6.5) as one product per map (without the "model" reference's tail:
+        :meth:`reference_offset` adds it)."""
+        return (self._pred_phi @ x0 + self._pred_gamma @ delta_u).reshape(-1, 9)
+
     def _setup(self) -> None:
         c = self.config
         p_upper = sp.csc_matrix(np.triu(np.where(self._hessian != 0.0, 1.0, 0.0)))
@@ -327,6 +346,12 @@ class LinearMpc:
         n = c.horizon + 1
         return MpcSolution(False, np.zeros((c.control_horizon, 3)), np.zeros(3), np.full((n, 9), np.nan),
                            int(iterations), float(solve_time), "failed", reason)
+
+
+def _read_only(a: FloatArray) -> FloatArray:
+    view = a.view()
+    view.flags.writeable = False
+    return view
 
 
 def clip_to_bounds(delta_u: FloatArray, previous_command: FloatArray, c: MpcConfig) -> FloatArray:

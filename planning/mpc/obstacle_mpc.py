@@ -84,14 +84,16 @@ from groundstation.planning.mpc.linear_mpc import (
 from groundstation.planning.mpc.mpc_model import discretise
 from groundstation.planning.mpc.qp_polish import feasible, polish
 from groundstation.planning.mpc.qp_reference import QpRecord
+from groundstation.planning.scene.agent_prediction import (
+    AgentPrediction,
+    predict_agents,  # noqa: F401  TRANSITIONAL(H3)
+)
 from groundstation.planning.scene.obstacles import (
+    CRAZYFLIE_HALF_SIZE_M,
     SF_CONSTRAINT,
     SF_COST,
-    AgentState,
     Ellipsoid,
     Plane,
-    agent_radius,
-    velocity_growth,
 )
 
 FloatArray = np.ndarray
@@ -101,6 +103,9 @@ MAX_SHIFTED_PLANS = 3
 _FAR = 1e6          # the lower bound of an unused slot row: an inequality that never binds, so
                     # that OSQP's row type (and its ρ, whose change means a refactorisation) stays
 _ELLIPSOID, _AGENT, _PLANE = 0, 1, 2
+MAX_ELLIPSOIDS = 4
+"""Ellipsoid slots of the planner's fixed QP (:attr:`ObstacleMpcConfig.max_ellipsoids`'s default, the
+one the pipeline flies): a configuration or an API request with more obstacles is refused."""
 #: OSQP outcomes whose iterate can seed the certified polish (qp_polish.py)
 _ITERATE_STATUSES = (osqp.SolverStatus.OSQP_SOLVED, osqp.SolverStatus.OSQP_SOLVED_INACCURATE,
                      osqp.SolverStatus.OSQP_MAX_ITER_REACHED, osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED)
@@ -112,7 +117,7 @@ class ObstacleMpcConfig:
     the slack weights are not given by the thesis ([A-33]: 10³–10⁵)."""
 
     substeps: int = 2
-    max_ellipsoids: int = 4
+    max_ellipsoids: int = MAX_ELLIPSOIDS
     max_agents: int = 8
     max_planes: int = 6
     slots_per_point: int = 3
@@ -121,7 +126,7 @@ class ObstacleMpcConfig:
     convexification_passes: int = 2
     relinearise_tol_m: float = 0.15
     activation_distance_m: float = 1.0
-    self_radius_m: float = 0.046
+    self_radius_m: float = CRAZYFLIE_HALF_SIZE_M
     safety_factor: float = SF_CONSTRAINT
     cost_safety_factor: float = SF_COST
     cost_weight: float = 2.0
@@ -173,91 +178,6 @@ class ObstacleMpcConfig:
         if not (1.0 <= self.safety_factor <= self.cost_safety_factor):
             raise ValueError("safety factors must satisfy 1 <= sf_con <= sf_cost (SPEC §5.4), got "
                              f"sf_con={self.safety_factor!r}, sf_cost={self.cost_safety_factor!r}")
-
-
-@dataclass(frozen=True)
-class AgentPrediction:
-    """Another drone over the horizon: positions (H_p+1, 3) [m] at k..k+H_p, the constraint radius
-    r_omin (6.18) and the cost threshold r_th (6.16) per step [m], both growing with its covariance."""
-
-    positions: FloatArray
-    constraint_radii: FloatArray
-    cost_radii: FloatArray
-    table: FloatArray = field(init=False, repr=False, compare=False)
-
-    def __post_init__(self) -> None:
-        # validated once here, at the edge, so that the planner's tick need not re-check each agent
-        pos = np.asarray(self.positions, dtype=float)
-        con = np.asarray(self.constraint_radii, dtype=float).reshape(-1)
-        cost = np.asarray(self.cost_radii, dtype=float).reshape(-1)
-        if pos.ndim != 2 or pos.shape[1] != 3 or con.shape != (pos.shape[0],) or cost.shape != con.shape:
-            raise ValueError("agent prediction needs positions (n, 3) and radii (n,), got "
-                             f"{pos.shape}, {con.shape}, {cost.shape}")
-        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(con)) and np.all(np.isfinite(cost))):
-            raise ValueError("agent prediction positions and radii must be finite")
-        if np.min(con) <= 0 or np.any(cost < con):
-            raise ValueError("agent prediction radii must be > 0 m with the cost radius at least the "
-                             "constraint radius (sf_cost >= sf_con)")
-        object.__setattr__(self, "positions", pos)
-        object.__setattr__(self, "constraint_radii", con)
-        object.__setattr__(self, "cost_radii", cost)
-        # [position, constraint radius, cost radius] per step: one array for the planner's tick
-        object.__setattr__(self, "table", np.column_stack((pos, con, cost)))
-
-    @classmethod
-    def _checked(cls, positions: FloatArray, constraint_radii: FloatArray,
-                 cost_radii: FloatArray) -> AgentPrediction:
-        """An instance from arrays already checked as :meth:`__post_init__` would (shapes, finite,
-        radii): :func:`predict_agents`, which checks all agents at once."""
-        self = object.__new__(cls)
-        object.__setattr__(self, "positions", positions)
-        object.__setattr__(self, "constraint_radii", constraint_radii)
-        object.__setattr__(self, "cost_radii", cost_radii)
-        object.__setattr__(self, "table", np.column_stack((positions, constraint_radii, cost_radii)))
-        return self
-
-    @classmethod
-    def from_state(cls, agent: AgentState, sample_time_s: float, horizon: int, self_radius_m: float,
-                   sf_con: float = SF_CONSTRAINT, sf_cost: float = SF_COST,
-                   age_s: float = 0.0, velocity_memory_s: float | None = None) -> AgentPrediction:
-        """Constant-velocity prediction (6.20)–(6.21) from ``agent``, first brought forward by
-        ``age_s`` (the message's age) so that index 0 is now; ``velocity_memory_s``: see
-        groundstation.planning.scene.obstacles.velocity_growth (None: the thesis's growth)."""
-        pos, sig3 = agent.predict(sample_time_s, horizon, max(float(age_s), 0.0), velocity_memory_s)
-        return cls(pos, agent_radius(sig3, agent.half_size_m, self_radius_m, sf_con),
-                   agent_radius(sig3, agent.half_size_m, self_radius_m, sf_cost))
-
-
-def predict_agents(agents: Sequence[AgentState], ages_s: Sequence[float], sample_time_s: float,
-                   horizon: int, self_radius_m: float, sf_con: float = SF_CONSTRAINT,
-                   sf_cost: float = SF_COST,
-                   velocity_memory_s: float | None = None) -> list[AgentPrediction | None]:
-    """:meth:`AgentPrediction.from_state` for many agents at once (one numpy chain instead of one
-    per agent: the per-agent calls were a third of a plan with eight neighbours). Each state is
-    brought forward by its age (clipped at 0). An agent whose prediction is not finite gets None
-    (the caller drops and counts it); the others are checked as the constructor would."""
-    k = len(agents)
-    if k == 0:
-        return []
-    ages = np.maximum(np.asarray(ages_s, float).reshape(k), 0.0)
-    p0 = np.array([a.position for a in agents], float)
-    v0 = np.array([a.velocity for a in agents], float)
-    c = np.array([a.covariance for a in agents], float)
-    half = np.array([a.half_size_m for a in agents], float)
-    tau = ages[:, None] + sample_time_s * np.arange(horizon + 1)[None, :]            # (k, H+1)
-    pos = p0[:, None, :] + tau[:, :, None] * v0[:, None, :]                            # (k, H+1, 3)
-    g = velocity_growth(tau, velocity_memory_s)                                         # τ in (6.21)
-    cpp = (c[:, None, 0:3, 0:3] + g[:, :, None, None] * (c[:, 0:3, 3:6] + c[:, 3:6, 0:3])[:, None]
-           + (g**2)[:, :, None, None] * c[:, None, 3:6, 3:6])                            # (6.21)
-    sig3 = 3.0 * np.sqrt(np.maximum(np.linalg.eigvalsh(cpp)[..., -1], 0.0))            # (k, H+1)
-    base = half[:, None] + sig3 + self_radius_m
-    con, cost = sf_con * base, sf_cost * base                                          # (6.18), (6.16)
-    ok = (np.isfinite(pos).all(axis=(1, 2)) & np.isfinite(base).all(axis=1)
-          & (con.min(axis=1) > 0.0) & (cost >= con).all(axis=1))
-    out: list[AgentPrediction | None] = []
-    for i in range(k):
-        out.append(AgentPrediction._checked(pos[i], con[i], cost[i]) if ok[i] else None)
-    return out
 
 
 @dataclass(frozen=True)
@@ -502,7 +422,7 @@ class ObstacleMpc:
         assert z is not None and res is not None
         self._last_qp_owner = used
         dmat = clip_to_bounds(z[:self._nu].reshape(c.control_horizon, 3), x0[6:9], c)
-        predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ dmat.reshape(-1)).reshape(-1, 9)
+        predicted = self.base.predicted_states(x0, dmat.reshape(-1))
         if offset is not None:
             predicted = predicted + offset
         slack = float(z[self._nu:].max()) if used.ns else 0.0
@@ -533,7 +453,7 @@ class ObstacleMpc:
         if not feasible(a, lower, upper, dmat.reshape(-1)):
             return None
         du = dmat.reshape(-1)
-        predicted = (self.base._pred_phi @ x0 + self.base._pred_gamma @ du).reshape(-1, 9)
+        predicted = self.base.predicted_states(x0, du)
         if offset is not None:
             predicted = predicted + offset
         points = free + (self._pos_gamma_flat @ du).reshape(-1, 3)
@@ -784,13 +704,13 @@ class _SlotQp:
         ns = 3 * c.horizon if slacks else 0
         self.nu, self.ns = nu, ns
         nz = nu + ns
-        n_base = mpc.base._a_dense.shape[0]
+        n_base = mpc.base.constraint_matrix.shape[0]
         n_slot = mpc._n_slot
         self.n_base, self.n_slot = n_base, n_slot
         # structural pattern: base rows; slot rows = causal ΔU columns of the point (+ the three
         # slack columns of its interval); slack rows s >= 0 = identity
         mask = np.zeros((n_base + n_slot + ns, nz))
-        mask[:n_base, :nu] = mpc.base._a_dense != 0.0
+        mask[:n_base, :nu] = mpc.base.constraint_matrix != 0.0
         causal = np.any(mpc._pos_gamma != 0.0, axis=1)                 # (npts, nu)
         for p in range(mpc._npts):
             rows = slice(n_base + p * k, n_base + (p + 1) * k)
@@ -854,11 +774,11 @@ class _SlotQp:
         """Matrix values that do not change from tick to tick (they change with Λ_c)."""
         mpc, nu, ns = self.mpc, self.nu, self.ns
         a = np.zeros((self.n_base + self.n_slot + ns, nu + ns))
-        a[:self.n_base, :nu] = mpc.base._a_dense
+        a[:self.n_base, :nu] = mpc.base.constraint_matrix
         a[self.n_base + self.n_slot:, nu:] = np.eye(ns)
         self.ax_template = a[self.a_rows, self.a_cols]
         p = np.zeros((nu + ns, nu + ns))
-        p[:nu, :nu] = mpc.base._hessian
+        p[:nu, :nu] = mpc.base.hessian
         p[nu:, nu:] = 2.0 * mpc.oc.slack_weight * np.eye(ns)
         self.px_template = p[self.p_rows, self.p_cols]
         self.du_rows, self.du_cols = self.p_rows[self.du_pos], self.p_cols[self.du_pos]

@@ -30,8 +30,9 @@ For a helix the message gives the highest frequency that passes every check at i
 climb, for a figure-eight the shortest period at its size, for waypoints the highest speed (each
 found by bisection: every check grows with the frequency or speed).
 
-Pure: numpy only; no clock, no I/O; does not import the ground station (groundstation/core/mission.py
-wraps it for configurations: ``flight_limits``, ``trajectory_problem``). World frame, z up; SI units.
+Pure: numpy only; no clock, no I/O; does not import the ground station (a configuration's bounds
+are groundstation/config/station_config.py's ``flight_limits``; planning/reference/mission_timeline.py's
+``trajectory_problem`` checks a configured trajectory). World frame, z up; SI units.
 """
 
 from __future__ import annotations
@@ -43,6 +44,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from groundstation.control.vehicle.params import GRAVITY
 from groundstation.planning.reference.reference_trajectories import (
     ALONG_PATH_MIN_SPEED_MPS,
     FigureEight,
@@ -51,7 +53,6 @@ from groundstation.planning.reference.reference_trajectories import (
     Waypoints,
 )
 
-GRAVITY = 9.81
 TILT_SHARE = 0.8
 """Share of ``max_tilt_deg`` the reference's own acceleration may use."""
 SAMPLES_PER_PERIOD = 96

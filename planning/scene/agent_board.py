@@ -39,7 +39,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from groundstation.planning.mpc.obstacle_mpc import AgentPrediction, predict_agents
+from groundstation.planning.scene.agent_prediction import AgentPrediction, predict_agents
 from groundstation.planning.scene.obstacles import SF_CONSTRAINT, SF_COST, AgentState
 
 MAGIC = b"CFAG"
@@ -305,6 +305,11 @@ class AgentBoard:
             else:
                 out.append(pred)
         return out
+
+    def stored_states(self) -> list[AgentState]:
+        """Every stored state, fresh or not yet expired, in the order they were first stored (a
+        copy of the board's contents; nothing is expired here, unlike :meth:`agents`)."""
+        return list(self._states.values())
 
     def __len__(self) -> int:
         """Number of stored states, fresh or not yet expired."""

@@ -30,9 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from groundstation.control.vehicle.params import GRAVITY
 from groundstation.planning.scene.obstacles import Ellipsoid
 
-GRAVITY = 9.81
 SIDESTEP_TILT_DEG = 8.0
 """The tilt of the sidestep [deg]: 1.4 m/s², 0.5 m in 1.2 s."""
 MAX_SIDESTEP_M = 1.5

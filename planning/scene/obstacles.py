@@ -19,10 +19,12 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0
+
 FloatArray = np.ndarray
 
 #: Half the motor-to-motor diagonal of a Crazyflie 2.0 [m] (SPEC §5.4, l = 0.046 m).
-CRAZYFLIE_HALF_SIZE_M = 0.046
+CRAZYFLIE_HALF_SIZE_M = CRAZYFLIE_2_0.arm_length
 #: Safety factors of the text (SPEC §5.6): cost threshold and hard constraint.
 SF_COST = 1.8
 SF_CONSTRAINT = 1.6

@@ -33,12 +33,18 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from groundstation.control.math import quaternion as quat
-from groundstation.control.vehicle.params import ParameterError
+from groundstation.control.vehicle.params import GRAVITY, ParameterError
+from groundstation.control.vehicle.thrust_map import (
+    FIRMWARE_COMMAND_FULL_SCALE,
+    FIRMWARE_THRUST_MAX_PER_MOTOR_N,
+    MOTOR_COUNT,
+)
 from groundstation.drivers.crazyradio.crtp import MAX_PAYLOAD, CrtpError, Port, decode, encode
 from groundstation.drivers.crazyradio.sim.battery import BatteryModel, BatteryParams, motor_current_estimate
 from groundstation.drivers.crazyradio.sim.commander import Commander
 from groundstation.drivers.crazyradio.sim.log_blocks import LogBlocks
 from groundstation.drivers.crazyradio.sim.onboard_control import (
+    PWM_MAX,
     AttitudeSetpoint,
     ControlOutput,
     OnboardPidController,
@@ -47,6 +53,10 @@ from groundstation.drivers.crazyradio.sim.onboard_control import (
     onboard_attitude_smc,
 )
 from groundstation.drivers.crazyradio.sim.onboard_estimator import (
+    DEFAULT_EXT_POS_STD_M,
+    DEFAULT_EXT_QUAT_STD,
+    ESTIMATOR_COMPLEMENTARY,
+    ESTIMATOR_KALMAN,
     ComplementaryEstimator,
     KalmanEstimator,
     KalmanParams,
@@ -75,16 +85,14 @@ FIRMWARE_REVISION = (0x2A18FC29, 0x9D7B)
 """``firmware.revision0/revision1``: the first 8 and next 4 hex digits of the firmware commit the
 simulation follows (2a18fc299d7b, Aug 2026; src/utils/src/version.vtpl); ``firmware.modified`` 0."""
 DEVICE_TYPE = "Crazyflie 2.0 (simulated)"
+STEP_S = 1e-3
+"""The firmware's tick [s]: one per physics step (its 1 kHz loops; the 500 Hz ones every second)."""
 LINK_INACTIVITY_MS = 1000
 """No datagram for this long resets the log blocks (RADIO_ACTIVITY_TIMEOUT_MS, reference §4)."""
 
-ESTIMATOR_COMPLEMENTARY, ESTIMATOR_KALMAN = 1, 2
 CONTROLLER_PID = 1
 CONTROLLER_SMC = 6
 """Simulation only (not a firmware value): the thesis's attitude SMC (3.25)-(3.47) onboard."""
-FIRMWARE_THRUST_MAX_N = 0.12
-"""Per-motor thrust at a full command for the battery-compensated firmware (platform_defaults_cf2.h);
-the onboard SMC reads the RPYT thrust command as a total thrust with it."""
 
 # Link port channels and platform commands
 LINK_ECHO, LINK_SOURCE, LINK_SINK = 0, 1, 2
@@ -170,10 +178,10 @@ class SimulatedCrazyflie:
 
     def __init__(self, world: SimWorld, index: int, config: SimFirmwareConfig | None = None,
                  rng: np.random.Generator | None = None) -> None:
-        if abs(world.dt - 1e-3) > 1e-12:
+        if abs(world.dt - STEP_S) > 1e-12:
             raise ParameterError(f"the simulated firmware runs on a 1 ms physics step, "
                                  f"got {world.dt} s")
-        world._check_index(index)
+        world.check_index(index)
         self.world = world
         self.index = index
         self.config = config or SimFirmwareConfig()
@@ -214,8 +222,8 @@ class SimulatedCrazyflie:
         self.control = ControlOutput(0, 0, 0, 0.0)
         self.target = AttitudeSetpoint(0.0, 0.0, 0.0, 0.0)
         self.ext_pose = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
-        self.ext_pos_std = 0.01
-        self.ext_quat_std = 4.5e-3
+        self.ext_pos_std = DEFAULT_EXT_POS_STD_M
+        self.ext_quat_std = DEFAULT_EXT_QUAT_STD
         self.kalman_initial_yaw = 0.0
         """``kalman.initialYaw`` [rad]: the yaw the Kalman filter starts from at its next reset."""
         self.reset_estimation = 0
@@ -650,7 +658,7 @@ class SimulatedCrazyflie:
         i = self.index
         # 1 kHz: sensors from the physics.
         body_rate, specific_force, height, rotor_speed = world.fleet.sensor_truth(i)
-        self.acc_g, raw_gyro = self.imu.sample(specific_force, body_rate, 1e-3)
+        self.acc_g, raw_gyro = self.imu.sample(specific_force, body_rate, STEP_S)
         if self.gyro_bias_estimate_dps is None:
             self._calibrate_gyro(raw_gyro)
             self.gyro_dps = np.zeros(3)
@@ -672,13 +680,13 @@ class SimulatedCrazyflie:
             self.kalman.reset(yaw_rad=self.kalman_initial_yaw)
             self.reset_estimation = 0
         if calibrated and self.estimator_type == ESTIMATOR_KALMAN:
-            self.kalman.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), 0.001,
+            self.kalman.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), STEP_S,
                                    flying=self.supervisor.is_flying)
         # 100 Hz: idle high-level planner and battery.
         if now % 10 == 0:
             if self.supervisor.can_fly:
                 self.commander.high_level_idle(now)
-            grams = self.params_physical.k_l * sum(w * w for w in rotor_speed) * 1000.0 / 9.81
+            grams = self.params_physical.k_l * sum(w * w for w in rotor_speed) * 1000.0 / GRAVITY
             v = self.battery.step(motor_current_estimate(grams), 0.01)
             if self._voltage_override is None:
                 world.set_battery_voltage(v, i)
@@ -730,7 +738,9 @@ class SimulatedCrazyflie:
         self._smc_yaw_deg = (self._smc_yaw_deg + sp.yaw_rate_dps * 0.002 + 180.0) % 360.0 - 180.0
         q_d = quat.from_euler_zyx(math.radians(sp.roll_deg), -math.radians(sp.pitch_deg),
                                   math.radians(self._smc_yaw_deg))
-        thrust_n = sp.thrust / 65535.0 * 4.0 * FIRMWARE_THRUST_MAX_N
+        # the RPYT thrust read as a total thrust, as the battery-compensated firmware reads it
+        # (THRUST_MAX per motor at a full command, platform_defaults_cf2.h)
+        thrust_n = sp.thrust / FIRMWARE_COMMAND_FULL_SCALE * MOTOR_COUNT * FIRMWARE_THRUST_MAX_PER_MOTOR_N
         out = self.smc.update(self.uptime_ms / 1000.0, tuple(est.quaternion),
                               tuple(math.radians(float(g)) for g in self.gyro_dps), tuple(q_d), thrust_n,
                               battery_voltage=self.battery_voltage)
@@ -741,11 +751,11 @@ class SimulatedCrazyflie:
         allowed = self.supervisor.motors_allowed
         if self.controller_type == CONTROLLER_SMC and self._smc_duty is not None:
             duty = list(self._smc_duty) if allowed else [0.0, 0.0, 0.0, 0.0]
-            self.motor_ratio = [round(d * 65535) for d in duty]
+            self.motor_ratio = [round(d * PWM_MAX) for d in duty]
         else:
             ratios = list(self.power.update(self.control, self.battery_voltage, motors_allowed=allowed))
             self.motor_ratio = ratios
-            duty = [r / 65535.0 for r in ratios]
+            duty = [r / PWM_MAX for r in ratios]
         if self.faults.stuck_motor is not None:
             duty[self.faults.stuck_motor] = self.faults.stuck_duty
         if duty != self._last_duty:  # re-deriving the motor inputs is not free; skip repeats
@@ -778,6 +788,12 @@ class SimulatedCrazyflie:
         self._voltage_override = voltage
         if voltage is not None:
             self.world.set_battery_voltage(voltage, self.index)
+
+    @property
+    def battery_voltage_override(self) -> float | None:
+        """The voltage [V] :meth:`set_battery_voltage_override` holds the battery at (None: the
+        battery model's)."""
+        return self._voltage_override
 
     @property
     def battery_voltage(self) -> float:

@@ -177,7 +177,7 @@ class SimWorld:
             self._duty[:] = np.clip(np.broadcast_to(np.asarray(duty, dtype=np.float64),
                                                     (self.n, 4)), 0.0, 1.0)
             return
-        self._check_index(index)
+        self.check_index(index)
         d = np.asarray(duty, dtype=np.float64)
         if d.shape != (4,):
             raise ParameterError(f"motor duty of one drone must have shape (4,), got {d.shape}")
@@ -191,10 +191,11 @@ class SimWorld:
 
     def set_battery_voltage(self, voltage: float, index: int) -> None:
         """Battery voltage [V] of drone ``index`` (the firmware's battery model drives this)."""
-        self._check_index(index)
+        self.check_index(index)
         self.fleet.set_drone_battery_voltage(int(index), voltage)
 
-    def _check_index(self, index: int) -> None:
+    def check_index(self, index: int) -> None:
+        """:class:`ParameterError` naming ``index`` unless it is a drone of this world (0..N−1)."""
         if not isinstance(index, int | np.integer) or not 0 <= index < self.n:
             raise ParameterError(f"drone index {index!r} out of range 0..{self.n - 1}")
 
@@ -202,7 +203,7 @@ class SimWorld:
 
     def state(self, index: int) -> DroneState:
         """Copy of drone ``index``'s full physical state."""
-        self._check_index(index)
+        self.check_index(index)
         return self.fleet.state(index)
 
     def pose(self, index: int) -> Pose:

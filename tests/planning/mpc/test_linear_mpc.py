@@ -53,6 +53,32 @@ def test_condensed_prediction_matches_step_by_step_simulation():
     assert np.allclose((pred.phi[hp] @ x0 + pred.gamma[hp] @ du.reshape(-1))[6:9], x0[6:9] + du.sum(axis=0))
 
 
+@pytest.mark.parametrize("max_command", [5.0, 8.0])         # 8 > V_max: the velocity rows are there
+def test_the_read_only_qp_views_are_the_qp_that_is_solved(max_command):
+    """The obstacle MPC builds its QPs on these: P and A of :meth:`LinearMpc.qp_terms`, unwritable,
+    and the prediction of a ΔU the condensed maps (6.4)-(6.5) give."""
+    cfg = MpcConfig(max_command_mps=max_command)
+    mpc = LinearMpc(cfg, lambda_c=(0.7, 1.0, 1.5))
+    p, _, a, lower, _ = mpc.qp_terms(np.zeros(6), np.zeros(3), _goal_reference(cfg, (1.0, 0.0, 1.0)))
+    np.testing.assert_array_equal(mpc.hessian, p)
+    np.testing.assert_array_equal(mpc.constraint_matrix, a)
+    nu = 3 * cfg.control_horizon
+    assert mpc.constraint_matrix.shape == (len(lower), nu) == (2 * nu + (3 * cfg.horizon if max_command > 5.0
+                                                                       else 0), nu)
+    for view in (mpc.hessian, mpc.constraint_matrix):
+        with pytest.raises(ValueError, match="read-only"):
+            view[0, 0] = 1.0
+    assert mpc.hessian[0, 0] == p[0, 0] != 1.0
+    rng = np.random.default_rng(4)
+    x0, du = rng.normal(size=9), rng.normal(size=nu)
+    expected = np.array([mpc.prediction.phi[i] @ x0 + mpc.prediction.gamma[i] @ du
+                         for i in range(cfg.horizon + 1)])
+    assert mpc.predicted_states(x0, du).shape == (cfg.horizon + 1, 9)
+    np.testing.assert_allclose(mpc.predicted_states(x0, du), expected, atol=1e-12)
+    mpc.set_model((2.0, 2.0, 2.0))                              # a new Λ_c: the views follow it
+    assert not np.array_equal(mpc.hessian, p)
+
+
 def test_unconstrained_solution_equals_the_closed_form_least_squares():
     cfg = MpcConfig(max_speed_mps=1e3, max_command_mps=1e3, max_accel_mps2=1e4, eps=1e-9, max_iter=20000,
                     time_limit_s=1.0)

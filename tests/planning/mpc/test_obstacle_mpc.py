@@ -10,7 +10,8 @@ import pytest
 
 from groundstation.planning.mpc.linear_mpc import MpcConfig
 from groundstation.planning.mpc.mpc_model import discretise
-from groundstation.planning.mpc.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig
+from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig
+from groundstation.planning.scene.agent_prediction import AgentPrediction
 from groundstation.planning.scene.obstacles import AgentState, Ellipsoid, agent_radius, geofence
 
 L = 0.046

@@ -9,9 +9,10 @@ import scipy.sparse as sp
 
 from groundstation.planning.mpc.linear_mpc import MpcConfig
 from groundstation.planning.mpc.mpc_model import discretise
-from groundstation.planning.mpc.obstacle_mpc import AgentPrediction, ObstacleMpc
+from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc
 from groundstation.planning.mpc.qp_polish import certified, dual_active_set, polish
 from groundstation.planning.mpc.qp_reference import QpRecord, mpc_accuracy, solve_reference
+from groundstation.planning.scene.agent_prediction import AgentPrediction
 from groundstation.planning.scene.obstacles import AgentState, Ellipsoid
 
 pytest.importorskip("clarabel")

@@ -9,8 +9,8 @@ import re
 
 import pytest
 
-from groundstation.config.station_config import TrajectoryConfig, parse_config
-from groundstation.core.mission import flight_limits, trajectory_problem
+from groundstation.config.station_config import TrajectoryConfig, flight_limits, parse_config
+from groundstation.planning.reference.mission_timeline import trajectory_problem
 from groundstation.planning.reference.reference_trajectories import (
     FigureEight,
     Helix,

@@ -237,6 +237,23 @@ def test_states_expire_after_max_age() -> None:
     assert board.offer(_state("cf1", stamp_s=10.5), now_s=10.6)
 
 
+def test_stored_states_are_every_held_state_in_arrival_order_and_a_copy() -> None:
+    """What a planner worker's mirror of the board is seeded with: every stored state, fresh or
+    not yet expired, without expiring any (unlike ``agents``)."""
+    board = AgentBoard(AgentBoardConfig(max_age_s=0.3))
+    assert board.stored_states() == []
+    assert board.offer(_state("cf2", stamp_s=10.0), now_s=10.0)
+    assert board.offer(_state("cf1", stamp_s=10.2), now_s=10.2)
+    assert board.offer(_state("cf2", stamp_s=10.25), now_s=10.25)          # replaces cf2, keeps its place
+    held = board.stored_states()
+    assert [(a.name, a.stamp_s) for a in held] == [("cf2", 10.25), ("cf1", 10.2)]
+    held.clear()
+    assert len(board) == 2 and board.expired == 0
+    # stale at 10.6 but not yet expired (only agents() expires): still held
+    assert [a.name for a in board.stored_states()] == ["cf2", "cf1"]
+    assert board.agents(10.6) == [] and board.stored_states() == []
+
+
 def test_offer_bytes_counts_malformed_and_never_raises() -> None:
     board = AgentBoard()
     assert board.offer_bytes(encode_agent_state(_state(stamp_s=1.0)), now_s=1.0)
