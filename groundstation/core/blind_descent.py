@@ -1,12 +1,12 @@
 """The blind descent's vertical loop: sink rate and height from the onboard accelerometer.
 
-With mocap lost in flight the drone comes down level (groundstation/core/drone_pipeline.py
-``_descent_setpoint``). Open loop, its thrust was a fraction of the hover thrust learned in flight
-(T̂_h), and that is not good enough: on the simulated plant with 70 ms rotors T̂_h is off the truly
-holding thrust by +0.6..+1.6 % (a concave command → thrust map under a rippling SMC command), and
-with linear air drag the sink rate moves by about 0.2 m/s per 1 % of thrust, so no fixed fraction
-kept every firmware build and battery between "never climbs" and "never drops"; the timer then cut
-the motors in mid-air (``bench faults``' ``mocap_dropout_to_end@takeoff`` hit the floor at 2.0 m/s).
+With mocap lost in flight the drone comes down level (groundstation/core/failsafe_descent.py). An
+open-loop thrust, a fraction of the hover thrust learned in flight (T̂_h), is not good enough: on the
+simulated plant with 70 ms rotors T̂_h is off the truly holding thrust by +0.6..+1.6 % (a concave
+command → thrust map under a rippling SMC command), and with linear air drag the sink rate moves by
+about 0.2 m/s per 1 % of thrust, so no fixed fraction keeps every firmware build and battery between
+"never climbs" and "never drops", and a timer cuts the motors in mid-air (measured: ``bench faults``'
+``mocap_dropout_to_end@takeoff`` hit the floor at 2.0 m/s open loop).
 
 Every Crazyflie streams its IMU (100 Hz log block, SI at the driver, body frame x forward, y left,
 z up, specific force). Two pieces:
@@ -25,7 +25,7 @@ z up, specific force). Two pieces:
   propagated attitude by a quarter degree in 5 s: 1e-5 of g).
 * :class:`SinkRateLoop`: a PI loop on the sink rate, ``T = T̂_h (1 + (a_ff + k_v e + k_i ∫e)/g)``,
   ``e = v_ref − v̂_z``, clamped to ``THRUST_BAND`` × T̂_h (with conditional integration, no wind-up): the
-  learned hover thrust is now only the loop's feedforward, so its error is taken out by the integral.
+  learned hover thrust is only the loop's feedforward, so its error is taken out by the integral.
 """
 
 from __future__ import annotations
@@ -35,8 +35,8 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from groundstation.control.math.quaternion import integrate_body_rate_unit, world_z_of_unit
+from groundstation.control.vehicle.params import GRAVITY
 
-GRAVITY = 9.81
 FILTER_POLE_RAD_S = 2.0
 """The complementary filter's triple pole [rad/s]: the bias settles in a few seconds (a hover is
 long enough), mocap's 0.5 mm noise gives ~1 mm/s on v_z."""

@@ -1,5 +1,5 @@
 """The ESEKF (Algorithm 1, control/estimation/esekf.py) as a pipeline stage: IMU telemetry in, mocap pose in,
-position and velocity out (issue 19 item 4; ``[[drones]] estimator = "esekf"``).
+position and velocity out (``[[drones]] estimator = "esekf"``).
 
 Unlike the position KF (Algorithm 2), nothing here reads the commanded roll, pitch or thrust: the
 prediction is the accelerometer's specific force and the gyro's rate, so a payload, a sagging

@@ -1,4 +1,4 @@
-"""The blind descent on both firmware builds (issue 18, item 3), in short lockstep flights.
+"""The blind descent on both firmware builds, in short lockstep flights.
 
 Each flight: one drone takes off to 0.7 m, the battery is held at 4.1 V or 3.3 V from 2 s, in the
 climb (the ``battery_sag`` fault: ``set_battery_voltage_override``, motors and ``pm.vbat``; a drone
@@ -80,7 +80,7 @@ def test_the_blind_descent_descends_on_both_builds_at_full_and_low_battery(firmw
     # it came down before the motors were cut: a soft touchdown, the descent over on the floor
     assert impact < 1.0, f"{firmware} at {volts} V: hit the floor at {impact:.2f} m/s"
     _landed_on_the_floor(rows, sim)
-    assert sim.pipelines[0].hover_learned_s > 1.0
+    assert sim.pipelines[0].hover_thrust.learned_s > 1.0
 
 
 def _landed_on_the_floor(rows, sim) -> None:
@@ -96,8 +96,8 @@ def test_fly_s_uncompensated_map_on_release_firmware_hovers_and_still_descends_b
     cfg = _config("release", 3.3)
     sim = LockstepSimulation(cfg, "mismatch")
     # what `fly` has used for every drone: the thesis's polynomial with the station's correction
-    sim.pipelines[0].thrust_map = PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map,
-                                                                  voltage_correction=True)
+    sim.pipelines[0].hover_thrust.thrust_map = PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map,
+                                                                        voltage_correction=True)
     rows = _fly(sim)
     rate, vz, hover = _descent(rows)
     print(f"release firmware, fly's polynomial map: hover z {min(hover):.3f}..{max(hover):.3f}, "
@@ -151,7 +151,8 @@ def test_release_flights_keep_their_calibrated_map_and_raw_pwm_gets_the_battery_
 
 
 def test_nothing_learned_falls_back_to_the_nominal_weight_and_learning_is_bounded():
-    from groundstation.core.drone_pipeline import HOVER_THRUST_BOUNDS, DronePipeline
+    from groundstation.core.drone_pipeline import DronePipeline
+    from groundstation.core.hover_thrust import HOVER_THRUST_BOUNDS
     from groundstation.planning.scene.agent_board import AgentBoard
     from groundstation.station.lockstep_sim import simulated_thrust_map
 
@@ -159,11 +160,11 @@ def test_nothing_learned_falls_back_to_the_nominal_weight_and_learning_is_bounde
     tmap = simulated_thrust_map()
     p = DronePipeline(cfg, cfg.drones[0], 0, tmap, AgentBoard())
     w = p.params.total_mass * 9.81
-    assert p.hover_thrust_n == pytest.approx(w) and p.hover_learned_s == 0.0
-    assert p._hover_command(0.99) == tmap.command_for_thrust(0.99 * w)
-    p._thrust_z_mean = 10.0 * w          # a learned value gone wild cannot command a climb of 10 g
+    assert p.hover_thrust_n == pytest.approx(w) and p.hover_thrust.learned_s == 0.0
+    assert p.hover_thrust.command(0.99, None) == tmap.command_for_thrust(0.99 * w)
+    p.hover_thrust.thrust_z_mean = 10.0 * w    # a learned value gone wild cannot command a climb of 10 g
     assert p.hover_thrust_n == pytest.approx(HOVER_THRUST_BOUNDS[1] * w)
-    p._thrust_z_mean = 0.01 * w
+    p.hover_thrust.thrust_z_mean = 0.01 * w
     assert p.hover_thrust_n == pytest.approx(HOVER_THRUST_BOUNDS[0] * w)
 
 

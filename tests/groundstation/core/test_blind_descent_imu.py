@@ -157,13 +157,14 @@ def test_the_closed_loop_descent_ends_on_the_floor_or_at_its_backstop_not_at_the
     m, t0 = descending()
     [tr] = m.step(fly(t0 + 1.0, descent_floor="the integrated height 0.1 m below the floor", **blind))
     assert tr.new is FlightState.LANDED and "on the floor (the integrated height" in tr.reason
-    m, t0 = descending()          # open loop (no IMU): the nominal timer, as before
+    m, t0 = descending()          # open loop (no IMU): the nominal timer
     [tr] = m.step(fly(t0 + nominal + 0.01, mocap_age_s=9.0, height_m=None))
     assert tr.new is FlightState.LANDED
 
 
 def test_without_imu_telemetry_the_descent_is_the_open_loop_fraction():
-    from groundstation.core.drone_pipeline import DESCENT_HOLD_FRACTION, DronePipeline
+    from groundstation.core.drone_pipeline import DronePipeline
+    from groundstation.core.failsafe_descent import DESCENT_HOLD_FRACTION
     from groundstation.core.pipeline_inputs import PoseSample
     from groundstation.planning.scene.agent_board import AgentBoard
     from groundstation.station.lockstep_sim import simulated_thrust_map
@@ -172,9 +173,10 @@ def test_without_imu_telemetry_the_descent_is_the_open_loop_fraction():
     p = DronePipeline(cfg, cfg.drones[0], 0, simulated_thrust_map(), AgentBoard())
     for k in range(300):
         p.on_pose(PoseSample(k * 0.01, (0.0, 0.0, 0.5), LEVEL))
-    assert not p._sink_closed_loop(3.0)
-    p._descent_t0, p._descent_vz0 = 2.0, 0.0
-    assert p._descent_setpoint(3.0).thrust == p._hover_command(DESCENT_HOLD_FRACTION)
+    assert not p.descent.closed_loop(3.0)
+    p.descent.t0, p.descent.vz0 = 2.0, 0.0
+    sp, _ = p.descent.setpoint(3.0, 0.0, None)
+    assert sp.thrust == p.hover_thrust.command(DESCENT_HOLD_FRACTION, None)
 
 
 # ------------------------------------------------------------------------------ lockstep flights
@@ -201,7 +203,7 @@ def test_a_learned_hover_thrust_5_percent_off_still_descends_at_the_descent_spee
     def observe(step) -> None:
         state = step.outputs[0].state
         if state is FlightState.DESCENT and not rows:
-            p._thrust_z_mean *= hover_scale      # the hover thrust it learned, made 5 % wrong
+            p.hover_thrust.thrust_z_mean *= hover_scale      # the hover thrust it learned, made 5 % wrong
         truth = sim.world.fleet.state(0)
         if state is FlightState.DESCENT or rows:
             rows.append((step.t, float(truth.position[2]), float(truth.velocity[2]), state))

@@ -1,4 +1,4 @@
-"""groundstation.core.esekf_estimate: the ESEKF stage of the pipeline (issue 19 item 4, common.md item 7).
+"""groundstation.core.esekf_estimate: the ESEKF stage of the pipeline.
 
 Truth: the thesis's helix (r 0.2 m, 0.2 Hz, climbing 0.1 m/s) with a rocking attitude and a turning
 heading. IMU at 100 Hz as the firmware's log block gives it: the sample stamped t_k+1 is the mean body

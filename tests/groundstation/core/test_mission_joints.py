@@ -1,9 +1,9 @@
-"""Mission timelines (groundstation/core/mission.py) are continuous at every joint (issue 19, item 1).
+"""Mission timelines (groundstation/core/mission.py) are continuous at every joint.
 
 Take-off, hover, the transfer into the trajectory's start state, the trajectory, its stop and the
 end hover; an API goto / set_trajectory from the current reference's full state. A step in the
-reference's velocity or acceleration is a transient the whole closed loop has to absorb (issue 19
-measured the joints as the remaining tracking error), so each joint is sampled on both sides and
+reference's velocity or acceleration is a transient the whole closed loop has to absorb (measured:
+the joints were the remaining tracking error), so each joint is sampled on both sides and
 the whole timeline densely.
 """
 

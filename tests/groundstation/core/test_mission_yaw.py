@@ -1,6 +1,5 @@
-"""Yaw references of a mission (groundstation/core/mission.py, planning/reference/reference_trajectories.py;
-issue 19
-item 3): take-off and hover hold the initial heading, the transfer turns the short way with a
+"""Yaw references of a mission (groundstation/core/mission.py, planning/reference/reference_trajectories.py):
+take-off and hover hold the initial heading, the transfer turns the short way with a
 continuous yaw rate, a trajectory flies a constant yaw or faces along its path with a consistent
 yaw-rate feedforward, the end hover holds the last heading."""
 

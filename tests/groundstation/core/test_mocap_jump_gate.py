@@ -58,8 +58,8 @@ def test_a_step_below_the_threshold_is_not_a_jump():
 
 @pytest.mark.parametrize("rate_hz", [100.0, 120.0])
 def test_a_tenth_of_a_metre_in_one_frame_is_a_jump(rate_hz):
-    # issue 17 #13: a 0.1 m marker swap passed the 0.1 m + 1 m/s × dt gate and was flown (the KF,
-    # restarted on the wrong poses, put the drone 0.1 m off its track); a drone can move about 1 mm
+    # a 0.1 m marker swap passes a 0.1 m + 1 m/s × dt gate and is flown (the KF, restarted on the
+    # wrong poses, puts the drone 0.1 m off its track); a drone can move about 1 mm
     # off its straight line in a frame, so 0.1 m is a swap, at either of Motive's usual rates
     gate = MocapJumpGate()
     dt = 1.0 / rate_hz

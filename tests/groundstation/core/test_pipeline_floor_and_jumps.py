@@ -63,6 +63,6 @@ def test_a_marker_swap_on_the_floor_does_not_move_the_estimate():
     t = _sit(p, 0.2, position=(0.4, 0.4, 0.0), t0=t)      # the body reported 0.6 m away
     assert p.counters.poses_jumped == 20
     assert np.allclose(p.pose.position, (0.4, -0.2, 0.0))
-    assert np.allclose(p.kf.state().position, (0.4, -0.2, 0.0), atol=0.01)
+    assert np.allclose(p.estimation.kf.state().position, (0.4, -0.2, 0.0), atol=0.01)
     _sit(p, 0.2, t0=t)                                      # and back
     assert p.counters.poses_jumped == 20 and p.fsm.state is not FlightState.DESCENT

@@ -1,6 +1,6 @@
-"""A hold after a blind descent starts the reference model (6.1) from the estimate (a sibling of issue
-19 item 7's touchdown defect, found with it): the closed loop does not run in the descent, so the
-model's state was the one from before it: the hold began with the SMC's reference 6-9 cm off the drone."""
+"""A hold after a blind descent starts the reference model (6.1) from the estimate: the closed loop
+does not run in the descent, so the model's state from before it would begin the hold with the SMC's
+reference 6-9 cm off the drone."""
 
 from __future__ import annotations
 
@@ -24,14 +24,14 @@ def test_mocap_back_in_the_climb_holds_where_the_drone_is_not_where_the_climb_wa
         o = step.outputs[0]
         if o.state.value == "hold" and not first_hold:
             # the SMC's reference on the first tick of the hold (the model's state after one step)
-            first_hold.append((tuple(pipeline._shaper[0:3]), tuple(pipeline._shaper[3:6]), o.estimate,
-                               o.velocity))
+            model = pipeline.reference_model
+            first_hold.append((tuple(model.position), tuple(model.velocity), o.estimate, o.velocity))
 
     sim.observer = observe
     summary = sim.run()
     assert summary["drones"]["cf1"]["failsafes"][:2] == ["mocap_lost", "mocap_back"]
     (p_r, v_r, p, v), = first_hold
-    # where the drone is and as fast as it goes (before: the state from before the descent, 9 cm
-    # below and climbing at 0.39 m/s while the drone was at 0.1 m/s)
+    # where the drone is and as fast as it goes (the state from before the descent was 9 cm below
+    # and climbing at 0.39 m/s while the drone was at 0.1 m/s)
     assert max(abs(a - b) for a, b in zip(p_r, p, strict=True)) < 0.01
     assert max(abs(a - b) for a, b in zip(v_r, v, strict=True)) < 0.05

@@ -1,8 +1,7 @@
 """The KF's model (5.2) is told the force the SMC's command gives, m̄ g T/T̂_h (T̂_h the hover thrust
 learned in flight), not the command in the thrust map's newtons: with an unknown payload the map's
 newtons were a constant acceleration error that biased the KF's velocity, and the SMC held the
-drone below its reference by it (issue 19 item 4's "the commanded-thrust model failed with a
-payload", on the KF's side)."""
+drone below its reference by it."""
 
 from __future__ import annotations
 
@@ -28,6 +27,7 @@ def test_a_hover_with_an_unknown_6_g_payload_holds_its_height():
     sim.observer = observe
     sim.run()
     assert len(dz) > 250
-    # the last 1.5 s of the hover, the hover thrust learned: within 2.5 cm (before: 3.7 cm low)
+    # the last 1.5 s of the hover, the hover thrust learned: within 2.5 cm (told the map's newtons,
+    # 3.7 cm low)
     assert abs(float(np.mean(dz[-150:]))) < 0.025
     assert sim.pipelines[0].counters.estimator_resets == 0

@@ -1,4 +1,4 @@
-"""Any heading, any yaw, through the pipeline (issue 19 items 3, 4 and 7).
+"""Any heading, any yaw, through the pipeline.
 
 Unit level (the pipeline fed poses tick by tick): a drone standing at 90° becomes ready (the KF
 written about the yaw, started from the mocap yaw); an ``esekf`` drone without IMU telemetry is not
@@ -56,12 +56,13 @@ def test_a_drone_standing_at_any_heading_becomes_ready_without_a_kf_restart(yaw_
     _sit(p, 0.5, yaw_deg)
     assert p.fsm.state is FlightState.READY
     assert p.counters.estimator_resets == 0
-    assert p.kf.state().yaw == pytest.approx(math.radians(yaw_deg) if yaw_deg != 180.0 else math.pi, abs=0.01)
+    yaw = math.radians(yaw_deg) if yaw_deg != 180.0 else math.pi
+    assert p.estimation.kf.state().yaw == pytest.approx(yaw, abs=0.01)
 
 
 def test_an_esekf_drone_without_imu_telemetry_is_not_ready_and_says_why(caplog):
     p = _pipeline("esekf")
-    assert p.kf is None
+    assert p.estimation.kf is None
     with caplog.at_level(logging.INFO, logger="groundstation.core.drone_pipeline"):
         _sit(p, 1.0, 90.0)
     assert p.fsm.state is FlightState.CONNECTED
@@ -76,7 +77,7 @@ def test_an_esekf_drone_with_imu_telemetry_becomes_ready_at_any_heading():
     _sit(p, 0.5, -135.0, imu=True)
     assert p.fsm.state is FlightState.READY
     assert p.counters.estimator_resets == 0
-    assert np.allclose(p._kf_state.position, 0.0, atol=0.005)
+    assert np.allclose(p.estimation.snapshot.position, 0.0, atol=0.005)
 
 
 def test_a_nan_yaw_reference_holds_the_heading_and_a_nan_yaw_rate_is_left_out():
