@@ -536,9 +536,9 @@ class PositionKf:
 
     def state(self) -> PositionKfState:
         """A frozen snapshot of the estimate, its 12x12 covariance and the health flag."""
-        # shared, not copied: the filter replaces its covariance array on every step and never
-        # writes into one it has handed out (read-only, so nobody else can either)
-        P = self._P
+        # a copy: a read-only flag alone does not protect the filter's own array, since the owner of
+        # an array may set it writable again (144 floats: 0.7 µs with the flag, measured)
+        P = self._P.copy()
         P.setflags(write=False)
         x = self._x
 

@@ -367,6 +367,19 @@ def build_parser() -> argparse.ArgumentParser:
     bnat.add_argument("--version", dest="natnet_version", default="4.1",
                       choices=NATNET_VERSIONS)
     _output(bnat, "--json", "file", "also write the figures as JSON to PATH")
+    bmut = bench_sub.add_parser("mutation", help="how many seeded faults the core modules' tests catch "
+                                                 "(cosmic-ray, a sample per module, in a copy of the tree)")
+    bmut.add_argument("--module", action="append", dest="modules", metavar="NAME",
+                      help="only this module of mutation.toml (repeatable; default all seven)")
+    bmut.add_argument("--sample", type=int, default=None, help="mutants per module (default 25)")
+    bmut.add_argument("--seed", type=int, default=None, help="seed of the draw (default 20)")
+    bmut.add_argument("--source", metavar="DIR", default=None,
+                      help="the checkout to measure (default: this one)")
+    bmut.add_argument("--config", metavar="PATH", default=None,
+                      help="the mutation config (default: mutation.toml of the checkout)")
+    bmut.add_argument("--keep", action="store_true", help="keep the working copy and cosmic-ray's sessions")
+    bmut.add_argument("--survivors", action="store_true", help="print each surviving mutant and its diff")
+    _output(bmut, "--json", "file", "also write the figures as JSON to PATH")
     return parser
 
 
@@ -520,6 +533,12 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_bench_natnet(frames=args.frames, rigid_bodies=args.rigid_bodies,
                                     version=args.natnet_version, json_path=args.json)
+        if args.command == "bench" and args.bench == "mutation":
+            from groundstation.bench.mutation import run_bench_mutation
+
+            return run_bench_mutation(json_path=args.json, modules=args.modules, sample=args.sample,
+                                      seed=args.seed, source=args.source, config=args.config,
+                                      keep=args.keep, survivors=args.survivors)
         if args.command == "bench" and args.bench == "sim":
             from groundstation.bench.bench_sim import run_bench_sim
 

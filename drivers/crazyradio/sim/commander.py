@@ -124,8 +124,12 @@ class Commander:
 
     def meta(self, payload: bytes, now_ms: int) -> bool:
         """Meta command (port 7 channel 1): notify-setpoint-stop relaxes the priority to LOWEST so
-        the high-level commander's setpoints are accepted again (the ms argument is ignored)."""
-        if len(payload) >= 1 and payload[0] == META_NOTIFY_SETPOINT_STOP:
+        the high-level commander's setpoints are accepted again (the ms argument is ignored). An
+        empty packet (no meta type) is malformed, refused before its type is read."""
+        if not payload:
+            self.rejected_malformed += 1
+            return False
+        if payload[0] == META_NOTIFY_SETPOINT_STOP:
             self._active = replace(self._active, priority=PRIORITY_LOWEST)
             return True
         self.rejected_malformed += 1

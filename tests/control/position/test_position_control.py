@@ -408,3 +408,110 @@ def test_gain_sets_limits_and_lqr_weights_are_validated():
         IntegralLqrPosition(NOMINAL, q_weights=(1.0, -1.0, 1.0))
     with pytest.raises(ValueError, match="r_weight"):
         IntegralLqrPosition(NOMINAL, r_weight=math.nan)
+
+
+# --- one axis at a time: asymmetric inputs --------------------------------------------------------
+
+
+@pytest.mark.parametrize("axis", [0, 1, 2])
+def test_anti_windup_freezes_the_integral_of_the_saturated_axis_only_from_its_own_saturation(axis):
+    # The error on one axis only, large enough to saturate it (10° of tilt for x or y, the 0.538 N
+    # ceiling for z); the other axes are at their references, unsaturated (raw command 0 for x, y).
+    limits = PositionLimits(max_tilt_rad=math.radians(10.0))
+    ctrl = PositionSmc(NOMINAL, limits=limits)
+    p = [0.0, 0.0, 1.0]
+    p[axis] -= 2.0  # 2 m short of the reference: the command pushes towards it, into its limit
+    ref = PositionReference((0.0, 0.0, 1.0))
+    outs = [ctrl.update(0.01 * k, tuple(p), (0.0, 0.0, 0.0), ref) for k in range(4)]
+    assert all(o.saturated and not o.safe_fallback for o in outs)
+    # integrating -2 m over 10 ms would deepen the saturation: frozen, the integral stays 0
+    assert [o.integral for o in outs] == [(0.0, 0.0, 0.0)] * 4
+
+
+def test_anti_windup_freezes_z_at_the_thrust_floor_while_x_integrates():
+    # z above its reference, commanded below the 0.2 N floor (clamped up: frozen); x 5 cm short of
+    # its reference, well inside the tilt limit: its integral grows by its error every step.
+    limits = PositionLimits(min_thrust_n=0.2)
+    ctrl = PositionSmc(NOMINAL, limits=limits)
+    ref = PositionReference((0.0, 0.0, 1.0))
+    outs = [ctrl.update(0.01 * k, (-0.05, 0.0, 3.0), (0.0, 0.0, 0.0), ref) for k in range(4)]
+    assert all(o.saturated for o in outs)
+    assert all(o.thrust_vector_n[2] == pytest.approx(0.2) for o in outs)
+    assert [o.integral[2] for o in outs] == [0.0] * 4
+    assert [o.integral[0] for o in outs] == pytest.approx([0.0, -5e-4, -1e-3, -1.5e-3], rel=1e-9)
+    assert [o.integral[1] for o in outs] == [0.0] * 4
+
+
+def test_a_straight_down_command_is_reported_saturated():
+    # climbing at 3 m/s through the reference: the raw command points down (no horizontal part),
+    # the limit lifts it to the 0 N floor, and that is a saturation like any other
+    ctrl = PositionSmc(NOMINAL)
+    out = ctrl.update(0.0, (0.0, 0.0, 1.0), (0.0, 0.0, 3.0), PositionReference((0.0, 0.0, 1.0)))
+    assert out.thrust_vector_n == (0.0, 0.0, 0.0) and out.saturated and not out.safe_fallback
+
+
+# the three ways into the input check: a float time (the 100 Hz path), a numpy float (the vectorised
+# check) and an int (the full check, which names the fault)
+TIME_TYPES = [float, np.float64, int]
+
+
+@pytest.mark.parametrize("controller", ["smc", "lqr"])
+@pytest.mark.parametrize("time_type", TIME_TYPES, ids=lambda f: f.__name__)
+def test_the_reference_distance_is_measured_from_the_position_not_the_velocity(controller, time_type):
+    limits = PositionLimits(max_reference_distance_m=1.0)
+    make = {"smc": lambda: PositionSmc(NOMINAL, limits=limits),
+            "lqr": lambda: IntegralLqrPosition(NOMINAL, limits=limits)}[controller]
+    # 2 m from the reference while flying at 1.5 m/s along x: the velocity row is 0.5 "m" from it
+    ctrl = make()
+    ref = PositionReference((2.0, 0.0, 1.0))
+    assert not ctrl.update(0.0, (1.0, 0.0, 1.0), (0.0, 0.0, 0.0), ref).safe_fallback
+    out = ctrl.update(time_type(1), (0.0, 0.0, 1.0), (1.5, 0.0, 1.0), ref)
+    assert out.safe_fallback and "m from the vehicle" in out.reason
+    # hovering at a reference 3 m up: at the reference, whatever the velocity row's distance to it
+    ctrl = make()
+    ref = PositionReference((0.0, 0.0, 3.0))
+    assert not ctrl.update(0.0, (0.0, 0.0, 3.0), (0.0, 0.0, 0.0), ref).safe_fallback
+    assert not ctrl.update(time_type(1), (0.0, 0.0, 3.0), (0.0, 0.0, 0.0), ref).safe_fallback
+
+
+def test_the_fallback_output_carries_no_switching_and_keeps_the_integral():
+    ctrl = PositionSmc(NOMINAL, switching="bounds", limits=WIDE)
+    ref = PositionReference((0.0, 0.0, 1.0))
+    for k in range(3):
+        good = ctrl.update(0.01 * k, (0.1, -0.2, 0.9), (0.0, 0.0, 0.0), ref)
+    out = ctrl.update(0.03, (math.nan, 0.0, 0.5), (0.0, 0.0, 0.0), ref)
+    assert out.safe_fallback and not out.saturated
+    assert out.beta == (0.0, 0.0, 0.0) and out.sliding == (0.0, 0.0, 0.0)
+    assert out.integral == good.integral and out.integral != (0.0, 0.0, 0.0)
+    assert out.thrust_n == out.thrust_vector_n[2]
+
+
+def test_validation_names_the_field_and_what_was_expected():
+    with pytest.raises(ValueError, match="lambda_p must be three numbers"):
+        PositionSmcGains(lambda_p=(1.0, "fast", 1.0))
+    with pytest.raises(ValueError, match=r"mass_factor entries must be finite and > 0"):
+        UncertaintyBounds(mass_factor=(0.0, 1.8))
+    assert UncertaintyBounds(drag_factor=(0.0, 1.0)).drag_factor == (0.0, 1.0)  # drag may vanish
+    with pytest.raises(ValueError, match="max_tilt_rad"):
+        PositionLimits(max_tilt_rad=-0.1)
+    # the per-vehicle limits, from the class or from an instance
+    assert WIDE.for_params(NOMINAL) == PositionLimits.for_params(NOMINAL) == PositionLimits()
+
+
+def test_the_switching_input_saturates_at_beta_on_both_sides_of_the_boundary_layer():
+    # s beyond +ε and beyond -ε: u = ∓β exactly (3.59), seen through the thrust of a level vehicle
+    ctrl = PositionSmc(NOMINAL, limits=WIDE)
+    lp, b0 = PositionSmcGains().lambda_p[0], PositionSmcGains().beta0[0]
+    for pe in (0.5, -0.5):  # s_x = Λp pe = ±2.5 m/s, outside ε = 1
+        ctrl.reset()
+        out = ctrl.update(0.0, (pe, 0.0, 1.0), (0.0, 0.0, 0.0), PositionReference((0.0, 0.0, 1.0)))
+        li = PositionSmcGains().lambda_i[0]
+        expected = NOMINAL.total_mass * (-li * pe - math.copysign(b0, pe))
+        assert out.sliding[0] == pytest.approx(lp * pe)
+        assert out.thrust_vector_n[0] == pytest.approx(expected, rel=1e-12)
+
+
+def test_the_thrust_floor_must_lie_below_the_ceiling():
+    with pytest.raises(ValueError, match=r"min_thrust_n must be in \[0, max_thrust_n\)"):
+        PositionLimits(max_thrust_n=0.4, min_thrust_n=0.4)
+    assert PositionLimits(max_thrust_n=0.4, min_thrust_n=0.0).min_thrust_n == 0.0

@@ -5,6 +5,7 @@ from __future__ import annotations
 import ast
 import json
 import math
+import re
 from dataclasses import replace
 
 import numpy as np
@@ -453,3 +454,60 @@ def test_control_modules_do_not_import_drivers() -> None:
                 assert not any(a.name.startswith("groundstation.drivers") for a in node.names)
             elif isinstance(node, ast.ImportFrom):
                 assert not (node.module or "").startswith("groundstation.drivers")
+
+
+# --- the ends of the ranges and what a fit reports --------------------------------------------------
+
+# a map through the origin (c = 0): any positive command gives some thrust, so that a clip moved off
+# zero shows (the default map's c < 0 gives 0 N for every command below PWM ≈ 0.7 anyway)
+POLY_ORIGIN = PolynomialThrustMap(coefficients=(4.0e-4, 0.14, 0.0))
+
+
+@pytest.mark.parametrize("m", [POLY_ORIGIN, POLY, LINEAR], ids=["poly-origin", "poly", "linear"])
+def test_a_command_at_or_below_zero_gives_zero_thrust(m: PolynomialThrustMap | LinearThrustMap) -> None:
+    for command in (0, 0.0, -1, -1e-9, -65535):
+        assert m.thrust_for_command(command) == 0.0
+        assert m.thrust_for_command(command, 3.5) == 0.0
+    assert m.thrust_for_command(m.command_max + 5000) == m.max_thrust_n()  # clipped at the top too
+
+
+def test_the_smallest_commands_of_a_map_through_the_origin() -> None:
+    assert POLY_ORIGIN.thrust_for_command(1) == pytest.approx(grams_to_n(0.14 * 255 / 60000), rel=1e-3)
+    assert LINEAR.thrust_for_command(1) == pytest.approx(1 / LINEAR.k, rel=1e-12)
+    # a thrust whose command rounds to 0 gives 0, not the smallest non-zero command
+    assert POLY_ORIGIN.command_for_thrust(1e-7) == 0 and LINEAR.command_for_thrust(1e-7) == 0
+    assert POLY_ORIGIN.command_for_thrust(grams_to_n(0.14 * 255 / 60000)) == 1
+
+
+def _reported_rms(source: str, unit: str) -> float:
+    found = re.search(rf"rms (\S+) {unit}\)", source)
+    assert found, source
+    return float(found.group(1))
+
+
+def test_a_fit_reports_the_rms_of_its_own_residual() -> None:
+    # 9 commands on a known map, every other thrust 0.5 g too high: the fitted curve cannot follow
+    # that, and its residual is the data minus the FITTED map (in grams), not minus the template
+    truth = PolynomialThrustMap(coefficients=(4.2e-4, 0.13, -0.05))
+    commands = np.linspace(8000, 56000, 9)
+    wobble = np.where(np.arange(9) % 2 == 0, 0.5, 0.0)
+    thrusts = np.array([truth.thrust_for_command(c) for c in commands]) + grams_to_n(1.0) * wobble
+    for mode in ("full", "scale"):
+        fitted = fit_polynomial_thrust_map(commands, thrusts, mode=mode)  # type: ignore[arg-type]
+        residual_g = 1000.0 * thrusts / GRAVITY - np.array(
+            [fitted.grams_for_pwm(c * fitted.pwm_max / fitted.command_max) for c in commands])
+        rms = float(np.sqrt(np.mean(residual_g**2)))
+        assert 0.05 < rms < 0.5
+        assert _reported_rms(fitted.source, "g") == pytest.approx(rms, rel=2e-3)
+    # the linear fit's residual is in commands: 4 points off the line k = 120000 by ±300
+    thrusts = np.array([0.25, 0.27, 0.30, 0.33])
+    commands = 120000.0 * thrusts + np.array([300.0, -300.0, 300.0, -300.0])
+    fitted = fit_linear_thrust_map(commands, thrusts)
+    rms = float(np.sqrt(np.mean((commands - fitted.k * thrusts) ** 2)))
+    assert 250.0 < rms < 350.0
+    assert _reported_rms(fitted.source, "commands") == pytest.approx(rms, rel=2e-3)
+
+
+def test_the_coefficient_properties_name_their_own_coefficient() -> None:
+    m = PolynomialThrustMap(coefficients=(4.0e-4, 0.14, -0.05))
+    assert (m.a, m.b, m.c) == (4.0e-4, 0.14, -0.05)

@@ -1106,3 +1106,137 @@ def test_bench_decode_reports_consistent_figures():
     assert result["bytes"] == 4 + 4 + 8 * 8 + 10 * 38 + 54  # header, frame no., 8 sized sections, suffix
     assert result["frames_per_s"] > 0.0
     assert result["us_per_frame"] == pytest.approx(1e6 / result["frames_per_s"], rel=1e-6)
+
+
+# ==================================================================================================
+# Encoder limits, one at a time (each refusal alone, so that two checks cannot hide behind each other)
+# ==================================================================================================
+
+
+@pytest.mark.parametrize("encode", [
+    lambda name: encode_connect((4, 1), name=name),
+    lambda name: encode_discovery(name=name),
+    lambda name: encode_server_info(ServerInfo(name, NatNetVersion(4, 1), NatNetVersion(4, 1), 1_000_000)),
+], ids=["connect", "discovery", "serverinfo"])
+def test_the_256_byte_name_field_takes_255_bytes_and_no_nul(encode):
+    assert len(encode("n" * 255)) in (4 + 269, 4 + 279)  # the longest name: 255 bytes and its NUL
+    with pytest.raises(ValueError, match="must be < 256 UTF-8 bytes without NUL"):
+        encode("n" * 256)  # no room for the NUL
+    with pytest.raises(ValueError, match="must be < 256 UTF-8 bytes without NUL"):
+        encode("é" * 128)  # 128 characters, 256 bytes
+    with pytest.raises(ValueError, match="without NUL"):
+        encode("Motive\x00")  # short, but a NUL would end it early
+
+
+@pytest.mark.parametrize(("kwargs", "ok"), [
+    ({"frames": 1, "rigid_bodies": 0}, True),
+    ({"frames": 0, "rigid_bodies": 1}, False),
+    ({"frames": 1, "rigid_bodies": -1}, False),
+])
+def test_bench_decode_refuses_an_empty_run_and_a_negative_body_count(kwargs, ok):
+    if ok:
+        assert bench_decode(**kwargs)["bytes"] == 4 + 4 + 8 * 8 + 54  # no body: sections and suffix
+    else:
+        with pytest.raises(ValueError, match="frames must be >= 1 and rigid_bodies >= 0"):
+            bench_decode(**kwargs)
+
+
+def test_a_4_1_section_with_items_but_no_bytes_is_named_for_its_items():
+    # a marker-set section that claims one set in a byte count of 0: the byte count itself fits the
+    # datagram, its items do not fit the byte count, and that is what the error says
+    data = bytearray(encode_frame(FrameOfData(7), (4, 1)))
+    assert data[8:16] == bytes(8)  # the empty marker-set section: count 0, byte count 0
+    data[8:16] = struct.pack("<ii", 1, 0)
+    with pytest.raises(NatNetDecodeError, match="marker set section of 1 items needs at least 5 bytes at 16, "
+                                                "but its byte count is 0"):
+        decode_frame(bytes(data), (4, 1))
+
+
+def test_a_4_2_rigid_body_description_without_rotation_offset_sends_the_identity():
+    rb = RigidBodyDescription("cf1", 1, -1, (0.0, 0.0, 0.0), ((0.01, 0.0, 0.0),), (0,), ("m1",))
+    got = decode_model_definitions(encode_model_definitions(ModelDefinitions(rigid_bodies=(rb,)), (4, 2)),
+                                   (4, 2))
+    assert got.rigid_bodies[0].rotation_offset_xyzw == (0.0, 0.0, 0.0, 1.0)
+
+
+@pytest.mark.parametrize("markers", [
+    {"marker_positions": ((0.01, 0.0, 0.0),)},
+    {"marker_labels": (3,)},
+    {"marker_names": ("m1",)},
+], ids=["positions", "labels", "names"])
+def test_marker_data_of_a_rigid_body_description_needs_natnet_3(markers):
+    rb = RigidBodyDescription("cf1", 1, **markers)
+    with pytest.raises(ValueError, match=r"marker data needs NatNet >= 3\.0"):
+        encode_model_definitions(ModelDefinitions(rigid_bodies=(rb,)), (2, 10))
+    assert encode_model_definitions(ModelDefinitions(rigid_bodies=(RigidBodyDescription("cf1", 1),)), (2, 10))
+
+
+# ==================================================================================================
+# Truncated and inconsistent frames: every error is a NatNetDecodeError that says what ran short
+# ==================================================================================================
+
+
+def _with_length(payload: bytes) -> bytes:
+    """A FRAMEOF DATA datagram around ``payload`` (the frame after its 4-byte header)."""
+    return struct.pack("<HH", MessageId.FRAMEOFDATA, len(payload)) + payload
+
+
+@pytest.mark.parametrize("version", [NatNetVersion(2, 10), V30, NatNetVersion(4, 1)], ids=str)
+def test_every_truncation_of_a_frame_is_named_not_an_internal_error(version):
+    full = encode_frame(rich_frame(version), version)
+    for cut in range(0, len(full) - 4):
+        data = _with_length(full[4:4 + cut])
+        with pytest.raises(NatNetDecodeError) as err:
+            decode_frame(data, version)
+        assert "internal decoder error" not in str(err.value), (cut, err.value)
+
+
+def test_a_frame_too_short_for_its_number_says_so():
+    with pytest.raises(NatNetDecodeError, match=r"^frame number runs past the end of the datagram "
+                                                r"\(needs 4 bytes at 4, 2 left\)$"):
+        decode_frame(_with_length(b"\x07\x00"), V30)
+
+
+def test_section_and_list_counts_that_cannot_fit_name_the_bytes_they_need():
+    rb = RigidBody(5, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0))
+    data = bytearray(encode_frame(FrameOfData(7, skeletons=(Skeleton(1, (rb,)),)), V30))
+    # 3.0: marker sets, legacy markers, rigid bodies (empty, 4 bytes each), then the skeletons at 20
+    assert struct.unpack_from("<iii", data, 20) == (1, 1, 1)  # 1 skeleton, id 1, 1 bone
+    too_many_skeletons = bytearray(data)
+    struct.pack_into("<i", too_many_skeletons, 20, 1000)
+    with pytest.raises(NatNetDecodeError, match=r"skeleton section runs past .* \(needs 8000 bytes at 24, "):
+        decode_frame(bytes(too_many_skeletons), V30)
+    # two skeletons, the datagram cut right after the second one's id: what runs short is its bone
+    # count, not the id
+    two = encode_frame(FrameOfData(7, skeletons=(Skeleton(1, (rb,)), Skeleton(2, ()))), V30)
+    second = two.index(struct.pack("<ii", 2, 0), 32)
+    with pytest.raises(NatNetDecodeError, match=rf"^skeleton bone count runs past the end of the datagram "
+                                                rf"\(needs 4 bytes at {second + 4}, 0 left\)$"):
+        decode_frame(_with_length(two[4:second + 4]), V30)
+    too_many_bones = bytearray(data)
+    struct.pack_into("<i", too_many_bones, 28, 1000)
+    need = 1000 * codec._layout(V30).rb_min
+    with pytest.raises(NatNetDecodeError,
+                       match=rf"skeleton bone list runs past .* \(needs {need} bytes at 32, "):
+        decode_frame(bytes(too_many_bones), V30)
+
+
+def test_a_4_1_asset_cut_inside_its_section_is_named():
+    rb = RigidBody(5, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0))
+    frame = FrameOfData(7, assets=(Asset(1, (rb,), ()), Asset(2, (), ())))
+    data = bytearray(encode_frame(frame, (4, 1)))
+    # four empty sized sections (8 bytes each) from 8, then the assets' count and byte count at 40:
+    # the first asset is 4 + 4 + 38 + 4 = 50 bytes, the second 12
+    assert struct.unpack_from("<ii", data, 40) == (2, 62)
+    struct.pack_into("<i", data, 44, 52)  # the section ends 2 bytes into the second asset
+    with pytest.raises(NatNetDecodeError,
+                       match=r"^asset id runs past the end of the datagram \(needs 4 bytes at 98, 2 left\)$"):
+        decode_frame(bytes(data), (4, 1))
+
+
+def test_a_2_x_rigid_body_needs_as_many_marker_ids_and_sizes_as_positions():
+    pose = (5, (0.0, 0.0, 1.0), (0.0, 0.0, 0.0, 1.0))
+    for ids, sizes in (((1, 2), (0.01,)), ((1,), (0.01, 0.02)), ((), (0.01,)), ((1,), ())):
+        rb = RigidBody(*pose, marker_positions=((0.0, 0.0, 0.0),), marker_ids=ids, marker_sizes=sizes)
+        with pytest.raises(ValueError, match="marker positions, ids and sizes differ in length"):
+            encode_frame(FrameOfData(1, rigid_bodies=(rb,)), NatNetVersion(2, 10))

@@ -5,11 +5,14 @@ Pure object: every sample carries its own time, so the tests drive time explicit
 
 from __future__ import annotations
 
+import json
+
 import pytest
 
 from groundstation.config.station_config import SafetyConfig
 from groundstation.core.flight_state import (
     COMMANDS,
+    GEOFENCE_MOCAP_SLACK_M,
     MOCAP_BACK_ON_FLOOR_M,
     TAKEOFF_TIMEOUT_S,
     FlightState,
@@ -220,6 +223,20 @@ def test_land_command_in_mission(command, reason, fast):
     tr = one(m.step(fly(t + 0.01)))
     assert (tr.old, tr.new, tr.reason, tr.failsafe) == (S.MISSION, S.LANDING, reason, None)
     assert m.fast_landing is fast
+
+
+@pytest.mark.parametrize(("command", "state", "fast"), [
+    ("land", S.LANDING, False), ("land_now", S.LANDING, True), ("hold", S.HOLD, False),
+    ("emergency_stop", S.EMERGENCY, False)])
+def test_a_command_parsed_at_run_time_acts_like_the_literal_in_flight(command, state, fast):
+    # the API hands over strings it decoded from JSON: equal to the command names, not the same
+    # objects, so the state machine must compare them by value
+    parsed = json.loads(json.dumps(command))
+    m = machine()
+    t = to_mission(m)
+    m.request(parsed)
+    tr = one(m.step(fly(t + 0.01)))
+    assert (tr.new, m.fast_landing) == (state, fast)
 
 
 def test_ctrl_c_levels_land_then_land_faster_then_cut():
@@ -450,8 +467,10 @@ def test_link_back_airborne_but_blind_is_not_declared_landed():
     m = machine()
     t = to_mission(m)
     m.step(fly(t + 1.0, link_up=False))
-    m.step(fly(t + 1.3, height_m=1.0, mocap_age_s=0.3))
+    tr = one(m.step(fly(t + 1.3, height_m=1.0, mocap_age_s=0.3)))
     assert m.state is not S.LANDED
+    # blind and not known to be on the floor: the level descent, not a hold on a stale position
+    assert (tr.new, tr.failsafe) == (S.DESCENT, "link_back")
 
 
 # ------------------------------------------------------------------------------ battery
@@ -769,3 +788,82 @@ def test_time_never_runs_backwards():
     m.step(sample(5.0))
     m.step(sample(4.0))
     assert m.time_in_state.get("connected", 0.0) == 0.0
+
+
+# ------------------------------------------------------------------ sidestep before a blind descent
+def _blind_descent(m: FlightStateMachine, t0: float, height_m: float = 1.0) -> None:
+    m.step(fly(t0, mocap_age_s=0.5, height_m=height_m))
+    assert m.state is S.DESCENT
+
+
+def _landed_at(m: FlightStateMachine, t0: float, end: float, closed_loop: bool = False) -> None:
+    """The descent goes on just before ``end`` and ends just after it (blind ticks, no floor seen)."""
+    blind = {"mocap_age_s": 10.0, "height_m": None, "descent_closed_loop": closed_loop}
+    m.step(fly(end - 0.01, **blind))
+    assert m.state is S.DESCENT
+    tr = one(m.step(fly(end + 0.01, **blind)))
+    assert (tr.old, tr.new, tr.reason) == (S.DESCENT, S.LANDED, "blind descent complete")
+
+
+def test_a_sidestep_lengthens_the_open_loop_blind_descent_by_its_duration():
+    safety = SafetyConfig(descent_speed_mps=0.5)
+    m = machine(safety)
+    t0 = to_mission(m) + 1.0
+    _blind_descent(m, t0)
+    m.extend_descent(0.8)
+    _landed_at(m, t0, t0 + 1.0 / 0.5 + 1.5 + 0.8)  # height / speed + margin + the sidestep
+
+
+def test_a_sidestep_lengthens_the_closed_loop_backstop_by_its_duration():
+    safety = SafetyConfig(descent_speed_mps=0.5)
+    m = machine(safety)
+    t0 = to_mission(m) + 1.0
+    _blind_descent(m, t0)
+    m.extend_descent(0.8)
+    # the backstop runs at half the speed: 1 m / 0.25 m/s + margin, then the sidestep
+    _landed_at(m, t0, t0 + 1.0 / 0.25 + 1.5 + 0.8, closed_loop=True)
+
+
+@pytest.mark.parametrize("seconds", [0.0, -0.8, float("nan"), float("inf")])
+def test_a_sidestep_of_no_or_a_bad_duration_leaves_the_descent_timer(seconds):
+    safety = SafetyConfig(descent_speed_mps=0.5)
+    m = machine(safety)
+    t0 = to_mission(m) + 1.0
+    _blind_descent(m, t0)
+    m.extend_descent(seconds)
+    _landed_at(m, t0, t0 + 1.0 / 0.5 + 1.5)
+
+
+
+@pytest.mark.parametrize("where", ["ready", "landed"])
+def test_an_emergency_stop_parsed_at_run_time_applies_on_the_ground_too(where):
+    m, t = _reach(where)
+    parsed = json.loads('"emergency_stop"')
+    assert m.refusal(parsed) is None
+    m.request(parsed)
+    tr = one(m.step(sample(t + 0.01)))
+    assert (tr.new, tr.failsafe) == (S.EMERGENCY, "emergency_stop")
+
+
+@pytest.mark.parametrize("closed_loop", [False, True])
+def test_a_blind_descent_from_below_the_start_height_runs_for_the_margin_only(closed_loop):
+    # an estimate that sank below the start (a drifting dead-reckoning): no negative flight time
+    m = machine()
+    t0 = to_mission(m) + 1.0
+    _blind_descent(m, t0, height_m=-0.4)
+    _landed_at(m, t0, t0 + 1.5, closed_loop=closed_loop)
+
+
+def test_fresh_mocap_at_the_slack_past_the_fence_is_no_breach_in_the_blind_descent():
+    m = machine()
+    t0 = to_mission(m) + 1.0
+    _blind_descent(m, t0)
+    # mocap back for one frame but the estimator still unhealthy: the descent goes on, and a pose
+    # exactly the slack outside the fence is not a breach (just past it is)
+    at_slack = fly(t0 + 0.1, mocap_age_s=0.01, estimator_healthy=False,
+                   mocap_outside_m=GEOFENCE_MOCAP_SLACK_M)
+    assert m.step(at_slack) == [] and m.geofence_breaches == 0
+    past = fly(t0 + 0.2, mocap_age_s=0.01, estimator_healthy=False,
+               mocap_outside_m=GEOFENCE_MOCAP_SLACK_M + 0.001)
+    tr = one(m.step(past))
+    assert (tr.new, tr.failsafe, m.geofence_breaches) == (S.DESCENT, "geofence", 1)
