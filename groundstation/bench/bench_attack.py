@@ -32,9 +32,9 @@ RMSE_TOLERANCE = 0.10
 RMSE_FLOOR_M = 0.003
 """The attacked flight's RMSE may exceed the clean one's by RMSE_TOLERANCE of it or by this [m],
 whichever is more. The relative bound was set on a helix tracked at 9 cm (the defects the attack
-found then cost 1.25x and 2.02x: +2 cm and +9 cm); since issue 19 the helix tracks at 0.5-0.7 cm,
-where real-time jitter alone moves it by a millimetre (10-20 %), and a 3 mm floor still catches
-anything the attack broke before."""
+found then cost 1.25x and 2.02x: +2 cm and +9 cm); with the model input reference the helix
+tracks at 0.5-0.7 cm, where real-time jitter alone moves it by a millimetre (10-20 %), and a 3 mm
+floor still catches anything the attack broke before."""
 MEMORY_FLAT_MB = 5.0
 """The station's resident set may grow at most this much from the attack's start to the flight's end
 (the forged ids' state alone was 200 MB before the client bounded it)."""

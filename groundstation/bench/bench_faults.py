@@ -159,8 +159,8 @@ CLEAN_FLOOR_M = 0.17
 """The least clean largest error a failsafe's allowance is added to [m], for the failsafes whose cost is
 absolute (``FaultCase.clean_floor``: a blind spell then a hold, a landing begun early, a sag under load).
 Those allowances (``BLIND_ALLOWANCE_M``, ``LANDING_ALLOWANCE_M``, ``SAG_UNDER_LOAD_ALLOWANCE_M``) were
-measured as the excess over a clean helix flown at 0.169 m largest error (RMS 0.12 m; before the
-'model' input reference, issue 19). What such a failsafe costs does not shrink with the clean flight:
+measured as the excess over a clean helix flown at 0.169 m largest error (RMS 0.12 m; with the
+'velocity' input reference). What such a failsafe costs does not shrink with the clean flight:
 its hold or landing reference starts at rest where the drone is while the drone still moves (the helix's
 0.38 m/s, the blind descent's 0.3 m/s down), and the reference model (6.1) lags that step by up to
 Δv/Λ (0.48 m at Λ = 1/s) less what the MPC takes out. Measured on the 70 ms-rotor plant with the model

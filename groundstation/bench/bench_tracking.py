@@ -16,8 +16,8 @@ per estimator (``kf``: Algorithm 2; ``esekf``: Algorithm 1 on the IMU telemetry)
   collisions, and the MPC's accuracy on their QPs against a reference solver (clarabel at 1e-10).
 
 RMSE keeps the run summary's definition (groundstation/station/run_summary.py: the distance to the mission
-reference over the mission phase), so the figures compare with issue 19's. JSON (``--json``): the
-``kf`` figures at the top level as issue 19 lists them, and every estimator's under ``estimators``.
+reference over the mission phase), so the figures compare with the run summaries'. JSON (``--json``): the
+``kf`` figures at the top level, and every estimator's under ``estimators``.
 """
 
 from __future__ import annotations
@@ -41,7 +41,7 @@ from groundstation.station.lockstep_sim import LockstepSimulation, StepView
 
 ESTIMATORS = ("kf", "esekf")
 HEADINGS_DEG = tuple(float(x) for x in np.linspace(-165.0, 180.0, 12))
-"""12 initial yaws from −165° to 180° (issue 19)."""
+"""12 initial yaws evenly from −165° to 180° (about 31° apart): every quadrant, both signs."""
 GOAL_REACHED_M = 0.2
 """A drone's mission counts as reached when it was this close to its goal (truth) when the landing
 began. The pipeline ends a mission late from a detour once its estimate is within

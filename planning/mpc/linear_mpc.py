@@ -64,7 +64,7 @@ class MpcConfig:
 
     Why "model": (6.1) is a first-order lag, so it reaches a moving V_d only with the input
     V_d + Λ⁻¹ V̇_d; penalising u against V_d (or zero) pulls the plan towards a lagging, shrunken
-    copy of the reference. Measured in issue 19 with "velocity": the reference model's state lagged
+    copy of the reference. Measured with "velocity": the reference model's state lagged
     the mission reference by 27-29° at 0.74 of its amplitude at 0.2 Hz (thesis helix 9 cm RMSE).
     With "model", the unconstrained plan's model trajectory is the reference itself (to the ZOH
     position term), so with no active constraint nothing in the cost opposes following it.

@@ -43,7 +43,7 @@ scaling, which OSQP redoes on every matrix update (more than half of the update'
 are metres and m/s of order one, and its iterations stayed the same); the soft QP keeps it. OSQP's
 ``time_limit`` counts its update (the refactorisation) and the iterations.
 
-Answers that are right (issue 19). ADMM's answer, solved at eps = 1e-3, inaccurate, or cut short by
+Answers that are right. ADMM's answer, solved at eps = 1e-3, inaccurate, or cut short by
 the time limit or ``max_iter``, is never applied as it is: it seeds planning/mpc/qp_polish.py, which
 solves the QP on the active set it suggests and applies the result only with its KKT certificate
 (every row met to 1e-7, every multiplier of the right sign: the optimum). Measured before on the
@@ -147,7 +147,7 @@ class ObstacleMpcConfig:
     (the agent is the sphere of radius r_th), so that κ = 6 means the same for both; False: as
     printed, z = d − r_th in metres, where κ = 6 /m makes the cost live 0.5 m beyond r_th (for
     an ellipsoid of 0.4 m half-axes it is about 0.1 m): two drones 0.3 m apart (r_th 0.17 m)
-    were pushed 0.2 m apart by it during take-off (issue 19)."""
+    were pushed 0.2 m apart by it during take-off."""
 
     def __post_init__(self) -> None:
         if not (isinstance(self.hard_max_iter, int) and self.hard_max_iter >= 10):

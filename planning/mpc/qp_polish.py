@@ -3,7 +3,7 @@
 OSQP (ADMM) stops at eps = 1e-3 on its residuals; on the planner's QPs that left applied first
 moves up to 0.19 m/s from the optimum even when it reported "solved", and its "solved inaccurate"
 and iteration-limited iterates up to 0.38 m/s, violating constraint rows by up to 5 mm (measured
-on the swap4 scenario against Clarabel at 1e-10, issue 19). OSQP's own polishing helps where it
+on the swap4 scenario against Clarabel at 1e-10). OSQP's own polishing helps where it
 succeeds, but it prints to stdout from C on every solve without an active set, which the control
 loop cannot have.
 

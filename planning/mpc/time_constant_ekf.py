@@ -134,7 +134,7 @@ class TimeConstantEkf:
 def lambda_changed_enough(current: Sequence[float], candidate: Sequence[float],
                           relative: float = 0.05) -> bool:
     """True when any λ moved by more than ``relative`` of its current value: only then is the MPC
-    model re-discretised (issue 7, point 3)."""
+    model re-discretised (each re-discretisation costs a matrix exponential and a new QP)."""
     a = np.asarray(current, float)
     b = np.asarray(candidate, float)
     return bool(np.any(np.abs(b - a) > relative * np.abs(a)))

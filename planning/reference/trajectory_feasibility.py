@@ -1,7 +1,7 @@
-"""Can the planner and the drone fly a reference trajectory as it is given? (issue 19, item 2)
+"""Can the planner and the drone fly a reference trajectory as it is given?
 
 A trajectory that needs more than the MPC's bounds allow is not refused by the MPC: it is flown
-smaller and late (issue 19 measured a helix of r 0.4 m at 0.5 Hz flown as a 0.135 m circle, 0.23 s
+smaller and late (measured: a helix of r 0.4 m at 0.5 Hz flown as a 0.135 m circle, 0.23 s
 behind, with no warning). So it is refused before it is flown, with the figure that can be flown.
 Checked per axis (the MPC's bounds (6.32)-(6.34) are boxes per axis), over the trajectory's motion:
 

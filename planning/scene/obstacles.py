@@ -209,7 +209,7 @@ def velocity_growth(tau: FloatArray, velocity_memory_s: float | None) -> FloatAr
     (3σ_v = 9 cm/s from the KF in hover) does not carry it 18 cm in the planner's 2 s horizon, its
     (6.1) loop brings it back at λ ≈ 1/s. Grown with τ, two drones 0.3 m apart (the closest
     spacing the configuration allows) saw each other's constraint radius grow to 0.43 m at the
-    horizon's end and pushed each other 0.2 m apart during take-off (issue 19)."""
+    horizon's end and pushed each other 0.2 m apart during take-off."""
     tau = np.asarray(tau, dtype=float)
     if velocity_memory_s is None:
         return tau
