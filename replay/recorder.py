@@ -63,8 +63,39 @@ def _finite_or_none(x: float | None) -> float | None:
     return None if x is None or not math.isfinite(x) else float(x)
 
 
+def input_fields(msg) -> dict:
+    """A pipeline input (groundstation/core/pipeline_inputs.py) as the fields of its ``/inputs``
+    message (replay/log_schema.py; replay/replayer.py ``input_message`` reads them back). The IMU
+    fields of a telemetry sample are there only when it carries both."""
+    kind = getattr(type(msg), "kind", None)
+    if kind == "pose":
+        return {"t": msg.t, "position": msg.position, "quaternion": msg.quaternion}
+    if kind == "telemetry":
+        fields: dict[str, object] = {"t": msg.t, "battery_v": msg.battery_v}
+        if msg.gyro_rad_s is not None and msg.accel_mps2 is not None:
+            fields["gyro_rad_s"] = list(msg.gyro_rad_s)
+            fields["accel_mps2"] = list(msg.accel_mps2)
+        return fields
+    if kind == "link":
+        return {"up": bool(msg.up)}
+    if kind == "request":
+        return {"command": msg.command}
+    if kind == "obstacles":
+        return {"obstacles": [{"centre": [float(x) for x in e.centre],
+                               "half_axes": [float(x) for x in e.half_axes]} for e in msg.obstacles]}
+    if kind == "goto":
+        return {"target": list(msg.target), "speed_mps": msg.speed_mps}
+    if kind == "trajectory":
+        from groundstation.config.station_config import config_to_data
+
+        return {"trajectory": config_to_data(msg.trajectory)}
+    if kind == "tick":
+        return {"t": msg.t}
+    raise TypeError(f"not a pipeline input: {type(msg).__name__}")
+
+
 def tick_output_fields(out) -> dict:
-    """A :class:`groundstation.core.drone_pipeline.TickOutput` as its log message."""
+    """A :class:`groundstation.core.pipeline_outputs.TickOutput` as its log message."""
     sp = out.setpoint
     ep = out.extpose
     plan = out.plan
@@ -130,9 +161,10 @@ class FlightRecorder:
             return False
         return True
 
-    def input(self, drone: str, kind: str, fields: dict) -> None:
-        """One pipeline input (DronePipeline.recorder)."""
-        self._put(("in", drone, kind, fields, time.time_ns()))
+    def input(self, drone: str, msg) -> None:
+        """One pipeline input (a groundstation/core/pipeline_inputs.py message), as the fleet shell
+        hands it to ``drone``'s pipeline (encoded by the writer thread: :func:`input_fields`)."""
+        self._put(("in", drone, msg, time.time_ns()))
 
     def output(self, drone: str, out) -> None:
         """One tick's output."""
@@ -181,7 +213,9 @@ class FlightRecorder:
     def _encode(self, item: tuple) -> None:
         kind = item[0]
         if kind == "in":
-            _, drone, what, fields, wall = item
+            _, drone, msg, wall = item
+            fields = input_fields(msg)
+            what = msg.kind
             self._write(INPUTS, {"seq": self._seq, "drone": drone, "kind": what, **fields}, wall)
             self._seq += 1
             if what == "pose":
@@ -259,12 +293,10 @@ class FlightRecorder:
             self._file.close()
 
 
-def attach(recorder: FlightRecorder, loop) -> None:
-    """Record ``loop``'s pipelines (a LockstepSimulation or RealtimeStation): their inputs as they
-    get them, their outputs and transitions after each tick."""
-    loop.recorder = recorder
-    for p in loop.pipelines:
-        p.recorder = recorder.input
+def attach(recorder: FlightRecorder, fleet) -> None:
+    """Record ``fleet`` (a groundstation/station/fleet.py FleetShell): every input it hands a
+    pipeline, as it hands it, and each tick's output and transitions."""
+    fleet.recorder = recorder
 
 
 def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s: float,
@@ -296,14 +328,14 @@ def run_info(config, mode: str, scenario: str, thrust_map, planner_time_limit_s:
     }
 
 
-def record_loop(path: str | Path, config, mode: str, scenario: str, loop,
+def record_loop(path: str | Path, config, mode: str, scenario: str, fleet,
                 planner_time_limit_s: float, extra: dict | None = None) -> FlightRecorder:
-    """A recorder on ``path`` for ``loop`` (a LockstepSimulation or RealtimeStation of ``config``),
-    attached: the one way the commands and the bench start a flight log. ``extra``: more
-    ``/run_info`` members (``fly``'s preflight check, the firmware protocol versions it read)."""
-    info = run_info(config, mode, scenario, loop.pipelines[0].thrust_map, planner_time_limit_s,
-                    thrust_maps={p.name: p.thrust_map for p in loop.pipelines})
+    """A recorder on ``path`` for ``fleet`` (the FleetShell of a run of ``config``), attached: the
+    one way the commands and the benches start a flight log. ``extra``: more ``/run_info`` members
+    (``fly``'s preflight check, the firmware protocol versions it read)."""
+    info = run_info(config, mode, scenario, fleet.pipelines[0].thrust_map, planner_time_limit_s,
+                    thrust_maps={p.name: p.thrust_map for p in fleet.pipelines})
     info.update(extra or {})
     recorder = FlightRecorder(path, info)
-    attach(recorder, loop)
+    attach(recorder, fleet)
     return recorder

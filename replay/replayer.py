@@ -1,9 +1,10 @@
 """``groundstation replay``: a flight log's inputs through the same pipelines, and what changed.
 
-The recorded configuration (or another, e.g. with retuned gains) builds the pipelines exactly as
-the run did (same drones, same thrust map, one agent board, planners inline: the same plans as
-the run's worker, groundstation/station/planner_worker.py); the recorded inputs are fed in their recorded
-order, and each tick's setpoint is compared with the recorded one. With the recording's own
+The recorded configuration (or another, e.g. with retuned gains) builds the fleet shell exactly as
+the run did (groundstation/station/fleet.py: same drones, same thrust maps, one agent board,
+planners inline: the same plans as the run's worker, groundstation/station/planner_worker.py); the
+recorded inputs, read back as the typed messages they were, go through its one entry in their
+recorded order, and each tick's setpoint is compared with the recorded one. With the recording's own
 configuration a simulated flight replays bit for bit (a real-time run whose OSQP solves hit their
 time limit may differ on those plans: the limit is wall-clock).
 """
@@ -19,15 +20,31 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from groundstation.config.station_config import Config, parse_config, parse_trajectory, without_unread_keys
+from groundstation.config.station_config import (
+    TRAJECTORY_KEYS,
+    YAW_KEYS,
+    Config,
+    TrajectoryConfig,
+    parse_config,
+    parse_trajectory,
+    without_unread_keys,
+)
 from groundstation.control.vehicle.thrust_map import thrust_map_from_dict
-from groundstation.core.drone_pipeline import DronePipeline
-from groundstation.core.pipeline_inputs import PoseSample, TelemetrySample
-from groundstation.planning.scene.agent_board import AgentBoard
+from groundstation.core.pipeline_inputs import (
+    GotoRequest,
+    LinkChange,
+    ObstacleUpdate,
+    OperatorRequest,
+    PipelineInput,
+    PoseSample,
+    TelemetrySample,
+    Tick,
+    TrajectoryRequest,
+)
 from groundstation.planning.scene.obstacles import Ellipsoid
 from groundstation.replay.flight_log import FlightLog
 from groundstation.replay.log_schema import INPUTS
-from groundstation.station.planner_worker import InlinePlanner, PlannerProcess
+from groundstation.station.fleet import FleetShell
 
 FIELDS = ("roll_deg", "pitch_deg", "yaw_rate_dps", "thrust")
 
@@ -69,22 +86,20 @@ def recorded_config(log: FlightLog) -> Config:
     return parse_config(data, f"{log.path} (recorded configuration)", name=log.run_info.get("scenario", ""))
 
 
-def build_pipelines(config: Config, log: FlightLog, planner_process: bool = False) -> list[DronePipeline]:
-    """The run's pipelines. ``planner_process``: the planners in a worker process (the same plans
-    as inline). Off by default: a replay runs its ticks back to back, so the tick after a submit
-    waits for the plan anyway, and one drone replays slower that way (measured 9.7x against 16.6x
-    real time)."""
+def build_fleet(config: Config, log: FlightLog, planner_process: bool = False) -> FleetShell:
+    """The run's fleet: its pipelines with the recorded thrust maps and planner limit.
+    ``planner_process``: the planners in a worker process (the same plans as inline). Off by
+    default: a replay runs its ticks back to back, so the tick after a submit waits for the plan
+    anyway, and one drone replays slower that way (measured 9.7x against 16.6x real time)."""
     tmap = thrust_map_from_dict(log.run_info["thrust_map"])
     # each drone's own map (a fleet may mix firmware builds); older logs hold the first drone's only
     per_drone = log.run_info.get("thrust_maps") or {}
     maps = [thrust_map_from_dict(per_drone[d.name]) if isinstance(per_drone, dict) and d.name in per_drone
             else tmap for d in config.drones]
-    board = AgentBoard()
-    # no real-time budget here: the worker's reply is awaited however long a plan takes
-    planner = PlannerProcess(board, timeout_s=60.0) if planner_process else InlinePlanner(board)
     limit = float(log.run_info.get("planner_time_limit_s", 1.0))
-    return [DronePipeline(config, d, i, maps[i], board, planner_time_limit_s=limit, planner=planner)
-            for i, d in enumerate(config.drones)]
+    # no real-time budget here: the worker's reply is awaited however long a plan takes
+    return FleetShell(config, maps, scenario=str(log.run_info.get("scenario", "")),
+                      planner_process=planner_process, planner_timeout_s=60.0, planner_time_limit_s=limit)
 
 
 def _vec3_or_none(value) -> tuple[float, float, float] | None:
@@ -96,27 +111,40 @@ def _vec3_or_none(value) -> tuple[float, float, float] | None:
     return (float(value[0]), float(value[1]), float(value[2]))
 
 
-def _apply(p: DronePipeline, m: dict):
+def _recorded_trajectory(data) -> TrajectoryConfig:
+    """A recorded ``set_trajectory``'s trajectory. The recorder writes every field of its
+    TrajectoryConfig, the ones its kind does not read and the unset ones (null) too, which the
+    parser refuses: only the kind's own keys and the yaw keys, set, are parsed (what was flown)."""
+    if isinstance(data, dict) and data.get("kind", "hover") in TRAJECTORY_KEYS:
+        own = ("kind", *TRAJECTORY_KEYS[data.get("kind", "hover")], *YAW_KEYS)
+        data = {k: v for k, v in data.items() if k in own and v is not None}
+    return parse_trajectory(data, "trajectory", str(INPUTS))
+
+
+def input_message(m: dict) -> PipelineInput | None:
+    """One ``/inputs`` message of a flight log as the typed input it recorded
+    (replay/recorder.py ``input_fields`` wrote it); None for a kind this version does not know
+    (skipped). KeyError, TypeError or ValueError for one the recorder could not have written."""
     kind = m["kind"]
     if kind == "tick":
-        return p.tick(float(m["t"]))
+        return Tick(float(m["t"]))
     if kind == "pose":
-        p.on_pose(PoseSample(float(m["t"]), tuple(m["position"]), tuple(m["quaternion"])))
-    elif kind == "telemetry":
-        # the IMU fields are in logs since issue 19; older logs' telemetry is the battery alone
-        p.on_telemetry(TelemetrySample(float(m["t"]), float(m["battery_v"]),
-                                       gyro_rad_s=_vec3_or_none(m.get("gyro_rad_s")),
-                                       accel_mps2=_vec3_or_none(m.get("accel_mps2"))))
-    elif kind == "link":
-        p.set_link(bool(m["up"]))
-    elif kind == "request":
-        p.request(str(m["command"]))
-    elif kind == "goto":
-        p.goto(tuple(m["target"]), float(m["speed_mps"]))
-    elif kind == "trajectory":
-        p.set_trajectory(parse_trajectory(m["trajectory"], "trajectory", str(INPUTS)))
-    elif kind == "obstacles":
-        p.set_obstacles(tuple(Ellipsoid(o["centre"], o["half_axes"]) for o in m["obstacles"]))
+        return PoseSample(float(m["t"]), tuple(m["position"]), tuple(m["quaternion"]))
+    if kind == "telemetry":
+        # the IMU fields are absent from older logs' telemetry (the battery alone)
+        return TelemetrySample(float(m["t"]), float(m["battery_v"]),
+                               gyro_rad_s=_vec3_or_none(m.get("gyro_rad_s")),
+                               accel_mps2=_vec3_or_none(m.get("accel_mps2")))
+    if kind == "link":
+        return LinkChange(bool(m["up"]))
+    if kind == "request":
+        return OperatorRequest(str(m["command"]))
+    if kind == "goto":
+        return GotoRequest(tuple(m["target"]), float(m["speed_mps"]))
+    if kind == "trajectory":
+        return TrajectoryRequest(_recorded_trajectory(m["trajectory"]))
+    if kind == "obstacles":
+        return ObstacleUpdate(tuple(Ellipsoid(o["centre"], o["half_axes"]) for o in m["obstacles"]))
     return None
 
 
@@ -133,19 +161,21 @@ def replay(log: FlightLog, config: Config | None = None, *, realtime: bool = Fal
                          "a replay needs the same drones in the same order")
     started = time.perf_counter()
     try:
-        pipelines = build_pipelines(config, log, planner_process)
+        fleet = build_fleet(config, log, planner_process)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{log.path}: the recorded thrust map or planner settings cannot be used: "
                          f"{type(exc).__name__}: {exc}") from None
     try:
-        return _replay(log, pipelines, names, realtime, progress, started)
+        return _replay(log, fleet, names, realtime, progress, started)
     finally:
-        pipelines[0].planner.close()
+        fleet.close()
 
 
-def _replay(log: FlightLog, pipelines: list[DronePipeline], names: list[str], realtime: bool,
+def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
             progress: Callable[[float], None] | None, started: float) -> ReplayResult:
-    by_name = {p.name: p for p in pipelines}
+    """The clock of a replay: the log's inputs in their order, each through the fleet shell's one
+    entry; each tick's setpoint compared with the recorded one."""
+    by_name = {p.name: i for i, p in enumerate(fleet.pipelines)}
     recorded = {n: log.setpoints(n) for n in names}
     index = dict.fromkeys(names, 0)
     ticks = [m for m in log.inputs if m.get("kind") == "tick"]
@@ -160,17 +190,21 @@ def _replay(log: FlightLog, pipelines: list[DronePipeline], names: list[str], re
     total = len(log.inputs)
     for k, m in enumerate(log.inputs):
         drone = m.get("drone")
-        p = by_name.get(drone) if isinstance(drone, str) else None
-        if p is None:
+        i = by_name.get(drone) if isinstance(drone, str) else None
+        if i is None:
             continue
+        p = fleet.pipelines[i]
         try:
-            if realtime and m.get("kind") == "tick":
+            msg = input_message(m)
+            if msg is None:
+                continue
+            if realtime and isinstance(msg, Tick):
                 # 1x: wait until the wall clock reaches the tick's time since the replay began
                 # (never longer than the whole flight: a nonsense time in a damaged log is no hang)
-                delay = float(m["t"]) - (time.perf_counter() - started)
+                delay = msg.t - (time.perf_counter() - started)
                 if delay > 0:
                     time.sleep(min(delay, t_end + 1.0))
-            out = _apply(p, m)
+            out = fleet.submit(i, msg)
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             # a message the recorder could not have written (a damaged or foreign log): named, not a traceback
             raise ValueError(f"{log.path}: input #{m.get('seq')} ({str(m.get('kind'))[:40]} for "

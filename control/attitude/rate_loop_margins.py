@@ -29,12 +29,13 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
+from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.motor_model import (
     MotorInputMap,
     duty_for_rotor_speed,
     small_signal_speed_response,
 )
-from groundstation.control.vehicle.params import CrazyflieParams, ParameterError
+from groundstation.control.vehicle.params import CrazyflieParams
 
 #: The rate-PID gains of platform_defaults_cf2.h (firmware 2a18fc2), (kp, ki, kd) per axis.
 FIRMWARE_RATE_GAINS = {"roll": (250.0, 500.0, 2.5), "pitch": (250.0, 500.0, 2.5), "yaw": (120.0, 16.7, 0.0)}

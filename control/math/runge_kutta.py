@@ -10,7 +10,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from groundstation.control.vehicle.params import ParameterError
+from groundstation.control.parameter_error import ParameterError
 
 
 @dataclass(frozen=True)

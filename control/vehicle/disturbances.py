@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation.control.vehicle.params import ParameterError
+from groundstation.control.parameter_error import ParameterError
 
 
 def _finite_vector(name: str, value: tuple[float, float, float]) -> tuple[float, float, float]:

@@ -20,12 +20,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field, fields, replace
 
+from groundstation.control.parameter_error import ParameterError
+
 GRAVITY = 9.81
 """Standard gravity g [m/s²] (SPEC §1.3: the thesis gives no value)."""
-
-
-class ParameterError(ValueError):
-    """A parameter is non-finite or out of its physical range; the message names it."""
 
 
 def _check(owner: str, name: str, value: float, *, positive: bool = True,

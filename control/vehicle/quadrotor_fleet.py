@@ -55,9 +55,10 @@ from numpy.typing import ArrayLike, NDArray
 
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.control.math.runge_kutta import RK4, ButcherTableau, tableau
+from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.mixer import mixer_row_scale
 from groundstation.control.vehicle.motor_model import zoh_discretization
-from groundstation.control.vehicle.params import CrazyflieParams, ParameterError
+from groundstation.control.vehicle.params import CrazyflieParams
 
 #: Up to this many drones the per-drone kernel is faster than the fleet kernel (measured with
 #: ``groundstation bench sim``; see docs/BENCHMARKS.md).

@@ -2,14 +2,20 @@
 
 Shared by the real-time loop (groundstation/station/realtime_service.py) and any lockstep caller (tests,
 ``bench faults``): a request is a dict, the reply a dict, a refusal an :class:`ApiError` whose
-message names the field and what was expected.
+message names the field and what was expected. What a request asks of a drone reaches its
+pipeline as a typed message (groundstation/core/pipeline_inputs.py) through the fleet shell's one
+entry (groundstation/station/fleet.py ``FleetShell.submit``), recorded like every input.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+from groundstation.core.pipeline_inputs import GotoRequest, ObstacleUpdate, OperatorRequest, TrajectoryRequest
+
+if TYPE_CHECKING:
+    from groundstation.station.fleet import FleetShell
 
 
 class ApiError(ValueError):
@@ -53,7 +59,7 @@ class StationCommands:
     """What the API's requests do to the pipelines (shared by the real-time and lockstep loops).
 
     A request that changes a flight passes the checks a configuration passes
-    (groundstation/core/flight_envelope.py): a ``goto`` or ``set_trajectory`` is refused unless its whole
+    (planning/reference/flight_envelope.py): a ``goto`` or ``set_trajectory`` is refused unless its whole
     reference (from where the drone's reference is now) stays inside the geofence with the drone's
     size to spare, above the floor, within the planner's speed and the drone's tilt, with its goal
     outside every obstacle; an ``add_obstacle`` unless the new set fits inside the fence, does not
@@ -62,11 +68,12 @@ class StationCommands:
     state; to every drone (no ``drone``) it is queued where it applies and the reply names the
     drones it does not apply to (refused when it applies to none)."""
 
-    def __init__(self, pipelines: Sequence, config) -> None:
-        from groundstation.core.flight_envelope import FlightEnvelope
+    def __init__(self, fleet: FleetShell) -> None:
+        from groundstation.planning.reference.flight_envelope import FlightEnvelope
 
-        self.pipelines = list(pipelines)
-        self.config = config
+        self.fleet = fleet
+        self.pipelines = list(fleet.pipelines)
+        self.config = config = fleet.config
         self.envelope = FlightEnvelope.of(config)
         self.by_name = {p.name: p for p in self.pipelines}
         self.obstacles: dict[str, Any] = {f"config{k}": e for k, e in enumerate(config.obstacles)}
@@ -119,7 +126,7 @@ class StationCommands:
             raise ApiError(f"{cmd} refused: it applies to no drone (" +
                            "; ".join(f"{n} {why}" for n, why in refused.items()) + ")")
         for p in queued:
-            p.request(cmd)
+            self.fleet.submit(self.fleet.index(p.name), OperatorRequest(cmd))
         result: dict[str, Any] = {"queued": [p.name for p in queued]}
         if refused:
             result["not_applied"] = refused
@@ -129,7 +136,7 @@ class StationCommands:
 
     # ----------------------------------------------------------------------------- references
     def _goto(self, request: dict) -> dict:
-        from groundstation.core.flight_envelope import goal_problems
+        from groundstation.planning.reference.flight_envelope import goal_problems
 
         target = _vec3(request, "position")
         speed = request.get("speed_mps", 0.5)
@@ -145,7 +152,7 @@ class StationCommands:
         (p,) = self._targets(request, required=True)
         self._check_reference(p, "goto", (target, float(speed)))
         try:
-            p.goto(target, float(speed))
+            self.fleet.submit(self.fleet.index(p.name), GotoRequest(target, float(speed)))
         except ValueError as exc:
             raise ApiError(str(exc)) from None
         return {"drone": p.name, "position": list(target)}
@@ -160,14 +167,14 @@ class StationCommands:
             raise ApiError(str(exc).removeprefix("request: ")) from None
         self._check_reference(p, "set_trajectory", traj)
         try:
-            p.set_trajectory(traj)
+            self.fleet.submit(self.fleet.index(p.name), TrajectoryRequest(traj))
         except ValueError as exc:
             raise ApiError(str(exc)) from None
         return {"drone": p.name, "kind": traj.kind}
 
     def _check_reference(self, p, kind: str, payload) -> None:
         """The reference ``p`` would fly for this request, through the flight envelope's checks."""
-        from groundstation.core.flight_envelope import (
+        from groundstation.planning.reference.flight_envelope import (
             is_speed_or_tilt_problem,
             reference_problems,
             sample_timeline,
@@ -179,7 +186,8 @@ class StationCommands:
             raise ApiError(f"{kind} refused: {exc}") from None
         problems = reference_problems(self.envelope, sample_timeline(timeline), 0.0, self._obstacle_tuple())
         if kind != "goto":
-            from groundstation.core.mission import flight_limits, trajectory_problem
+            from groundstation.config.station_config import flight_limits
+            from groundstation.planning.reference.mission_timeline import trajectory_problem
 
             # the configuration's feasibility check too: what the planner's bounds allow, with the
             # figure that fits (planning/reference/trajectory_feasibility.py)
@@ -197,7 +205,7 @@ class StationCommands:
 
     # ----------------------------------------------------------------------------- obstacles
     def _add_obstacle(self, request: dict) -> dict:
-        from groundstation.core.flight_envelope import obstacle_problems
+        from groundstation.planning.reference.flight_envelope import obstacle_problems
         from groundstation.planning.scene.obstacles import Ellipsoid
 
         name = request.get("name")
@@ -223,8 +231,8 @@ class StationCommands:
 
     def _push_obstacles(self) -> None:
         obstacles = self._obstacle_tuple()
-        for p in self.pipelines:
-            p.set_obstacles(obstacles)
+        for i in range(len(self.pipelines)):
+            self.fleet.submit(i, ObstacleUpdate(obstacles))
 
     @staticmethod
     def status(p) -> dict:

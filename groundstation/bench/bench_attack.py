@@ -149,7 +149,7 @@ def fly(helix_s: float, attack_s: float | None, natnet_rate: float = 1000.0, api
     Returns (summary, what the peer sent, what the station counted); ``counted["memory"]`` is the
     station's RSS from that moment (the same moment in a clean flight) to the flight's end, and
     ``counted["frame_cost"]`` a normal frame's cost through the client after the flight."""
-    from groundstation.station.realtime_service import run_realtime_sim
+    from groundstation.station.sim_backend import run_realtime_sim
 
     cfg = attack_config(helix_s)
     holder: dict = {}

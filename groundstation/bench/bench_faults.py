@@ -98,11 +98,11 @@ from groundstation.config.station_config import FAULT_KEYS, Config, FaultConfig,
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0
 from groundstation.core.flight_state import FLYING, FlightState
 from groundstation.drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_YAW_RATE_COMMAND_DPS
+from groundstation.station.fleet import StepView
 from groundstation.station.lockstep_sim import (
     LINK_LOSS_DETECT_S,
     TELEMETRY_PERIOD_S,
     LockstepSimulation,
-    StepView,
 )
 
 SEED = 3
@@ -874,7 +874,7 @@ class _Monitor:
         """One API request through the station's own command handler, between two ticks (as the
         real-time loop polls its socket)."""
         if self._handler is None:
-            self._handler = StationCommands(self.sim.pipelines, self.sim.config)
+            self._handler = StationCommands(self.sim.fleet)
         request = json.loads(text)
         entry: dict[str, Any] = {"t": round(t, 3), "cmd": request.get("cmd")}
         try:

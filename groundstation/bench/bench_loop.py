@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation.cli.sim_command import with_drone_count
+from groundstation.config.shipped_configs import with_drone_count
 from groundstation.config.station_config import parse_config
 
 
@@ -82,7 +82,7 @@ def lockstep_tick_times(n: int, hover_s: float) -> dict:
 
 
 def realtime_loop(hover_s: float, tick_on_mocap: bool = False) -> dict:
-    from groundstation.station.realtime_service import run_realtime_sim
+    from groundstation.station.sim_backend import run_realtime_sim
 
     cfg = _base_config(hover_s, tick_on_mocap)
     summary = run_realtime_sim(cfg, "bench-loop", 60.0)

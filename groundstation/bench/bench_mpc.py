@@ -1,14 +1,18 @@
 """``groundstation bench mpc``: the MPC local planner (SPEC chapter 5) in closed loop and its solve time.
 
-Closed loop. Per drone, every T_s = 0.1 s: Algorithm 3 updates Λ̂_c from the measured position
-(truth + 1 mm noise, OptiTrack-like), the MPC model is re-discretised when Λ̂_c moved by > 5 %,
-the drone publishes its state to the in-memory agent board and the obstacle MPC plans against the
-others' stamped states. Every 10 ms the velocity command u drives a reference model
-V̇_r = Λ_actual (u − V_r), Ṗ_r = V_r (the (6.1) model with Λ_actual = 0.5 I, (6.33)), whose state is
-the position SMC's reference (P_d, V_d, V̇_d); the SMC's thrust vector goes through the thrust map
-to RPYT setpoints for the simulated firmware (the chapter-5 path: onboard PID attitude), stepped
-in lockstep with the physics. So "Λ_actual" is the closed loop that the planner sees, which is
-what (6.1) models [A-36]; the SMC and the real drone dynamics sit in between.
+Closed loop: the station's own pipelines (groundstation/core/drone_pipeline.py) in the fleet shell,
+in lockstep with the simulated firmware and physics (groundstation/station/lockstep_sim.py), as
+``sim --fast`` flies them. Each drone takes off, holds its start, and at its departure gets its
+goal as a goto whose move is a step (:data:`STEP_SPEED_MPS`): from there the planner alone decides
+the way. Per drone, every T_s = 0.1 s: Algorithm 3 updates Λ̂_c from the mocap position (truth +
+1 mm noise, OptiTrack-like), the MPC model is re-discretised when Λ̂_c moved by > 5 %, the drone
+publishes its estimate to the agent board and the obstacle MPC plans against the others' stamped
+states. Every 10 ms the velocity command u drives the reference model V̇_r = Λ_actual (u − V_r),
+Ṗ_r = V_r (the (6.1) model with Λ_actual = 0.5 I, (6.33): ``planner.response_lambda``), whose
+state is the position SMC's reference (P_d, V_d, V̇_d); the SMC's thrust vector goes through the
+thrust map to RPYT setpoints for the simulated firmware (onboard PID attitude). So "Λ_actual" is
+the closed loop that the planner sees, which is what (6.1) models [A-36]; the SMC and the real
+drone dynamics sit in between.
 
 Solve time. Planner-only swaps on the (6.1) plant (N+1 drones crossing through the centre, so that
 the agents are near) with 0, 1 or 4 ellipsoids, timing every ``ObstacleMpc.solve`` call (Python
@@ -18,6 +22,7 @@ planner) as a user would write it in CVXPY and solves it with Clarabel.
 
 from __future__ import annotations
 
+import dataclasses
 import datetime
 import json
 import logging
@@ -30,25 +35,13 @@ from pathlib import Path
 
 import numpy as np
 
-from groundstation.bench.bench_control import _rpyt, hover_calibrated_map
 from groundstation.bench.bench_sim import one_core
-from groundstation.control.math import quaternion as quat
-from groundstation.control.position.command_conversion import thrust_vector_to_attitude_command
-from groundstation.control.position.position_smc import PositionReference, PositionSmc, PositionSmcGains
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0, CRAZYFLIE_2_0_SIMULATED
-from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
-from groundstation.drivers.crazyradio.sim.server import advance
-from groundstation.drivers.crazyradio.sim.world import SimWorld, WorldConfig
+from groundstation.core.flight_state import FlightState
+from groundstation.core.pipeline_inputs import GotoRequest, ObstacleUpdate
 from groundstation.drivers.rate_limited_log import RateLimitedLog
 from groundstation.planning.mpc.linear_mpc import MpcConfig
 from groundstation.planning.mpc.mpc_model import discretise
-from groundstation.planning.mpc.obstacle_mpc import AgentPrediction, ObstacleMpc, ObstacleMpcConfig
-from groundstation.planning.mpc.time_constant_ekf import (
-    TimeConstantEkf,
-    TimeConstantEkfConfig,
-    lambda_changed_enough,
-)
-from groundstation.planning.scene.agent_board import AgentBoard
+from groundstation.planning.mpc.obstacle_mpc import AgentPrediction, ObstacleMpc
 from groundstation.planning.scene.obstacles import (
     CRAZYFLIE_HALF_SIZE_M,
     SF_CONSTRAINT,
@@ -68,14 +61,33 @@ GOAL_TOLERANCE_M = 0.1
 SCENARIO_MPC = MpcConfig(time_limit_s=1.0)
 POSITION_NOISE_M = 1e-3
 VELOCITY_NOISE_MPS = 5e-3
-#: The covariance every drone shares with its state, and its own sphere r_d = l + 3σ (6.14).
+#: The covariance every drone shares with its state, and its own sphere r_d = l + 3σ (6.14), in
+#: the planner-only timing runs (the flights use the pipeline's own, from its estimate).
 SHARED_COVARIANCE = np.diag([POSITION_NOISE_M**2] * 3 + [VELOCITY_NOISE_MPS**2] * 3)
 SELF_RADIUS_M = L + 3 * POSITION_NOISE_M
+HOLD_MIN_M = 0.3
+"""A start below this height [m] is held this high (the station takes off before it flies anywhere)."""
+FENCE_ROOM_M = 2.0
+"""The flights' geofence: this much room [m] round every start and goal (the planner's walls far off)."""
+STEP_SPEED_MPS = 1e4
+"""The goto's speed: its move takes under a millisecond, so the planner's reference window holds
+the goal from the first sample on, a step as SPEC §5.7's scenario gives it."""
+THESIS_INPUT_REFERENCE = "zero"
+"""The flights' MPC penalises u against zero, as the thesis writes (6.7) (the station's pipeline
+uses ``"model"``: groundstation/core/drone_pipeline.py ``PIPELINE_INPUT_REFERENCE``): the planner
+of SPEC §5.7's scenarios, whose figures these are to compare with."""
+TAKEOFF_SPEED_MPS = 1.0
+"""The flights' climb [m/s]: what the bench measures begins at the departure; the climb before it
+is simulated time to pay for (the mission's default 0.4 m/s took 7.6 s to the 1 m hold)."""
+TAKEOFF_BOUND_S = 30.0
+"""At most this long [s] for every drone to take off and reach the mission (the run's length bound;
+it ends when the flight has been flown)."""
 
 
 @dataclass(frozen=True)
 class DroneTask:
-    """Start on the floor below ``start`` (x, y), hold ``start`` until ``depart_s``, then the goal."""
+    """Start on the floor below ``start`` (x, y), take off and hold ``start`` (at least
+    :data:`HOLD_MIN_M` up) for ``depart_s`` once every drone is in the mission, then the goal."""
 
     name: str
     start: tuple[float, float, float]
@@ -120,90 +132,123 @@ def _reference(target: np.ndarray, horizon: int) -> np.ndarray:
     return ref
 
 
+def _task_config(tasks: Sequence[DroneTask], estimate_lambda: bool, lambda_actual: float, lambda_mpc: float,
+                 seed: int, max_speed_mps: float):
+    """The station configuration that flies ``tasks``: each drone on the floor below its start,
+    taking off to hold its start (at least :data:`HOLD_MIN_M` up), the planner's (6.1) Λ, its
+    initial Λ_c and its Algorithm 3 as asked, a geofence with room round every start and goal, and
+    mocap of the truth with the bench's 1 mm noise."""
+    from groundstation.config.station_config import parse_config
+
+    holds = [(t.start[0], t.start[1], max(t.start[2], HOLD_MIN_M)) for t in tasks]
+    points = np.array([*holds, *(t.goal for t in tasks)], float)
+    lo, hi = points.min(axis=0) - FENCE_ROOM_M, points.max(axis=0) + FENCE_ROOM_M
+    takeoff = float(np.mean([h[2] for h in holds]))
+    return parse_config({
+        "safety": {"geofence_lower": [float(lo[0]), float(lo[1]), 0.0],
+                   "geofence_upper": [float(hi[0]), float(hi[1]), float(hi[2])]},
+        "planner": {"response_lambda": [lambda_actual] * 3, "initial_lambda": [lambda_mpc] * 3,
+                    "estimate_lambda": estimate_lambda, "max_speed_mps": max_speed_mps},
+        "mission": {"takeoff_height_m": takeoff, "takeoff_speed_mps": TAKEOFF_SPEED_MPS,
+                    "hover_before_s": 0.2},
+        "drones": [{"name": t.name, "uri": f"sim://{t.name}", "start": [t.start[0], t.start[1], 0.0],
+                    # held until the goto; the mission would land it at the end of this
+                    "trajectory": {"kind": "hover", "position": list(h), "duration_s": 3600.0}}
+                   for t, h in zip(tasks, holds, strict=True)],
+        "sim": {"duration_s": 3600.0, "seed": seed, "mocap_noise_m": POSITION_NOISE_M},
+        "api": {"enabled": False},
+    }, "<bench mpc>", name="bench-mpc")
+
+
+class _Flights:
+    """The observer of a bench flight: holds the drones at their starts until every one is in the
+    mission and ``depart_s`` more have passed (settled there), then sends each its goal (a goto
+    through the fleet shell, at a speed that makes it a step: the MPC alone decides how the drone
+    gets there), and records the true positions for ``fly_s`` (:meth:`over` then ends the run)."""
+
+    def __init__(self, sim, tasks: Sequence[DroneTask], fly_s: float) -> None:
+        self.sim, self.tasks, self.fly_s = sim, list(tasks), fly_s
+        self.hold_s = max(t.depart_s for t in tasks)
+        self.flights = [DroneFlight(t.name, np.asarray(t.goal, float), math.inf) for t in tasks]
+        self._mission_since: float | None = None
+        self._end_s = math.inf
+
+    def __call__(self, view) -> None:
+        if self._mission_since is None:
+            if any(o.state is not FlightState.MISSION for o in view.outputs):
+                return
+            self._mission_since = view.t
+        if math.isinf(self.flights[0].depart_s):
+            if view.t < self._mission_since + self.hold_s:
+                return
+            for i, task in enumerate(self.tasks):
+                self.sim.fleet.submit(i, GotoRequest(tuple(float(x) for x in task.goal), STEP_SPEED_MPS))
+                self.flights[i].depart_s = view.t
+            self._end_s = view.t + self.fly_s
+        if self.over(view.t):
+            return
+        for i, f in enumerate(self.flights):
+            f.times.append(view.t)
+            f.positions.append(np.asarray(view.positions[i], float).copy())
+
+    def over(self, t: float) -> bool:
+        """Whether the flight has been flown at ``t`` [s] (the run ends there)."""
+        return t >= self._end_s
+
+
+def _timed(flight: DroneFlight, mpc: ObstacleMpc, log: RateLimitedLog, clock) -> None:
+    """Time every solve of ``mpc`` (wall time of ObstacleMpc.solve, Python included) into
+    ``flight``, with its fallbacks and soft ticks."""
+    solve = mpc.solve
+
+    def timed(*args, **kwargs):
+        t0 = time.perf_counter()
+        sol = solve(*args, **kwargs)
+        flight.solve_ms.append((time.perf_counter() - t0) * 1e3)
+        if sol.fallback:
+            log.warn(f"fallback_{flight.name}", f"{flight.name} at t={clock():.2f} s: planner brakes to "
+                     f"hover: {sol.reason}")
+            flight.fallbacks += 1
+            key = sol.reason.split(" after ")[0][:80]
+            flight.fallback_reasons[key] = flight.fallback_reasons.get(key, 0) + 1
+        flight.soft_ticks += int(sol.soft)
+        return sol
+
+    mpc.solve = timed  # type: ignore[method-assign]
+
+
 def fly(tasks: Sequence[DroneTask], ellipsoids: Sequence[Ellipsoid] = (), duration_s: float = 20.0,
         estimate_lambda: bool = True, lambda_actual: float = 0.5, lambda_mpc: float = 1.0,
         seed: int = 3, mpc_config: MpcConfig | None = None,
-        obstacle_config: ObstacleMpcConfig | None = None) -> list[DroneFlight]:
-    """Fly ``tasks`` together in the lockstep simulator (module docstring). Returns one record per drone."""
-    n = len(tasks)
-    cfg = mpc_config or MpcConfig()
-    ocfg = obstacle_config or ObstacleMpcConfig()
-    rng = np.random.default_rng(seed)
-    vehicle = CRAZYFLIE_2_0_SIMULATED
-    starts = np.array([t.start for t in tasks], float)
-    floor = np.column_stack([starts[:, 0:2], np.zeros(n)])
-    world = SimWorld([vehicle] * n, WorldConfig(seed=seed), initial_positions=floor.tolist())
-    fws = [SimulatedCrazyflie(world, i, SimFirmwareConfig(battery_compensated=True)) for i in range(n)]
-    advance(world, fws, 700)                       # gyro calibration, pre-flight checks
-    for fw in fws:
-        fw.handle(_rpyt(0.0, 0.0, 0.0, 0))         # release the thrust lock
-    tmap = hover_calibrated_map(vehicle, True, 3.8)
-    smcs = [PositionSmc(CRAZYFLIE_2_0, PositionSmcGains.cascade()) for _ in range(n)]
-    mpcs = [ObstacleMpc(cfg, ocfg, (lambda_mpc,) * 3) for _ in range(n)]
-    ekfs = [TimeConstantEkf(floor[i], (lambda_mpc,) * 3,
-                            TimeConstantEkfConfig(sample_time_s=cfg.sample_time_s, position_variance=1e-4))
-            for i in range(n)]
-    board = AgentBoard()
-    a_r, b_r = discretise((lambda_actual,) * 3, 0.01)
-    shaper = [np.concatenate([floor[i], np.zeros(3)]) for i in range(n)]
-    commands = [np.zeros(3) for _ in range(n)]
-    flights = [DroneFlight(t.name, np.asarray(t.goal, float), t.depart_s) for t in tasks]
-    cov, r_d = SHARED_COVARIANCE, SELF_RADIUS_M
-    ticks_per_mpc = round(cfg.sample_time_s / 0.01)
+        input_reference: str = THESIS_INPUT_REFERENCE) -> list[DroneFlight]:
+    """Fly ``tasks`` together through the station's own pipelines in the fleet shell, lockstep
+    (module docstring). ``duration_s``: the flight from the start: the drones fly
+    ``duration_s − depart_s`` after their departure. ``mpc_config``: the planner's time limit and
+    velocity bound (the rest is the pipeline's MPC, its input reference ``input_reference``).
+    Returns one record per drone."""
+    from groundstation.station.lockstep_sim import LockstepSimulation
+
+    mpc = mpc_config or MpcConfig()
+    cfg = _task_config(tasks, estimate_lambda, lambda_actual, lambda_mpc, seed, mpc.max_speed_mps)
+    sim = LockstepSimulation(cfg, "bench-mpc", planner_time_limit_s=mpc.time_limit_s)
+    watch = _Flights(sim, tasks, duration_s - max(t.depart_s for t in tasks))
+    sim.observer = watch
+    use_input_reference(sim.pipelines, input_reference)
     # on the simulated clock, so that the log is the same on every run
-    fallback_log = RateLimitedLog(_log, period_s=1.0, clock=lambda: world.time)
-    for k in range(round(duration_s * 100)):
-        t = k * 0.01
-        states = [world.state(i) for i in range(n)]
-        if k % ticks_per_mpc == 0:
-            measured = []
-            for i in range(n):
-                p = np.asarray(states[i].position) + rng.normal(0, POSITION_NOISE_M, 3)
-                v = np.asarray(states[i].velocity) + rng.normal(0, VELOCITY_NOISE_MPS, 3)
-                measured.append((p, v))
-                board.offer(AgentState(tasks[i].name, p, v, cov, t), t)
-            for i, task in enumerate(tasks):
-                p, v = measured[i]
-                if estimate_lambda:
-                    if k > 0:
-                        ekfs[i].predict(commands[i])
-                    ekfs[i].update_position(p)
-                    if lambda_changed_enough(mpcs[i].lambda_c, ekfs[i].lambda_c):
-                        mpcs[i].set_model(ekfs[i].lambda_c)
-                target = np.asarray(task.start if t < task.depart_s else task.goal, float)
-                preds = board.predictions(t, task.name, cfg.sample_time_s, cfg.horizon, r_d,
-                                          ocfg.safety_factor, ocfg.cost_safety_factor,
-                                          velocity_memory_s=ocfg.agent_velocity_memory_s)
-                t0 = time.perf_counter()
-                sol = mpcs[i].solve(np.concatenate([p, v]), commands[i], _reference(target, cfg.horizon),
-                                    ellipsoids=ellipsoids, agents=preds, self_radius_m=r_d)
-                flights[i].solve_ms.append((time.perf_counter() - t0) * 1e3)
-                if sol.fallback:
-                    fallback_log.warn(f"fallback_{task.name}", f"{task.name} at t={t:.2f} s: planner "
-                                      f"brakes to hover: {sol.reason}")
-                    flights[i].fallbacks += 1
-                    key = sol.reason.split(" after ")[0][:80]
-                    flights[i].fallback_reasons[key] = flights[i].fallback_reasons.get(key, 0) + 1
-                flights[i].soft_ticks += int(sol.soft)
-                commands[i] = np.asarray(sol.command, float)
-        for i in range(n):
-            shaper[i] = a_r @ shaper[i] + b_r @ commands[i]
-            p_r, v_r = shaper[i][0:3], shaper[i][3:6]
-            ref = PositionReference(tuple(p_r), tuple(v_r), tuple(lambda_actual * (commands[i] - v_r)), 0.0)
-            s = states[i]
-            out = smcs[i].update(t, tuple(s.position), tuple(s.velocity), ref)
-            yaw = quat.to_euler_zyx(s.quaternion)[2]
-            cmd = thrust_vector_to_attitude_command(out.thrust_vector_n, 0.0, yaw, tmap,
-                                                    battery_voltage=fws[i].battery_voltage)
-            fws[i].handle(_rpyt(cmd.roll_deg, cmd.pitch_deg, cmd.yaw_rate_dps, cmd.thrust))
-        advance(world, fws, 10)
-        for i in range(n):
-            flights[i].times.append(t + 0.01)
-            flights[i].positions.append(np.asarray(world.state(i).position, float).copy())
-    for i in range(n):
-        flights[i].lambda_final = tuple(float(x) for x in (ekfs[i].lambda_c if estimate_lambda
-                                                           else mpcs[i].lambda_c))
-    return flights
+    fallback_log = RateLimitedLog(_log, period_s=1.0, clock=lambda: sim.t)
+    for flight, p in zip(watch.flights, sim.pipelines, strict=True):
+        _timed(flight, p.scheduler.mpc, fallback_log, lambda: sim.t)
+    for i in range(len(tasks)):
+        sim.fleet.submit(i, ObstacleUpdate(tuple(ellipsoids)))
+    sim.run(TAKEOFF_BOUND_S + duration_s, until=watch.over)
+    for flight, p in zip(watch.flights, sim.pipelines, strict=True):
+        scheduler = p.scheduler
+        est = scheduler.lambda_ekf if estimate_lambda and scheduler.lambda_ekf is not None else scheduler.mpc
+        flight.lambda_final = tuple(float(x) for x in est.lambda_c)
+        if not flight.positions:
+            raise RuntimeError(f"bench mpc: {flight.name} never reached the mission state "
+                               f"({p.state.value}): {p.fsm.failsafes}")
+    return watch.flights
 
 
 # ----------------------------------------------------------------------------------- scenarios
@@ -255,10 +300,9 @@ def swap_scenario(n: int, duration_s: float = 30.0, seed: int = 4,
     min_pair = math.inf
     violations = 0
     contacts = 0
-    depart = round(tasks[0].depart_s * 100)
-    for a in range(n):
+    for a in range(n):                  # the paths begin at the departure
         for b in range(a + 1, n):
-            d = np.linalg.norm(paths[a, depart:] - paths[b, depart:], axis=1)
+            d = np.linalg.norm(paths[a] - paths[b], axis=1)
             min_pair = min(min_pair, float(d.min()))
             violations += int(d.min() < r_min)
             contacts += int(d.min() < 2 * L)
@@ -373,13 +417,24 @@ def cvxpy_compare(mpc: ObstacleMpc, ours_ms: float) -> dict:
 # ----------------------------------------------------------------------------------- accuracy
 
 
+def use_input_reference(pipelines, input_reference: str) -> None:
+    """Give every pipeline's planner ``input_reference`` (planning/mpc/linear_mpc.py MpcConfig), its
+    Λ_c kept: a fresh MPC in the pipeline's plan scheduler (groundstation/core/plan_scheduler.py),
+    registered with the fleet's planner under the drone's name."""
+    for p in pipelines:
+        s = p.scheduler
+        s.mpc_config = dataclasses.replace(s.mpc_config, input_reference=input_reference)
+        s.mpc = ObstacleMpc(s.mpc_config, s.obstacle_config, tuple(s.mpc.lambda_c))
+        s.planner.register(p.name, s.mpc)
+
+
 def record_qps(pipelines) -> list[list]:
     """Switch on the QP log of every pipeline's planner (lockstep, planning inline): one list per
     drone, filled as they fly; give them to :func:`groundstation.planning.mpc.qp_reference.mpc_accuracy`."""
     logs = []
     for p in pipelines:
-        p.mpc.qp_log = []
-        logs.append(p.mpc.qp_log)
+        p.scheduler.mpc.qp_log = []
+        logs.append(p.scheduler.mpc.qp_log)
     return logs
 
 
@@ -389,18 +444,13 @@ def scenario_accuracy(config_path: str, duration_s: float | None = None,
     pipeline with the planners' QP log on; the MPC accuracy of every applied plan against Clarabel
     (planning/mpc/qp_reference.py), and the flight's outcome. ``input_reference`` overrides the
     pipeline's MPC input reference (for before/after measurements)."""
-    import dataclasses
-
     from groundstation.config.station_config import load_config
     from groundstation.planning.mpc.qp_reference import mpc_accuracy
     from groundstation.station.lockstep_sim import LockstepSimulation
 
     sim = LockstepSimulation(load_config(config_path))
     if input_reference is not None:
-        for p in sim.pipelines:
-            p.mpc_config = dataclasses.replace(p.mpc_config, input_reference=input_reference)
-            p.mpc = ObstacleMpc(p.mpc_config, p.obstacle_config, tuple(p.mpc.lambda_c))
-            p.planner.register(p.name, p.mpc)
+        use_input_reference(sim.pipelines, input_reference)
     logs = record_qps(sim.pipelines)
     summary = sim.run(duration_s)
     acc = mpc_accuracy(r for log in logs for r in log)

@@ -35,7 +35,7 @@ def run_bench_replay(seconds: float = 60.0, json_path: str | None = None) -> int
         path = Path(tmp) / "flight.mcap"
         print(f"bench replay: recording a {seconds:.0f} s one-drone lockstep flight ...")
         sim = LockstepSimulation(cfg, "bench-replay")
-        recorder = record_loop(path, cfg, "lockstep", "bench-replay", sim, 1.0)
+        recorder = record_loop(path, cfg, "lockstep", "bench-replay", sim.fleet, 1.0)
         summary = sim.run(seconds)
         recorder.close()
         size = path.stat().st_size

@@ -87,7 +87,7 @@ def run_bench_soak(minutes: float = 30.0, drones: int = 4, json_path: str | None
                    log_path: str | None = None) -> int:
     from groundstation.replay.flight_log import read_flight_log
     from groundstation.replay.recorder import record_loop
-    from groundstation.station.realtime_service import run_realtime_sim
+    from groundstation.station.sim_backend import run_realtime_sim
 
     cfg = soak_config(minutes, drones)
     sampler = _Sampler()
@@ -96,7 +96,7 @@ def run_bench_soak(minutes: float = 30.0, drones: int = 4, json_path: str | None
         path = Path(log_path) if log_path else Path(tmp) / "soak.mcap"
 
         def hook(station) -> None:
-            holder["recorder"] = record_loop(path, cfg, "realtime", "bench-soak", station, 4e-3)
+            holder["recorder"] = record_loop(path, cfg, "realtime", "bench-soak", station.fleet, 4e-3)
             sampler.station = station
 
         def progress(t: float, total: float) -> None:

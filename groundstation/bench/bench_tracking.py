@@ -33,11 +33,12 @@ from collections.abc import Callable
 import numpy as np
 
 from groundstation.bench.bench_sim import machine_description, write_bench_json
-from groundstation.cli.sim_command import SCENARIO_DIR
+from groundstation.config.shipped_configs import SCENARIO_DIR
 from groundstation.config.station_config import Config, ConfigError, load_config, parse_config
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.core.flight_state import FlightState
-from groundstation.station.lockstep_sim import LockstepSimulation, StepView
+from groundstation.station.fleet import StepView
+from groundstation.station.lockstep_sim import LockstepSimulation
 
 ESTIMATORS = ("kf", "esekf")
 HEADINGS_DEG = tuple(float(x) for x in np.linspace(-165.0, 180.0, 12))
@@ -152,7 +153,7 @@ def fly_lockstep(cfg: Config, scenario: str, *, mpc_log: bool = False) -> tuple[
     records: list = []
     if mpc_log:
         for p in sim.pipelines:
-            p.mpc.qp_log = records
+            p.scheduler.mpc.qp_log = records
     summary = sim.run()
     return summary, watch, records
 
@@ -164,7 +165,7 @@ def _flight_figures(summary: dict) -> dict:
 
 
 def _mission_goals(cfg: Config) -> list[tuple[float, float, float]]:
-    from groundstation.core.mission import build_timeline
+    from groundstation.planning.reference.mission_timeline import build_timeline
 
     out = []
     for d in cfg.drones:
@@ -206,7 +207,7 @@ def run_estimator(estimator: str, say: Callable[[str], None], *, realtime: bool 
     say(f"  helix (lockstep)       RMSE {_cm(out['helix']['lockstep']['rmse_m'])}, "
         f"max {_cm(out['helix']['lockstep']['max_error_m'])}")
     if realtime:
-        from groundstation.station.realtime_service import run_realtime_sim
+        from groundstation.station.sim_backend import run_realtime_sim
 
         cfg = parsed(helix_config(), "helix-realtime")
         rt = run_realtime_sim(cfg, "bench-tracking", cfg.sim.duration_s)

@@ -28,7 +28,8 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from groundstation import __version__
-from groundstation.control.vehicle.params import ParameterError
+from groundstation.cli.console_output import output_path_problem, quiet_stdout
+from groundstation.control.parameter_error import ParameterError
 
 NATNET_VERSIONS = ("3.0", "3.1", "4.0", "4.1", "4.2")
 """The NatNet versions the client decodes (drivers/optitrack_natnet/client.py SUPPORTED_STREAM_VERSIONS;
@@ -84,59 +85,8 @@ def drone_counts(text: str) -> list[int]:
     return counts
 
 
-OUTPUT_KINDS = {
-    "file": "a file, replaced if it exists",
-    "log": "a new file: a flight log is never overwritten",
-    "dir": "a directory, created if missing (its parent must exist)",
-}
 
 
-def output_path_problem(path: str, kind: str = "file", *, create_parent: bool = False) -> str | None:
-    """Why ``path`` cannot take an output of ``kind`` (:data:`OUTPUT_KINDS`), or None.
-
-    ``create_parent``: the directory will be created if missing (the station's own defaults); else
-    it must exist. Nothing is created or written here; permissions are checked with ``os.access``
-    (which a root user passes: a write can still fail later, and the commands say so then)."""
-    if kind not in OUTPUT_KINDS:
-        raise ValueError(f"unknown output kind {kind!r}")
-    if not path.strip():
-        return "is empty: expected a path"
-    if "\0" in path:
-        return "holds a NUL character: expected a path"
-    p = Path(path)
-    try:
-        if kind == "dir":
-            if p.exists() and not p.is_dir():
-                return "is a file: expected a directory (one that does not exist yet is created)"
-        else:
-            if path.endswith(("/", os.sep)) or p.is_dir():
-                return "is a directory: expected a file name"
-            if kind == "log" and (p.exists() or p.is_symlink()):
-                return ("exists: a flight log is never overwritten (give a new file name, or move that "
-                        "one away)")
-        parent = p.parent
-        if create_parent:
-            base = parent
-            while not base.exists() and base != base.parent:
-                base = base.parent
-            if not base.is_dir():
-                return f"{base} is a file, so the directory {parent} cannot be created"
-        else:
-            if not parent.exists():
-                return (f"the directory {parent} does not exist (create it first: a directory named on "
-                        "the command line is never created)")
-            if not parent.is_dir():
-                return f"{parent} is a file, not a directory"
-            base = parent
-        if p.exists():
-            mode = os.W_OK | os.X_OK if kind == "dir" else os.W_OK
-            if not os.access(p, mode):
-                return "is not writable (permissions)"
-        elif not os.access(base, os.W_OK | os.X_OK):
-            return f"cannot create anything in {base} (permissions)"
-    except OSError as exc:
-        return f"cannot be checked: {exc.strerror or exc}"
-    return None
 
 
 def _output(p: argparse.ArgumentParser, flag: str, kind: str, help: str, metavar: str = "PATH") -> None:
@@ -388,20 +338,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         code = _main(argv)
         sys.stdout.flush()
     except BrokenPipeError:
-        _quiet_stdout()
+        quiet_stdout()
         return 1
     return code
 
-
-def _quiet_stdout() -> None:
-    """The reader of stdout went away (``| head``): point stdout at /dev/null so that nothing more
-    (not even the interpreter's last flush) raises, as the Python docs' SIGPIPE note does."""
-    try:
-        devnull = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(devnull, sys.stdout.fileno())
-        os.close(devnull)
-    except (OSError, ValueError, AttributeError):   # no real file descriptor (a test's capture)
-        pass
 
 
 def _main(argv: Sequence[str] | None) -> int:
@@ -440,7 +380,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_check_command(args.config, sim=args.sim, window_s=args.window, json_path=args.json)
         if args.command == "replay":
-            from groundstation.replay.replay_command import run_replay
+            from groundstation.cli.replay_command import run_replay
 
             return run_replay(args.log, config=args.config, info_only=args.info, export=args.export,
                               realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json)

@@ -58,7 +58,7 @@ from typing import Any
 
 from groundstation.config.station_config import MOCAP_VERSIONS, Config, DroneConfig
 from groundstation.control.math.quaternion import yaw_of_unit
-from groundstation.core.drone_pipeline import GEOFENCE_SLACK_M
+from groundstation.core.geofence_guard import GEOFENCE_SLACK_M
 from groundstation.drivers.crazyradio.link import CrazyflieLink, LinkConfig, LinkError
 from groundstation.drivers.crazyradio.messages import AttitudeTelemetry, LinkHealth
 from groundstation.drivers.optitrack_natnet.axes import AxisConvention
@@ -571,7 +571,7 @@ def check_simulated(cfg: Config, *, window_s: float = WINDOW_S, backend_config: 
     whatever ``cfg``'s ``[mocap]`` names (``check --sim`` of a lab file rehearses the lab)."""
     import dataclasses
 
-    from groundstation.station.realtime_service import BackendProcess, free_udp_port
+    from groundstation.station.sim_backend import BackendProcess, free_udp_port
 
     base, natnet = free_udp_port(len(cfg.drones)), free_udp_port(2)
     backend = BackendProcess(backend_config or cfg, base, natnet)
@@ -624,7 +624,7 @@ def run_check_command(config_path: str, *, sim: bool = False, window_s: float = 
         report = asyncio.run(run_checks(cfg, window_s=window_s, progress=progress))
     print(report.table())
     if json_path:
-        from groundstation.cli.sim_command import save_json_output
+        from groundstation.cli.console_output import save_json_output
 
         data = report.to_dict()
         # the table is out already; a write that fails (a full disk) puts the JSON on stderr instead

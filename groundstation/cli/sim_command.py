@@ -22,24 +22,16 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
-import json
-import math
 import signal
 import sys
 import time
-from collections.abc import Callable
 from pathlib import Path
 
+from groundstation.cli.console_output import output_path_problem, quiet_stdout, save_json_output
+from groundstation.config.shipped_configs import CONFIG_DIR, SCENARIO_DIR, with_drone_count
 from groundstation.config.station_config import Config, ConfigError, load_config
 from groundstation.replay.recorder import default_log_path
 from groundstation.station.run_summary import format_table, write_summary
-
-_PACKAGE_DIR = Path(__file__).resolve().parents[1]
-# the shipped configs: installed as package data beside the package (groundstation/configs), in a
-# checkout at the top of the repository
-CONFIG_DIR = next((d for d in (_PACKAGE_DIR / "configs", _PACKAGE_DIR.parent / "configs") if d.is_dir()),
-                  _PACKAGE_DIR.parent / "configs")
-SCENARIO_DIR = CONFIG_DIR / "scenarios"
 
 
 def scenario_names() -> list[str]:
@@ -115,8 +107,6 @@ def refuse_sim_faults(config_path: str, command: str) -> bool:
 def _config_output_problem(cfg: Config, rrd: str | None, summary_json: str | None, no_rerun: bool) -> str:
     """Why the configuration's own output paths cannot be written (their directories are created),
     as ``"[outputs] key PATH: what"``, or ''; the command line's paths override them."""
-    from groundstation.cli.main import output_path_problem
-
     out = cfg.outputs
     wanted = []
     if not rrd and not no_rerun and out.rerun == "save" and out.rrd_path:
@@ -169,26 +159,11 @@ def _say(text: str = "") -> None:
     try:
         print(text, flush=True)
     except BrokenPipeError:
-        from groundstation.cli.main import _quiet_stdout
-
         _stdout_gone = True
-        _quiet_stdout()
+        quiet_stdout()
 
 
-def save_json_output(write: Callable[[], object], data: dict, path: str, flag: str, command: str) -> bool:
-    """``write()`` (which writes ``data`` as JSON to ``path``); if that fails, one line naming the
-    path and why, then ``data`` as one line of JSON on stderr, so that nothing is lost (module
-    docstring). True if it was written."""
-    try:
-        write()
-        return True
-    except (OSError, TypeError, ValueError) as exc:
-        reason = exc.strerror if isinstance(exc, OSError) and exc.strerror else f"{type(exc).__name__}: {exc}"
-        print(f"groundstation {command}: {flag} {path}: cannot write it ({reason}); the JSON follows here "
-              "on stderr instead", file=sys.stderr)
-        with contextlib.suppress(OSError, TypeError, ValueError):
-            print(json.dumps(data, default=str), file=sys.stderr, flush=True)
-        return False
+
 
 
 def _finish_outputs(summary: dict, view, summary_target: str | None, command: str) -> int:
@@ -217,43 +192,7 @@ def _finish_outputs(summary: dict, view, summary_target: str | None, command: st
     return 1 if _stdout_gone else status
 
 
-def with_drone_count(cfg: Config, n: int) -> Config:
-    """``n`` copies of the first drone on a grid 0.8 m apart, centred in the geofence."""
-    if n < 1 or n > 20:
-        raise ConfigError(f"--drones must be within 1..20, got {n}")
-    first = cfg.drones[0]
-    cols = math.ceil(math.sqrt(n))
-    spacing = 0.8
-    lo, hi = cfg.safety.geofence_lower, cfg.safety.geofence_upper
-    cx, cy = (lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2
-    rows = math.ceil(n / cols)
-    drones = []
-    for k in range(n):
-        r, c = divmod(k, cols)
-        start = (cx + (c - (cols - 1) / 2) * spacing, cy + (r - (rows - 1) / 2) * spacing, first.start[2])
-        dx, dy = start[0] - first.start[0], start[1] - first.start[1]
-        traj = first.trajectory
-        shift = dataclasses.replace(
-            traj,
-            centre=(traj.centre[0] + dx, traj.centre[1] + dy, traj.centre[2]),
-            position=None
-            if traj.position is None
-            else (traj.position[0] + dx, traj.position[1] + dy, traj.position[2]),
-            points=tuple((p[0] + dx, p[1] + dy, p[2]) for p in traj.points),
-        )
-        uri = f"udp://127.0.0.1:{19850 + k}" if first.uri.startswith("udp://") else f"{first.uri}-{k}"
-        # everything else as the first drone's (estimator, payload, firmware build, heading)
-        drones.append(dataclasses.replace(first, name=f"cf{k + 1}", uri=uri, rigid_body=f"cf{k + 1}",
-                                          start=start, trajectory=shift))
-    from groundstation.config.station_config import validate
 
-    out = dataclasses.replace(cfg, drones=tuple(drones))
-    try:
-        validate(out)
-    except ConfigError as exc:
-        raise ConfigError(f"{exc} (--drones {n} flies copies of the first drone on a grid "
-                          f"{spacing} m apart, each trajectory shifted with its start)") from None
-    return out
 
 
 def _ctrl_c(target):
@@ -352,14 +291,14 @@ def run_sim(
 
 def _start_recording(path: str | None, cfg, mode: str, name: str, loop, planner_time_limit_s: float,
                      extra: dict | None = None):
-    """The flight recorder on ``loop``'s pipelines (replay/recorder.py), or None; a log that cannot
+    """The flight recorder on ``loop``'s fleet shell (replay/recorder.py), or None; a log that cannot
     be opened is a warning, not a reason not to fly."""
     if path is None:
         return None
     from groundstation.replay.recorder import record_loop
 
     try:
-        return record_loop(path, cfg, mode, name, loop, planner_time_limit_s, extra)
+        return record_loop(path, cfg, mode, name, loop.fleet, planner_time_limit_s, extra)
     except OSError as exc:
         print(f"groundstation: WARNING: no flight log ({path}: {exc}); flying without one", file=sys.stderr)
         return None
@@ -379,7 +318,7 @@ def _stop_recording(recorder) -> None:
 
 def _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path=None) -> int:
     """Real time against the simulated back end on 127.0.0.1: stock cflib over UDP, NatNet datagrams."""
-    from groundstation.station.realtime_service import run_realtime_sim
+    from groundstation.station.sim_backend import run_realtime_sim
 
     holder = {}
 

@@ -56,7 +56,6 @@ MAX_WAYPOINTS = 500
 ESTIMATORS = ("kf", "esekf")
 """``[[drones]] estimator``: ``kf`` the position/attitude-drift KF (Algorithm 2, driven by the
 commanded thrust and attitude), ``esekf`` the ESEKF (Algorithm 1, driven by the IMU telemetry)."""
-MAX_OBSTACLES = 4  # TRANSITIONAL(H3): delete once core/flight_envelope.py reads obstacle_mpc.MAX_ELLIPSOIDS
 FIRMWARE_BUILDS = ("release", "uncompensated")
 """``[[drones]] firmware``: ``release`` is Bitcraze's build with ``CONFIG_ENABLE_THRUST_BAT_COMPENSATED``
 on (its default, ``Kconfig``: the thrust command is linear in force and the firmware corrects for the
@@ -811,13 +810,13 @@ def drone_label(d: DroneConfig) -> str:
 
 def _check_missions(cfg: Config) -> None:
     """Each drone's mission reference (take-off, trajectory, as the pipeline builds it) and the
-    obstacles, through the flight envelope's checks (groundstation/core/flight_envelope.py: the same
+    obstacles, through the flight envelope's checks (planning/reference/flight_envelope.py: the same
     ones an API request passes): inside the geofence's walls and ceiling with the drone's size to
     spare, the airborne part above the floor, within the planner's speed and the drone's tilt, the
     goal outside every obstacle; the obstacles inside the fence, apart, and clear of every drone's
     start, take-off point and goal. A mistake in the scenario is an error now, not a failsafe in
     the air."""
-    from groundstation.core.flight_envelope import (
+    from groundstation.planning.reference.flight_envelope import (
         FlightEnvelope,
         is_speed_or_tilt_problem,
         obstacle_problems,

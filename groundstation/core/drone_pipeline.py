@@ -65,13 +65,6 @@ from groundstation.core.flight_state import (
 )
 from groundstation.core.geofence_guard import FENCE_PULL_PER_S, GeofenceGuard
 from groundstation.core.hover_thrust import HoverThrust
-from groundstation.core.mission import (
-    MissionTimeline,
-    Reference,
-    build_timeline,
-    commanded_timeline,
-    landing_reference,
-)
 from groundstation.core.pipeline_inputs import (
     GotoRequest,
     LinkChange,
@@ -89,6 +82,13 @@ from groundstation.drivers.crazyradio.messages import ZERO_SETPOINT, ExternalPos
 from groundstation.drivers.rate_limited_log import RateLimitedLog
 from groundstation.planning.mpc.fleet_planner import Planner
 from groundstation.planning.mpc.linear_mpc import MpcConfig
+from groundstation.planning.reference.mission_timeline import (
+    MissionTimeline,
+    Reference,
+    build_timeline,
+    commanded_timeline,
+    landing_reference,
+)
 from groundstation.planning.reference.reference_model import ReferenceModel
 from groundstation.planning.reference.reference_trajectories import Hover, come_to_rest
 from groundstation.planning.scene.agent_board import AgentBoard
@@ -341,7 +341,7 @@ class DronePipeline:
 
     def envelope_points(self) -> list[tuple[str, tuple[float, float, float]]]:
         """Where this drone is and where it is bound for, [(what, point [m])], for the scene checks
-        (groundstation/core/flight_envelope.py): an obstacle must not contain or touch any of them."""
+        (planning/reference/flight_envelope.py): an obstacle must not contain or touch any of them."""
         here = self.pose.position if self.pose is not None else self.drone.start
         points = [(f"drone {self.name!r} (now)", tuple(float(x) for x in here))]
         state = self.fsm.state
@@ -427,7 +427,7 @@ class DronePipeline:
 
     def _timeline_from(self, yaw_rad: float) -> MissionTimeline:
         """The mission timeline starting at the heading ``yaw_rad`` [rad] (take-off and hover hold it;
-        groundstation/core/mission.py turns smoothly to the trajectory's yaw)."""
+        planning/reference/mission_timeline.py turns smoothly to the trajectory's yaw)."""
         return build_timeline(self.drone, self.config.mission, initial_yaw_rad=yaw_rad)
 
     def _health(self, t: float, est) -> HealthSample:

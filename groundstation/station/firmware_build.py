@@ -32,8 +32,6 @@ this module is the lab's, and imports no simulator.
 
 from __future__ import annotations
 
-from typing import Any  # TRANSITIONAL(H3): only for __getattr__ below
-
 from groundstation.config.station_config import FIRMWARE_BUILDS, DroneConfig
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0
 from groundstation.control.vehicle.thrust_map import LinearThrustMap, PolynomialThrustMap, ThrustMap
@@ -67,13 +65,3 @@ def thrust_map_for(drone: DroneConfig) -> ThrustMap:
         return LinearThrustMap.from_firmware()
     return PolynomialThrustMap.from_params(CRAZYFLIE_2_0.thrust_map, voltage_correction=True)
 
-
-# TRANSITIONAL(H3): the simulated side moved to groundstation/station/sim_firmware_build.py; these
-# names resolve there until lockstep_sim.py, realtime_service.py and test_blind_descent_builds.py
-# import them from it (delete this function then).
-def __getattr__(name: str) -> Any:
-    if name in ("SIM_CALIBRATION_V", "sim_firmware_config_for", "simulated_thrust_map_for"):
-        from groundstation.station import sim_firmware_build
-
-        return getattr(sim_firmware_build, name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -1,5 +1,8 @@
 """``sim --fast``: the pipelines against the simulated back end in process, in lockstep virtual time.
 
+This module is the clock and the simulated I/O; the fleet shell (groundstation/station/fleet.py)
+runs the pipelines and keeps the run's records, recorder, clearance, observers and done test.
+
 The simulated firmware of each drone receives the very CRTP datagrams cflib would send
 (drivers/crazyradio/command_packets.py) and the pipelines get mocap poses from the physics world
 (truth + white noise, at Motive's configured rate), so this mode runs the same pipeline code on the
@@ -23,18 +26,17 @@ from __future__ import annotations
 
 import math
 import struct
-import time
 from collections.abc import Callable
-from dataclasses import dataclass
 
 import numpy as np
 
 from groundstation.config.station_config import Config, DroneConfig, FaultConfig
 from groundstation.control.vehicle.disturbances import ConstantWrench
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
-from groundstation.core.drone_pipeline import DronePipeline, TickOutput, world_truth_pose
-from groundstation.core.flight_state import FLYING, FlightState, Transition
-from groundstation.core.pipeline_inputs import TelemetrySample
+from groundstation.core.drone_pipeline import world_truth_pose
+from groundstation.core.flight_state import Transition
+from groundstation.core.pipeline_inputs import LinkChange, TelemetrySample
+from groundstation.core.pipeline_outputs import TickOutput
 from groundstation.drivers.crazyradio.command_packets import (
     emergency_stop_packet,
     extpose_packet,
@@ -48,21 +50,18 @@ from groundstation.drivers.crazyradio.sim.log_blocks import pack_value
 from groundstation.drivers.crazyradio.sim.server import advance
 from groundstation.drivers.crazyradio.sim.toc import LOG_FLOAT, LOG_TYPES
 from groundstation.drivers.crazyradio.sim.world import SimWorld, WorldConfig
-from groundstation.planning.scene.agent_board import AgentBoard
-from groundstation.station.firmware_build import (
+from groundstation.station.fleet import FleetShell, Observation, StepView
+from groundstation.station.operator_commands import OperatorCommands
+from groundstation.station.run_summary import DroneRecord
+from groundstation.station.sim_firmware_build import (
     SIM_CALIBRATION_V,
     sim_firmware_config_for,
     simulated_thrust_map_for,
 )
-from groundstation.station.operator_commands import OperatorCommands
-from groundstation.station.planner_worker import InlinePlanner, PlannerProcess
-from groundstation.station.run_summary import ClearanceTracker, DroneRecord, build_summary
 
 LINK_LOSS_DETECT_S = 0.5
 GLITCH_PERIOD_S = 0.6
 """A mocap_glitch alternates this long with the wrong pose, then this long with the right one."""
-DONE_GRACE_S = 1.5
-"""The run goes on this long after every drone has landed or stopped (to see it settle)."""
 LINK_BACK_S = 0.2
 TELEMETRY_PERIOD_S = 0.1
 """The battery reading's period [s] (the IMU samples carry the newest one)."""
@@ -77,7 +76,7 @@ SIM_BATTERY_V = SIM_CALIBRATION_V
 def simulated_thrust_map(battery_v: float = SIM_BATTERY_V, drone: DroneConfig | None = None):
     """The station's thrust map of the simulated vehicle for ``drone``'s declared firmware build
     (default: the release build), refitted from one simulated hover as a lab would from a logged
-    hover (groundstation/station/firmware_build.py ``simulated_thrust_map_for``); computed once per
+    hover (groundstation/station/sim_firmware_build.py ``simulated_thrust_map_for``); computed once per
     process."""
     return simulated_thrust_map_for(drone, battery_v)
 
@@ -112,24 +111,9 @@ def _imu_sample(entries) -> tuple[tuple[float, float, float], tuple[float, float
     return imu_to_si(v[0:3], v[3:6])
 
 
-@dataclass(frozen=True)
-class StepView:
-    """What an observer (the Rerun view, a test) gets after every control tick."""
-
-    t: float
-    positions: np.ndarray
-    quaternions: np.ndarray
-    outputs: tuple[TickOutput, ...]
-    battery_v: tuple[float, ...]
-    link_up: tuple[bool, ...]
-    tick_ms: tuple[float, ...] = ()
-    """Each pipeline's compute time on this tick [ms]."""
-    mocap_age_s: tuple[float, ...] = ()
-    """Age of each drone's newest pose at this tick [s] (inf before the first)."""
-
-
 class LockstepSimulation:
-    """The configured drones, one world, one agent board, one loop (module docstring)."""
+    """The configured drones and one world, in lockstep: the clock and the simulated I/O around one
+    fleet shell (groundstation/station/fleet.py; module docstring)."""
 
     def __init__(
         self,
@@ -143,8 +127,6 @@ class LockstepSimulation:
         """``planner_process``: plan in a worker process as the real-time service does (the same
         plans; ``bench loop`` measures the loop that way), rather than inline."""
         self.config = config
-        self.scenario = scenario or config.name or "sim"
-        self.observer = observer
         n = len(config.drones)
         self.n = n
         sim = config.sim
@@ -178,24 +160,41 @@ class LockstepSimulation:
         for fw in self.firmwares:
             fw.set_battery_voltage_override(None)
         self._imu_entries = [_imu_entries(fw) for fw in self.firmwares]
-        self.board = AgentBoard()
-        # lockstep has no real-time budget: the worker's reply is awaited however long it takes
-        self.planner = (PlannerProcess(self.board, timeout_s=60.0) if planner_process
-                        else InlinePlanner(self.board))
-        # the station's model of the vehicle is the nominal one: payloads are unknown to it
-        self.pipelines = [
-            DronePipeline(config, d, i, simulated_thrust_map(drone=d), self.board,
-                          planner_time_limit_s=planner_time_limit_s, planner=self.planner)
-            for i, d in enumerate(config.drones)
-        ]
-        self.records = [DroneRecord(d.name) for d in config.drones]
-        self.recorder = None
-        self.clearance = ClearanceTracker(self.records, config.obstacles)
-        self.events: list[Transition] = []
-        self.operator = OperatorCommands(self.pipelines, sim.faults)
+        # the station's model of the vehicle is the nominal one: payloads are unknown to it. Lockstep
+        # has no real-time budget: a worker's reply is awaited however long it takes
+        self.fleet = FleetShell(config, [simulated_thrust_map(drone=d) for d in config.drones],
+                                scenario=scenario, planner_process=planner_process, planner_timeout_s=60.0,
+                                planner_time_limit_s=planner_time_limit_s)
+        if observer is not None:
+            self.fleet.observers.append(observer)
+        self.scenario = self.fleet.scenario
+        self.pipelines = self.fleet.pipelines
+        self.board, self.planner = self.fleet.board, self.fleet.planner
+        self.operator = OperatorCommands(self.fleet, sim.faults)
         self._silence_since: list[float | None] = [None] * n
         self._silence_end: list[float | None] = [None] * n
+        self._next_pose = [0.0] * n
+        self._next_telemetry = 0.0
+        self._next_imu = 0.0
+        self._battery_v: list[float | None] = [None] * n
         self.t = 0.0
+
+    @property
+    def observer(self) -> Callable[[StepView], None] | None:
+        """The one observer of the run (the view, a test), or None."""
+        return self.fleet.observers[0] if self.fleet.observers else None
+
+    @observer.setter
+    def observer(self, observer: Callable[[StepView], None] | None) -> None:
+        self.fleet.observers[:] = [] if observer is None else [observer]
+
+    @property
+    def records(self) -> list[DroneRecord]:
+        return self.fleet.records
+
+    @property
+    def events(self) -> list[Transition]:
+        return self.fleet.events
 
     def _drone_indices(self, f: FaultConfig) -> tuple[int, ...]:
         if f.drone is None:
@@ -215,131 +214,77 @@ class LockstepSimulation:
 
     # ----------------------------------------------------------------------------------- running
     def run(
-        self, duration_s: float | None = None, progress: Callable[[float, float], None] | None = None
+        self, duration_s: float | None = None, progress: Callable[[float, float], None] | None = None,
+        until: Callable[[float], bool] | None = None,
     ) -> dict:
         """Fly for ``duration_s`` of simulated time (default ``[sim] duration_s``), ending early once
-        every drone has landed (and sent notify-stop) or stopped; returns the summary dict."""
+        every drone has landed (and sent notify-stop) or stopped, or after a tick at ``t`` [s] for
+        which ``until(t)`` is true (a bench that has what it measures); returns the summary dict."""
         try:
-            return self._run(duration_s, progress)
+            return self._run(duration_s, progress, until)
         finally:
-            self.planner.close()
+            self.fleet.close()
 
-    def _run(self, duration_s: float | None, progress: Callable[[float, float], None] | None) -> dict:
+    def _run(self, duration_s: float | None, progress: Callable[[float, float], None] | None,
+             until: Callable[[float], bool] | None = None) -> dict:
+        """The clock: boot, then per tick the operator's schedule, the sensors, the fleet's tick and
+        one physics step of the control period."""
+        fleet = self.fleet
         duration = self.config.sim.duration_s if duration_s is None else duration_s
-        dt = 1.0 / self.config.station.control_rate_hz
+        dt = fleet.dt
         steps_per_tick = round(dt / self.world.dt)
         advance(self.world, self.firmwares, round(BOOT_S / self.world.dt))
-        for p in self.pipelines:
-            p.set_link(True)
-        mocap_period = 1.0 / self.config.mocap.expected_rate_hz
-        next_pose = [0.0] * self.n
-        next_telemetry = 0.0
-        next_imu = 0.0
-        battery_v: list[float | None] = [None] * self.n
-        done_since: float | None = None
+        for i in range(self.n):
+            fleet.submit(i, LinkChange(True))
+        fleet.begin(duration, progress)
         k = 0
-        total_ticks = round(duration / dt)
-        for k in range(total_ticks):
+        for k in range(round(duration / dt)):
             t = k * dt
             self.t = t
             self.operator.apply(t)
             positions, quats = self.world.poses()
-            imu_due = t >= next_imu - 1e-9
-            for i, p in enumerate(self.pipelines):
-                self._battery_fault(i, t)
-                silent = self._update_link(i, t)
-                if t >= next_telemetry and not silent:
-                    battery_v[i] = self.firmwares[i].battery_voltage
-                    p.on_telemetry(TelemetrySample(t, battery_v[i]))
-                if imu_due and not silent and battery_v[i] is not None:
-                    # the IMU log block's sample, as the link gets it; the firmware took it on its
-                    # last millisecond, before the last physics step
-                    gyro, acc = _imu_sample(self._imu_entries[i])
-                    p.on_telemetry(TelemetrySample(t - self.world.dt, battery_v[i], gyro_rad_s=gyro,
-                                                   accel_mps2=acc))
-                if t >= next_pose[i]:
-                    next_pose[i] += mocap_period * max(1, math.floor((t - next_pose[i]) / mocap_period) + 1)
-                    if self._active("mocap_dropout", i, t) is None:
-                        position = positions[i]
-                        glitch = self._active("mocap_glitch", i, t)
-                        if glitch is not None and int((t - glitch.start_s) / GLITCH_PERIOD_S) % 2 == 0:
-                            # a marker swap: the body is reported ``vector`` away, on and off
-                            position = position + np.asarray(glitch.vector)
-                        p.on_pose(
-                            world_truth_pose(t, position, quats[i], self.config.sim.mocap_noise_m, self.rng)
-                        )
-                        self.records[i].poses += 1
-            if t >= next_telemetry:
-                next_telemetry += TELEMETRY_PERIOD_S
-            if imu_due:
-                next_imu += IMU_PERIOD_S
-            outputs = []
-            for i, p in enumerate(self.pipelines):
-                t0 = time.perf_counter()
-                out = p.tick(t)
-                elapsed = time.perf_counter() - t0
-                rec = self.records[i]
-                rec.tick_s.append(elapsed)
-                if elapsed > dt:
-                    rec.deadline_misses += 1
-                self._deliver(i, t, out)
-                self.events.extend(out.transitions)
-                if self.recorder is not None:
-                    self.recorder.output(p.name, out)
-                    for tr in out.transitions:
-                        self.recorder.event(tr)
-                if out.state is FlightState.MISSION and out.reference is not None:
-                    rec.errors.append(float(np.linalg.norm(positions[i] - np.asarray(out.reference))))
-                outputs.append(out)
-            if self.recorder is not None:
-                ms = {r.name: round(r.tick_s.last * 1e3, 4) for r in self.records}
-                self.recorder.loop_timing(t, ms, None)
-            airborne = [
-                positions[i][2] > self.config.drones[i].start[2] + 0.05 or self.pipelines[i].state in FLYING
-                for i in range(self.n)
-            ]
-            # the obstacles the API may have changed (one tuple shared by every pipeline)
-            self.clearance.set_obstacles(self.pipelines[0].obstacles)
-            self.clearance.update(positions, airborne)
-            if self.observer is not None:
-                self.observer(
-                    StepView(
-                        t,
-                        positions.copy(),
-                        quats.copy(),
-                        tuple(outputs),
-                        tuple(fw.battery_voltage for fw in self.firmwares),
-                        tuple(p.link_up for p in self.pipelines),
-                        tuple(r.tick_s.last * 1e3 if r.tick_s.count else 0.0 for r in self.records),
-                        tuple(t - p.pose.t if p.pose else math.inf for p in self.pipelines),
-                    )
-                )
-            if progress is not None and k % 100 == 0:
-                progress(t, duration)
+            self._sense(t, positions, quats)
+            seen = Observation(positions, quats, tuple(fw.battery_voltage for fw in self.firmwares))
+            done = fleet.step(t, self._deliver, lambda seen=seen: seen)
             advance(self.world, self.firmwares, steps_per_tick)
-            if self._all_done():
-                done_since = t if done_since is None else done_since
-                if t - done_since > DONE_GRACE_S:
-                    break
-            else:
-                done_since = None
-        flown = (k + 1) * dt
-        for rec, p in zip(self.records, self.pipelines, strict=True):
-            rec.finish(p)
-        self.clearance.flush()
-        return build_summary(
-            self.scenario, "lockstep", flown, self.records, self.clearance.collisions, self.events
-        )
+            if done or (until is not None and until(t)):
+                break
+        return fleet.summary("lockstep", (k + 1) * dt)
 
-    def _all_done(self) -> bool:
-        for p in self.pipelines:
-            s = p.state
-            if s is FlightState.EMERGENCY:
-                continue
-            if s is FlightState.LANDED and p.fsm.notify_sent:
-                continue
-            return False
-        return True
+    def _sense(self, t: float, positions: np.ndarray, quats: np.ndarray) -> None:
+        """This tick's inputs from the simulated drones and Motive, as the station would receive
+        them: link changes, telemetry (battery, IMU) and mocap poses, under the scheduled faults."""
+        fleet = self.fleet
+        mocap_period = 1.0 / self.config.mocap.expected_rate_hz
+        imu_due = t >= self._next_imu - 1e-9
+        telemetry_due = t >= self._next_telemetry
+        for i in range(self.n):
+            self._battery_fault(i, t)
+            silent = self._update_link(i, t)
+            if telemetry_due and not silent:
+                self._battery_v[i] = self.firmwares[i].battery_voltage
+                fleet.submit(i, TelemetrySample(t, self._battery_v[i]))
+            battery = self._battery_v[i]
+            if imu_due and not silent and battery is not None:
+                # the IMU log block's sample, as the link gets it; the firmware took it on its
+                # last millisecond, before the last physics step
+                gyro, acc = _imu_sample(self._imu_entries[i])
+                fleet.submit(i, TelemetrySample(t - self.world.dt, battery, gyro_rad_s=gyro, accel_mps2=acc))
+            next_pose = self._next_pose[i]
+            if t >= next_pose:
+                self._next_pose[i] += mocap_period * max(1, math.floor((t - next_pose) / mocap_period) + 1)
+                if self._active("mocap_dropout", i, t) is None:
+                    position = positions[i]
+                    glitch = self._active("mocap_glitch", i, t)
+                    if glitch is not None and int((t - glitch.start_s) / GLITCH_PERIOD_S) % 2 == 0:
+                        # a marker swap: the body is reported ``vector`` away, on and off
+                        position = position + np.asarray(glitch.vector)
+                    fleet.submit(i, world_truth_pose(t, position, quats[i], self.config.sim.mocap_noise_m,
+                                                     self.rng))
+        if telemetry_due:
+            self._next_telemetry += TELEMETRY_PERIOD_S
+        if imu_due:
+            self._next_imu += IMU_PERIOD_S
 
     # ----------------------------------------------------------------------------------- faults
     def _update_link(self, i: int, t: float) -> bool:
@@ -352,14 +297,14 @@ class LockstepSimulation:
                 self._silence_since[i] = t
             closed = self._active("link_close", i, t) is not None   # cflib says so when it closes
             if p.link_up and (closed or t - self._silence_since[i] >= LINK_LOSS_DETECT_S):
-                p.set_link(False)
+                self.fleet.submit(i, LinkChange(False))
         else:
             if self._silence_since[i] is not None:
                 self._silence_since[i] = None
                 self._silence_end[i] = t
             end = self._silence_end[i]
             if not p.link_up and end is not None and t - end >= LINK_BACK_S:
-                p.set_link(True)
+                self.fleet.submit(i, LinkChange(True))
                 self._silence_end[i] = None
         return silent
 
@@ -371,7 +316,7 @@ class LockstepSimulation:
         f = self._active("battery_sag", i, t)
         fw = self.firmwares[i]
         want = f.value if f is not None else None
-        if getattr(fw, "_voltage_override", None) != want:
+        if fw.battery_voltage_override != want:
             fw.set_battery_voltage_override(want)
 
     def interrupt(self) -> None:
@@ -382,28 +327,28 @@ class LockstepSimulation:
     def interrupts(self) -> int:
         return self.operator.interrupts
 
-    def _deliver(self, i: int, t: float, out: TickOutput) -> None:
+    def _deliver(self, i: int, out: TickOutput) -> bool | None:
+        """Drone ``i``'s tick output to its simulated firmware as CRTP packets, through the
+        scheduled radio faults; whether the setpoint got there (None: there was none)."""
+        t = out.t
         if self._radio_out(i, t):
-            if out.setpoint is not None:
-                self.records[i].setpoints_lost += 1
-            return
+            return None if out.setpoint is None else False
         loss = self._active("packet_loss", i, t)
         fw = self.firmwares[i]
 
-        def send(packet: bytes, count: bool = False) -> None:
+        def send(packet: bytes) -> bool:
             if loss is not None and self.rng.random() < loss.value:
-                if count:
-                    self.records[i].setpoints_lost += 1
-                return
-            if count:
-                self.records[i].setpoints_sent += 1
+                return False
             fw.handle(packet)
+            return True
 
+        sent = None
         if out.setpoint is not None:
-            send(setpoint_packet(out.setpoint), count=True)
+            sent = send(setpoint_packet(out.setpoint))
         if out.extpose is not None:
             send(extpose_packet(out.extpose))
         if out.notify_stop:
             send(notify_stop_packet())
         if out.emergency_stop:
             fw.handle(emergency_stop_packet())  # sent until acknowledged in the lab; here once, reliably
+        return sent

@@ -40,12 +40,7 @@ import signal
 import sys
 import time
 
-from groundstation.planning.mpc.fleet_planner import (  # noqa: F401  TRANSITIONAL(H3)
-    DronePlanner,
-    InlinePlanner,
-    PlanRequest,
-    within_reach,
-)
+from groundstation.planning.mpc.fleet_planner import DronePlanner, PlanRequest
 from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc, ObstacleSolution
 from groundstation.planning.scene.agent_board import AgentBoard, AgentBoardConfig
 from groundstation.planning.scene.obstacles import AgentState, Ellipsoid, Plane

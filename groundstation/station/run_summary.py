@@ -39,7 +39,7 @@ from groundstation.station.recent_samples import RecentSamples
 
 @dataclass
 class DroneRecord:
-    """Accumulated per tick by the runner."""
+    """One drone's run, accumulated per tick by the fleet shell (groundstation/station/fleet.py)."""
 
     name: str
     errors: RecentSamples = field(default_factory=RecentSamples)

@@ -11,7 +11,8 @@ import sys
 import threading
 import time
 
-from groundstation.drivers.crazyradio.sim.firmware import ESTIMATOR_KALMAN, SimFirmwareConfig
+from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig
+from groundstation.drivers.crazyradio.sim.onboard_estimator import ESTIMATOR_KALMAN
 from groundstation.drivers.crazyradio.sim.server import LinkFaults, SimServer, build_simulation
 from groundstation.drivers.optitrack_natnet.sim.motive import MotiveBody, MotiveConfig, SimulatedMotive
 

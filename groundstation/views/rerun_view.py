@@ -27,7 +27,7 @@ import rerun.blueprint as rrb
 from groundstation.config.station_config import Config
 from groundstation.control.math import quaternion as quat
 from groundstation.planning.scene.obstacles import CRAZYFLIE_HALF_SIZE_M
-from groundstation.station.lockstep_sim import StepView
+from groundstation.station.fleet import StepView
 
 _log = logging.getLogger(__name__)
 LOG_EVERY_TICKS = 2

@@ -84,10 +84,7 @@ from groundstation.planning.mpc.linear_mpc import (
 from groundstation.planning.mpc.mpc_model import discretise
 from groundstation.planning.mpc.qp_polish import feasible, polish
 from groundstation.planning.mpc.qp_reference import QpRecord
-from groundstation.planning.scene.agent_prediction import (
-    AgentPrediction,
-    predict_agents,  # noqa: F401  TRANSITIONAL(H3)
-)
+from groundstation.planning.scene.agent_prediction import AgentPrediction
 from groundstation.planning.scene.obstacles import (
     CRAZYFLIE_HALF_SIZE_M,
     SF_CONSTRAINT,

@@ -14,7 +14,7 @@ Checked per axis (the MPC's bounds (6.32)-(6.34) are boxes per axis), over the t
   a_max T_s);
 * **tilt**: the thrust vector the acceleration needs, atan(|a_xy| / (g + a_z)), at most
   ``tilt_share`` of ``max_tilt_deg`` (the rest is the controller's, for feedback; the same share
-  as groundstation/core/flight_envelope.py's REFERENCE_TILT_SHARE);
+  as planning/reference/flight_envelope.py's REFERENCE_TILT_SHARE);
 * **yaw rate**: the reference's yaw-rate feedforward |ψ̇_d| at most ``max_yaw_rate_rps`` (the
   command conversion clamps the yaw-rate command there: facing along a tight figure-eight needs
   a |ψ̇| of a ω / b at its ends).

@@ -6,7 +6,8 @@ from __future__ import annotations
 import numpy as np
 
 from groundstation.planning.mpc.linear_mpc import MpcConfig
-from groundstation.planning.mpc.obstacle_mpc import AgentPrediction, ObstacleMpc
+from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc
+from groundstation.planning.scene.agent_prediction import AgentPrediction
 from groundstation.planning.scene.obstacles import AgentState
 
 #: The covariance the pipeline shares in hover (its KF): σ_p 2.6 mm, σ_v 2.7 cm/s.

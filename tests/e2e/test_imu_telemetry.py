@@ -98,20 +98,11 @@ def test_lockstep_hands_the_pipeline_an_imu_sample_every_10_ms_in_si(lockstep_sa
     assert sim.world.initial_yaws_rad[0] == pytest.approx(math.pi / 2)
 
 
-class _Telemetry:
-    def __init__(self):
-        self.got = []
-
-    def on_telemetry(self, s):
-        self.got.append(s)
-
-
 def test_replay_feeds_recorded_imu_samples_and_older_logs_without_them():
-    p = _Telemetry()
-    replayer._apply(p, {"kind": "telemetry", "t": 1.0, "battery_v": 3.9,
-                        "gyro_rad_s": [0.1, 0.2, 0.3], "accel_mps2": [0.0, 0.1, 9.8]})
-    replayer._apply(p, {"kind": "telemetry", "t": 1.1, "battery_v": 3.9})
-    assert p.got[0] == TelemetrySample(1.0, 3.9, gyro_rad_s=(0.1, 0.2, 0.3), accel_mps2=(0.0, 0.1, 9.8))
-    assert p.got[1] == TelemetrySample(1.1, 3.9)
+    read = replayer.input_message
+    assert read({"kind": "telemetry", "t": 1.0, "battery_v": 3.9, "gyro_rad_s": [0.1, 0.2, 0.3],
+                 "accel_mps2": [0.0, 0.1, 9.8]}) == TelemetrySample(1.0, 3.9, gyro_rad_s=(0.1, 0.2, 0.3),
+                                                                      accel_mps2=(0.0, 0.1, 9.8))
+    assert read({"kind": "telemetry", "t": 1.1, "battery_v": 3.9}) == TelemetrySample(1.1, 3.9)
     with pytest.raises(ValueError, match="3 numbers"):
-        replayer._apply(p, {"kind": "telemetry", "t": 1.2, "battery_v": 3.9, "gyro_rad_s": [0.1]})
+        read({"kind": "telemetry", "t": 1.2, "battery_v": 3.9, "gyro_rad_s": [0.1]})

@@ -16,7 +16,7 @@ import pytest
 from rrd_read import log_texts, scalar_series
 
 from groundstation.config.station_config import parse_config
-from groundstation.core.drone_pipeline import MAX_TRIM_DEG
+from groundstation.core.failsafe_descent import MAX_TRIM_DEG
 from groundstation.drivers.crazyradio.messages import MAX_THRUST_COMMAND, MAX_TILT_COMMAND_DEG
 from groundstation.station.lockstep_sim import LockstepSimulation
 from groundstation.views.rerun_view import RunView
@@ -158,7 +158,7 @@ def test_mocap_dropout_descends_level_then_holds_and_lands(tmp_path):
     assert in_descent and len({(sp[0], sp[1]) for sp in in_descent}) == 1
     roll, pitch = in_descent[0][0], in_descent[0][1]
     assert max(abs(roll), abs(pitch)) <= MAX_TRIM_DEG
-    trim = sim.pipelines[0]._descent_trim    # the KF's drift [deg] when the descent began
+    trim = sim.pipelines[0].descent.trim_deg    # the KF's drift [deg] when the descent began
     assert (roll, pitch) == pytest.approx((-trim[0], -trim[1]), abs=1e-9) and trim != (0.0, 0.0)
     z = {round(t, 2): pos[0][2] for t, pos, _, _ in watch.samples}
     assert z[round(descent[-1], 2)] < z[round(descent[0], 2)] - 0.03      # it went down
@@ -249,7 +249,7 @@ def test_a_planner_that_keeps_failing_lands_the_drone_without_it(tmp_path):
     cfg = _config([_drone(duration_s=20.0)])
     view = RunView(cfg, "save", tmp_path / "run.rrd")
     sim = LockstepSimulation(cfg, "test")
-    mpc = sim.pipelines[0].mpc
+    mpc = sim.pipelines[0].scheduler.mpc
     solve = mpc.solve
 
     def failing(state, previous, reference, **kw):
@@ -374,7 +374,7 @@ def test_wind_and_marker_swaps_reach_the_real_time_back_end_on_the_run_clock():
     without them and said nothing. The back end's fault injector puts them in its world and its
     simulated Motive, mapped from the run clock (checked here without sockets running)."""
     from groundstation.station.lockstep_sim import GLITCH_PERIOD_S
-    from groundstation.station.realtime_service import SimulatedBackEnd, _FaultInjector, free_udp_port
+    from groundstation.station.sim_backend import SimulatedBackEnd, _FaultInjector, free_udp_port
 
     cfg = _config([_drone(), _drone("cf2", start=(0.6, 0.0, 0.0))], faults=[
         {"kind": "wind", "start_s": 2.0, "duration_s": 3.0, "vector": [0.05, 0.0, 0.0], "drone": "cf2"},

@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 
 from groundstation.control.math import quaternion as quat
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, ParameterError
+from groundstation.control.parameter_error import ParameterError
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
 from groundstation.drivers.crazyradio.sim.onboard_estimator import (
     ComplementaryEstimator,
     KalmanEstimator,

@@ -17,7 +17,7 @@ from rrd_read import log_texts, scalar_series
 
 from groundstation.cli.sim_command import backend_lag_warning
 from groundstation.config.station_config import parse_config
-from groundstation.station.realtime_service import run_realtime_sim
+from groundstation.station.sim_backend import run_realtime_sim
 from groundstation.views.rerun_view import RunView
 
 HELIX = {"kind": "helix", "centre": [0.0, 0.0, 0.7], "radius_m": 0.2, "frequency_hz": 0.2,
@@ -190,13 +190,15 @@ def test_a_rigid_body_that_never_appears_stops_the_run_before_any_drone_is_conta
 
     import pytest
 
-    from groundstation.station.realtime_service import RealtimeStation, SimulatedBackEnd, free_udp_port
+    from groundstation.station.realtime_service import RealtimeStation
+    from groundstation.station.sim_backend import SimulatedBackEnd, free_udp_port, simulated_thrust_maps
 
     cfg = _config(trajectory=HOVER)
     base, natnet = free_udp_port(1), free_udp_port(2)
     backend = SimulatedBackEnd(cfg, base, natnet)          # streams rigid body "cf1"
     ghost = dataclasses.replace(cfg, drones=(dataclasses.replace(cfg.drones[0], rigid_body="ghost"),))
-    station = RealtimeStation(ghost, [f"udp://127.0.0.1:{base}"], natnet, "ghost")
+    station = RealtimeStation(ghost, [f"udp://127.0.0.1:{base}"], natnet, "ghost",
+                              thrust_maps=simulated_thrust_maps(ghost))
     backend.start()
     try:
         message = r"rigid body 'ghost' \(drone 'cf1'\) not streamed .* streams: cf1"

@@ -25,9 +25,10 @@ from repo_paths import REPO_ROOT
 
 from groundstation.config.station_config import parse_config
 from groundstation.core.drone_pipeline import DronePipeline
+from groundstation.core.pipeline_inputs import Tick
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.replay.flight_log import FlightLog, FlightLogError, read_flight_log
-from groundstation.replay.recorder import FlightRecorder, attach, run_info
+from groundstation.replay.recorder import FlightRecorder, attach, record_loop, run_info
 from groundstation.replay.replayer import export_csv, info, replay
 from groundstation.station.lockstep_sim import LockstepSimulation, simulated_thrust_map
 
@@ -52,7 +53,7 @@ def flight(tmp_path_factory):
     cfg = _config()
     sim = LockstepSimulation(cfg, "log-test")
     recorder = FlightRecorder(path, run_info(cfg, "lockstep", "log-test", sim.pipelines[0].thrust_map, 1.0))
-    attach(recorder, sim)
+    attach(recorder, sim.fleet)
     summary = sim.run()
     recorder.close()
     assert summary["drones"]["cf1"]["final_state"] == "landed"
@@ -265,7 +266,7 @@ def test_a_disk_that_fills_up_stops_the_log_with_a_warning_and_the_flight_goes_o
     recorder = FlightRecorder(tmp_path / "full.mcap", run_info(cfg, "lockstep", "log-test",
                                                               sim.pipelines[0].thrust_map, 1.0),
                               stream=disk, flush_period_s=0.05)
-    attach(recorder, sim)
+    attach(recorder, sim.fleet)
     summary = sim.run()
     recorder.close()
     assert summary["drones"]["cf1"]["final_state"] == "landed"      # the flight went on
@@ -308,7 +309,7 @@ def test_a_flood_of_raw_natnet_datagrams_queues_at_most_its_byte_budget(tmp_path
             recorder.natnet_datagram(datagram, 0.0, "data")
         assert recorder._raw_queued <= 1_000_000
         assert recorder.dropped >= 200 - 1_000_000 // 60_000
-        recorder.input("cf1", "tick", {"t": 0.0})  # other messages still go in
+        recorder.input("cf1", Tick(0.0))          # other messages still go in
     finally:
         disk.go.set()
         recorder.close()
@@ -317,7 +318,7 @@ def test_a_flood_of_raw_natnet_datagrams_queues_at_most_its_byte_budget(tmp_path
 
 @pytest.mark.realtime
 def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path):
-    from groundstation.station.realtime_service import run_realtime_sim
+    from groundstation.station.sim_backend import run_realtime_sim
 
     cfg = parse_config({
         "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
@@ -333,26 +334,19 @@ def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path
     def hook(station):
         info = run_info(cfg, "realtime", "rt-log", station.pipelines[0].thrust_map, 1.0)
         holder["rec"] = FlightRecorder(path, info)
-        attach(holder["rec"], station)
-        # and, beside the recorder, every call the loop makes into the pipeline, straight from it
+        attach(holder["rec"], station.fleet)
+        # and, beside the recorder, every input the loop hands the pipeline, at its one entry
         p = station.pipelines[0]
-        for name in ("on_pose", "on_telemetry", "set_link", "request"):
-            original = getattr(p, name)
+        handle = p.handle
 
-            def spy(*args, _name=name, _original=original):
-                calls.append((_name, args))
-                return _original(*args)
-
-            setattr(p, name, spy)
-        tick = p.tick
-
-        def spy_tick(t):
-            calls.append(("tick", (t,)))
-            out = tick(t)
-            sent.append(out.setpoint)
+        def spy(msg):
+            calls.append(msg)
+            out = handle(msg)
+            if isinstance(msg, Tick):
+                sent.append(out.setpoint)
             return out
 
-        p.tick = spy_tick
+        p.handle = spy
 
     # OSQP's wall-clock limit lifted, so that no plan depends on how fast this machine was
     summary = run_realtime_sim(cfg, "rt-log", 25.0, station_hook=hook, planner_time_limit_s=1.0)
@@ -362,12 +356,7 @@ def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path
     # real-time pipeline is a function of its inputs, whatever the loop's timing was)
     fresh = DronePipeline(cfg, cfg.drones[0], 0, simulated_thrust_map(), AgentBoard(),
                           planner_time_limit_s=1.0)
-    again = []
-    for name, args in calls:
-        if name == "tick":
-            again.append(fresh.tick(*args).setpoint)
-        else:
-            getattr(fresh, name)(*args)
+    again = [out.setpoint for out in (fresh.handle(msg) for msg in calls) if out is not None]
     assert len([s for s in sent if s is not None and s.thrust > 0]) > 1000     # it really flew
     assert again == sent
     log = read_flight_log(path)
@@ -397,7 +386,7 @@ def tiny(tmp_path_factory):
     sim = LockstepSimulation(cfg, "tiny")
     recorder = FlightRecorder(path, run_info(cfg, "lockstep", "tiny", sim.pipelines[0].thrust_map, 1.0),
                               flush_period_s=0.02)
-    attach(recorder, sim)
+    attach(recorder, sim.fleet)
     sim.run()
     recorder.close()
     log = read_flight_log(path)
@@ -501,7 +490,7 @@ def test_bit_flips_and_cuts_never_crash_or_hang_the_reader(tiny, tmp_path):
 def test_a_malformed_input_in_a_log_is_a_clear_replay_error(tiny, tmp_path, capsys):
     """A log whose framing is sound but whose inputs the recorder could not have written (a pose
     without a position): named with its sequence number, exit 2, no traceback."""
-    from groundstation.replay.replay_command import run_replay
+    from groundstation.cli.replay_command import run_replay
 
     info_msg = read_flight_log(tiny).run_info
     path = tmp_path / "odd.mcap"
@@ -534,11 +523,50 @@ def test_export_file_names_stay_in_the_directory_and_never_collide(tmp_path):
     assert values == ["1", "2", "3", "4"]           # every channel kept, none written over another
 
 
+def test_the_api_requests_of_a_flight_are_recorded_and_replay_to_identical_commands(tmp_path):
+    """A goto, an obstacle and a set_trajectory through the API's handler, during a recorded
+    lockstep flight: they reach the pipeline through the fleet shell's one entry, so the log has
+    them where the pipeline got them, and the replay flies them again (a recorded set_trajectory
+    could not be read back: its unread keys were refused)."""
+    from groundstation.api.station_commands import StationCommands
+
+    cfg = parse_config({
+        "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0],
+                    "trajectory": {"kind": "hover", "duration_s": 0.5}}],
+        "mission": {"takeoff_height_m": 0.4, "hover_before_s": 0.2},
+        "sim": {"duration_s": 5.5, "seed": 5},
+    }, "<test>", name="api-log")
+    sim = LockstepSimulation(cfg, "api-log")
+    commands = StationCommands(sim.fleet)
+    replies: dict[str, dict] = {}
+
+    def observe(step) -> None:
+        if step.outputs[0].state.value != "mission":
+            return
+        if "goto" not in replies:
+            replies["goto"] = commands({"cmd": "goto", "drone": "cf1", "position": [0.3, 0.2, 0.5]})
+            replies["obstacle"] = commands({"cmd": "add_obstacle", "name": "box", "centre": [-1.0, -1.0, 1.0],
+                                            "half_axes": [0.2, 0.2, 0.3]})
+        elif step.t > 3.5 and "trajectory" not in replies:
+            replies["trajectory"] = commands({"cmd": "set_trajectory", "drone": "cf1", "trajectory": {
+                "kind": "helix", "centre": [0.3, 0.2, 0.6], "radius_m": 0.1, "frequency_hz": 0.2,
+                "duration_s": 1.0}})
+
+    sim.observer = observe
+    recorder = record_loop(tmp_path / "api.mcap", cfg, "lockstep", "api-log", sim.fleet, 1.0)
+    sim.run()
+    recorder.close()
+    assert set(replies) == {"goto", "obstacle", "trajectory"}
+    log = read_flight_log(tmp_path / "api.mcap")
+    kinds = [m["kind"] for m in log.inputs]
+    assert kinds.count("goto") == kinds.count("trajectory") == kinds.count("obstacles") == 1
+    result = replay(log)
+    assert result.compared == 550 and result.mismatched_ticks == 0 and result.max_command_diff == 0.0
+
+
 def test_a_fleet_mixing_firmware_builds_replays_each_drone_on_its_own_map(tmp_path):
     """Each drone's thrust map is recorded and replayed (one map for all made the second drone's
     replayed commands those of the other build)."""
-    from groundstation.replay.recorder import record_loop
-
     cfg = parse_config({
         "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [-0.5, 0.0, 0.0],
                     "trajectory": {"kind": "hover", "duration_s": 0.5}},
@@ -550,7 +578,7 @@ def test_a_fleet_mixing_firmware_builds_replays_each_drone_on_its_own_map(tmp_pa
     sim = LockstepSimulation(cfg, "builds")
     maps = [p.thrust_map.to_dict() for p in sim.pipelines]
     assert maps[0] != maps[1]
-    recorder = record_loop(tmp_path / "builds.mcap", cfg, "lockstep", "builds", sim, 1.0)
+    recorder = record_loop(tmp_path / "builds.mcap", cfg, "lockstep", "builds", sim.fleet, 1.0)
     sim.run()
     recorder.close()
     log = read_flight_log(tmp_path / "builds.mcap")

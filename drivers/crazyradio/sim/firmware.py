@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from groundstation.control.math import quaternion as quat
-from groundstation.control.vehicle.params import GRAVITY, ParameterError
+from groundstation.control.parameter_error import ParameterError
+from groundstation.control.vehicle.params import GRAVITY
 from groundstation.control.vehicle.thrust_map import (
     FIRMWARE_COMMAND_FULL_SCALE,
     FIRMWARE_THRUST_MAX_PER_MOTOR_N,

@@ -33,7 +33,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams, ParameterError
+from groundstation.control.parameter_error import ParameterError
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
 from groundstation.drivers.crazyradio.sim.world import RealTimePacer, SimWorld, WorldConfig
 

@@ -26,8 +26,9 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.disturbances import Disturbance
-from groundstation.control.vehicle.params import CrazyflieParams, ParameterError
+from groundstation.control.vehicle.params import CrazyflieParams
 from groundstation.control.vehicle.quadrotor_fleet import DroneState, QuadrotorFleet
 
 

@@ -18,12 +18,12 @@ from groundstation.control.attitude.rate_loop_margins import (
     margins,
     torque_per_command,
 )
+from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.motor_model import duty_for_rotor_speed
 from groundstation.control.vehicle.params import (
     CRAZYFLIE_2_0,
     CRAZYFLIE_2_0_SIMULATED,
     CrazyflieParams,
-    ParameterError,
     motor_with_time_constants,
 )
 from groundstation.drivers.crazyradio.sim.onboard_control import PWM_MAX, PowerDistributionConfig

@@ -5,7 +5,8 @@ import math
 
 import pytest
 
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0, CrazyflieParams, DCMotorParams, ParameterError
+from groundstation.control.parameter_error import ParameterError
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0, CrazyflieParams, DCMotorParams
 
 
 def test_nominal_values_are_the_thesis_and_spec_choices():

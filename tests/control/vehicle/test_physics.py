@@ -6,10 +6,11 @@ import numpy as np
 import pytest
 
 from groundstation.control.math import quaternion as quat
+from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.disturbances import Gust, SinusoidalWrench
 from groundstation.control.vehicle.mixer import allocate_rotor_speeds, mixer_matrix
 from groundstation.control.vehicle.motor_model import duty_for_rotor_speed, system_matrices
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams, ParameterError
+from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams
 from groundstation.control.vehicle.quadrotor_fleet import (
     QuadrotorFleet,
     rigid_body_derivative,

@@ -193,32 +193,21 @@ def test_reconnect_false_leaves_a_closed_link_closed(tmp_path):
 
 # ----------------------------------------------------------- the station: lost, then back, in order
 
-class _Pipeline:
-    def __init__(self) -> None:
-        self.links: list[bool] = []
-
-    def set_link(self, up: bool) -> None:
-        self.links.append(up)
-
-    def on_telemetry(self, sample) -> None:
-        pass
-
-
 def test_a_link_lost_and_reopened_within_one_tick_still_shows_the_loss_to_the_state_machine():
+    from groundstation.core.pipeline_inputs import LinkChange
     from groundstation.station.realtime_service import RealtimeStation, _LinkLog
 
     station = type("S", (), {})()
     station._link_up_next_tick = [False]
     station.link_health = [None]
     station.link_log = [_LinkLog("cf1")]
-    p = _Pipeline()
     batch = [LinkEvent("udp://x", 1.0, "link_lost", "closed"),
              LinkEvent("udp://x", 1.004, "reconnected", "link reopened 4 ms after cflib closed it"),
              LinkHealth("udp://x", 1.005, True, 0.0, 1.0, 100.0, 10, 0, pings_sent=3, pings_answered=3)]
-    RealtimeStation._link_events(station, 0, p, 1.0, batch)
-    assert p.links == [False]                 # this tick's state machine sees the loss...
-    RealtimeStation._link_events(station, 0, p, 1.01, [])
-    assert p.links == [False, True]           # ...and the next one the link back
+    # this tick's state machine sees the loss...
+    assert RealtimeStation._link_inputs(station, 0, 1.0, batch) == [LinkChange(False)]
+    # ...and the next one the link back
+    assert RealtimeStation._link_inputs(station, 0, 1.01, []) == [LinkChange(True)]
     assert station.link_health[0].pings_answered == 3
     log = station.link_log[0].to_dict()
     assert log["losses"] == 1 and log["reconnects"] == 1
@@ -226,7 +215,7 @@ def test_a_link_lost_and_reopened_within_one_tick_still_shows_the_loss_to_the_st
 
 def test_the_link_close_fault_of_a_scenario_closes_the_simulated_port():
     from groundstation.config.station_config import FaultConfig, parse_config
-    from groundstation.station.realtime_service import SimulatedBackEnd, _FaultInjector, free_udp_port
+    from groundstation.station.sim_backend import SimulatedBackEnd, _FaultInjector, free_udp_port
 
     cfg = parse_config({"drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0, 0, 0]}]},
                        "<test>")
@@ -332,9 +321,10 @@ def test_the_station_does_not_start_on_a_firmware_that_refuses_the_setup(tmp_pat
     import asyncio
 
     from groundstation.config.station_config import parse_config
+    from groundstation.planning.mpc.fleet_planner import InlinePlanner
     from groundstation.planning.scene.agent_board import AgentBoard
-    from groundstation.station.planner_worker import InlinePlanner
-    from groundstation.station.realtime_service import RealtimeStation, SimulatedBackEnd, free_udp_port
+    from groundstation.station.realtime_service import RealtimeStation
+    from groundstation.station.sim_backend import SimulatedBackEnd, free_udp_port, simulated_thrust_maps
 
     cfg = parse_config({"drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0, 0, 0]}],
                         "api": {"enabled": False}, "station": {"planner_process": False}}, "<test>")
@@ -344,7 +334,8 @@ def test_the_station_does_not_start_on_a_firmware_that_refuses_the_setup(tmp_pat
     try:
         station = RealtimeStation(dataclasses.replace(cfg, drones=tuple(
             dataclasses.replace(d, uri=u) for d, u in zip(cfg.drones, backend.uris, strict=True))),
-            backend.uris, backend.natnet_port, planner=InlinePlanner(AgentBoard()))
+            backend.uris, backend.natnet_port, thrust_maps=simulated_thrust_maps(cfg),
+            planner=InlinePlanner(AgentBoard()))
         station.connect_progress = None
         with pytest.raises(EstimatorSetupError, match=r"kalman\.initialYaw"):
             asyncio.run(asyncio.wait_for(station.run(5.0), 30.0))
@@ -407,7 +398,7 @@ def test_link_health_carries_ping_counts_and_the_radio_statistics_where_reported
 @pytest.mark.realtime
 def test_a_link_closed_mid_flight_reconnects_and_flies_on_and_one_closed_for_good_is_known_lost():
     from groundstation.config.station_config import FaultConfig, parse_config
-    from groundstation.station.realtime_service import run_realtime_sim
+    from groundstation.station.sim_backend import run_realtime_sim
 
     cfg = parse_config({
         "mission": {"takeoff_height_m": 0.5, "hover_before_s": 0.2},

@@ -377,7 +377,8 @@ def test_a_modeldef_still_in_the_old_layout_after_a_switch_to_4_2_is_read_in_tha
 @pytest.mark.realtime  # the simulated back end over loopback (tests/conftest.py), though nothing is timed
 def test_the_realtime_station_never_contacts_a_drone_when_motive_streams_an_undecodable_version():
     from groundstation.config.station_config import parse_config
-    from groundstation.station.realtime_service import RealtimeStation, SimulatedBackEnd, free_udp_port
+    from groundstation.station.realtime_service import RealtimeStation
+    from groundstation.station.sim_backend import SimulatedBackEnd, free_udp_port, simulated_thrust_maps
 
     cfg = parse_config({
         "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
@@ -390,7 +391,8 @@ def test_the_realtime_station_never_contacts_a_drone_when_motive_streams_an_unde
     backend.motive.close()
     backend.motive = SimulatedMotive(pose_source, dataclasses.replace(backend.motive.config,
                                                                       announce_version="5.0"))
-    station = RealtimeStation(cfg, [f"udp://127.0.0.1:{base}"], natnet, "unsupported")
+    station = RealtimeStation(cfg, [f"udp://127.0.0.1:{base}"], natnet, "unsupported",
+                              thrust_maps=simulated_thrust_maps(cfg))
     backend.start()
     try:
         with pytest.raises(MocapError, match=r"^Motive streams NatNet 5\.0; this station decodes"):

@@ -108,7 +108,7 @@ def test_requests_that_would_leave_the_envelope_are_refused_during_a_flight_and_
                     "trajectory": {"kind": "hover", "duration_s": 1.0}},
                    {"name": "cf2", "uri": "sim://cf2", "start": [-1.0, 1.0, 0.0]}], autostart=False)
     sim = LockstepSimulation(cfg, "api")
-    commands = StationCommands(sim.pipelines, cfg)
+    commands = StationCommands(sim.fleet)
     p = sim.pipelines[0]
     seen: dict[str, object] = {}
     outside = _Outside()
@@ -186,7 +186,7 @@ class _OutwardPlanner:
 
     def __init__(self, sim: LockstepSimulation, start_s: float) -> None:
         self.sim, self.start_s = sim, start_s
-        mpc = sim.pipelines[0].mpc
+        mpc = sim.pipelines[0].scheduler.mpc
         self.solve = mpc.solve
         mpc.solve = self
 
@@ -245,5 +245,5 @@ def test_obstacles_holding_the_drone_are_compared_by_identity_not_by_value():
     here = np.array([0.0, 0.0, 1.0])
     for _ in range(2):
         p.set_obstacles((Ellipsoid((0.0, 0.0, 1.0), (0.5, 0.5, 0.5)),))
-        assert p._obstacles_to_avoid(here) == ()
+        assert p.scheduler.obstacles_to_avoid(here) == ()
     assert p.counters.obstacles_ignored == 2

@@ -26,8 +26,7 @@ from groundstation.api.station_api import (
 )
 from groundstation.api.station_commands import StationCommands
 from groundstation.config.station_config import parse_config
-from groundstation.core.drone_pipeline import DronePipeline
-from groundstation.planning.scene.agent_board import AgentBoard
+from groundstation.station.fleet import FleetShell
 from groundstation.station.lockstep_sim import LockstepSimulation, simulated_thrust_map
 
 WILDCARD = "tcp://127.0.0.1:*"
@@ -42,11 +41,10 @@ def _config(**extra):
 @pytest.fixture
 def station():
     cfg = _config()
-    board = AgentBoard()
-    pipelines = [DronePipeline(cfg, d, i, simulated_thrust_map(), board) for i, d in enumerate(cfg.drones)]
-    commands = StationCommands(pipelines, cfg)
+    fleet = FleetShell(cfg, [simulated_thrust_map()] * len(cfg.drones), planner_time_limit_s=4e-3)
+    commands = StationCommands(fleet)
     api = StationApi(commands, WILDCARD, WILDCARD)
-    yield api, pipelines, commands
+    yield api, fleet.pipelines, commands
     api.close()
 
 
@@ -163,14 +161,16 @@ def test_a_flood_is_answered_in_bounded_slices_and_an_oversized_message_is_dropp
 def test_a_non_loopback_bind_needs_keys():
     cfg = _config()
     with pytest.raises(ApiError, match="needs CurveZMQ keys"):
-        StationApi(StationCommands([], cfg), "tcp://0.0.0.0:7790", "tcp://0.0.0.0:7791")
+        StationApi(StationCommands(FleetShell(cfg, [simulated_thrust_map()] * len(cfg.drones))),
+                   "tcp://0.0.0.0:7790", "tcp://0.0.0.0:7791")
 
 
 def test_curve_keys_let_known_clients_in_and_refuse_the_others(tmp_path):
     generate_keys(tmp_path / "keys")
     keys = CurveKeys.load(tmp_path / "keys")
     cfg = _config()
-    api = StationApi(StationCommands([], cfg), WILDCARD, WILDCARD, keys)
+    api = StationApi(StationCommands(FleetShell(cfg, [simulated_thrust_map()] * len(cfg.drones))),
+                     WILDCARD, WILDCARD, keys)
     try:
         def client():
             good = StationClient(api.command_endpoint, keys_dir=tmp_path / "keys")
@@ -204,7 +204,7 @@ def test_goto_land_and_obstacles_steer_a_lockstep_flight():
         "sim": {"duration_s": 30.0},
     }, "<test>")
     sim = LockstepSimulation(cfg, "api")
-    commands = StationCommands(sim.pipelines, cfg)
+    commands = StationCommands(sim.fleet)
     replies: dict[str, dict] = {}
     reached: list[float] = []
 
@@ -233,9 +233,9 @@ def test_goto_land_and_obstacles_steer_a_lockstep_flight():
 
 def test_states_and_events_are_published():
     cfg = _config()
-    board = AgentBoard()
-    pipelines = [DronePipeline(cfg, d, i, simulated_thrust_map(), board) for i, d in enumerate(cfg.drones)]
-    api = StationApi(StationCommands(pipelines, cfg), WILDCARD, WILDCARD)
+    fleet = FleetShell(cfg, [simulated_thrust_map()] * len(cfg.drones), planner_time_limit_s=4e-3)
+    pipelines = fleet.pipelines
+    api = StationApi(StationCommands(fleet), WILDCARD, WILDCARD)
     sub = zmq.Context.instance().socket(zmq.SUB)
     sub.setsockopt(zmq.LINGER, 0)
     sub.setsockopt(zmq.SUBSCRIBE, b"")

@@ -338,7 +338,8 @@ def _step(monitor, t, z, state, reference=None, sp=None):
 
 def _monitor(requests=()):
     cfg = case_config(next(c for c in fault_cases() if c.phase == "tracking"))
-    return _Monitor(SimpleNamespace(config=cfg, pipelines=[]), requests)
+    fleet = SimpleNamespace(config=cfg, pipelines=[])
+    return _Monitor(SimpleNamespace(config=cfg, pipelines=[], fleet=fleet), requests)
 
 
 def test_the_floor_monitor_watches_from_lift_off_not_from_0_2_m():

@@ -5,12 +5,12 @@ import math
 import pytest
 
 from groundstation.bench.bench_control import (
-    hover_calibrated_map,
     run_cascade,
     run_ground_loop,
     step_metrics,
 )
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
+from groundstation.drivers.crazyradio.sim.thrust_calibration import hover_calibrated_map
 from groundstation.planning.reference.reference_trajectories import Hover
 
 pytestmark = pytest.mark.slow

@@ -105,7 +105,7 @@ def test_a_link_that_answers_no_ping_and_a_firmware_build_other_than_declared_ar
     below: the faults are the firmware's, not a scenario's."""
     from dataclasses import replace
 
-    from groundstation.station.realtime_service import SimulatedBackEnd, free_udp_port
+    from groundstation.station.sim_backend import SimulatedBackEnd, free_udp_port
 
     cfg = _config([{"name": "a", "start": [0.0, 0.5, 0.0]}, {"name": "b", "start": [0.6, 0.5, 0.0]}])
     backend = SimulatedBackEnd(cfg, free_udp_port(2), free_udp_port(1))
@@ -154,7 +154,7 @@ def test_fly_refuses_to_take_off_on_a_no_go_and_a_forced_flight_logs_the_reason(
 
     from groundstation.cli.sim_command import run_fly_command
     from groundstation.replay.flight_log import read_flight_log
-    from groundstation.station.realtime_service import BackendProcess, free_udp_port
+    from groundstation.station.sim_backend import BackendProcess, free_udp_port
 
     drones = [{"name": "cf1", "start": [0.3, 0.2, 0.0]}]
     # below ready_battery_v: no-go
@@ -187,7 +187,7 @@ def test_a_slow_radio_link_is_no_go():
     link's latency is not a scenario fault, and this one only needs to be too slow."""
     from groundstation.cli.preflight_check import MAX_LINK_LATENCY_MS
     from groundstation.drivers.crazyradio.sim.server import LinkFaults
-    from groundstation.station.realtime_service import SimulatedBackEnd, free_udp_port
+    from groundstation.station.sim_backend import SimulatedBackEnd, free_udp_port
 
     cfg = _config([{"name": "a", "start": [0.0, 0.5, 0.0]}])
     backend = SimulatedBackEnd(cfg, free_udp_port(1), free_udp_port(1))

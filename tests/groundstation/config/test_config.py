@@ -472,7 +472,7 @@ def test_a_goal_inside_an_obstacle_is_refused_but_a_path_through_one_is_not(tmp_
 
 
 def test_drones_copies_whose_shifted_trajectory_leaves_the_geofence_say_why(tmp_path: Path):
-    from groundstation.cli.sim_command import with_drone_count
+    from groundstation.config.shipped_configs import with_drone_count
 
     cfg = load_config(ROOT / "configs" / "scenarios" / "swap4.toml")
     with pytest.raises(ConfigError, match=r"outside plane .*\(--drones 1 flies copies of the first drone"):

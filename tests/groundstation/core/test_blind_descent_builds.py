@@ -113,7 +113,8 @@ def test_fly_s_uncompensated_map_on_release_firmware_hovers_and_still_descends_b
 
 
 def test_the_station_map_follows_the_declared_build():
-    from groundstation.station.firmware_build import sim_firmware_config_for, thrust_map_for
+    from groundstation.station.firmware_build import thrust_map_for
+    from groundstation.station.sim_firmware_build import sim_firmware_config_for
 
     cfg = _config("release", 3.3)
     release = cfg.drones[0]
@@ -133,9 +134,9 @@ def test_the_station_map_follows_the_declared_build():
 
 
 def test_release_flights_keep_their_calibrated_map_and_raw_pwm_gets_the_battery_correction():
-    from groundstation.bench.bench_control import hover_calibrated_map
-    from groundstation.station.firmware_build import simulated_thrust_map_for
+    from groundstation.drivers.crazyradio.sim.thrust_calibration import hover_calibrated_map
     from groundstation.station.lockstep_sim import simulated_thrust_map
+    from groundstation.station.sim_firmware_build import simulated_thrust_map_for
 
     release = _config("release", 3.3).drones[0]
     raw = dataclasses.replace(release, firmware="uncompensated")

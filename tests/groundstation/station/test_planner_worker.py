@@ -8,17 +8,14 @@ import math
 import numpy as np
 
 from groundstation.config.station_config import parse_config
+from groundstation.planning.mpc.fleet_planner import InlinePlanner, PlanRequest
 from groundstation.planning.mpc.linear_mpc import MpcConfig
-from groundstation.planning.mpc.obstacle_mpc import (
-    AgentPrediction,
-    ObstacleMpc,
-    ObstacleMpcConfig,
-    predict_agents,
-)
+from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig
 from groundstation.planning.scene.agent_board import AgentBoard
+from groundstation.planning.scene.agent_prediction import AgentPrediction, predict_agents
 from groundstation.planning.scene.obstacles import AgentState, Ellipsoid, geofence
 from groundstation.station.lockstep_sim import LockstepSimulation
-from groundstation.station.planner_worker import InlinePlanner, PlannerProcess, PlanRequest
+from groundstation.station.planner_worker import PlannerProcess
 
 CFG = MpcConfig(sample_time_s=0.1, max_speed_mps=1.0, max_command_mps=1.0, time_limit_s=1.0,
                 input_reference="velocity")
@@ -111,7 +108,7 @@ def test_a_dead_worker_makes_the_pipelines_plan_inline_and_the_flight_goes_on(tm
     d = summary["drones"]["cf1"]
     assert killed and not worker.alive
     assert d["final_state"] == "landed" and d["tick_errors"] == 0
-    assert isinstance(sim.pipelines[0].planner, InlinePlanner)   # it switched, and kept planning
+    assert isinstance(sim.pipelines[0].scheduler.planner, InlinePlanner)   # it switched, and kept planning
     assert sim.pipelines[0].counters.plans > 100
     # at most the one plan in flight when the worker died fell back
     assert sim.pipelines[0].counters.plan_fallbacks <= 1

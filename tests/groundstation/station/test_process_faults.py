@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 STATION = '''
 import json, multiprocessing, sys
 from groundstation.config.station_config import parse_config
-from groundstation.station.realtime_service import run_realtime_sim
+from groundstation.station.sim_backend import run_realtime_sim
 
 def main(out):
     cfg = parse_config({
@@ -205,7 +205,7 @@ def test_fly_builds_a_station_on_which_no_scheduled_sim_fault_acts():
     station = seen["station"]
     requests = []
     for p in station.pipelines:
-        p.request = lambda command, name=p.name: requests.append((name, command))
+        p.handle = lambda msg, name=p.name: requests.append((name, msg.command))
     for t in (0.0, 1.0, 5.0, 100.0):
         station.operator.apply(t)
     assert requests == [] and station.config.sim.faults == ()

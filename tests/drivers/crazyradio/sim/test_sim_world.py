@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
+from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.disturbances import ConstantWrench, Gust, SinusoidalWrench
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0 as P
-from groundstation.control.vehicle.params import ParameterError
 from groundstation.drivers.crazyradio.sim.world import RealTimePacer, SimWorld, WorldConfig
 
 

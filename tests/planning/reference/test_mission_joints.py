@@ -1,4 +1,4 @@
-"""Mission timelines (groundstation/core/mission.py) are continuous at every joint.
+"""Mission timelines (planning/reference/mission_timeline.py) are continuous at every joint.
 
 Take-off, hover, the transfer into the trajectory's start state, the trajectory, its stop and the
 end hover; an API goto / set_trajectory from the current reference's full state. A step in the
@@ -14,7 +14,7 @@ import pytest
 
 from groundstation.config.station_config import DroneConfig, MissionConfig, TrajectoryConfig
 from groundstation.control.position.position_smc import PositionReference
-from groundstation.core.mission import build_timeline, commanded_timeline
+from groundstation.planning.reference.mission_timeline import build_timeline, commanded_timeline
 from groundstation.planning.reference.reference_trajectories import Helix
 
 THESIS_HELIX = {"kind": "helix", "centre": (-0.2, 0.0, 1.0), "radius_m": 0.2, "frequency_hz": 0.2,

@@ -1,7 +1,8 @@
-"""Yaw references of a mission (groundstation/core/mission.py, planning/reference/reference_trajectories.py):
-take-off and hover hold the initial heading, the transfer turns the short way with a
-continuous yaw rate, a trajectory flies a constant yaw or faces along its path with a consistent
-yaw-rate feedforward, the end hover holds the last heading."""
+"""Yaw references of a mission (planning/reference/mission_timeline.py,
+planning/reference/reference_trajectories.py): take-off and hover hold the initial heading,
+the transfer turns the short way with a continuous yaw rate, a trajectory flies a constant
+yaw or faces along its path with a consistent yaw-rate feedforward, the end hover holds the
+last heading."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ import numpy as np
 import pytest
 
 from groundstation.config.station_config import DroneConfig, MissionConfig, TrajectoryConfig
-from groundstation.core.mission import build_timeline
+from groundstation.planning.reference.mission_timeline import build_timeline
 from groundstation.planning.reference.reference_trajectories import FigureEight, Helix, Waypoints, wrap_angle
 
 DEG = math.pi / 180.0

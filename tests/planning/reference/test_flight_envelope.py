@@ -1,4 +1,4 @@
-"""The flight envelope's checks (groundstation/core/flight_envelope.py): one set for configuration and API.
+"""The flight envelope's checks (planning/reference/flight_envelope.py): one set for configuration and API.
 
 Pure: references and obstacles in, problems out. The same references are refused through a
 configuration file (tests/groundstation/config/test_config.py) and through the API
@@ -12,14 +12,14 @@ import time
 import pytest
 
 from groundstation.config.station_config import DroneConfig, MissionConfig, TrajectoryConfig, parse_config
-from groundstation.core.flight_envelope import (
+from groundstation.planning.reference.flight_envelope import (
     MIN_FLIGHT_HEIGHT_M,
     FlightEnvelope,
     obstacle_problems,
     reference_problems,
     sample_timeline,
 )
-from groundstation.core.mission import build_timeline, commanded_timeline
+from groundstation.planning.reference.mission_timeline import build_timeline, commanded_timeline
 from groundstation.planning.scene.obstacles import Ellipsoid
 
 CFG = parse_config({"drones": [{"name": "cf1", "uri": "sim://cf1"}]}, "<test>")

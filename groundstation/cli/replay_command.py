@@ -82,7 +82,7 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
                   file=sys.stderr)
             status = 1
     if summary_json:
-        from groundstation.cli.sim_command import save_json_output
+        from groundstation.cli.console_output import save_json_output
 
         if save_json_output(lambda: Path(summary_json).write_text(json.dumps(s, indent=2)), s,
                             summary_json, "--summary-json", "replay"):

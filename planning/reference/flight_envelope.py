@@ -92,10 +92,10 @@ class FlightEnvelope:
 
     @classmethod
     def of(cls, config) -> FlightEnvelope:
-        from groundstation.config.station_config import MAX_OBSTACLES
+        from groundstation.planning.mpc.obstacle_mpc import MAX_ELLIPSOIDS
 
         return cls(tuple(config.safety.geofence_lower), tuple(config.safety.geofence_upper),
-                   float(config.planner.max_speed_mps), float(config.safety.max_tilt_deg), MAX_OBSTACLES)
+                   float(config.planner.max_speed_mps), float(config.safety.max_tilt_deg), MAX_ELLIPSOIDS)
 
     @property
     def planes(self) -> tuple[Plane, ...]:
@@ -167,9 +167,10 @@ def _piece_rows(piece: Callable, span: float) -> list[tuple[float, object]]:
 
 
 def sample_timeline(timeline, end_s: float | None = None) -> ReferenceSamples:
-    """Samples of a :class:`groundstation.core.mission.MissionTimeline` from 0 to ``end_s`` (default its
-    ``end_s``), piece by piece (module docstring): each piece is evaluated on its own clock, as the
-    timeline does; a joint is sampled as the end of one piece and the start of the next."""
+    """Samples of a :class:`groundstation.planning.reference.mission_timeline.MissionTimeline` from 0
+    to ``end_s`` (default its ``end_s``), piece by piece (module docstring): each piece is evaluated
+    on its own clock, as the timeline does; a joint is sampled as the end of one piece and the start
+    of the next."""
     end = float(timeline.end_s if end_s is None else end_s)
     pieces = timeline.pieces
     rows: list[tuple[float, object]] = []
