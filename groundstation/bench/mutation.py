@@ -401,6 +401,8 @@ def run_bench_mutation(json_path: str | None = None, modules: Sequence[str] | No
     1 when one could not (its reason is printed), 2 for a bad request."""
     try:
         src = Path(source).resolve() if source else find_checkout()
+        if not src.is_dir():
+            raise MutationSetupError(f"--source {source}: does not exist (expected a checkout's folder)")
         if not (src / "tests").is_dir():
             raise MutationSetupError(f"--source {src}: not a checkout (no tests/ folder)")
         plan = load_plan(Path(config) if config else src / CONFIG_NAME)

@@ -323,9 +323,9 @@ def build_parser() -> argparse.ArgumentParser:
                       help="only this module of mutation.toml (repeatable; default all seven)")
     bmut.add_argument("--sample", type=int, default=None, help="mutants per module (default 25)")
     bmut.add_argument("--seed", type=int, default=None, help="seed of the draw (default 20)")
-    bmut.add_argument("--source", metavar="DIR", default=None,
+    bmut.add_argument("--source", metavar="CHECKOUT", default=None,
                       help="the checkout to measure (default: this one)")
-    bmut.add_argument("--config", metavar="PATH", default=None,
+    bmut.add_argument("--config", metavar="TOML", default=None,
                       help="the mutation config (default: mutation.toml of the checkout)")
     bmut.add_argument("--keep", action="store_true", help="keep the working copy and cosmic-ray's sessions")
     bmut.add_argument("--survivors", action="store_true", help="print each surviving mutant and its diff")

@@ -316,6 +316,7 @@ def test_a_firmware_that_refuses_a_setup_parameter_gives_one_no_go_line(tmp_path
     assert "does not take off" in text
 
 
+@pytest.mark.realtime  # a real-time station over loopback: alone in phase 2, as the other starts
 def test_the_station_does_not_start_on_a_firmware_that_refuses_the_setup(tmp_path):
     """The real-time station's start (fly and sim alike): the refusal ends it before any take-off."""
     import asyncio
