@@ -5,7 +5,7 @@ VENV   ?= .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed-stamp
 
-.PHONY: install run test lint bench mutation clean
+.PHONY: install run test lint lint-imports bench mutation clean
 
 $(STAMP): pyproject.toml
 	@$(PYTHON) -c 'import sys; sys.exit(0 if sys.version_info >= (3, 11) else "Python >= 3.11 is required, found " + sys.version.split()[0] + " (set PYTHON=...)")'
@@ -30,6 +30,12 @@ test: $(STAMP)
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check .
+
+# the import contracts (pyproject [tool.importlinter]); a bare `lint-imports` in a checkout cannot
+# see the product folders (they are groundstation.* only once installed), so the test builds that
+# layout out of links first and runs the contracts there
+lint-imports: $(STAMP)
+	$(PY) -m pytest -q -p no:cacheprovider tests/test_architecture.py
 
 bench: $(STAMP)
 	$(VENV)/bin/groundstation bench sim --json bench-sim.json
