@@ -4,7 +4,12 @@ A lab refits the map from a logged hover: the command at which the drone hovers 
 In simulation that command is found without flying: through the simulated firmware's power
 distribution (its battery filter settled, the build's battery compensation on or off) and the
 motors' static map (control/vehicle/motor_model.py) at the battery voltage, the command whose
-settled thrust is the vehicle's weight, by bisection over the legacy command range. The map through
+settled thrust is the vehicle's weight, by bisection over the legacy command range.
+
+Settled in closed form: the firmware's battery filter ``v += b·(vbat − v)`` has the fixed point
+``v = vbat``, so a power distribution booted with its filter at the battery voltage is settled from
+its first update. One update per bisection step (16 in all) replaces the 2000 updates per step a
+settling loop would take: microseconds, not seconds, at start-up. The map through
 that one point is the battery-compensated build's linear map, or the polynomial's shape scaled
 through it for a raw-PWM build (control/vehicle/thrust_map.py).
 
@@ -35,10 +40,11 @@ def hover_calibrated_map(vehicle: CrazyflieParams, battery_compensated: bool,
     the command whose settled thrust carries the vehicle at ``battery_voltage`` (found through the
     simulated firmware's power distribution and the motors' static map)."""
 
+    # the filter at its fixed point (module docstring): settled from the first update
+    settled = PowerDistributionConfig(battery_compensated=battery_compensated, vbat_initial=battery_voltage)
+
     def grams(command: int) -> float:
-        pd = PowerDistribution(PowerDistributionConfig(battery_compensated=battery_compensated))
-        for _ in range(2000):  # let the firmware's battery filter settle
-            ratio = pd.update(ControlOutput(0, 0, 0, float(command)), battery_voltage)[0]
+        ratio = PowerDistribution(settled).update(ControlOutput(0, 0, 0, float(command)), battery_voltage)[0]
         return static_thrust_grams(vehicle, ratio / PWM_MAX, battery_voltage)
 
     target = vehicle.weight * 1000.0 / vehicle.gravity
