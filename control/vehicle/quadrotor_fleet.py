@@ -32,7 +32,7 @@ One model, two evaluations. Each equation is written once, as a function of plai
 (+, −, ×) on its arguments: :func:`rotor_accelerations` ((2.4), (2.6)), :func:`rigid_body_derivative`
 ((2.21), (2.24), (2.27)), :func:`rest_on_floor`, :func:`specific_force`, :func:`drive_ratios`. Two
 kernels evaluate it. The per-drone kernel ("scalar") calls the functions on Python floats, with the
-classical RK4 step written out; for one to three drones it is the fastest, because numpy's per-call
+classical RK4 step written out; for up to about eight drones it is the fastest, because numpy's per-call
 overhead dominates arrays of four. The fleet kernel ("vector") holds all drones in arrays, and its
 cost barely grows with N: it turns (2.22) into products of state columns with constant
 coefficients and steps any tableau with a few matrix products. Its tables are not typed in: they
@@ -61,8 +61,9 @@ from groundstation.control.vehicle.motor_model import zoh_discretization
 from groundstation.control.vehicle.params import CrazyflieParams
 
 #: Up to this many drones the per-drone kernel is faster than the fleet kernel (measured with
-#: ``groundstation bench sim``; see docs/BENCHMARKS.md).
-SCALAR_BACKEND_MAX_DRONES = 3
+#: ``groundstation bench sim --backend scalar|vector``, firmware + physics, issue 21: scalar 262 µs
+#: and vector 273 µs per step at 8 drones, 332 and 309 at 10; see docs/BENCHMARKS.md).
+SCALAR_BACKEND_MAX_DRONES = 8
 
 
 # ================================================================== the model, written once
@@ -172,11 +173,14 @@ def drive_ratios(duty: Sequence[float], a: float, b: float, c: float, pwm_max: f
     ``a, b, c`` are the coefficients of (5.1) [g/PWM², g/PWM, g] (see
     :class:`groundstation.control.vehicle.motor_model.MotorInputMap`).
     """
+    # (conditional expressions rather than min/max: the simulated firmware calls this every 2 ms)
+    sqrt = math.sqrt
     ratios = []
     for d in duty:
-        pwm = min(max(d, 0.0), 1.0) * pwm_max
-        grams = max((a * pwm + b) * pwm + c, 0.0)
-        ratios.append(min(math.sqrt(grams) * speed_scale, 1.0))
+        pwm = (0.0 if d < 0.0 else d if d < 1.0 else 1.0) * pwm_max
+        grams = (a * pwm + b) * pwm + c
+        ratio = sqrt(grams) * speed_scale if grams > 0.0 else 0.0
+        ratios.append(ratio if ratio < 1.0 else 1.0)
     return ratios
 
 
@@ -437,8 +441,12 @@ class QuadrotorFleet:
         self._x[:, _ONE] = 1.0
         self._z = np.zeros((n, 4, 3))  # per rotor [Ω, i_a, applied voltage B_e·U_m]
         self._drive = np.zeros((n, 4))
+        self._drive_rows = self._drive.tolist()
+        self._drive_dirty = False
         self._voltage = np.array([p.battery_voltage for p in params])
+        self._s_voltage = self._voltage.tolist()  # the same as floats, for the per-drone fast paths
         self._force = np.zeros((n, 3))
+        self._force_over_mass = [(0.0, 0.0, 0.0)] * n  # F_ext/m per drone as floats (sensor_truth)
         self._torque = np.zeros((n, 3))
         self.on_ground = np.zeros(n, dtype=bool)
         self._any_on_ground = False
@@ -458,8 +466,10 @@ class QuadrotorFleet:
         non-finite values raise. The duty is mapped to the drive ratio U_m = h(d)
         (:func:`drive_ratios`)."""
         d = self._checked(duty, (self.n, 4), "motor duty").tolist()
+        self._sync_drive()
         for i, c in enumerate(self._consts):
             self._drive[i] = drive_ratios(d[i], *c.duty_map)
+        self._drive_written()
         self._inputs_changed()
 
     def set_drone_motor_duty(self, index: int, duty: Sequence[float]) -> None:
@@ -472,8 +482,35 @@ class QuadrotorFleet:
         if len(values) != 4:
             raise ParameterError(f"motor duty of one drone must be 4 numbers, got {list(duty)}")
         ratios = drive_ratios(values, *self._consts[index].duty_map)
+        self._sync_drive()
         self._drive[index] = ratios
+        self._drive_written()
         self._drone_inputs_changed(index, ratios)
+
+    def set_drone_motor_duty_trusted(self, index: int, duty: Sequence[float]) -> None:
+        """:meth:`set_drone_motor_duty` without its checks, for a caller whose four duties are
+        finite floats by construction (the simulated firmware's PWM ratios); ``index`` must be a
+        drone of this fleet. Duties outside [0, 1] are still clipped by the map."""
+        ratios = drive_ratios(duty, *self._consts[index].duty_map)
+        if self.backend == "scalar":
+            # the array copy of U_m is brought up to date when it is read (_sync_drive)
+            self._drive_rows[index] = ratios
+            self._drive_dirty = True
+            v = self._s_voltage[index]
+            self._s_inputs[index] = ([u * v for u in ratios], self._s_inputs[index][1])
+        else:
+            self._drive[index] = ratios
+            self._drone_inputs_changed(index, ratios)
+
+    def _sync_drive(self) -> None:
+        """Bring the (N, 4) array of U_m up to date with the trusted path's rows (scalar kernel)."""
+        if self._drive_dirty:
+            self._drive[:] = self._drive_rows
+            self._drive_dirty = False
+
+    def _drive_written(self) -> None:
+        """After a write to the array of U_m: the trusted path's rows follow it."""
+        self._drive_rows = self._drive.tolist()
 
     def set_drone_battery_voltage(self, index: int, voltage: float) -> None:
         """Fast path of :meth:`set_battery_voltage` for one drone [V], in [0, 5]."""
@@ -481,11 +518,13 @@ class QuadrotorFleet:
         if not math.isfinite(v) or not 0.0 <= v <= 5.0:
             raise ParameterError(f"battery voltage must be within [0, 5] V, got {voltage!r}")
         self._voltage[index] = v
+        self._s_voltage[index] = v
         self._drone_inputs_changed(index)
 
     def _drone_inputs_changed(self, i: int, ratios: Sequence[float] | None = None) -> None:
         """Drone ``i``'s applied voltages B_e·U_m, from ``ratios`` (its U_m as floats) if given."""
         v = float(self._voltage[i])
+        self._sync_drive()
         applied = [float(u) * v for u in (self._drive[i] if ratios is None else ratios)]
         if self.backend == "vector":
             self._z[i, :, 2] = applied
@@ -495,7 +534,9 @@ class QuadrotorFleet:
     def set_drive_ratio(self, drive_ratio: ArrayLike) -> None:
         """Set U_m ∈ [0, 1] of (2.33) directly (bypassing the PWM map), shape (N, 4)."""
         u = self._checked(drive_ratio, (self.n, 4), "drive ratio")
+        self._sync_drive()
         self._drive[:] = np.clip(u, 0.0, 1.0)
+        self._drive_written()
         self._inputs_changed()
 
     def set_battery_voltage(self, voltage: ArrayLike) -> None:
@@ -504,17 +545,21 @@ class QuadrotorFleet:
         if np.any(v < 0.0) or np.any(v > 5.0):
             raise ParameterError(f"battery voltage must be within [0, 5] V, got {v.tolist()}")
         self._voltage[:] = v
+        self._s_voltage = self._voltage.tolist()
         self._inputs_changed()
 
     def set_external_wrench(self, force_world: ArrayLike, torque_body: ArrayLike) -> None:
         """External force [N] in the world frame and torque [N·m] in the body frame, (N, 3)."""
         self._force[:] = self._checked(force_world, (self.n, 3), "external force")
+        self._force_over_mass = [(fx * c.inv_mass, fy * c.inv_mass, fz * c.inv_mass)
+                                 for (fx, fy, fz), c in zip(self._force.tolist(), self._consts, strict=True)]
         self._torque[:] = self._checked(torque_body, (self.n, 3), "external torque")
         self._inputs_changed()
 
     @property
     def drive_ratio(self) -> NDArray[np.float64]:
         """Current U_m per motor, (N, 4) copy."""
+        self._sync_drive()
         return self._drive.copy()
 
     @property
@@ -536,6 +581,7 @@ class QuadrotorFleet:
     def _inputs_changed(self) -> None:
         """The held inputs as the kernels take them: applied voltage B_e·U_m per rotor, the
         external force as F/m − g ẑ and the external torque as I⁻¹ τ [A-6]."""
+        self._sync_drive()
         applied = self._drive * self._voltage[:, None]
         inv_m = np.array([[c.inv_mass] for c in self._consts])
         inv_i = np.array([c.inv_inertia for c in self._consts])
@@ -651,10 +697,8 @@ class QuadrotorFleet:
             x = self._x[index, :_NSTATE].tolist()
             om = self._z[index, :, 0].tolist()
         c = self._consts[index]
-        f = self._force[index]
-        force_over_mass = (float(f[0]) * c.inv_mass, float(f[1]) * c.inv_mass, float(f[2]) * c.inv_mass)
-        acc = specific_force(x, om, force_over_mass, c.k_l, c.inv_mass, c.drag_over_mass, c.gravity,
-                             bool(self.on_ground[index]))
+        acc = specific_force(x, om, self._force_over_mass[index], c.k_l, c.inv_mass, c.drag_over_mass,
+                             c.gravity, bool(self.on_ground[index]))
         return (x[4], x[5], x[6]), acc, x[13], (om[0], om[1], om[2], om[3])
 
     def specific_force_body(self, index: int | None = None) -> NDArray[np.float64]:
@@ -813,6 +857,10 @@ class QuadrotorFleet:
         omega_plus, omega_minus = c.omega_coef
         cur_plus, cur_minus = c.current_coef
         a_end, b_end, c_end = omega_plus[-1]
+        # per mode, flat: Ω at the three nodes (3 coefficients each), then i at the end of the step
+        flat_plus = (*omega_plus[0], *omega_plus[1], *omega_plus[2], *cur_plus)
+        flat_minus = (*omega_minus[0], *omega_minus[1], *omega_minus[2], *cur_minus)
+        tg, rg, pg, yg = gains
         deriv = rigid_body_derivative
         rotor_acc = rotor_accelerations
         sqrt = math.sqrt
@@ -820,26 +868,30 @@ class QuadrotorFleet:
         def stepper(x, om, ia, volts, ext):
             fx, fy, fz, tx, ty, tz = ext
             # Rotors: exact solution of (2.35), I_r chosen by the change over the step (2.34).
-            sq = [[0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0]]
-            new_om = [0.0, 0.0, 0.0, 0.0]
-            new_ia = [0.0, 0.0, 0.0, 0.0]
-            for m in range(4):
-                o, i, v = om[m], ia[m], volts[m]
+            # Speeds are clamped at 0; sqrt(w·w) is w again for w >= 0, so the end speed is w.
+            sq0 = []
+            sq1 = []
+            sq2 = []
+            new_om = []
+            new_ia = []
+            for o, i, v in zip(om, ia, volts, strict=True):
                 if a_end * o + b_end * i + c_end * v >= o:
-                    coefs, cc = omega_plus, cur_plus
+                    k00, k01, k02, k10, k11, k12, k20, k21, k22, d0, d1, d2 = flat_plus
                 else:
-                    coefs, cc = omega_minus, cur_minus
-                for node in range(3):
-                    a0, a1, a2 = coefs[node]
-                    w = a0 * o + a1 * i + a2 * v
-                    if w < 0.0:
-                        w = 0.0
-                    sq[node][m] = w * w
-                new_om[m] = sqrt(sq[2][m])
-                new_ia[m] = cc[0] * o + cc[1] * i + cc[2] * v
-            t0, a0, b0, c0 = rotor_acc(*gains, *sq[0], tx, ty, tz)
-            t1, a1, b1, c1 = rotor_acc(*gains, *sq[1], tx, ty, tz)
-            t2, a2, b2, c2 = rotor_acc(*gains, *sq[2], tx, ty, tz)
+                    k00, k01, k02, k10, k11, k12, k20, k21, k22, d0, d1, d2 = flat_minus
+                w = k00 * o + k01 * i + k02 * v
+                sq0.append(w * w if w > 0.0 else 0.0)
+                w = k10 * o + k11 * i + k12 * v
+                sq1.append(w * w if w > 0.0 else 0.0)
+                w = k20 * o + k21 * i + k22 * v
+                if w < 0.0:
+                    w = 0.0
+                sq2.append(w * w)
+                new_om.append(w)
+                new_ia.append(d0 * o + d1 * i + d2 * v)
+            t0, a0, b0, c0 = rotor_acc(tg, rg, pg, yg, sq0[0], sq0[1], sq0[2], sq0[3], tx, ty, tz)
+            t1, a1, b1, c1 = rotor_acc(tg, rg, pg, yg, sq1[0], sq1[1], sq1[2], sq1[3], tx, ty, tz)
+            t2, a2, b2, c2 = rotor_acc(tg, rg, pg, yg, sq2[0], sq2[1], sq2[2], sq2[3], tx, ty, tz)
             # Rigid body: RK4 on (2.22).
             q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, _, px, py, pz = x
             k1 = deriv(q0, q1, q2, q3, wx, wy, wz, vx, vy, vz, t0, a0, b0, c0, fx, fy, fz,

@@ -131,6 +131,7 @@ class BatteryModel:
         self._capacity_c = params.capacity_mah * 3.6
         self._soc = float(params.initial_soc)
         self._current = 0.0
+        self._voltage: float | None = None  # cached terminal voltage (the firmware reads it every 2 ms)
 
     @property
     def soc(self) -> float:
@@ -150,7 +151,10 @@ class BatteryModel:
     @property
     def voltage(self) -> float:
         """Terminal voltage [V] at the last step's current: OCV(soc) − I·R, never below 0."""
-        return max(0.0, self.ocv - self._current * self.params.internal_resistance_ohm)
+        v = self._voltage
+        if v is None:
+            v = self._voltage = max(0.0, self.ocv - self._current * self.params.internal_resistance_ohm)
+        return v
 
     def step(self, current_a: float, dt: float) -> float:
         """Draw ``current_a`` [A] for ``dt`` [s] and return the terminal voltage [V] at its end.
@@ -165,6 +169,7 @@ class BatteryModel:
             raise ValueError(f"dt must be >= 0 s, got {dt!r}")
         self._current = i
         self._soc = min(1.0, max(0.0, self._soc - i * dt / self._capacity_c))
+        self._voltage = None
         return self.voltage
 
     def set_state_of_charge(self, soc: float) -> None:
@@ -173,6 +178,7 @@ class BatteryModel:
         if not 0.0 <= s <= 1.0:
             raise ValueError(f"soc must be within [0, 1], got {soc!r}")
         self._soc = s
+        self._voltage = None
 
     def time_to_voltage(self, current_a: float, cutoff_v: float) -> float:
         """Seconds of a constant ``current_a`` [A] > 0 from the present charge until the terminal

@@ -6,9 +6,12 @@ platform services, log TOC v2 and log blocks, parameter TOC v2, memory count 0, 
 legacy RPYT and generic STOP setpoints, the meta channel, external position and pose. Onboard it runs
 the loops of the real flight software at their rates, on the world's 1 ms clock:
 
-    1 kHz  IMU sample (specific force and body rate from the physics, with noise and biases);
-           power distribution of the latest control output -> motor PWM ratios -> motor duty
-    500 Hz commander -> supervisor filter -> PID attitude and rate controllers
+    1 kHz  physics step; the IMU at 1 kHz during the boot calibration only
+    500 Hz IMU sample (specific force and body rate from the physics, with noise and biases): every
+           loop that reads it runs on even milliseconds, so it is sampled at the rate it is read;
+           commander -> supervisor filter -> PID attitude and rate controllers; power distribution
+           of the control output -> motor PWM ratios -> motor duty (its input changes at 500 Hz;
+           the battery filter still advances per 1 kHz tick, two at a time in closed form)
     250 Hz complementary estimator (default) / 100 Hz Kalman (``stabilizer.estimator = 2``)
     100 Hz battery model and the idle high-level planner's null setpoints
     50 Hz  barometer
@@ -214,14 +217,21 @@ class SimulatedCrazyflie:
         # firmware state visible through log variables and parameters
         self.estimator_type = self.config.estimator
         self.controller_type = CONTROLLER_PID
-        self.acc_g = np.array([0.0, 0.0, 1.0])
-        self.gyro_dps = np.zeros(3)
+        self.acc_g: tuple[float, float, float] = (0.0, 0.0, 1.0)
+        """The last accelerometer sample [g] (``acc.x/y/z``)."""
+        self.gyro_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        """The last gyro sample less the boot bias [deg/s] (``gyro.x/y/z``; 0 until calibrated)."""
         self.baro_asl = self.config.barometer.lab_altitude_asl_m
         self.baro_pressure = 1013.25
         self.baro_temp = 20.0
         self.motor_ratio = [0, 0, 0, 0]
-        self.control = ControlOutput(0, 0, 0, 0.0)
-        self.target = AttitudeSetpoint(0.0, 0.0, 0.0, 0.0)
+        # the controller's output and its setpoint as plain values (see the control and target
+        # properties): built every 2 ms, they are read far less often
+        self._control: tuple[int, int, int, float] = (0, 0, 0, 0.0)
+        self._target: tuple = (0.0, 0.0, 0.0, 0.0, (), False, False)
+        self._motors_were_allowed = False
+        self._motors_dirty = True
+        self._filter_ms = -1
         self.ext_pose = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0]
         self.ext_pos_std = DEFAULT_EXT_POS_STD_M
         self.ext_quat_std = DEFAULT_EXT_QUAT_STD
@@ -237,7 +247,8 @@ class SimulatedCrazyflie:
         self.yaw_mode = 2
         self.crash_detect_gs = 0.0
         self._last_rx_ms: int | None = None
-        self._gyro_calibration: list[np.ndarray] = []
+        self._gyro_calibration: list[tuple[float, float, float]] = []
+        self._gyro_bias = (0.0, 0.0, 0.0)
         self._last_duty: list[float] = []
         self._voltage_override: float | None = None
         self.gyro_bias_estimate_dps: np.ndarray | None = None
@@ -250,6 +261,19 @@ class SimulatedCrazyflie:
         self.world.set_battery_voltage(self.battery.voltage, index)
 
     # ------------------------------------------------------------------ time
+
+    @property
+    def control(self) -> ControlOutput:
+        """The controller's last output (``control_t``; held between its 500 Hz updates)."""
+        return ControlOutput(*self._control)
+
+    @property
+    def target(self) -> AttitudeSetpoint:
+        """The setpoint the controller used last (``ctrltarget.*``)."""
+        roll, pitch, yaw_rate, thrust, mode, roll_rate_mode, pitch_rate_mode = self._target
+        return AttitudeSetpoint(roll_deg=roll, pitch_deg=pitch, yaw_rate_dps=yaw_rate, thrust=thrust,
+                                mode=mode, roll_rate_mode=roll_rate_mode, pitch_rate_mode=pitch_rate_mode,
+                                roll_rate_dps=roll, pitch_rate_dps=pitch)
 
     @property
     def uptime_ms(self) -> int:
@@ -269,13 +293,13 @@ class SimulatedCrazyflie:
             TocSpec("stabilizer", "roll", f, lambda: est().roll_deg),
             TocSpec("stabilizer", "pitch", f, lambda: est().pitch_deg),
             TocSpec("stabilizer", "yaw", f, lambda: est().yaw_deg),
-            TocSpec("stabilizer", "thrust", f, lambda: self.control.thrust),
-            TocSpec("acc", "x", f, lambda: float(self.acc_g[0])),
-            TocSpec("acc", "y", f, lambda: float(self.acc_g[1])),
-            TocSpec("acc", "z", f, lambda: float(self.acc_g[2])),
-            TocSpec("gyro", "x", f, lambda: float(self.gyro_dps[0])),
-            TocSpec("gyro", "y", f, lambda: float(self.gyro_dps[1])),
-            TocSpec("gyro", "z", f, lambda: float(self.gyro_dps[2])),
+            TocSpec("stabilizer", "thrust", f, lambda: self._control[3]),
+            TocSpec("acc", "x", f, lambda: self.acc_g[0]),
+            TocSpec("acc", "y", f, lambda: self.acc_g[1]),
+            TocSpec("acc", "z", f, lambda: self.acc_g[2]),
+            TocSpec("gyro", "x", f, lambda: self.gyro_dps[0]),
+            TocSpec("gyro", "y", f, lambda: self.gyro_dps[1]),
+            TocSpec("gyro", "z", f, lambda: self.gyro_dps[2]),
             TocSpec("pm", "vbat", f, lambda: self.battery_voltage),
             TocSpec("pm", "vbatMV", LOG_UINT16, lambda: self.battery_voltage * 1000.0),
             TocSpec("pm", "batteryLevel", LOG_UINT8, lambda: 100.0 * self.battery.soc),
@@ -300,10 +324,10 @@ class SimulatedCrazyflie:
         specs += [
             TocSpec("supervisor", "info", LOG_UINT16,
                     lambda: self.supervisor.info_bits(hl_active=False)),
-            TocSpec("ctrltarget", "roll", f, lambda: self.target.roll_deg),
-            TocSpec("ctrltarget", "pitch", f, lambda: self.target.pitch_deg),
-            TocSpec("ctrltarget", "yaw", f, lambda: self.target.yaw_rate_dps),
-            TocSpec("ctrltarget", "thrust", f, lambda: self.target.thrust),
+            TocSpec("ctrltarget", "roll", f, lambda: self._target[0]),
+            TocSpec("ctrltarget", "pitch", f, lambda: self._target[1]),
+            TocSpec("ctrltarget", "yaw", f, lambda: self._target[2]),
+            TocSpec("ctrltarget", "thrust", f, lambda: self._target[3]),
         ]
         for name, k in (("x", 0), ("y", 1), ("z", 2), ("qx", 3), ("qy", 4), ("qz", 5), ("qw", 6)):
             specs.append(TocSpec("locSrv", name, f, lambda k=k: self.ext_pose[k]))
@@ -391,6 +415,7 @@ class SimulatedCrazyflie:
         self.estimator_type = value
 
     def _set_controller(self, v: float) -> None:
+        self._motors_dirty = True
         value = int(v)
         if value == CONTROLLER_SMC:
             if self.controller_type != CONTROLLER_SMC:
@@ -653,27 +678,66 @@ class SimulatedCrazyflie:
 
     def tick(self) -> list[bytes]:
         """Run the firmware for the current 1 ms (call before each physics step); returns the
-        datagrams it sends (log data, console)."""
-        now = self.uptime_ms
-        world = self.world
-        i = self.index
-        # 1 kHz: sensors from the physics.
-        body_rate, specific_force, height, rotor_speed = world.fleet.sensor_truth(i)
-        self.acc_g, raw_gyro = self.imu.sample(specific_force, body_rate, STEP_S)
-        if self.gyro_bias_estimate_dps is None:
-            self._calibrate_gyro(raw_gyro)
-            self.gyro_dps = np.zeros(3)
+        datagrams it sends (log data, console).
+
+        Every loop runs at the firmware's rate, and the sensors are sampled at the rate they are
+        read: every loop that reads the IMU (the 500 Hz controller, the 250 Hz complementary
+        filter, the Kalman filter's accumulation, the 25 Hz supervisor, the log blocks) runs on
+        even milliseconds, so the IMU is sampled every 2 ms (each sample with the one-sample noise
+        of the chip and the bias walk over 2 ms; the boot calibration keeps its 512 samples at
+        1 kHz). The power distribution runs when its input changes, on the controller's 500 Hz
+        ticks, with the battery filter advanced over both milliseconds in closed form; on odd
+        milliseconds the motors are re-derived only if something changed them in between (the
+        supervisor stopped or allowed them, a stuck motor, a controller switch)."""
+        now = self.world.step_count - self._boot_step
+        calibrated = self.gyro_bias_estimate_dps is not None
+        if now & 1 and calibrated:
+            if self._motors_dirty or self.supervisor.motors_allowed is not self._motors_were_allowed:
+                self._motor_step(now)
         else:
-            self.gyro_dps = raw_gyro - self.gyro_bias_estimate_dps
+            self._sensor_step(now, calibrated)
+            if not now & 1:
+                self._control_step()
+                self._motor_step(now)
+            elif self._motors_dirty or self.supervisor.motors_allowed is not self._motors_were_allowed:
+                self._motor_step(now)
+        # Log blocks; link inactivity resets them (as the firmware does after 1 s of silence).
+        logs = self.logs
+        if logs.blocks:
+            if self._last_rx_ms is not None and now - self._last_rx_ms >= LINK_INACTIVITY_MS:
+                logs.reset()
+                self.stats.log_resets_on_inactivity += 1
+            for payload in logs.due(now):
+                self._outbox.append(encode(Port.LOG, LOG_DATA, payload))
+        while self._delayed and self._delayed[0][0] <= now:
+            self._outbox.append(self._delayed.pop(0)[1])
+        if not self._outbox:
+            return []
+        return self._flush()
+
+    def _sensor_step(self, now: int, calibrated: bool) -> None:
+        """The IMU sample and everything that runs on it (estimators, battery, supervisor)."""
+        world = self.world
+        body_rate, specific_force, height, rotor_speed = world.fleet.sensor_truth(self.index)
+        ax, ay, az, gx, gy, gz = self.imu.sample_floats(
+            specific_force[0], specific_force[1], specific_force[2],
+            body_rate[0], body_rate[1], body_rate[2], 2 * STEP_S if calibrated else STEP_S)
+        self.acc_g = (ax, ay, az)
+        if not calibrated:
+            self._calibrate_gyro((gx, gy, gz))
+            self.gyro_dps = (0.0, 0.0, 0.0)
+        else:
+            bx, by, bz = self._gyro_bias
+            self.gyro_dps = (gx - bx, gy - by, gz - bz)
         if now % 20 == 0:
             reading = self.baro.sample(height, 0.02)
             self.baro_asl, self.baro_pressure, self.baro_temp = (
                 reading.asl_m, reading.pressure_mbar, reading.temperature_c)
             self.complementary.update_baro(self.baro_asl, 0.02)
         # Estimators (the stabilizer waits for the gyro calibration)
-        calibrated = self.gyro_bias_estimate_dps is not None
         if calibrated and now % 4 == 0:
-            self.complementary.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), 0.004)
+            g, a = self.gyro_dps, self.acc_g
+            self.complementary.update_imu_floats(g[0], g[1], g[2], a[0], a[1], a[2], 0.004)
         if self.reset_estimation and self.estimator_type == ESTIMATOR_KALMAN:
             # the estimator task's reset (estimator_kalman.c: estimatorKalmanInit, then
             # resetEstimation = false without VALUE_UPDATED), from kalman.initialYaw
@@ -681,50 +745,41 @@ class SimulatedCrazyflie:
             self.kalman.reset(yaw_rad=self.kalman_initial_yaw)
             self.reset_estimation = 0
         if calibrated and self.estimator_type == ESTIMATOR_KALMAN:
-            self.kalman.update_imu(tuple(self.gyro_dps), tuple(self.acc_g), STEP_S,
-                                   flying=self.supervisor.is_flying)
+            # one sample per 2 ms: the filter averages what it gets over its 10 ms prediction
+            self.kalman.update_imu(self.gyro_dps, self.acc_g, 2 * STEP_S, flying=self.supervisor.is_flying)
         # 100 Hz: idle high-level planner and battery.
         if now % 10 == 0:
             if self.supervisor.can_fly:
                 self.commander.high_level_idle(now)
-            grams = self.params_physical.k_l * sum(w * w for w in rotor_speed) * 1000.0 / GRAVITY
+            w1, w2, w3, w4 = rotor_speed
+            grams = self.params_physical.k_l * (w1 * w1 + w2 * w2 + w3 * w3 + w4 * w4) * 1000.0 / GRAVITY
             v = self.battery.step(motor_current_estimate(grams), 0.01)
             if self._voltage_override is None:
-                world.set_battery_voltage(v, i)
+                world.set_battery_voltage(v, self.index)
         # 25 Hz: supervisor.
         if calibrated and now % 40 == 0:
             self.supervisor.update(now, self.commander.age_ms(now), any(r > 0 for r in self.motor_ratio),
-                                   (float(self.acc_g[0]), float(self.acc_g[1]), float(self.acc_g[2])))
-        # 500 Hz controller; motors at 1 kHz with the latest control output.
-        if now % 2 == 0:
-            self._control_step()
-        self._motor_step()
-        # Log blocks; link inactivity resets them (as the firmware does after 1 s of silence).
-        if (self._last_rx_ms is not None and now - self._last_rx_ms >= LINK_INACTIVITY_MS
-                and self.logs.blocks):
-            self.logs.reset()
-            self.stats.log_resets_on_inactivity += 1
-        for payload in self.logs.due(now):
-            self._outbox.append(encode(Port.LOG, LOG_DATA, payload))
-        while self._delayed and self._delayed[0][0] <= now:
-            self._outbox.append(self._delayed.pop(0)[1])
-        return self._flush()
+                                   self.acc_g)
 
     def _control_step(self) -> None:
         sp = self.supervisor.filter_setpoint(self.commander.active)
-        self.target = AttitudeSetpoint(
-            roll_deg=sp.roll_deg, pitch_deg=sp.pitch_deg, yaw_rate_dps=sp.yaw_rate_dps,
-            thrust=sp.thrust, mode=sp.mode,
-            roll_rate_mode=self.stab_mode[0] == 0, pitch_rate_mode=self.stab_mode[1] == 0,
-            roll_rate_dps=sp.roll_deg, pitch_rate_dps=sp.pitch_deg)
-        est = self.estimate()
+        roll_rate_mode = self.stab_mode[0] == 0
+        pitch_rate_mode = self.stab_mode[1] == 0
+        self._target = (sp.roll_deg, sp.pitch_deg, sp.yaw_rate_dps, sp.thrust, sp.mode, roll_rate_mode,
+                        pitch_rate_mode)
         if self.controller_type == CONTROLLER_SMC:
-            self._smc_step(sp, est)
+            self._smc_step(sp, self.estimate())
             return
         self._smc_duty = None
-        self.control = self.controller.update(self.target, est.roll_deg, est.pitch_deg, est.yaw_deg,
-                                              (float(self.gyro_dps[0]), float(self.gyro_dps[1]),
-                                               float(self.gyro_dps[2])))
+        estimator = self.kalman if self.estimator_type == ESTIMATOR_KALMAN else self.complementary
+        roll, pitch, yaw = estimator.attitude_deg()
+        g = self.gyro_dps
+        # in rate mode the setpoint's roll/pitch fields are the rates (AttitudeSetpoint's
+        # roll_rate_dps/pitch_rate_dps, as the target property shows)
+        self._control = self.controller.update_floats(
+            (sp.mode, roll_rate_mode, pitch_rate_mode), sp.roll_deg, sp.pitch_deg, sp.yaw_rate_dps,
+            sp.thrust, roll_rate_mode, pitch_rate_mode, sp.roll_deg, sp.pitch_deg, roll, pitch, yaw,
+            g[0], g[1], g[2])
 
     def _smc_step(self, sp, est) -> None:
         """The thesis's attitude SMC in place of the PID: desired attitude from the RPYT setpoint
@@ -734,7 +789,7 @@ class SimulatedCrazyflie:
             self._smc_yaw_deg = est.yaw_deg
             self.smc.reset()
             self._smc_duty = [0.0, 0.0, 0.0, 0.0]
-            self.control = ControlOutput(0, 0, 0, 0.0)
+            self._control = (0, 0, 0, 0.0)
             return
         self._smc_yaw_deg = (self._smc_yaw_deg + sp.yaw_rate_dps * 0.002 + 180.0) % 360.0 - 180.0
         q_d = quat.from_euler_zyx(math.radians(sp.roll_deg), -math.radians(sp.pitch_deg),
@@ -746,24 +801,38 @@ class SimulatedCrazyflie:
                               tuple(math.radians(float(g)) for g in self.gyro_dps), tuple(q_d), thrust_n,
                               battery_voltage=self.battery_voltage)
         self._smc_duty = [float(d) for d in out.duty]
-        self.control = ControlOutput(0, 0, 0, float(sp.thrust))
+        self._control = (0, 0, 0, float(sp.thrust))
 
-    def _motor_step(self) -> None:
+    def _motor_step(self, now: int) -> None:
+        """Power distribution of the held control output -> PWM ratios -> motor duty, with the
+        battery filter advanced over the milliseconds since the last call (stabilizer.c runs it
+        every 1 kHz tick; its input changes at 500 Hz)."""
         allowed = self.supervisor.motors_allowed
+        self._motors_were_allowed = allowed
+        self._motors_dirty = False
+        steps = now - self._filter_ms
+        self._filter_ms = now
         if self.controller_type == CONTROLLER_SMC and self._smc_duty is not None:
             duty = list(self._smc_duty) if allowed else [0.0, 0.0, 0.0, 0.0]
             self.motor_ratio = [round(d * PWM_MAX) for d in duty]
         else:
-            ratios = list(self.power.update(self.control, self.battery_voltage, motors_allowed=allowed))
-            self.motor_ratio = ratios
-            duty = [r / PWM_MAX for r in ratios]
+            if allowed:
+                r1, r2, r3, r4 = self.power.update_floats(*self._control, self.battery_voltage, max(steps, 1))
+            else:
+                # the firmware skips controlMotors: motors stopped, the voltage filter not updated
+                r1, r2, r3, r4 = self.power.update(self._ZERO_CONTROL, self.battery_voltage,
+                                                   motors_allowed=False)
+            self.motor_ratio = [r1, r2, r3, r4]
+            duty = [r1 / PWM_MAX, r2 / PWM_MAX, r3 / PWM_MAX, r4 / PWM_MAX]
         if self.faults.stuck_motor is not None:
             duty[self.faults.stuck_motor] = self.faults.stuck_duty
         if duty != self._last_duty:  # re-deriving the motor inputs is not free; skip repeats
             self._last_duty = duty
-            self.world.set_motor_duty(duty, index=self.index)
+            self.world.set_drone_motor_duty_trusted(self.index, duty)
 
-    def _calibrate_gyro(self, raw_gyro: np.ndarray) -> None:
+    _ZERO_CONTROL = ControlOutput(0, 0, 0, 0.0)
+
+    def _calibrate_gyro(self, raw_gyro: tuple[float, float, float]) -> None:
         # 512 still samples (variance below the firmware's threshold); restart if it moves.
         self._gyro_calibration.append(raw_gyro)
         if len(self._gyro_calibration) < 512:
@@ -771,6 +840,7 @@ class SimulatedCrazyflie:
         samples = np.array(self._gyro_calibration)
         if np.all(samples.var(axis=0) < 100.0):
             self.gyro_bias_estimate_dps = samples.mean(axis=0)
+            self._gyro_bias = tuple(float(b) for b in self.gyro_bias_estimate_dps)
             self.console(f"SIM: gyro bias calibrated ({', '.join(f'{b:+.2f}' for b in samples.mean(0))}"
                          " deg/s)")
         self._gyro_calibration.clear()
@@ -808,6 +878,7 @@ class SimulatedCrazyflie:
         if not 0.0 <= duty <= 1.0:
             raise ParameterError(f"stuck motor duty must be within [0, 1], got {duty!r}")
         self.faults = FirmwareFaults(stuck_motor=motor, stuck_duty=duty)
+        self._motors_dirty = True
 
     # ------------------------------------------------------------------ truth, for tests
 

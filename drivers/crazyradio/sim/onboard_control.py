@@ -235,7 +235,7 @@ class ControlOutput:
 class _PidAxis:
     """State and update of one firmware PID (``PidObject`` of pid.c)."""
 
-    __slots__ = ("dt", "gains", "integral", "is_yaw_angle", "prev_measured")
+    __slots__ = ("_fast", "dt", "gains", "integral", "is_yaw_angle", "prev_measured")
 
     def __init__(self, gains: PidGains, dt: float, is_yaw_angle: bool = False) -> None:
         self.gains = gains
@@ -243,6 +243,23 @@ class _PidAxis:
         self.is_yaw_angle = is_yaw_angle
         self.integral = 0.0  # ∫e dt [unit·s]
         self.prev_measured = 0.0  # pidInit starts it at 0
+        self._fast = (dt, gains.i_limit, gains.kp, gains.kd, gains.ki, gains.kff)
+
+    def step(self, desired: float, measured: float) -> float:
+        """:meth:`update` for an axis that is not the yaw angle, with its constants read once (the
+        same operations in the same order)."""
+        dt, i_limit, kp, kd, ki, kff = self._fast
+        error = desired - measured
+        delta = -(measured - self.prev_measured)
+        integral = self.integral + error * dt
+        if i_limit != 0.0:
+            if integral > i_limit:
+                integral = i_limit
+            elif integral < -i_limit:
+                integral = -i_limit
+        self.integral = integral
+        self.prev_measured = measured
+        return kp * error + kd * delta / dt + ki * integral + kff * desired
 
     def reset(self, measured: float) -> None:
         """``pidReset``: error and integral 0, previous measurement = ``measured``."""
@@ -352,43 +369,63 @@ class OnboardPidController:
         if len(gyro_dps) != 3:
             raise ValueError(f"gyro_dps must have 3 components, got {gyro_dps!r}")
         gyro_x, gyro_y, gyro_z = (_finite(f"gyro_dps[{i}]", g) for i, g in enumerate(gyro_dps))
-
         # setpoint.mode holds the roll/pitch stabilisation modes too, so a switch between angle
         # and rate mode is a mode change (setpointModeChanged compares the whole struct).
         mode = (setpoint.mode, setpoint.roll_rate_mode, setpoint.pitch_rate_mode)
+        return ControlOutput(*self.update_floats(
+            mode, setpoint.roll_deg, setpoint.pitch_deg, setpoint.yaw_rate_dps, setpoint.thrust,
+            setpoint.roll_rate_mode, setpoint.pitch_rate_mode, setpoint.roll_rate_dps,
+            setpoint.pitch_rate_dps, roll, pitch, yaw, gyro_x, gyro_y, gyro_z))
+
+    def update_floats(self, mode: tuple, roll_sp: float, pitch_sp: float, yaw_rate_sp: float,
+                      thrust: float, roll_rate_mode: bool, pitch_rate_mode: bool, roll_rate_sp: float,
+                      pitch_rate_sp: float, roll: float, pitch: float, yaw: float,
+                      gyro_x: float, gyro_y: float, gyro_z: float) -> tuple[int, int, int, float]:
+        """:meth:`update` on plain floats, for the simulated firmware's 500 Hz loop: no checks (the
+        firmware's setpoints are checked where the packet arrives, its attitude and gyro are its
+        own finite floats) and no objects; returns ``(roll, pitch, yaw, thrust)`` of
+        :class:`ControlOutput`. ``mode`` is any value whose change resets the PIDs (:meth:`update`
+        passes the setpoint's mode with its two rate-mode flags)."""
         if mode != self._previous_mode:
             self._reinitialize(roll, pitch, yaw)  # "to prevent control bump"; yawDes is kept
         self._previous_mode = mode
 
         # Yaw is in rate mode on the legacy path: the rate moves the yaw angle setpoint.
         # YAW_MAX_DELTA is 0 on the CF2 (platform_defaults.h), so the setpoint is not tied to yaw.
-        self._yaw_desired = _wrap180(self._yaw_desired + setpoint.yaw_rate_dps * self.dt)
+        self._yaw_desired = _wrap180(self._yaw_desired + yaw_rate_sp * self.dt)
 
         # x/y disabled: roll and pitch come straight from the setpoint; z disabled: so does thrust.
-        roll_rate_desired = self._roll.update(setpoint.roll_deg, roll)
-        pitch_rate_desired = self._pitch.update(setpoint.pitch_deg, pitch)
+        step = _PidAxis.step
+        roll_rate_desired = step(self._roll, roll_sp, roll)
+        pitch_rate_desired = step(self._pitch, pitch_sp, pitch)
         yaw_rate_desired = self._yaw.update(self._yaw_desired, yaw)
-        if setpoint.roll_rate_mode:
-            roll_rate_desired = setpoint.roll_rate_dps
-        if setpoint.pitch_rate_mode:
-            pitch_rate_desired = setpoint.pitch_rate_dps
+        if roll_rate_mode:
+            roll_rate_desired = roll_rate_sp
+        if pitch_rate_mode:
+            pitch_rate_desired = pitch_rate_sp
         self._rate_desired = (roll_rate_desired, pitch_rate_desired, yaw_rate_desired)
 
         # The gyro's y is negated into the legacy pitch rate (nose up positive), matching the
         # legacy pitch angle.
-        roll_out = saturate_int16(self._roll_rate.update(roll_rate_desired, gyro_x))
-        pitch_out = saturate_int16(self._pitch_rate.update(pitch_rate_desired, -gyro_y))
-        yaw_out = saturate_int16(self._yaw_rate.update(yaw_rate_desired, gyro_z))
-        thrust = setpoint.thrust
+        roll_out = step(self._roll_rate, roll_rate_desired, gyro_x)
+        pitch_out = step(self._pitch_rate, pitch_rate_desired, -gyro_y)
+        yaw_out = step(self._yaw_rate, yaw_rate_desired, gyro_z)
+        # saturate_int16, written out for the three outputs (the usual case: within range)
+        if (-INT16_LIMIT <= roll_out <= INT16_LIMIT and -INT16_LIMIT <= pitch_out <= INT16_LIMIT
+                and -INT16_LIMIT <= yaw_out <= INT16_LIMIT):
+            roll_out, pitch_out, yaw_out = int(roll_out), int(pitch_out), int(yaw_out)
+        else:
+            roll_out, pitch_out, yaw_out = (saturate_int16(roll_out), saturate_int16(pitch_out),
+                                            saturate_int16(yaw_out))
 
         if thrust == 0.0:
             # On the ground: no output, no integral wind-up, and the yaw setpoint follows the
             # drone so that it does not spin to an old heading at take-off.
             self._reinitialize(roll, pitch, yaw)
             self._yaw_desired = yaw
-            return ControlOutput(0, 0, 0, 0.0)
+            return (0, 0, 0, 0.0)
         # Saturation is symmetric, so the negation cannot overflow.
-        return ControlOutput(roll_out, pitch_out, -yaw_out, thrust)
+        return (roll_out, pitch_out, -yaw_out, float(thrust))
 
 
 # --- power distribution ----------------------------------------------------------------------------
@@ -484,6 +521,14 @@ class PowerDistribution:
         self.config = config
         self._filtered_vbat = config.vbat_initial
         self._requested = (0, 0, 0, 0)
+        # update_floats' constants: the filter gain over 1 and 2 ticks, the cubic's shift (see
+        # PowerDistributionConfig.motor_voltage) and the limits
+        c = config
+        shift = -c.a2 / (3.0 * c.a3)
+        big_p = (c.a1 - c.a2 * c.a2 / (3.0 * c.a3)) / c.a3
+        self._gain = {1: c.vbat_filter_gain, 2: 1.0 - (1.0 - c.vbat_filter_gain) ** 2}
+        self._fast = (c.battery_compensated, c.vbat_cutoff, c.thrust_max_n, c.thrust_min_n, c.a3, shift,
+                      c.thrust_n(shift), big_p * big_p * big_p / 27.0, c.idle_thrust)
 
     @property
     def filtered_vbat(self) -> float:
@@ -518,6 +563,53 @@ class PowerDistribution:
             return 0
         return int(PWM_MAX * c.motor_voltage(thrust) / self._filtered_vbat)
 
+    def update_floats(self, roll: int, pitch: int, yaw: int, thrust: float, vbat: float,
+                      filter_steps: int = 1) -> tuple[int, int, int, int]:
+        """:meth:`update` with the motors allowed, for the simulated firmware's loop: the control
+        output as its four numbers, no checks (the firmware's own finite values), and the battery
+        filter advanced by ``filter_steps`` 1 kHz ticks at once, in closed form
+        (``v += (1 − (1 − b)^k)·(vbat − v)``, exact for ``vbat`` held over those ticks), so that the
+        firmware can run this at the rate its input changes (500 Hz) and still filter at 1 kHz."""
+        gain = self._gain.get(filter_steps)
+        if gain is None:
+            gain = 1.0 - (1.0 - self.config.vbat_filter_gain) ** filter_steps
+        v = self._filtered_vbat + gain * (vbat - self._filtered_vbat)
+        self._filtered_vbat = v
+        if thrust == 0.0:
+            # controller_pid.c zeroes the attitude outputs at zero thrust; applied here too so that
+            # a zero-thrust output from any source means motors off.
+            roll = pitch = yaw = 0
+        r = int(roll / 2.0)
+        p = int(pitch / 2.0)
+        t = thrust
+        m1, m2 = int(t - r + p + yaw), int(t - r - p - yaw)
+        m3, m4 = int(t + r - p + yaw), int(t + r + p - yaw)
+        compensated, cutoff, tmax, low, a3, s, ts, p3, idle = self._fast
+        if compensated:
+            if v < cutoff:
+                m1 = m2 = m3 = m4 = 0
+            else:
+                # motors.c per motor: thrust [N] of the command, the cubic's root, over the battery
+                # (the same operations in the same order as _compensate and motor_voltage)
+                cbrt, sqrt = math.cbrt, math.sqrt
+                out = []
+                for m in (m1, m2, m3, m4):
+                    f = m / PWM_MAX * tmax
+                    if f < low:
+                        out.append(0)
+                        continue
+                    q = (ts - f) / a3
+                    root = sqrt(q * q / 4.0 + p3)
+                    out.append(int(PWM_MAX * (cbrt(-q / 2.0 + root) + cbrt(-q / 2.0 - root) + s) / v))
+                m1, m2, m3, m4 = out
+        self._requested = (m1, m2, m3, m4)
+        top = max(m1, m2, m3, m4)
+        if top > PWM_MAX or min(m1, m2, m3, m4) < idle:
+            excess = top - PWM_MAX if top > PWM_MAX else 0
+            return (min(max(m1 - excess, idle), PWM_MAX), min(max(m2 - excess, idle), PWM_MAX),
+                    min(max(m3 - excess, idle), PWM_MAX), min(max(m4 - excess, idle), PWM_MAX))
+        return (m1, m2, m3, m4)  # within [idle, PWM_MAX]: the cap changes nothing
+
     def update(self, control: ControlOutput, vbat: float, motors_allowed: bool = True
                ) -> tuple[int, int, int, int]:
         """One stabilizer tick of ``controlMotors`` (stabilizer.c): mix, compensate, cap.
@@ -539,6 +631,11 @@ class PowerDistribution:
         if not motors_allowed:
             self._requested = (0, 0, 0, 0)
             return (0, 0, 0, 0)
+        return self.update_floats(control.roll, control.pitch, control.yaw, control.thrust, vbat)
+
+    def _update_reference(self, control: ControlOutput, vbat: float) -> tuple[int, int, int, int]:
+        """The straightforward form of :meth:`update_floats` (one filter tick), kept as the
+        reference the tests compare the fast form with."""
         c = self.config
         self._filtered_vbat += c.vbat_filter_gain * (vbat - self._filtered_vbat)
 

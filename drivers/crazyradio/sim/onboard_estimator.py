@@ -221,6 +221,7 @@ class ComplementaryEstimator:
         half = 0.5 * _finite("initial_yaw_rad", initial_yaw_rad)
         self.params = params
         self._qw, self._qx, self._qy, self._qz = math.cos(half), 0.0, 0.0, math.sin(half)
+        self._euler: tuple[float, float, float] | None = None  # attitude_deg of the current q
         self._integral = [0.0, 0.0, 0.0]
         self._base_z_acc = 1.0
         self._calibrated = False
@@ -250,9 +251,15 @@ class ComplementaryEstimator:
         g = _vector("gyro_dps", gyro_dps, 3)
         a = _vector("acc_g", acc_g, 3)
         dt = _positive("dt", dt)
+        self.update_imu_floats(float(g[0]), float(g[1]), float(g[2]), float(a[0]), float(a[1]),
+                               float(a[2]), dt)
+
+    def update_imu_floats(self, gyro_x: float, gyro_y: float, gyro_z: float, ax: float, ay: float,
+                          az: float, dt: float) -> None:
+        """:meth:`update_imu` on plain floats without the checks, for the simulated firmware's
+        loop (its own finite IMU floats and positive step)."""
         p = self.params
-        gx, gy, gz = (math.radians(float(c)) for c in g)
-        ax, ay, az = (float(c) for c in a)
+        gx, gy, gz = math.radians(gyro_x), math.radians(gyro_y), math.radians(gyro_z)
         qw, qx, qy, qz = self._qw, self._qx, self._qy, self._qz
         norm_a = math.sqrt(ax * ax + ay * ay + az * az)
         if norm_a > 0.0:
@@ -285,6 +292,7 @@ class ComplementaryEstimator:
         nz = qz + qw * hz + qx * hy - qy * hx
         n = math.sqrt(nw * nw + nx * nx + ny * ny + nz * nz)
         self._qw, self._qx, self._qy, self._qz = nw / n, nx / n, ny / n, nz / n
+        self._euler = None
 
         # Vertical acceleration without gravity [g]: a · (R{q}ᵀ ẑ) − the value at the first step
         # (sensfusion6's baseZacc, "assuming we are in a static position").
@@ -355,6 +363,14 @@ class ComplementaryEstimator:
     def acc_z_without_gravity_g(self) -> float:
         """Vertical acceleration minus the boot value [g] (the firmware's ``state.acc.z``)."""
         return self._acc_z_wo_gravity
+
+    def attitude_deg(self) -> tuple[float, float, float]:
+        """(roll, legacy pitch, yaw) [deg] of :meth:`state`, without building the state (kept until
+        the next attitude update: the 500 Hz controller reads the 250 Hz attitude twice)."""
+        euler = self._euler
+        if euler is None:
+            euler = self._euler = _legacy_euler_deg(self._qw, self._qx, self._qy, self._qz)
+        return euler
 
     def state(self) -> EstimatedState:
         """The current estimate (legacy pitch; quaternion right-handed; x = y = 0)."""
@@ -684,6 +700,11 @@ class KalmanEstimator:
     def covariance(self) -> FloatArray:
         """The 9×9 covariance of ``[x, y, z, px, py, pz, d0, d1, d2]`` (a copy)."""
         return self._P.copy()
+
+    def attitude_deg(self) -> tuple[float, float, float]:
+        """(roll, legacy pitch, yaw) [deg] of :meth:`state`, without building the state."""
+        w, x, y, z = self._q.tolist()
+        return _legacy_euler_deg(w, x, y, z)
 
     def state(self) -> EstimatedState:
         """The current estimate (``kalmanCoreExternalizeState``): velocity rotated to the world

@@ -210,16 +210,87 @@ class ImuModel:
         # Per-sample white-noise std [g], [°/s] and walk scales, computed once.
         self._acc_white = noise.accel_white_std_g
         self._gyro_white = noise.gyro_white_std_dps
+        # The fast path's state (sample_floats): biases as floats, normals drawn a block ahead.
+        self._fast_ready = False
+        self._normals: list[list[float]] = []
+        self._normal_at = 0
 
     @property
     def accel_bias_g(self) -> FloatArray:
         """Current accelerometer bias a_b [g], body frame (a copy)."""
+        self._leave_fast_path()
         return self._accel_bias.copy()
 
     @property
     def gyro_bias_dps(self) -> FloatArray:
         """Current gyroscope bias ω_b [°/s], body frame (a copy)."""
+        self._leave_fast_path()
         return self._gyro_bias.copy()
+
+    def _leave_fast_path(self) -> None:
+        if self._fast_ready:
+            self._accel_bias = np.array(self._fast_ab)
+            self._gyro_bias = np.array(self._fast_gb)
+            self._fast_ready = False
+
+    NORMALS_BLOCK = 256
+    """Samples' worth of normals :meth:`sample_floats` draws at a time (12 per sample)."""
+
+    def sample_floats(self, fx: float, fy: float, fz: float, wx: float, wy: float, wz: float,
+                      dt: float) -> tuple[float, float, float, float, float, float]:
+        """:meth:`sample` for the simulated firmware's hot path: the same model on plain floats,
+        without the argument checks (the firmware passes the physics' finite floats and its own
+        positive ``dt``), returning ``(ax, ay, az [g], gx, gy, gz [°/s])``.
+
+        Each sample uses 12 standard normals as :meth:`sample` does, but they are drawn from the
+        generator :data:`NORMALS_BLOCK` samples ahead (one call of the generator instead of one per
+        sample), so the stream of values differs from :meth:`sample`'s: still a function of the seed
+        and the calls alone. Mixing the two paths on one model is allowed (they share the biases).
+        """
+        if not self._fast_ready:
+            self._fast_ab = [float(v) for v in self._accel_bias]
+            self._fast_gb = [float(v) for v in self._gyro_bias]
+            n = self.noise
+            self._fast_const = (n.accel_bias_random_walk, n.gyro_bias_random_walk, n.quantize,
+                                n.accel_lsb_g, n.gyro_lsb_dps, n.accel_range_g, n.gyro_range_dps)
+            self._fast_ready = True
+        if self._normal_at >= len(self._normals):
+            self._normals = self._rng.standard_normal((self.NORMALS_BLOCK, 12)).tolist()
+            self._normal_at = 0
+        z = self._normals[self._normal_at]
+        self._normal_at += 1
+        ab, gb = self._fast_ab, self._fast_gb
+        aw, gw = self._acc_white, self._gyro_white
+        walk_a, walk_g, quantize, lsb_a, lsb_g, range_a, range_g = self._fast_const
+        k = 1.0 / MPS2_PER_G
+        d = 180.0 / math.pi
+        ax = fx * k + ab[0] + aw * z[0]
+        ay = fy * k + ab[1] + aw * z[1]
+        az = fz * k + ab[2] + aw * z[2]
+        gx = wx * d + gb[0] + gw * z[3]
+        gy = wy * d + gb[1] + gw * z[4]
+        gz = wz * d + gb[2] + gw * z[5]
+        # Bias walk after the sample: b(k+1) = b(k) + N(0, dt σ_b²) (4.9).
+        sqdt = math.sqrt(dt)
+        sa, sg = walk_a * sqdt, walk_g * sqdt
+        ab[0] += sa * z[6]
+        ab[1] += sa * z[7]
+        ab[2] += sa * z[8]
+        gb[0] += sg * z[9]
+        gb[1] += sg * z[10]
+        gb[2] += sg * z[11]
+        if quantize:
+            # round() is round-half-even, as np.rint; counts saturate at the int16 range
+            cax, cay, caz = round(ax / lsb_a), round(ay / lsb_a), round(az / lsb_a)
+            cgx, cgy, cgz = round(gx / lsb_g), round(gy / lsb_g), round(gz / lsb_g)
+            if not (-32768 <= cax <= 32767 and -32768 <= cay <= 32767 and -32768 <= caz <= 32767
+                    and -32768 <= cgx <= 32767 and -32768 <= cgy <= 32767 and -32768 <= cgz <= 32767):
+                cax, cay, caz, cgx, cgy, cgz = (min(max(c, -32768), 32767)
+                                                for c in (cax, cay, caz, cgx, cgy, cgz))
+            return cax * lsb_a, cay * lsb_a, caz * lsb_a, cgx * lsb_g, cgy * lsb_g, cgz * lsb_g
+        return (min(max(ax, -range_a), range_a), min(max(ay, -range_a), range_a),
+                min(max(az, -range_a), range_a), min(max(gx, -range_g), range_g),
+                min(max(gy, -range_g), range_g), min(max(gz, -range_g), range_g))
 
     def sample(self, specific_force_body_mps2: ArrayLike, angular_velocity_body_rads: ArrayLike,
                dt: float) -> tuple[FloatArray, FloatArray]:
@@ -238,6 +309,7 @@ class ImuModel:
         f = _vec3("specific_force_body_mps2", specific_force_body_mps2)
         w = _vec3("angular_velocity_body_rads", angular_velocity_body_rads)
         dt = _time_step(dt)
+        self._leave_fast_path()
         n = self.noise
         z = self._rng.standard_normal(12)
         acc = f / MPS2_PER_G + self._accel_bias + self._acc_white * z[0:3]

@@ -70,6 +70,7 @@ class Supervisor:
 
     def __init__(self, tumble_check: bool = True) -> None:
         self.state = FlightState.PRE_FLIGHT_CHECKS_NOT_PASSED
+        self._filtered: tuple = (None, None, None)  # filter_setpoint's last (input, state, output)
         self.tumble_check = tumble_check
         self.tumbled = False
         self._tilt_since_ms: int | None = None
@@ -103,12 +104,24 @@ class Supervisor:
         return self.state in CAN_FLY or self.state is FlightState.PRE_FLIGHT_CHECKS_PASSED
 
     @property
+    def state(self) -> FlightState:
+        """The supervisor's state (``supervisor.info`` bits, the firmware's ``supervisorState``)."""
+        return self._state
+
+    @state.setter
+    def state(self, new: FlightState) -> None:
+        self._state = new
+        # read every 2 ms by the firmware's loops; an enum's set membership is not free
+        self._can_fly = new in CAN_FLY
+        self._is_flying = new in (FlightState.FLYING, FlightState.WARNING_LEVEL_OUT)
+
+    @property
     def can_fly(self) -> bool:
-        return self.state in CAN_FLY
+        return self._can_fly
 
     @property
     def is_flying(self) -> bool:
-        return self.state in (FlightState.FLYING, FlightState.WARNING_LEVEL_OUT)
+        return self._is_flying
 
     @property
     def locked(self) -> bool:
@@ -232,7 +245,14 @@ class Supervisor:
     def filter_setpoint(self, sp: Setpoint) -> Setpoint:
         """What the stabilizer uses: zeroed while the drone cannot fly, levelled in
         WarningLevelOut (thrust kept from the last setpoint)."""
-        if self.state is FlightState.WARNING_LEVEL_OUT:
+        if sp is self._filtered[0] and self._state is self._filtered[1]:
+            return self._filtered[2]  # the same setpoint in the same state (2 ms later): the same result
+        out = self._filter(sp)
+        self._filtered = (sp, self._state, out)
+        return out
+
+    def _filter(self, sp: Setpoint) -> Setpoint:
+        if self._state is FlightState.WARNING_LEVEL_OUT:
             return replace(sp, roll_deg=0.0, pitch_deg=0.0, yaw_rate_dps=0.0,
                            mode=(MODE_DISABLE, MODE_DISABLE, MODE_DISABLE, MODE_ABS, MODE_ABS,
                                  MODE_VELOCITY))
@@ -242,4 +262,4 @@ class Supervisor:
 
     @property
     def motors_allowed(self) -> bool:
-        return self.can_fly
+        return self._can_fly

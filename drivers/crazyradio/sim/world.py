@@ -97,7 +97,7 @@ class SimWorld:
         self.disturbances = tuple(copy.deepcopy(list(disturbances)))
         self.rng = np.random.default_rng(self.config.seed)
         self.step_count = 0
-        self._duty = np.zeros((self.n, 4))
+        self._duty_rows = [[0.0, 0.0, 0.0, 0.0] for _ in range(self.n)]
         if initial_positions is None:
             start = np.zeros((self.n, 3))
             start[:, 0] = 0.5 * np.arange(self.n)
@@ -175,20 +175,28 @@ class SimWorld:
         (shape (N, 4)) when ``index`` is None."""
         if index is None:
             self.fleet.set_motor_duty(duty)
-            self._duty[:] = np.clip(np.broadcast_to(np.asarray(duty, dtype=np.float64),
-                                                    (self.n, 4)), 0.0, 1.0)
+            self._duty_rows = np.clip(np.broadcast_to(np.asarray(duty, dtype=np.float64),
+                                                      (self.n, 4)), 0.0, 1.0).tolist()
             return
         self.check_index(index)
         d = np.asarray(duty, dtype=np.float64)
         if d.shape != (4,):
             raise ParameterError(f"motor duty of one drone must have shape (4,), got {d.shape}")
         self.fleet.set_drone_motor_duty(int(index), d.tolist())
-        self._duty[index] = np.clip(d, 0.0, 1.0)
+        self._duty_rows[index] = np.clip(d, 0.0, 1.0).tolist()
+
+    def set_drone_motor_duty_trusted(self, index: int, duty: list[float]) -> None:
+        """:meth:`set_motor_duty` of one drone for the simulated firmware, which calls it up to
+        every millisecond: ``index`` a drone of this world and ``duty`` four floats in [0, 1] by
+        construction (PWM ratios over 65535, a checked stuck-motor duty), so nothing is checked
+        here; the list is kept (the caller must not change it afterwards)."""
+        self.fleet.set_drone_motor_duty_trusted(index, duty)
+        self._duty_rows[index] = duty
 
     @property
     def motor_duty(self) -> NDArray[np.float64]:
         """The PWM duty last set per motor, (N, 4) copy."""
-        return self._duty.copy()
+        return np.array(self._duty_rows, dtype=np.float64)
 
     def set_battery_voltage(self, voltage: float, index: int) -> None:
         """Battery voltage [V] of drone ``index`` (the firmware's battery model drives this)."""
