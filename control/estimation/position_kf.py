@@ -106,6 +106,31 @@ IX_YAW = 8
 # the off-diagonal entries of a row-major 4x4 matrix
 _OFF_DIAGONAL_4 = tuple(i for i in range(16) if i % 5)
 
+# The model (5.2)/(5.3) couples the states in three separate blocks: the horizontal one (x, y, vx,
+# vy, φ_b, θ_b, ω_xb, ω_yb: the tilt moves x and y, whatever the yaw), the vertical one (z, vz) and
+# the yaw one (ψ, ω_zb); H (5.4) measures x, y in the first, z in the second and ψ in the third, and
+# R is diagonal. A covariance that is block-diagonal so (the default one) stays so exactly (the
+# entries between the blocks are sums of products with zeros), so the filter can run per block: an
+# 8x8 numpy block and two 2x2 blocks in floats, about 0.6 of the dense filter's cost per step
+# (measured, a predict and an update: :meth:`PositionKf._propagate_blocks`,
+# :meth:`PositionKf._update_blocks`; the same numbers up to rounding,
+# tests/control/estimation/test_position_kf_blocks.py).
+_H_BLOCK = (0, 1, 3, 4, 6, 7, 9, 10)
+_H_FLAT = np.array([12 * i + j for i in _H_BLOCK for j in _H_BLOCK])
+_HH = np.ix_(_H_BLOCK, _H_BLOCK)
+_H_INDEX = np.array(_H_BLOCK)
+# the vertical (z, vz) = (2, 5) and yaw (ψ, ω_zb) = (8, 11) blocks' entries, row-major, in one put
+_ZY_FLAT = np.array([2 * 12 + 2, 2 * 12 + 5, 5 * 12 + 2, 5 * 12 + 5, 8 * 12 + 8, 8 * 12 + 11, 11 * 12 + 8,
+                     11 * 12 + 11])
+_ZY_STATE = np.array([2, 5, 8, 11])
+_OFF_BLOCK = np.ones((N_STATE, N_STATE), dtype=bool)
+for _block in (_H_BLOCK, (2, 5), (8, 11)):
+    _OFF_BLOCK[np.ix_(_block, _block)] = False
+del _block
+_dot = np.dot
+"""``np.dot``: for these small 2-D products the same BLAS call as ``@`` with less overhead."""
+_sum = np.add.reduce
+
 
 @dataclass(frozen=True)
 class PositionKfNoise:
@@ -187,6 +212,21 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
+def _joseph_2x2(p00: float, p01: float, p10: float, p11: float, k0: float, k1: float,
+                r: float) -> tuple[float, float, float, float, float, float]:
+    """The Joseph-form update (I − K H) C (I − K H)ᵀ + K r Kᵀ of a 2x2 block C whose first state is
+    measured (H = [1, 0]) with gain K = (k0, k1), symmetrised: (C00, C01, C10, C11, k0, k1)."""
+    a = 1.0 - k0
+    m00, m01 = a * p00, a * p01                   # (I − K H) C
+    m10, m11 = p10 - k1 * p00, p11 - k1 * p01
+    c00 = m00 * a + k0 * r * k0
+    c01 = m01 - m00 * k1 + k0 * r * k1
+    c10 = m10 * a + k1 * r * k0
+    c11 = m11 - m10 * k1 + k1 * r * k1
+    off = 0.5 * (c01 + c10)
+    return (c00, off, off, c11, k0, k1)
+
+
 class PositionKf:
     """The linear position/drift Kalman filter (5.2)-(5.4), Algorithm 2 with the SPEC's fixes.
 
@@ -222,6 +262,14 @@ class PositionKf:
         self.pitch_sign = float(pitch_sign)
         self.g = float(gravity)
         self._model_cache: tuple | None = None
+        self._block_cache: tuple | None = None
+        self._stash: tuple | None = None
+        """(x, P, and their blocks) after the last per-block prediction (:meth:`_propagate_blocks`)."""
+        self.structured = True
+        """Run per block (module constants) while the covariance is block-diagonal; False forces the
+        dense filter (the reference the per-block one is tested against)."""
+        self._blocks = False
+        """The covariance is block-diagonal now (set by :meth:`initialize`)."""
         self.gate_chi2 = float(gate_chi2)
         self.max_gap_s = float(max_gap_s)
         self.max_consecutive_rejects = int(max_consecutive_rejects)
@@ -235,6 +283,9 @@ class PositionKf:
         self._meas_idx = np.array([0, 1, 2, 8])
         self._r_diag = np.diag(self.R).copy()
         self._eye = np.eye(N_STATE)
+        self._eye8 = np.eye(8)
+        self._r_list = tuple(float(r) for r in self._r_diag)
+        self._r_xy = self._r_diag[0:2].copy()
 
         self._x = np.zeros(N_STATE)
         self._P = np.eye(N_STATE)
@@ -293,6 +344,7 @@ class PositionKf:
         self._x[IX_VEL] = v
         self._x[IX_YAW] = wrap_angle(float(yaw_rad))
         self._P = P
+        self._blocks = not bool(np.any(P[_OFF_BLOCK]))
         self._t = float(t)
         self._initialized = True
         self._stale = False
@@ -361,6 +413,16 @@ class PositionKf:
         self._healthy = False
         self._reason = reason
 
+    def _gated(self) -> bool:
+        """The measurement was out of the gate (``last_nis``): counted, unhealthy after too many."""
+        self._rejects += 1
+        msg = f"update: outlier rejected (NIS {self.last_nis:.3g} > {self.gate_chi2:g})"
+        if self._rejects >= self.max_consecutive_rejects:
+            self._refuse(f"{msg}; {self._rejects} in a row, re-initialise")
+        else:
+            self._set_ok(msg)
+        return False
+
     def _check_time(self, t: float, what: str) -> float | None:
         """Ts = t − t_filter, or None (and the filter marked unhealthy) if the call is refused."""
         if not self._initialized:
@@ -401,6 +463,8 @@ class PositionKf:
     def _propagate(self, Ts: float, u: tuple[float, float, float, float]) -> bool:
         if Ts == 0.0:
             return True
+        if self._blocks and self.structured:
+            return self._propagate_blocks(round(Ts, 9) or Ts, u)
         # the model for Ts rounded to the nanosecond: a difference of two tick times varies in its
         # last bits (0.01 vs 0.010000000000000009), which defeated the cache on nearly every step;
         # rotated by the yaw estimate at the start of the step [AnyYaw]
@@ -416,6 +480,125 @@ class PositionKf:
             return False
         x[IX_YAW] = wrap_angle(float(x[IX_YAW]))
         self._x, self._P = x, P
+        return True
+
+    # ------------------------------------------------------------------ per block (module constants)
+    def _block_model(self, Ts: float) -> tuple:
+        """:meth:`_base_model`'s entries for ``Ts``, per block: the horizontal block's A (8x8, the tilt
+        columns 0) and Q, and the vertical and yaw blocks' entries as floats; kept while ``Ts`` and
+        the parameters stay the same."""
+        key = (Ts, self.g, self.mass, self.pitch_sign, self.roll_sign, self.noise)
+        if self._block_cache is None or self._block_cache[0] != key:
+            A0, B0, Q = self._base_model(Ts)
+            vertical = tuple(float(v) for v in (A0[2, 5], B0[2, 2], B0[2, 3], B0[5, 2], B0[5, 3],
+                                                Q[2, 2], Q[2, 5], Q[5, 2], Q[5, 5]))
+            yaw = tuple(float(v) for v in (A0[8, 11], B0[8, 4], Q[8, 8], Q[8, 11], Q[11, 8], Q[11, 11]))
+            self._block_cache = (key, (A0[_HH].copy(), Q[_HH].copy(), vertical, yaw))
+        return self._block_cache[1]
+
+    def _propagate_blocks(self, Ts: float, u: tuple[float, float, float, float]) -> bool:
+        """:meth:`_propagate` per block (the covariance is block-diagonal: module constants)."""
+        A, Q_h, (a_z, b_zt, b_zg, b_vt, b_vg, q_zz, q_zv, q_vz, q_vv), (a_y, b_y, q_pp, q_pw, q_wp, q_ww) \
+            = self._block_model(Ts)
+        A = A.copy()
+        x, P = self._x, self._P
+        # the tilt entries of :meth:`_rotate`, in the block's order (x, y, vx, vy, φ_b, θ_b, ω_xb, ω_yb)
+        g, h2 = self.g, 0.5 * Ts * Ts
+        yaw = float(x[IX_YAW])
+        c, s = math.cos(yaw), math.sin(yaw)
+        f, left = self.pitch_sign * g, self.roll_sign * g
+        roll, pitch, thrust, yaw_rate = u
+        bu = np.zeros(8)
+        for row, k in ((0, h2), (2, Ts)):
+            A[row, 5] = fx = k * c * f
+            A[row, 4] = lx = -k * s * left
+            A[row + 1, 5] = fy = k * s * f
+            A[row + 1, 4] = ly = k * c * left
+            bu[row] = lx * roll + fx * pitch
+            bu[row + 1] = ly * roll + fy * pitch
+        xh = _dot(A, x.take(_H_INDEX)) + bu
+        Ph = _dot(_dot(A, P.take(_H_FLAT).reshape(8, 8)), A.T) + Q_h
+        z, vz, psi, w = x.take(_ZY_STATE).tolist()
+        p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww = P.take(_ZY_FLAT).tolist()
+        z_new = z + a_z * vz + (b_zt * thrust + b_zg * g)
+        vz_new = vz + (b_vt * thrust + b_vg * g)
+        psi_new = psi + a_y * w + b_y * yaw_rate
+        # A P Aᵀ + Q of the 2x2 blocks A = [[1, a], [0, 1]]
+        r0, r1 = p_zz + a_z * p_vz, p_zv + a_z * p_vv
+        zy = (r0 + a_z * r1 + q_zz, r1 + q_zv, p_vz + a_z * p_vv + q_vz, p_vv + q_vv)
+        r0, r1 = p_pp + a_y * p_wp, p_pw + a_y * p_ww
+        zy += (r0 + a_y * r1 + q_pp, r1 + q_pw, p_wp + a_y * p_ww + q_wp, p_ww + q_ww)
+        if not math.isfinite(float(_sum(xh) + _sum(Ph, None)) + z_new + vz_new + psi_new + w + sum(zy)):
+            self._refuse("predict: numerical failure")
+            return False
+        floats = (z_new, vz_new, wrap_angle(psi_new), w)
+        x_new = np.empty(N_STATE)
+        x_new.put(_H_INDEX, xh)
+        x_new.put(_ZY_STATE, floats)
+        P_new = np.zeros((N_STATE, N_STATE))
+        P_new.put(_H_FLAT, Ph)
+        P_new.put(_ZY_FLAT, zy)
+        self._x, self._P = x_new, P_new
+        # the blocks of the new state, for the update that follows at the same time (the pipeline's
+        # predict, then update): it need not take them out of x and P again
+        self._stash = (x_new, P_new, xh, Ph, floats, zy)
+        return True
+
+    def _update_blocks(self, t: float, p: Sequence[float], yaw_rad: float, x_pred: np.ndarray,
+                       P_pred: np.ndarray) -> bool | None:
+        """The measurement update of :meth:`update` at ``t`` per block, after the prediction: True if
+        used, False if refused, None if gated out (the caller counts the rejection)."""
+        x, P = self._x, self._P
+        stash = self._stash
+        if stash is not None and stash[0] is x and stash[1] is P:
+            _, _, xh, Ph, (z, vz, psi, w), (p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww) = stash
+        else:
+            xh = x.take(_H_INDEX)
+            Ph = P.take(_H_FLAT).reshape(8, 8)
+            z, vz, psi, w = x.take(_ZY_STATE).tolist()
+            p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww = P.take(_ZY_FLAT).tolist()
+        r_x, r_y, r_z, r_psi = self._r_list
+        y0, y1, y2 = float(p[0]) - float(xh[0]), float(p[1]) - float(xh[1]), float(p[2]) - z
+        y3 = wrap_angle(float(yaw_rad) - psi)
+        # S = H C Hᵀ + R: a 2x2 block (x, y) and two scalars (z, ψ)
+        a, b, c, d = Ph[0:2, 0:2].ravel().tolist()
+        a += r_x
+        d += r_y
+        s_z, s_psi = p_zz + r_z, p_pp + r_psi
+        det = a * d - b * c
+        if not (a > 0.0 and det > 0.0 and s_z > 0.0 and s_psi > 0.0):
+            self._x, self._P = x_pred, P_pred
+            self._refuse("update: singular innovation covariance")
+            return False
+        i00, i01, i10, i11 = d / det, -b / det, -c / det, a / det
+        nis = y0 * (i00 * y0 + i01 * y1) + y1 * (i10 * y0 + i11 * y1) + y2 * y2 / s_z + y3 * y3 / s_psi
+        self.last_nis = nis
+        self._t = float(t)
+        if not math.isfinite(nis) or nis > self.gate_chi2:
+            return None
+        K = _dot(Ph[:, 0:2], np.array(((i00, i01), (i10, i11))))         # C Hᵀ S⁻¹, (8, 2)
+        xh = xh + _dot(K, np.array((y0, y1)))
+        IKH = self._eye8.copy()
+        IKH[:, 0:2] -= K
+        Ph = _dot(_dot(IKH, Ph), IKH.T) + _dot(K * self._r_xy, K.T)       # Joseph form (R diagonal)
+        Ph += Ph.T
+        Ph *= 0.5
+        zy = _joseph_2x2(p_zz, p_zv, p_vz, p_vv, p_zz / s_z, p_vz / s_z, r_z)
+        z, vz = z + zy[4] * y2, vz + zy[5] * y2
+        zy_psi = _joseph_2x2(p_pp, p_pw, p_wp, p_ww, p_pp / s_psi, p_wp / s_psi, r_psi)
+        psi, w = psi + zy_psi[4] * y3, w + zy_psi[5] * y3
+        values = zy[0:4] + zy_psi[0:4]
+        if not math.isfinite(float(_sum(xh) + _sum(Ph, None)) + z + vz + psi + w + sum(values)):
+            self._x, self._P = x_pred, P_pred
+            self._refuse("update: numerical failure")
+            return False
+        x_new = np.empty(N_STATE)
+        x_new.put(_H_INDEX, xh)
+        x_new.put(_ZY_STATE, (z, vz, wrap_angle(psi), w))
+        P_new = np.zeros((N_STATE, N_STATE))
+        P_new.put(_H_FLAT, Ph)
+        P_new.put(_ZY_FLAT, values)
+        self._x, self._P = x_new, P_new
         return True
 
     # ------------------------------------------------------------------ Algorithm 2
@@ -468,6 +651,14 @@ class PositionKf:
         if not self._propagate(Ts, self._u):
             return False
 
+        if self._blocks and self.structured:
+            used = self._update_blocks(t, p, yaw_rad, x_pred, P_pred)
+            if used is None:
+                return self._gated()
+            if used:
+                self._rejects = 0
+                self._set_ok("")
+            return used
         R, idx = self.R, self._meas_idx
         xs = self._x.take(idx).tolist()
         innov = np.array((float(p[0]) - xs[0], float(p[1]) - xs[1], float(p[2]) - xs[2],
@@ -499,13 +690,7 @@ class PositionKf:
         self.last_nis = nis
         self._t = float(t)
         if not math.isfinite(nis) or nis > self.gate_chi2:
-            self._rejects += 1
-            msg = f"update: outlier rejected (NIS {nis:.3g} > {self.gate_chi2:g})"
-            if self._rejects >= self.max_consecutive_rejects:
-                self._refuse(f"{msg}; {self._rejects} in a row, re-initialise")
-            else:
-                self._set_ok(msg)
-            return False
+            return self._gated()
 
         K = PHt @ S_inv  # K = C Hᵀ S⁻¹ (SPEC fix of Algorithm 2)
         x_new = self._x + K @ innov  # the state update missing in Algorithm 2
@@ -533,6 +718,17 @@ class PositionKf:
     def compensated_attitude_command(self, roll_cmd_rad: float, pitch_cmd_rad: float) -> tuple[float, float]:
         """(φ_r − φ̂_b, θ_r − θ̂_b): the command that makes the true attitude the desired one (SPEC §4.3)."""
         return (roll_cmd_rad - float(self._x[6]), pitch_cmd_rad - float(self._x[7]))
+
+    def estimate_parts(self) -> tuple[float, tuple[float, float, float], tuple[float, float, float],
+                                      tuple[float, float], np.ndarray, bool, str]:
+        """(time, position, velocity, (φ̂_b, θ̂_b), covariance, healthy, reason): what :meth:`state`
+        holds that the pipeline reads on every tick, without building the snapshot (the same values;
+        the covariance a read-only copy)."""
+        P = self._P.copy()
+        P.setflags(write=False)
+        x = self._x.tolist()
+        return (self._t, (x[0], x[1], x[2]), (x[3], x[4], x[5]), (x[6], x[7]), P, self._healthy,
+                self._reason)
 
     def state(self) -> PositionKfState:
         """A frozen snapshot of the estimate, its 12x12 covariance and the health flag."""

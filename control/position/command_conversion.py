@@ -38,6 +38,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike
 
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.control.vehicle.thrust_map import ThrustMap
 
 CFLIB_MAX_TILT_DEG = 60.0
@@ -52,6 +53,7 @@ DEFAULT_MAX_TILT_DEG = 30.0
 DEFAULT_MAX_YAW_RATE_DPS = 90.0
 
 
+@fast_init
 @dataclass(frozen=True)
 class AttitudeCommand:
     """A legacy RPYT command in cflib ``send_setpoint`` conventions (module docstring)."""

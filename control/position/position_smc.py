@@ -58,6 +58,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from numpy.typing import NDArray
 
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0, CrazyflieParams
 
 Vec3 = tuple[float, float, float]
@@ -224,6 +225,7 @@ class PositionLimits:
                               max_tilt_rad=max_tilt_rad, max_reference_distance_m=max_reference_distance_m)
 
 
+@fast_init
 @dataclass(frozen=True)
 class PositionReference:
     """Desired state X_Gd = [P_Gd; V_Gd; V̇_Gd] (world frame, z up; m, m/s, m/s²) and yaw [rad].
@@ -239,6 +241,7 @@ class PositionReference:
     feedback within the configured yaw-rate limit."""
 
 
+@fast_init
 @dataclass(frozen=True)
 class PositionSmcOutput:
     """One output of :class:`PositionSmc`."""

@@ -730,5 +730,8 @@ def world_truth_pose(
     """A simulated mocap pose: the truth plus white position noise [m] (the lockstep back end)."""
     p = np.asarray(position, float) + (rng.normal(0.0, noise_m, 3) if noise_m > 0 else 0.0)
     q = np.asarray(quaternion, float)
-    q = q / np.linalg.norm(q)
-    return PoseSample(t, (float(p[0]), float(p[1]), float(p[2])), tuple(float(x) for x in q))  # type: ignore[arg-type]
+    # |q| as np.linalg.norm computes it (sqrt of q·q), the division per component: the same floats
+    norm = math.sqrt(float(q.dot(q)))
+    x, y, z = p.tolist()
+    w, qx, qy, qz = q.tolist()
+    return PoseSample(t, (x, y, z), (w / norm, qx / norm, qy / norm, qz / norm))

@@ -37,6 +37,7 @@ import numpy as np
 
 from groundstation.config.station_config import ESTIMATORS
 from groundstation.control.estimation.position_kf import PositionKf, PositionKfNoise
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.control.vehicle.params import GRAVITY
 from groundstation.core.esekf_estimate import EsekfEstimate
@@ -83,6 +84,7 @@ Command = tuple[float, float, float, float]
 """(roll [rad], pitch [rad], thrust [N], yaw rate [rad/s]): right-handed, the commands held."""
 
 
+@fast_init
 @dataclass(frozen=True)
 class EstimateSnapshot:
     """A filter's estimate as the stage uses it."""
@@ -142,10 +144,8 @@ class KfFilter:
             self.kf.predict(t, *command)
 
     def snapshot(self, t: float) -> EstimateSnapshot:
-        s = self.kf.state()
-        b = s.attitude_bias
-        return EstimateSnapshot(s.time, s.position, s.velocity, s.covariance, s.healthy, s.reason,
-                                (b[0], b[1]), True)
+        time, position, velocity, drift, covariance, healthy, reason = self.kf.estimate_parts()
+        return EstimateSnapshot(time, position, velocity, covariance, healthy, reason, drift, True)
 
 
 class EsekfFilter:
@@ -206,6 +206,10 @@ def estimator_kind(drone) -> str:
 
 def finite_vec3(x) -> tuple[float, float, float] | None:
     """``x`` as three finite floats, or None."""
+    if type(x) is tuple and len(x) == 3:
+        a, b, c = x
+        if type(a) is float and type(b) is float and type(c) is float:   # the link's IMU samples
+            return x if math.isfinite(a + b + c) else None
     try:
         a, b, c = (float(v) for v in x)
     except (TypeError, ValueError):
@@ -276,13 +280,17 @@ class EstimationStage:
         """A mocap pose (checked: finite, a unit quaternion, inside ``MAX_POSE_COORDINATE_M``, newer
         than the last, on the drone's track); True when it is accepted as the newest pose."""
         p, q = pose.position, pose.quaternion
-        ok = (
-            len(p) == 3
-            and len(q) == 4
-            and all(math.isfinite(v) for v in (*p, *q, pose.t))
-            and max(abs(v) for v in p) < MAX_POSE_COORDINATE_M
-            and abs(math.fsum(v * v for v in q) - 1.0) < 0.05
-        )
+        ok = len(p) == 3 and len(q) == 4
+        if ok:
+            # the checks written out per component (a generator per check cost more than the checks)
+            (x, y, z), (qw, qx, qy, qz) = p, q
+            isfinite = math.isfinite
+            ok = (
+                isfinite(x) and isfinite(y) and isfinite(z) and isfinite(qw) and isfinite(qx)
+                and isfinite(qy) and isfinite(qz) and isfinite(pose.t)
+                and max(abs(x), abs(y), abs(z)) < MAX_POSE_COORDINATE_M
+                and abs(math.fsum((qw * qw, qx * qx, qy * qy, qz * qz)) - 1.0) < 0.05
+            )
         if not ok:
             self.counters.poses_rejected += 1
             self._log.warn(

@@ -43,6 +43,7 @@ from dataclasses import dataclass
 from enum import StrEnum
 
 from groundstation.config.station_config import SafetyConfig
+from groundstation.control.math.frozen_records import fast_init
 
 
 class FlightState(StrEnum):
@@ -93,6 +94,7 @@ rather than held (the height below which a landing may end, drone_pipeline.LANDE
 thrust is cut on the floor): a hold would lift it off the floor again."""
 
 
+@fast_init
 @dataclass(frozen=True)
 class HealthSample:
     """What the state machine looks at on one tick (computed by the pipeline)."""

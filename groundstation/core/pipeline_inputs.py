@@ -15,11 +15,14 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import TYPE_CHECKING, ClassVar
 
+from groundstation.control.math.frozen_records import fast_init
+
 if TYPE_CHECKING:
     from groundstation.config.station_config import TrajectoryConfig
     from groundstation.planning.scene.obstacles import Ellipsoid
 
 
+@fast_init
 @dataclass(frozen=True)
 class PoseSample:
     """A mocap pose in the pipeline's clock: world frame, z up [m], q = [w, x, y, z] body → world."""
@@ -30,6 +33,7 @@ class PoseSample:
     quaternion: tuple[float, float, float, float]
 
 
+@fast_init
 @dataclass(frozen=True)
 class TelemetrySample:
     """One telemetry packet in the pipeline's clock.
@@ -89,6 +93,7 @@ class TrajectoryRequest:
     trajectory: TrajectoryConfig
 
 
+@fast_init
 @dataclass(frozen=True)
 class Tick:
     """Run one control tick at ``t`` [s]: the only input that produces an output."""

@@ -9,11 +9,13 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.core.flight_state import FlightState, Transition
 from groundstation.drivers.crazyradio.messages import ExternalPose, RpytSetpoint
 from groundstation.planning.mpc.obstacle_mpc import ObstacleSolution
 
 
+@fast_init
 @dataclass(frozen=True)
 class TickOutput:
     """What one tick sends and what the view and the summary want to know about it."""

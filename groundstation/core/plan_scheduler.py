@@ -131,8 +131,8 @@ class PlanScheduler:
         if pose is None or (tick_index - self.plan_offset) % self.plan_every \
                 or t - pose.t > mocap_timeout_s:
             return
-        self.board.offer(AgentState(self.name, np.asarray(pose.position, float), np.zeros(3),
-                                    FLOOR_AGENT_COVARIANCE, t), t)
+        self.board.offer(AgentState.own(self.name, np.asarray(pose.position, float), np.zeros(3),
+                                        FLOOR_AGENT_COVARIANCE, t), t)
 
     def submit(self, t: float, tick_index: int, p: np.ndarray, v: np.ndarray, covariance: np.ndarray,
                previous_command: np.ndarray, reference: Reference, reference_t0: float, cap: float,
@@ -146,7 +146,8 @@ class PlanScheduler:
         # rounded up to the millimetre: as safe, and the planner's cached obstacle arrays (keyed on
         # r_d) survive from tick to tick instead of being rebuilt for a micrometre's change
         r_d = math.ceil(self_radius(cov) * 1000.0) / 1000.0
-        self.board.offer(AgentState(self.name, p, v, covariance[0:6, 0:6], t), t)
+        # the drone's own estimate (its filter's covariance): checked for finiteness only (AgentState.own)
+        self.board.offer(AgentState.own(self.name, p, v, covariance[0:6, 0:6], t), t)
         if self.lambda_ekf is not None:
             if self.counters.plans > 0:
                 self.lambda_ekf.predict(previous_command)

@@ -283,8 +283,9 @@ class FleetShell:
         for i, out in enumerate(outputs):
             if (out.state is FlightState.MISSION and out.reference is not None
                     and (seen.measured is None or seen.measured[i])):
-                self.records[i].errors.append(
-                    float(np.linalg.norm(seen.positions[i] - np.asarray(out.reference))))
+                d = seen.positions[i] - np.asarray(out.reference)
+                # |d| as np.linalg.norm computes it (sqrt of d·d), without its checks
+                self.records[i].errors.append(math.sqrt(float(d.dot(d))))
 
     def _done(self, t: float) -> bool:
         if all(p.state is FlightState.EMERGENCY or (p.state is FlightState.LANDED and p.fsm.notify_sent)

@@ -19,6 +19,7 @@ from typing import Protocol
 
 import numpy as np
 
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.planning.mpc.linear_mpc import MpcConfig
 from groundstation.planning.mpc.obstacle_mpc import ObstacleMpc, ObstacleMpcConfig, ObstacleSolution
 from groundstation.planning.scene.agent_board import AgentBoard
@@ -26,6 +27,7 @@ from groundstation.planning.scene.agent_prediction import AgentPrediction
 from groundstation.planning.scene.obstacles import Ellipsoid, Plane
 
 
+@fast_init
 @dataclass(frozen=True)
 class PlanRequest:
     """One plan of Algorithm 4 at time ``t`` [s] (the agent board's clock).

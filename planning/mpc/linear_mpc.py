@@ -29,6 +29,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.planning.mpc.mpc_model import Prediction, augment, discretise, predict
 
 FloatArray = np.ndarray
@@ -108,6 +109,7 @@ class MpcConfig:
         return self.max_accel_mps2 * self.sample_time_s
 
 
+@fast_init
 @dataclass(frozen=True)
 class MpcSolution:
     """One solve. ``ok`` False means the solver gave no usable answer (``reason`` says why) and
@@ -255,15 +257,27 @@ class LinearMpc:
         q, lower, upper = self.qp_vectors(x0, ref)
         return self._hessian, q, self._a_dense, lower, upper
 
-    def qp_vectors(self, x0: FloatArray, reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+    def reference_terms(self, reference: FloatArray) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(u_ref, Δu_ref beyond H_u, the offset they give) for a checked ``reference``: what
+        :meth:`input_reference`, :meth:`tail_steps` and :meth:`reference_offset` give, each computed
+        once (the obstacle MPC needs all three on every solve, and :meth:`qp_vectors` two)."""
+        u_ref = self.input_reference(reference)
+        tail = self.tail_steps(u_ref)
+        return u_ref, tail, self.reference_offset(u_ref, tail)
+
+    def qp_vectors(self, x0: FloatArray, reference: FloatArray,
+                   terms: tuple[FloatArray, FloatArray, FloatArray] | None = None,
+                   ) -> tuple[FloatArray, FloatArray, FloatArray]:
         """q, l, u for x0 = [P; V; u(k−1)] (9,) and a checked ``reference`` (H_p+1, 6): affine in
         both, so two matrix products each. q = 2 Σ_i Γ_iᵀ Q_s (Φ_i x0 − r_i) (6.6); the bounds are
-        |Δu| ≤ a_max T_s, |u(k−1) + S_j ΔU| ≤ u_max and, when needed, |V| ≤ V_max."""
+        |Δu| ≤ a_max T_s, |u(k−1) + S_j ΔU| ≤ u_max and, when needed, |V| ≤ V_max. ``terms``: the
+        reference's :meth:`reference_terms`, if the caller has them."""
         q = x0 @ self._q_x0 - reference[1:].reshape(-1) @ self._q_ref
         moved = self._bound_map @ x0
         if self.config.input_reference == "model":
-            u_ref = self.input_reference(reference)
-            offset = self.reference_offset(u_ref)
+            if terms is None:
+                terms = self.reference_terms(reference)
+            u_ref, _, offset = terms
             # the tail's known response moves the free prediction: 2 Σ Γ_iᵀ Q_s offset_i
             q += offset[1:].reshape(-1) @ (2.0 * self._gq_flat) - u_ref.reshape(-1) @ self._q_uref
             # R_Δ against the reference's own steps, R_Δ (Δu − Δu_ref)²: against zero it bends a
@@ -277,16 +291,18 @@ class LinearMpc:
                 moved[2 * self._nu:] += offset[1:, 3:6].reshape(-1)
         return q, self._lower_const - moved, self._upper_const - moved
 
-    def reference_offset(self, u_ref: FloatArray) -> FloatArray:
+    def reference_offset(self, u_ref: FloatArray, tail: FloatArray | None = None) -> FloatArray:
         """(H_p+1, 9): what the input beyond H_u adds to Φ_i x0 + Γ_i ΔU under the "model" input
         reference, where u(k+j) = u(k+H_u−1) + u_ref(k+j) − u_ref(k+H_u−1) for j ≥ H_u instead of
         being held (zeros otherwise, and for i ≤ H_u). Why: a held u cannot follow a moving
         reference, and the tail's mismatch, weighted in the cost, bent the first moves (measured on
-        a 0.2 Hz circle at λ = 2: 1.5 % amplitude, 6 mm). ``u_ref`` from :meth:`input_reference`."""
+        a 0.2 Hz circle at λ = 2: 1.5 % amplitude, 6 mm). ``u_ref`` from :meth:`input_reference`;
+        ``tail``: its :meth:`tail_steps`, if the caller has them."""
         c = self.config
         if c.input_reference != "model" or c.control_horizon == c.horizon:
             return np.zeros((c.horizon + 1, 9))
-        return (self._tail_gamma @ self.tail_steps(u_ref)).reshape(c.horizon + 1, 9)
+        steps = self.tail_steps(u_ref) if tail is None else tail
+        return (self._tail_gamma @ steps).reshape(c.horizon + 1, 9)
 
     def tail_steps(self, u_ref: FloatArray) -> FloatArray:
         """Δu_ref(k+j) = u_ref(k+j) − u_ref(k+j−1), j = H_u..H_p−1, stacked (3 (H_p − H_u),): the

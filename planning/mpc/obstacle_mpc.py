@@ -74,6 +74,7 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from groundstation.control.math.frozen_records import fast_init
 from groundstation.planning.mpc.linear_mpc import (
     LinearMpc,
     MpcConfig,
@@ -177,6 +178,7 @@ class ObstacleMpcConfig:
                              f"sf_con={self.safety_factor!r}, sf_cost={self.cost_safety_factor!r}")
 
 
+@fast_init
 @dataclass(frozen=True)
 class ObstacleSolution:
     """One tick. ``solution`` as in LinearMpc (``ok`` False on fallback, its command and prediction
@@ -354,15 +356,15 @@ class ObstacleMpc:
     def _solve(self, x0: FloatArray, ref: FloatArray, ellipsoids: Sequence[Ellipsoid],
                agents: Sequence[AgentPrediction], planes: Sequence[Plane], r_d: float) -> ObstacleSolution:
         c, oc = self.config, self.oc
-        q_base, l_base, u_base = self.base.qp_vectors(x0, ref)
+        terms = self.base.reference_terms(ref) if c.input_reference == "model" else None
+        q_base, l_base, u_base = self.base.qp_vectors(x0, ref, terms)
         free = (self._pos_phi_flat @ x0).reshape(-1, 3)
         offset = None
-        if c.input_reference == "model" and c.control_horizon < c.horizon:
+        if terms is not None and c.control_horizon < c.horizon:
             # beyond H_u the input follows u_ref (LinearMpc.reference_offset): the points' free
             # motion includes it, so the constraints judge the plan that the cost judges
-            u_ref = self.base.input_reference(ref)
-            free = free + (self._pos_tail_flat @ self.base.tail_steps(u_ref)).reshape(-1, 3)
-            offset = self.base.reference_offset(u_ref)
+            _, tail, offset = terms
+            free = free + (self._pos_tail_flat @ tail).reshape(-1, 3)
         if self._last_points is not None:
             last = self._last_points
             lin = np.concatenate((last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)))
@@ -507,8 +509,9 @@ class ObstacleMpc:
         return self._last_qp_owner.last_qp[3]
 
     def qp_matrices(self) -> tuple[FloatArray, FloatArray]:
-        """The dense P and A of the last QP solved (for checks and the CVXPY comparison)."""
-        return self._last_qp_owner.matrices()
+        """The dense P and A of the last QP solved (for checks and the CVXPY comparison; copies)."""
+        p, a = self._last_qp_owner.matrices()
+        return p.copy(), a.copy()
 
     # ---------------------------------------------------------------------------- terms
     def _slot_rows(self, lin: FloatArray, free: FloatArray, scene: _Scene) -> _Slots:
@@ -664,6 +667,7 @@ class _Osqp:
         self.public.warm_start(x=x, y=y)
 
 
+@fast_init
 @dataclass(frozen=True)
 class _QpResult:
     x: FloatArray | None
@@ -678,6 +682,7 @@ class _QpResult:
     """x is the QP's optimum with its KKT certificate (planning/mpc/qp_polish.py), not ADMM's iterate."""
 
 
+@fast_init
 @dataclass(frozen=True)
 class _Slots:
     """The slot rows of one pass: ΔU coefficients (npts, k, nu), lower bounds (npts k,), which
@@ -765,6 +770,8 @@ class _SlotQp:
         self.last_px: FloatArray | None = None
         self.last_qp: tuple = ()
         self.tried: tuple = ()
+        self._dense: tuple | None = None
+        """(last_px, last_ax, (P, A, live rows)): :meth:`dense` for the values last sent."""
         self.slack_q = np.full(ns, oc.slack_linear_weight)
 
     def refresh_templates(self) -> None:
@@ -780,6 +787,13 @@ class _SlotQp:
         self.px_template = p[self.p_rows, self.p_cols]
         self.du_rows, self.du_cols = self.p_rows[self.du_pos], self.p_cols[self.du_pos]
         self.last_ax = self.last_px = self.last_block = None
+        # the dense A of the template (the slot entries 0), for :meth:`dense` to scatter the slots into
+        a_dense = np.zeros(a.shape)
+        a_dense[self.a_rows, self.a_cols] = self.ax_template
+        self._a_template_dense = a_dense
+        self._slot_pos = np.concatenate((self.slot_du_pos, self.slot_s_pos))
+        self._slot_rows_cols = (self.a_rows[self._slot_pos], self.a_cols[self._slot_pos])
+        self._dense = None
 
     def solve(self, slots: _Slots, p_sig: FloatArray | None, q_du: FloatArray, l_base: FloatArray,
               u_base: FloatArray) -> tuple[_QpResult, bool]:
@@ -826,8 +840,8 @@ class _SlotQp:
             return res, False
         # ADMM's answer at eps 1e-3 (solved or not) is only the guess of the active set: what is
         # applied is the certified optimum of this QP, or nothing (module docstring)
-        p_dense, a_dense = self.matrices()
-        pol = polish(p_dense, q, a_dense, lower, upper, res.x, res.y)
+        p_dense, a_dense, live = self.dense()
+        pol = polish(p_dense, q, a_dense, lower, upper, res.x, res.y, live_rows=live)
         if pol is None:
             return res, False
         res = dataclasses.replace(res, x=pol.x, y=pol.y, certified=True)
@@ -840,12 +854,37 @@ class _SlotQp:
         self.solver.warm_start(x=np.zeros(self.nu + self.ns), y=np.zeros(self.m))
 
     def matrices(self) -> tuple[FloatArray, FloatArray]:
-        p = np.zeros((self.nu + self.ns,) * 2)
-        a = np.zeros((self.m, self.nu + self.ns))
+        """The dense P (symmetric) and A of the values last sent, read-only."""
+        p, a, _ = self.dense()
+        return p, a
+
+    def dense(self) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(P, A, the rows of A that are not all zero) of the values last sent: built when those
+        changed (they are new arrays then; a tick in the open sends none) and kept, read-only (the
+        polish needs them on every solve: rebuilding them was a tenth of a plan)."""
         assert self.last_px is not None and self.last_ax is not None
-        p[self.p_rows, self.p_cols] = self.last_px
-        a[self.a_rows, self.a_cols] = self.last_ax
-        return p + np.triu(p, 1).T, a
+        kept = self._dense
+        if kept is not None and kept[0] is self.last_px and kept[1] is self.last_ax:
+            return kept[2]
+        if kept is not None and kept[0] is self.last_px:
+            p = kept[2][0]                  # P unchanged (a tick in the open: the template's)
+        else:
+            p = np.zeros((self.nu + self.ns,) * 2)
+            p[self.p_rows, self.p_cols] = self.last_px
+            p = p + np.triu(p, 1).T
+        if kept is not None and kept[1] is self.last_ax:
+            a, live = kept[2][1], kept[2][2]
+        else:
+            # only the slot entries differ from the template's (:meth:`solve`)
+            a = self._a_template_dense.copy()
+            a[self._slot_rows_cols] = self.last_ax[self._slot_pos]
+            # the rows with a non-zero entry: np.any(a != 0, axis=1), from the stored entries
+            live = np.zeros(self.m, dtype=bool)
+            live[self.a_rows[self.last_ax != 0.0]] = True
+        for x in (p, a, live):
+            x.setflags(write=False)
+        self._dense = (self.last_px, self.last_ax, (p, a, live))
+        return p, a, live
 
 
 @dataclass(frozen=True)

@@ -46,15 +46,18 @@ class Polished:
 
 
 def polish(p: FloatArray, q: FloatArray, a: FloatArray, lower: FloatArray, upper: FloatArray,
-           x: FloatArray, y: FloatArray, max_rounds: int = MAX_ROUNDS) -> Polished | None:
+           x: FloatArray, y: FloatArray, max_rounds: int = MAX_ROUNDS,
+           live_rows: FloatArray | None = None) -> Polished | None:
     """The certified optimum of the QP, or None (module docstring). ``p`` dense symmetric (n, n),
-    ``a`` dense (m, n); bounds at ±1e19 or beyond are no bounds. First ADMM's (``x``, ``y``) as the
-    guess of the active set (one KKT solve, and up to ``max_rounds`` corrections); where that
-    does not settle (nearly parallel rows: the tangent planes of neighbouring points on one
-    obstacle), :func:`dual_active_set` from scratch."""
+    ``a`` dense (m, n); bounds at ±1e19 or beyond are no bounds; ``live_rows``: ``np.any(a != 0,
+    axis=1)`` if the caller keeps it (the planner's A changes less often than it solves). First
+    ADMM's (``x``, ``y``) as the guess of the active set (one KKT solve, and up to ``max_rounds``
+    corrections); where that does not settle (nearly parallel rows: the tangent planes of
+    neighbouring points on one obstacle), :func:`dual_active_set` from scratch."""
     m = a.shape[0]
     # only rows that can bind: the planner's unused slot rows are 0 ≥ −10⁶
-    rows = np.flatnonzero(((lower > -_NO_BOUND) | (upper < _NO_BOUND)) & np.any(a != 0.0, axis=1))
+    live = np.any(a != 0.0, axis=1) if live_rows is None else live_rows
+    rows = np.flatnonzero(((lower > -_NO_BOUND) | (upper < _NO_BOUND)) & live)
     a_r, lo_r, hi_r, y_r = a[rows], lower[rows], upper[rows], y[rows]
     has_lo, has_hi = lo_r > -_NO_BOUND, hi_r < _NO_BOUND
     ax = a_r @ x

@@ -180,6 +180,28 @@ class AgentState:
         if not (math.isfinite(self.half_size_m) and self.half_size_m > 0):
             raise ValueError(f"agent {self.name!r} half size must be > 0 m, got {self.half_size_m!r}")
 
+    @classmethod
+    def own(cls, name: str, position: FloatArray, velocity: FloatArray, covariance: FloatArray,
+            stamp_s: float) -> AgentState:
+        """The station's own drone as the pipeline shares it on every plan: ``position`` and
+        ``velocity`` float arrays (3,) and ``covariance`` (6, 6) from its own filter, symmetric and
+        positive semi-definite by construction (the filters keep it so), so only their finiteness
+        is checked here (ValueError otherwise); the full checks of the constructor stay at the
+        board's edge for states from elsewhere (agent_board.py ``decode_agent_state``). The same
+        values as the constructor's, without its eigen-decomposition on the planner's tick."""
+        p = np.asarray(position, dtype=float).reshape(-1)
+        v = np.asarray(velocity, dtype=float).reshape(-1)
+        c = np.asarray(covariance, dtype=float)
+        if (p.shape != (3,) or v.shape != (3,) or c.shape != (6, 6)
+                or not math.isfinite(float(p.sum() + v.sum() + c.sum()) + stamp_s)):
+            raise ValueError(f"agent {name!r}: own state must be finite (3,), (3,), (6, 6) arrays and "
+                             f"a finite stamp, got shapes {p.shape}, {v.shape}, {c.shape}")
+        self = object.__new__(cls)
+        for field_name, value in (("name", name), ("position", p), ("velocity", v), ("covariance", c),
+                                  ("stamp_s", stamp_s), ("half_size_m", CRAZYFLIE_HALF_SIZE_M)):
+            object.__setattr__(self, field_name, value)
+        return self
+
     def predict(self, sample_time_s: float, steps: int, offset_s: float = 0.0,
                 velocity_memory_s: float | None = None) -> tuple[FloatArray, FloatArray]:
         """Constant-velocity prediction (6.20)–(6.21), recursive over i [A-30]:

@@ -122,3 +122,22 @@ def test_sigmoid_cost_and_its_derivatives():
 def test_bad_obstacles_are_rejected(make, match):
     with pytest.raises(ValueError, match=match):
         make()
+
+
+def test_own_state_is_the_constructors_without_its_eigen_check():
+    """``AgentState.own`` (the pipeline's own drone, every plan) holds what the constructor holds and
+    still refuses a non-finite state."""
+    p, v = np.array([0.1, -0.2, 1.0]), np.array([0.3, 0.0, -0.1])
+    cov = np.diag([1e-6] * 3 + [1e-4] * 3)
+    cov[0, 3] = cov[3, 0] = 2e-6
+    a, b = AgentState.own("cf1", p, v, cov, 1.5), AgentState("cf1", p, v, cov, 1.5)
+    assert (a.name, a.stamp_s, a.half_size_m) == (b.name, b.stamp_s, b.half_size_m)
+    for x, y in ((a.position, b.position), (a.velocity, b.velocity), (a.covariance, b.covariance)):
+        assert np.array_equal(x, y)
+    np.testing.assert_array_equal(a.predict(0.1, 20)[1], b.predict(0.1, 20)[1])
+    bad = cov.copy()
+    bad[2, 2] = math.nan
+    with pytest.raises(ValueError, match="finite"):
+        AgentState.own("cf1", p, v, bad, 1.5)
+    with pytest.raises(ValueError, match="finite"):
+        AgentState.own("cf1", p, v, cov, math.inf)
