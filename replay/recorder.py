@@ -6,11 +6,18 @@ encodes JSON and writes MCAP (replay/log_schema.py) with small zstd chunks, flus
 flush period of the flight. A full queue drops (counted, and noted in the log); a disk that
 fills up (any OSError) stops the recording with a warning and the flight goes on.
 
-The file has chunk indexes but no message indexes (``MESSAGE_INDEXES``): the writer keeps every
-chunk's index in memory until the file is closed, and with a message index per channel per chunk
-that was 5 MB per half hour at two chunks a second (measured with tracemalloc, 20 channels;
-1 MB without). A chunk holds 0.5 s, so its index alone seeks to within half a second, and this
+The file has chunk indexes but no message indexes (``MESSAGE_INDEXES``): with a message index per
+channel per chunk the writer's summary was 5 MB per half hour (measured with tracemalloc, 20
+channels). A chunk holds at most 0.5 s, so its index alone seeks to within half a second, and this
 package's reader reads the file front to back (replay/flight_log.py).
+
+The chunk indexes themselves go to a temporary file as the chunks are written
+(:class:`SpooledChunkIndexes`), not into the writer's list: mcap's ``Writer`` keeps one
+``ChunkIndex`` object (432 bytes) per chunk until ``finish``, and at 64 KB chunks two real-time
+drones cut 6 chunks a second: 0.16 MB a minute, the station's whole memory growth in the bench
+soak (issue 21: found with a census of the station's live objects every minute, the only type that
+grew). Spooled, each costs 56 bytes of disk and nothing in memory; ``finish`` reads them back one
+at a time into the summary, so the file is the same.
 """
 
 from __future__ import annotations
@@ -20,10 +27,14 @@ import json
 import logging
 import math
 import queue
+import struct
+import tempfile
 import threading
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
+from mcap.records import ChunkIndex
 from mcap.writer import CompressionType, IndexType, Writer
 
 from groundstation.replay.log_schema import (
@@ -117,6 +128,75 @@ def tick_output_fields(out) -> dict:
     }
 
 
+class SpooledChunkIndexes:
+    """Stands in for ``mcap.writer.Writer``'s list of chunk indexes (module docstring): ``append``
+    packs a chunk's index into a temporary file, iterating reads them back in order. Only for a
+    writer without message indexes (a chunk index then has no message-index offsets) and with one
+    compression for every chunk; anything else is kept as the object (the file stays right)."""
+
+    _RECORD = struct.Struct("<7Q")   # start, end, offset, length, message_index_length, compressed, size
+    _READ_RECORDS = 4096
+
+    def __init__(self, compression: str) -> None:
+        self.compression = compression
+        self._file = tempfile.TemporaryFile()   # noqa: SIM115 (closed with the writer: close())
+        self._count = 0
+        self._kept: list[tuple[int, ChunkIndex]] = []
+        """Indexes that do not pack (message-index offsets, another compression): (position, index)."""
+
+    def append(self, index: ChunkIndex) -> None:
+        if index.message_index_offsets or index.compression != self.compression:
+            self._kept.append((self._count, index))
+        else:
+            self._file.seek(0, 2)        # at the end, whatever a read left
+            self._file.write(self._RECORD.pack(
+                index.message_start_time, index.message_end_time, index.chunk_start_offset,
+                index.chunk_length, index.message_index_length, index.compressed_size,
+                index.uncompressed_size))
+        self._count += 1
+
+    def __len__(self) -> int:
+        return self._count
+
+    def __iter__(self) -> Iterator[ChunkIndex]:
+        self._file.flush()
+        self._file.seek(0)
+        kept = iter(self._kept)
+        nxt = next(kept, None)
+        position = 0
+        size = self._RECORD.size
+        while position < self._count:
+            if nxt is not None and nxt[0] == position:
+                yield nxt[1]
+                nxt = next(kept, None)
+                position += 1
+                continue
+            data = self._file.read(size)
+            (start, end, offset, length, mi_length, compressed, uncompressed) = self._RECORD.unpack(data)
+            yield ChunkIndex(message_start_time=start, message_end_time=end, chunk_start_offset=offset,
+                             chunk_length=length, message_index_offsets={}, message_index_length=mi_length,
+                             compression=self.compression, compressed_size=compressed,
+                             uncompressed_size=uncompressed)
+            position += 1
+
+    def close(self) -> None:
+        self._file.close()
+
+
+def spool_chunk_indexes(writer: Writer, compression: str = "zstd") -> SpooledChunkIndexes | None:
+    """Put ``writer``'s chunk indexes in a :class:`SpooledChunkIndexes` (before any chunk is
+    written); None, and the writer left as it is, where this mcap keeps them otherwise (a newer
+    release: the recording still works, with the index in memory)."""
+    name = "_Writer__chunk_indices"          # mcap 1.6's Writer.__chunk_indices
+    current = getattr(writer, name, None)
+    if not isinstance(current, list) or current:
+        _log.debug("mcap's Writer has no empty chunk index list: chunk indexes stay in memory")
+        return None
+    spool = SpooledChunkIndexes(compression)
+    setattr(writer, name, spool)
+    return spool
+
+
 class FlightRecorder:
     """Writes one flight to ``path`` (module docstring). ``run_info`` is the ``/run_info`` message."""
 
@@ -131,6 +211,8 @@ class FlightRecorder:
         indexes = IndexType.ALL if MESSAGE_INDEXES else IndexType.ALL & ~IndexType.MESSAGE
         self._writer = Writer(self._file, chunk_size=CHUNK_BYTES, compression=CompressionType.ZSTD,
                               index_types=indexes)
+        # a long flight's chunk indexes on disk, not in memory (module docstring)
+        self._chunk_index_spool = None if MESSAGE_INDEXES else spool_chunk_indexes(self._writer)
         self._writer.start(profile=PROFILE, library=f"groundstation {run_info.get('package_version', '')}")
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
@@ -291,6 +373,8 @@ class FlightRecorder:
             self.failed = self.failed or f"{type(exc).__name__}: {exc}"
         finally:
             self._file.close()
+            if self._chunk_index_spool is not None:
+                self._chunk_index_spool.close()
 
 
 def attach(recorder: FlightRecorder, fleet) -> None:

@@ -196,6 +196,11 @@ class LinkConfig:
     connect_timeout_s: float = 5.0
     """How long a connect may take; the station sets it from ``[radio] connect_timeout_s`` (about
     30 s covers an uncached first connect over radio)."""
+    first_answer_timeout_s: float | None = None
+    """A connect that got no answer at all from the Crazyflie within this long [s] fails then (None:
+    ``connect_timeout_s``); once anything answered it has ``connect_timeout_s``. A drone that is off
+    or silent is told in seconds, while a busy machine, which slows a connect but does not silence
+    it, gets the whole connect timeout (``groundstation check`` uses it)."""
     link_lost_timeout_s: float = 0.5
     """Nothing received for this long -> a ``link_lost`` event."""
     cache_dir: str | None = None
@@ -215,8 +220,11 @@ class LinkConfig:
     (module comment above: the arithmetic)."""
 
     def __post_init__(self) -> None:
-        for name in ("connect_timeout_s", "link_lost_timeout_s", "health_period_s", "reconnect_retry_s"):
+        for name in ("connect_timeout_s", "link_lost_timeout_s", "health_period_s", "reconnect_retry_s",
+                     "first_answer_timeout_s"):
             v = getattr(self, name)
+            if v is None and name == "first_answer_timeout_s":
+                continue
             if not isinstance(v, int | float) or isinstance(v, bool) or not math.isfinite(v) or v <= 0:
                 raise ValueError(f"LinkConfig.{name} must be a positive number of seconds, got {v!r}")
         for name in ("imu_period_ms", "attitude_period_ms", "motor_period_ms"):
@@ -278,6 +286,12 @@ MOTOR_BLOCK = ("motors", "motor_period_ms", [
     ("motor.m4", "uint16_t"), ("baro.asl", "float"), ("pm.state", "int8_t")])
 
 
+def log_block_periods_ms(config: LinkConfig) -> tuple[int, ...]:
+    """The periods [ms] of the log blocks a link with ``config`` starts (IMU, attitude, motors): the
+    downlink the radio carries (drivers/crazyradio/radio_capacity.py ``LinkDemand.of``)."""
+    return tuple(int(getattr(config, attr)) for _, attr, _ in (IMU_BLOCK, ATTITUDE_BLOCK, MOTOR_BLOCK))
+
+
 class _ConnectProgress:
     """How far cflib got in the connect sequence, counted from the packets it receives (cflib has no
     callback for it): the TOC sizes (TOC_INFO_V2 replies), TOC entries fetched (TOC_ITEM_V2 replies)
@@ -290,8 +304,11 @@ class _ConnectProgress:
         self.log_items = 0
         self.param_items = 0
         self.param_values = 0
+        self.answered = False
+        """Anything at all arrived from the Crazyflie."""
 
     def count(self, pk: Any) -> None:
+        self.answered = True
         port, channel, data = pk.port, pk.channel, pk.data
         if not data:
             return
@@ -404,6 +421,12 @@ class CrazyflieLink:
         self.link_quality: float | None = None
         self.uplink_rssi_dbm: float | None = None
         self.uplink_congestion: float | None = None
+        self.uplink_rate_pps: float | None = None
+        """Over radio: cflib's transactions per second on this link (its ``uplink_rate``: every
+        packet the driver sent, null polls included); None over UDP."""
+        self.downlink_rate_pps: float | None = None
+        """Over radio: acknowledgements per second that came back with data (cflib's
+        ``downlink_rate``); None over UDP."""
         self._imu_times: deque[tuple[float, float]] = deque()  # (receive time, cf time) window
         self._imu_expected = 0
         self._imu_received = 0
@@ -446,7 +469,11 @@ class CrazyflieLink:
 
     def _timeout_message(self) -> str:
         got = self._progress.line()
-        return (f"{self.uri}: no complete answer within {self.config.connect_timeout_s:g} s (got: {got}). "
+        waited = self.config.connect_timeout_s
+        first = self.config.first_answer_timeout_s
+        if not self._progress.answered and first is not None:
+            waited = min(waited, first)
+        return (f"{self.uri}: no complete answer within {waited:g} s (got: {got}). "
                 "Is the Crazyflie switched on and in range, on this channel and address, or is "
                 "`groundstation serve-sim` running? A first connect over radio downloads every log and "
                 "parameter TOC entry (current firmware: about 626 and 403) and can take tens of seconds: "
@@ -742,6 +769,8 @@ class CrazyflieLink:
         stats.link_quality_updated.add_callback(self._guard(g, self._on_link_quality))
         stats.uplink_rssi_updated.add_callback(self._guard(g, self._on_rssi))
         stats.uplink_congestion_updated.add_callback(self._guard(g, self._on_congestion))
+        stats.uplink_rate_updated.add_callback(self._guard(g, self._on_uplink_rate))
+        stats.downlink_rate_updated.add_callback(self._guard(g, self._on_downlink_rate))
         return cf
 
     def _open(self, generation: int) -> None:
@@ -761,11 +790,13 @@ class CrazyflieLink:
         cf.packet_received.add_callback(counting)
         self._last_rx = self.clock()
         cf.open_link(self.uri)
-        deadline = time.monotonic() + self.config.connect_timeout_s
-        said, said_at = "", time.monotonic()
+        started = time.monotonic()
+        deadline = started + self.config.connect_timeout_s
+        first = self.config.first_answer_timeout_s
+        said, said_at = "", started
         while not fully.wait(0.1):
             now = time.monotonic()
-            if now >= deadline:
+            if now >= deadline or (first is not None and not progress.answered and now - started >= first):
                 break
             line = progress.line()
             if self._progress_cb is not None and line != said and now - said_at >= 0.5:
@@ -1060,6 +1091,12 @@ class CrazyflieLink:
 
     def _on_congestion(self, fraction: float) -> None:
         self.uplink_congestion = float(fraction)
+
+    def _on_uplink_rate(self, pps: float) -> None:
+        self.uplink_rate_pps = float(pps)
+
+    def _on_downlink_rate(self, pps: float) -> None:
+        self.downlink_rate_pps = float(pps)
 
     def _on_connection_lost(self, uri: str, msg: str) -> None:
         """cflib lost the link and closed it (its driver reported an error): lost until it is

@@ -226,6 +226,12 @@ def build_parser() -> argparse.ArgumentParser:
                        help="NatNet command port (default 1510)")
     serve.add_argument("--up-axis", choices=("y", "z"), default="y",
                        help="Motive's streaming up axis (default y, as Motive)")
+    serve.add_argument("--radios", type=int, default=None,
+                       help="the drones share this many simulated Crazyradios (drone k on radio k mod N; "
+                            "default: an ideal link each)")
+    serve.add_argument("--radio-protocol", choices=("legacy", "inline"), default="legacy",
+                       help="the shared radios' capacity: legacy (the USB protocol cflib 0.1.34 speaks, "
+                            "default) or inline (Crazyradio 2.0 firmware >= 5.1)")
 
     mon = sub.add_parser("mocap-monitor", help="live table of the rigid bodies a NatNet server "
                                                 "(Motive) streams: the check before a flight")
@@ -253,9 +259,13 @@ def build_parser() -> argparse.ArgumentParser:
 
     bench = sub.add_parser("bench", help="benchmarks that print figures and write JSON")
     bench_sub = bench.add_subparsers(dest="bench", metavar="BENCH", required=True)
-    bsim = bench_sub.add_parser("sim", help="real-time factor of the lockstep physics simulator")
-    bsim.add_argument("--drones", type=drone_counts, default=[1, 10, 50],
-                      help="comma-separated fleet sizes (default 1,10,50)")
+    bsim = bench_sub.add_parser("sim", help="real-time factor of the lockstep simulator: simulated firmware "
+                                            "+ physics (--full: the whole stack)")
+    bsim.add_argument("--drones", type=drone_counts, default=[1, 4, 10],
+                      help="comma-separated fleet sizes (default 1,4,10)")
+    bsim.add_argument("--full", action="store_true",
+                      help="the whole lockstep stack: firmware + physics + pipelines + planner, the shipped "
+                           "helix with each fleet size, one core")
     bsim.add_argument("--step", type=positive_seconds, default=1e-3,
                       help="physics step in seconds (default 0.001, i.e. 1 kHz)")
     bsim.add_argument("--seconds", type=positive_seconds, default=2.0,
@@ -305,6 +315,20 @@ def build_parser() -> argparse.ArgumentParser:
     bsoak.add_argument("--drones", type=int, default=4, choices=(1, 2, 3, 4), help="drones (default 4)")
     _output(bsoak, "--log", "log", "keep the flight log here (a new file; default: a temporary file)")
     _output(bsoak, "--json", "file", "also write the figures as JSON to PATH")
+    bfleet = bench_sub.add_parser("fleet", help="a fleet flying figure-eights in real time over loopback, "
+                                                "the simulated back end on one core, the drones sharing "
+                                                "simulated radios")
+    bfleet.add_argument("--drones", type=int, default=10, help="drones (1..10, default 10)")
+    bfleet.add_argument("--radios", type=int, default=3, help="simulated Crazyradios they share (default 3)")
+    bfleet.add_argument("--seconds", type=positive_seconds, default=120.0,
+                        help="figure-eight flight time (default 120)")
+    bfleet.add_argument("--protocol", choices=("inline", "legacy"), default="inline",
+                        help="the radios' capacity profile (default inline: Crazyradio 2.0)")
+    bfleet.add_argument("--cpu", type=int, default=None,
+                        help="CPU the back end is pinned to (default: the last)")
+    bfleet.add_argument("--share-cpu", action="store_true",
+                        help="let the station onto the back end's CPU too")
+    _output(bfleet, "--json", "file", "also write the figures as JSON to PATH")
     brec = bench_sub.add_parser("reconnect", help="a link the driver closes: how fast cflib's link comes "
                                                   "back (the simulated Crazyflie's port closed, real UDP)")
     brec.add_argument("--closures", type=int, default=10, help="port closures (1..100, default 10)")
@@ -412,7 +436,8 @@ def _main(argv: Sequence[str] | None) -> int:
                                  status_period=args.status_period, natnet=not args.no_natnet,
                                  natnet_version=args.natnet_version,
                                  natnet_multicast=args.natnet_multicast, natnet_rate=args.natnet_rate,
-                                 natnet_port=args.natnet_port, up_axis=args.up_axis)
+                                 natnet_port=args.natnet_port, up_axis=args.up_axis,
+                                 radios=args.radios, radio_protocol=args.radio_protocol)
         if args.command == "physics-demo":
             from groundstation.cli.physics_demo import run_physics_demo
 
@@ -464,6 +489,12 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_bench_soak(minutes=args.minutes, drones=args.drones, json_path=args.json,
                                   log_path=args.log)
+        if args.command == "bench" and args.bench == "fleet":
+            from groundstation.bench.bench_fleet import run_bench_fleet
+
+            return run_bench_fleet(drones=args.drones, radios=args.radios, seconds=args.seconds,
+                                   protocol=args.protocol, cpu=args.cpu, json_path=args.json,
+                                   share_cpu=args.share_cpu)
         if args.command == "bench" and args.bench == "reconnect":
             from groundstation.bench.bench_reconnect import run_bench_reconnect
 
@@ -484,7 +515,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_bench_sim(drone_counts=args.drones, step=args.step,
                                  seconds=args.seconds, integrator=args.integrator,
-                                 backend=args.backend, json_path=args.json)
+                                 backend=args.backend, json_path=args.json, full=args.full)
     except (ParameterError, ValueError) as exc:
         print(f"groundstation: error: {exc}", file=sys.stderr)
         return 2

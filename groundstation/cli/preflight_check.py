@@ -37,7 +37,16 @@ on the floor at its start     within 10 cm of ``start`` in height and 30 cm acro
 
 and for Motive: the NatNet stream (server, version, frames; no-go for a version the client cannot
 decode) and the clock sync (the echo round trip <= 10 ms, so that pose latencies and times are on
-the station's clock).
+the station's clock); and per Crazyradio (``radio 0``, or a drone's own radio) its load: the
+configured budget (groundstation/station/radio_budget.py: packets/s of its capacity, utilisation,
+the model's loss, round trip and setpoint rate; no-go over its capacity, which a parsed configuration
+never is), and what its links measured in the window (the worst loss and ping latency of its drones;
+over radio, cflib's packets per second).
+
+A drone that answers nothing is a no-go after ``connect_timeout_s``; one that answered has the whole
+``[radio] connect_timeout_s`` to complete its connect (``LinkConfig.first_answer_timeout_s``): a busy
+machine slows a connect, it does not silence it, so a short timeout for the dead links of a test does
+not fail the live ones on a loaded machine.
 
 The judgments are functions of what was measured (``*_judgment``), so that they are tested without
 a back end. The result is a :class:`CheckReport`; ``go`` only when every row is go.
@@ -56,14 +65,16 @@ from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
-from groundstation.config.station_config import MOCAP_VERSIONS, Config, DroneConfig
+from groundstation.config.station_config import MOCAP_VERSIONS, Config, DroneConfig, station_link_config
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.core.geofence_guard import GEOFENCE_SLACK_M
 from groundstation.drivers.crazyradio.link import CrazyflieLink, LinkConfig, LinkError
 from groundstation.drivers.crazyradio.messages import AttitudeTelemetry, LinkHealth
+from groundstation.drivers.crazyradio.radio_capacity import WARN_UTILISATION
 from groundstation.drivers.optitrack_natnet.axes import AxisConvention
 from groundstation.drivers.optitrack_natnet.client import MocapError, NatNetClient
 from groundstation.station.onboard_estimator_setup import SETUP_PARAMETERS
+from groundstation.station.radio_budget import MeasuredRadio, RadioBudget, measured_radio, radio_budgets
 from groundstation.station.realtime_service import natnet_client_config
 
 WINDOW_S = 3.0
@@ -159,11 +170,20 @@ class CheckReport:
 class _Listener:
     """One drone's link for the check: the newest attitude telemetry, from cflib's threads."""
 
-    def __init__(self, uri: str, connect_timeout_s: float) -> None:
+    def __init__(self, uri: str, connect_timeout_s: float, link_config: LinkConfig | None = None,
+                 first_answer_timeout_s: float | None = None) -> None:
+        """``connect_timeout_s`` [s] bounds the whole connect, ``first_answer_timeout_s`` (default:
+        the same) the wait for the drone's first answer; ``link_config`` the station's link settings
+        (its log blocks) that the two replace."""
+        import dataclasses
+
         self._lock = threading.Lock()
         self.attitude: AttitudeTelemetry | None = None
         self.connect_timeout_s = connect_timeout_s
-        self.link = CrazyflieLink(uri, LinkConfig(connect_timeout_s=connect_timeout_s, motor_period_ms=100),
+        self.first_answer_timeout_s = first_answer_timeout_s
+        self.link = CrazyflieLink(uri, dataclasses.replace(link_config or LinkConfig(),
+                                                           connect_timeout_s=connect_timeout_s,
+                                                           first_answer_timeout_s=first_answer_timeout_s),
                                   on_message=self._on_message)
         self.error: str | None = None
 
@@ -467,9 +487,13 @@ def _radio_rows(drone: DroneConfig, listener: _Listener, cfg: Config,
     name = drone.name
     link = listener.link
     if listener.error is not None or not link.is_connected:
+        first = listener.first_answer_timeout_s
+        within = (f"an answer within {first:g} s, connected within {listener.connect_timeout_s:g} s"
+                  if first is not None and first < listener.connect_timeout_s
+                  else f"connected within {listener.connect_timeout_s:g} s")
         return [CheckRow(name, "radio link", False, listener.error or "link lost during the check",
-                         f"connected within {listener.connect_timeout_s:g} s ([radio] connect_timeout_s; "
-                         "an uncached first connect over radio takes up to about 30 s)")], None
+                         f"{within} ([radio] connect_timeout_s; an uncached first connect over radio "
+                         "takes up to about 30 s)")], None
     rows = [radio_link_judgment(link.health(), window_s).row(name, "radio link")]
     version = link.protocol_version
     cached = link.toc_cached
@@ -497,21 +521,84 @@ def _radio_rows(drone: DroneConfig, listener: _Listener, cfg: Config,
     return rows, att
 
 
+def _simulated_radio_text(report: dict) -> str:
+    """The simulated shared radio's own counters (drivers/crazyradio/sim/shared_radio.py ``report``)."""
+    drones = report.get("drones") or {}
+    rates = [d.get("setpoint_hz") for d in drones.values() if d.get("setpoint_hz") is not None]
+    wait = report.get("uplink_wait") or {}
+    parts = [f"simulated radio: busy {100 * float(report.get('busy', 0.0)):.0f} %",
+             f"{float(report.get('transactions_per_s', 0.0)):.0f} transactions/s",
+             f"uplink loss {100 * float(report.get('uplink_loss', 0.0)):.1f} %",
+             f"downlink loss {100 * float(report.get('downlink_loss', 0.0)):.1f} %"]
+    if wait:
+        parts.append(f"wait {float(wait.get('mean_ms', 0.0)):.1f} ms mean")
+    if rates and max(rates) > 0:         # a check sends no setpoints: nothing to say then
+        parts.append(f"setpoints {min(rates):.0f} Hz at the least")
+    return ", ".join(parts)
+
+
+def radio_load_judgment(budget: RadioBudget, measured: MeasuredRadio,
+                        simulated: dict | None = None) -> Judgment:
+    """A Crazyradio's row: the configured budget (no-go over its capacity), what its links measured
+    (reported, judged per drone in its "radio link" row) and, against a simulated back end, the
+    simulated shared radio's own counters (``simulated``: its report)."""
+    parts = [budget.load.describe()]
+    if budget.status == "crowded":
+        parts[0] += " (crowded)"
+    got = []
+    if measured.packets_per_s is not None:
+        got.append(f"{measured.packets_per_s:.0f} pk/s (cflib)")
+    if measured.loss is not None:
+        got.append(f"loss {100 * measured.loss:.1f} %")
+    if measured.latency_ms is not None:
+        got.append(f"ping {measured.latency_ms:.1f} ms")
+    if got:
+        parts.append("measured: " + ", ".join(got) + (" (worst drone)" if len(budget.drones) > 1 else ""))
+    if simulated:
+        try:
+            parts.append(_simulated_radio_text(simulated))
+        except (TypeError, ValueError, AttributeError):   # a report of another shape: said, not fatal
+            parts.append("simulated radio: its counters could not be read")
+    return Judgment(budget.status != "over", "; ".join(parts),
+                    f"<= {budget.load.capacity_pps:.0f} pk/s ({budget.load.profile.name}); "
+                    f"crowded from {100 * WARN_UTILISATION:.0f} %")
+
+
+def _radio_load_rows(cfg: Config, listeners: Sequence[_Listener],
+                     simulated: dict | None = None) -> list[CheckRow]:
+    by_name = dict(zip((d.name for d in cfg.drones), listeners, strict=True))
+    rows = []
+    for budget in radio_budgets(cfg):
+        live = [by_name[n].link for n in budget.drones
+                if by_name[n].error is None and by_name[n].link.is_connected]
+        measured = measured_radio([link.health() for link in live], [link.uplink_rate_pps for link in live])
+        sim = (simulated or {}).get(str(budget.key)) if budget.key is not None else None
+        rows.append(radio_load_judgment(budget, measured, sim).row(budget.label, "radio load"))
+    return rows
+
+
 async def run_checks(cfg: Config, uris: list[str] | None = None, natnet_port: int | None = None, *,
                      window_s: float = WINDOW_S, connect_timeout_s: float | None = None,
-                     progress: Callable[[str], None] | None = None) -> CheckReport:
+                     progress: Callable[[str], None] | None = None,
+                     simulated_radios: Callable[[], dict] | None = None) -> CheckReport:
     """Connect, listen ``window_s`` [s], judge (module docstring). ``uris`` and ``natnet_port``
-    default to the configuration's (a simulated back end passes its own), ``connect_timeout_s`` [s]
-    to ``[radio] connect_timeout_s``; ``progress`` gets the links' connect progress lines (from
-    cflib's threads). Never raises for a drone or a Motive that does not answer: that is a no-go row."""
+    default to the configuration's (a simulated back end passes its own). ``connect_timeout_s`` [s]
+    (default ``[radio] connect_timeout_s``) is how long a drone may stay silent before it is a
+    no-go; one that answered has at least ``[radio] connect_timeout_s`` to complete its connect.
+    ``progress`` gets the links' connect progress lines (from cflib's threads);
+    ``simulated_radios`` the simulated back end's shared-radio counters by radio key, asked for
+    after the window. Never raises for a drone or a Motive that does not answer: that is a no-go
+    row."""
     uris = uris or [d.uri for d in cfg.drones]
-    timeout = cfg.radio.connect_timeout_s if connect_timeout_s is None else connect_timeout_s
+    first_answer = cfg.radio.connect_timeout_s if connect_timeout_s is None else connect_timeout_s
+    timeout = max(first_answer, cfg.radio.connect_timeout_s)
     m = cfg.mocap
     bodies = [d.rigid_body for d in cfg.drones]
     client: NatNetClient | None = NatNetClient(natnet_client_config(m, natnet_port or m.command_port, bodies),
                                                on_pose=lambda pose: None)  # latest() is all we read
     mocap_error = None
-    listeners = [_Listener(uri, timeout) for uri in uris]
+    link_config = station_link_config(cfg)
+    listeners = [_Listener(uri, timeout, link_config, first_answer) for uri in uris]
 
     async def connect(listener: _Listener) -> None:
         try:
@@ -548,6 +635,15 @@ async def run_checks(cfg: Config, uris: list[str] | None = None, natnet_port: in
                 rows.append(CheckRow(drone.name, "yaw: mocap vs onboard", False,
                                      "no " + ("mocap pose" if mocap_yaw is None else "onboard attitude"),
                                      "both yaws known"))
+        simulated = None
+        if simulated_radios is not None:
+            try:
+                simulated = await asyncio.to_thread(simulated_radios)
+            except Exception as exc:       # the counters are a report: the check goes on without them
+                simulated = None
+                if progress is not None:
+                    progress(f"the simulated radios' counters: {exc}")
+        rows += _radio_load_rows(cfg, listeners, simulated)
         protocols = tuple((d.name, x.link.protocol_version if x.error is None else None)
                           for d, x in zip(cfg.drones, listeners, strict=True))
         return CheckReport(tuple(rows), window_s, protocols)
@@ -585,9 +681,28 @@ def check_simulated(cfg: Config, *, window_s: float = WINDOW_S, backend_config: 
         time.sleep(0.2)  # the firmwares' boot (gyro calibration) before cflib asks for the TOCs
         uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(cfg.drones))]
         return asyncio.run(run_checks(cfg, uris, natnet, window_s=window_s,
-                                      connect_timeout_s=connect_timeout_s, progress=progress))
+                                      connect_timeout_s=connect_timeout_s, progress=progress,
+                                      simulated_radios=lambda: _ask_radios(backend)))
     finally:
         backend.stop()
+
+
+def _ask_radios(backend, timeout_s: float = 2.0) -> dict:
+    """The simulated back end's shared-radio counters now (``BackendProcess.ask_radios``), waited
+    for at most ``timeout_s`` [s]; {} when it has none or does not answer."""
+    ask = getattr(backend, "ask_radios", None)
+    if ask is None:
+        return {}
+    backend.radios = {}
+    ask()
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if backend.check() is not None:
+            return {}
+        if backend.radios:
+            return dict(backend.radios)
+        time.sleep(0.02)
+    return {}
 
 
 def run_check_command(config_path: str, *, sim: bool = False, window_s: float = WINDOW_S,

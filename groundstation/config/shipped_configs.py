@@ -7,7 +7,7 @@ import dataclasses
 import math
 from pathlib import Path
 
-from groundstation.config.station_config import Config, ConfigError, validate
+from groundstation.config.station_config import Config, ConfigError, parse_radio_uri, validate
 
 _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 """groundstation/ (installed: the package; in a checkout: its folder)."""
@@ -16,6 +16,17 @@ _PACKAGE_DIR = Path(__file__).resolve().parents[1]
 CONFIG_DIR = next((d for d in (_PACKAGE_DIR / "configs", _PACKAGE_DIR.parent / "configs") if d.is_dir()),
                   _PACKAGE_DIR.parent / "configs")
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
+
+
+def _copy_uri(uri: str, k: int) -> str:
+    """The link of copy ``k`` of a drone: the next UDP port, or on a radio the same Crazyradio and
+    channel with the next address (so that the radio budget judges the copies as a lab's fleet)."""
+    if uri.startswith("udp://"):
+        return f"udp://127.0.0.1:{19850 + k}"
+    if uri.startswith("radio://"):
+        r = parse_radio_uri(uri)
+        return f"radio://{r.dongle}/{r.channel}/{r.datarate}/{(r.address + k) & 0xFFFFFFFFFF:010X}"
+    return f"{uri}-{k}"
 
 
 def with_drone_count(cfg: Config, n: int) -> Config:
@@ -42,7 +53,7 @@ def with_drone_count(cfg: Config, n: int) -> Config:
             else (traj.position[0] + dx, traj.position[1] + dy, traj.position[2]),
             points=tuple((p[0] + dx, p[1] + dy, p[2]) for p in traj.points),
         )
-        uri = f"udp://127.0.0.1:{19850 + k}" if first.uri.startswith("udp://") else f"{first.uri}-{k}"
+        uri = _copy_uri(first.uri, k)
         # everything else as the first drone's (estimator, payload, firmware build, heading)
         drones.append(dataclasses.replace(first, name=f"cf{k + 1}", uri=uri, rigid_body=f"cf{k + 1}",
                                           start=start, trajectory=shift))

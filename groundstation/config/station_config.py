@@ -10,12 +10,21 @@ real hardware)::
     [station]   control_rate_hz, planner_rate_hz, extpose_rate_hz
     [mocap]     server, interface, multicast, multicast_group, command_port, up_axis, version,
                 expected_rate_hz
-    [radio]     connect_timeout_s, reconnect
+    [radio]     connect_timeout_s, reconnect, protocol ("legacy" | "inline": every Crazyradio's default)
+    [[radios]]  index (a radio://N's N, or a dongle's serial), protocol, capacity_pps (one Crazyradio)
     [safety]    geofence_lower/upper [m], mocap_timeout_s, descent_speed_mps, low_battery_v, ...
     [mission]   takeoff_height_m, takeoff_speed_mps, landing_speed_mps, hover_before_s, ...
     [planner]   response_lambda [1/s] (Λ of (6.1)), estimate_lambda (Algorithm 3)
     [[drones]]  name, uri, rigid_body, start, start_yaw_deg, estimator ("kf" | "esekf"),
-                trajectory = {kind = ..., yaw_deg, yaw_mode}, payload_grams, firmware
+                trajectory = {kind = ..., yaw_deg, yaw_mode}, payload_grams, firmware,
+                radio (the Crazyradio a udp:// or sim:// drone shares in simulation)
+
+Drones on radios: several ``radio://N/...`` URIs with the same N share one Crazyradio (cflib
+serialises their links through one thread per dongle); they must be on one channel (cflib: its
+``sbs_swarm_interface`` guide), and each radio's packets must fit its capacity
+(drivers/crazyradio/radio_capacity.py: the figures and where they come from): a configuration
+over a radio's capacity is refused with the numbers (:func:`radio_groups`, the budget in
+``_check_radio_budget``); groundstation/station/radio_budget.py warns above 75 % and reports.
     [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
     [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
     [sim]       duration_s, seed, mocap_noise_m, onboard_estimator, [[sim.faults]] (simulation only)
@@ -31,6 +40,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from groundstation.drivers.crazyradio.link import LinkConfig, log_block_periods_ms
+from groundstation.drivers.crazyradio.radio_capacity import PROFILES, LinkDemand, RadioProfile, radio_load
 from groundstation.planning.reference.trajectory_feasibility import FlightLimits
 from groundstation.planning.scene.obstacles import Ellipsoid
 
@@ -248,6 +259,23 @@ class RadioConfig:
     one (``groundstation check`` fills the cache) takes well under a second."""
     reconnect: bool = True
     """Open a link again at once when cflib closes it (its radio driver gives up after a dropout)."""
+    protocol: str = "legacy"
+    """Every Crazyradio's capacity profile unless ``[[radios]]`` says otherwise
+    (drivers/crazyradio/radio_capacity.py ``PROFILES``): ``legacy`` the legacy USB protocol cflib
+    0.1.34 speaks (about 400 packets/s for one link, 200 shared); ``inline`` a Crazyradio 2.0 in
+    inline mode (firmware >= 5.1; about 1370 packets/s shared; cflib does not speak it yet)."""
+
+
+@dataclass(frozen=True)
+class DongleConfig:
+    """One Crazyradio (a ``[[radios]]`` table): its capacity, where it differs from ``[radio]``'s."""
+
+    index: int | str
+    """The dongle: a ``radio://N/...`` URI's N (or its serial), or a simulated drone's ``radio``."""
+    protocol: str | None = None
+    """Its capacity profile (None: ``[radio] protocol``)."""
+    capacity_pps: float | None = None
+    """Its measured capacity [packets/s], in place of the profile's figures."""
 
 
 @dataclass(frozen=True)
@@ -342,6 +370,11 @@ class DroneConfig:
     start_yaw_deg: float = 0.0
     """Simulation: the heading [deg, −180..180] the drone stands at before take-off (the lab reads it
     from mocap; the station flies from whatever heading it finds)."""
+    radio: int | str | None = None
+    """The Crazyradio its link goes through: a ``radio://N/...`` URI's N (the dongle's serial for
+    ``radio://<serial>/...``), or ``[[drones]] radio`` for a ``udp://`` or ``sim://`` drone (the
+    simulated radio it shares; the simulator models a shared radio's capacity, latency and loss).
+    None: a radio of its own (a udp:// or sim:// drone given none)."""
 
 
 @dataclass(frozen=True)
@@ -400,6 +433,8 @@ class Config:
     sim: SimConfig
     api: ApiConfig = field(default_factory=ApiConfig)
     radio: RadioConfig = field(default_factory=RadioConfig)
+    radios: tuple[DongleConfig, ...] = ()
+    """``[[radios]]``: the Crazyradios whose capacity differs from ``[radio] protocol``'s."""
     source: str = "<defaults>"
     name: str = ""
 
@@ -440,9 +475,10 @@ def parse_config(data: Mapping[str, Any], source: str = "<config>", name: str = 
     sim = _sim(root.table("sim"), {d.name for d in drones})
     api = _api(root.table("api"))
     radio = _radio(root.table("radio"))
+    radios = tuple(_dongle(t) for t in root.tables("radios"))
     root.done()
     cfg = Config(station, mocap, safety, mission, planner, drones, obstacles, outputs, sim, api, radio,
-                 source, name)
+                 radios, source, name)
     _cross_checks(cfg)
     return cfg
 
@@ -502,9 +538,94 @@ def _radio(t: _Table) -> RadioConfig:
     c = RadioConfig(
         t.number("connect_timeout_s", 30.0, low=1.0, high=300.0),
         t.boolean("reconnect", True),
+        t.string("protocol", "legacy", choices=tuple(PROFILES)),
     )
     t.done()
     return c
+
+
+def _dongle_key(t: _Table, key: str) -> int | str:
+    """A Crazyradio's key as a URI names it: an index 0..255, or a serial (letters and digits)."""
+    v = t.raw(key, None)
+    if isinstance(v, int) and not isinstance(v, bool) and 0 <= v <= 255:
+        return v
+    if isinstance(v, str) and v.isalnum() and not v.isdigit():
+        return v.upper()
+    raise t.fail(key, f"expected a Crazyradio index 0..255 (radio://N/...'s N) or a dongle serial, got "
+                      f"{_short(v)}")
+
+
+def _dongle(t: _Table) -> DongleConfig:
+    index = _dongle_key(t, "index")
+    capacity = t.number("capacity_pps", 1.0, low=1.0, high=10000.0) if t.has("capacity_pps") else None
+    c = DongleConfig(index, t.string("protocol", "legacy", choices=tuple(PROFILES)) if t.has("protocol")
+                     else None, capacity)
+    t.done()
+    return c
+
+
+@dataclass(frozen=True)
+class RadioUri:
+    """A ``radio://`` URI as cflib reads it (``cflib/crtp/radiodriver.py`` ``parse_uri``)."""
+
+    dongle: int | str
+    """The Crazyradio: its index, or its serial (upper case)."""
+    channel: int
+    datarate: str
+    """``250K``, ``1M`` or ``2M``."""
+    address: int
+    """The 40-bit radio address."""
+
+
+DATARATES = ("250K", "1M", "2M")
+
+
+def parse_radio_uri(uri: str) -> RadioUri:
+    """``radio://<index or serial>/<channel>/<datarate>/<address>[?rate_limit=N]``, with cflib's
+    defaults for a part left out (channel 2, 2M, E7E7E7E7E7); ValueError naming the part for what
+    cflib would misread (it takes an unknown data rate for 2M, and a bad address raises in its
+    thread)."""
+    from urllib.parse import parse_qs, urlparse
+
+    if not uri.startswith("radio://"):
+        raise ValueError(f"not a radio:// URI: {uri!r}")
+    parsed = urlparse(uri)
+    netloc = parsed.netloc
+    if len(netloc) < 10 and netloc.isdigit():
+        dongle: int | str = int(netloc)
+        if dongle > 255:
+            raise ValueError(f"{uri!r}: Crazyradio index {dongle}: expected 0..255")
+    elif netloc.isalnum() and netloc:
+        dongle = netloc.upper()
+    else:
+        raise ValueError(f"{uri!r}: expected the Crazyradio's index or serial after radio://, got {netloc!r}")
+    parts = [p for p in parsed.path.strip("/").split("/") if p] if parsed.path.strip("/") else []
+    if len(parts) > 3:
+        raise ValueError(f"{uri!r}: expected radio://N/channel/datarate/address, got {len(parts)} parts "
+                         "after the radio")
+    channel = 2
+    if parts:
+        if not parts[0].isdigit() or not 0 <= int(parts[0]) <= 125:
+            raise ValueError(f"{uri!r}: channel {parts[0]!r}: expected an integer 0..125")
+        channel = int(parts[0])
+    datarate = "2M"
+    if len(parts) > 1:
+        if parts[1] not in DATARATES:
+            raise ValueError(f"{uri!r}: data rate {parts[1]!r}: expected one of {', '.join(DATARATES)}")
+        datarate = parts[1]
+    address = 0xE7E7E7E7E7
+    if len(parts) > 2:
+        text = parts[2]
+        if not 1 <= len(text) <= 10 or any(ch not in "0123456789abcdefABCDEF" for ch in text):
+            raise ValueError(f"{uri!r}: address {text!r}: expected up to 10 hexadecimal digits "
+                             "(E7E7E7E701)")
+        address = int(text, 16)
+    query = parse_qs(parsed.query, keep_blank_values=True)
+    for key, values in query.items():
+        if key != "rate_limit" or not all(v.isdigit() and int(v) > 0 for v in values):
+            raise ValueError(f"{uri!r}: query {key}={values[0] if values else ''}: cflib reads only "
+                             "rate_limit=N (packets/s, N > 0)")
+    return RadioUri(dongle, channel, datarate, address)
 
 
 def _safety(t: _Table) -> SafetyConfig:
@@ -628,9 +749,29 @@ def _drone(t: _Table) -> DroneConfig:
         t.number("payload_grams", 0.0, low=0.0, high=15.0),
         t.string("firmware", "release", choices=FIRMWARE_BUILDS),
         t.number("start_yaw_deg", 0.0, low=-180.0, high=180.0),
+        _drone_radio(t, uri),
     )
     t.done()
     return c
+
+
+def _drone_radio(t: _Table, uri: str) -> int | str | None:
+    """The drone's Crazyradio: a radio:// URI's (a ``radio`` key must agree with it), or a udp://
+    or sim:// drone's ``radio`` key (the simulated radio it shares); else None (its own)."""
+    given = _dongle_key(t, "radio") if t.has("radio") else None
+    if uri.startswith("radio://"):
+        try:
+            parsed = parse_radio_uri(uri)
+        except ValueError as exc:
+            raise t.fail("uri", str(exc)) from None
+        if given is not None and given != parsed.dongle:
+            raise t.fail("radio", f"{given!r}, but its URI {uri!r} is on Crazyradio {parsed.dongle!r}: "
+                                  "leave radio out for a radio:// drone (the URI says it)")
+        return parsed.dongle
+    if given is not None and not uri.startswith(("udp://", "sim://")):
+        raise t.fail("radio", f"a {uri.split(':', 1)[0]}:// link has no Crazyradio; radio is for "
+                              "simulated (udp://, sim://) drones")
+    return given
 
 
 def _obstacle(t: _Table) -> Ellipsoid:
@@ -785,6 +926,7 @@ def _cross_checks(cfg: Config) -> None:
                 f"{src}: mission.takeoff_height_m: {drone_label(d)} would climb to {height:.2f} m, "
                 f"above the geofence ceiling {hi[2]} m less {margin} m"
             )
+    _check_radios(cfg)
     # a scenario that asks for more drones than the geofence holds
     area = (hi[0] - lo[0]) * (hi[1] - lo[1])
     if len(cfg.drones) * 0.3**2 > area:
@@ -806,6 +948,114 @@ def _cross_checks(cfg: Config) -> None:
 
 def drone_label(d: DroneConfig) -> str:
     return f"drone {d.name!r}"
+
+
+# ------------------------------------------------------------------------------- drones on radios
+@dataclass(frozen=True)
+class RadioGroup:
+    """One Crazyradio and the drones whose links it carries."""
+
+    key: int | str | None
+    """The dongle (index or serial), or None for a drone's radio of its own."""
+    profile: RadioProfile
+    drones: tuple[int, ...]
+    """Indices into ``Config.drones``."""
+    label: str
+    """``radio 0``, ``radio E7E7E7E7E7``, ``cf1's own radio``."""
+
+
+def station_link_config(cfg: Config) -> LinkConfig:
+    """The link settings the station flies with (groundstation/station/realtime_service.py): its log
+    blocks are the downlink the radio budget counts."""
+    return LinkConfig(connect_timeout_s=cfg.radio.connect_timeout_s, reconnect=cfg.radio.reconnect)
+
+
+def link_demand(cfg: Config) -> LinkDemand:
+    """The packets per second one drone's link needs as the station flies it: a setpoint per control
+    tick, the external pose at its rate, the log blocks, cflib's pings
+    (drivers/crazyradio/radio_capacity.py)."""
+    return LinkDemand.of(cfg.station.control_rate_hz, cfg.station.extpose_rate_hz,
+                         log_block_periods_ms(station_link_config(cfg)))
+
+
+def radio_profile(cfg: Config, key: int | str | None) -> RadioProfile:
+    """The capacity profile of the Crazyradio ``key``: its ``[[radios]]`` table's, else
+    ``[radio] protocol``'s."""
+    for dongle in cfg.radios:
+        if dongle.index == key:
+            profile = PROFILES[dongle.protocol or cfg.radio.protocol]
+            return profile if dongle.capacity_pps is None else profile.with_capacity(dongle.capacity_pps)
+    return PROFILES[cfg.radio.protocol]
+
+
+def radio_groups(cfg: Config) -> list[RadioGroup]:
+    """Every Crazyradio of the configuration with its drones, in the order of their first drone; a
+    drone with no radio (``DroneConfig.radio`` None) has one of its own."""
+    groups: dict[Any, list[int]] = {}
+    for i, d in enumerate(cfg.drones):
+        groups.setdefault(("own", i) if d.radio is None else ("radio", d.radio), []).append(i)
+    out = []
+    for (kind, key), members in groups.items():
+        if kind == "own":
+            out.append(RadioGroup(None, radio_profile(cfg, None), tuple(members),
+                                  f"{cfg.drones[key].name}'s own radio"))
+        else:
+            out.append(RadioGroup(key, radio_profile(cfg, key), tuple(members), f"radio {key}"))
+    return out
+
+
+def _check_radios(cfg: Config) -> None:
+    """Drones that share a Crazyradio are on one channel; no two radio:// drones on one channel and
+    address (they would be one Crazyflie); ``[[radios]]`` named once each; every radio's packets
+    within its capacity (drivers/crazyradio/radio_capacity.py), else refused with the numbers."""
+    src = cfg.source
+    seen_dongles: set[int | str] = set()
+    for k, dongle in enumerate(cfg.radios):
+        if dongle.index in seen_dongles:
+            raise ConfigError(f"{src}: radios[{k}].index: Crazyradio {dongle.index!r} has a [[radios]] "
+                              "table already")
+        seen_dongles.add(dongle.index)
+    first_on: dict[int | str, tuple[int, RadioUri]] = {}
+    on_air: dict[tuple[int, int], int] = {}
+    for i, d in enumerate(cfg.drones):
+        if not d.uri.startswith("radio://"):
+            continue
+        try:
+            parsed = parse_radio_uri(d.uri)
+        except ValueError as exc:
+            raise ConfigError(f"{src}: drones[{i}].uri: {exc}") from None
+        if parsed.dongle in first_on:
+            j, other = first_on[parsed.dongle]
+            if other.channel != parsed.channel:
+                raise ConfigError(
+                    f"{src}: drones[{i}].uri: {drone_label(d)} ({d.uri}) shares Crazyradio "
+                    f"{parsed.dongle} with {drone_label(cfg.drones[j])} ({cfg.drones[j].uri}) on another "
+                    f"channel ({parsed.channel}, not {other.channel}): drones that share a Crazyradio must "
+                    f"be on one channel (cflib's swarm guide): give it channel {other.channel}, or a "
+                    f"Crazyradio of its own")
+        else:
+            first_on[parsed.dongle] = (i, parsed)
+        where = (parsed.channel, parsed.address)
+        if where in on_air:
+            j = on_air[where]
+            raise ConfigError(
+                f"{src}: drones[{i}].uri: {drone_label(d)} ({d.uri}) and {drone_label(cfg.drones[j])} "
+                f"({cfg.drones[j].uri}) are on channel {parsed.channel} at address "
+                f"{parsed.address:010X}: one Crazyflie answers both; give each its own address")
+        on_air[where] = i
+    demand = link_demand(cfg)
+    for group in radio_groups(cfg):
+        load = radio_load(group.profile, [demand] * len(group.drones))
+        if load.over_capacity:
+            names = ", ".join(f"{cfg.drones[i].name} ({cfg.drones[i].uri})" for i in group.drones)
+            raise ConfigError(
+                f"{src}: {group.label}: {load.describe()}. Drones {names}: each needs "
+                f"{demand.packets_per_s:.0f} pk/s ({demand.uplink_pps:.0f} up: setpoints at "
+                f"{demand.setpoint_hz:g} Hz, poses at {demand.extpose_hz:g} Hz, pings; "
+                f"{demand.downlink_pps:.0f} down: telemetry and pings). Put fewer drones on it (a "
+                f"Crazyradio per drone with cflib), or give its [[radios]] table a measured capacity_pps "
+                f"or protocol = \"inline\" (Crazyradio 2.0 inline mode; "
+                f"drivers/crazyradio/radio_capacity.py has the figures)")
 
 
 def _check_missions(cfg: Config) -> None:

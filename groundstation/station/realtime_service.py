@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from groundstation.config.station_config import Config, FaultConfig
+from groundstation.config.station_config import Config, FaultConfig, station_link_config
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.control.vehicle.thrust_map import ThrustMap
 from groundstation.core.drone_pipeline import DronePipeline
@@ -39,7 +39,6 @@ from groundstation.core.flight_state import Transition
 from groundstation.core.pipeline_inputs import LinkChange, PipelineInput, PoseSample, TelemetrySample
 from groundstation.core.pipeline_outputs import TickOutput
 from groundstation.drivers.crazyradio.async_link import AsyncCrazyflieLink
-from groundstation.drivers.crazyradio.link import LinkConfig
 from groundstation.drivers.crazyradio.messages import AttitudeTelemetry, ImuTelemetry, LinkEvent, LinkHealth
 from groundstation.drivers.optitrack_natnet.client import MocapPose, NatNetClient, NatNetClientConfig
 from groundstation.planning.mpc.fleet_planner import Planner
@@ -47,6 +46,7 @@ from groundstation.station.fleet import FleetShell, Observation, StepView
 from groundstation.station.onboard_estimator_setup import EstimatorSetupError, setup_onboard_estimator
 from groundstation.station.operator_commands import OperatorCommands
 from groundstation.station.planner_worker import PlannerProcess
+from groundstation.station.radio_budget import log_budget_warnings, measured_radio, radio_budgets
 from groundstation.station.recent_samples import RecentSamples
 from groundstation.station.run_summary import DroneRecord
 
@@ -322,9 +322,9 @@ class RealtimeStation:
             await self.mocap.connect()
             await self._check_rigid_bodies()
             self._start_api()
-            radio = cfg.radio
-            link_config = LinkConfig(motor_period_ms=100, connect_timeout_s=radio.connect_timeout_s,
-                                     reconnect=radio.reconnect)
+            # the radios' budgets (parsing refused one over its capacity): a crowded one is said now
+            log_budget_warnings(cfg)
+            link_config = station_link_config(cfg)
             self.links = [AsyncCrazyflieLink(uri, link_config) for uri in self.uris]
             await asyncio.gather(*(link.connect(self.connect_progress) for link in self.links))
             await self._setup_onboard_estimators()
@@ -497,6 +497,7 @@ class RealtimeStation:
         }
         summary["ended_by"] = self.watch.cause.to_dict() if self.watch.cause is not None else None
         self._link_summary(summary, flown)
+        self._radio_summary(summary)
         if isinstance(self.planner, PlannerProcess) and not self.planner.alive and self.planner.dead_reason:
             summary["planner_worker"] = {"error": self.planner.dead_reason}
         return summary
@@ -531,6 +532,26 @@ class RealtimeStation:
                         "its firmware's failsafe (level at 0.5 s, motors cut at 2 s)")
                 entry["never_back"] = line
                 _log.error("%s", line)
+
+    def _radio_summary(self, summary: dict) -> None:
+        """Each Crazyradio in the summary (``radios``): its budget as configured
+        (groundstation/station/radio_budget.py) and what its drones' links measured at the end (the
+        worst loss and ping latency; over radio, cflib's packets per second)."""
+        index = {d.name: i for i, d in enumerate(self.config.drones)}
+        out = []
+        try:
+            for budget in radio_budgets(self.config):
+                members = [index[n] for n in budget.drones]
+                healths = [self.link_health[i] for i in members if self.link_health[i] is not None]
+                rates = [self.links[i].link.uplink_rate_pps for i in members if i < len(self.links)]
+                got = measured_radio(healths, rates)
+                out.append({**budget.to_dict(), "measured": {
+                    "loss": _round(got.loss, 4), "latency_ms": _round(got.latency_ms, 2),
+                    "packets_per_s": _round(got.packets_per_s, 1)}})
+        except Exception:      # a report: it must not cost the flight's summary
+            _log.exception("the radios' summary failed")
+            out = []
+        summary["radios"] = out
 
     def _check_backend(self, t: float) -> None:
         """The back end died: its radios went with it (every link down, the drones' link-lost
@@ -590,21 +611,30 @@ class _LinkLog:
     suppressed ones are counted in the next line)."""
 
     LINK_LOG_PER_S = 1.0
+    KEEP = 1000
+    """The most recent losses and reopens whose times are kept (a link that flaps for hours must
+    not grow the station's memory; the counts cover the whole run)."""
 
     def __init__(self, name: str) -> None:
+        from collections import deque
+
         self.name = name
-        self.lost_at: list[float] = []
-        self.reconnected_at: list[float] = []
-        self.reconnect_ms: list[float] = []
+        self.lost_at: deque[float] = deque(maxlen=self.KEEP)
+        self.reconnected_at: deque[float] = deque(maxlen=self.KEEP)
+        self.reconnect_ms: deque[float] = deque(maxlen=self.KEEP)
+        self.losses = 0
+        self.reconnects = 0
         self._said_at = -math.inf
         self._quiet = 0
 
     def event(self, t: float, msg: LinkEvent, reconnect_ms: float | None = None) -> None:
         """``reconnect_ms``: the link's own measure of a reopen (cflib's close to the first answer)."""
         if msg.kind == "link_lost":
+            self.losses += 1
             self.lost_at.append(t)
             self._say(t, f"radio link lost at t = {t:.2f} s: {msg.detail}")
         elif msg.kind == "reconnected":
+            self.reconnects += 1
             self.reconnected_at.append(t)
             if reconnect_ms is not None and math.isfinite(reconnect_ms):
                 self.reconnect_ms.append(float(reconnect_ms))
@@ -622,8 +652,8 @@ class _LinkLog:
 
     def to_dict(self) -> dict:
         return {
-            "losses": len(self.lost_at),
-            "reconnects": len(self.reconnected_at),
+            "losses": self.losses,
+            "reconnects": self.reconnects,
             "lost_at": [round(x, 3) for x in self.lost_at],
             "reconnected_at": [round(x, 3) for x in self.reconnected_at],
             "reconnect_ms": [round(x, 1) for x in self.reconnect_ms],

@@ -14,29 +14,41 @@ import time
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig
 from groundstation.drivers.crazyradio.sim.onboard_estimator import ESTIMATOR_KALMAN
 from groundstation.drivers.crazyradio.sim.server import LinkFaults, SimServer, build_simulation
-from groundstation.drivers.optitrack_natnet.sim.motive import MotiveBody, MotiveConfig, SimulatedMotive
+from groundstation.drivers.optitrack_natnet.sim.motive import MotiveBodies, MotiveConfig, SimulatedMotive
 
 
 def world_pose_source(server: SimServer):
-    """The simulated drones as Motive rigid bodies ``cf1..cfN`` (ids 1..N), read consistently."""
-    world = server.world
+    """The simulated drones as Motive rigid bodies ``cf1..cfN`` (ids 1..N), read consistently
+    without waiting for the world."""
+    n = server.world.n
+    ids = tuple(range(1, n + 1))
+    names = tuple(f"cf{i + 1}" for i in range(n))
 
-    def poses() -> list[MotiveBody]:
-        with server.lock:
-            positions, quaternions = world.poses()
-        return [MotiveBody(i + 1, f"cf{i + 1}", tuple(positions[i]), tuple(quaternions[i]))
-                for i in range(world.n)]
+    def poses() -> MotiveBodies:
+        # the server's snapshot after its latest step: the world's lock is held while it steps
+        snap = server.pose_snapshot()
+        return MotiveBodies(ids, names, snap.positions, snap.quaternions)
     return poses
 
 
 def run_serve_sim(drones: int, base_port: int, seed: int, raw_pwm: bool, kalman: bool, loss: float,
                   latency_ms: float, duration: float | None, status_period: float,
                   natnet: bool = True, natnet_version: str = "4.1", natnet_multicast: str | None = None,
-                  natnet_rate: float = 120.0, natnet_port: int = 1510, up_axis: str = "y") -> int:
+                  natnet_rate: float = 120.0, natnet_port: int = 1510, up_axis: str = "y",
+                  radios: int | None = None, radio_protocol: str = "legacy") -> int:
+    """``radios``: the drones share that many simulated Crazyradios (drone k on radio k mod R, each
+    of ``radio_protocol``'s capacity: drivers/crazyradio/radio_capacity.py); None: ideal links."""
     firmware = SimFirmwareConfig(battery_compensated=not raw_pwm,
                                  estimator=ESTIMATOR_KALMAN if kalman else 1)
+    if radios is not None and not 1 <= radios <= drones:
+        print(f"serve-sim: error: --radios must be within 1..{drones} (the drones), got {radios}",
+              file=sys.stderr)
+        return 2
     world, firmwares = build_simulation(drones, firmware=firmware, seed=seed)
-    server = SimServer(world, firmwares, base_port=base_port, seed=seed)
+    on_radio = None if radios is None else [k % radios for k in range(drones)]
+    profiles = None if radios is None else dict.fromkeys(range(radios), radio_protocol)
+    server = SimServer(world, firmwares, base_port=base_port, seed=seed, radios=on_radio,
+                       radio_profiles=profiles)
     for i in range(drones):
         server.set_faults(i, LinkFaults(loss=loss, extra_latency_s=latency_ms / 1000.0))
     stop = threading.Event()
@@ -61,8 +73,9 @@ def run_serve_sim(drones: int, base_port: int, seed: int, raw_pwm: bool, kalman:
     print(f"serve-sim: {drones} simulated Crazyflie 2.0 "
           f"({'raw PWM duty' if raw_pwm else 'battery-compensated thrust'}, "
           f"{'Kalman' if kalman else 'complementary'} estimator), seed {seed}")
-    for uri in server.uris:
-        print(f"  {uri}")
+    for i, uri in enumerate(server.uris):
+        shared = "" if on_radio is None else f"  (simulated {radio_protocol} radio {on_radio[i]})"
+        print(f"  {uri}{shared}")
     if motive is not None:
         mode = (f"multicast {motive.config.multicast_group}:{motive.data_port}"
                 if motive.config.multicast else "unicast")
@@ -89,6 +102,14 @@ def run_serve_sim(drones: int, base_port: int, seed: int, raw_pwm: bool, kalman:
                     print(f"  cf{i + 1} {server.uris[i]}: z = {s.position[2]:5.2f} m  "
                           f"vbat = {fw.battery.voltage:4.2f} V  {fw.supervisor.state.value:<16} "
                           f"rx {c.received} tx {c.sent} dropped {c.dropped_in + c.dropped_out}",
+                          flush=True)
+                for key, r in server.radio_report([f"cf{i + 1}" for i in range(drones)]).items():
+                    w = r["uplink_wait"]
+                    print(f"  radio {key} ({r['protocol']}, {r['links']} drones): load "
+                          f"{100 * r['load']:.0f} %, uplink lost {100 * r['uplink_loss']:.1f} %, downlink "
+                          f"lost {100 * r['downlink_loss']:.1f} %, uplink wait mean {w['mean_ms']:.1f} ms, "
+                          "setpoints " + ", ".join(f"{n} {d['setpoint_hz']:.0f} Hz"
+                                                   for n, d in r["drones"].items()),
                           flush=True)
     finally:
         if motive is not None:

@@ -12,27 +12,36 @@ The back end talks to the station over one pipe and nothing else (no lock is sha
 killed back end cannot block the station), every wait on it is bounded, and it ends with the
 station (its pipe's end of file; on Linux the kernel kills it with the station:
 ``planner_worker.end_with_parent``).
+
+Drones that share a Crazyradio in the configuration (``radio://N/...`` with the same N, or
+``[[drones]] radio``) share a simulated one (drivers/crazyradio/sim/shared_radio.py: its capacity,
+the latency and loss as it fills). The simulated Motive reads the poses the server publishes after
+every step, never the world's lock, so its frames keep their own clock however busy the world is.
+The back end's report says how late its world ran (per step), its CPU share, how late Motive's
+frames left, and each shared radio's counters.
 """
 
 from __future__ import annotations
 
 import asyncio
 import dataclasses
+import gc
 import logging
 import os
 import signal
 import socket
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from groundstation.config.station_config import Config
+from groundstation.config.station_config import Config, radio_groups
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
-from groundstation.drivers.crazyradio.sim.server import SimServer
+from groundstation.drivers.crazyradio.sim.server import LatenessStats, SimServer
 from groundstation.drivers.crazyradio.sim.world import SimWorld, WorldConfig
-from groundstation.drivers.optitrack_natnet.sim.motive import MotiveBody, MotiveConfig, SimulatedMotive
+from groundstation.drivers.optitrack_natnet.sim.motive import MotiveBodies, MotiveConfig, SimulatedMotive
 from groundstation.planning.mpc.fleet_planner import InlinePlanner
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.station.lockstep_sim import GLITCH_PERIOD_S, initial_yaws_rad, simulated_vehicles
@@ -104,20 +113,29 @@ class SimulatedBackEnd:
             raise ValueError(f"firmware_configs: one per drone ({len(cfg.drones)}), got {len(configs)}")
         firmwares = [SimulatedCrazyflie(self.world, i, configs[i]) for i in range(len(cfg.drones))]
         self.firmwares = firmwares
-        self.server = SimServer(self.world, firmwares, base_port=self.base_port, seed=cfg.sim.seed)
-        names = [str(d.rigid_body) for d in cfg.drones]
+        # drones that share a Crazyradio in the configuration share a simulated one (its capacity,
+        # the latency and loss as it fills); a drone with none keeps an ideal link
+        radios: list[int | str | None] = [None] * len(cfg.drones)
+        profiles = {}
+        for group in radio_groups(cfg):
+            if group.key is None:
+                continue
+            profiles[group.key] = group.profile
+            for i in group.drones:
+                radios[i] = group.key
+        self.server = SimServer(self.world, firmwares, base_port=self.base_port, seed=cfg.sim.seed,
+                                radios=radios if profiles else None, radio_profiles=profiles)
+        ids = tuple(range(1, len(cfg.drones) + 1))
+        names = tuple(str(d.rigid_body) for d in cfg.drones)
 
-        def poses() -> list[MotiveBody]:
-            with self.server.lock:
-                positions, quaternions = self.world.poses()
-                now = self.world.time
-            offsets = self.mocap_offsets_at(now) if self.mocap_glitches else None
-            return [
-                MotiveBody(i + 1, names[i],
-                           tuple(positions[i] + offsets[i]) if offsets is not None else tuple(positions[i]),
-                           tuple(quaternions[i]))
-                for i in range(len(names))
-            ]
+        def poses() -> MotiveBodies:
+            # the snapshot the server publishes after every step: never the world's lock, which
+            # a busy world holds (the simulated Motive keeps its frame times whatever the world does)
+            snap = self.server.pose_snapshot()
+            positions = snap.positions
+            if self.mocap_glitches:
+                positions = positions + self.mocap_offsets_at(snap.time)
+            return MotiveBodies(ids, names, positions, snap.quaternions)
 
         rate = (
             cfg.mocap.expected_rate_hz
@@ -165,7 +183,42 @@ def _send_quietly(conn, msg: tuple) -> bool:
         return False
 
 
-def _backend_process(config: Config, base_port: int, natnet_port: int, conn, parent_pid: int) -> None:
+BACKEND_SWITCH_INTERVAL_S = 5e-4
+"""The back end's interpreter hands its lock to a waiting thread after this long [s] (Python's
+default is 5 ms): the simulated Motive's thread, woken for a frame while the server thread steps
+the world, gets to run within half a millisecond instead of five."""
+
+
+def process_cpu_s(pid: int | str = "self") -> float | None:
+    """CPU time [s] (user + system) a process has used, from /proc/<pid>/stat (utime, stime:
+    fields 14 and 15, in clock ticks); None where there is no /proc."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            text = f.read()
+    except OSError:
+        return None
+    fields = text[text.rindex(")") + 2:].split()     # after the command name, which may hold spaces
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _cpu_now() -> float:
+    cpu = process_cpu_s()
+    return time.process_time() if cpu is None else cpu
+
+
+def pin_to_cpu(cpu: int | None) -> str | None:
+    """Pin this process to CPU ``cpu`` (None: leave it); a sentence saying why not, or None."""
+    if cpu is None:
+        return None
+    try:
+        os.sched_setaffinity(0, {int(cpu)})
+    except (AttributeError, OSError, ValueError) as exc:
+        return f"cannot pin the simulated back end to CPU {cpu}: {exc}"
+    return None
+
+
+def _backend_process(config: Config, base_port: int, natnet_port: int, conn, parent_pid: int,
+                     cpu: int | None = None) -> None:
     """The simulated back end's own process: its physics and firmware threads must not compete with
     the station's loop for one interpreter lock (measured in one process: loop lateness p99 84 ms,
     mocap lost every few seconds). It also injects the scenario's faults on the station's clock.
@@ -175,18 +228,31 @@ def _backend_process(config: Config, base_port: int, natnet_port: int, conn, par
     ("ready",), ("error", text), ("report", stats) at the end; from it: ("clock", t0) (the
     station's t = 0 on the shared monotonic clock), ("stop",). It stops at "stop", at the pipe's end
     of file (the station is gone), or when its simulator fails; on Linux the kernel also kills it
-    when the station dies."""
+    when the station dies. ``cpu``: the CPU to pin it to (``bench fleet``: one core for the whole
+    back end); ("radios",) asks for each shared radio's counters now (answered ("radios", report))."""
     end_with_parent(parent_pid)
+    sys.setswitchinterval(BACKEND_SWITCH_INTERVAL_S)
+    pin_error = pin_to_cpu(cpu)
+    if pin_error is not None:
+        _send_quietly(conn, ("error", pin_error))
+        return
     try:
         backend = SimulatedBackEnd(config, base_port, natnet_port)
+        # the start-up's objects (modules, firmware tables) out of the collector's way, before the
+        # world runs: a full collection then walks only what the flight allocates
+        gc.collect()
+        gc.freeze()
         backend.start()
     except Exception as exc:
         _send_quietly(conn, ("error", f"{type(exc).__name__}: {exc}"))
         return
     _send_quietly(conn, ("ready",))
     faults = _FaultInjector(config, backend)
+    names = [d.name for d in config.drones]
     t0 = None
-    wall0, cpu0 = time.monotonic(), time.process_time()
+    wall0, cpu0 = time.monotonic(), _cpu_now()
+    flight_wall0, flight_cpu0 = wall0, cpu0
+    lateness_start = None
     try:
         while True:
             if backend.server.error is not None:
@@ -199,6 +265,13 @@ def _backend_process(config: Config, base_port: int, natnet_port: int, conn, par
                         break
                     if msg[0] == "clock":
                         t0 = float(msg[1])
+                        # the flight's figures from the station's t = 0 (the connect's TOC traffic
+                        # and the interpreters' warm-up before it are in the whole run's)
+                        flight_wall0, flight_cpu0 = time.monotonic(), _cpu_now()
+                        lateness_start, backend.server.lateness = backend.server.lateness, LatenessStats()
+                        backend.server.restart_radio_counters()
+                    elif msg[0] == "radios":
+                        _send_quietly(conn, ("radios", backend.server.radio_report(names)))
             except (EOFError, OSError):
                 break          # the station is gone: nobody to simulate for
             if t0 is not None:
@@ -206,13 +279,22 @@ def _backend_process(config: Config, base_port: int, natnet_port: int, conn, par
     finally:
         backend.stop()
         st = backend.server.pacer.stats
-        wall = max(time.monotonic() - wall0, 1e-9)
+        now, cpu_now = time.monotonic(), _cpu_now()
+        wall = max(now - wall0, 1e-9)
+        flight_wall = max(now - flight_wall0, 1e-9)
         # whether the simulator kept real time: a lagging world is a slower plant to the station
         _send_quietly(conn, ("report", {
             "wall_s": round(wall, 2),
-            "cpu_fraction": round((time.process_time() - cpu0) / wall, 3),
+            "cpu_fraction": round((cpu_now - cpu0) / wall, 3),
+            "flight_cpu_fraction": round((cpu_now - flight_cpu0) / flight_wall, 3),
+            "cpu_per_drone": round((cpu_now - flight_cpu0) / flight_wall / len(names), 4),
+            "pinned_cpu": cpu,
             "max_lag_ms": round(st.max_lag_s * 1e3, 2),
             "skipped_s": round(st.skipped_s, 3),
+            "lateness": backend.server.lateness.summary(),
+            "lateness_before_flight": lateness_start.summary() if lateness_start else None,
+            "motive": backend.motive.stats.send_late_summary(),
+            "radios": backend.server.radio_report(names),
         }))
         conn.close()
 
@@ -237,19 +319,21 @@ class BackendProcess:
 
     NAME = "simulated back end"
 
-    def __init__(self, config: Config, base_port: int, natnet_port: int) -> None:
+    def __init__(self, config: Config, base_port: int, natnet_port: int, cpu: int | None = None) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
         self.proc = ctx.Process(target=_backend_process, args=(config, base_port, natnet_port, child,
-                                                               os.getpid()),
+                                                               os.getpid(), cpu),
                                 name="simulated-back-end", daemon=True)
         self.proc.start()
         child.close()       # only the child holds its end: its death is this end's EOF
         self.error: str | None = None
         """What the back end reported, or how it died (None while it runs)."""
         self.report: dict = {}
+        self.radios: dict = {}
+        """The shared radios' counters last reported (:meth:`ask_radios`)."""
         self._eof = False
         self._stopping = False
 
@@ -276,6 +360,8 @@ class BackendProcess:
             self.error = f"the {self.NAME} (process {self.pid}) failed: {msg[1]}"
         elif msg[0] == "report":
             self.report = dict(msg[1])
+        elif msg[0] == "radios":
+            self.radios = dict(msg[1])
         return msg
 
     def wait_ready(self, timeout_s: float = BACKEND_START_TIMEOUT_S) -> None:
@@ -301,6 +387,11 @@ class BackendProcess:
     def start_clock(self, t0: float) -> None:
         """The station's t = 0 on the shared monotonic clock (the faults run on it)."""
         _send_quietly(self._conn, ("clock", t0))
+
+    def ask_radios(self) -> None:
+        """Ask for the shared radios' counters; they land in :attr:`radios` at a later
+        :meth:`check` (non-blocking: the station's loop calls it)."""
+        _send_quietly(self._conn, ("radios",))
 
     def check(self) -> str | None:
         """None while the back end runs; once it died or failed, a sentence saying which and how.
@@ -429,13 +520,16 @@ def run_realtime_sim(
     progress=None,
     station_hook: Callable[[RealtimeStation], None] | None = None,
     planner_time_limit_s: float = 4e-3,
+    backend_cpu: int | None = None,
 ) -> dict:
     """Start the simulated back end (its own process) on free loopback ports, fly, stop it.
     ``planner_time_limit_s``: OSQP's real-time limit (a test that compares runs lifts it).
     ``station_hook`` gets the station before it connects (``station.processes`` holds the back
     end's and the planner worker's process ids). A back end that dies mid-run ends the session
     (realtime_service.py ``SessionWatch``): the summary's ``ended_by`` and ``backend.error`` say which process
-    died, how, and when on the run clock."""
+    died, how, and when on the run clock. ``backend_cpu``: pin the back end to that CPU; its report
+    (``summary["backend"]``) holds its lateness behind real time, its CPU share (per drone), the
+    simulated Motive's send lateness and the shared radios' counters."""
     # the planner worker and the thrust map's calibration hover first: their CPU (imports,
     # compiling, a simulated hover) must not be taken from a back end whose world already runs in
     # real time (measured: 267 ms behind, and mocap-lost failsafes, in a clean-clone run)
@@ -445,17 +539,17 @@ def run_realtime_sim(
                if config.station.planner_process else InlinePlanner(board))
     try:
         return _run_realtime_sim(config, scenario, duration_s, observer, progress, station_hook,
-                                 planner_time_limit_s, planner, maps)
+                                 planner_time_limit_s, planner, maps, backend_cpu)
     finally:
         planner.close()
 
 
 def _run_realtime_sim(config, scenario, duration_s, observer, progress, station_hook,
-                      planner_time_limit_s, planner, maps) -> dict:
+                      planner_time_limit_s, planner, maps, backend_cpu=None) -> dict:
     base = free_udp_port(len(config.drones))
     natnet = free_udp_port(2)
     uris = [f"udp://127.0.0.1:{base + i}" for i in range(len(config.drones))]
-    backend = BackendProcess(config, base, natnet)
+    backend = BackendProcess(config, base, natnet, cpu=backend_cpu)
     try:
         backend.wait_ready()
         faults = config.sim.faults

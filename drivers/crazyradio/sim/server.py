@@ -15,11 +15,22 @@ many packets lost" (crtp/udpdriver.py ``_UdpReceiveThread.run``; crtp/radiodrive
 which a silent UDP link never takes (the UDP driver has no retry counter). The firmware keeps
 running meanwhile (its watchdog levels the drone out at 500 ms and cuts the motors at 2 s), and the
 port answers again, at the same number, once the fault is cleared.
+
+Shared radios: drones given the same radio (``radios=[0, 0, 1, ...]``, from the configuration's
+``radio://N/...`` URIs) share one simulated Crazyradio
+(:class:`~groundstation.drivers.crazyradio.sim.shared_radio.SharedRadio`): their packets, both ways,
+pass through its per-dongle capacity, so they wait and are superseded or dropped as the radio fills,
+as in the lab. A drone with no radio (``None``) talks over an ideal link, as before.
+
+Pose snapshot: after every 1 ms step the world's poses are published (:meth:`SimServer.pose_snapshot`)
+for readers in other threads (the simulated Motive), which must never wait for a world that is busy
+stepping.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import heapq
 import itertools
 import logging
@@ -35,12 +46,16 @@ import numpy as np
 
 from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams
+from groundstation.drivers.crazyradio.radio_capacity import RadioProfile
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
+from groundstation.drivers.crazyradio.sim.shared_radio import SharedRadio, SharedRadioConfig
 from groundstation.drivers.crazyradio.sim.world import RealTimePacer, SimWorld, WorldConfig
 
 log = logging.getLogger(__name__)
 
 DEFAULT_BASE_PORT = 19850
+IO_PERIOD_S = 2e-3
+"""While the world catches up, the sockets and radios are served at least this often [s]."""
 
 
 @dataclass
@@ -86,6 +101,48 @@ class _Drone:
     port: int
     faults: LinkFaults = field(default_factory=LinkFaults)
     counters: LinkCounters = field(default_factory=LinkCounters)
+    radio: SharedRadio | None = None
+    link: int = 0
+    """This drone's link number on ``radio``."""
+
+
+@dataclass(frozen=True)
+class PoseSnapshot:
+    """The world's poses after a step (copies: safe to read from any thread without a lock)."""
+
+    time: float
+    """World time [s]."""
+    positions: np.ndarray
+    """(N, 3) [m]."""
+    quaternions: np.ndarray
+    """(N, 4) scalar first."""
+
+
+@dataclass
+class LatenessStats:
+    """How far the world ran behind the clock [s], measured as each 1 ms step starts: its maximum
+    and a histogram on :data:`LATENESS_BINS_MS` (``bench fleet``'s "never more than 5 ms")."""
+
+    max_s: float = 0.0
+    hist: list[int] = field(default_factory=lambda: [0] * len(LATENESS_BINS_MS))
+
+    def add(self, late_s: float) -> None:
+        if late_s > self.max_s:
+            self.max_s = late_s
+        ms = late_s * 1e3
+        for k, edge in enumerate(LATENESS_BINS_MS):
+            if ms <= edge:
+                self.hist[k] += 1
+                return
+
+    def summary(self) -> dict:
+        total = sum(self.hist) or 1
+        return {"max_ms": round(self.max_s * 1e3, 3), "batches": sum(self.hist),
+                "over_2ms": round(sum(self.hist[3:]) / total, 5),
+                "over_5ms": round(sum(self.hist[4:]) / total, 5)}
+
+
+LATENESS_BINS_MS = (0.5, 1.0, 2.0, 5.0, 10.0, 50.0, math.inf)
 
 
 class SimServer:
@@ -93,7 +150,15 @@ class SimServer:
 
     def __init__(self, world: SimWorld, firmwares: Sequence[SimulatedCrazyflie], *,
                  host: str = "127.0.0.1", base_port: int = DEFAULT_BASE_PORT, speed: float = 1.0,
-                 seed: int = 0) -> None:
+                 seed: int = 0, radios: Sequence[int | str | None] | None = None,
+                 radio_profiles: dict[int | str, RadioProfile | str] | None = None,
+                 radio_config: SharedRadioConfig | None = None,
+                 advance_fn: Callable[[int, Callable[[int, bytes], None]], None] | None = None,
+                 clock: Callable[[], float] = time.monotonic) -> None:
+        """``radios``: per drone, the simulated Crazyradio it shares (None: an ideal link of its
+        own); ``radio_profiles``: each radio's protocol (default ``legacy``, what cflib 0.1.34
+        speaks); ``advance_fn(steps, send)``: what advances firmwares and physics by ``steps`` 1 ms
+        steps (default :func:`advance` over ``firmwares``)."""
         if len(firmwares) != world.n:
             raise ParameterError(f"need one firmware per drone: {len(firmwares)} for {world.n}")
         if not 0 < base_port <= 65535 - world.n + 1 and base_port != 0:
@@ -117,15 +182,43 @@ class SimServer:
             port = sock.getsockname()[1]
             self._selector.register(sock, selectors.EVENT_READ, i)
             self.drones.append(_Drone(fw, sock, port))
+        self.clock = clock
+        self.radios: dict[int | str, SharedRadio] = {}
+        if radios is not None:
+            if len(radios) != world.n:
+                self.close()
+                raise ParameterError(f"radios: one entry per drone ({world.n}), got {len(radios)}")
+            members: dict[int | str, list[int]] = {}
+            for i, r in enumerate(radios):
+                if r is not None:
+                    members.setdefault(r, []).append(i)
+            profiles = radio_profiles or {}
+            for k, (r, idx) in enumerate(members.items()):
+                radio = SharedRadio(
+                    profiles.get(r, "legacy"), len(idx),
+                    deliver_up=lambda link, data, t, idx=idx: self._deliver_in(idx[link], data),
+                    deliver_down=lambda link, data, t, idx=idx: self._post_out(idx[link], data),
+                    config=dataclasses.replace(radio_config or SharedRadioConfig(),
+                                               seed=(radio_config.seed if radio_config else seed) + k),
+                    start_s=clock())
+                for link, i in enumerate(idx):
+                    self.drones[i].radio, self.drones[i].link = radio, link
+                    radio.set_open(link, False)       # polled once a station's link is open
+                self.radios[r] = radio
+        self._advance_fn = advance_fn
+        self.lateness = LatenessStats()
+        self._snapshot = self._take_snapshot()
         self._delayed: list[tuple[float, int, str, int, bytes]] = []
         self._seq = itertools.count()
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
-        self.pacer = RealTimePacer(world, speed=speed, step_fn=self._advance, max_batch=20)
+        self.pacer = RealTimePacer(world, speed=speed, step_fn=self._advance, max_batch=20, clock=clock)
         self.lock = threading.Lock()
         """Held while the world steps: take it to read a consistent snapshot from another thread."""
         self.error: BaseException | None = None
         self._socket_check = False
+        self._now = self._io_at = clock()
+        self._anchor, self._anchor_steps = clock(), 0
 
     # ------------------------------------------------------------------ public
 
@@ -146,6 +239,26 @@ class SimServer:
 
     def counters(self, index: int) -> LinkCounters:
         return self.drones[index].counters
+
+    def pose_snapshot(self) -> PoseSnapshot:
+        """The poses after the latest step; any thread, never waits (the world may be mid-step)."""
+        return self._snapshot
+
+    def restart_radio_counters(self) -> None:
+        """The shared radios count afresh from now (any thread)."""
+        with self.lock:
+            for radio in self.radios.values():
+                radio.restart_counters(self.clock())
+
+    def radio_report(self, names: Sequence[str] | None = None) -> dict[str, dict]:
+        """Each shared radio's load, loss and latency, and what each of its drones gets (by drone
+        name when ``names`` gives one per drone). Any thread: read under :attr:`lock`."""
+        out = {}
+        with self.lock:
+            for r, radio in self.radios.items():
+                idx = [i for i, d in enumerate(self.drones) if d.radio is radio]
+                out[str(r)] = radio.report([names[i] if names else str(i) for i in idx])
+        return out
 
     def start(self) -> SimServer:
         """Run in a daemon thread until :meth:`stop`."""
@@ -182,6 +295,7 @@ class SimServer:
         """Serve in the calling thread for ``duration`` seconds (None: until :meth:`stop`)."""
         end = None if duration is None else time.monotonic() + duration
         self.pacer.start()
+        self._anchor, self._anchor_steps = self.pacer.clock(), self.world.step_count
         while not self._stop.is_set() and (end is None or time.monotonic() < end):
             self._serve_once()
 
@@ -198,11 +312,22 @@ class SimServer:
         if self._socket_check:
             self._apply_closed_faults()
         due = self.pacer.due_steps()
-        timeout = 0.0 if due > 0 else max(0.0, min(0.001, self._next_delayed() - time.monotonic()))
-        for key, _ in self._selector.select(timeout):
+        timeout = 0.0 if due > 0 else max(0.0, min(0.001, self._next_delayed() - self.clock()))
+        self._service_io(timeout)
+        self.pacer.poll()
+
+    def _service_io(self, timeout: float) -> None:
+        """Read the sockets (waiting at most ``timeout`` [s]), play the radios up to now, release
+        the delayed datagrams."""
+        ready = self._selector.select(timeout)
+        self._now = self._io_at = self.clock()
+        if self.radios:
+            with self.lock:
+                for radio in self.radios.values():
+                    radio.run_until(self._now)
+        for key, _ in ready:
             self._receive(key.data)
         self._release_delayed()
-        self.pacer.poll()
 
     def _apply_closed_faults(self) -> None:
         """(server thread) Close the sockets of drones whose link is ``closed``, bind the others'
@@ -246,6 +371,9 @@ class SimServer:
             except ConnectionResetError:  # Windows: the client's port closed
                 continue
             d.counters.received += 1
+            if d.counters.client is None and d.radio is not None:
+                with self.lock:
+                    d.radio.set_open(d.link, True)     # a station's link polls from now on
             d.counters.client = addr
             if d.faults.silent or (d.faults.loss and self._rng.random() < d.faults.loss):
                 d.counters.dropped_in += 1
@@ -253,7 +381,16 @@ class SimServer:
             if d.faults.extra_latency_s > 0.0:
                 self._delay(d.faults.extra_latency_s, "in", index, data)
             else:
-                self._deliver_in(index, data)
+                self._arrive(index, data)
+
+    def _arrive(self, index: int, data: bytes) -> None:
+        """An uplink packet reaches the drone's radio (shared: it waits its turn there)."""
+        d = self.drones[index]
+        if d.radio is None:
+            self._deliver_in(index, data)
+        else:
+            with self.lock:
+                d.radio.offer_up(d.link, data, self._now)
 
     def _deliver_in(self, index: int, data: bytes) -> None:
         d = self.drones[index]
@@ -267,6 +404,13 @@ class SimServer:
         if d.faults.silent or (d.faults.loss and self._rng.random() < d.faults.loss):
             d.counters.dropped_out += 1
             return
+        if d.radio is not None:
+            d.radio.offer_down(d.link, data, self._now)   # into the Crazyflie's transmit queue
+            return
+        self._post_out(index, data)
+
+    def _post_out(self, index: int, data: bytes) -> None:
+        d = self.drones[index]
         if d.faults.extra_latency_s > 0.0:
             self._delay(d.faults.extra_latency_s, "out", index, data)
             return
@@ -284,21 +428,44 @@ class SimServer:
             d.counters.dropped_out += 1  # e.g. the client went away; UDP gives no guarantee
 
     def _delay(self, latency: float, direction: str, index: int, data: bytes) -> None:
-        heapq.heappush(self._delayed, (time.monotonic() + latency, next(self._seq), direction,
+        heapq.heappush(self._delayed, (self.clock() + latency, next(self._seq), direction,
                                        index, data))
 
     def _release_delayed(self) -> None:
-        now = time.monotonic()
+        now = self.clock()
         while self._delayed and self._delayed[0][0] <= now:
             _, _, direction, index, data = heapq.heappop(self._delayed)
             if direction == "in":
-                self._deliver_in(index, data)
+                self._arrive(index, data)
             else:
                 self._transmit(index, data)
 
+    def _take_snapshot(self) -> PoseSnapshot:
+        positions, quaternions = self.world.poses()
+        return PoseSnapshot(self.world.time, positions, quaternions)
+
     def _advance(self, steps: int) -> None:
-        with self.lock:
-            advance(self.world, [d.firmware for d in self.drones], steps, self._send)
+        firmwares = [d.firmware for d in self.drones]
+        dt = self.world.dt
+        for _ in range(steps):
+            # how late this step starts [wall s]: step k (from the pacer's anchor) is due k + 1
+            # steps in (RealTimePacer.due_steps); the time it gave up (skipped_s) moves the anchor
+            done = self.world.step_count - self._anchor_steps
+            now = self.clock()
+            late = now - self._anchor - self.pacer.stats.skipped_s - (done + 1) * dt / self.speed
+            self.lateness.add(max(0.0, late))
+            if now - self._io_at > IO_PERIOD_S:
+                # catching up (the pacer runs every due step in one poll): the sockets and the
+                # radios are served between steps all the same, not after the whole backlog
+                self._service_io(0.0)
+            # one step per lock hold, the poses published after each: readers (the fault
+            # injector, the simulated Motive) wait at most one step, or not at all
+            with self.lock:
+                if self._advance_fn is None:
+                    advance(self.world, firmwares, 1, self._send)
+                else:
+                    self._advance_fn(1, self._send)
+                self._snapshot = self._take_snapshot()
 
 
 def advance(world: SimWorld, firmwares: Sequence[SimulatedCrazyflie], steps: int,

@@ -67,6 +67,7 @@ from groundstation.drivers.rate_limited_log import RateLimitedLog
 log = logging.getLogger(__name__)
 
 SUPPORTED_RATES_HZ = (100.0, 120.0, 240.0, 360.0)
+SEND_LATE_BINS_MS = (0.5, 1.0, 2.0, 5.0, 10.0, 50.0, math.inf)
 DEFAULT_COMMAND_PORT = 1510
 DEFAULT_DATA_PORT = 1511
 DEFAULT_MULTICAST_GROUP = "239.255.42.99"
@@ -195,12 +196,66 @@ class MotiveStats:
     commands: int = 0
     malformed_commands: int = 0
     unicast_clients: int = 0
+    max_send_late_s: float = 0.0
+    """The latest a frame left after its scheduled send time (mid-exposure + latency) [s]."""
+    send_late_hist: list[int] = field(default_factory=lambda: [0] * len(SEND_LATE_BINS_MS))
+    """Frames whose send was late by at most each of :data:`SEND_LATE_BINS_MS` (the last: later)."""
+
+    def note_send_late(self, late_s: float) -> None:
+        self.max_send_late_s = max(self.max_send_late_s, late_s)
+        ms = late_s * 1e3
+        for k, edge in enumerate(SEND_LATE_BINS_MS):
+            if ms <= edge:
+                self.send_late_hist[k] += 1
+                return
+        self.send_late_hist[-1] += 1
+
+    def send_late_summary(self) -> dict:
+        """Frame send lateness [ms]: the maximum and the share of frames within 1 and 5 ms."""
+        total = sum(self.send_late_hist) or 1
+        within = dict(zip(SEND_LATE_BINS_MS, itertools.accumulate(self.send_late_hist), strict=True))
+        return {"frames": sum(self.send_late_hist), "max_ms": round(self.max_send_late_s * 1e3, 2),
+                "within_1ms": round(within[1.0] / total, 4), "within_5ms": round(within[5.0] / total, 4)}
+
+
+@dataclass(frozen=True)
+class MotiveBodies:
+    """The true poses of several rigid bodies as arrays (what a pose source returns at fleet scale:
+    one array copy instead of one :class:`MotiveBody` per body and frame)."""
+
+    ids: tuple[int, ...]
+    names: tuple[str, ...]
+    positions: np.ndarray
+    """(N, 3) world positions [m], z up."""
+    quaternions: np.ndarray
+    """(N, 4) body-to-world unit quaternions, scalar first [w, x, y, z]."""
+
+    @staticmethod
+    def of(bodies: Sequence[MotiveBody] | MotiveBodies) -> MotiveBodies:
+        if isinstance(bodies, MotiveBodies):
+            return bodies
+        bodies = list(bodies)
+        return MotiveBodies(tuple(b.id for b in bodies), tuple(b.name for b in bodies),
+                            np.array([b.position for b in bodies], dtype=np.float64).reshape(-1, 3),
+                            np.array([b.quaternion for b in bodies], dtype=np.float64).reshape(-1, 4))
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+    def plus(self, other: MotiveBodies) -> MotiveBodies:
+        if not len(other):
+            return self
+        return MotiveBodies(self.ids + other.ids, self.names + other.names,
+                            np.concatenate((self.positions, other.positions)),
+                            np.concatenate((self.quaternions, other.quaternions)))
 
 
 class MotiveFrameBuilder:
     """The pure part: true poses and a time -> a FrameOfData in Motive's frame, with noise.
 
-    ``rng`` drives the noise (seeded: the same seed gives the same frames)."""
+    ``rng`` drives the noise (seeded: the same seed gives the same frames). The bodies of a frame
+    are converted together (one noise draw per quantity for all tracked bodies): at 10 bodies and
+    120 Hz a per-body conversion cost about 6 % of a core."""
 
     def __init__(self, config: MotiveConfig, rng: np.random.Generator,
                  events: Sequence[MocapEvent] = ()) -> None:
@@ -214,37 +269,61 @@ class MotiveFrameBuilder:
     def is_dropped(self, t: float) -> bool:
         return any(e.kind == "drop" and e.active(t) for e in self.events)
 
-    def build(self, bodies: Sequence[MotiveBody], t: float, mid_exposure_ticks: int,
+    def build(self, bodies: Sequence[MotiveBody] | MotiveBodies, t: float, mid_exposure_ticks: int,
               transmit_ticks: int, params: int = 0) -> FrameOfData:
         cfg = self.config
         noise = cfg.noise
         self.frame_number += 1
+        arr = MotiveBodies.of(bodies)
+        n = len(arr)
+        # per body: 0 tracked, 1 invalid (last valid pose, tracking-valid cleared), 2 missing
+        state = [0] * n
+        if self.events:
+            for k, body_id in enumerate(arr.ids):
+                if any(e.kind == "missing" and e.active(t, body_id) for e in self.events):
+                    state[k] = 2
+                elif any(e.kind == "invalid" and e.active(t, body_id) for e in self.events):
+                    state[k] = 1
+        tracked = [k for k in range(n) if state[k] == 0]
+        m = len(tracked)
+        converted: dict[int, RigidBody] = {}
+        if m:
+            p = arr.positions[tracked] if m < n else arr.positions
+            q = arr.quaternions[tracked] if m < n else arr.quaternions
+            if noise.position_std_m > 0.0:
+                p = p + self.rng.normal(0.0, noise.position_std_m, (m, 3))
+            if noise.attitude_std_rad > 0.0:
+                q = _perturb_all(q, self.rng.normal(0.0, noise.attitude_std_rad, (m, 3)))
+            if noise.mean_marker_error_m > 0.0:
+                err = np.abs(noise.mean_marker_error_m * (1.0 + 0.1 * self.rng.standard_normal(m)))
+            else:
+                err = np.zeros(m)
+            # Motive's frame; what goes on the wire is float32: keep the frame equal to what a
+            # decoder will read back
+            if self.axes.up_axis == "z":
+                pm = p
+                qm = q[:, (1, 2, 3, 0)]
+            else:                               # Y up: (x, y, z)_motive = (x, z, -y)_world
+                pm = np.stack((p[:, 0], p[:, 2], -p[:, 1]), axis=1)
+                qm = np.stack((q[:, 1], q[:, 3], -q[:, 2], q[:, 0]), axis=1)
+            pl = pm.astype(np.float32).astype(np.float64).tolist()
+            ql = qm.astype(np.float32).astype(np.float64).tolist()
+            el = err.astype(np.float32).astype(np.float64).tolist()
+            for j, k in enumerate(tracked):
+                rb = RigidBody(arr.ids[k], tuple(pl[j]), tuple(ql[j]), el[j], 1)
+                self._last_valid[arr.ids[k]] = rb
+                converted[k] = rb
         rbs: list[RigidBody] = []
-        for body in bodies:
-            if any(e.kind == "missing" and e.active(t, body.id) for e in self.events):
+        for k in range(n):
+            if state[k] == 2:
                 continue
-            if any(e.kind == "invalid" and e.active(t, body.id) for e in self.events):
-                last = self._last_valid.get(body.id)
+            if state[k] == 1:
+                last = self._last_valid.get(arr.ids[k])
                 pos, quat_xyzw = (last.position, last.quaternion_xyzw) if last else (
                     (0.0, 0.0, 0.0), (0.0, 0.0, 0.0, 1.0))
-                rbs.append(RigidBody(body.id, pos, quat_xyzw, 0.0, 0))
+                rbs.append(RigidBody(arr.ids[k], pos, quat_xyzw, 0.0, 0))
                 continue
-            p = np.asarray(body.position, dtype=np.float64)
-            q = np.asarray(body.quaternion, dtype=np.float64)
-            if noise.position_std_m > 0.0:
-                p = p + self.rng.normal(0.0, noise.position_std_m, 3)
-            if noise.attitude_std_rad > 0.0:
-                q = _perturb(q, self.rng.normal(0.0, noise.attitude_std_rad, 3))
-            err = noise.mean_marker_error_m * (1.0 + 0.1 * float(self.rng.standard_normal())) \
-                if noise.mean_marker_error_m > 0.0 else 0.0
-            rb = RigidBody(
-                body.id,
-                _f32(self.axes.position_from_world((float(p[0]), float(p[1]), float(p[2])))),
-                _f32(self.axes.quaternion_from_world((float(q[0]), float(q[1]), float(q[2]),
-                                                      float(q[3])))),
-                float(np.float32(abs(err))), 1)
-            self._last_valid[body.id] = rb
-            rbs.append(rb)
+            rbs.append(converted[k])
         received = mid_exposure_ticks + round(cfg.camera_latency_s * cfg.clock_frequency_hz)
         return FrameOfData(
             frame_number=self.frame_number, rigid_bodies=tuple(rbs),
@@ -254,22 +333,17 @@ class MotiveFrameBuilder:
             precision_timestamp_fraction=0, params=params)
 
 
-def _f32(values: tuple[float, ...]) -> tuple[float, ...]:
-    # What goes on the wire is float32: keep the frame equal to what a decoder will read back.
-    return tuple(float(np.float32(v)) for v in values)
-
-
-def _perturb(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
-    """q ⊗ Exp(phi): a small body-frame rotation error."""
-    angle = float(np.linalg.norm(phi))
-    if angle == 0.0:
-        return q
+def _perturb_all(q: np.ndarray, phi: np.ndarray) -> np.ndarray:
+    """q ⊗ Exp(phi) row by row: a small body-frame rotation error of each body ((M, 4), (M, 3))."""
+    angle = np.linalg.norm(phi, axis=1)
     h = 0.5 * angle
-    d = np.concatenate(([math.cos(h)], math.sin(h) * phi / angle))
-    w0, x0, y0, z0 = q
-    w1, x1, y1, z1 = d
-    return np.array([w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
-                     w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1])
+    safe = np.where(angle > 0.0, angle, 1.0)
+    s = np.where(angle > 0.0, np.sin(h) / safe, 0.0)
+    w1 = np.cos(h)
+    x1, y1, z1 = (phi * s[:, None]).T
+    w0, x0, y0, z0 = q.T
+    return np.stack((w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                     w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1), axis=1)
 
 
 class SimulatedMotive:
@@ -282,12 +356,14 @@ class SimulatedMotive:
         static_bodies: extra rigid bodies that never move (obstacles), with their world poses.
     """
 
-    def __init__(self, pose_source: Callable[[], Sequence[MotiveBody]], config: MotiveConfig | None = None,
+    def __init__(self, pose_source: Callable[[], Sequence[MotiveBody] | MotiveBodies],
+                 config: MotiveConfig | None = None,
                  events: Sequence[MocapEvent] = (), static_bodies: Sequence[MotiveBody] = (),
                  clock: Callable[[], float] = time.monotonic) -> None:
         self.config = config or MotiveConfig()
         self.pose_source = pose_source
         self.static_bodies = tuple(static_bodies)
+        self._static = MotiveBodies.of(self.static_bodies)
         self.clock = clock
         self.version = NatNetVersion.parse(self.config.natnet_version)
         """The layout frames and model definitions are encoded in."""
@@ -327,7 +403,9 @@ class SimulatedMotive:
         self.command_port = self.command_sock.getsockname()[1]
         self.data_port = self.data_sock.getsockname()[1]
         self._t0 = self.clock()
-        self._next_frame = self._t0
+        self._next_frame = self._anchor = self._t0
+        self._frame_index = 0
+        self._sleep = time.sleep if clock is time.monotonic else (lambda s: None)
 
     # ------------------------------------------------------------------ public
 
@@ -346,15 +424,16 @@ class SimulatedMotive:
             multicast_group=cfg.multicast_group)
 
     def model_definitions(self) -> ModelDefinitions:
-        bodies = list(self.pose_source()) + list(self.static_bodies)
+        bodies = MotiveBodies.of(self.pose_source()).plus(self._static)
         return ModelDefinitions(rigid_bodies=tuple(
-            RigidBodyDescription(name=b.name, id=b.id) for b in bodies))
+            RigidBodyDescription(name=name, id=i) for i, name in zip(bodies.ids, bodies.names, strict=True)))
 
     def start(self) -> SimulatedMotive:
         if self._thread is not None:
             raise RuntimeError("simulated Motive already started")
         self._t0 = self.clock()
-        self._next_frame = self._t0
+        self._next_frame = self._anchor = self._t0
+        self._frame_index = 0
         self._thread = threading.Thread(target=self._run_guarded, name="sim-motive", daemon=True)
         self._thread.start()
         return self
@@ -388,21 +467,36 @@ class SimulatedMotive:
             log.exception("simulated Motive stopped on an error")
 
     def _serve_once(self) -> None:
+        # Frames run on their own schedule on this clock (exposure k at t0 + k / rate), whatever
+        # the pose source's world is doing: the pose source must answer at once (a snapshot, never
+        # a lock the world holds while it steps). epoll waits in whole milliseconds rounded up, so
+        # the last millisecond before a deadline is slept instead (nanosleep).
         now = self.clock()
         wake = min(self._next_frame, self._outbox[0][0] if self._outbox else math.inf)
-        if self._selector.select(max(0.0, min(0.005, wake - now))):
-            self._read_commands()
+        wait = min(0.005, wake - now)
+        if wait >= 1e-3:
+            if self._selector.select(wait - 1e-3):
+                self._read_commands()
+        elif wait > 0.0:
+            if self._selector.select(0.0):
+                self._read_commands()
+            self._sleep(max(0.0, wake - self.clock()))
+        else:
+            if self._selector.select(0.0):
+                self._read_commands()
         now = self.clock()
         period = 1.0 / self.config.rate_hz
         if now >= self._next_frame:
             exposure = self._next_frame
-            self._next_frame += period
+            self._frame_index += 1
+            self._next_frame = self._anchor + self._frame_index * period
             if now - self._next_frame > 0.5:  # fell far behind (paused process): resync
+                self._anchor = now + period - self._frame_index * period
                 self._next_frame = now + period
             self._make_frame(exposure)
         while self._outbox and self._outbox[0][0] <= self.clock():
-            _, _, datagram = heapq.heappop(self._outbox)
-            self._transmit(datagram)
+            due, _, datagram = heapq.heappop(self._outbox)
+            self._transmit(datagram, due)
 
     def _make_frame(self, exposure: float) -> None:
         cfg = self.config
@@ -411,7 +505,7 @@ class SimulatedMotive:
             self.builder.frame_number += 1
             self.stats.frames_dropped += 1
             return
-        bodies = list(self.pose_source()) + list(self.static_bodies)
+        bodies = MotiveBodies.of(self.pose_source()).plus(self._static)
         send_at = exposure + cfg.latency_s
         f = cfg.clock_frequency_hz
         params = 0
@@ -422,9 +516,11 @@ class SimulatedMotive:
         self.stats.frames_built += 1
         heapq.heappush(self._outbox, (send_at, next(self._seq), encode_frame(frame, self.version)))
 
-    def _transmit(self, datagram: bytes) -> None:
+    def _transmit(self, datagram: bytes, due: float | None = None) -> None:
         cfg = self.config
         now = self.clock()
+        if due is not None:
+            self.stats.note_send_late(now - due)
         sent = False
         if cfg.multicast:
             try:

@@ -629,3 +629,81 @@ def test_a_trajectory_faster_than_the_planner_allows_is_refused_with_what_fits(t
     assert 0.1 < fits < 0.4
     ok = load_config(write(tmp_path, ONE_DRONE + fast.replace("0.4 }", f"{fits} }}"), "ok.toml"))
     assert ok.drones[0].trajectory.frequency_hz == fits
+
+
+# ------------------------------------------------------------------------------ drones on radios
+def _on_radio(name: str, uri: str, start: tuple[float, float], **extra: str) -> str:
+    lines = ["[[drones]]", f'name = "{name}"', f'uri = "{uri}"', f"start = [{start[0]}, {start[1]}, 0.0]"]
+    return "\n".join(lines + [f"{k} = {v}" for k, v in extra.items()]) + "\n"
+
+
+def test_drones_that_share_a_crazyradio_on_two_channels_are_refused_naming_both(tmp_path: Path):
+    """Issue 21: cflib serialises the links of one dongle, which must be on one channel."""
+    text = (_on_radio("cf1", "radio://0/80/2M/E7E7E7E701", (-0.5, 0.5))
+            + _on_radio("cf2", "radio://0/83/2M/E7E7E7E702", (0.5, -0.5)))
+    refused(tmp_path, text, "drones[1].uri", "radio://0/83/2M/E7E7E7E702", "radio://0/80/2M/E7E7E7E701",
+            "one channel", "channel 80")
+    # on their own dongles they may differ (the lab template)
+    ok = load_config(write(tmp_path, text.replace("radio://0/83", "radio://1/83")))
+    assert [d.radio for d in ok.drones] == [0, 1]
+
+
+def test_two_uris_that_reach_one_crazyflie_are_refused(tmp_path: Path):
+    """The same channel and address on two dongles (or in another spelling) is one Crazyflie twice."""
+    text = (_on_radio("cf1", "radio://0/80/2M/E7E7E7E701", (-0.5, 0.5))
+            + _on_radio("cf2", "radio://1/80/2M/e7e7e7e701", (0.5, -0.5)))
+    refused(tmp_path, text, "drones[1].uri", "one Crazyflie answers both", "E7E7E7E701")
+
+
+@pytest.mark.parametrize(("uri", "needle"), [
+    ("radio://0/80/3M/E7E7E7E701", "data rate '3M'"),
+    ("radio://0/126/2M/E7E7E7E701", "channel '126'"),
+    ("radio://0/80/2M/E7E7E7E701-1", "address 'E7E7E7E701-1'"),
+    ("radio://0/80/2M/E7E7E7E701?rate=5", "rate_limit"),
+    ("radio://0/80/2M/E7/extra", "4 parts"),
+])
+def test_a_radio_uri_that_cflib_would_misread_is_refused(tmp_path: Path, uri: str, needle: str):
+    """cflib takes an unknown data rate for 2M and raises on a bad address in its own thread."""
+    refused(tmp_path, _on_radio("cf1", uri, (0.5, 0.5)), "drones[0].uri", needle)
+
+
+def test_a_radio_over_its_capacity_is_refused_with_the_numbers(tmp_path: Path):
+    """Issue 21: two drones of this station need 2 × 220 packets/s; two links on one dongle with
+    cflib's legacy protocol carry about 200 (crazyradio2-firmware PR #25): refused, with the numbers
+    and the way out. In Crazyradio 2.0 inline mode (1370 pk/s) or at a measured capacity they fit."""
+    text = (_on_radio("cf1", "radio://0/80/2M/E7E7E7E701", (-0.5, 0.5))
+            + _on_radio("cf2", "radio://0/80/2M/E7E7E7E702", (0.5, -0.5)))
+    message = refused(tmp_path, text, "radio 0", "2 drones × 220 pk/s = 440 pk/s of its 200 pk/s",
+                      "legacy protocol", "220 %", "setpoints at 62 Hz", "cf1 (radio://0/80/2M/E7E7E7E701)")
+    assert "[[radios]]" in message
+    inline = load_config(write(tmp_path, '[radio]\nprotocol = "inline"\n' + text))
+    assert inline.radio.protocol == "inline" and [d.radio for d in inline.drones] == [0, 0]
+    measured = load_config(write(tmp_path, text + "[[radios]]\nindex = 0\ncapacity_pps = 500\n"))
+    assert measured.radios[0].capacity_pps == 500.0
+    # the same check for a configuration built in code
+    from groundstation.config.station_config import validate
+    with pytest.raises(ConfigError, match="of its 200 pk/s"):
+        validate(dataclasses.replace(measured, radios=()))
+
+
+def test_simulated_drones_name_the_radio_they_share(tmp_path: Path):
+    """A udp:// or sim:// drone's ``radio`` puts it on a simulated Crazyradio; a radio:// drone's
+    radio is its URI's (a ``radio`` key that disagrees is refused); a USB link has none."""
+    from groundstation.config.station_config import config_to_data, radio_groups
+
+    text = ('[radio]\nprotocol = "inline"\n[[radios]]\nindex = 1\nprotocol = "legacy"\n'
+            + _on_radio("a", "udp://127.0.0.1:19850", (-0.5, 0.5), radio="0")
+            + _on_radio("b", "udp://127.0.0.1:19851", (0.5, -0.5), radio="0")
+            + _on_radio("c", "udp://127.0.0.1:19852", (0.5, 0.5), radio="1")
+            + _on_radio("d", "udp://127.0.0.1:19853", (-0.5, -0.5)))
+    cfg = load_config(write(tmp_path, text))
+    groups = radio_groups(cfg)
+    assert [(g.label, g.drones, g.profile.name) for g in groups] == [
+        ("radio 0", (0, 1), "inline"), ("radio 1", (2,), "legacy"), ("d's own radio", (3,), "inline")]
+    assert parse_config(config_to_data(cfg), cfg.source, cfg.name) == cfg      # a flight log's replay
+    refused(tmp_path, _on_radio("a", "radio://0/80/2M/E7E7E7E701", (0.5, 0.5), radio="1"),
+            "drones[0].radio", "Crazyradio 0")
+    refused(tmp_path, _on_radio("a", "usb://0", (0.5, 0.5), radio="1"), "drones[0].radio", "no Crazyradio")
+    refused(tmp_path, _on_radio("a", "sim://", (0.5, 0.5), radio="-1"), "drones[0].radio", "0..255")
+    refused(tmp_path, ONE_DRONE + "[[radios]]\nindex = 0\n[[radios]]\nindex = 0\n", "radios[1].index")
+    refused(tmp_path, ONE_DRONE + '[radio]\nprotocol = "fast"\n', "radio.protocol", "legacy, inline")

@@ -177,7 +177,7 @@ def test_fly_gives_each_drone_the_map_of_the_firmware_build_it_declares():
     cfg = parse_config({
         "station": {"planner_process": False},
         "drones": [{"name": "cf1", "uri": "radio://0/80/2M/E7E7E7E701", "start": [-0.5, 0.5, 0.0]},
-                   {"name": "cf2", "uri": "radio://0/83/2M/E7E7E7E702", "start": [0.5, -0.5, 0.0],
+                   {"name": "cf2", "uri": "radio://1/83/2M/E7E7E7E702", "start": [0.5, -0.5, 0.0],
                     "firmware": "uncompensated"}],
     }, "<test>", name="lab")
     seen = []
