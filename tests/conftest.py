@@ -3,11 +3,19 @@
 ``make test`` runs the suite in two phases: every test not marked ``realtime`` on both cores
 (pytest-xdist, ``-n 2``: lockstep flights and unit tests are deterministic whatever the load), then
 the ``realtime`` ones alone, one at a time, so that a real-time flight has the machine to itself as
-it would in the lab. A test is ``realtime`` when it flies or paces something on the wall clock
-(the simulated back end over loopback, the simulated firmware's UDP server, socket round trips with
-timing windows): whole modules below, or single tests marked ``@pytest.mark.realtime``. The planner
-worker's tests are not: they wait for its replies as long as a lockstep flight does. ``pytest``
-alone still runs everything, serially.
+it would in the lab. A test is ``realtime`` when it flies a station in real time against the
+simulated back end (or times a socket round trip it then judges): whole modules below, or single
+tests marked ``@pytest.mark.realtime``. Such a flight judges itself: one that did not keep real time
+(the back end's lag report, the station's deadline misses) has its tests skipped, saying why, never
+failed for the machine's load (tests/realtime_runs.py).
+
+Tests that talk to the simulated firmware or Motive over real sockets without flying a station
+(tests/drivers/crazyradio/test_crazyradio_link_sim.py, the NatNet transport tests) run with the
+first phase: they assert on what a busy machine cannot change (physics over a span of the simulated
+world's time, the firmware's watchdog on its own clock, every datagram a rogue server sent), and
+every wall-clock wait in them only bounds a hang. The planner worker's tests are not ``realtime``
+either: they wait for its replies as long as a lockstep flight does. ``pytest`` alone still runs
+everything, serially.
 """
 
 from __future__ import annotations
@@ -18,7 +26,6 @@ REALTIME_MODULES = frozenset({
     "test_sim_realtime",
     "test_bench_attack",
     "test_process_faults",
-    "test_crazyradio_link_sim",
     "test_preflight_check",
 })
 

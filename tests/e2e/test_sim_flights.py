@@ -393,8 +393,15 @@ def test_wind_and_marker_swaps_reach_the_real_time_back_end_on_the_run_clock():
         assert not before.any() and off.tolist() == [[0.0] * 3] * 2
         assert on.tolist() == [[0.0, 0.3, 0.0]] * 2
         backend.world.step(1200)                       # world 1.7 s: the Motive reports the swap
+        if hasattr(backend.server, "_take_snapshot"):
+            # the simulated Motive reads the poses the server publishes after each of its steps
+            # (stepped here by hand, with the server not running): publish them
+            backend.server._snapshot = backend.server._take_snapshot()
         truth, _ = backend.world.poses()
-        reported = [b.position for b in backend.motive.pose_source()]
+        source = backend.motive.pose_source()
+        # MotiveBody per body, or (the fleet-scale form, drivers/optitrack_natnet/sim/motive.py
+        # MotiveBodies) one array of positions
+        reported = list(source.positions) if hasattr(source, "positions") else [b.position for b in source]
         assert reported[0][1] - truth[0][1] == pytest.approx(0.3)
     finally:
         backend.server.close()

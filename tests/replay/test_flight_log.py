@@ -24,13 +24,11 @@ from mcap.writer import Writer
 from repo_paths import REPO_ROOT
 
 from groundstation.config.station_config import parse_config
-from groundstation.core.drone_pipeline import DronePipeline
 from groundstation.core.pipeline_inputs import Tick
-from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.replay.flight_log import FlightLog, FlightLogError, read_flight_log
 from groundstation.replay.recorder import FlightRecorder, attach, record_loop, run_info
 from groundstation.replay.replayer import export_csv, info, replay
-from groundstation.station.lockstep_sim import LockstepSimulation, simulated_thrust_map
+from groundstation.station.lockstep_sim import LockstepSimulation
 
 ROOT = REPO_ROOT
 
@@ -260,7 +258,14 @@ class _DiskThatFills(io.RawIOBase):
 
 
 def test_a_disk_that_fills_up_stops_the_log_with_a_warning_and_the_flight_goes_on(tmp_path, caplog):
-    cfg = _config()
+    # a short hover (the whole log would be ~350 kB): the disk is full after its first 40 kB, in
+    # the take-off, and the flight goes on to its landing
+    cfg = parse_config({
+        "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0],
+                    "trajectory": {"kind": "hover", "duration_s": 1.0}}],
+        "mission": {"takeoff_height_m": 0.4, "hover_before_s": 0.2},
+        "sim": {"duration_s": 10.0, "seed": 5},
+    }, "<test>", name="log-test")
     sim = LockstepSimulation(cfg, "log-test")
     disk = _DiskThatFills(room=40_000)
     recorder = FlightRecorder(tmp_path / "full.mcap", run_info(cfg, "lockstep", "log-test",
@@ -316,59 +321,9 @@ def test_a_flood_of_raw_natnet_datagrams_queues_at_most_its_byte_budget(tmp_path
     assert recorder._raw_queued == 0 and recorder.written > 0
 
 
-@pytest.mark.realtime
-def test_a_real_time_flight_over_loopback_replays_to_identical_commands(tmp_path):
-    from groundstation.station.sim_backend import run_realtime_sim
-
-    cfg = parse_config({
-        "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
-                    "trajectory": {"kind": "hover", "duration_s": 3.0}}],
-        "mission": {"takeoff_height_m": 0.7, "hover_before_s": 0.5},
-        "api": {"command_endpoint": "tcp://127.0.0.1:*", "publish_endpoint": "tcp://127.0.0.1:*"},
-    }, "<test>", name="rt-log")
-    path = tmp_path / "rt.mcap"
-    holder = {}
-    calls: list[tuple] = []
-    sent: list = []
-
-    def hook(station):
-        info = run_info(cfg, "realtime", "rt-log", station.pipelines[0].thrust_map, 1.0)
-        holder["rec"] = FlightRecorder(path, info)
-        attach(holder["rec"], station.fleet)
-        # and, beside the recorder, every input the loop hands the pipeline, at its one entry
-        p = station.pipelines[0]
-        handle = p.handle
-
-        def spy(msg):
-            calls.append(msg)
-            out = handle(msg)
-            if isinstance(msg, Tick):
-                sent.append(out.setpoint)
-            return out
-
-        p.handle = spy
-
-    # OSQP's wall-clock limit lifted, so that no plan depends on how fast this machine was
-    summary = run_realtime_sim(cfg, "rt-log", 25.0, station_hook=hook, planner_time_limit_s=1.0)
-    holder["rec"].close()
-    assert summary["drones"]["cf1"]["final_state"] == "landed"
-    # the same calls into a fresh pipeline outside any loop: every setpoint, bit for bit (the
-    # real-time pipeline is a function of its inputs, whatever the loop's timing was)
-    fresh = DronePipeline(cfg, cfg.drones[0], 0, simulated_thrust_map(), AgentBoard(),
-                          planner_time_limit_s=1.0)
-    again = [out.setpoint for out in (fresh.handle(msg) for msg in calls) if out is not None]
-    assert len([s for s in sent if s is not None and s.thrust > 0]) > 1000     # it really flew
-    assert again == sent
-    log = read_flight_log(path)
-    assert log.run_info["mode"] == "realtime" and log.complete
-    # the raw NatNet datagrams as received (at Motive's 120 Hz), and the loop's timing per tick
-    raw = log.channels["/natnet/raw"]
-    poses = log.channels["/cf1/pose"]
-    assert raw.messages >= poses.messages > 1500
-    loop = log.decoded("/loop")
-    assert len(loop) == len(log.outputs("cf1")) and all("cf1" in m["tick_ms"] for _, m in loop)
-    result = replay(log)
-    assert result.compared > 1000 and result.mismatched_ticks == 0 and result.max_command_diff == 0.0
+# A real-time flight over loopback replays to identical commands: tests/e2e/test_sim_realtime.py
+# (test_a_real_time_flight_replays_to_identical_commands), on the real-time flight it shares with
+# the session's and NatNet's tests.
 
 
 # ----------------------------------------------------------------------------- damaged framing

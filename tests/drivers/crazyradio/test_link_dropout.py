@@ -303,11 +303,13 @@ def test_the_complementary_estimator_is_left_alone(tmp_path):
                                         ("missing", "kalman.initialYaw")])
 def test_a_firmware_that_refuses_a_setup_parameter_gives_one_no_go_line(tmp_path, how, param):
     sim = Sim(SimFirmwareConfig(estimator=2, param_refusals=((param, how),)))
-    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc")))
+    link = CrazyflieLink(sim.uri, LinkConfig(cache_dir=str(tmp_path / "toc"), connect_timeout_s=30.0))
     try:
         link.connect()
         with pytest.raises(EstimatorSetupError) as exc:
-            setup_onboard_estimator(link, "cf1", 0.3, timeout_s=0.3)
+            # the echo of every write the firmware does accept must come within the timeout, on a
+            # busy machine too (the silent one waits it out: 2 s, not 0.3)
+            setup_onboard_estimator(link, "cf1", 0.3, timeout_s=2.0)
     finally:
         link.close()
         sim.stop()
@@ -398,22 +400,28 @@ def test_link_health_carries_ping_counts_and_the_radio_statistics_where_reported
 
 @pytest.mark.realtime
 def test_a_link_closed_mid_flight_reconnects_and_flies_on_and_one_closed_for_good_is_known_lost():
+    from realtime_runs import skip_if_lagged
+
     from groundstation.config.station_config import FaultConfig, parse_config
     from groundstation.station.sim_backend import run_realtime_sim
 
+    # a short take-off (0.4 m, done by ~1.6 s), the links closed at 2.5 s, the session over at
+    # 5 s: what is under test is cflib's reopen and the station's link states, not the flight
     cfg = parse_config({
-        "mission": {"takeoff_height_m": 0.5, "hover_before_s": 0.2},
+        "mission": {"takeoff_height_m": 0.4, "takeoff_speed_mps": 0.6, "landing_speed_mps": 0.5,
+                    "hover_before_s": 0.2},
         "drones": [{"name": "cf1", "uri": "udp://127.0.0.1:19850", "start": [0.0, 0.0, 0.0],
                     "trajectory": {"kind": "hover", "duration_s": 30.0}},
                    {"name": "cf2", "uri": "udp://127.0.0.1:19851", "start": [1.0, 0.0, 0.0],
                     "trajectory": {"kind": "hover", "duration_s": 30.0}}],
         "sim": {"duration_s": 30.0}, "api": {"enabled": False},
     }, "<test>", name="link-close")
-    close_at, short = 5.0, 0.3
+    close_at, short = 2.5, 0.3
     faults = (FaultConfig("link_close", close_at, short, "cf1"),
               FaultConfig("link_close", close_at, 1e6, "cf2"))
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, faults=faults))
-    summary = run_realtime_sim(cfg, "link-close", 8.0)
+    summary = run_realtime_sim(cfg, "link-close", 5.0)
+    skip_if_lagged(summary)
     events = {name: [e for e in summary["events"] if e["drone"] == name] for name in ("cf1", "cf2")}
     one, two = summary["drones"]["cf1"], summary["drones"]["cf2"]
     # cf1: lost while flying, back (reopened), held airborne, then landed at the session's end

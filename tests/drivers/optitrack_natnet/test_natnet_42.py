@@ -240,13 +240,16 @@ def _free_port() -> int:
     return port
 
 
-def _listen(motive_config: MotiveConfig, client_config: dict, seconds: float = 0.3):
-    """(client, motive) after the client listened ``seconds`` to a simulated Motive."""
+def _listen(motive_config: MotiveConfig, client_config: dict, seconds: float = 10.0):
+    """(client, motive, pose) once the client had a pose of cf1 from a simulated Motive (or
+    ``seconds`` passed: a bound on a hang; a busy machine only delays the first pose)."""
     with SimulatedMotive(lambda: TRUTH, motive_config) as motive:
         async def main():
             cfg = NatNetClientConfig(command_port=motive.command_port, **client_config)
             async with NatNetClient(cfg) as client:
-                await asyncio.sleep(seconds)
+                end = asyncio.get_running_loop().time() + seconds
+                while client.latest("cf1", max_age_s=1.0) is None and asyncio.get_running_loop().time() < end:
+                    await asyncio.sleep(0.01)
                 return client, client.latest("cf1", max_age_s=1.0)
         client, pose = run(main())
     return client, motive, pose
@@ -362,7 +365,8 @@ def test_a_modeldef_still_in_the_old_layout_after_a_switch_to_4_2_is_read_in_tha
     server = _OldLayoutModeldefServer()
     try:
         async def main():
-            cfg = NatNetClientConfig(command_port=server.port, version="4.2", connect_timeout_s=1.0)
+            # (the timeout only bounds a hang: this connect must succeed, on a busy machine too)
+            cfg = NatNetClientConfig(command_port=server.port, version="4.2", connect_timeout_s=10.0)
             async with NatNetClient(cfg) as client:
                 return client
         client = run(main())

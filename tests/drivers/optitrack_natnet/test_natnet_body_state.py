@@ -270,10 +270,17 @@ def _listen(config: NatNetClientConfig, foreign) -> NatNetClient:
             async with NatNetClient(config(motive.port)) as c:
                 foreign(c)
                 await asyncio.sleep(0.2)
+                frames_before = c.frames
                 motive.frames = [frame(10, [CF1]), frame(11, [CF1])]
-                await asyncio.sleep(0.3)
+                # until both are sent and the client has read what it takes of them (bounded: a
+                # busy machine delays them, it does not lose them on loopback)
+                loop = asyncio.get_running_loop()
+                end = loop.time() + 10.0
+                while (motive.frames or c.frames - frames_before < 1) and loop.time() < end:
+                    await asyncio.sleep(0.01)
+                await asyncio.sleep(0.2)
                 return c
-        return asyncio.run(asyncio.wait_for(main(), 10.0))
+        return asyncio.run(asyncio.wait_for(main(), 30.0))
     finally:
         motive.close()
 

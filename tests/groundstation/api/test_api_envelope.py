@@ -21,11 +21,11 @@ from groundstation.station.lockstep_sim import LockstepSimulation
 FENCE = ((-2.0, -2.0, 0.0), (2.0, 2.0, 2.5))
 
 
-def _config(drones=None, duration=30.0, autostart=True):
+def _config(drones=None, duration=30.0, autostart=True, height=0.8):
     drones = drones or [{"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0],
                          "trajectory": {"kind": "hover", "duration_s": 1.0}}]
     return parse_config({
-        "mission": {"takeoff_height_m": 0.8, "hover_before_s": 0.5, "autostart": autostart},
+        "mission": {"takeoff_height_m": height, "hover_before_s": 0.5, "autostart": autostart},
         "drones": drones, "sim": {"duration_s": duration, "seed": 3},
         "safety": {"geofence_lower": list(FENCE[0]), "geofence_upper": list(FENCE[1])},
     }, "<test>", name="api")
@@ -198,24 +198,29 @@ class _OutwardPlanner:
         return dataclasses.replace(sol, solution=bad)
 
 
+HOSTILE_S = 4.6
+"""When the planner turns hostile [s]: 2 s into the mission of a 0.5 m take-off."""
+
+
 @pytest.mark.parametrize("state", ["mission", "hold", "landing"])
 def test_the_geofence_holds_in_every_closed_loop_state_against_a_planner_that_pushes_out(state):
     """Before, a breach was acted on in take-off and mission only: a hold or a landing flew whatever
     the planner said (measured with a hostile obstacle: 12 m outside after 14 s). Now a plan that
     would not stop inside the walls is overruled by the fence brake, in every state, a planner
     overruled for ``planner_fallback_s`` lands the drone without it, and a landing that does not come
-    down goes on without the planner too."""
+    down goes on without the planner too. A 0.5 m take-off (the mission from 2.6 s) and a short
+    landing: the fence's walls are what is under test, not the height."""
     cfg = _config([{"name": "cf1", "uri": "sim://cf1", "start": [1.2, 0.0, 0.0],
-                    "trajectory": {"kind": "hover", "duration_s": 12.0}}])
+                    "trajectory": {"kind": "hover", "duration_s": 12.0}}], height=0.5)
     sim = LockstepSimulation(cfg, "api")
-    _OutwardPlanner(sim, 6.0)
+    _OutwardPlanner(sim, HOSTILE_S)
     p = sim.pipelines[0]
     outside = _Outside()
     asked: list[float] = []
 
     def observe(step) -> None:
         outside(step)
-        if state != "mission" and p.state.value == "mission" and step.t > 5.8 and not asked:
+        if state != "mission" and p.state.value == "mission" and step.t > HOSTILE_S - 0.2 and not asked:
             p.request("hold" if state == "hold" else "land")
             asked.append(step.t)
 

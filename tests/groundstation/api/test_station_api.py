@@ -48,8 +48,18 @@ def station():
     api.close()
 
 
-def _exchange(api: StationApi, client_fn, timeout_s: float = 10.0):
-    """Run ``client_fn`` in a thread while polling the API here; returns what it returned."""
+HANG_S = 60.0
+"""A client that has no reply this long is a hang, not a busy machine (a bound: every wait below
+ends with its reply; only the refusals wait out a short timeout, which a busy machine cannot turn
+into a reply)."""
+REPLY_S = 30.0
+"""A client's wait for a reply it must get (StationClient's default, 2 s, is a lab's setting: under
+load the CURVE handshake alone took longer and the known client's exchange returned nothing)."""
+
+
+def _exchange(api: StationApi, client_fn, timeout_s: float = HANG_S):
+    """Run ``client_fn`` in a thread while polling the API here; returns what it returned (a client
+    still running after ``timeout_s`` fails the test: it hung)."""
     result: dict = {}
 
     def run() -> None:
@@ -65,16 +75,17 @@ def _exchange(api: StationApi, client_fn, timeout_s: float = 10.0):
         api.poll()
         time.sleep(0.001)
     th.join(1.0)
+    assert not th.is_alive(), f"the client still waits after {timeout_s:g} s"
     if "error" in result:
         raise result["error"]
-    return result.get("value")
+    return result["value"]
 
 
 def test_status_and_commands_round_trip(station):
     api, pipelines, _ = station
 
     def client():
-        c = StationClient(api.command_endpoint)
+        c = StationClient(api.command_endpoint, timeout_s=REPLY_S)
         try:
             return [c.request("status"), c.request("takeoff", drone="cf2"), c.request("status", drone="cf1")]
         finally:
@@ -109,7 +120,7 @@ def test_bad_requests_get_an_error_reply_naming_the_problem(station, body, needl
     api, _, _ = station
 
     def client():
-        c = StationClient(api.command_endpoint)
+        c = StationClient(api.command_endpoint, timeout_s=REPLY_S)
         try:
             c.send_raw(body)
             return c.receive()
@@ -126,7 +137,7 @@ def test_a_flood_is_answered_in_bounded_slices_and_an_oversized_message_is_dropp
     n = 2000
 
     def client():
-        c = StationClient(api.command_endpoint, timeout_s=5.0)
+        c = StationClient(api.command_endpoint, timeout_s=REPLY_S)
         try:
             for k in range(n):
                 c.send_raw(json.dumps({"id": k, "cmd": "status"}).encode())
@@ -152,7 +163,7 @@ def test_a_flood_is_answered_in_bounded_slices_and_an_oversized_message_is_dropp
         return done
 
     api.poll = counting_poll
-    replies, oversized_answered = _exchange(api, client, timeout_s=30.0)
+    replies, oversized_answered = _exchange(api, client)
     assert [r["id"] for r in replies] == list(range(n)) and all(r["ok"] for r in replies)
     assert max(slices) <= 16                      # never more than a slice per tick
     assert not oversized_answered                 # ZeroMQ dropped it (MAXMSGSIZE 64 KiB)
@@ -173,7 +184,7 @@ def test_curve_keys_let_known_clients_in_and_refuse_the_others(tmp_path):
                      WILDCARD, WILDCARD, keys)
     try:
         def client():
-            good = StationClient(api.command_endpoint, keys_dir=tmp_path / "keys")
+            good = StationClient(api.command_endpoint, keys_dir=tmp_path / "keys", timeout_s=REPLY_S)
             stranger = StationClient(api.command_endpoint, timeout_s=0.5)
             try:
                 ok = good.request("status")
@@ -182,13 +193,15 @@ def test_curve_keys_let_known_clients_in_and_refuse_the_others(tmp_path):
                     refused = False
                 except TimeoutError:
                     refused = True
-                return ok, refused
+                # and the known client is still answered after the stranger's attempt
+                again = good.request("status")
+                return ok, refused, again
             finally:
                 good.close()
                 stranger.close()
 
-        ok, refused = _exchange(api, client)
-        assert ok["ok"] is True and refused
+        ok, refused, again = _exchange(api, client)
+        assert ok["ok"] is True and refused and again["ok"] is True
     finally:
         api.close()
     with pytest.raises(ApiError, match="keygen"):
@@ -198,7 +211,7 @@ def test_curve_keys_let_known_clients_in_and_refuse_the_others(tmp_path):
 def test_goto_land_and_obstacles_steer_a_lockstep_flight():
     """The handler the socket calls, driving a flight: goto during the mission, then land."""
     cfg = parse_config({
-        "mission": {"takeoff_height_m": 0.8, "hover_before_s": 0.5},
+        "mission": {"takeoff_height_m": 0.5, "hover_before_s": 0.5},
         "drones": [{"name": "cf1", "uri": "sim://cf1", "start": [0.0, 0.0, 0.0],
                     "trajectory": {"kind": "hover", "duration_s": 1.0}}],
         "sim": {"duration_s": 30.0},
@@ -211,7 +224,7 @@ def test_goto_land_and_obstacles_steer_a_lockstep_flight():
     def observe(step) -> None:
         p = sim.pipelines[0]
         if p.state.value == "mission" and "goto" not in replies:
-            replies["goto"] = commands({"cmd": "goto", "drone": "cf1", "position": [0.6, 0.4, 1.0]})
+            replies["goto"] = commands({"cmd": "goto", "drone": "cf1", "position": [0.6, 0.4, 0.7]})
             pillar = {"name": "pillar", "centre": [-1.0, -1.0, 1.0], "half_axes": [0.2, 0.2, 1.0]}
             replies["obstacle"] = commands({"cmd": "add_obstacle", **pillar})
         x, y = step.positions[0][0], step.positions[0][1]
@@ -222,7 +235,7 @@ def test_goto_land_and_obstacles_steer_a_lockstep_flight():
 
     sim.observer = observe
     summary = sim.run()
-    assert replies["goto"]["position"] == [0.6, 0.4, 1.0]
+    assert replies["goto"]["position"] == [0.6, 0.4, 0.7]
     assert replies["obstacle"]["obstacles"] == ["pillar"] and len(sim.pipelines[0].obstacles) == 1
     assert reached, "the drone never reached the goto point"
     assert summary["drones"]["cf1"]["final_state"] == "landed"

@@ -139,8 +139,11 @@ def test_the_same_y_up_stream_with_a_y_up_configuration_is_go(up_axis):
 
 def _lab_file(tmp_path, base_port: int, natnet_port: int, drones: list[dict]):
     """A lab configuration file whose drones and Motive are the simulated back end's."""
+    # the API on free ports: the default 7770/7771 may be another station's on this machine (a
+    # station left running bound them, and this test failed with "Address already in use")
     lines = ["[mocap]", 'server = "127.0.0.1"', 'up_axis = "z"', f"command_port = {natnet_port}",
-             "[outputs]", 'rerun = "none"']
+             "[outputs]", 'rerun = "none"',
+             "[api]", 'command_endpoint = "tcp://127.0.0.1:*"', 'publish_endpoint = "tcp://127.0.0.1:*"']
     for k, d in enumerate(drones):
         lines += ["[[drones]]", f'name = "{d["name"]}"', f'uri = "udp://127.0.0.1:{base_port + k}"',
                   f"start = {d['start']}"]
