@@ -6,7 +6,7 @@ take-off, and the station rightly failed safe. Such a run says more about the ma
 the station, so its tests are skipped, saying why, rather than failed for the machine's load
 (the issue: no test may fail because the machine is busy). Whether a run kept real time is what
 the run itself measured: the simulated back end's lag behind the wall clock
-(groundstation/cli/sim_command.py ``backend_lag_warning``) and the station's deadline misses.
+(groundstation/cli/sim_command.py ``backend_lag_warning``) and the station's median tick lateness.
 """
 
 from __future__ import annotations
@@ -15,9 +15,12 @@ import pytest
 
 from groundstation.cli.sim_command import BACKEND_LAG_WARN_MS, backend_lag_warning
 
-MAX_DEADLINE_MISSES = 10
-"""Ticks of a run (~1000 in a short flight) that may miss their deadline before the run counts
-as not having kept real time (the station's own count, ``summary["loop"]["deadline_misses"]``)."""
+MAX_MEDIAN_LATENESS_MS = 10.0
+"""The station's median tick lateness [ms] (``summary["loop"]["lateness_p50_ms"]``) beyond which a
+run counts as starved: more than half its ticks a whole 100 Hz period late. A count of missed
+deadlines is not that signal: a quiet machine's flight that records Rerun and a flight log and plans
+inline without a time limit misses a few (18 of ~600 ticks were measured on an idle 2-core machine,
+a clean flight that landed as planned)."""
 
 
 def lag_reason(summary: dict) -> str:
@@ -33,9 +36,11 @@ def lag_reason(summary: dict) -> str:
                        "during the flight (a busy machine)")
     else:
         warning = backend_lag_warning(backend)
-    misses = (summary.get("loop") or {}).get("deadline_misses", 0)
-    if not warning and misses > MAX_DEADLINE_MISSES:
-        warning = f"the station missed {misses} ticks' deadlines (a busy machine)"
+    loop = summary.get("loop") or {}
+    median = loop.get("lateness_p50_ms", 0.0)
+    if not warning and median > MAX_MEDIAN_LATENESS_MS:
+        warning = (f"the station's ticks were {median:.1f} ms late at the median "
+                   f"({loop.get('deadline_misses', 0)} missed their deadline: a busy machine)")
     return warning
 
 

@@ -14,7 +14,7 @@ and the end states. A real-time flight on a starved machine is a different fligh
 load of 5 the simulated world fell 0.1-1.1 s behind real time, mocap was lost on both drones at
 once during the take-off, and the station rightly failed safe): a flight is judged only when it
 says it kept real time (tests/realtime_runs.py: the back end's own lag report and the station's
-deadline misses); the tests of one that did not are skipped saying why, never failed for the
+median tick lateness); the tests of one that did not are skipped saying why, never failed for the
 machine's load.
 """
 
