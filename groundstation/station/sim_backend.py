@@ -16,7 +16,10 @@ station (its pipe's end of file; on Linux the kernel kills it with the station:
 Drones that share a Crazyradio in the configuration (``radio://N/...`` with the same N, or
 ``[[drones]] radio``) share a simulated one (drivers/crazyradio/sim/shared_radio.py: its capacity,
 the latency and loss as it fills). The simulated Motive reads the poses the server publishes after
-every step, never the world's lock, so its frames keep their own clock however busy the world is.
+every step, never the world's lock, so its frames keep their own clock however busy the world is;
+each frame carries them as of its own mid-exposure (moved on at the snapshot's velocities and body
+rates), the time its timestamp gives, not the newest step's (up to a step old, more while the world
+runs late).
 The back end's report says how late its world ran (per step), its CPU share, how late Motive's
 frames left, and each shared radio's counters.
 """
@@ -137,6 +140,16 @@ class SimulatedBackEnd:
                 positions = positions + self.mocap_offsets_at(snap.time)
             return MotiveBodies(ids, names, positions, snap.quaternions)
 
+        def poses_at(exposure: float) -> MotiveBodies:
+            # the poses at the frame's mid-exposure, the time its timestamp gives (the newest
+            # snapshot is up to a step old, more while the world runs late, by a varying amount)
+            snap = self.server.pose_snapshot()
+            world_t = self.server.world_time_at(exposure)
+            positions = snap.positions_at(world_t)
+            if self.mocap_glitches:
+                positions = positions + self.mocap_offsets_at(world_t)
+            return MotiveBodies(ids, names, positions, snap.quaternions_at(world_t))
+
         rate = (
             cfg.mocap.expected_rate_hz
             if cfg.mocap.expected_rate_hz in (100.0, 120.0, 240.0, 360.0)
@@ -147,6 +160,7 @@ class SimulatedBackEnd:
             MotiveConfig(
                 rate_hz=rate, up_axis=cfg.mocap.up_axis, command_port=self.natnet_port, seed=cfg.sim.seed
             ),
+            pose_at=poses_at,
         )
 
     def mocap_offsets_at(self, world_t: float) -> np.ndarray:

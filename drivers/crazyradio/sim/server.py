@@ -24,7 +24,8 @@ as in the lab. A drone with no radio (``None``) talks over an ideal link, as bef
 
 Pose snapshot: after every 1 ms step the world's poses are published (:meth:`SimServer.pose_snapshot`)
 for readers in other threads (the simulated Motive), which must never wait for a world that is busy
-stepping.
+stepping; :meth:`SimServer.world_time_at` and :meth:`PoseSnapshot.positions_at` /
+:meth:`PoseSnapshot.quaternions_at` carry them to a reader's own time (a frame's mid-exposure).
 """
 
 from __future__ import annotations
@@ -106,6 +107,11 @@ class _Drone:
     """This drone's link number on ``radio``."""
 
 
+MAX_POSE_EXTRAPOLATION_S = 0.02
+""":meth:`PoseSnapshot.positions_at` carries the poses at most this far [s] from the snapshot's
+time: a world further behind than this is stalled, and its poses are as old as it is."""
+
+
 @dataclass(frozen=True)
 class PoseSnapshot:
     """The world's poses after a step (copies: safe to read from any thread without a lock)."""
@@ -116,6 +122,42 @@ class PoseSnapshot:
     """(N, 3) [m]."""
     quaternions: np.ndarray
     """(N, 4) scalar first."""
+    velocities: np.ndarray | None = None
+    """(N, 3) [m/s] (None: not taken; :meth:`positions_at` then holds the positions)."""
+    angular_velocities: np.ndarray | None = None
+    """(N, 3) body rates ω_B [rad/s] (None: :meth:`quaternions_at` holds the attitudes)."""
+
+    def _dt(self, world_t: float) -> float:
+        return min(max(world_t - self.time, -MAX_POSE_EXTRAPOLATION_S), MAX_POSE_EXTRAPOLATION_S)
+
+    def positions_at(self, world_t: float) -> np.ndarray:
+        """The positions [m] at world time ``world_t`` [s], carried from the snapshot's time at its
+        velocities (at most :data:`MAX_POSE_EXTRAPOLATION_S`). A reader in another thread asks for a
+        time between the world's steps (a mocap frame's mid-exposure): the newest snapshot is up to a
+        step old, more when the world runs late, and the last step's 1 ms at 1 m/s is a millimetre,
+        twice the mocap noise the station's filter expects."""
+        dt = self._dt(world_t)
+        if self.velocities is None or dt == 0.0:
+            return self.positions
+        return self.positions + self.velocities * dt
+
+    def quaternions_at(self, world_t: float) -> np.ndarray:
+        """The attitudes (N, 4) at world time ``world_t`` [s]: q ⊗ Exp(ω_B dt) at the snapshot's body
+        rates (at most :data:`MAX_POSE_EXTRAPOLATION_S`; a flip at 5 rad/s turns 5 mrad a step, the
+        station's mocap yaw noise)."""
+        dt = self._dt(world_t)
+        if self.angular_velocities is None or dt == 0.0:
+            return self.quaternions
+        phi = self.angular_velocities * dt
+        angle = np.linalg.norm(phi, axis=1)
+        half = 0.5 * angle
+        scale = np.where(angle > 0.0, np.sin(half) / np.where(angle > 0.0, angle, 1.0), 0.0)
+        w1 = np.cos(half)
+        x1, y1, z1 = (phi * scale[:, None]).T
+        w0, x0, y0, z0 = self.quaternions.T
+        q = np.stack((w0 * w1 - x0 * x1 - y0 * y1 - z0 * z1, w0 * x1 + x0 * w1 + y0 * z1 - z0 * y1,
+                      w0 * y1 - x0 * z1 + y0 * w1 + z0 * x1, w0 * z1 + x0 * y1 - y0 * x1 + z0 * w1), axis=1)
+        return q / np.linalg.norm(q, axis=1)[:, None]
 
 
 @dataclass
@@ -241,7 +283,8 @@ class SimServer:
         return self.drones[index].counters
 
     def pose_snapshot(self) -> PoseSnapshot:
-        """The poses after the latest step; any thread, never waits (the world may be mid-step)."""
+        """The poses after the latest step; any thread, never waits (the world may be mid-step).
+        :meth:`PoseSnapshot.positions_at` with :meth:`world_time_at` gives them at a clock time."""
         return self._snapshot
 
     def restart_radio_counters(self) -> None:
@@ -442,7 +485,15 @@ class SimServer:
 
     def _take_snapshot(self) -> PoseSnapshot:
         positions, quaternions = self.world.poses()
-        return PoseSnapshot(self.world.time, positions, quaternions)
+        fleet = self.world.fleet
+        return PoseSnapshot(self.world.time, positions, quaternions, fleet.velocities,
+                            fleet.angular_velocities)
+
+    def world_time_at(self, t: float) -> float:
+        """The world time [s] due at ``t`` [s on :attr:`clock`] (the pacer's schedule: step k from
+        its anchor is due k steps in, shifted by the time given up); any thread."""
+        return (self._anchor_steps * self.world.dt
+                + (t - self._anchor - self.pacer.stats.skipped_s) * self.speed)
 
     def _advance(self, steps: int) -> None:
         firmwares = [d.firmware for d in self.drones]

@@ -354,14 +354,20 @@ class SimulatedMotive:
         config: version, rate, axes, ports, noise, latency.
         events: scheduled occlusions and dropped frames (seconds since :meth:`start`).
         static_bodies: extra rigid bodies that never move (obstacles), with their world poses.
+        pose_at: the true world poses of all bodies at a mid-exposure time [s on ``clock``]; when
+            given, each frame carries the poses at its own mid-exposure (what its timestamp says)
+            instead of ``pose_source``'s whenever the frame is built (up to a millisecond or more
+            later, by a varying amount: a timing error the station reads as motion).
     """
 
     def __init__(self, pose_source: Callable[[], Sequence[MotiveBody] | MotiveBodies],
                  config: MotiveConfig | None = None,
                  events: Sequence[MocapEvent] = (), static_bodies: Sequence[MotiveBody] = (),
-                 clock: Callable[[], float] = time.monotonic) -> None:
+                 clock: Callable[[], float] = time.monotonic,
+                 pose_at: Callable[[float], Sequence[MotiveBody] | MotiveBodies] | None = None) -> None:
         self.config = config or MotiveConfig()
         self.pose_source = pose_source
+        self.pose_at = pose_at
         self.static_bodies = tuple(static_bodies)
         self._static = MotiveBodies.of(self.static_bodies)
         self.clock = clock
@@ -505,7 +511,8 @@ class SimulatedMotive:
             self.builder.frame_number += 1
             self.stats.frames_dropped += 1
             return
-        bodies = MotiveBodies.of(self.pose_source()).plus(self._static)
+        poses = self.pose_source() if self.pose_at is None else self.pose_at(exposure)
+        bodies = MotiveBodies.of(poses).plus(self._static)
         send_at = exposure + cfg.latency_s
         f = cfg.clock_frequency_hz
         params = 0
