@@ -19,13 +19,17 @@ install: $(STAMP)
 run: $(STAMP)
 	$(VENV)/bin/groundstation sim
 
-# the suite in two phases (tests/conftest.py): everything not on the wall clock on both cores, then
-# the real-time flights alone, so that a busy core never decides a real-time test; both always run
+# the suite in two parts at once (tests/conftest.py): the real-time flights one at a time at normal
+# priority, and beside them everything not on the wall clock on both cores at the lowest priority
+# (nice 19), which only takes what the flights leave, so that a busy core never decides a
+# real-time test; the second part's output follows the first's. Both always run.
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
 	@status=0; \
-	$(PY) -m pytest -m "not realtime" -n 2 || status=1; \
-	$(PY) -m pytest -m realtime || status=1; \
+	nice -n 19 $(PY) -m pytest -m "not realtime" -n 2 --durations=10 > .test-lockstep.log 2>&1 & lockstep=$$!; \
+	$(PY) -m pytest -m realtime --durations=10 || status=1; \
+	wait $$lockstep || status=1; \
+	echo "---- the tests not on the wall clock (both cores, nice 19) ----"; cat .test-lockstep.log; \
 	exit $$status
 
 lint: $(STAMP)
@@ -47,4 +51,4 @@ mutation: $(STAMP)
 	$(VENV)/bin/groundstation bench mutation --json bench-mutation.json
 
 clean:
-	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache
+	rm -rf $(VENV) build *.egg-info .pytest_cache .ruff_cache .test-lockstep.log

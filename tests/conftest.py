@@ -1,12 +1,13 @@
 """Suite-wide settings: which tests run on the wall clock.
 
-``make test`` runs the suite in two phases: every test not marked ``realtime`` on both cores
-(pytest-xdist, ``-n 2``: lockstep flights and unit tests are deterministic whatever the load), then
-the ``realtime`` ones alone, one at a time, so that a real-time flight has the machine to itself as
-it would in the lab. A test is ``realtime`` when it flies a station in real time against the
+``make test`` runs the suite in two parts at once: the ``realtime`` tests one at a time at normal
+priority, and beside them every other test on both cores (pytest-xdist, ``-n 2``: lockstep flights
+and unit tests are deterministic whatever the load) at the lowest priority (``nice -n 19``), which
+only takes the CPU the real-time flights leave, so that a real-time flight runs as on an idle machine,
+as it would in the lab. A test is ``realtime`` when it flies a station in real time against the
 simulated back end (or times a socket round trip it then judges): whole modules below, or single
 tests marked ``@pytest.mark.realtime``. Such a flight judges itself: one that did not keep real time
-(the back end's lag report, the station's deadline misses) has its tests skipped, saying why, never
+(the back end's lag report, the station's median tick lateness) has its tests skipped, saying why, never
 failed for the machine's load (tests/realtime_runs.py).
 
 Tests that talk to the simulated firmware or Motive over real sockets without flying a station
