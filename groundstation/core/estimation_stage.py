@@ -209,7 +209,7 @@ def finite_vec3(x) -> tuple[float, float, float] | None:
     if type(x) is tuple and len(x) == 3:
         a, b, c = x
         if type(a) is float and type(b) is float and type(c) is float:   # the link's IMU samples
-            return x if math.isfinite(a + b + c) else None
+            return x if math.isfinite(a) and math.isfinite(b) and math.isfinite(c) else None
     try:
         a, b, c = (float(v) for v in x)
     except (TypeError, ValueError):

@@ -691,16 +691,14 @@ class SimulatedCrazyflie:
         supervisor stopped or allowed them, a stuck motor, a controller switch)."""
         now = self.world.step_count - self._boot_step
         calibrated = self.gyro_bias_estimate_dps is not None
-        if now & 1 and calibrated:
-            if self._motors_dirty or self.supervisor.motors_allowed is not self._motors_were_allowed:
-                self._motor_step(now)
-        else:
+        odd = now & 1
+        if not odd or not calibrated:     # the boot calibration samples every millisecond
             self._sensor_step(now, calibrated)
-            if not now & 1:
-                self._control_step()
-                self._motor_step(now)
-            elif self._motors_dirty or self.supervisor.motors_allowed is not self._motors_were_allowed:
-                self._motor_step(now)
+        if not odd:
+            self._control_step()
+            self._motor_step(now)
+        elif self._motors_dirty or self.supervisor.motors_allowed is not self._motors_were_allowed:
+            self._motor_step(now)
         # Log blocks; link inactivity resets them (as the firmware does after 1 s of silence).
         logs = self.logs
         if logs.blocks:

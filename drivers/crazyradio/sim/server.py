@@ -49,7 +49,7 @@ from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams
 from groundstation.drivers.crazyradio.radio_capacity import RadioProfile
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
-from groundstation.drivers.crazyradio.sim.shared_radio import SharedRadio, SharedRadioConfig
+from groundstation.drivers.crazyradio.sim.shared_radio import LatencyStats, SharedRadio, SharedRadioConfig
 from groundstation.drivers.crazyradio.sim.world import RealTimePacer, SimWorld, WorldConfig
 
 log = logging.getLogger(__name__)
@@ -160,31 +160,21 @@ class PoseSnapshot:
         return q / np.linalg.norm(q, axis=1)[:, None]
 
 
+LATENESS_BINS_MS = (0.5, 1.0, 2.0, 5.0, 10.0, 50.0, math.inf)
+
+
 @dataclass
-class LatenessStats:
+class LatenessStats(LatencyStats):
     """How far the world ran behind the clock [s], measured as each 1 ms step starts: its maximum
     and a histogram on :data:`LATENESS_BINS_MS` (``bench fleet``'s "never more than 5 ms")."""
 
-    max_s: float = 0.0
-    hist: list[int] = field(default_factory=lambda: [0] * len(LATENESS_BINS_MS))
-
-    def add(self, late_s: float) -> None:
-        if late_s > self.max_s:
-            self.max_s = late_s
-        ms = late_s * 1e3
-        for k, edge in enumerate(LATENESS_BINS_MS):
-            if ms <= edge:
-                self.hist[k] += 1
-                return
+    bins_ms: tuple[float, ...] = LATENESS_BINS_MS
 
     def summary(self) -> dict:
         total = sum(self.hist) or 1
         return {"max_ms": round(self.max_s * 1e3, 3), "batches": sum(self.hist),
                 "over_2ms": round(sum(self.hist[3:]) / total, 5),
                 "over_5ms": round(sum(self.hist[4:]) / total, 5)}
-
-
-LATENESS_BINS_MS = (0.5, 1.0, 2.0, 5.0, 10.0, 50.0, math.inf)
 
 
 class SimServer:

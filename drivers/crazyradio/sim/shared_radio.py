@@ -40,6 +40,7 @@ monotonic clock.
 from __future__ import annotations
 
 import math
+from bisect import bisect_left
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -105,23 +106,26 @@ class SharedRadioConfig:
 
 @dataclass
 class LatencyStats:
-    """Waits [s] summed, their maximum, and a histogram on :data:`_LATENCY_BINS_MS`."""
+    """Waits [s] summed, their maximum, and a histogram on ``bins_ms`` (upper bin edges [ms], the
+    last infinite; default :data:`_LATENCY_BINS_MS`)."""
 
     count: int = 0
     total_s: float = 0.0
     max_s: float = 0.0
-    hist: list[int] = field(default_factory=lambda: [0] * len(_LATENCY_BINS_MS))
+    hist: list[int] = field(default_factory=list)
+    bins_ms: tuple[float, ...] = _LATENCY_BINS_MS
+
+    def __post_init__(self) -> None:
+        if not self.hist:
+            self.hist = [0] * len(self.bins_ms)
 
     def add(self, wait_s: float) -> None:
         self.count += 1
         self.total_s += wait_s
         if wait_s > self.max_s:
             self.max_s = wait_s
-        ms = wait_s * 1e3
-        for k, edge in enumerate(_LATENCY_BINS_MS):
-            if ms <= edge:
-                self.hist[k] += 1
-                return
+        # the first bin whose upper edge is at least the wait
+        self.hist[bisect_left(self.bins_ms, wait_s * 1e3)] += 1
 
     def percentile_ms(self, q: float) -> float:
         """The upper edge of the bin holding the ``q`` quantile [ms] (the maximum for the last)."""
@@ -132,7 +136,7 @@ class LatencyStats:
         for k, n in enumerate(self.hist):
             seen += n
             if seen >= need:
-                edge = _LATENCY_BINS_MS[k]
+                edge = self.bins_ms[k]
                 return round(min(edge, self.max_s * 1e3), 3)
         return round(self.max_s * 1e3, 3)
 
