@@ -376,17 +376,21 @@ def test_rogue_server_bad_frames_are_counted_never_presented():
 def test_client_keeps_serving_good_frames_under_a_flood_of_garbage():
     """2000 seeded garbage datagrams (random bytes, truncated and bit-flipped real frames) sent to
     the client's socket while the simulated Motive streams: all counted, none presented, and the
-    good frames keep coming."""
+    good frames keep coming.
+
+    The flood goes in bursts of 25, each sent once the client has read the one before: the sender
+    shares the client's event loop, so on a starved machine an unpaced flood overflows the socket's
+    buffer and the kernel, not the client, drops what this test means to count (CI saw 816 of 2000)."""
     rng = np.random.default_rng(11)
     config = MotiveConfig(command_port=0, data_port=0, noise=NO_NOISE, rate_hz=240.0)
+    burst = 25
     with SimulatedMotive(lambda: TRUTH[:1], config) as motive:
         async def main():
             async with NatNetClient(NatNetClientConfig(command_port=motive.command_port)) as client:
                 await asyncio.sleep(0.2)
                 port = client._command.get_extra_info("sockname")[1]
                 good = frame(1, [GOOD])
-                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                frames_before = client.frames
+                junks: list[bytes] = []
                 for k in range(2000):
                     kind = k % 3
                     if kind == 0:
@@ -398,17 +402,31 @@ def test_client_keeps_serving_good_frames_under_a_flood_of_garbage():
                         b = bytearray(good)
                         b[int(rng.integers(4, len(b)))] ^= 1 << int(rng.integers(0, 8))
                         junk = bytes(b)
-                    sock.sendto(junk, ("127.0.0.1", port))
-                    if k % 200 == 0:
-                        await asyncio.sleep(0.01)
+                    junks.append(junk)
+                flood = set(junks)
+                delivered = [0]
+
+                def seen(data: bytes, _now: float, _channel: str) -> None:
+                    delivered[0] += data in flood
+
+                client.on_datagram = seen
+                sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                frames_before = client.frames
+                for start in range(0, len(junks), burst):
+                    for junk in junks[start:start + burst]:
+                        sock.sendto(junk, ("127.0.0.1", port))
+                    # datagrams the client drops as foreign never reach on_datagram
+                    await wait_until(lambda s=start: delivered[0] + client.foreign_datagrams
+                                     >= s + burst, timeout=5.0)
                 sock.close()
                 await wait_until(lambda: client.frames - frames_before > 50)
-                return client, client.frames - frames_before, client.latest("cf1")
-        client, good_frames, pose = run(main())
+                return client, client.frames - frames_before, client.latest("cf1"), delivered[0]
+        client, good_frames, pose, delivered = run(main())
     assert good_frames > 50  # the stream went on
     assert pose is not None
     np.testing.assert_allclose(pose.position, TRUTH[0].position, atol=1e-6)
     h = client.health()
+    assert delivered + h.foreign_datagrams >= 1990  # the flood reached the client
     assert h.malformed + h.out_of_order + h.invalid_poses >= 1000  # counted, not crashed
 
 
