@@ -23,6 +23,16 @@ The rigid body is then integrated with an explicit Runge-Kutta tableau (RK4 by d
 5th-order Dormand-Prince weights, [A-21]) driven by the exact rotor speeds at the stage nodes.
 Rotor speeds never go below zero. The quaternion is renormalised each step.
 
+Held intervals. The inputs are held between the calls that set them, so :meth:`QuadrotorFleet.step`
+only counts steps of h, and the interval since the last integration is integrated as ONE step of its
+length (k·h, with the rotor solution and the tableau's weights of that length) when it reaches
+``max_held_steps``, or earlier, as soon as the state is read or an input that changes the
+derivative is set (every reader and setter does that first; setting an input to the value it has
+does not). So nobody sees a stale state, and the result depends on who reads when only through the
+step-size error of the integrator: RK4's global error grows as (k h)⁴, about 4e-8 m and 1e-7 in
+the quaternion after 1 s of 500 Hz closed-loop flight at 2 ms (3e-9 and 7e-9 at 1 ms; the tests
+check it). ``max_held_steps = 1`` integrates every step, exactly as before.
+
 Floor. The ground is the plane z = 0. A drone whose step ends below it is put back on it, at rest,
 with its roll and pitch levelled and its yaw kept (it sits on its four motor mounts), or upside
 down if it arrived with its body z pointing down (so a crash can leave it on its back, as the
@@ -46,6 +56,8 @@ kernel for RK4 and up to :data:`SCALAR_BACKEND_MAX_DRONES` drones, the fleet ker
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -58,7 +70,7 @@ from groundstation.control.math.runge_kutta import RK4, ButcherTableau, tableau
 from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.mixer import mixer_row_scale
 from groundstation.control.vehicle.motor_model import zoh_discretization
-from groundstation.control.vehicle.params import CrazyflieParams
+from groundstation.control.vehicle.params import CrazyflieParams, DCMotorParams
 
 #: Up to this many drones the per-drone kernel is faster than the fleet kernel (measured with
 #: ``groundstation bench sim --backend scalar|vector``, firmware + physics, issue 21: scalar 262 µs
@@ -331,17 +343,25 @@ class _Constants:
     duty_map: tuple[float, float, float, float, float]
 
 
+@functools.lru_cache(maxsize=512)
+def _rotor_zoh(motor: DCMotorParams, accelerating: bool,
+               duration: float) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
+    """Rows ``(Φ₀₀, Φ₀₁, Γ₀)`` and ``(Φ₁₀, Φ₁₁, Γ₁)`` of :func:`zoh_discretization`, as floats,
+    remembered: the matrix exponential is the costly part of building a fleet (scipy's expm on a
+    3×3 matrix takes 20 µs on a quiet machine but several ms when OpenBLAS's threads wait for a
+    busy core), and the drones of a fleet, and the step multiples of a held interval, share most
+    of their (motor, duration) pairs."""
+    phi, gamma = zoh_discretization(motor, accelerating, duration)
+    return ((float(phi[0, 0]), float(phi[0, 1]), float(gamma[0])),
+            (float(phi[1, 0]), float(phi[1, 1]), float(gamma[1])))
+
+
 def _constants(p: CrazyflieParams, nodes: Sequence[float], step: float) -> _Constants:
     omega_coef = []
     current_coef = []
     for accelerating in (True, False):
-        per_node = []
-        for c in nodes:
-            phi, gamma = zoh_discretization(p.motor, accelerating, c * step)
-            per_node.append((float(phi[0, 0]), float(phi[0, 1]), float(gamma[0])))
-        omega_coef.append(tuple(per_node))
-        phi, gamma = zoh_discretization(p.motor, accelerating, step)
-        current_coef.append((float(phi[1, 0]), float(phi[1, 1]), float(gamma[1])))
+        omega_coef.append(tuple(_rotor_zoh(p.motor, accelerating, c * step)[0] for c in nodes))
+        current_coef.append(_rotor_zoh(p.motor, accelerating, step)[1])
     ixx, iyy, izz = p.inertia
     inv_mass = 1.0 / p.total_mass
     inv_inertia = (1.0 / ixx, 1.0 / iyy, 1.0 / izz)
@@ -393,10 +413,17 @@ class QuadrotorFleet:
         integrator: ``"rk4"`` or ``"rk5"`` (Dormand-Prince 5th-order weights, fixed step).
         backend: ``"auto"``, ``"scalar"`` (the per-drone kernel, RK4 only) or ``"vector"`` (the
             fleet kernel); the same model, evaluated at a different speed.
+        max_held_steps: the longest interval, in steps, integrated as one step (:meth:`step`);
+            1 (the default) integrates every step.
+        guard: a context manager (a lock) that :meth:`step` and the integration of pending steps
+            run under, for a fleet read from several threads (the simulated world passes one):
+            a read may integrate the pending steps, and without the guard a read beside a step
+            in another thread could integrate the same steps twice. None: no guard.
     """
 
     def __init__(self, params: Sequence[CrazyflieParams], step: float = 1e-3,
-                 integrator: str = "rk4", backend: str = "auto") -> None:
+                 integrator: str = "rk4", backend: str = "auto", max_held_steps: int = 1,
+                 guard: contextlib.AbstractContextManager | None = None) -> None:
         if (not isinstance(step, int | float) or isinstance(step, bool)
                 or not math.isfinite(step) or step <= 0.0):
             raise ParameterError(
@@ -404,6 +431,13 @@ class QuadrotorFleet:
         if step > 0.01:
             raise ParameterError(f"physics step {step} s is too coarse for the rotor and attitude "
                                  "dynamics; expected at most 0.01 s")
+        if (not isinstance(max_held_steps, int | np.integer) or isinstance(max_held_steps, bool)
+                or max_held_steps < 1):
+            raise ParameterError(
+                f"max_held_steps must be a whole number of steps >= 1, got {max_held_steps!r}")
+        if max_held_steps * step > 0.01 + 1e-12:
+            raise ParameterError(f"a held interval of {max_held_steps} steps of {step} s is too coarse for "
+                                 "the rotor and attitude dynamics; expected at most 0.01 s")
         params = list(params)
         if not params:
             raise ParameterError("a fleet needs at least one drone")
@@ -430,10 +464,17 @@ class QuadrotorFleet:
         self._nodes = nodes
         self._stage_node = tuple(nodes.index(c) for c in self.tableau.c)
         h = self.step_size
-        self._stage_terms = tuple(tuple((j, h * a) for j, a in enumerate(row) if a != 0.0)
-                                  for row in self.tableau.a)
+        self.max_held_steps = int(max_held_steps)
+        """Longest interval, in steps of h, integrated as one step (see :meth:`step`)."""
         self._consts = [_constants(p, nodes, h) for p in params]
+        self._consts_by_steps: dict[int, list[_Constants]] = {1: self._consts}
         self.steps_taken = 0
+        """Steps of h the fleet has been advanced by (integrated or pending)."""
+        self._pending = 0  # steps of h advanced but not integrated yet (< max_held_steps)
+        # step() and _flush() under the guard: the pending steps integrated once (module docstring)
+        self._integrating = guard if guard is not None else contextlib.nullcontext()
+        self.integrations = 0
+        """Integration steps taken (each over one held interval of 1 .. max_held_steps steps)."""
         n = self.n
         # Canonical state as arrays; the per-drone kernel works on lists and syncs on access.
         self._x = np.zeros((n, _NSTATE))
@@ -448,15 +489,30 @@ class QuadrotorFleet:
         self._force = np.zeros((n, 3))
         self._force_over_mass = [(0.0, 0.0, 0.0)] * n  # F_ext/m per drone as floats (sensor_truth)
         self._torque = np.zeros((n, 3))
-        self.on_ground = np.zeros(n, dtype=bool)
+        self._on_ground = np.zeros(n, dtype=bool)
         self._any_on_ground = False
-        self.last_impact_speed = np.zeros(n)
-        self.max_impact_speed = np.zeros(n)
+        self._last_impact_speed = np.zeros(n)
+        self._max_impact_speed = np.zeros(n)
         self._scalar_dirty = False
+        # drive_ratios' constants as (N, 1) columns, for set_motor_duty_trusted_all
+        self._duty_map_columns = tuple(np.array([[k.duty_map[j]] for k in self._consts]) for j in range(5))
+        # F_ext/m, the rows of _force_over_mass as an (N, 3) array (sensor_truth_all)
+        self._force_over_mass_array = np.zeros((n, 3))
+        self._inv_mass_column = np.array([[k.inv_mass] for k in self._consts])
+        self._k_l_column = np.array([k.k_l for k in self._consts])
+        self._drag_column = np.array([[k.drag_over_mass] for k in self._consts])
+        self._gravity_column = np.array([k.gravity for k in self._consts])
         if self.backend == "vector":
             self._setup_vector()
         else:
             self._setup_scalar()
+        # the tables of every interval length up to the held limit, now rather than at the first
+        # interval of that length (their matrix exponentials would stall that step)
+        for k in range(2, self.max_held_steps + 1):
+            if self.backend == "vector":
+                self._vector_tables(k)
+            else:
+                self._scalar_steppers(k)
         self._inputs_changed()
 
     # ------------------------------------------------------------------ inputs
@@ -466,6 +522,8 @@ class QuadrotorFleet:
         non-finite values raise. The duty is mapped to the drive ratio U_m = h(d)
         (:func:`drive_ratios`)."""
         d = self._checked(duty, (self.n, 4), "motor duty").tolist()
+        if self._pending:
+            self._flush()
         self._sync_drive()
         for i, c in enumerate(self._consts):
             self._drive[i] = drive_ratios(d[i], *c.duty_map)
@@ -482,6 +540,8 @@ class QuadrotorFleet:
         if len(values) != 4:
             raise ParameterError(f"motor duty of one drone must be 4 numbers, got {list(duty)}")
         ratios = drive_ratios(values, *self._consts[index].duty_map)
+        if self._pending:
+            self._flush()
         self._sync_drive()
         self._drive[index] = ratios
         self._drive_written()
@@ -492,6 +552,10 @@ class QuadrotorFleet:
         finite floats by construction (the simulated firmware's PWM ratios); ``index`` must be a
         drone of this fleet. Duties outside [0, 1] are still clipped by the map."""
         ratios = drive_ratios(duty, *self._consts[index].duty_map)
+        if self._pending:
+            if ratios == self._drive_row(index):
+                return  # the same input: the pending interval goes on
+            self._flush()
         if self.backend == "scalar":
             # the array copy of U_m is brought up to date when it is read (_sync_drive)
             self._drive_rows[index] = ratios
@@ -501,6 +565,38 @@ class QuadrotorFleet:
         else:
             self._drive[index] = ratios
             self._drone_inputs_changed(index, ratios)
+
+    def set_motor_duty_trusted_all(self, duty: NDArray[np.float64]) -> None:
+        """:meth:`set_drone_motor_duty_trusted` of every drone at once: ``duty`` an (N, 4) float64
+        array of finite values (a vectorised simulated firmware's PWM ratios), not checked; values
+        outside [0, 1] are still clipped by the map. The same result, to the last bit, as calling
+        the per-drone method for each row (the same map, :func:`drive_ratios`, in numpy)."""
+        a, b, c, pwm_max, scale = self._duty_map_columns
+        pwm = np.clip(duty, 0.0, 1.0) * pwm_max
+        grams = (a * pwm + b) * pwm + c
+        ratios = np.sqrt(np.maximum(grams, 0.0)) * scale
+        np.minimum(ratios, 1.0, out=ratios)
+        if self._pending:
+            self._sync_drive()
+            if np.array_equal(ratios, self._drive):
+                return  # the same input: the pending interval goes on
+            self._flush()
+        self._drive[:] = ratios
+        self._drive_written()
+        applied = ratios * self._voltage[:, None]
+        if self.backend == "vector":
+            self._z[:, :, 2] = applied
+        else:
+            volts = applied.tolist()
+            inputs = self._s_inputs
+            for i in range(self.n):
+                inputs[i] = (volts[i], inputs[i][1])
+
+    def _drive_row(self, index: int) -> list[float]:
+        """Drone ``index``'s U_m as floats (the trusted path's comparison with a new input)."""
+        if self.backend == "scalar":
+            return self._drive_rows[index]
+        return self._drive[index].tolist()
 
     def _sync_drive(self) -> None:
         """Bring the (N, 4) array of U_m up to date with the trusted path's rows (scalar kernel)."""
@@ -517,6 +613,10 @@ class QuadrotorFleet:
         v = float(voltage)
         if not math.isfinite(v) or not 0.0 <= v <= 5.0:
             raise ParameterError(f"battery voltage must be within [0, 5] V, got {voltage!r}")
+        if self._pending:
+            if v == self._s_voltage[index]:
+                return  # the same input: the pending interval goes on
+            self._flush()
         self._voltage[index] = v
         self._s_voltage[index] = v
         self._drone_inputs_changed(index)
@@ -534,6 +634,8 @@ class QuadrotorFleet:
     def set_drive_ratio(self, drive_ratio: ArrayLike) -> None:
         """Set U_m ∈ [0, 1] of (2.33) directly (bypassing the PWM map), shape (N, 4)."""
         u = self._checked(drive_ratio, (self.n, 4), "drive ratio")
+        if self._pending:
+            self._flush()
         self._sync_drive()
         self._drive[:] = np.clip(u, 0.0, 1.0)
         self._drive_written()
@@ -544,16 +646,25 @@ class QuadrotorFleet:
         v = self._checked(voltage, (self.n,), "battery voltage")
         if np.any(v < 0.0) or np.any(v > 5.0):
             raise ParameterError(f"battery voltage must be within [0, 5] V, got {v.tolist()}")
+        if self._pending:
+            self._flush()
         self._voltage[:] = v
         self._s_voltage = self._voltage.tolist()
         self._inputs_changed()
 
     def set_external_wrench(self, force_world: ArrayLike, torque_body: ArrayLike) -> None:
         """External force [N] in the world frame and torque [N·m] in the body frame, (N, 3)."""
-        self._force[:] = self._checked(force_world, (self.n, 3), "external force")
+        force = self._checked(force_world, (self.n, 3), "external force")
+        torque = self._checked(torque_body, (self.n, 3), "external torque")
+        if self._pending:
+            if np.array_equal(force, self._force) and np.array_equal(torque, self._torque):
+                return  # the same input: the pending interval goes on
+            self._flush()
+        self._force[:] = force
         self._force_over_mass = [(fx * c.inv_mass, fy * c.inv_mass, fz * c.inv_mass)
                                  for (fx, fy, fz), c in zip(self._force.tolist(), self._consts, strict=True)]
-        self._torque[:] = self._checked(torque_body, (self.n, 3), "external torque")
+        self._force_over_mass_array = np.array(self._force_over_mass).reshape(self.n, 3)
+        self._torque[:] = torque
         self._inputs_changed()
 
     @property
@@ -591,7 +702,7 @@ class QuadrotorFleet:
         if self.backend == "vector":
             self._z[:, :, 2] = applied
             self._x[:, _ACC] = acc_const
-            self._v_tau_acc[:, 1:4, 0] = tau_acc
+            self._v_tau_acc[:] = tau_acc
         else:
             volts = applied.tolist()
             ext = np.concatenate((acc_const, tau_acc), axis=1).tolist()
@@ -609,6 +720,8 @@ class QuadrotorFleet:
         state of the given rotor speeds (so spinning rotors start in equilibrium)."""
         if not isinstance(index, int | np.integer) or not 0 <= index < self.n:
             raise ParameterError(f"drone index {index!r} out of range 0..{self.n - 1}")
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         q = np.asarray(quaternion, dtype=np.float64)
         nq = float(np.linalg.norm(q)) if q.shape == (4,) else 0.0
@@ -628,8 +741,8 @@ class QuadrotorFleet:
         self._z[index, :, 0] = om
         self._z[index, :, 1] = (om * motor.b_m / motor.K_I if motor_current is None
                                 else self._vec(motor_current, 4, "motor current"))
-        self.on_ground[index] = False
-        self._any_on_ground = bool(self.on_ground.any())
+        self._on_ground[index] = False
+        self._any_on_ground = bool(self._on_ground.any())
         self._sync_from_arrays()
 
     @staticmethod
@@ -641,55 +754,85 @@ class QuadrotorFleet:
 
     def state(self, index: int) -> DroneState:
         """A copy of drone ``index``'s state."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         x = self._x[index]
         return DroneState(quaternion=x[_Q].copy(), angular_velocity=x[_W].copy(),
                           position=x[_P].copy(), velocity=x[_V].copy(),
                           rotor_speed=self._z[index, :, 0].copy(),
                           motor_current=self._z[index, :, 1].copy(),
-                          on_ground=bool(self.on_ground[index]))
+                          on_ground=bool(self._on_ground[index]))
 
     @property
     def positions(self) -> NDArray[np.float64]:
         """P_G [m] of all drones, (N, 3) copy."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         return self._x[:, _P].copy()
 
     @property
     def quaternions(self) -> NDArray[np.float64]:
         """q_GB of all drones, (N, 4) copy."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         return self._x[:, _Q].copy()
 
     @property
     def velocities(self) -> NDArray[np.float64]:
         """V_G [m/s], (N, 3) copy."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         return self._x[:, _V].copy()
 
     @property
     def angular_velocities(self) -> NDArray[np.float64]:
         """ω_B [rad/s], (N, 3) copy."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         return self._x[:, _W].copy()
 
     @property
     def rotor_speeds(self) -> NDArray[np.float64]:
         """Ω [rad/s], (N, 4) copy."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         return self._z[:, :, 0].copy()
 
     @property
     def motor_currents(self) -> NDArray[np.float64]:
         """i_a [A], (N, 4) copy."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         return self._z[:, :, 1].copy()
+
+    def integrated_state(self) -> tuple[int, NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                                        NDArray[np.float64]]:
+        """The state at the end of the last integrated interval, WITHOUT integrating the pending
+        steps: ``(behind, P_G (N, 3), q_GB (N, 4), V_G (N, 3), ω_B (N, 3))``, copies, ``behind``
+        being how many steps of h it is older than the fleet (:attr:`pending_steps`). For a
+        reader that carries the state to its own time anyway (a motion-capture snapshot moved on
+        to each frame's exposure), so that reading after every step does not cut the held
+        interval; every other reader gets the current state. Under the guard: consistent even
+        beside a step in another thread."""
+        with self._integrating:
+            self._sync_to_arrays()
+            x = self._x
+            return self._pending, x[:, _P].copy(), x[:, _Q].copy(), x[:, _V].copy(), x[:, _W].copy()
 
     def sensor_truth(self, index: int) -> tuple[tuple[float, float, float], tuple[float, float, float],
                                                 float, tuple[float, float, float, float]]:
         """What the simulated sensors need of drone ``index``, as floats: body rates ω_B [rad/s],
         specific force in the body frame [m/s²] (:func:`specific_force`), height z [m], and rotor
         speeds Ω [rad/s]. Cheaper than :meth:`state` + :meth:`specific_force_body`."""
+        if self._pending:
+            self._flush()
         if self.backend == "scalar":
             x = self._s_x[index]
             om = self._s_om[index]
@@ -698,8 +841,44 @@ class QuadrotorFleet:
             om = self._z[index, :, 0].tolist()
         c = self._consts[index]
         acc = specific_force(x, om, self._force_over_mass[index], c.k_l, c.inv_mass, c.drag_over_mass,
-                             c.gravity, bool(self.on_ground[index]))
+                             c.gravity, bool(self._on_ground[index]))
         return (x[4], x[5], x[6]), acc, x[13], (om[0], om[1], om[2], om[3])
+
+    def sensor_truth_all(self) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64],
+                                        NDArray[np.float64]]:
+        """:meth:`sensor_truth` of every drone at once, as new arrays (copies, the caller may keep
+        or change them): body rates ω_B (N, 3) [rad/s], specific force in the body frame (N, 3)
+        [m/s²], heights z (N,) [m] and rotor speeds Ω (N, 4) [rad/s]. Each row is the same, to
+        the last bit, as :meth:`sensor_truth` of that drone (the same operations in the same
+        order, in numpy)."""
+        if self._pending:
+            self._flush()
+        self._sync_to_arrays()
+        x = self._x
+        om = self._z[:, :, 0].copy()
+        q0, q1, q2, q3 = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
+        fom = self._force_over_mass_array
+        drag = self._drag_column[:, 0]
+        wx = fom[:, 0] - drag * x[:, 7]
+        wy = fom[:, 1] - drag * x[:, 8]
+        wz = fom[:, 2] - drag * x[:, 9]
+        o0, o1, o2, o3 = om[:, 0], om[:, 1], om[:, 2], om[:, 3]
+        thrust = self._k_l_column * (o0 * o0 + o1 * o1 + o2 * o2 + o3 * o3) * self._inv_mass_column[:, 0]
+        if self._any_on_ground:
+            ground = self._on_ground
+            wx = np.where(ground, 0.0, wx)
+            wy = np.where(ground, 0.0, wy)
+            wz = np.where(ground, self._gravity_column, wz)
+            thrust = np.where(ground, 0.0, thrust)
+        # R{q}ᵀ w (SPEC §0.2), as specific_force writes it
+        acc = np.empty((self.n, 3))
+        acc[:, 0] = ((q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3) * wx + 2 * (q1 * q2 + q0 * q3) * wy
+                     + 2 * (q1 * q3 - q0 * q2) * wz)
+        acc[:, 1] = (2 * (q1 * q2 - q0 * q3) * wx + (q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3) * wy
+                     + 2 * (q2 * q3 + q0 * q1) * wz)
+        acc[:, 2] = (2 * (q1 * q3 + q0 * q2) * wx + 2 * (q2 * q3 - q0 * q1) * wy
+                     + (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) * wz + thrust)
+        return x[:, _W].copy(), acc, x[:, 13].copy(), om
 
     def specific_force_body(self, index: int | None = None) -> NDArray[np.float64]:
         """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ)
@@ -710,6 +889,8 @@ class QuadrotorFleet:
 
     def state_vector(self) -> NDArray[np.float64]:
         """All states as one (N, 21) array [q, ω, P, V, Ω, i_a] (for logging and determinism)."""
+        if self._pending:
+            self._flush()
         self._sync_to_arrays()
         x = self._x
         return np.concatenate((x[:, _Q], x[:, _W], x[:, _P], x[:, _V], self._z[:, :, 0],
@@ -718,24 +899,91 @@ class QuadrotorFleet:
     # ------------------------------------------------------------------ stepping
 
     def step(self, count: int = 1) -> None:
-        """Advance all drones by ``count`` steps of h with the inputs held."""
+        """Advance all drones by ``count`` steps of h with the inputs held.
+
+        The inputs are held between calls that set them, so the integration is deferred: steps
+        are counted, and the interval they make is integrated as one step of its length when it
+        reaches :attr:`max_held_steps`, or earlier, when the state is read or an input changes
+        (every reader and setter of this class does that first, :meth:`_flush`). Nobody sees a
+        stale state, and the result does not depend on who reads when, beyond the step-size
+        error of the integrator (the rotors are solved exactly over any interval). With
+        ``max_held_steps = 1`` every step is integrated at once, as before."""
+        with self._integrating:
+            self.steps_taken += count
+            pending = self._pending + count
+            held = self.max_held_steps
+            if pending >= held:
+                integrate = self._integrate
+                while pending >= held:
+                    integrate(held)
+                    pending -= held
+            self._pending = pending
+
+    @property
+    def pending_steps(self) -> int:
+        """Steps of h advanced but not yet integrated (0 .. :attr:`max_held_steps` − 1)."""
+        return self._pending
+
+    def _flush(self) -> None:
+        """Integrate the pending steps now, as one step of their length (before a read, or before
+        an input that changes the derivative is set). Under the guard with :meth:`step`: a reader
+        in another thread (a status print beside the real-time server's stepping thread) may
+        integrate the pending steps, but never the same ones twice."""
+        with self._integrating:
+            k = self._pending
+            if k:
+                self._pending = 0
+                self._integrate(k)
+
+    def _integrate(self, k: int) -> None:
+        """One integration step of ``k`` h with the inputs held."""
+        self.integrations += 1
         if self.backend == "vector":
-            for _ in range(count):
-                self._step_vector()
+            tables = self._v_tables.get(k)
+            self._step_vector(*(tables or self._vector_tables(k)))
         else:
-            step_one = self._step_scalar
-            for _ in range(count):
-                step_one()
-        self.steps_taken += count
+            steppers = self._s_steppers.get(k)
+            self._step_scalar(steppers or self._scalar_steppers(k))
+
+    def _consts_for(self, k: int) -> list[_Constants]:
+        """The per-drone constants of a step of ``k`` h (the rotor coefficients differ)."""
+        consts = self._consts_by_steps.get(k)
+        if consts is None:
+            consts = [_constants(p, self._nodes, k * self.step_size) for p in self.params]
+            self._consts_by_steps[k] = consts
+        return consts
+
+    @property
+    def on_ground(self) -> NDArray[np.bool_]:
+        """(N,) True where the last integrated step ended in contact with the floor (the array
+        itself: read it, do not write it)."""
+        if self._pending:
+            self._flush()
+        return self._on_ground
+
+    @property
+    def last_impact_speed(self) -> NDArray[np.float64]:
+        """(N,) vertical speed [m/s] of each drone's last arrival on the floor (the array itself)."""
+        if self._pending:
+            self._flush()
+        return self._last_impact_speed
+
+    @property
+    def max_impact_speed(self) -> NDArray[np.float64]:
+        """(N,) highest vertical speed [m/s] at which each drone arrived on the floor (the array
+        itself)."""
+        if self._pending:
+            self._flush()
+        return self._max_impact_speed
 
     def _touch_floor(self, i: int, vz: float) -> None:
         """Record drone ``i``'s impact at vertical speed ``vz`` [m/s] as it ends a step on the floor
         (before :attr:`on_ground` is updated for that step)."""
         impact = max(-vz, 0.0)
-        if not self.on_ground[i]:
-            self.last_impact_speed[i] = impact
-        if impact > self.max_impact_speed[i]:
-            self.max_impact_speed[i] = impact
+        if not self._on_ground[i]:
+            self._last_impact_speed[i] = impact
+        if impact > self._max_impact_speed[i]:
+            self._max_impact_speed[i] = impact
 
     # ---- fleet kernel ("vector")
 
@@ -751,60 +999,89 @@ class QuadrotorFleet:
         wide[_G1] = [k.gamma1 for k in c]
         self._X = wide
         self._x = wide.T
-        # [Ω, i, V] -> [Ω(t + c_j h) for each node, i(t + h)] for I_r⁺, then the same for I_r⁻.
-        maps = np.zeros((n, 3, 2 * (s + 1)))
-        for i, k in enumerate(c):
-            for mode in (0, 1):
-                base = mode * (s + 1)
-                for j, coef in enumerate(k.omega_coef[mode]):
-                    maps[i, :, base + j] = coef
-                maps[i, :, base + s] = k.current_coef[mode]
-        self._v_motor_maps = maps
-        self._v_mixer = np.array([_rotor_matrix(*k.gains) for k in c])  # (N, 4, 4)
-        self._v_tau_acc = np.zeros((n, 4, 1))  # row 0 (thrust) stays 0
-        # Stage algebra on the products P_j: f_s = SELECTᵀ x_node(s) + Σ_j h a_sj (SELECTᵀ COEFᵀ) P_j.
-        self._v_select_t = np.ascontiguousarray(_SELECT.T)
+        # rotor_accelerations as one product: [M | τ_ext/I] (N, 4, 5) times [Ω²; 1] (N, 5, S), so
+        # that the external torque needs no separate addition (column 4, set by _inputs_changed)
+        mixer = np.zeros((n, 4, 5))
+        mixer[:, :, :4] = [_rotor_matrix(*k.gains) for k in c]
+        self._v_mixer = mixer
+        self._v_tau_acc = mixer[:, 1:4, 4]
+        self._v_squares = np.ones((n, 5, s))  # rows 0..3: Ω² at the nodes; row 4 stays 1
+        # SELECTᵀ is a selection (one 1 per row): the factor blocks of a state are a gather of
+        # its rows, cheaper than the product with the 0/1 matrix and equal to it.
+        self._v_factor_rows = np.argmax(_SELECT, axis=0)
         self._v_coef_t = np.ascontiguousarray(_COEF.T)
-        chain = self._v_select_t @ self._v_coef_t
-        self._v_stage_maps = tuple(tuple((j, ha * chain) for j, ha in terms)
-                                   for terms in self._stage_terms)
+        self._v_chain = np.ascontiguousarray(_SELECT.T @ _COEF.T)
         self._v_products = np.zeros((self.tableau.stages, _NTERMS, n))
-        self._v_hb = np.array([self.step_size * b for b in self.tableau.b])
         self._v_ones4 = np.ones(4)
         self._v_x_nodes = np.zeros((s, _NWIDE, n))
         self._v_tmp = np.zeros((3 * _NTERMS, n))
+        self._v_tmp2 = np.zeros((3 * _NTERMS, n))
+        self._v_spare = np.empty_like(wide)
+        self._v_tables: dict[int, tuple] = {}
+        self._vector_tables(1)
 
-    def _step_vector(self) -> None:
+    def _vector_tables(self, k: int) -> tuple:
+        """The fleet kernel's step-size dependent tables for a step of ``k`` h: the rotor maps
+        [Ω, i, V] -> [Ω(t + c_j H) at each node, i(t + H)] for I_r⁺ then I_r⁻ (H = k h), the stage
+        maps h a_sj (SELECTᵀ COEFᵀ) and the weights H b_j."""
+        consts = self._consts_for(k)
+        n = self.n
+        s = len(self._nodes)
+        big_h = k * self.step_size
+        maps = np.zeros((n, 3, 2 * (s + 1)))
+        for i, c in enumerate(consts):
+            for mode in (0, 1):
+                base = mode * (s + 1)
+                for j, coef in enumerate(c.omega_coef[mode]):
+                    maps[i, :, base + j] = coef
+                maps[i, :, base + s] = c.current_coef[mode]
+        # Stage algebra on the products P_j: f_s = SELECTᵀ x_node(s) + Σ_j H a_sj (SELECTᵀ COEFᵀ) P_j.
+        stage_maps = tuple(tuple((j, (big_h * a) * self._v_chain) for j, a in enumerate(row) if a != 0.0)
+                           for row in self.tableau.a)
+        hb = np.array([big_h * b for b in self.tableau.b])
+        tables = (maps, stage_maps, hb)
+        self._v_tables[k] = tables
+        return tables
+
+    def _step_vector(self, motor_maps: NDArray[np.float64], stage_maps: tuple,
+                     hb: NDArray[np.float64]) -> None:
         n = self.n
         s = len(self._nodes)
         z = self._z
         # Rotors: exact solution of (2.35), I_r chosen by the change over the step (2.34).
-        both = z @ self._v_motor_maps
+        both = z @ motor_maps
         accelerating = both[..., s - 1] >= z[:, :, 0]
         r = np.where(accelerating[..., None], both[..., :s + 1], both[..., s + 1:])
         om_nodes = np.maximum(r[..., :s], 0.0)
-        acc = np.matmul(self._v_mixer, om_nodes * om_nodes)  # (N, 4, S): rotor_accelerations
-        acc += self._v_tau_acc
+        squares = self._v_squares
+        np.multiply(om_nodes, om_nodes, out=squares[:, :4, :])
+        acc = np.matmul(self._v_mixer, squares)  # (N, 4, S): rotor_accelerations
         # Rigid body (2.22): explicit Runge-Kutta driven by the rotor speeds at the stage nodes.
         x = self._X
         x_nodes = self._v_x_nodes
         x_nodes[:] = x
         x_nodes[:, 14:18, :] = acc.transpose(2, 1, 0)
-        f_nodes = self._v_select_t @ x_nodes  # (S, 3K, N)
+        f_nodes = np.take(x_nodes, self._v_factor_rows, axis=1)  # (S, 3K, N) = SELECTᵀ x_node
         k = _NTERMS
         prods = self._v_products
-        tmp = self._v_tmp
+        tmp, tmp2 = self._v_tmp, self._v_tmp2
         for stage, node in enumerate(self._stage_node):
             f = f_nodes[node]
-            maps = self._v_stage_maps[stage]
+            maps = stage_maps[stage]
             if maps:
-                f = f + np.matmul(maps[0][1], prods[maps[0][0]], out=tmp)
+                # (the product's buffer takes the sum: a + b is b + a to the last bit)
+                f = np.matmul(maps[0][1], prods[maps[0][0]], out=tmp)
+                f += f_nodes[node]
                 for j, m in maps[1:]:
-                    f += np.matmul(m, prods[j], out=tmp)
-            np.multiply(f[:k], f[k:2 * k], out=prods[stage])
-            prods[stage] *= f[2 * k:]
-        weighted = (self._v_hb @ prods.reshape(prods.shape[0], -1)).reshape(k, n)
-        xn = x + self._v_coef_t @ weighted
+                    f += np.matmul(m, prods[j], out=tmp2)
+            p = prods[stage]
+            np.multiply(f[:k], f[k:2 * k], out=p)
+            p *= f[2 * k:]
+        weighted = (hb @ prods.reshape(prods.shape[0], -1)).reshape(k, n)
+        # the new state goes to the other of two buffers (the old one is the x of this step)
+        xn = self._v_spare
+        np.add(x, self._v_coef_t @ weighted, out=xn)
+        self._v_spare = x
         q = xn[0:4]
         q *= 1.0 / np.sqrt(self._v_ones4 @ (q * q))
         z[:, :, 0] = om_nodes[..., s - 1]
@@ -817,17 +1094,24 @@ class QuadrotorFleet:
                 row = self._x[i]
                 self._touch_floor(i, float(row[9]))
                 row[:_NSTATE] = rest_on_floor(row)
-            self.on_ground[:] = below
+            self._on_ground[:] = below
             self._any_on_ground = True
         elif self._any_on_ground:
-            self.on_ground[:] = False
+            self._on_ground[:] = False
             self._any_on_ground = False
 
     # ---- per-drone kernel ("scalar")
 
     def _setup_scalar(self) -> None:
-        self._s_steppers = [self._make_scalar_rk4(c) for c in self._consts]
+        self._s_steppers: dict[int, list] = {}
+        self._scalar_steppers(1)
         self._sync_from_arrays()
+
+    def _scalar_steppers(self, k: int) -> list:
+        """The per-drone RK4 closures of a step of ``k`` h."""
+        steppers = [self._make_scalar_rk4(c, k * self.step_size) for c in self._consts_for(k)]
+        self._s_steppers[k] = steppers
+        return steppers
 
     def _sync_from_arrays(self) -> None:
         if self.backend != "scalar":
@@ -845,11 +1129,10 @@ class QuadrotorFleet:
         self._z[:, :, 1] = self._s_ia
         self._scalar_dirty = False
 
-    def _make_scalar_rk4(self, c: _Constants):
-        """Closure: one step of one drone on floats. Rotors (2.34)-(2.35) exactly, then the
+    def _make_scalar_rk4(self, c: _Constants, h: float):
+        """Closure: one step of ``h`` of one drone on floats. Rotors (2.34)-(2.35) exactly, then the
         classical RK4 step of :func:`rigid_body_derivative` with :func:`rotor_accelerations` at the
         nodes 0, ½ and 1."""
-        h = self.step_size
         hh, h6 = 0.5 * h, h / 6.0
         g2, g3, g4 = c.gamma
         g1 = c.gamma1
@@ -930,9 +1213,9 @@ class QuadrotorFleet:
 
         return stepper
 
-    def _step_scalar(self) -> None:
-        on_ground = self.on_ground
-        for i, stepper in enumerate(self._s_steppers):
+    def _step_scalar(self, steppers: list) -> None:
+        on_ground = self._on_ground
+        for i, stepper in enumerate(steppers):
             volts, ext = self._s_inputs[i]
             xn, om, ia = stepper(self._s_x[i], self._s_om[i], self._s_ia[i], volts, ext)
             if xn[13] < 0.0:

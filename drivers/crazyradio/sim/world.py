@@ -13,12 +13,19 @@ physics:
 
 The simulated Crazyflie firmware (motor outputs, battery) and the simulated Motive (poses) are
 the world's clients; they read and write it through this API only.
+
+The clock steps by h (1 ms), but the physics integrates each interval over which nothing changed
+in one step, up to :attr:`WorldConfig.max_held_interval` (2 ms: the firmware's controller sets
+the motors and its IMU reads the world every 2 ms), and earlier whenever the state is read or an
+input changes, so that no reader ever sees a stale state. The disturbances are sampled on the
+same grid (once per held interval).
 """
 
 from __future__ import annotations
 
 import copy
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -44,12 +51,32 @@ class WorldConfig:
     """Seed of the world's random generator (gusts; later sensor noise)."""
     backend: str = "auto"
     """Physics kernel: ``"auto"``, ``"scalar"`` or ``"vector"``."""
+    max_held_interval: float = 2e-3
+    """Longest interval [s] over which inputs that did not change are integrated as one step
+    (default 2 ms; at most 10 ms). The world's clock keeps its step (:attr:`step`, 1 ms): every
+    step still advances :attr:`SimWorld.time`, but the physics integrates the interval since the
+    last integration in one step of its length when it reaches this limit, or earlier when the
+    state is read or an input (motor duty, battery voltage, external wrench, state) changes.
+    The simulated firmware sets its motors on its 500 Hz controller ticks and samples the IMU
+    every 2 ms, so 2 ms halves the cost of the physics at the integrator's step-size error (RK4
+    over 2 ms; the rotors are solved exactly over any interval). It is rounded down to a whole
+    number of steps, at least one: ``step`` (1 ms) integrates every step, exactly as before."""
+
+    @property
+    def held_steps(self) -> int:
+        """:attr:`max_held_interval` in whole steps (rounded down, at least 1)."""
+        return max(1, math.floor(self.max_held_interval / self.step * (1.0 + 1e-9)))
 
     def __post_init__(self) -> None:
         if (not isinstance(self.step, int | float) or isinstance(self.step, bool)
                 or not math.isfinite(self.step) or self.step <= 0.0):
             raise ParameterError(
                 f"world step must be a positive finite number of seconds, got {self.step!r}")
+        held = self.max_held_interval
+        if (not isinstance(held, int | float) or isinstance(held, bool) or not math.isfinite(held)
+                or not 0.0 < held <= 0.01):
+            raise ParameterError("max_held_interval must be a positive number of seconds, at most "
+                                 f"0.01 s, got {held!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or self.seed < 0:
             raise ParameterError(f"world seed must be a non-negative integer, got {self.seed!r}")
 
@@ -85,7 +112,12 @@ class SimWorld:
         self.config = config or WorldConfig()
         self.fleet = QuadrotorFleet(drones, step=self.config.step,
                                     integrator=self.config.integrator,
-                                    backend=self.config.backend)
+                                    backend=self.config.backend,
+                                    max_held_steps=self.config.held_steps,
+                                    # a read from another thread (a status print beside the
+                                    # real-time server's thread) may integrate pending steps:
+                                    # never the same ones as a step in progress
+                                    guard=threading.Lock())
         self.n = self.fleet.n
         for d in disturbances:
             if not isinstance(d, Disturbance):
@@ -137,30 +169,46 @@ class SimWorld:
         return self.step_count * self.fleet.step_size
 
     def step(self, count: int = 1) -> None:
-        """Advance ``count`` physics steps with the current motor inputs (lockstep)."""
+        """Advance ``count`` physics steps with the current motor inputs (lockstep).
+
+        Disturbances are inputs held like the motors: each is sampled once per held interval of
+        :attr:`WorldConfig.max_held_interval` on the world's own grid (at the steps that are whole
+        multiples of :attr:`WorldConfig.held_steps`, ``t = k·M·h``, for ``dt = M·h``), whoever
+        reads the state in between; with ``max_held_interval = step`` that is every step, as
+        before. A wrench that does not change (a :class:`ConstantWrench` inside its window) costs
+        no integration; a :class:`Gust` draws once per held interval (its Ornstein-Uhlenbeck
+        discretisation is exact for any dt, so its statistics do not change)."""
         if not isinstance(count, int | np.integer) or count < 0:
             raise ParameterError(f"step count must be a non-negative integer, got {count!r}")
+        count = int(count)
         if not self.disturbances:
-            self.fleet.step(int(count))
-            self.step_count += int(count)
+            self.fleet.step(count)
+            self.step_count += count
             return
+        held = self.config.held_steps
+        while count > 0:
+            phase = self.step_count % held
+            if phase == 0:
+                self._apply_disturbances(held * self.dt)
+            run = min(count, held - phase)
+            self.fleet.step(run)
+            self.step_count += run
+            count -= run
+
+    def _apply_disturbances(self, dt: float) -> None:
+        """Sample every disturbance at the current time for an interval of ``dt`` [s] and set the
+        sum as the fleet's external wrench."""
+        t = self.time
         force = np.zeros((self.n, 3))
         torque = np.zeros((self.n, 3))
-        h = self.dt
-        for _ in range(int(count)):
-            t = self.time
-            force[:] = 0.0
-            torque[:] = 0.0
-            for d in self.disturbances:
-                f, tau = d.wrench(t, h, self.rng)
-                if not d.active(t):
-                    continue
-                idx = list(d.drones) if d.drones else slice(None)
-                force[idx] += f
-                torque[idx] += tau
-            self.fleet.set_external_wrench(force, torque)
-            self.fleet.step(1)
-            self.step_count += 1
+        for d in self.disturbances:
+            f, tau = d.wrench(t, dt, self.rng)
+            if not d.active(t):
+                continue
+            idx = list(d.drones) if d.drones else slice(None)
+            force[idx] += f
+            torque[idx] += tau
+        self.fleet.set_external_wrench(force, torque)
 
     def run_for(self, seconds: float) -> None:
         """Advance by ``seconds`` of simulated time, rounded to whole steps (lockstep)."""
@@ -193,6 +241,14 @@ class SimWorld:
         self.fleet.set_drone_motor_duty_trusted(index, duty)
         self._duty_rows[index] = duty
 
+    def set_motor_duty_trusted_all(self, duty: NDArray[np.float64]) -> None:
+        """:meth:`set_drone_motor_duty_trusted` of every drone at once, for a vectorised simulated
+        firmware: ``duty`` an (N, 4) float64 array of values in [0, 1] by construction, not
+        checked (not even its shape); the same result, to the last bit, as the per-drone call for
+        each row. The array is not kept (the caller may reuse it)."""
+        self.fleet.set_motor_duty_trusted_all(duty)
+        self._duty_rows = duty.tolist()
+
     @property
     def motor_duty(self) -> NDArray[np.float64]:
         """The PWM duty last set per motor, (N, 4) copy."""
@@ -223,6 +279,17 @@ class SimWorld:
     def poses(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """Positions (N, 3) [m] and quaternions (N, 4) of all drones now."""
         return self.fleet.positions, self.fleet.quaternions
+
+    def integrated_snapshot(self) -> tuple[float, NDArray[np.float64], NDArray[np.float64],
+                                           NDArray[np.float64], NDArray[np.float64]]:
+        """``(t, positions (N, 3), quaternions (N, 4), velocities (N, 3) [m/s], body rates (N, 3)
+        [rad/s])`` of the newest integrated state, at its own time ``t`` [s] (at most
+        :attr:`WorldConfig.max_held_interval` − one step before :attr:`time`), without making the
+        physics integrate the steps it holds (see :meth:`QuadrotorFleet.integrated_state`). For
+        the simulated Motive's per-step snapshot, which moves the poses on to each frame's
+        exposure with these velocities anyway."""
+        behind, p, q, v, w = self.fleet.integrated_state()
+        return (self.step_count - behind) * self.fleet.step_size, p, q, v, w
 
 
 @dataclass

@@ -75,20 +75,23 @@ def test_simulated_time_is_exact_and_run_for_rounds_to_steps():
     assert world.time == 1005 * 0.002
 
 
-def test_sinusoidal_force_disturbance_enters_as_F_over_m():
+@pytest.mark.parametrize("held", [1e-3, 2e-3])
+def test_sinusoidal_force_disturbance_enters_as_F_over_m(held):
     # Free-floating (gravity cancelled by a constant upward force, no drag): the thesis's
     # 0.1 cos(2t) N on all axes gives v(t) = (0.1/m) sin(2t)/2.
     p = P.perturbed(drag_factor=0.0)
-    world = SimWorld([p], disturbances=[SinusoidalWrench(amplitude=0.1, angular_frequency=2.0),
-                                        ConstantWrench(force=(0.0, 0.0, p.weight))],
+    world = SimWorld([p], WorldConfig(max_held_interval=held),
+                     disturbances=[SinusoidalWrench(amplitude=0.1, angular_frequency=2.0),
+                                   ConstantWrench(force=(0.0, 0.0, p.weight))],
                      initial_positions=[[0.0, 0.0, 5.0]])
     world.run_for(1.0)
     v = world.state(0).velocity
-    # Zero-order hold over 1 ms steps: the exact ZOH sum, not the continuous integral.
-    t = np.arange(1000) * 1e-3
-    expected = np.sum(0.1 / p.total_mass * np.cos(2.0 * t) * 1e-3)
+    # Sampled once per held interval and held over it (zero-order hold on the world's grid):
+    # the exact ZOH sum, not the continuous integral.
+    t = np.arange(round(1.0 / held)) * held
+    expected = np.sum(0.1 / p.total_mass * np.cos(2.0 * t) * held)
     np.testing.assert_allclose(v, expected, rtol=1e-9)
-    assert expected == pytest.approx(0.1 / p.total_mass * math.sin(2.0) / 2.0, rel=3e-3)
+    assert expected == pytest.approx(0.1 / p.total_mass * math.sin(2.0) / 2.0, rel=3e-3 * held / 1e-3)
 
 
 def test_disturbance_window_and_drone_selection():
