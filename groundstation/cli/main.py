@@ -27,6 +27,12 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+# The station's matrices are small (the filters' 8x8 blocks, 3x3 exponentials): OpenBLAS's worker
+# threads only contend with the control loop, the planner worker and the simulated back end for two
+# cores (scipy's 3x3 expm measured 17 us with one thread, 5-32 ms under load with them). Set before
+# numpy is first imported (nothing above imports it); a user's own setting wins.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
 from groundstation import __version__
 from groundstation.cli.console_output import output_path_problem, quiet_stdout
 from groundstation.control.parameter_error import ParameterError
