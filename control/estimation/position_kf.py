@@ -127,8 +127,12 @@ _OFF_BLOCK = np.ones((N_STATE, N_STATE), dtype=bool)
 for _block in (_H_BLOCK, (2, 5), (8, 11)):
     _OFF_BLOCK[np.ix_(_block, _block)] = False
 del _block
-_dot = np.dot
-"""``np.dot``: for these small 2-D products the same BLAS call as ``@`` with less overhead."""
+# the tilt entries of the horizontal block's A, in :meth:`PositionKf._propagate_blocks`' order: rows
+# (x, y) then (vx, vy), columns θ_b (5) and φ_b (4)
+_TILT_FLAT = np.array([8 * r + c for r0 in (0, 2) for r, c in ((r0, 5), (r0, 4), (r0 + 1, 5), (r0 + 1, 4))])
+_NO_INPUT = (0.0, 0.0, 0.0, 0.0)
+# The small products below are ``ndarray.dot``: the same BLAS call as ``np.dot`` and ``@``
+# (PyArray_MatrixProduct2), without the module function's Python-level dispatch (``@`` costs more still).
 _sum = np.add.reduce
 
 
@@ -263,8 +267,16 @@ class PositionKf:
         self.g = float(gravity)
         self._model_cache: tuple | None = None
         self._block_cache: tuple | None = None
-        self._stash: tuple | None = None
-        """(x, P, and their blocks) after the last per-block prediction (:meth:`_propagate_blocks`)."""
+        self._xf: np.ndarray | None = None
+        self._Pf: np.ndarray | None = None
+        """The 12-state estimate and 12x12 covariance as arrays (None while only the blocks hold
+        them: :attr:`_x`, :attr:`_P` build them when read)."""
+        self._blk: tuple | None = None
+        """The per-block filter's own storage while the covariance is block-diagonal (module
+        constants): (x_h (8,), C_h (8, 8), (z, vz, ψ, ω_zb), the eight entries of the vertical and
+        yaw blocks row-major) or None while the arrays hold the state. The per-block steps read and
+        write these alone: taking the blocks out of the 12-state arrays and putting them back on
+        every predict and update was a fifth of the filter's time (issue 21)."""
         self.structured = True
         """Run per block (module constants) while the covariance is block-diagonal; False forces the
         dense filter (the reference the per-block one is tested against)."""
@@ -287,8 +299,7 @@ class PositionKf:
         self._r_list = tuple(float(r) for r in self._r_diag)
         self._r_xy = self._r_diag[0:2].copy()
 
-        self._x = np.zeros(N_STATE)
-        self._P = np.eye(N_STATE)
+        self._xf, self._Pf = np.zeros(N_STATE), np.eye(N_STATE)
         self._t = math.nan
         self._initialized = False
         self._stale = False
@@ -339,11 +350,11 @@ class PositionKf:
             P = 0.5 * (P + P.T)
             if np.min(np.linalg.eigvalsh(P)) < 0.0:
                 raise ValueError("covariance must be positive semi-definite")
-        self._x = np.zeros(N_STATE)
-        self._x[IX_POS] = p
-        self._x[IX_VEL] = v
-        self._x[IX_YAW] = wrap_angle(float(yaw_rad))
-        self._P = P
+        x = np.zeros(N_STATE)
+        x[IX_POS] = p
+        x[IX_VEL] = v
+        x[IX_YAW] = wrap_angle(float(yaw_rad))
+        self._xf, self._Pf, self._blk = x, P, None
         self._blocks = not bool(np.any(P[_OFF_BLOCK]))
         self._t = float(t)
         self._initialized = True
@@ -351,6 +362,71 @@ class PositionKf:
         self._rejects = 0
         self._u = (0.0, 0.0, self.mass * self.g, 0.0)
         self._set_ok("")
+
+    # ------------------------------------------------------------------ storage
+    @property
+    def _x(self) -> np.ndarray:
+        """The 12-state estimate X̂ (built from the blocks when they hold it; not to be written into)."""
+        x = self._xf
+        if x is None:
+            x = self._xf = self._full_state()
+        return x
+
+    @_x.setter
+    def _x(self, x: np.ndarray) -> None:
+        if self._Pf is None:
+            self._Pf = self._full_covariance()
+        self._xf, self._blk = x, None
+
+    @property
+    def _P(self) -> np.ndarray:
+        """The 12x12 covariance C (built from the blocks when they hold it; not to be written into)."""
+        P = self._Pf
+        if P is None:
+            P = self._Pf = self._full_covariance()
+        return P
+
+    @_P.setter
+    def _P(self, P: np.ndarray) -> None:
+        if self._xf is None:
+            self._xf = self._full_state()
+        self._Pf, self._blk = P, None
+
+    def _full_state(self) -> np.ndarray:
+        """A new 12-vector of the state the blocks hold."""
+        xh, _, floats, _ = self._blk
+        x = np.empty(N_STATE)
+        x.put(_H_INDEX, xh)
+        x.put(_ZY_STATE, floats)
+        return x
+
+    def _full_covariance(self) -> np.ndarray:
+        """A new 12x12 array of the covariance the blocks hold."""
+        _, Ph, _, zy = self._blk
+        P = np.zeros((N_STATE, N_STATE))
+        P.put(_H_FLAT, Ph)
+        P.put(_ZY_FLAT, zy)
+        return P
+
+    def _block_state(self) -> tuple:
+        """The blocks of the state and covariance (taken out of the arrays when these hold them)."""
+        blk = self._blk
+        if blk is None:
+            x, P = self._xf, self._Pf
+            blk = self._blk = (x.take(_H_INDEX), P.take(_H_FLAT).reshape(8, 8),
+                               tuple(x.take(_ZY_STATE).tolist()), tuple(P.take(_ZY_FLAT).tolist()))
+        return blk
+
+    def _set_blocks(self, xh: np.ndarray, Ph: np.ndarray, floats: tuple, zy: tuple) -> None:
+        self._blk = (xh, Ph, floats, zy)
+        self._xf = self._Pf = None
+
+    def _saved(self) -> tuple:
+        """The storage as it is (never written into, only replaced): what a refused update restores."""
+        return self._xf, self._Pf, self._blk
+
+    def _restore(self, saved: tuple) -> None:
+        self._xf, self._Pf, self._blk = saved
 
     # ------------------------------------------------------------------ model (5.2)/(5.3)
     def model(self, Ts: float, yaw_rad: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -501,25 +577,22 @@ class PositionKf:
         A, Q_h, (a_z, b_zt, b_zg, b_vt, b_vg, q_zz, q_zv, q_vz, q_vv), (a_y, b_y, q_pp, q_pw, q_wp, q_ww) \
             = self._block_model(Ts)
         A = A.copy()
-        x, P = self._x, self._P
+        xh_old, Ph_old, (z, vz, psi, w), (p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww) = \
+            self._block_state()
         # the tilt entries of :meth:`_rotate`, in the block's order (x, y, vx, vy, φ_b, θ_b, ω_xb, ω_yb)
         g, h2 = self.g, 0.5 * Ts * Ts
-        yaw = float(x[IX_YAW])
-        c, s = math.cos(yaw), math.sin(yaw)
+        c, s = math.cos(psi), math.sin(psi)
         f, left = self.pitch_sign * g, self.roll_sign * g
         roll, pitch, thrust, yaw_rate = u
-        bu = np.zeros(8)
-        for row, k in ((0, h2), (2, Ts)):
-            A[row, 5] = fx = k * c * f
-            A[row, 4] = lx = -k * s * left
-            A[row + 1, 5] = fy = k * s * f
-            A[row + 1, 4] = ly = k * c * left
-            bu[row] = lx * roll + fx * pitch
-            bu[row + 1] = ly * roll + fy * pitch
-        xh = _dot(A, x.take(_H_INDEX)) + bu
-        Ph = _dot(_dot(A, P.take(_H_FLAT).reshape(8, 8)), A.T) + Q_h
-        z, vz, psi, w = x.take(_ZY_STATE).tolist()
-        p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww = P.take(_ZY_FLAT).tolist()
+        tilt, bu = [], []
+        for k in (h2, Ts):
+            fx, lx, fy, ly = k * c * f, -k * s * left, k * s * f, k * c * left
+            tilt += (fx, lx, fy, ly)
+            bu += (lx * roll + fx * pitch, ly * roll + fy * pitch)
+        A.put(_TILT_FLAT, tilt)              # A[row, 5], A[row, 4], A[row + 1, 5], A[row + 1, 4]
+        bu += _NO_INPUT                       # the drift and bias rows: no command
+        xh = A.dot(xh_old) + np.array(bu)
+        Ph = A.dot(Ph_old).dot(A.T) + Q_h
         z_new = z + a_z * vz + (b_zt * thrust + b_zg * g)
         vz_new = vz + (b_vt * thrust + b_vg * g)
         psi_new = psi + a_y * w + b_y * yaw_rate
@@ -531,43 +604,25 @@ class PositionKf:
         if not math.isfinite(float(_sum(xh) + _sum(Ph, None)) + z_new + vz_new + psi_new + w + sum(zy)):
             self._refuse("predict: numerical failure")
             return False
-        floats = (z_new, vz_new, wrap_angle(psi_new), w)
-        x_new = np.empty(N_STATE)
-        x_new.put(_H_INDEX, xh)
-        x_new.put(_ZY_STATE, floats)
-        P_new = np.zeros((N_STATE, N_STATE))
-        P_new.put(_H_FLAT, Ph)
-        P_new.put(_ZY_FLAT, zy)
-        self._x, self._P = x_new, P_new
-        # the blocks of the new state, for the update that follows at the same time (the pipeline's
-        # predict, then update): it need not take them out of x and P again
-        self._stash = (x_new, P_new, xh, Ph, floats, zy)
+        self._set_blocks(xh, Ph, (z_new, vz_new, wrap_angle(psi_new), w), zy)
         return True
 
-    def _update_blocks(self, t: float, p: Sequence[float], yaw_rad: float, x_pred: np.ndarray,
-                       P_pred: np.ndarray) -> bool | None:
+    def _update_blocks(self, t: float, p: Sequence[float], yaw_rad: float, saved: tuple) -> bool | None:
         """The measurement update of :meth:`update` at ``t`` per block, after the prediction: True if
-        used, False if refused, None if gated out (the caller counts the rejection)."""
-        x, P = self._x, self._P
-        stash = self._stash
-        if stash is not None and stash[0] is x and stash[1] is P:
-            _, _, xh, Ph, (z, vz, psi, w), (p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww) = stash
-        else:
-            xh = x.take(_H_INDEX)
-            Ph = P.take(_H_FLAT).reshape(8, 8)
-            z, vz, psi, w = x.take(_ZY_STATE).tolist()
-            p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww = P.take(_ZY_FLAT).tolist()
+        used, False if refused (the storage ``saved`` before the prediction restored), None if gated
+        out (the caller counts the rejection)."""
+        xh, Ph, (z, vz, psi, w), (p_zz, p_zv, p_vz, p_vv, p_pp, p_pw, p_wp, p_ww) = self._block_state()
         r_x, r_y, r_z, r_psi = self._r_list
         y0, y1, y2 = float(p[0]) - float(xh[0]), float(p[1]) - float(xh[1]), float(p[2]) - z
         y3 = wrap_angle(float(yaw_rad) - psi)
         # S = H C Hᵀ + R: a 2x2 block (x, y) and two scalars (z, ψ)
-        a, b, c, d = Ph[0:2, 0:2].ravel().tolist()
+        (a, b), (c, d) = Ph[0:2, 0:2].tolist()
         a += r_x
         d += r_y
         s_z, s_psi = p_zz + r_z, p_pp + r_psi
         det = a * d - b * c
         if not (a > 0.0 and det > 0.0 and s_z > 0.0 and s_psi > 0.0):
-            self._x, self._P = x_pred, P_pred
+            self._restore(saved)
             self._refuse("update: singular innovation covariance")
             return False
         i00, i01, i10, i11 = d / det, -b / det, -c / det, a / det
@@ -576,11 +631,11 @@ class PositionKf:
         self._t = float(t)
         if not math.isfinite(nis) or nis > self.gate_chi2:
             return None
-        K = _dot(Ph[:, 0:2], np.array(((i00, i01), (i10, i11))))         # C Hᵀ S⁻¹, (8, 2)
-        xh = xh + _dot(K, np.array((y0, y1)))
+        K = Ph[:, 0:2].dot(np.array(((i00, i01), (i10, i11))))          # C Hᵀ S⁻¹, (8, 2)
+        xh = xh + K.dot(np.array((y0, y1)))
         IKH = self._eye8.copy()
         IKH[:, 0:2] -= K
-        Ph = _dot(_dot(IKH, Ph), IKH.T) + _dot(K * self._r_xy, K.T)       # Joseph form (R diagonal)
+        Ph = IKH.dot(Ph).dot(IKH.T) + (K * self._r_xy).dot(K.T)          # Joseph form (R diagonal)
         Ph += Ph.T
         Ph *= 0.5
         zy = _joseph_2x2(p_zz, p_zv, p_vz, p_vv, p_zz / s_z, p_vz / s_z, r_z)
@@ -589,16 +644,10 @@ class PositionKf:
         psi, w = psi + zy_psi[4] * y3, w + zy_psi[5] * y3
         values = zy[0:4] + zy_psi[0:4]
         if not math.isfinite(float(_sum(xh) + _sum(Ph, None)) + z + vz + psi + w + sum(values)):
-            self._x, self._P = x_pred, P_pred
+            self._restore(saved)
             self._refuse("update: numerical failure")
             return False
-        x_new = np.empty(N_STATE)
-        x_new.put(_H_INDEX, xh)
-        x_new.put(_ZY_STATE, (z, vz, wrap_angle(psi), w))
-        P_new = np.zeros((N_STATE, N_STATE))
-        P_new.put(_H_FLAT, Ph)
-        P_new.put(_ZY_FLAT, values)
-        self._x, self._P = x_new, P_new
+        self._set_blocks(xh, Ph, (z, vz, wrap_angle(psi), w), values)
         return True
 
     # ------------------------------------------------------------------ Algorithm 2
@@ -647,12 +696,12 @@ class PositionKf:
         if Ts is None:
             return False
         # _propagate and the update below build new arrays, never write into these: kept for a rollback
-        x_pred, P_pred = self._x, self._P
+        saved = self._saved()
         if not self._propagate(Ts, self._u):
             return False
 
         if self._blocks and self.structured:
-            used = self._update_blocks(t, p, yaw_rad, x_pred, P_pred)
+            used = self._update_blocks(t, p, yaw_rad, saved)
             if used is None:
                 return self._gated()
             if used:
@@ -671,7 +720,7 @@ class PositionKf:
             # y, z and the yaw sit in separate blocks of C), so S is diagonal: invert it as such
             # (at another yaw the drift states couple x and y: the general inverse below)
             if not (s[0] > 0.0 and s[5] > 0.0 and s[10] > 0.0 and s[15] > 0.0):
-                self._x, self._P = x_pred, P_pred
+                self._restore(saved)
                 self._refuse("update: singular innovation covariance")
                 return False
             inv_diag = (1.0 / s[0], 1.0 / s[5], 1.0 / s[10], 1.0 / s[15])
@@ -683,7 +732,7 @@ class PositionKf:
             try:
                 S_inv = np.linalg.inv(S)
             except np.linalg.LinAlgError:
-                self._x, self._P = x_pred, P_pred
+                self._restore(saved)
                 self._refuse("update: singular innovation covariance")
                 return False
             nis = float(innov @ S_inv @ innov)
@@ -700,7 +749,7 @@ class PositionKf:
         P_new += P_new.T
         P_new *= 0.5
         if not math.isfinite(float(x_new.sum() + P_new.sum())):
-            self._x, self._P = x_pred, P_pred
+            self._restore(saved)
             self._refuse("update: numerical failure")
             return False
         x_new[IX_YAW] = wrap_angle(float(x_new[IX_YAW]))
@@ -717,6 +766,10 @@ class PositionKf:
     # ------------------------------------------------------------------ outputs
     def compensated_attitude_command(self, roll_cmd_rad: float, pitch_cmd_rad: float) -> tuple[float, float]:
         """(φ_r − φ̂_b, θ_r − θ̂_b): the command that makes the true attitude the desired one (SPEC §4.3)."""
+        blk = self._blk
+        if blk is not None:
+            xh = blk[0]
+            return (roll_cmd_rad - float(xh[4]), pitch_cmd_rad - float(xh[5]))
         return (roll_cmd_rad - float(self._x[6]), pitch_cmd_rad - float(self._x[7]))
 
     def estimate_parts(self) -> tuple[float, tuple[float, float, float], tuple[float, float, float],
@@ -724,6 +777,15 @@ class PositionKf:
         """(time, position, velocity, (φ̂_b, θ̂_b), covariance, healthy, reason): what :meth:`state`
         holds that the pipeline reads on every tick, without building the snapshot (the same values;
         the covariance a read-only copy)."""
+        blk = self._blk
+        if blk is not None and self._Pf is None:
+            # a new array (never the filter's own): the blocks are the filter's storage
+            P = self._full_covariance()
+            P.setflags(write=False)
+            xh = blk[0].tolist()
+            z, vz = blk[2][0], blk[2][1]
+            return (self._t, (xh[0], xh[1], z), (xh[2], xh[3], vz), (xh[4], xh[5]), P, self._healthy,
+                    self._reason)
         P = self._P.copy()
         P.setflags(write=False)
         x = self._x.tolist()

@@ -142,17 +142,19 @@ def thrust_vector_to_attitude_command(
     """
     max_tilt, max_rate, gain = _checked_limits(max_tilt_deg, max_yaw_rate_dps, yaw_rate_gain)
     t_world = thrust_vector_world_n
-    if not (type(t_world) is tuple and len(t_world) == 3 and all(type(x) is float for x in t_world)):
+    if not (type(t_world) is tuple and len(t_world) == 3 and type(t_world[0]) is float
+            and type(t_world[1]) is float and type(t_world[2]) is float):
         t_world = np.asarray(thrust_vector_world_n, dtype=np.float64)
         if t_world.shape != (3,):
             raise ValueError(f"thrust_vector_world_n must have shape (3,), got {t_world.shape}")
         t_world = tuple(t_world.tolist())
     version = str(getattr(thrust_map, "version", ""))
 
-    bad = [name for name, ok in (("thrust vector", math.isfinite(t_world[0] + t_world[1] + t_world[2])),
-                                 ("desired yaw", _finite(desired_yaw_rad)),
-                                 ("current yaw", _finite(current_yaw_rad))) if not ok]
-    if bad:
+    oks = (math.isfinite(t_world[0] + t_world[1] + t_world[2]), _finite(desired_yaw_rad),
+           _finite(current_yaw_rad))
+    if not all(oks):
+        bad = [name for name, ok in zip(("thrust vector", "desired yaw", "current yaw"), oks, strict=True)
+               if not ok]
         fallback = float(fallback_thrust_n) if _finite(fallback_thrust_n) else 0.0
         thrust = thrust_map.command_for_thrust(max(fallback, 0.0), battery_voltage)
         return AttitudeCommand(0.0, 0.0, 0.0, int(thrust), safe_fallback=True,

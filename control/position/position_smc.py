@@ -490,15 +490,21 @@ class PositionSmc:
         # (3.48), forward Euler over the held interval, conditional integration if enabled: with
         # anti-windup, an axis whose increment would deepen the previous saturation is frozen (the
         # integral LOWERS the command, so the step deepens it when error·(raw − limited) < 0)
-        pi_new = self._pi
+        pi_new = pi = self._pi
         if self._t_prev is not None and self._pe_prev is not None:
             dt = float(t) - self._t_prev
             e_prev, sat_err = self._pe_prev, self._sat_err_prev
-            pi_new = tuple(
-                self._pi[i] + (0.0 if self.anti_windup and abs(sat_err[i]) > _LIMIT_TOL
-                               and e_prev[i] * sat_err[i] < 0.0 else e_prev[i] * dt)
-                for i in range(3))
-        s = tuple(ve[i] + lp[i] * pe[i] + li[i] * pi_new[i] for i in range(3))             # (3.49)
+            aw = self.anti_windup
+            # per axis written out (a generator per 3-vector cost more than its arithmetic)
+            pi_new = (
+                pi[0] + (0.0 if aw and abs(sat_err[0]) > _LIMIT_TOL and e_prev[0] * sat_err[0] < 0.0
+                         else e_prev[0] * dt),
+                pi[1] + (0.0 if aw and abs(sat_err[1]) > _LIMIT_TOL and e_prev[1] * sat_err[1] < 0.0
+                         else e_prev[1] * dt),
+                pi[2] + (0.0 if aw and abs(sat_err[2]) > _LIMIT_TOL and e_prev[2] * sat_err[2] < 0.0
+                         else e_prev[2] * dt))
+        s = (ve[0] + lp[0] * pe[0] + li[0] * pi_new[0], ve[1] + lp[1] * pe[1] + li[1] * pi_new[1],
+             ve[2] + lp[2] * pe[2] + li[2] * pi_new[2])                                     # (3.49)
         beta = self._beta(v, pe, ve, ad)                                                    # (3.63), (3.65)
         g1, m = self._gamma1, self._mass
         raw = []

@@ -118,6 +118,14 @@ LANDING_PULL_PER_S = 1.0
 """Gain [1/s] of the planner-free landing (the planner braking): u = V_ref + k (P_ref − P_r)."""
 MISSION_ARRIVAL_M = 0.15
 MISSION_OVERRUN_S = 15.0
+# the states the tick tells apart on every tick, as sets (a tuple of enum members is compared member
+# by member; a frozenset is one hash look-up)
+_SILENT = frozenset({FlightState.DISCONNECTED, FlightState.LINK_LOST})
+"""Nothing is sent."""
+_ON_THE_FLOOR = frozenset({FlightState.CONNECTED, FlightState.READY, FlightState.LANDED})
+"""Zero thrust (notify-stop once landed)."""
+_AIRBORNE = frozenset({FlightState.MISSION, FlightState.HOLD})
+"""In the air under the planner: the floor is one of its planes."""
 
 
 class DronePipeline:
@@ -389,9 +397,9 @@ class DronePipeline:
             first = not self._emergency_sent
             self._emergency_sent = True
             return TickOutput(t, state, None, emergency_stop=first, transitions=transitions)
-        if state in (FlightState.DISCONNECTED, FlightState.LINK_LOST):
+        if state in _SILENT:
             return TickOutput(t, state, None, transitions=transitions)
-        if state in (FlightState.CONNECTED, FlightState.READY, FlightState.LANDED):
+        if state in _ON_THE_FLOOR:
             self.scheduler.offer_floor_state(t, self._tick_index, self.pose,
                                              self.config.safety.mocap_timeout_s)
             notify = self.fsm.notify_stop_due(t)
@@ -575,7 +583,7 @@ class DronePipeline:
         plan = scheduler.apply_pending(t, self._tick_index)
         if plan is not None:
             model.command = np.asarray(plan.command, float)
-        airborne = state in (FlightState.MISSION, FlightState.HOLD)
+        airborne = state in _AIRBORNE
         if scheduler.due(self._tick_index):
             # the take-off's window waits at the climb's end (:meth:`_ref_time`)
             cap = self.timeline.takeoff_end_s if state is FlightState.TAKEOFF else math.inf

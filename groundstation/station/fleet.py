@@ -226,11 +226,12 @@ class FleetShell:
         time). True when the run is done (module docstring)."""
         late = 0.0 if lateness_s is None else lateness_s
         outputs: list[TickOutput] = []
+        tick = Tick(t)            # frozen: one message for every drone's tick
         for i, p in enumerate(self.pipelines):
             if before_tick is not None:
                 before_tick(i)
             c0 = time.perf_counter()
-            out = self.submit(i, Tick(t))
+            out = self.submit(i, tick)
             elapsed = time.perf_counter() - c0
             assert out is not None
             rec = self.records[i]
@@ -253,7 +254,8 @@ class FleetShell:
                                       None if lateness_s is None else round(lateness_s * 1e3, 4))
         seen = observe()
         self._track(outputs, seen)
-        in_air = [airborne(p.state, float(seen.positions[i][2]), float(p.drone.start[2]))
+        heights = np.asarray(seen.positions, float)[:, 2].tolist() if self.pipelines else []
+        in_air = [airborne(p.state, heights[i], float(p.drone.start[2]))
                   for i, p in enumerate(self.pipelines)]
         # the obstacles the API may have changed (one tuple shared by every pipeline)
         if self.pipelines:

@@ -83,8 +83,13 @@ def within_reach(p: np.ndarray, v: np.ndarray, r_d: float, agents: list[AgentPre
         - 2.8 * oc.cost_safety_factor * (float(np.max(e.half_axes)) + r_d) < near
     )
     near_planes = tuple(pl for pl in planes if float(np.dot(pl.normal, p - pl.point)) < near + r_d)
-    kept = [a for a in agents
-            if float(np.min(np.linalg.norm(a.positions - p, axis=1) - 1.6 * a.cost_radii)) < near]
+    if not agents:
+        return ellipsoids, [], near_planes
+    # every agent's closest approach over the horizon in one numpy pass (the same numbers as one
+    # pass per agent: elementwise, then 3-term sums per row; a pass per agent was a tenth of a plan)
+    table = np.array([a.table for a in agents])                                   # (A, H_p+1, 5)
+    closest = (np.linalg.norm(table[:, :, 0:3] - p, axis=2) - 1.6 * table[:, :, 4]).min(axis=1)
+    kept = [a for a, d in zip(agents, closest.tolist(), strict=True) if d < near]
     return ellipsoids, kept, near_planes
 
 

@@ -283,7 +283,8 @@ class LinearMpc:
             # R_Δ against the reference's own steps, R_Δ (Δu − Δu_ref)²: against zero it bends a
             # moving reference's plan (measured: 2 mm on a 0.2 Hz, 0.2 m circle at λ = 1).
             # Δu_ref(k) needs u_ref(k−1), before the window: the next step stands in for it
-            steps = np.diff(u_ref[:self.config.control_horizon], axis=0)
+            head = u_ref[:self.config.control_horizon]
+            steps = head[1:] - head[:-1]               # np.diff(head, axis=0), without its wrapper
             first = u_ref[1] - u_ref[0] if len(u_ref) > 1 else np.zeros(3)
             q -= 2.0 * self._r_bar * np.concatenate((first, steps.reshape(-1)))
             if self.config.velocity_rows_needed:
@@ -307,7 +308,8 @@ class LinearMpc:
     def tail_steps(self, u_ref: FloatArray) -> FloatArray:
         """Δu_ref(k+j) = u_ref(k+j) − u_ref(k+j−1), j = H_u..H_p−1, stacked (3 (H_p − H_u),): the
         known input steps beyond H_u under the "model" input reference (:meth:`reference_offset`)."""
-        return np.diff(u_ref[self.config.control_horizon - 1:], axis=0).reshape(-1)
+        tail = u_ref[self.config.control_horizon - 1:]
+        return (tail[1:] - tail[:-1]).reshape(-1)     # np.diff(tail, axis=0), without its wrapper
 
     def input_reference(self, reference: FloatArray) -> FloatArray:
         """u_ref(k+i), i = 0..H_p−1 (H_p, 3) [m/s] for ``reference`` (H_p+1, 6) [P_d; V_d]: the

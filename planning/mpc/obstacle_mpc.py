@@ -65,7 +65,6 @@ for the soft one.
 
 from __future__ import annotations
 
-import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -367,7 +366,7 @@ class ObstacleMpc:
             free = free + (self._pos_tail_flat @ tail).reshape(-1, 3)
         if self._last_points is not None:
             last = self._last_points
-            lin = np.concatenate((last[oc.substeps:], np.repeat(last[-1:], oc.substeps, axis=0)))
+            lin = np.concatenate((last[oc.substeps:], last[-1:].repeat(oc.substeps, axis=0)))
         else:
             lin = free
         scene = _Scene.build(self._static_scene(ellipsoids, planes, r_d), agents, self._interpolation,
@@ -526,7 +525,8 @@ class ObstacleMpc:
         if n_c > k:
             # sorted by candidate so that a slot keeps its obstacle from tick to tick (the dual
             # warm start then stays meaningful)
-            pick = np.sort(np.argpartition(margin, k - 1, axis=0)[:k], axis=0)        # (k, npts)
+            pick = margin.argpartition(k - 1, axis=0)[:k]                             # (k, npts)
+            pick.sort(axis=0)
             sel_m = margin[pick, self._point_index]
             sel_n = normals[pick, self._point_index]
             sel_t = scene.types[pick]
@@ -804,10 +804,9 @@ class _SlotQp:
         ax = None
         # the slack columns follow the ΔU ones (a slot's type is fixed while its row is unchanged)
         changed = self.last_block is None or (slots.block is not self.last_block
-                                               and not np.array_equal(slots.block, self.last_block))
+                                               and not _equal(slots.block, self.last_block))
         if self.ns and not changed and slots.near is not None:
-            changed = not (np.array_equal(slots.near, self.last_near) and np.array_equal(slots.types,
-                                                                                         self.last_types))
+            changed = not (_equal(slots.near, self.last_near) and _equal(slots.types, self.last_types))
         if changed:
             ax = self.ax_template.copy()
             ax[self.slot_du_pos] = slots.block.reshape(-1)[self.slot_du_flat]
@@ -824,11 +823,11 @@ class _SlotQp:
         send_px = None
         # the sigmoid curvature alone does not justify a refactorisation: it is sent with a
         # matrix update that happens anyway, or when it changed by more than a quarter
-        if self.last_px is None or (ax is not None and not np.array_equal(px, self.last_px)):
+        if self.last_px is None or (ax is not None and not _equal(px, self.last_px)):
             send_px = px
-        elif p_sig is not None or not np.array_equal(px, self.last_px):
-            scale = float(np.max(np.abs(p_sig))) if p_sig is not None else 0.0
-            if float(np.max(np.abs(px - self.last_px))) > 0.25 * scale:
+        elif p_sig is not None or not _equal(px, self.last_px):
+            scale = float(np.abs(p_sig).max()) if p_sig is not None else 0.0
+            if float(np.abs(px - self.last_px).max()) > 0.25 * scale:
                 send_px = px
         if send_px is not None:
             self.last_px = px
@@ -844,7 +843,9 @@ class _SlotQp:
         pol = polish(p_dense, q, a_dense, lower, upper, res.x, res.y, live_rows=live)
         if pol is None:
             return res, False
-        res = dataclasses.replace(res, x=pol.x, y=pol.y, certified=True)
+        # (dataclasses.replace, field by field: its generic path cost more than the record)
+        res = _QpResult(pol.x, res.status_val, res.status, res.iterations, res.solve_time, res.run_time,
+                        res.objective, pol.y, True)
         # the next tick starts from the optimum rather than from ADMM's last iterate
         self.solver.warm_start(x=pol.x, y=pol.y)
         self.tried = self.last_qp = (q, lower, upper, res.x)
@@ -904,6 +905,14 @@ class _Static:
 
 
 _TYPES: dict[tuple[int, int, int], FloatArray] = {}
+
+
+def _equal(a: FloatArray | None, b: FloatArray | None) -> bool:
+    """``np.array_equal(a, b)`` (same shape, equal entries), for the arrays the planner's tick compares
+    without the function's generic conversions (None: numpy's own)."""
+    if a is None or b is None:
+        return bool(np.array_equal(a, b))
+    return a.shape == b.shape and bool((a == b).all())
 
 
 def _candidate_types(n_e: int, n_a: int, n_p: int) -> FloatArray:

@@ -57,7 +57,9 @@ def polish(p: FloatArray, q: FloatArray, a: FloatArray, lower: FloatArray, upper
     m = a.shape[0]
     # only rows that can bind: the planner's unused slot rows are 0 ≥ −10⁶
     live = np.any(a != 0.0, axis=1) if live_rows is None else live_rows
-    rows = np.flatnonzero(((lower > -_NO_BOUND) | (upper < _NO_BOUND)) & live)
+    # (array methods rather than numpy's module functions: the same reductions, without their
+    # Python-level wrappers, which cost more than these small arrays' arithmetic)
+    rows = (((lower > -_NO_BOUND) | (upper < _NO_BOUND)) & live).nonzero()[0]
     a_r, lo_r, hi_r, y_r = a[rows], lower[rows], upper[rows], y[rows]
     has_lo, has_hi = lo_r > -_NO_BOUND, hi_r < _NO_BOUND
     ax = a_r @ x
@@ -66,10 +68,10 @@ def polish(p: FloatArray, q: FloatArray, a: FloatArray, lower: FloatArray, upper
     at_lo = has_lo & (ax - lo_r < -y_r)
     at_hi = has_hi & (hi_r - ax < y_r) & ~at_lo
     guess_lo, guess_hi = at_lo, at_hi
-    dual_tol = DUAL_TOL * max(1.0, float(np.max(np.abs(q), initial=0.0)))
+    dual_tol = DUAL_TOL * max(1.0, float(np.abs(q).max(initial=0.0)))
     n = p.shape[0]
     for rounds in range(1, max_rounds + 1):
-        w = np.flatnonzero(at_lo | at_hi)
+        w = (at_lo | at_hi).nonzero()[0]
         if len(w) > n:
             break                             # degenerate guess: more active rows than unknowns
         a_w = a_r[w]
@@ -114,17 +116,17 @@ def certified(p: FloatArray, q: FloatArray, a: FloatArray, lower: FloatArray, up
     relative to max(1, |q|∞, |P x|∞))."""
     has_lo, has_hi = lower > -_NO_BOUND, upper < _NO_BOUND
     ax = a @ x
-    if np.any(has_lo & (ax < lower - PRIMAL_TOL)) or np.any(has_hi & (ax > upper + PRIMAL_TOL)):
+    if (has_lo & (ax < lower - PRIMAL_TOL)).any() or (has_hi & (ax > upper + PRIMAL_TOL)).any():
         return False
     px = p @ x
-    scale = max(1.0, float(np.max(np.abs(q), initial=0.0)), float(np.max(np.abs(px), initial=0.0)))
+    scale = max(1.0, float(np.abs(q).max(initial=0.0)), float(np.abs(px).max(initial=0.0)))
     tol = DUAL_TOL * scale
-    if float(np.max(np.abs(px + q + a.T @ y), initial=0.0)) > 1e3 * tol:
+    if float(np.abs(px + q + a.T @ y).max(initial=0.0)) > 1e3 * tol:
         return False
     # y > 0 only at an upper bound, y < 0 only at a lower one
     at_hi = has_hi & (ax >= upper - 1e3 * PRIMAL_TOL)
     at_lo = has_lo & (ax <= lower + 1e3 * PRIMAL_TOL)
-    return not (np.any((y > tol) & ~at_hi) or np.any((y < -tol) & ~at_lo))
+    return not (((y > tol) & ~at_hi).any() or ((y < -tol) & ~at_lo).any())
 
 
 def dual_active_set(p: FloatArray, q: FloatArray, a: FloatArray, lower: FloatArray,

@@ -66,8 +66,9 @@ class ReferenceModel:
     def step(self) -> PositionReference:
         """One control period on with u held; the SMC's reference (P_r, V_r, Λ (u − V_r)) at its end
         (yaw 0: the mission's yaw is added by the caller)."""
-        # np.dot: for these small 2-D-by-1-D products the same BLAS call as ``@``, with less overhead
-        self.state = np.dot(self._a, self.state) + np.dot(self._b, self.command)
+        # ndarray.dot: for these small 2-D-by-1-D products the same BLAS call as ``np.dot`` and ``@``
+        # (PyArray_MatrixProduct2), without the module function's Python-level dispatch
+        self.state = self._a.dot(self.state) + self._b.dot(self.command)
         shaped = self.state.tolist()
         p_r, v_r, u = shaped[0:3], shaped[3:6], self.command.tolist()
         lam = self.response_lambda

@@ -218,8 +218,8 @@ class AgentBoard:
             return self._reject("stale", f"agent {state.name!r}: stamp {state.stamp_s:.3f} s is {age:.3f} s "
                                          f"old at {now:.3f} s, at most {c.max_age_s} s allowed")
         p, v, cov = np.asarray(state.position), np.asarray(state.velocity), np.asarray(state.covariance)
-        if (np.max(np.abs(p)) > MAX_ABS_POSITION_M or np.max(np.abs(v)) > MAX_ABS_VELOCITY_MPS
-                or np.max(np.diag(cov)) > MAX_VARIANCE):
+        if (np.abs(p).max() > MAX_ABS_POSITION_M or np.abs(v).max() > MAX_ABS_VELOCITY_MPS
+                or np.diag(cov).max() > MAX_VARIANCE):
             return self._reject("implausible", f"agent {state.name!r}: position {p.tolist()} m, velocity "
                                                f"{v.tolist()} m/s or variance {np.max(np.diag(cov)):.3g} "
                                                f"beyond |P| <= {MAX_ABS_POSITION_M:g} m, |V| <= "
@@ -273,12 +273,14 @@ class AgentBoard:
         states = self.agents(now, exclude)
         if nearest_to is not None and limit is not None and len(states) > limit:
             here = np.asarray(nearest_to, float)
-
-            def distance2(s: AgentState) -> float:
-                age = max(now - s.stamp_s, 0.0)
-                return float(np.sum((s.position + age * s.velocity - here) ** 2))
-
-            states = sorted(states, key=distance2)[:limit]
+            # each agent's squared distance now (brought forward by its age), all in one numpy pass:
+            # the same numbers as one sum per agent (elementwise, then a 3-term sum per row)
+            ages_now = np.maximum(np.array([now - s.stamp_s for s in states], float), 0.0)
+            p_now = np.array([s.position for s in states], float) \
+                + ages_now[:, None] * np.array([s.velocity for s in states], float)
+            d2 = ((p_now - here) ** 2).sum(axis=1).tolist()
+            order = sorted(range(len(states)), key=d2.__getitem__)   # stable, as sorted by the key
+            states = [states[j] for j in order[:limit]]
         ages = [now - s.stamp_s for s in states]
         try:
             preds = predict_agents(states, ages, sample_time_s, horizon, self_radius_m, sf_con, sf_cost,

@@ -55,14 +55,14 @@ class AgentPrediction:
 
     @classmethod
     def _checked(cls, positions: FloatArray, constraint_radii: FloatArray,
-                 cost_radii: FloatArray) -> AgentPrediction:
+                 cost_radii: FloatArray, table: FloatArray | None = None) -> AgentPrediction:
         """An instance from arrays already checked as :meth:`__post_init__` would (shapes, finite,
-        radii): :func:`predict_agents`, which checks all agents at once."""
+        radii): :func:`predict_agents`, which checks all agents at once (and stacks their tables
+        at once: ``table``, the three side by side)."""
         self = object.__new__(cls)
-        object.__setattr__(self, "positions", positions)
-        object.__setattr__(self, "constraint_radii", constraint_radii)
-        object.__setattr__(self, "cost_radii", cost_radii)
-        object.__setattr__(self, "table", np.column_stack((positions, constraint_radii, cost_radii)))
+        self.__dict__.update(positions=positions, constraint_radii=constraint_radii, cost_radii=cost_radii,
+                             table=np.column_stack((positions, constraint_radii, cost_radii))
+                             if table is None else table)
         return self
 
     @classmethod
@@ -103,7 +103,7 @@ def predict_agents(agents: Sequence[AgentState], ages_s: Sequence[float], sample
     con, cost = sf_con * base, sf_cost * base                                          # (6.18), (6.16)
     ok = (np.isfinite(pos).all(axis=(1, 2)) & np.isfinite(base).all(axis=1)
           & (con.min(axis=1) > 0.0) & (cost >= con).all(axis=1))
-    out: list[AgentPrediction | None] = []
-    for i in range(k):
-        out.append(AgentPrediction._checked(pos[i], con[i], cost[i]) if ok[i] else None)
-    return out
+    tables = np.concatenate((pos, con[:, :, None], cost[:, :, None]), axis=2)          # (k, H+1, 5)
+    checked = AgentPrediction._checked
+    return [checked(pos[i], con[i], cost[i], tables[i]) if good else None
+            for i, good in enumerate(ok.tolist())]

@@ -49,7 +49,49 @@ def _cov3(name: str, value: FloatArray | None) -> FloatArray:
 
 def three_sigma(cov: FloatArray) -> float:
     """3 √λ_max(C) [m] — the conservative margin of (6.14) and [A-31]."""
-    return 3.0 * math.sqrt(max(float(np.linalg.eigvalsh(np.asarray(cov, float)).max()), 0.0))
+    return 3.0 * math.sqrt(max(largest_eigenvalue(cov), 0.0))
+
+
+_EPS = float(np.finfo(float).eps) / 2.0          # LAPACK dlamch('E'), the unit roundoff
+_SAFMIN = float(np.finfo(float).tiny)            # dlamch('S')
+# the range no LAPACK step rescales in: dsterf a block beyond [SSFMIN, SSFMAX], dsyevd a matrix
+# beyond [RMIN, RMAX] = [√(SAFMIN/ε), 1/that] (about 1e-146, 1e146)
+_SSFMIN = math.sqrt(_SAFMIN) / (_EPS * _EPS)
+_RMAX = 1.0 / math.sqrt(_SAFMIN / (2.0 * _EPS))
+
+
+def largest_eigenvalue(cov: FloatArray) -> float:
+    """λ_max of a symmetric 3x3 ``cov``, bit for bit ``np.linalg.eigvalsh(cov).max()``.
+
+    The planner asks for it on every plan (its own 3σ, (6.14)), where numpy's eigensolver costs
+    more in its set-up than in LAPACK (measured: 12-15 µs a call). The station's position KF keeps
+    z apart from x and y (control/estimation/position_kf.py's blocks): for such a matrix
+    [[a, b, 0], [b, d, 0], [0, 0, e]] the LAPACK path ``eigvalsh`` takes (``dsyevd``, eigenvalues
+    only, lower triangle: ``dsytd2`` leaves the matrix as it is, then ``dsterf``) splits off e and
+    solves the 2x2 block in closed form (``dlae2`` on a, √(b²), d; the eigenvalues a and d where b
+    is negligible). The same IEEE operations in floats give the same bits
+    (tests/planning/scene/test_obstacles_eigenvalue.py); any other matrix goes to ``eigvalsh``."""
+    c = np.asarray(cov, float)
+    if c.shape == (3, 3):
+        (a, _, _), (b, d, _), (c20, c21, e) = c.tolist()
+        block = max(abs(a), abs(d), abs(b))
+        if (c20 == 0.0 and c21 == 0.0 and math.isfinite(a + b + d + e) and a + d >= 0.0
+                and _SSFMIN <= block <= _RMAX and abs(e) <= _RMAX):
+            b2 = b * b
+            if abs(b) <= (math.sqrt(abs(a)) * math.sqrt(abs(d))) * _EPS or b2 <= (_EPS * _EPS) * abs(a * d):
+                top = max(a, d)                  # dsterf: the block splits
+            else:                                # dlae2(a, √(b²), d), the larger root
+                rte = math.sqrt(b2)
+                ab, adf = abs(rte + rte), abs(a - d)
+                if adf > ab:
+                    rt = adf * math.sqrt(1.0 + (ab / adf) * (ab / adf))
+                elif adf < ab:
+                    rt = ab * math.sqrt(1.0 + (adf / ab) * (adf / ab))
+                else:
+                    rt = ab * math.sqrt(2.0)
+                top = 0.5 * ((a + d) + rt)
+            return top if top >= e else e
+    return float(np.linalg.eigvalsh(c).max())
 
 
 def self_radius(position_cov: FloatArray | None = None, half_size_m: float = CRAZYFLIE_HALF_SIZE_M) -> float:
