@@ -22,10 +22,11 @@ run: $(STAMP)
 # the suite in two parts at once (tests/conftest.py): the real-time flights one at a time at normal
 # priority, and beside them everything not on the wall clock on both cores at the lowest priority
 # (nice 19), which only takes what the flights leave, so that a busy core never decides a
-# real-time test; the second part's output follows the first's. Both always run.
+# real-time test; the second part's output follows the first's. Both always run. One OpenBLAS
+# thread per process, as the groundstation command sets it (three test processes share two cores).
 test: $(STAMP)
 	$(VENV)/bin/ruff check .
-	@status=0; \
+	@export OPENBLAS_NUM_THREADS=$${OPENBLAS_NUM_THREADS:-1}; status=0; \
 	nice -n 19 $(PY) -m pytest -m "not realtime" -n 2 --durations=10 > .test-lockstep.log 2>&1 & lockstep=$$!; \
 	$(PY) -m pytest -m realtime --durations=10 || status=1; \
 	wait $$lockstep || status=1; \

@@ -14,9 +14,10 @@ Tests that talk to the simulated firmware or Motive over real sockets without fl
 (tests/drivers/crazyradio/test_crazyradio_link_sim.py, the NatNet transport tests) run with the
 first phase: they assert on what a busy machine cannot change (physics over a span of the simulated
 world's time, the firmware's watchdog on its own clock, every datagram a rogue server sent), and
-every wall-clock wait in them only bounds a hang. The planner worker's tests are not ``realtime``
-either: they wait for its replies as long as a lockstep flight does. ``pytest`` alone still runs
-everything, serially.
+every wall-clock wait in them only bounds a hang (one of them asserts the link stayed up through
+packet loss, which is the wall clock's: it is marked ``realtime``). The planner worker's tests are
+not ``realtime`` either: they wait for its replies as long as a lockstep flight does. ``pytest``
+alone still runs everything, serially.
 """
 
 from __future__ import annotations

@@ -115,6 +115,24 @@ class PositionSmcGains:
         return PositionSmcGains()
 
     @staticmethod
+    def station() -> PositionSmcGains:
+        """What the station flies: Table 3.1 with boundary layers ε_p = 2 m/s on every axis
+        (Table 3.1: 1 m/s), so the linear gain β₀/ε inside them is halved.
+
+        Table 3.1 was tuned in simulation for the thesis's attitude SMC, with the battery held and
+        no link delays. Flown through the stock firmware's attitude PID (closed-loop roll about
+        15.7 rad/s, SPEC §1.6) with the delays of a real link (the mocap frame 4-12 ms old, the
+        radio's 5 ms, the firmware's 2 ms tick), its horizontal loop (a PD of 30 /s² and 11 /s in
+        the boundary layer) keeps about 10° of phase margin: measured in lockstep, 15 ms of radio
+        latency (a shared radio) gives a 1.1 Hz roll oscillation of ±15°; its height loop, behind
+        70 ms rotors, about 2 dB of gain margin, which a battery that does not sag takes (a 1.2 Hz
+        limit cycle, 0.29 m RMSE). With ε = 2 the helix tracks at 8 mm per horizontal axis (5.5 mm
+        before) with up to 25 ms of radio latency, and the height loop holds up to 100 ms rotors on
+        a held battery (slower ones: the opt-in lead, control/position/rotor_lag_lead.py;
+        tests/groundstation/station/test_lockstep_delays.py)."""
+        return PositionSmcGains(epsilon=(2.0, 2.0, 2.0))
+
+    @staticmethod
     def hardware() -> PositionSmcGains:
         """(5.5), the gains of the hardware tests (SPEC §4.4)."""
         return PositionSmcGains(lambda_p=(0.1, 0.1, 0.2), lambda_i=(0.6, 0.6, 1e-5),

@@ -17,7 +17,8 @@ real hardware)::
     [planner]   response_lambda [1/s] (Λ of (6.1)), estimate_lambda (Algorithm 3)
     [[drones]]  name, uri, rigid_body, start, start_yaw_deg, estimator ("kf" | "esekf"),
                 trajectory = {kind = ..., yaw_deg, yaw_mode}, payload_grams, firmware,
-                radio (the Crazyradio a udp:// or sim:// drone shares in simulation)
+                radio (the Crazyradio a udp:// or sim:// drone shares in simulation),
+                rotor_lag_s (what the thrust lead compensates; 0: none)
 
 Drones on radios: several ``radio://N/...`` URIs with the same N share one Crazyradio (cflib
 serialises their links through one thread per dongle); they must be on one channel (cflib: its
@@ -27,7 +28,8 @@ over a radio's capacity is refused with the numbers (:func:`radio_groups`, the b
 ``_check_radio_budget``); groundstation/station/radio_budget.py warns above 75 % and reports.
     [[obstacles]] centre, half_axes [m] (ellipsoids (6.12))
     [outputs]   rerun ("none" | "save" | "spawn" | "connect" | "serve"), rrd_path, summary_json
-    [sim]       duration_s, seed, mocap_noise_m, onboard_estimator, [[sim.faults]] (simulation only)
+    [sim]       duration_s, seed, mocap_noise_m, onboard_estimator, mocap_latency_s, radio_latency_s,
+                plant_rotor_lag_s, [[sim.faults]] (simulation only)
 """
 
 from __future__ import annotations
@@ -40,6 +42,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from groundstation.control.position.rotor_lag_lead import MAX_ROTOR_LAG_S
 from groundstation.drivers.crazyradio.link import LinkConfig, log_block_periods_ms
 from groundstation.drivers.crazyradio.radio_capacity import PROFILES, LinkDemand, RadioProfile, radio_load
 from groundstation.planning.reference.trajectory_feasibility import FlightLimits
@@ -375,6 +378,12 @@ class DroneConfig:
     ``radio://<serial>/...``), or ``[[drones]] radio`` for a ``udp://`` or ``sim://`` drone (the
     simulated radio it shares; the simulator models a shared radio's capacity, latency and loss).
     None: a radio of its own (a udp:// or sim:// drone given none)."""
+    rotor_lag_s: float = 0.0
+    """The rotors' lag [s] the station's thrust lead compensates (control/position/rotor_lag_lead.py);
+    0 (the default): none. Published Crazyflie 2.x figures are 50-140 ms (SPEC §1.6 [D]); without
+    the lead the height loop keeps its margin up to about 100 ms rotors (120 ms on a sagging
+    battery), so set it for slower (worn) motors: 0.07 flies 50-140 ms plants in simulation, at
+    twice the thrust command's noise (docs/hardware.md)."""
 
 
 @dataclass(frozen=True)
@@ -418,6 +427,19 @@ class SimConfig:
     onboard_estimator: str = "complementary"
     """The simulated firmwares' ``stabilizer.estimator`` at boot: ``complementary`` (1) or ``kalman`` (2:
     the station then sets it up and resets it from mocap, as on a real Crazyflie)."""
+    mocap_latency_s: float = 0.004
+    """Lockstep: a mocap frame reaches the station this long after its mid-exposure [s] (the
+    simulated Motive's exposure-to-transmit latency, ``MotiveConfig.latency_s``); frames are exposed
+    at ``[mocap] expected_rate_hz`` on their own schedule, so a tick uses a pose 4-12 ms old at 120 Hz,
+    as the real-time service does."""
+    radio_latency_s: float = 0.005
+    """Lockstep: a packet the station sends reaches the firmware this long after the tick [s]: the
+    simulated legacy Crazyradio's mean uplink wait for one drone (docs/BENCHMARKS.md, bench fleet's
+    shared-radio table: 5.1 ms; inline 1.2 ms)."""
+    plant_rotor_lag_s: float = 0.07
+    """The simulated drones' rotor lag [s] (control/vehicle/params.py ``motor_with_time_constants``;
+    published Crazyflie 2.x figures 50-140 ms, SPEC §1.6 [D]): a plant slower or faster than the one
+    the station's thrust lead is set for (``[[drones]] rotor_lag_s``)."""
 
 
 @dataclass(frozen=True)
@@ -750,6 +772,7 @@ def _drone(t: _Table) -> DroneConfig:
         t.string("firmware", "release", choices=FIRMWARE_BUILDS),
         t.number("start_yaw_deg", 0.0, low=-180.0, high=180.0),
         _drone_radio(t, uri),
+        t.number("rotor_lag_s", 0.0, low=0.0, high=MAX_ROTOR_LAG_S),
     )
     t.done()
     return c
@@ -852,6 +875,9 @@ def _sim(t: _Table, names: set[str]) -> SimConfig:
         t.number("mocap_noise_m", 5e-4, low=0.0, high=0.05),
         tuple(faults),
         t.string("onboard_estimator", "complementary", choices=SIM_ONBOARD_ESTIMATORS),
+        t.number("mocap_latency_s", 0.004, low=0.0, high=0.1),
+        t.number("radio_latency_s", 0.005, low=0.0, high=0.1),
+        t.number("plant_rotor_lag_s", 0.07, low=0.02, high=MAX_ROTOR_LAG_S),
     )
     t.done()
     return c

@@ -49,6 +49,7 @@ from groundstation.control.position.position_smc import (
     PositionSmc,
     PositionSmcGains,
 )
+from groundstation.control.position.rotor_lag_lead import RotorLagLead
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0, GRAVITY, CrazyflieParams
 from groundstation.control.vehicle.thrust_map import ThrustMap
 from groundstation.core.estimation_stage import EstimationStage, estimator_kind, finite_vec3
@@ -118,6 +119,9 @@ LANDING_PULL_PER_S = 1.0
 """Gain [1/s] of the planner-free landing (the planner braking): u = V_ref + k (P_ref − P_r)."""
 MISSION_ARRIVAL_M = 0.15
 MISSION_OVERRUN_S = 15.0
+LEAD_MAX_BOOST_WEIGHTS = 0.3
+"""The rotor-lag lead adds or takes at most this many times the nominal weight to the SMC's thrust
+(``[[drones]] rotor_lag_s``): a transient is helped, never turned into a full-thrust kick."""
 # the states the tick tells apart on every tick, as sets (a tuple of enum members is compared member
 # by member; a frozenset is one hash look-up)
 _SILENT = frozenset({FlightState.DISCONNECTED, FlightState.LINK_LOST})
@@ -183,7 +187,10 @@ class DronePipeline:
         self.guard = GeofenceGuard(drone.name, lo, hi, ts, self.reference_model.response_lambda,
                                    mpc_config.max_command_mps, self.counters, self._log)
         """The geofence brake and the pull back inside, past the planner."""
-        self.smc = PositionSmc(params, PositionSmcGains.cascade())
+        self.smc = PositionSmc(params, PositionSmcGains.station())
+        self.thrust_lead = RotorLagLead(drone.rotor_lag_s, self.dt,
+                                        LEAD_MAX_BOOST_WEIGHTS * params.total_mass * GRAVITY)
+        """The rotor-lag lead between the SMC's thrust and the thrust map."""
         self.hover_thrust = HoverThrust(params.total_mass, self.dt, drone.start[2], thrust_map)
         """The hover thrust learned in flight, and the thrust map every command goes through."""
         self.descent = FailsafeDescent(
@@ -429,6 +436,21 @@ class DronePipeline:
         return self._closed_loop(t, est, extpose, transitions)
 
     # --------------------------------------------------------------------------------- helpers
+    def _rotor_lag_compensated(self, t: float, thrust_vector_n: tuple[float, float, float],
+                               thrust_n: float) -> tuple[float, float, float]:
+        """The SMC's thrust vector [N, world] at ``t`` [s] with its magnitude ``thrust_n`` [N] through
+        the rotor-lag lead (control/position/rotor_lag_lead.py), kept within the SMC's thrust limit;
+        the direction, hence the attitude, is the SMC's."""
+        lead = self.thrust_lead
+        if not lead.active:
+            return thrust_vector_n
+        if thrust_n <= 0.0:
+            lead.reset()
+            return thrust_vector_n
+        led = min(max(lead.step(t, thrust_n), 0.0), self.smc.limits.max_thrust_n)
+        k = led / thrust_n
+        return (thrust_vector_n[0] * k, thrust_vector_n[1] * k, thrust_vector_n[2] * k)
+
     def _heading(self) -> float:
         """The drone's yaw now [rad]: the newest pose's (0 before the first)."""
         return self.estimation.heading()
@@ -536,7 +558,8 @@ class DronePipeline:
             self._mission_end_point = tuple(float(x) for x in self.timeline(self.timeline.end_s).position)
             self._reference, self._reference_t0 = self.timeline, tr.t
             self.reference_model.reset(p, np.zeros(3))
-            self.smc = PositionSmc(self.params, PositionSmcGains.cascade())
+            self.smc = PositionSmc(self.params, PositionSmcGains.station())
+            self.thrust_lead.reset()
             self.scheduler.start_flight(p)
         elif tr.new is FlightState.HOLD:
             if tr.old is FlightState.LINK_LOST and self.pose is not None \
@@ -617,14 +640,17 @@ class DronePipeline:
             # thrust learned in flight is what the map needs to give that fraction of the weight
             tz = FALLBACK_WEIGHT_FRACTION * self.hover_thrust_n
             out = dataclasses.replace(out, thrust_vector_n=(0.0, 0.0, tz), thrust_n=tz)
+            self.thrust_lead.reset()
+            thrust_vector = out.thrust_vector_n
         else:
             self.hover_thrust.learn(out, p, v, self.estimation.fresh_pose(t))
+            thrust_vector = self._rotor_lag_compensated(t, out.thrust_vector_n, out.thrust_n)
         yaw = self._heading()
         ref_now = self._reference(self._ref_time(t))
         yaw_d, yaw_ff = self._yaw_reference(ref_now, yaw)
         battery = self._battery_v()
         cmd = thrust_vector_to_attitude_command(
-            out.thrust_vector_n,
+            thrust_vector,
             yaw_d,
             yaw,
             self.thrust_map,
@@ -634,7 +660,8 @@ class DronePipeline:
             yaw_rate_feedforward_rps=yaw_ff,
         )
         sp = RpytSetpoint(float(cmd.roll_deg), float(cmd.pitch_deg), float(cmd.yaw_rate_dps), int(cmd.thrust))
-        # cflib's yaw rate sign is −(right-handed)
+        # cflib's yaw rate sign is −(right-handed); the SMC's thrust, not the led one: the lead makes
+        # the rotors deliver the SMC's thrust sooner, which is what the filter's model assumes
         self.estimation.hold_command(math.radians(cmd.roll_deg), math.radians(cmd.pitch_deg),
                                      float(out.thrust_n), -math.radians(cmd.yaw_rate_dps), True)
         ref_now = ref_now.position

@@ -9,6 +9,14 @@ The simulated firmware of each drone receives the very CRTP datagrams cflib woul
 same bytes as the real-time simulation over sockets, without sockets or a wall clock: 1 ms physics
 steps, the firmware's 500 Hz loops inside them, a control tick every 10 ms.
 
+With the delays of real time, deterministically: Motive exposes a frame at ``[mocap]
+expected_rate_hz`` on its own schedule (the world's truth at that millisecond) and the station gets
+it ``[sim] mocap_latency_s`` later, stamped then, as the real-time service stamps a frame on arrival
+(at 120 Hz and a 100 Hz tick the newest pose is 4-12 ms old); each packet of a tick reaches its
+firmware ``[sim] radio_latency_s`` later (5 ms: the simulated legacy radio's mean uplink wait for
+one drone). Without them lockstep flew a height loop that limit-cycled in every real-time soak
+(tests/groundstation/station/test_lockstep_delays.py).
+
 Faults a scenario can schedule (``[[sim.faults]]``): ``mocap_dropout`` (no poses), ``mocap_glitch``
 (the body reported ``vector`` [m] away, 0.6 s on, 0.6 s off: a marker swap), ``radio_silence``
 (nothing reaches the drone and no telemetry comes back; the station notices after
@@ -24,15 +32,23 @@ force ``vector`` [N, world]), and the commands ``emergency_stop`` and ``land`` a
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import struct
+from collections import deque
 from collections.abc import Callable
 
 import numpy as np
 
 from groundstation.config.station_config import Config, DroneConfig, FaultConfig
 from groundstation.control.vehicle.disturbances import ConstantWrench
-from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
+from groundstation.control.vehicle.params import (
+    CRAZYFLIE_2_0_SIMULATED,
+    SIMULATED_ELECTRICAL_TIME_CONSTANT_S,
+    SIMULATED_ROTOR_TIME_CONSTANT_S,
+    DCMotorParams,
+    motor_with_time_constants,
+)
 from groundstation.core.drone_pipeline import world_truth_pose
 from groundstation.core.flight_state import Transition
 from groundstation.core.pipeline_inputs import LinkChange, TelemetrySample
@@ -82,10 +98,16 @@ def simulated_thrust_map(battery_v: float = SIM_BATTERY_V, drone: DroneConfig | 
 
 
 def simulated_vehicles(config: Config) -> list:
-    """The true plant of each simulated drone: the simulated Crazyflie 2.0 with its payload, if any
-    (the station's own model stays the nominal vehicle: a payload is unknown to it)."""
-    return [CRAZYFLIE_2_0_SIMULATED.perturbed(payload_grams=d.payload_grams) if d.payload_grams
-            else CRAZYFLIE_2_0_SIMULATED for d in config.drones]
+    """The true plant of each simulated drone: the simulated Crazyflie 2.0 with its payload, if any,
+    and ``[sim] plant_rotor_lag_s`` (the station's own model stays the nominal vehicle: a payload
+    and the rotors' lag are unknown to it)."""
+    base = CRAZYFLIE_2_0_SIMULATED
+    if config.sim.plant_rotor_lag_s != SIMULATED_ROTOR_TIME_CONSTANT_S:
+        motor = motor_with_time_constants(DCMotorParams(), config.sim.plant_rotor_lag_s,
+                                          SIMULATED_ELECTRICAL_TIME_CONSTANT_S)
+        base = dataclasses.replace(base, motor=motor)
+    return [base.perturbed(payload_grams=d.payload_grams) if d.payload_grams else base
+            for d in config.drones]
 
 
 def initial_yaws_rad(config: Config) -> list[float]:
@@ -171,9 +193,23 @@ class LockstepSimulation:
         self.pipelines = self.fleet.pipelines
         self.board, self.planner = self.fleet.board, self.fleet.planner
         self.operator = OperatorCommands(self.fleet, sim.faults)
+        self._faults: dict[tuple[str, int], tuple[FaultConfig, ...]] = {}
+        for i, d in enumerate(config.drones):
+            for f in sim.faults:
+                if f.drone is None or f.drone == d.name:
+                    self._faults[(f.kind, i)] = (*self._faults.get((f.kind, i), ()), f)
         self._silence_since: list[float | None] = [None] * n
         self._silence_end: list[float | None] = [None] * n
-        self._next_pose = [0.0] * n
+        # the delays of real time (module docstring): mocap frames exposed on Motive's own schedule,
+        # packets to the drones on their way
+        self._exposure_period = 1.0 / config.mocap.expected_rate_hz
+        self._mocap_latency = sim.mocap_latency_s
+        self._radio_steps = round(sim.radio_latency_s / self.world.dt)
+        self._exposures = 0
+        self._start_step = 0
+        self._frames: deque[tuple[float, float, np.ndarray, np.ndarray]] = deque()
+        """(arrival [s], mid-exposure [s], positions, quaternions) of the frames on their way."""
+        self._outbox: deque[tuple[int, int, bytes]] = deque()
         self._next_telemetry = 0.0
         self._next_imu = 0.0
         self._battery_v: list[float | None] = [None] * n
@@ -202,13 +238,10 @@ class LockstepSimulation:
         return (next(i for i, d in enumerate(self.config.drones) if d.name == f.drone),)
 
     def _active(self, kind: str, i: int, t: float) -> FaultConfig | None:
-        name = self.config.drones[i].name
-        for f in self.config.sim.faults:
-            if (
-                f.kind == kind
-                and (f.drone is None or f.drone == name)
-                and f.start_s <= t < f.start_s + f.duration_s
-            ):
+        """The first scheduled fault of ``kind`` on drone ``i`` at ``t`` [s], or None (looked up
+        several times per drone and tick: each drone's faults of each kind are listed once)."""
+        for f in self._faults.get((kind, i), ()):
+            if f.start_s <= t < f.start_s + f.duration_s:
                 return f
         return None
 
@@ -228,12 +261,14 @@ class LockstepSimulation:
     def _run(self, duration_s: float | None, progress: Callable[[float, float], None] | None,
              until: Callable[[float], bool] | None = None) -> dict:
         """The clock: boot, then per tick the operator's schedule, the sensors, the fleet's tick and
-        one physics step of the control period."""
+        the physics steps of the control period, with the mocap frames exposed and the packets
+        delivered at their own times inside it (:meth:`_advance_tick`)."""
         fleet = self.fleet
         duration = self.config.sim.duration_s if duration_s is None else duration_s
         dt = fleet.dt
         steps_per_tick = round(dt / self.world.dt)
         advance(self.world, self.firmwares, round(BOOT_S / self.world.dt))
+        self._start_step = self.world.step_count
         for i in range(self.n):
             fleet.submit(i, LinkChange(True))
         fleet.begin(duration, progress)
@@ -242,22 +277,61 @@ class LockstepSimulation:
             t = k * dt
             self.t = t
             self.operator.apply(t)
+            self._expose_due()
             positions, quats = self.world.poses()
             self._sense(t, positions, quats)
             seen = Observation(positions, quats, tuple(fw.battery_voltage for fw in self.firmwares))
             done = fleet.step(t, self._deliver, lambda seen=seen: seen)
-            advance(self.world, self.firmwares, steps_per_tick)
+            self._advance_tick(self._start_step + (k + 1) * steps_per_tick)
             if done or (until is not None and until(t)):
                 break
         return fleet.summary("lockstep", (k + 1) * dt)
 
+    # ------------------------------------------------------------------- the delays of real time
+    def _exposure_step(self) -> int:
+        """The world step of the next mocap exposure."""
+        return self._start_step + round(self._exposures * self._exposure_period / self.world.dt)
+
+    def _expose_due(self) -> None:
+        """Take the world's truth for every exposure due by now: the frame reaches the station
+        ``[sim] mocap_latency_s`` after it (stamped then, as the real-time service stamps a frame
+        with its arrival)."""
+        while self._exposure_step() <= self.world.step_count:
+            exposed = self._exposures * self._exposure_period
+            positions, quats = self.world.poses()
+            self._frames.append((exposed + self._mocap_latency, exposed, positions.copy(), quats.copy()))
+            self._exposures += 1
+
+    def _advance_tick(self, end_step: int) -> None:
+        """Advance the world to ``end_step``, stopping on the way for each mocap exposure and each
+        packet due at the firmware (``[sim] radio_latency_s`` after its tick sent it)."""
+        world, outbox = self.world, self._outbox
+        while True:
+            stop = end_step
+            if outbox and outbox[0][0] < stop:
+                stop = max(outbox[0][0], world.step_count)
+            exposure = self._exposure_step()
+            if exposure < stop:
+                stop = exposure
+            if stop > world.step_count:
+                advance(world, self.firmwares, stop - world.step_count)
+            while outbox and outbox[0][0] <= world.step_count:
+                _, i, packet = outbox.popleft()
+                self.firmwares[i].handle(packet)
+            if world.step_count >= end_step:
+                return
+            self._expose_due()
+
     def _sense(self, t: float, positions: np.ndarray, quats: np.ndarray) -> None:
         """This tick's inputs from the simulated drones and Motive, as the station would receive
-        them: link changes, telemetry (battery, IMU) and mocap poses, under the scheduled faults."""
+        them: link changes, telemetry (battery, IMU) and the mocap frames that have arrived by now,
+        under the scheduled faults."""
         fleet = self.fleet
-        mocap_period = 1.0 / self.config.mocap.expected_rate_hz
         imu_due = t >= self._next_imu - 1e-9
         telemetry_due = t >= self._next_telemetry
+        frames = []
+        while self._frames and self._frames[0][0] <= t + 1e-9:
+            frames.append(self._frames.popleft())
         for i in range(self.n):
             self._battery_fault(i, t)
             silent = self._update_link(i, t)
@@ -270,17 +344,18 @@ class LockstepSimulation:
                 # last millisecond, before the last physics step
                 gyro, acc = _imu_sample(self._imu_entries[i])
                 fleet.submit(i, TelemetrySample(t - self.world.dt, battery, gyro_rad_s=gyro, accel_mps2=acc))
-            next_pose = self._next_pose[i]
-            if t >= next_pose:
-                self._next_pose[i] += mocap_period * max(1, math.floor((t - next_pose) / mocap_period) + 1)
-                if self._active("mocap_dropout", i, t) is None:
-                    position = positions[i]
-                    glitch = self._active("mocap_glitch", i, t)
-                    if glitch is not None and int((t - glitch.start_s) / GLITCH_PERIOD_S) % 2 == 0:
-                        # a marker swap: the body is reported ``vector`` away, on and off
-                        position = position + np.asarray(glitch.vector)
-                    fleet.submit(i, world_truth_pose(t, position, quats[i], self.config.sim.mocap_noise_m,
-                                                     self.rng))
+            for arrived, exposed, frame_positions, frame_quats in frames:
+                # the cameras' faults act at the exposure: a dropped or swapped frame is one
+                # exposed while the fault lasts, whenever it reaches the station
+                if self._active("mocap_dropout", i, exposed) is not None:
+                    continue
+                position = frame_positions[i]
+                glitch = self._active("mocap_glitch", i, exposed)
+                if glitch is not None and int((exposed - glitch.start_s) / GLITCH_PERIOD_S) % 2 == 0:
+                    # a marker swap: the body is reported ``vector`` away, on and off
+                    position = position + np.asarray(glitch.vector)
+                fleet.submit(i, world_truth_pose(arrived, position, frame_quats[i],
+                                                 self.config.sim.mocap_noise_m, self.rng))
         if telemetry_due:
             self._next_telemetry += TELEMETRY_PERIOD_S
         if imu_due:
@@ -329,17 +404,19 @@ class LockstepSimulation:
 
     def _deliver(self, i: int, out: TickOutput) -> bool | None:
         """Drone ``i``'s tick output to its simulated firmware as CRTP packets, through the
-        scheduled radio faults; whether the setpoint got there (None: there was none)."""
+        scheduled radio faults, each handed to the firmware ``[sim] radio_latency_s`` later; whether
+        the setpoint got there (None: there was none)."""
         t = out.t
         if self._radio_out(i, t):
             return None if out.setpoint is None else False
         loss = self._active("packet_loss", i, t)
-        fw = self.firmwares[i]
+        due = self.world.step_count + self._radio_steps
+        outbox = self._outbox
 
         def send(packet: bytes) -> bool:
             if loss is not None and self.rng.random() < loss.value:
                 return False
-            fw.handle(packet)
+            outbox.append((due, i, packet))
             return True
 
         sent = None
@@ -350,5 +427,6 @@ class LockstepSimulation:
         if out.notify_stop:
             send(notify_stop_packet())
         if out.emergency_stop:
-            fw.handle(emergency_stop_packet())  # sent until acknowledged in the lab; here once, reliably
+            # sent until acknowledged in the lab; here once, reliably
+            outbox.append((due, i, emergency_stop_packet()))
         return sent

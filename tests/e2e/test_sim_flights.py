@@ -199,11 +199,13 @@ def test_low_battery_lands(tmp_path):
     assert any("battery low" in x for x in log_texts(rrd))
 
 
-@pytest.mark.parametrize("force_n", [0.2, 0.12])
+@pytest.mark.parametrize("force_n", [0.2, 0.11])
 def test_a_geofence_breach_brakes_and_lands_or_past_the_cutoff_cuts_the_motors(tmp_path, force_n):
     # a gust pushes the drone through the wall 0.5 m away. 0.2 N is more than the 25° tilt limit can
     # hold (0.29 N × tan 25° = 0.135 N): before the cut-off it blew the drone 9.95 m past the wall,
-    # braking at full tilt all the way. 0.12 N it can hold: it brakes, comes back inside and lands
+    # braking at full tilt all the way. 0.11 N it can hold: it brakes, comes back inside and lands.
+    # (0.12 N, 89 % of the limit, was held until lockstep had the link's delays; with the mocap
+    # frame's 4 ms age the braking at the edge of the tilt limit no longer stops it inside the cut-off)
     gust = {"kind": "wind", "start_s": 4.0, "duration_s": 2.5, "vector": [force_n, 0.0, 0.0]}
     cfg = _config([_drone(start=(0.5, 0.0, 0.0), duration_s=8.0)], faults=[gust],
                   safety={"geofence_lower": [-1.0, -1.0, 0.0], "geofence_upper": [1.0, 1.0, 2.0]})
@@ -344,8 +346,10 @@ def watch_state(watch: _Watch, t: float) -> str:
 
 def test_a_link_the_driver_closes_is_seen_at_once_and_back_after_the_reopen(tmp_path):
     """``link_close`` in lockstep: the station is told when the link closes (not after a silence),
-    holds once it is back, and lands; 0.3 s is inside the firmware's 0.5 s level-out."""
-    close = {"kind": "link_close", "start_s": 5.0, "duration_s": 0.3}
+    holds once it is back, and lands. The firmware goes without setpoints for the close, the
+    reopen's LINK_BACK_S (0.2 s) and the radio's latency (5 ms): 0.455 s, inside its 0.5 s level-out
+    (a 0.3 s close was 10 ms inside it before lockstep had the radio's latency, and 5 ms past it with)."""
+    close = {"kind": "link_close", "start_s": 5.0, "duration_s": 0.25}
     cfg = _config([_drone(duration_s=6.0)], faults=[close], duration=16.0)
     summary, sim, watch, _ = _fly(cfg, tmp_path)
     d = summary["drones"]["cf1"]
@@ -360,7 +364,7 @@ def test_a_link_the_driver_closes_is_seen_at_once_and_back_after_the_reopen(tmp_
 def test_a_drone_whose_firmware_runs_the_kalman_estimator_flies_the_hover(tmp_path):
     """``[sim] onboard_estimator = "kalman"``: the simulated firmware's attitude comes from its
     Kalman filter fed with the station's extpose (a wrong set-up would tilt or drift it)."""
-    cfg = _config([_drone(duration_s=3.0)], duration=12.0)
+    cfg = _config([_drone(duration_s=3.0)], duration=14.0)   # the landing ends at about 12 s
     cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, onboard_estimator="kalman"))
     summary, sim, _, _ = _fly(cfg, tmp_path)
     assert sim.firmwares[0].estimator_type == 2

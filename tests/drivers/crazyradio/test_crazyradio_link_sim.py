@@ -425,7 +425,10 @@ def test_scripted_flight_unlock_hover_3s_stop_lands_without_tumbling(sim, toc_ca
     assert FlightState.FLYING in states
 
 
+@pytest.mark.realtime
 def test_flying_through_10_percent_packet_loss_reports_it(sim, toc_cache):
+    # realtime: whether the link is still up is the wall clock's (cflib's and the link's timeouts);
+    # twice, at nice 19 on a machine loaded to 9 runnable tasks, the starved link was seen down
     link, _ = open_link(sim, toc_cache)
     try:
         wait_calibrated(sim)
