@@ -12,9 +12,11 @@ planner (groundstation/station/lockstep_sim.py, as ``sim --fast`` runs it) flyin
 helix scenario with 1, 4 and 10 copies of its drone (``--drones N`` of ``sim``) for
 :data:`FULL_SIM_S` of simulated time (boot, take-off, most of the helix).
 
-The real-time factor is simulated time over wall time (``cpu_real_time_factor``: over the process's
-CPU time, less sensitive to other load on the machine). Figures are printed and, with ``--json``,
-written as ``{"real_time_factor": {"1": x, "10": y, ...}, ...}``.
+The ``firmware`` column says which loop ran the firmwares: each drone's own tick (``scalar``) or the
+fleet's array state (``vector``, drivers/crazyradio/sim/fleet_firmware.py), chosen by the fleet's size
+as ``server.advance`` chooses it. The real-time factor is simulated time over wall time
+(``cpu_real_time_factor``: over the process's CPU time, less sensitive to other load on the machine).
+Figures are printed and, with ``--json``, written as ``{"real_time_factor": {"1": x, "10": y, ...}, ...}``.
 """
 
 from __future__ import annotations
@@ -210,12 +212,14 @@ def measure_firmware_physics(n: int, seconds: float, config: WorldConfig | None 
         steps += 10
     heights = world.fleet.positions[:, 2]
     sim = steps * FIRMWARE_STEP_S
+    from groundstation.drivers.crazyradio.sim.fleet_firmware import firmware_backend
     return {"real_time_factor": sim / wall, "cpu_real_time_factor": sim / max(cpu, 1e-9),
             "sim_seconds": sim, "wall_seconds": wall, "steps": float(steps),
             "us_per_step": wall / steps * 1e6, "cpu_us_per_step": cpu / steps * 1e6,
             "us_per_drone_step": wall / steps / n * 1e6,
             "min_height_m": round(float(heights.min()), 3),
-            "backend": world.fleet.backend}  # type: ignore[dict-item]
+            "backend": world.fleet.backend,  # type: ignore[dict-item]
+            "firmware": firmware_backend(n)}  # type: ignore[dict-item]
 
 
 def measure_full_stack(n: int, sim_s: float = FULL_SIM_S, scenario: str = FULL_SCENARIO) -> dict:
@@ -285,14 +289,15 @@ def run_bench_sim(drone_counts: Sequence[int], step: float, seconds: float, inte
     physics: dict[str, dict[str, float]] = {}
     with one_core() as pinning:
         print(f"  ({pinning}; about {seconds:g} s of wall time per fleet size and measurement)")
-        print(f"  {'drones':>6}  {'kernel':>6}  {'real-time factor':>16}  {'µs/step':>9}  "
+        print(f"  {'drones':>6}  {'kernel':>6}  {'firmware':>8}  {'real-time factor':>16}  {'µs/step':>9}  "
               f"{'µs/drone-step':>13}  {'physics alone':>13}  {'µs/step':>9}")
         for n in drone_counts:
             p = measure_real_time_factor(n, config, seconds)
             physics[str(n)] = p
             r = measure_firmware_physics(n, seconds, config) if with_firmware else p
             results[str(n)] = r
-            print(f"  {n:>6}  {p['backend']:>6}  {r['real_time_factor']:>15.1f}x  {r['us_per_step']:>9.1f}  "
+            print(f"  {n:>6}  {p['backend']:>6}  {r.get('firmware', '-'):>8}  "
+                  f"{r['real_time_factor']:>15.1f}x  {r['us_per_step']:>9.1f}  "
                   f"{r['us_per_step'] / n:>13.1f}  {p['real_time_factor']:>12.1f}x  {p['us_per_step']:>9.1f}",
                   flush=True)
     report = {

@@ -137,4 +137,6 @@ class Commander:
 
     def high_level_idle(self, now_ms: int) -> bool:
         """The idle high-level planner's null setpoint (100 Hz, priority 1, only while canFly)."""
+        if self._active.priority > PRIORITY_LOWEST:
+            return False  # refused by _accept: not worth building (the firmware loops call this at 100 Hz)
         return self._accept(Setpoint(timestamp_ms=now_ms, priority=PRIORITY_LOWEST))

@@ -24,6 +24,11 @@ the motors stay off.
 "Boot" state (thrust lock, supervisor state, parameter values, uptime) survives a reconnect; only
 the log blocks are reset, as on the real drone. The class is pure given its world and generator:
 no sockets and no wall clock (the UDP server owns those).
+
+A large fleet runs the 2 ms loops of its drones as one array state instead of one tick each
+(fleet_firmware.py, chosen by ``server.advance`` from the fleet's size; the same numbers): the
+drone's hot state then lives in the fleet's arrays, and reading it here (log variables, ``acc_g``,
+``motor_ratio``, ``estimate()``...) brings it up to date first.
 """
 
 from __future__ import annotations
@@ -195,36 +200,43 @@ class SimulatedCrazyflie:
         self.stats = FirmwareStats()
         self.faults = FirmwareFaults()
         self._outbox: list[bytes] = []
+        # The fleet firmware (fleet_firmware.py) that holds this drone's hot state in its arrays
+        # while the drone is in the fleet's common configuration (None: these objects hold it), the
+        # fleet version these objects were last brought up to, and where this drone reports that
+        # something outside the loops (a packet, a fault) may have changed its configuration.
+        self._fleet = None
+        self._fleet_synced = -1
+        self._touch_sink: list[int] | None = None
         # onboard software
         self.commander = Commander()
         self.supervisor = Supervisor(tumble_check=self.config.tumble_check)
-        self.controller = OnboardPidController()
+        self._controller = OnboardPidController()
         self.smc = onboard_attitude_smc()  # the thesis's law on its nominal model
         self._smc_yaw_deg = 0.0
         self._smc_duty: list[float] | None = None
-        self.power = PowerDistribution(PowerDistributionConfig(
+        self._power = PowerDistribution(PowerDistributionConfig(
             battery_compensated=self.config.battery_compensated))
         # the estimators start at the heading the drone was switched on with (the world's initial
         # yaw): as if it had been switched on facing +x and turned there by hand, its gyro followed.
         # The firmware's own boot heading is 0 (the preflight check's yaw row and the station's
         # Kalman set-up are what a real lab relies on); kalman.initialYaw keeps its default 0.
         yaw0 = float(world.initial_yaws_rad[index])
-        self.complementary = ComplementaryEstimator(initial_yaw_rad=yaw0)
+        self._complementary = ComplementaryEstimator(initial_yaw_rad=yaw0)
         self.kalman = KalmanEstimator(KalmanParams(initial_yaw_rad=yaw0))
-        self.imu = ImuModel(self.config.imu_noise, self.rng)
+        self._imu = ImuModel(self.config.imu_noise, self.rng)
         self.baro = Barometer(self.config.barometer, self.rng)
         self.battery = BatteryModel(self.config.battery)
         # firmware state visible through log variables and parameters
         self.estimator_type = self.config.estimator
         self.controller_type = CONTROLLER_PID
-        self.acc_g: tuple[float, float, float] = (0.0, 0.0, 1.0)
+        self._acc_g: tuple[float, float, float] = (0.0, 0.0, 1.0)
         """The last accelerometer sample [g] (``acc.x/y/z``)."""
-        self.gyro_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
+        self._gyro_dps: tuple[float, float, float] = (0.0, 0.0, 0.0)
         """The last gyro sample less the boot bias [deg/s] (``gyro.x/y/z``; 0 until calibrated)."""
         self.baro_asl = self.config.barometer.lab_altitude_asl_m
         self.baro_pressure = 1013.25
         self.baro_temp = 20.0
-        self.motor_ratio = [0, 0, 0, 0]
+        self._motor_ratio = [0, 0, 0, 0]
         # the controller's output and its setpoint as plain values (see the control and target
         # properties): built every 2 ms, they are read far less often
         self._control: tuple[int, int, int, float] = (0, 0, 0, 0.0)
@@ -265,11 +277,13 @@ class SimulatedCrazyflie:
     @property
     def control(self) -> ControlOutput:
         """The controller's last output (``control_t``; held between its 500 Hz updates)."""
+        self._fresh()
         return ControlOutput(*self._control)
 
     @property
     def target(self) -> AttitudeSetpoint:
         """The setpoint the controller used last (``ctrltarget.*``)."""
+        self._fresh()
         roll, pitch, yaw_rate, thrust, mode, roll_rate_mode, pitch_rate_mode = self._target
         return AttitudeSetpoint(roll_deg=roll, pitch_deg=pitch, yaw_rate_dps=yaw_rate, thrust=thrust,
                                 mode=mode, roll_rate_mode=roll_rate_mode, pitch_rate_mode=pitch_rate_mode,
@@ -280,11 +294,112 @@ class SimulatedCrazyflie:
         """Milliseconds since this firmware booted (the log timestamps)."""
         return self.world.step_count - self._boot_step
 
+    # ------------------------------------------------------------------ state held by a fleet
+
+    def _fresh(self) -> None:
+        """Bring the values the loops publish (IMU sample, motors, control, target, estimate) up to
+        date from the fleet firmware that runs this drone, if one does (reading only)."""
+        fleet = self._fleet
+        if fleet is not None and self._fleet_synced != fleet.version:
+            fleet.pull(self.index)
+
+    def _release(self) -> None:
+        """Take this drone's whole state back from the fleet firmware, if one holds it, before its
+        objects are used from outside the loops (they may be changed; the fleet re-reads them)."""
+        if self._fleet is not None:
+            self._fleet.release(self.index)
+
+    def _touched(self) -> None:
+        """Something outside the loops (a packet, a fault) may have changed this drone's
+        configuration: the fleet firmware re-reads it before the next millisecond."""
+        sink = self._touch_sink
+        if sink is not None:
+            sink.append(self.index)
+
+    @property
+    def acc_g(self) -> tuple[float, float, float]:
+        """The last accelerometer sample [g] (``acc.x/y/z``)."""
+        self._fresh()
+        return self._acc_g
+
+    @acc_g.setter
+    def acc_g(self, value: tuple[float, float, float]) -> None:
+        self._release()
+        self._acc_g = value
+
+    @property
+    def gyro_dps(self) -> tuple[float, float, float]:
+        """The last gyro sample less the boot bias [deg/s] (``gyro.x/y/z``; 0 until calibrated)."""
+        self._fresh()
+        return self._gyro_dps
+
+    @gyro_dps.setter
+    def gyro_dps(self, value: tuple[float, float, float]) -> None:
+        self._release()
+        self._gyro_dps = value
+
+    @property
+    def motor_ratio(self) -> list[int]:
+        """The PWM ratios M1..M4 (``motor.m1..m4``)."""
+        self._fresh()
+        return self._motor_ratio
+
+    @motor_ratio.setter
+    def motor_ratio(self, value: list[int]) -> None:
+        self._release()
+        self._motor_ratio = value
+
+    @property
+    def complementary(self) -> ComplementaryEstimator:
+        """The complementary estimator (taken back from a fleet firmware first: see _release)."""
+        self._release()
+        return self._complementary
+
+    @property
+    def controller(self) -> OnboardPidController:
+        """The PID controller (taken back from a fleet firmware first)."""
+        self._release()
+        return self._controller
+
+    @property
+    def power(self) -> PowerDistribution:
+        """The power distribution (taken back from a fleet firmware first)."""
+        self._release()
+        return self._power
+
+    @property
+    def imu(self) -> ImuModel:
+        """The IMU model (taken back from a fleet firmware first)."""
+        self._release()
+        return self._imu
+
+    def _acc(self, k: int) -> float:
+        self._fresh()
+        return self._acc_g[k]
+
+    def _gyro(self, k: int) -> float:
+        self._fresh()
+        return self._gyro_dps[k]
+
+    def _motor(self, k: int) -> int:
+        self._fresh()
+        return self._motor_ratio[k]
+
+    def _ctl(self, k: int) -> float:
+        self._fresh()
+        return self._control[k]
+
+    def _tgt(self, k: int) -> float:
+        self._fresh()
+        return self._target[k]
+
     # ------------------------------------------------------------------ TOCs
 
     def estimate(self):
+        """The onboard estimator's state (``stateEstimate.*``)."""
+        self._fresh()
         return (self.kalman if self.estimator_type == ESTIMATOR_KALMAN
-                else self.complementary).state()
+                else self._complementary).state()
 
     def _log_specs(self) -> list[TocSpec]:
         f = LOG_FLOAT
@@ -293,13 +408,13 @@ class SimulatedCrazyflie:
             TocSpec("stabilizer", "roll", f, lambda: est().roll_deg),
             TocSpec("stabilizer", "pitch", f, lambda: est().pitch_deg),
             TocSpec("stabilizer", "yaw", f, lambda: est().yaw_deg),
-            TocSpec("stabilizer", "thrust", f, lambda: self._control[3]),
-            TocSpec("acc", "x", f, lambda: self.acc_g[0]),
-            TocSpec("acc", "y", f, lambda: self.acc_g[1]),
-            TocSpec("acc", "z", f, lambda: self.acc_g[2]),
-            TocSpec("gyro", "x", f, lambda: self.gyro_dps[0]),
-            TocSpec("gyro", "y", f, lambda: self.gyro_dps[1]),
-            TocSpec("gyro", "z", f, lambda: self.gyro_dps[2]),
+            TocSpec("stabilizer", "thrust", f, lambda: self._ctl(3)),
+            TocSpec("acc", "x", f, lambda: self._acc(0)),
+            TocSpec("acc", "y", f, lambda: self._acc(1)),
+            TocSpec("acc", "z", f, lambda: self._acc(2)),
+            TocSpec("gyro", "x", f, lambda: self._gyro(0)),
+            TocSpec("gyro", "y", f, lambda: self._gyro(1)),
+            TocSpec("gyro", "z", f, lambda: self._gyro(2)),
             TocSpec("pm", "vbat", f, lambda: self.battery_voltage),
             TocSpec("pm", "vbatMV", LOG_UINT16, lambda: self.battery_voltage * 1000.0),
             TocSpec("pm", "batteryLevel", LOG_UINT8, lambda: 100.0 * self.battery.soc),
@@ -320,14 +435,14 @@ class SimulatedCrazyflie:
         for name, k in (("qw", 0), ("qx", 1), ("qy", 2), ("qz", 3)):
             specs.append(TocSpec("stateEstimate", name, f, lambda k=k: est().quaternion[k]))
         for m in range(4):
-            specs.append(TocSpec("motor", f"m{m + 1}", LOG_UINT16, lambda m=m: self.motor_ratio[m]))
+            specs.append(TocSpec("motor", f"m{m + 1}", LOG_UINT16, lambda m=m: self._motor(m)))
         specs += [
             TocSpec("supervisor", "info", LOG_UINT16,
                     lambda: self.supervisor.info_bits(hl_active=False)),
-            TocSpec("ctrltarget", "roll", f, lambda: self._target[0]),
-            TocSpec("ctrltarget", "pitch", f, lambda: self._target[1]),
-            TocSpec("ctrltarget", "yaw", f, lambda: self._target[2]),
-            TocSpec("ctrltarget", "thrust", f, lambda: self._target[3]),
+            TocSpec("ctrltarget", "roll", f, lambda: self._tgt(0)),
+            TocSpec("ctrltarget", "pitch", f, lambda: self._tgt(1)),
+            TocSpec("ctrltarget", "yaw", f, lambda: self._tgt(2)),
+            TocSpec("ctrltarget", "thrust", f, lambda: self._tgt(3)),
         ]
         for name, k in (("x", 0), ("y", 1), ("z", 2), ("qx", 3), ("qy", 4), ("qz", 5), ("qw", 6)):
             specs.append(TocSpec("locSrv", name, f, lambda k=k: self.ext_pose[k]))
@@ -459,6 +574,7 @@ class SimulatedCrazyflie:
         self.stats.packets_in += 1
         now = self.uptime_ms
         self._last_rx_ms = now
+        self._touched()
         try:
             pk = decode(datagram)
         except CrtpError:
@@ -689,6 +805,8 @@ class SimulatedCrazyflie:
         ticks, with the battery filter advanced over both milliseconds in closed form; on odd
         milliseconds the motors are re-derived only if something changed them in between (the
         supervisor stopped or allowed them, a stuck motor, a controller switch)."""
+        if self._fleet is not None:
+            self._fleet.release(self.index)  # ticked on its own: these objects hold its state again
         now = self.world.step_count - self._boot_step
         calibrated = self.gyro_bias_estimate_dps is not None
         odd = now & 1
@@ -699,7 +817,13 @@ class SimulatedCrazyflie:
             self._motor_step(now)
         elif self._motors_dirty or self.supervisor.motors_allowed is not self._motors_were_allowed:
             self._motor_step(now)
-        # Log blocks; link inactivity resets them (as the firmware does after 1 s of silence).
+        if self.logs.blocks or self._delayed or self._outbox:
+            return self._io(now)
+        return []
+
+    def _io(self, now: int) -> list[bytes]:
+        """The tick's output: due log blocks (link inactivity resets them, as the firmware does
+        after 1 s of silence) and the delayed replies whose time has come."""
         logs = self.logs
         if logs.blocks:
             if self._last_rx_ms is not None and now - self._last_rx_ms >= LINK_INACTIVITY_MS:
@@ -717,25 +841,25 @@ class SimulatedCrazyflie:
         """The IMU sample and everything that runs on it (estimators, battery, supervisor)."""
         world = self.world
         body_rate, specific_force, height, rotor_speed = world.fleet.sensor_truth(self.index)
-        ax, ay, az, gx, gy, gz = self.imu.sample_floats(
+        ax, ay, az, gx, gy, gz = self._imu.sample_floats(
             specific_force[0], specific_force[1], specific_force[2],
             body_rate[0], body_rate[1], body_rate[2], 2 * STEP_S if calibrated else STEP_S)
-        self.acc_g = (ax, ay, az)
+        self._acc_g = (ax, ay, az)
         if not calibrated:
             self._calibrate_gyro((gx, gy, gz))
-            self.gyro_dps = (0.0, 0.0, 0.0)
+            self._gyro_dps = (0.0, 0.0, 0.0)
         else:
             bx, by, bz = self._gyro_bias
-            self.gyro_dps = (gx - bx, gy - by, gz - bz)
+            self._gyro_dps = (gx - bx, gy - by, gz - bz)
         if now % 20 == 0:
             reading = self.baro.sample(height, 0.02)
             self.baro_asl, self.baro_pressure, self.baro_temp = (
                 reading.asl_m, reading.pressure_mbar, reading.temperature_c)
-            self.complementary.update_baro(self.baro_asl, 0.02)
+            self._complementary.update_baro(self.baro_asl, 0.02)
         # Estimators (the stabilizer waits for the gyro calibration)
         if calibrated and now % 4 == 0:
-            g, a = self.gyro_dps, self.acc_g
-            self.complementary.update_imu_floats(g[0], g[1], g[2], a[0], a[1], a[2], 0.004)
+            g, a = self._gyro_dps, self._acc_g
+            self._complementary.update_imu_floats(g[0], g[1], g[2], a[0], a[1], a[2], 0.004)
         if self.reset_estimation and self.estimator_type == ESTIMATOR_KALMAN:
             # the estimator task's reset (estimator_kalman.c: estimatorKalmanInit, then
             # resetEstimation = false without VALUE_UPDATED), from kalman.initialYaw
@@ -744,7 +868,7 @@ class SimulatedCrazyflie:
             self.reset_estimation = 0
         if calibrated and self.estimator_type == ESTIMATOR_KALMAN:
             # one sample per 2 ms: the filter averages what it gets over its 10 ms prediction
-            self.kalman.update_imu(self.gyro_dps, self.acc_g, 2 * STEP_S, flying=self.supervisor.is_flying)
+            self.kalman.update_imu(self._gyro_dps, self._acc_g, 2 * STEP_S, flying=self.supervisor.is_flying)
         # 100 Hz: idle high-level planner and battery.
         if now % 10 == 0:
             if self.supervisor.can_fly:
@@ -756,8 +880,8 @@ class SimulatedCrazyflie:
                 world.set_battery_voltage(v, self.index)
         # 25 Hz: supervisor.
         if calibrated and now % 40 == 0:
-            self.supervisor.update(now, self.commander.age_ms(now), any(r > 0 for r in self.motor_ratio),
-                                   self.acc_g)
+            self.supervisor.update(now, self.commander.age_ms(now), any(r > 0 for r in self._motor_ratio),
+                                   self._acc_g)
 
     def _control_step(self) -> None:
         sp = self.supervisor.filter_setpoint(self.commander.active)
@@ -769,12 +893,12 @@ class SimulatedCrazyflie:
             self._smc_step(sp, self.estimate())
             return
         self._smc_duty = None
-        estimator = self.kalman if self.estimator_type == ESTIMATOR_KALMAN else self.complementary
+        estimator = self.kalman if self.estimator_type == ESTIMATOR_KALMAN else self._complementary
         roll, pitch, yaw = estimator.attitude_deg()
-        g = self.gyro_dps
+        g = self._gyro_dps
         # in rate mode the setpoint's roll/pitch fields are the rates (AttitudeSetpoint's
         # roll_rate_dps/pitch_rate_dps, as the target property shows)
-        self._control = self.controller.update_floats(
+        self._control = self._controller.update_floats(
             (sp.mode, roll_rate_mode, pitch_rate_mode), sp.roll_deg, sp.pitch_deg, sp.yaw_rate_dps,
             sp.thrust, roll_rate_mode, pitch_rate_mode, sp.roll_deg, sp.pitch_deg, roll, pitch, yaw,
             g[0], g[1], g[2])
@@ -796,7 +920,7 @@ class SimulatedCrazyflie:
         # (THRUST_MAX per motor at a full command, platform_defaults_cf2.h)
         thrust_n = sp.thrust / FIRMWARE_COMMAND_FULL_SCALE * MOTOR_COUNT * FIRMWARE_THRUST_MAX_PER_MOTOR_N
         out = self.smc.update(self.uptime_ms / 1000.0, tuple(est.quaternion),
-                              tuple(math.radians(float(g)) for g in self.gyro_dps), tuple(q_d), thrust_n,
+                              tuple(math.radians(float(g)) for g in self._gyro_dps), tuple(q_d), thrust_n,
                               battery_voltage=self.battery_voltage)
         self._smc_duty = [float(d) for d in out.duty]
         self._control = (0, 0, 0, float(sp.thrust))
@@ -812,15 +936,16 @@ class SimulatedCrazyflie:
         self._filter_ms = now
         if self.controller_type == CONTROLLER_SMC and self._smc_duty is not None:
             duty = list(self._smc_duty) if allowed else [0.0, 0.0, 0.0, 0.0]
-            self.motor_ratio = [round(d * PWM_MAX) for d in duty]
+            self._motor_ratio = [round(d * PWM_MAX) for d in duty]
         else:
             if allowed:
-                r1, r2, r3, r4 = self.power.update_floats(*self._control, self.battery_voltage, max(steps, 1))
+                r1, r2, r3, r4 = self._power.update_floats(*self._control, self.battery_voltage,
+                                                           max(steps, 1))
             else:
                 # the firmware skips controlMotors: motors stopped, the voltage filter not updated
-                r1, r2, r3, r4 = self.power.update(self._ZERO_CONTROL, self.battery_voltage,
+                r1, r2, r3, r4 = self._power.update(self._ZERO_CONTROL, self.battery_voltage,
                                                    motors_allowed=False)
-            self.motor_ratio = [r1, r2, r3, r4]
+            self._motor_ratio = [r1, r2, r3, r4]
             duty = [r1 / PWM_MAX, r2 / PWM_MAX, r3 / PWM_MAX, r4 / PWM_MAX]
         if self.faults.stuck_motor is not None:
             duty[self.faults.stuck_motor] = self.faults.stuck_duty
@@ -848,6 +973,7 @@ class SimulatedCrazyflie:
     def set_battery_charge(self, soc: float) -> None:
         """Fault: set the battery's state of charge (0..1), e.g. 0.05 for a nearly empty one."""
         self.battery.set_state_of_charge(soc)
+        self._touched()
 
     def set_battery_voltage_override(self, voltage: float | None) -> None:
         """Fault/test: hold the battery at ``voltage`` [V] (motors and pm.vbat), below the LiPo
@@ -855,6 +981,7 @@ class SimulatedCrazyflie:
         if voltage is not None and not (math.isfinite(voltage) and 0.0 < voltage <= 5.0):
             raise ParameterError(f"battery voltage override must be within (0, 5] V, got {voltage!r}")
         self._voltage_override = voltage
+        self._touched()
         if voltage is not None:
             self.world.set_battery_voltage(voltage, self.index)
 
@@ -877,6 +1004,7 @@ class SimulatedCrazyflie:
             raise ParameterError(f"stuck motor duty must be within [0, 1], got {duty!r}")
         self.faults = FirmwareFaults(stuck_motor=motor, stuck_duty=duty)
         self._motors_dirty = True
+        self._touched()
 
     # ------------------------------------------------------------------ truth, for tests
 

@@ -49,6 +49,7 @@ from groundstation.control.parameter_error import ParameterError
 from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED, CrazyflieParams
 from groundstation.drivers.crazyradio.radio_capacity import RadioProfile
 from groundstation.drivers.crazyradio.sim.firmware import SimFirmwareConfig, SimulatedCrazyflie
+from groundstation.drivers.crazyradio.sim.fleet_firmware import firmware_backend, fleet_for, release_fleet
 from groundstation.drivers.crazyradio.sim.shared_radio import LatencyStats, SharedRadio, SharedRadioConfig
 from groundstation.drivers.crazyradio.sim.world import RealTimePacer, SimWorld, WorldConfig
 
@@ -510,11 +511,20 @@ class SimServer:
 
 
 def advance(world: SimWorld, firmwares: Sequence[SimulatedCrazyflie], steps: int,
-            send: Callable[[int, bytes], None] | None = None) -> None:
+            send: Callable[[int, bytes], None] | None = None, backend: str = "auto") -> None:
     """Advance firmwares and physics together by ``steps`` 1 ms steps: each firmware runs its
     loops on the current state (setting its motors), then the world steps. The UDP server and the
     lockstep simulation both advance through here; ``send(i, datagram)`` receives what drone ``i``
-    transmits (dropped when None)."""
+    transmits (dropped when None).
+
+    ``backend``: ``"scalar"`` ticks each firmware; ``"vector"`` runs the fleet's hot loops as one
+    array state (:class:`~groundstation.drivers.crazyradio.sim.fleet_firmware.FleetFirmware`, kept
+    per world from one call to the next; the same numbers); ``"auto"`` picks by the fleet's size
+    (:func:`~groundstation.drivers.crazyradio.sim.fleet_firmware.firmware_backend`)."""
+    if firmware_backend(len(firmwares), backend) == "vector":
+        fleet_for(world, firmwares).advance(steps, send)
+        return
+    release_fleet(world)
     for _ in range(steps):
         for i, fw in enumerate(firmwares):
             out = fw.tick()

@@ -4,6 +4,7 @@ stack (figures are judged in the bench, never here: these check what is measured
 import json
 
 from groundstation.bench.bench_sim import measure_full_stack, run_bench_sim
+from groundstation.drivers.crazyradio.sim.fleet_firmware import firmware_backend
 
 
 def test_bench_sim_flies_the_firmware_with_the_physics_and_reports_both(tmp_path, capsys):
@@ -16,6 +17,7 @@ def test_bench_sim_flies_the_firmware_with_the_physics_and_reports_both(tmp_path
         d = report["details"][n]
         # the drones took off from the floor under their firmware and hover: the firmware was in the loop
         assert d["min_height_m"] > 0.5 and d["steps"] > 0 and d["real_time_factor"] > 0.0
+        assert d["firmware"] == firmware_backend(int(n))  # the loop advance chose for that size
     assert "load average" in capsys.readouterr().out
 
 
