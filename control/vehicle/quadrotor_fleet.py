@@ -301,6 +301,61 @@ _SELECT, _COEF = _product_tables()
 _NTERMS = _COEF.shape[0]
 
 
+# ================================================================== the sensors' truth over the fleet
+#
+# sensor_truth_all / imu_truth_all evaluate specific_force for every drone with the per-drone
+# code's own operations in its own order (so each row is bit for bit sensor_truth), as a few numpy
+# calls on contiguous (rows, N) buffers: a gather of state rows, their products, then sums over
+# row blocks. Small arrays make numpy's per-call cost dominate (about 0.4 µs a call on N = 10, three
+# times that with a strided or broadcast operand), so the buffers, their row views and these tables
+# are made once; every row of a block that has nothing to do carries an exact identity (a product
+# with 1, a sum with −0.0) instead of costing a call of its own.
+#
+# The rotation R{q}ᵀ w of specific_force, its 3×3 entries in "blocks" by the component of w they
+# multiply, block j = [R₀ⱼ, R₁ⱼ, R₂ⱼ] (so that s = block₀ wx + block₁ wy + block₂ wz, summed in that
+# order, as specific_force does). Each entry is a sum of up to four signed quadratic terms, in
+# specific_force's order; its 2·(a ± b) are summed as 2a ± 2b (exact: doubling is). The products
+# are (left state row, right state row, multiplier); _Z is the −0.0 that an entry with fewer terms
+# adds (x + −0.0 is x, to the last bit, also for x = ±0.0).
+_Z = (_ONE, _ONE, -0.0)
+_ST_M_TERMS = (
+    # R₀₀ = q0² + q1² − q2² − q3²; R₁₀ = 2(q1q2 − q0q3); R₂₀ = 2(q1q3 + q0q2)
+    ((0, 0, 1.0), (1, 1, 1.0), (2, 2, -1.0), (3, 3, -1.0)),
+    ((1, 2, 2.0), (0, 3, -2.0), _Z, _Z),
+    ((1, 3, 2.0), (0, 2, 2.0), _Z, _Z),
+    # R₀₁ = 2(q1q2 + q0q3); R₁₁ = q0² − q1² + q2² − q3²; R₂₁ = 2(q2q3 − q0q1)
+    ((1, 2, 2.0), (0, 3, 2.0), _Z, _Z),
+    ((0, 0, 1.0), (1, 1, -1.0), (2, 2, 1.0), (3, 3, -1.0)),
+    ((2, 3, 2.0), (0, 1, -2.0), _Z, _Z),
+    # R₀₂ = 2(q1q3 − q0q2); R₁₂ = 2(q2q3 + q0q1); R₂₂ = q0² − q1² − q2² + q3²
+    ((1, 3, 2.0), (0, 2, -2.0), _Z, _Z),
+    ((2, 3, 2.0), (0, 1, 2.0), _Z, _Z),
+    ((0, 0, 1.0), (1, 1, -1.0), (2, 2, -1.0), (3, 3, 1.0)),
+)
+# Product rows P (per drone: the multiplier is a float or the name of a per-drone constant):
+#   0..8    the entries' first terms     9 k_l·ΣΩ² (P[9] is set to ΣΩ² before the multipliers)
+#   10..18  −(d/m)·V, each component three times (the w of block 0, 1, 2)       19 1/m
+#   20..28  the entries' second terms    29 −0.0
+#   30..38  F_ext/m, each component three times (set_external_wrench)         39 −0.0
+#   40..48  the entries' third terms     49..57 their fourth terms
+#   58..60  scratch: the specific force is summed here    61..63 ω_B    64 z
+# so that Q = P[0:20] + P[20:40] holds [the entries' first two terms summed (0..8), k_l ΣΩ² (9)]
+# and [w = F_ext/m − (d/m) V per block (10..18), 1/m (19)]; two more sums complete the entries;
+# T = Q[0:10] ⊙ Q[10:20] is [every entry times its w (0..8), k_l ΣΩ²/m (9)], and the specific
+# force is T[0:3] + T[3:6] + T[6:9], plus the thrust on z; P[58:64] is then (f_B, ω_B).
+_ST_ROWS: tuple[tuple[int, int, float | str], ...] = (
+    *(terms[0] for terms in _ST_M_TERMS), (_ONE, _ONE, "k_l"),
+    *((row, _ONE, "-drag") for row in (7, 7, 7, 8, 8, 8, 9, 9, 9)), (_ONE, _ONE, "inv_mass"),
+    *(terms[1] for terms in _ST_M_TERMS), _Z,
+    *((_ONE, _ONE, f"fom{j}") for j in (0, 0, 0, 1, 1, 1, 2, 2, 2)), _Z,
+    *(terms[2] for terms in _ST_M_TERMS),
+    *(terms[3] for terms in _ST_M_TERMS),
+    (_ONE, _ONE, 0.0), (_ONE, _ONE, 0.0), (_ONE, _ONE, 0.0),
+    (4, _ONE, 1.0), (5, _ONE, 1.0), (6, _ONE, 1.0), (13, _ONE, 1.0),
+)
+_ST_THRUST, _ST_FOM, _ST_OUT = 9, slice(30, 39), slice(58, 64)
+
+
 def _rotor_matrix(thrust_gain: float, roll_gain: float, pitch_gain: float,
                   yaw_gain: float) -> NDArray[np.float64]:
     """The 4×4 matrix of :func:`rotor_accelerations` in Ω² (its external-torque part checked to be
@@ -482,7 +537,7 @@ class QuadrotorFleet:
         self._x[:, _ONE] = 1.0
         self._z = np.zeros((n, 4, 3))  # per rotor [Ω, i_a, applied voltage B_e·U_m]
         self._drive = np.zeros((n, 4))
-        self._drive_rows = self._drive.tolist()
+        self._drive_rows = self._drive.tolist()  # the per-drone kernel's copy (_sync_drive)
         self._drive_dirty = False
         self._voltage = np.array([p.battery_voltage for p in params])
         self._s_voltage = self._voltage.tolist()  # the same as floats, for the per-drone fast paths
@@ -494,14 +549,7 @@ class QuadrotorFleet:
         self._last_impact_speed = np.zeros(n)
         self._max_impact_speed = np.zeros(n)
         self._scalar_dirty = False
-        # drive_ratios' constants as (N, 1) columns, for set_motor_duty_trusted_all
-        self._duty_map_columns = tuple(np.array([[k.duty_map[j]] for k in self._consts]) for j in range(5))
-        # F_ext/m, the rows of _force_over_mass as an (N, 3) array (sensor_truth_all)
-        self._force_over_mass_array = np.zeros((n, 3))
-        self._inv_mass_column = np.array([[k.inv_mass] for k in self._consts])
-        self._k_l_column = np.array([k.k_l for k in self._consts])
-        self._drag_column = np.array([[k.drag_over_mass] for k in self._consts])
-        self._gravity_column = np.array([k.gravity for k in self._consts])
+        self._setup_fleet_access()
         if self.backend == "vector":
             self._setup_vector()
         else:
@@ -514,6 +562,97 @@ class QuadrotorFleet:
             else:
                 self._scalar_steppers(k)
         self._inputs_changed()
+
+    def _setup_fleet_access(self) -> None:
+        """The buffers, row views and tables of the fleet-wide accessors (:meth:`sensor_truth_all`,
+        :meth:`imu_truth_all`, :meth:`set_motor_duty_trusted_all`), made once: their per-call cost
+        on a few drones is numpy's per-call cost, so each is a fixed sequence of numpy calls on
+        contiguous preallocated arrays (see :data:`_ST_ROWS`)."""
+        n = self.n
+        consts = self._consts
+        per_drone = {"k_l": [k.k_l for k in consts], "-drag": [-k.drag_over_mass for k in consts],
+                     "inv_mass": [k.inv_mass for k in consts]}
+        rows = len(_ST_ROWS)
+        mult = np.empty((rows, n))
+        for r, (_, _, m) in enumerate(_ST_ROWS):
+            # F_ext/m starts at 0 (no external force) and follows set_external_wrench
+            mult[r] = (0.0 if m.startswith("fom") else per_drone[m]) if isinstance(m, str) else m
+        self._st_mult = mult
+        index = np.array([a for a, _, _ in _ST_ROWS] + [b for _, b, _ in _ST_ROWS], dtype=np.intp)
+        pair = np.empty((2 * rows, n))
+        prod = np.empty((rows, n))
+        q = np.empty((20, n))
+        t = np.empty((10, n))
+        om = np.empty((4, n))
+        sq = np.empty((4, n))
+        speed_t = self._z[:, :, 0].T   # _z is never replaced: a view for good
+        on_ground = self._on_ground    # (idem)
+        ground = np.zeros((10, n))     # q[9:19] of a drone on the floor: no thrust, w = g ẑ
+        ground[7:10] = [k.gravity for k in consts]
+        left, right = pair[:rows], pair[rows:]
+        sq0, sq1, sq2, sq3 = sq
+        thrust = prod[_ST_THRUST]
+        first, second, third, fourth = prod[0:20], prod[20:40], prod[40:49], prod[49:58]
+        entries, q_m, q_w, q_ground = q[0:9], q[0:10], q[10:20], q[9:19]
+        t0, t1, t2, t_thrust = t[0:3], t[3:6], t[6:9], t[9]
+        force, force_z = prod[58:61], prod[60]
+        mul, add, copyto = np.multiply, np.add, np.copyto
+
+        def sensor_rows(x: NDArray[np.float64], any_on_ground: bool) -> None:
+            """prod[58:64] = (f_B, ω_B) and prod[64] = z of every drone, from the state rows ``x``
+            ((≥ 14, N), the state layout) and the rotor speeds."""
+            x.take(index, 0, pair, "clip")   # (the method, positional: np.take's keywords cost 3x)
+            mul(left, right, prod)
+            om[:] = speed_t
+            mul(om, om, sq)
+            add(sq0, sq1, thrust)            # ΣΩ², summed in specific_force's order
+            add(thrust, sq2, thrust)
+            add(thrust, sq3, thrust)
+            mul(prod, mult, prod)
+            add(first, second, q)
+            if any_on_ground:
+                copyto(q_ground, ground, "same_kind", on_ground)
+            add(entries, third, entries)
+            add(entries, fourth, entries)
+            mul(q_m, q_w, t)
+            add(t0, t1, force)
+            add(force, t2, force)
+            add(force_z, t_thrust, force_z)
+
+        self._st_rows = sensor_rows
+        self._st_source = np.empty((_NSTATE, n))   # the per-drone kernel's state, transposed
+        self._st_imu = prod[_ST_OUT].T             # (N, 6) [f_B, ω_B]
+        self._st_force, self._st_rate, self._st_height = prod[58:61].T, prod[61:64].T, prod[64]
+        self._st_speed = self._z[:, :, 0]
+        self._vector = self.backend == "vector"
+        # drive_ratios over the fleet: its constants expanded to (N, 4) (a broadcast operand costs
+        # twice a plain one), the applied voltage B_e per motor kept beside _voltage
+        duty_map = [np.array([[k.duty_map[j]] * 4 for k in consts]) for j in range(5)]
+        a4, b4, c4, pwm4, scale4 = duty_map
+        zeros4, ones4 = np.zeros((n, 4)), np.ones((n, 4))
+        work, grams = np.empty((n, 4)), np.empty((n, 4))
+        maximum, minimum, sqrt = np.maximum, np.minimum, np.sqrt
+
+        def drive_ratios_all(duty: NDArray[np.float64], out: NDArray[np.float64]) -> None:
+            """out = drive_ratios of every row of ``duty`` (N, 4), with its operations in its
+            order: min(sqrt(max((a p + b) p + c, 0)) · scale, 1) for p = clip(d, 0, 1) · pwm_max."""
+            maximum(duty, zeros4, out=work)
+            minimum(work, ones4, out=work)
+            mul(work, pwm4, work)
+            mul(a4, work, grams)
+            add(grams, b4, grams)
+            mul(grams, work, grams)
+            add(grams, c4, grams)
+            maximum(grams, zeros4, out=grams)
+            sqrt(grams, grams)
+            mul(grams, scale4, grams)
+            minimum(grams, ones4, out=out)
+
+        self._drive_ratios_all = drive_ratios_all
+        self._drive_new = np.empty((n, 4))
+        self._applied = np.empty((n, 4))
+        self._voltage4 = np.repeat(self._voltage[:, None], 4, axis=1)
+        self._applied_view = self._z[:, :, 2]
 
     # ------------------------------------------------------------------ inputs
 
@@ -570,24 +709,27 @@ class QuadrotorFleet:
         """:meth:`set_drone_motor_duty_trusted` of every drone at once: ``duty`` an (N, 4) float64
         array of finite values (a vectorised simulated firmware's PWM ratios), not checked; values
         outside [0, 1] are still clipped by the map. The same result, to the last bit, as calling
-        the per-drone method for each row (the same map, :func:`drive_ratios`, in numpy)."""
-        a, b, c, pwm_max, scale = self._duty_map_columns
-        pwm = np.clip(duty, 0.0, 1.0) * pwm_max
-        grams = (a * pwm + b) * pwm + c
-        ratios = np.sqrt(np.maximum(grams, 0.0)) * scale
-        np.minimum(ratios, 1.0, out=ratios)
+        the per-drone method for each row (the same map, :func:`drive_ratios`, in numpy). The
+        array is not kept. About a dozen numpy calls on preallocated (N, 4) arrays."""
         if self._pending:
+            new = self._drive_new
+            self._drive_ratios_all(duty, new)
             self._sync_drive()
-            if np.array_equal(ratios, self._drive):
+            if np.array_equal(new, self._drive):
                 return  # the same input: the pending interval goes on
             self._flush()
-        self._drive[:] = ratios
-        self._drive_written()
-        applied = ratios * self._voltage[:, None]
-        if self.backend == "vector":
-            self._z[:, :, 2] = applied
+            self._drive[:] = new
         else:
-            volts = applied.tolist()
+            self._drive_ratios_all(duty, self._drive)
+            self._drive_dirty = False  # (every row written)
+        if self._vector:
+            # (the fleet kernel never reads _drive_rows: they are left as they are)
+            applied = self._applied
+            np.multiply(self._drive, self._voltage4, applied)
+            self._applied_view[:] = applied
+        else:
+            self._drive_written()
+            volts = (self._drive * self._voltage4).tolist()
             inputs = self._s_inputs
             for i in range(self.n):
                 inputs[i] = (volts[i], inputs[i][1])
@@ -619,6 +761,7 @@ class QuadrotorFleet:
             self._flush()
         self._voltage[index] = v
         self._s_voltage[index] = v
+        self._voltage4[index] = v
         self._drone_inputs_changed(index)
 
     def _drone_inputs_changed(self, i: int, ratios: Sequence[float] | None = None) -> None:
@@ -650,6 +793,7 @@ class QuadrotorFleet:
             self._flush()
         self._voltage[:] = v
         self._s_voltage = self._voltage.tolist()
+        self._voltage4[:] = self._voltage[:, None]
         self._inputs_changed()
 
     def set_external_wrench(self, force_world: ArrayLike, torque_body: ArrayLike) -> None:
@@ -663,7 +807,8 @@ class QuadrotorFleet:
         self._force[:] = force
         self._force_over_mass = [(fx * c.inv_mass, fy * c.inv_mass, fz * c.inv_mass)
                                  for (fx, fy, fz), c in zip(self._force.tolist(), self._consts, strict=True)]
-        self._force_over_mass_array = np.array(self._force_over_mass).reshape(self.n, 3)
+        # sensor_truth_all's F_ext/m rows, each component three times (_ST_ROWS)
+        self._st_mult[_ST_FOM] = np.repeat(np.array(self._force_over_mass).T, 3, axis=0)
         self._torque[:] = torque
         self._inputs_changed()
 
@@ -850,35 +995,37 @@ class QuadrotorFleet:
         or change them): body rates ω_B (N, 3) [rad/s], specific force in the body frame (N, 3)
         [m/s²], heights z (N,) [m] and rotor speeds Ω (N, 4) [rad/s]. Each row is the same, to
         the last bit, as :meth:`sensor_truth` of that drone (the same operations in the same
-        order, in numpy)."""
+        order, in numpy: :data:`_ST_ROWS`). A reader of the IMU only: :meth:`imu_truth_all`.
+        About 20 numpy calls on the fleet's own preallocated buffers: call it (and
+        :meth:`imu_truth_all`, :meth:`set_motor_duty_trusted_all`) from one thread at a time (the
+        simulated firmware's), not beside itself in another thread."""
+        self._fleet_sensor_rows()
+        return (self._st_rate.copy(), self._st_force.copy(), self._st_height.copy(),
+                self._st_speed.copy())
+
+    def imu_truth_all(self, out: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+        """What an ideal IMU measures on every drone: one (N, 6) array, row i
+        ``[specific force f_B (3) [m/s²], body rate ω_B (3) [rad/s]]``, bit for bit
+        ``(*sensor_truth(i)[1], *sensor_truth(i)[0])``; the cheaper half of
+        :meth:`sensor_truth_all` (heights: ``positions[:, 2]``, rotor speeds: :attr:`rotor_speeds`).
+        A new array, or written into ``out`` (an (N, 6) float64 array, returned) if given."""
+        self._fleet_sensor_rows()
+        if out is None:
+            return self._st_imu.copy()
+        out[...] = self._st_imu
+        return out
+
+    def _fleet_sensor_rows(self) -> None:
+        """Evaluate specific_force (and gather ω_B, z) of every drone into the accessors' rows."""
         if self._pending:
             self._flush()
-        self._sync_to_arrays()
-        x = self._x
-        om = self._z[:, :, 0].copy()
-        q0, q1, q2, q3 = x[:, 0], x[:, 1], x[:, 2], x[:, 3]
-        fom = self._force_over_mass_array
-        drag = self._drag_column[:, 0]
-        wx = fom[:, 0] - drag * x[:, 7]
-        wy = fom[:, 1] - drag * x[:, 8]
-        wz = fom[:, 2] - drag * x[:, 9]
-        o0, o1, o2, o3 = om[:, 0], om[:, 1], om[:, 2], om[:, 3]
-        thrust = self._k_l_column * (o0 * o0 + o1 * o1 + o2 * o2 + o3 * o3) * self._inv_mass_column[:, 0]
-        if self._any_on_ground:
-            ground = self._on_ground
-            wx = np.where(ground, 0.0, wx)
-            wy = np.where(ground, 0.0, wy)
-            wz = np.where(ground, self._gravity_column, wz)
-            thrust = np.where(ground, 0.0, thrust)
-        # R{q}ᵀ w (SPEC §0.2), as specific_force writes it
-        acc = np.empty((self.n, 3))
-        acc[:, 0] = ((q0 * q0 + q1 * q1 - q2 * q2 - q3 * q3) * wx + 2 * (q1 * q2 + q0 * q3) * wy
-                     + 2 * (q1 * q3 - q0 * q2) * wz)
-        acc[:, 1] = (2 * (q1 * q2 - q0 * q3) * wx + (q0 * q0 - q1 * q1 + q2 * q2 - q3 * q3) * wy
-                     + 2 * (q2 * q3 + q0 * q1) * wz)
-        acc[:, 2] = (2 * (q1 * q3 + q0 * q2) * wx + 2 * (q2 * q3 - q0 * q1) * wy
-                     + (q0 * q0 - q1 * q1 - q2 * q2 + q3 * q3) * wz + thrust)
-        return x[:, _W].copy(), acc, x[:, 13].copy(), om
+        if self._vector:
+            self._st_rows(self._X, self._any_on_ground)
+        else:
+            self._sync_to_arrays()
+            source = self._st_source
+            source[...] = self._x.T
+            self._st_rows(source, self._any_on_ground)
 
     def specific_force_body(self, index: int | None = None) -> NDArray[np.float64]:
         """What an ideal accelerometer measures [m/s²], body frame, (N, 3): R{q}ᵀ (V̇ + g ẑ)

@@ -400,18 +400,19 @@ class FleetFirmware:
         """One even millisecond of every array drone: _sensor_step, _control_step, _motor_step."""
         vec = self._vec
         fws = self.firmwares
-        body_rate, specific_force, height, rotor_speed = self.world.fleet.sensor_truth_all()
-        if not self._all_rows:
-            rows = self._rows
-            body_rate, specific_force = body_rate[rows], specific_force[rows]
-            height, rotor_speed = height[rows], rotor_speed[rows]
-        self._imu_sample(specific_force, body_rate)
+        fleet = self.world.fleet
+        rows = None if self._all_rows else self._rows
+        # [f_B, ω_B] of every drone, a new array; the heights and rotor speeds only when read
+        raw = fleet.imu_truth_all()
+        self._imu_sample(raw if rows is None else raw[rows])
         if now % 20 == 0:
-            self._baro(vec, height.tolist())
+            height = fleet.positions[:, 2]
+            self._baro(vec, (height if rows is None else height[rows]).tolist())
         if now % 4 == 0:
             self._mahony()
         if now % 10 == 0:
-            self._hundred_hertz(vec, now, rotor_speed)
+            rotor_speed = fleet.rotor_speeds
+            self._hundred_hertz(vec, now, rotor_speed if rows is None else rotor_speed[rows])
         if now % 40 == 0:
             acc = self._acc.tolist()
             running = (self._ratio > 0.0).any(axis=1).tolist()
@@ -427,8 +428,10 @@ class FleetFirmware:
 
     # ------------------------------------------------------------------ sensors
 
-    def _imu_sample(self, specific_force: np.ndarray, body_rate: np.ndarray) -> None:
-        """ImuModel.sample_floats over the fleet (2 ms bias walk), then the boot gyro bias off."""
+    def _imu_sample(self, raw: np.ndarray) -> None:
+        """ImuModel.sample_floats over the fleet (2 ms bias walk) of ``raw`` ((rows, 6): the true
+        specific force [m/s²] and body rate [rad/s], body frame; scaled in place), then the boot
+        gyro bias off."""
         if self._refill_in <= 0:
             self._refill()
         self._refill_in -= 1
@@ -440,7 +443,6 @@ class FleetFirmware:
         else:
             z = self._blocks[self._arange, cursor]
         cursor += self._mask
-        raw = np.concatenate((specific_force, body_rate), axis=1)
         raw *= self._scale6
         raw += self._bias6
         raw += self._white6 * z[:, :6]

@@ -475,10 +475,10 @@ class SimServer:
                 self._transmit(index, data)
 
     def _take_snapshot(self) -> PoseSnapshot:
-        positions, quaternions = self.world.poses()
-        fleet = self.world.fleet
-        return PoseSnapshot(self.world.time, positions, quaternions, fleet.velocities,
-                            fleet.angular_velocities)
+        # the newest integrated state at its own time, not a read that would make the physics
+        # integrate every millisecond: Motive moves each pose on to its frame's exposure anyway
+        t, positions, quaternions, velocities, rates = self.world.integrated_snapshot()
+        return PoseSnapshot(t, positions, quaternions, velocities, rates)
 
     def world_time_at(self, t: float) -> float:
         """The world time [s] due at ``t`` [s on :attr:`clock`] (the pacer's schedule: step k from

@@ -129,7 +129,10 @@ class SimWorld:
         self.disturbances = tuple(copy.deepcopy(list(disturbances)))
         self.rng = np.random.default_rng(self.config.seed)
         self.step_count = 0
-        self._duty_rows = [[0.0, 0.0, 0.0, 0.0] for _ in range(self.n)]
+        # the duty last set per motor: rows of floats (the per-drone setters), or, after
+        # set_motor_duty_trusted_all, None and the array _duty_all (made rows when next needed)
+        self._duty_rows: list[list[float]] | None = [[0.0, 0.0, 0.0, 0.0] for _ in range(self.n)]
+        self._duty_all = np.zeros((self.n, 4))
         if initial_positions is None:
             start = np.zeros((self.n, 3))
             start[:, 0] = 0.5 * np.arange(self.n)
@@ -231,7 +234,8 @@ class SimWorld:
         if d.shape != (4,):
             raise ParameterError(f"motor duty of one drone must have shape (4,), got {d.shape}")
         self.fleet.set_drone_motor_duty(int(index), d.tolist())
-        self._duty_rows[index] = np.clip(d, 0.0, 1.0).tolist()
+        rows = self._duty_rows if self._duty_rows is not None else self._duty_rows_from_array()
+        rows[index] = np.clip(d, 0.0, 1.0).tolist()
 
     def set_drone_motor_duty_trusted(self, index: int, duty: list[float]) -> None:
         """:meth:`set_motor_duty` of one drone for the simulated firmware, which calls it up to
@@ -239,19 +243,32 @@ class SimWorld:
         construction (PWM ratios over 65535, a checked stuck-motor duty), so nothing is checked
         here; the list is kept (the caller must not change it afterwards)."""
         self.fleet.set_drone_motor_duty_trusted(index, duty)
-        self._duty_rows[index] = duty
+        rows = self._duty_rows
+        if rows is None:
+            rows = self._duty_rows_from_array()
+        rows[index] = duty
 
     def set_motor_duty_trusted_all(self, duty: NDArray[np.float64]) -> None:
         """:meth:`set_drone_motor_duty_trusted` of every drone at once, for a vectorised simulated
         firmware: ``duty`` an (N, 4) float64 array of values in [0, 1] by construction, not
         checked (not even its shape); the same result, to the last bit, as the per-drone call for
-        each row. The array is not kept (the caller may reuse it)."""
+        each row. The array is not kept (the caller may reuse it): it is copied into the world's
+        own (N, 4) array, which :attr:`motor_duty` and the per-drone setters read."""
         self.fleet.set_motor_duty_trusted_all(duty)
-        self._duty_rows = duty.tolist()
+        self._duty_all[:] = duty
+        self._duty_rows = None
+
+    def _duty_rows_from_array(self) -> list[list[float]]:
+        """The duty rows again, from the array of the last :meth:`set_motor_duty_trusted_all`
+        (before a per-drone setter changes one of them)."""
+        rows = self._duty_rows = self._duty_all.tolist()
+        return rows
 
     @property
     def motor_duty(self) -> NDArray[np.float64]:
         """The PWM duty last set per motor, (N, 4) copy."""
+        if self._duty_rows is None:
+            return self._duty_all.copy()
         return np.array(self._duty_rows, dtype=np.float64)
 
     def set_battery_voltage(self, voltage: float, index: int) -> None:

@@ -205,3 +205,29 @@ def test_with_the_firmware_in_the_loop_the_physics_integrates_once_per_2_ms():
         assert world.fleet.integrations - integrations == steps * 1e-3 / held
     assert heights[2e-3].max() > 0.5                 # it took off
     assert np.abs(heights[2e-3] - heights[1e-3]).max() < 1e-4
+
+
+@pytest.mark.parametrize("backend", BACKENDS)
+def test_the_duty_read_back_after_fleet_wide_and_per_drone_setters_in_any_order(backend):
+    # set_motor_duty_trusted_all keeps its duty as an array, made rows again when a per-drone
+    # setter changes one drone: motor_duty and the physics are those of per-drone calls only
+    each, mixed = flying_world(backend), flying_world(backend)
+    rng = np.random.default_rng(5)
+    for k in range(24):
+        duty = rng.uniform(0.45, 0.8, (3, 4))
+        for i in range(3):
+            each.set_drone_motor_duty_trusted(i, duty[i].tolist())
+        mixed.set_motor_duty_trusted_all(duty)
+        if k % 3:
+            mixed.set_drone_motor_duty_trusted(k % 3, duty[k % 3].tolist())  # the same again
+        if k % 4 == 1:    # one drone changed on its own, by either per-drone setter
+            row = (duty[2] * 0.9).tolist()
+            each.set_drone_motor_duty_trusted(2, row)
+            if k % 8 == 1:
+                mixed.set_motor_duty(row, index=2)
+            else:
+                mixed.set_drone_motor_duty_trusted(2, row)
+        np.testing.assert_array_equal(mixed.motor_duty, each.motor_duty)
+        each.step(1)
+        mixed.step(1)
+    np.testing.assert_array_equal(mixed.fleet.state_vector(), each.fleet.state_vector())
