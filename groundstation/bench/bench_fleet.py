@@ -23,9 +23,12 @@ Figures:
 * ``backend.motive``: how late the simulated Motive's frames left (their schedule is the clock's,
   not the world's);
 * ``failsafes``, ``collisions``, ``final_states``, ``rmse_m``;
-* ``radios``: per simulated radio its busy share (cflib polls whenever telemetry flows), load (the
+* ``radio_model``: per simulated radio its busy share (cflib polls whenever telemetry flows), load (the
   transactions that carried a packet), uplink and downlink loss, the uplink wait, and per drone the
-  setpoints per second that reached its firmware.
+  setpoints per second that reached its firmware;
+* the issue's summary: ``fleet`` {``drones``, ``max_lag_ms``, ``backend_cpu_per_drone``,
+  ``failsafes`` (a count), ``collisions``} and ``radio_figures`` [{``uri_index``, ``drones``,
+  ``packets_per_s``, ``loss``, ``latency_ms_p99``, ``setpoint_hz``}] (``radios`` is the count).
 
 The real-time figures need a quiet machine: the load average is printed with them.
 """
@@ -135,7 +138,30 @@ def fleet_report(cfg: Config, radios: int, protocol: str, seconds: float, cpu: i
         "loop": {k: summary.get("loop", {}).get(k) for k in ("lateness_p99_ms", "deadline_misses")},
         "mocap_to_setpoint_ms": summary.get("mocap_to_setpoint_ms"),
         "radio_model": backend.get("radios", {}),
+        # the issue's summary keys (issue 21): the fleet in one record, and each radio's figures
+        "fleet": {"drones": len(cfg.drones), "max_lag_ms": worst,
+                  "backend_cpu_per_drone": backend.get("cpu_per_drone"),
+                  "failsafes": sum(len(v) for v in failsafes.values()),
+                  "collisions": summary["collisions"]},
+        "radio_figures": radio_figures(backend.get("radios", {})),
     }
+
+
+def radio_figures(model: dict) -> list[dict]:
+    """Per simulated radio (the back end's ``radios`` report): its index, its drones, the packets a
+    second it carried (its drones' uplink packets and telemetry), the uplink loss, the
+    uplink wait's 99th percentile [ms] and the setpoints a second each drone's firmware got."""
+    out = []
+    for index, r in sorted(model.items(), key=lambda kv: int(kv[0])):
+        drones = r.get("drones", {})
+        carried = sum(d.get("uplink_carried_per_s", 0.0) + d.get("downlink_carried_per_s", 0.0)
+                      for d in drones.values())
+        out.append({"uri_index": int(index), "drones": sorted(drones),
+                    "packets_per_s": round(carried, 1),
+                    "loss": r.get("uplink_loss"),
+                    "latency_ms_p99": (r.get("uplink_wait") or {}).get("p99_ms_at_most"),
+                    "setpoint_hz": {n: d.get("setpoint_hz") for n, d in sorted(drones.items())}})
+    return out
 
 
 def print_report(out: dict) -> None:

@@ -16,7 +16,8 @@ The ``firmware`` column says which loop ran the firmwares: each drone's own tick
 fleet's array state (``vector``, drivers/crazyradio/sim/fleet_firmware.py), chosen by the fleet's size
 as ``server.advance`` chooses it. The real-time factor is simulated time over wall time
 (``cpu_real_time_factor``: over the process's CPU time, less sensitive to other load on the machine).
-Figures are printed and, with ``--json``, written as ``{"real_time_factor": {"1": x, "10": y, ...}, ...}``.
+Figures are printed and, with ``--json``, written as ``{"real_time_factor": {"1": x, "10": y, ...}, ...}``,
+the same figures also under ``firmware_physics`` (the firmware with the physics) or ``full`` (``--full``).
 """
 
 from __future__ import annotations
@@ -311,6 +312,9 @@ def run_bench_sim(drone_counts: Sequence[int], step: float, seconds: float, inte
         "load_average": _load_average(),
         "machine": machine,
         "real_time_factor": {k: round(v["real_time_factor"], 2) for k, v in results.items()},
+        # the issue's key (issue 21): firmware + physics per fleet size (absent when physics only)
+        **({"firmware_physics": {k: round(v["real_time_factor"], 2) for k, v in results.items()}}
+           if with_firmware else {}),
         "physics_real_time_factor": {k: round(v["real_time_factor"], 2) for k, v in physics.items()},
         "details": results,
         "physics_details": physics,
@@ -347,6 +351,7 @@ def _run_full(machine: dict[str, object], json_path: str | None) -> int:
         "load_average": _load_average(),
         "machine": machine,
         "real_time_factor": {k: round(v["real_time_factor"], 2) for k, v in results.items()},
+        "full": {k: round(v["real_time_factor"], 2) for k, v in results.items()},  # the issue's key
         "details": results,
     }
     if json_path and not write_bench_json(json_path, json.dumps(report, indent=2)):

@@ -13,6 +13,7 @@ def test_bench_sim_flies_the_firmware_with_the_physics_and_reports_both(tmp_path
     report = json.loads(path.read_text())
     assert report["measures"] == "firmware+physics"
     assert set(report["real_time_factor"]) == set(report["physics_real_time_factor"]) == {"1", "2"}
+    assert report["firmware_physics"] == report["real_time_factor"]     # the key
     for n in ("1", "2"):
         d = report["details"][n]
         # the drones took off from the floor under their firmware and hover: the firmware was in the loop
@@ -24,7 +25,8 @@ def test_bench_sim_flies_the_firmware_with_the_physics_and_reports_both(tmp_path
 def test_bench_sim_at_another_step_measures_the_physics_alone(tmp_path):
     path = tmp_path / "sim.json"
     assert run_bench_sim([1], 2e-3, 0.05, "rk4", "auto", str(path)) == 0
-    assert json.loads(path.read_text())["measures"] == "physics"
+    report = json.loads(path.read_text())
+    assert report["measures"] == "physics" and "firmware_physics" not in report
 
 
 def test_full_stack_measurement_flies_the_shipped_helix_through_the_pipelines():

@@ -156,6 +156,12 @@ def test_bench_fleet_reports_the_back_end_and_each_radio(capsys):
     out = fleet_report(cfg, 1, "inline", 10.0, 1, summary, "0.1 0.1 0.1")
     assert out["kept_real_time"] and out["max_lateness_ms"] == 3.2 and out["cpu_per_drone"] == 0.1
     assert out["radio_model"]["0"]["drones"]["cf1"]["setpoint_hz"] == pytest.approx(100.0, abs=1.0)
+    assert out["fleet"] == {"drones": 2, "max_lag_ms": 3.2, "backend_cpu_per_drone": 0.1, "failsafes": 0,
+                            "collisions": 0}
+    (fig,) = out["radio_figures"]
+    assert fig["uri_index"] == 0 and fig["drones"] == ["cf1", "cf2"] and fig["loss"] == 0.0
+    assert fig["packets_per_s"] == pytest.approx(200.0, rel=0.05)      # 2 drones x 100 setpoints
+    assert fig["latency_ms_p99"] is not None and fig["setpoint_hz"]["cf2"] == pytest.approx(100.0, abs=1.0)
     print_report(out)
     text = capsys.readouterr().out
     assert "kept real time: at worst 3.2 ms behind" in text and "cf2: setpoints 100 Hz" in text
