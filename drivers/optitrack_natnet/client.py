@@ -586,13 +586,19 @@ class NatNetClient:
 
     def latest(self, body: str | int, max_age_s: float | None = None) -> MocapPose | None:
         """The newest valid, tracked pose of ``body`` if it is at most ``max_age_s`` old (default
-        ``stale_after_s``); None otherwise (unknown body, lost tracking, silent server)."""
+        ``stale_after_s``); None otherwise (unknown body, lost tracking, silent server). Named as
+        :meth:`poses` names it: a pose decoded before the model definitions came in gets its
+        body's name when it is handed out."""
         body_id = self.body_id(body)
         pose = None if body_id is None else self._latest.get(body_id)
         if pose is None or not pose.tracking_valid:
             return None
         limit = self.config.stale_after_s if max_age_s is None else max_age_s
-        return pose if self.clock() - pose.receive_time <= limit else None
+        if self.clock() - pose.receive_time > limit:
+            return None
+        if pose.name is None and body_id in self._names:
+            pose = replace(pose, name=self._names[body_id])
+        return pose
 
     async def poses(self) -> AsyncIterator[MocapPose]:
         """Every valid pose as it arrives (a bounded queue: the oldest is dropped when full).

@@ -430,6 +430,23 @@ def test_client_keeps_serving_good_frames_under_a_flood_of_garbage():
     assert h.malformed + h.out_of_order + h.invalid_poses >= 1000  # counted, not crashed
 
 
+def test_the_latest_pose_decoded_before_the_model_definitions_is_named_too():
+    """The sibling of the race below, found by a fresh-clone run: ``latest("cf1")`` found the body
+    by the name the model definitions gave it since, and returned its pose still named None."""
+    from groundstation.drivers.optitrack_natnet.client import MocapPose
+
+    client = NatNetClient(NatNetClientConfig())
+    early = MocapPose(body_id=1, name=None, position=(0.0, 0.0, 1.0), quaternion=(1.0, 0.0, 0.0, 0.0),
+                      tracking_valid=True, mean_error=0.0, frame_number=7, motive_time_s=None,
+                      receive_time=client.clock(), exposure_time=None, latency_s=None)
+    client._latest[1] = early
+    client._names = {1: "cf1"}                        # the MODELDEF reply has arrived since
+    client._ids = {"cf1": 1}
+    pose = client.latest("cf1", max_age_s=10.0)
+    assert pose is not None and pose.name == "cf1" and pose.position == early.position
+    assert client.latest(1, max_age_s=10.0).name == "cf1"
+
+
 def test_a_pose_decoded_before_the_model_definitions_gets_its_name_when_handed_out():
     """CI found this race: in unicast, after a bitstream switch, frames overtake the MODELDEF reply
     during connect, so poses were queued with name None. The name is now filled in on delivery."""
