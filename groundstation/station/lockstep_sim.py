@@ -279,7 +279,7 @@ class LockstepSimulation:
             self.operator.apply(t)
             self._expose_due()
             positions, quats = self.world.poses()
-            self._sense(t, positions, quats)
+            self._sense(t)
             seen = Observation(positions, quats, tuple(fw.battery_voltage for fw in self.firmwares))
             done = fleet.step(t, self._deliver, lambda seen=seen: seen)
             self._advance_tick(self._start_step + (k + 1) * steps_per_tick)
@@ -298,8 +298,8 @@ class LockstepSimulation:
         with its arrival)."""
         while self._exposure_step() <= self.world.step_count:
             exposed = self._exposures * self._exposure_period
-            positions, quats = self.world.poses()
-            self._frames.append((exposed + self._mocap_latency, exposed, positions.copy(), quats.copy()))
+            positions, quats = self.world.poses()       # copies
+            self._frames.append((exposed + self._mocap_latency, exposed, positions, quats))
             self._exposures += 1
 
     def _advance_tick(self, end_step: int) -> None:
@@ -322,7 +322,7 @@ class LockstepSimulation:
                 return
             self._expose_due()
 
-    def _sense(self, t: float, positions: np.ndarray, quats: np.ndarray) -> None:
+    def _sense(self, t: float) -> None:
         """This tick's inputs from the simulated drones and Motive, as the station would receive
         them: link changes, telemetry (battery, IMU) and the mocap frames that have arrived by now,
         under the scheduled faults."""

@@ -132,6 +132,27 @@ def release_fleet(world: SimWorld) -> None:
         fleet.release_all()
 
 
+def _pid_axes(error: np.ndarray, delta: np.ndarray, integral_before: np.ndarray, gains: tuple,
+              dt3: np.ndarray, feedforward: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """One PID stage of every array drone, (rows, 3): the output and the new integral, with
+    OnboardPidController's operations in its order (``error`` measured-from-desired, ``delta`` the
+    negated change of the measurement, ``gains`` (kp, ki, kd, kff, integral limit), ``dt3`` the
+    period per axis, ``feedforward`` None where every kff is 0)."""
+    kp, ki, kd, kff, lim = gains
+    integral = error * dt3
+    integral += integral_before
+    np.maximum(integral, -lim, out=integral)
+    np.minimum(integral, lim, out=integral)
+    out = kp * error
+    d = kd * delta
+    d /= dt3
+    out += d
+    out += ki * integral
+    if feedforward is not None:
+        out += kff * feedforward
+    return out, integral
+
+
 class FleetFirmware:
     """The firmwares ``firmwares`` of ``world`` (module docstring); :meth:`advance` is
     ``server.advance`` for them."""
@@ -691,20 +712,9 @@ class FleetFirmware:
             col = arr[:, 2]
             if np.abs(col).max() > 180.0:
                 arr[:, 2] = np.where(col > 180.0, col - 360.0, np.where(col < -180.0, col + 360.0, col))
-        kp, ki, kd, kff, lim = self._att_gains
-        integral = error * dt3
-        integral += self._att_int
-        np.maximum(integral, -lim, out=integral)
-        np.minimum(integral, lim, out=integral)
-        self._att_int = integral
+        rate_des, self._att_int = _pid_axes(error, delta, self._att_int, self._att_gains, dt3,
+                                            des if self._att_kff else None)
         self._att_prev = euler.copy()
-        rate_des = kp * error
-        d = kd * delta
-        d /= dt3
-        rate_des += d
-        rate_des += ki * integral
-        if self._att_kff:
-            rate_des += kff * des
         if self._any_rate_mode:
             rate_des[:, 0] = np.where(self._rr_mode, des[:, 0], rate_des[:, 0])
             rate_des[:, 1] = np.where(self._pr_mode, des[:, 1], rate_des[:, 1])
@@ -713,20 +723,9 @@ class FleetFirmware:
         measured = self._gyro * self._gyro_sign
         error = rate_des - measured
         delta = self._rate_prev - measured
-        kp, ki, kd, kff, lim = self._rate_gains
-        integral = error * dt3
-        integral += self._rate_int
-        np.maximum(integral, -lim, out=integral)
-        np.minimum(integral, lim, out=integral)
-        self._rate_int = integral
+        out, self._rate_int = _pid_axes(error, delta, self._rate_int, self._rate_gains, dt3,
+                                        rate_des if self._rate_kff else None)
         self._rate_prev = measured
-        out = kp * error
-        d = kd * delta
-        d /= dt3
-        out += d
-        out += ki * integral
-        if self._rate_kff:
-            out += kff * rate_des
         np.trunc(out, out=out)
         np.maximum(out, -INT16_LIMIT, out=out)
         np.minimum(out, INT16_LIMIT, out=out)

@@ -19,14 +19,13 @@ from groundstation.core.pipeline_inputs import PoseSample
 from groundstation.station.lockstep_sim import LockstepSimulation
 
 
-def _helix(duration_s: float, **sim_changes) -> tuple:
+def _helix(**sim_changes):
     cfg = load_config(SCENARIO_DIR / "helix.toml")
-    cfg = dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, **sim_changes))
-    return cfg, duration_s
+    return dataclasses.replace(cfg, sim=dataclasses.replace(cfg.sim, **sim_changes))
 
 
 def test_poses_arrive_on_motives_schedule_with_their_age_and_the_truth_of_their_exposure():
-    cfg, _ = _helix(1.5, mocap_noise_m=0.0)
+    cfg = _helix(mocap_noise_m=0.0)
     sim = LockstepSimulation(cfg, "helix")
     poses: list[PoseSample] = []
     submit = sim.fleet.submit
@@ -65,7 +64,7 @@ def test_poses_arrive_on_motives_schedule_with_their_age_and_the_truth_of_their_
 
 
 def test_setpoints_reach_the_firmware_the_radio_latency_after_their_tick():
-    cfg, _ = _helix(1.0)
+    cfg = _helix()
     sim = LockstepSimulation(cfg, "helix")
     fw = sim.firmwares[0]
     arrivals: list[int] = []
@@ -86,20 +85,22 @@ def test_setpoints_reach_the_firmware_the_radio_latency_after_their_tick():
 HELD_BATTERY = (FaultConfig("battery_sag", 0.0, value=3.9),)
 
 
-def _fly(cfg, duration_s: float) -> dict:
-    d = LockstepSimulation(cfg, "helix").run(duration_s=duration_s)["drones"]["cf1"]
-    return d
+FLIGHT_S = 16.0
+
+
+def _fly(cfg) -> dict:
+    return LockstepSimulation(cfg, "helix").run(duration_s=FLIGHT_S)["drones"]["cf1"]
 
 
 def test_a_held_battery_and_the_links_delays_do_not_limit_cycle_the_station_but_did_table_3_1(monkeypatch):
     """The real-time soaks' limit cycle (a battery held at 3.9 V: no I·R sag, ~1.28x the height
     loop's gain) in lockstep: the station's gains track the helix; Table 3.1's, with half the
     boundary layer, climb and fall through it."""
-    cfg, duration = _helix(16.0, faults=HELD_BATTERY)
-    d = _fly(cfg, duration)
+    cfg = _helix(faults=HELD_BATTERY)
+    d = _fly(cfg)
     assert d["failsafes"] == [] and d["rmse_m"] < 0.02, d
     monkeypatch.setattr(PositionSmcGains, "station", staticmethod(PositionSmcGains.cascade))
-    old = _fly(cfg, duration)
+    old = _fly(cfg)
     assert old["rmse_m"] > 0.1, old
 
 
@@ -107,10 +108,10 @@ def test_a_held_battery_and_the_links_delays_do_not_limit_cycle_the_station_but_
 def test_slow_rotors_limit_cycle_unless_the_lead_is_set(rotor_lag_s, tracks):
     """A 140 ms plant (worn motors; published Crazyflie figures reach 140 ms) on a held battery: the
     height loop limit-cycles, unless ``[[drones]] rotor_lag_s`` sets the thrust lead."""
-    cfg, duration = _helix(16.0, faults=HELD_BATTERY, plant_rotor_lag_s=0.14)
+    cfg = _helix(faults=HELD_BATTERY, plant_rotor_lag_s=0.14)
     cfg = dataclasses.replace(cfg, drones=tuple(dataclasses.replace(d, rotor_lag_s=rotor_lag_s)
                                                 for d in cfg.drones))
-    d = _fly(cfg, duration)
+    d = _fly(cfg)
     if tracks:
         assert d["failsafes"] == [] and d["rmse_m"] < 0.02, d
     else:
