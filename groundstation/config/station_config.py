@@ -234,6 +234,12 @@ class StationConfig:
     planner_process: bool = True
     """Real time: the MPC planners run in a worker process, on the second core, so that ten drones'
     plans do not share the loop's core (``sim --fast`` plans inline; both give the same plans)."""
+    overload_land_fraction: float = 0.5
+    """Real time: the fleet lands when the loop has run less than this share of its ticks (over a
+    1 s window) for ``overload_land_after_s`` while a drone flies (0: never); under 0.9 it warns.
+    groundstation/station/loop_clock.py."""
+    overload_land_after_s: float = 2.0
+    """How long [s] the loop may run under ``overload_land_fraction`` before the fleet lands."""
 
 
 @dataclass(frozen=True)
@@ -512,6 +518,8 @@ def _station(t: _Table) -> StationConfig:
         t.number("extpose_rate_hz", 50.0, low=0.0, high=500.0),
         t.boolean("tick_on_mocap", False),
         t.boolean("planner_process", True),
+        t.number("overload_land_fraction", 0.5, low=0.0, high=0.9),
+        t.number("overload_land_after_s", 2.0, low=0.1, high=60.0),
     )
     t.done()
     ratio = c.control_rate_hz / c.planner_rate_hz

@@ -7,10 +7,13 @@ the simulated back end on 127.0.0.1 and flies it with this very station): stock 
 knows whether it is a simulation. This module imports no simulator.
 
 The loop is asyncio on the monotonic clock, drift-free: tick k is due at start + k·period, and each
-tick records its lateness; the fleet shell (groundstation/station/fleet.py) runs the pipelines'
-ticks, times them (a tick whose lateness and compute time exceed the period is a deadline miss) and
-keeps the records, the recorder, the clearance, the observers and the done test. The Rerun view gets
-copies through its bounded queue (never blocks the loop).
+tick records its lateness; a tick a whole period late skips the slots it missed, and every tick
+waits through the event loop, however late (groundstation/station/loop_clock.py, which also lands
+the fleet when the loop cannot keep its rate: ``station.overload_land_fraction``); the fleet shell
+(groundstation/station/fleet.py) runs the pipelines' ticks, times them (a tick whose lateness and
+compute time exceed the period is a deadline miss) and keeps the records, the recorder, the
+clearance, the observers and the done test. The Rerun view gets copies through its bounded queue
+(never blocks the loop).
 
 What the session flies through can die: the simulated back end's process, a Crazyradio, Motive.
 :class:`SessionWatch` ends the session then, after the drones' own failsafes, with the cause in
@@ -43,6 +46,7 @@ from groundstation.drivers.crazyradio.messages import AttitudeTelemetry, ImuTele
 from groundstation.drivers.optitrack_natnet.client import MocapPose, NatNetClient, NatNetClientConfig
 from groundstation.planning.mpc.fleet_planner import Planner
 from groundstation.station.fleet import FleetShell, Observation, StepView
+from groundstation.station.loop_clock import LoopLoad, OverloadGuard, TickClock, next_tick
 from groundstation.station.onboard_estimator_setup import EstimatorSetupError, setup_onboard_estimator
 from groundstation.station.operator_commands import OperatorCommands
 from groundstation.station.planner_worker import PlannerProcess
@@ -172,6 +176,8 @@ class SessionWatch:
 class LoopStats:
     lateness_s: RecentSamples = field(default_factory=RecentSamples)
     misses: int = 0
+    """Ticks that started a period late or more, and the ticks skipped."""
+    skipped: int = 0
 
 
 class RealtimeStation:
@@ -211,6 +217,8 @@ class RealtimeStation:
         self.pipelines = self.fleet.pipelines
         self.board, self.planner = self.fleet.board, self.fleet.planner
         self.stats = LoopStats()
+        self.overload: OverloadGuard | None = None
+        """The loop's overload guard, while and after the loop runs (loop_clock.py)."""
         self.operator = OperatorCommands(self.fleet, fault_schedule)
         self.watch = SessionWatch([d.name for d in config.drones])
         self.backend_watch: Callable[[], str | None] | None = None
@@ -436,14 +444,20 @@ class RealtimeStation:
         if self.on_clock_start is not None:
             self.on_clock_start(self._t0)  # the back end's faults run on this clock
         fleet.begin(duration_s, progress)
-        k = 0
         time_up = False
         frame_sync = self.config.station.tick_on_mocap
         if frame_sync:
             self._frame = asyncio.Event()
         due = start
+        clock = TickClock(start, period)
+        load = LoopLoad(period)
+        guard = self.overload = OverloadGuard(
+            len(self.pipelines), period, land_fraction=self.config.station.overload_land_fraction,
+            land_after_s=self.config.station.overload_land_after_s)
+        work_s = 0.0
         while True:
             now = time.monotonic()
+            skipped = 0
             if frame_sync:
                 # tick when Motive's frame lands; the clock (half a period late) only as a fallback
                 with contextlib.suppress(TimeoutError):
@@ -452,17 +466,28 @@ class RealtimeStation:
                 self._frame.clear()
                 now = time.monotonic()
                 lateness = 0.0 if got_frame else max(0.0, now - due - 0.5 * period)
+                if not got_frame and lateness >= period:  # the fallback a whole period late: skip ahead
+                    skipped = int(lateness // period)
+                    due += skipped * period
+                    lateness -= skipped * period
                 due = now + period if got_frame else due + period
             else:
-                due = start + k * period
-                if now < due:
-                    await asyncio.sleep(due - now)
-                    now = time.monotonic()
-                lateness = now - due
+                # through the event loop even when late: ticks run back to back without yielding read
+                # no socket (loop_clock.py: every drone's mocap timed out at once)
+                now, start_of = await next_tick(clock)
+                lateness, skipped = start_of.lateness_s, start_of.skipped
             self.stats.lateness_s.append(lateness)
+            self.stats.skipped += skipped
             if lateness > period:
                 self.stats.misses += 1
+            self.stats.misses += skipped
             t = now - self._t0
+            load.note(now, skipped, work_s)
+            verdict = guard.update(t, load.figures(), any(fleet.flying()))
+            if verdict.warning is not None:
+                (_log.error if verdict.land else _log.warning)("%s", verdict.warning)
+            if verdict.land:
+                fleet.request("land", [i for i, flying in enumerate(fleet.flying()) if flying])
             if now - start >= duration_s:
                 # the session's time is up: a drone still in the air lands first (closing its link
                 # would send a zero setpoint, and the firmware's watchdog stops its motors: it drops)
@@ -479,14 +504,15 @@ class RealtimeStation:
             self.operator.apply(t)
             if self.api is not None:
                 self.api.poll()
+            w0 = time.perf_counter()
             done = fleet.step(t, self._send, self._observe, lateness_s=lateness,
                               before_tick=lambda i, t=t: self._receive(i, t))
+            work_s = time.perf_counter() - w0
             if self.watch.update(t, [p.link_up for p in self.pipelines], self._last_pose_t, fleet.flying()):
                 _log.error("the session ends at t = %.2f s: %s", t, self.watch.cause.reason)
                 break
             if done:
                 break
-            k += 1
         flown = time.monotonic() - start
         summary = fleet.summary("realtime", flown)
         late = self.stats.lateness_s.values() * 1e3
@@ -494,6 +520,8 @@ class RealtimeStation:
             "lateness_p50_ms": round(float(np.median(late)), 3),
             "lateness_p99_ms": round(float(np.percentile(late, 99)), 3),
             "deadline_misses": self.stats.misses,
+            "ticks_skipped": self.stats.skipped,
+            **guard.summary(),
         }
         summary["ended_by"] = self.watch.cause.to_dict() if self.watch.cause is not None else None
         self._link_summary(summary, flown)
