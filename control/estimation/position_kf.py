@@ -131,6 +131,12 @@ del _block
 # (x, y) then (vx, vy), columns θ_b (5) and φ_b (4)
 _TILT_FLAT = np.array([8 * r + c for r0 in (0, 2) for r, c in ((r0, 5), (r0, 4), (r0 + 1, 5), (r0 + 1, 4))])
 _NO_INPUT = (0.0, 0.0, 0.0, 0.0)
+# the 6x6 position-velocity covariance from the blocks: the horizontal block's (x, y, vx, vy) rows and
+# columns (block indices 0-3: full 0, 1, 3, 4) and the vertical block's (z, vz) = (2, 5)
+_PV_H = (0, 1, 3, 4)
+_H_PV = np.array([8 * i + j for i in range(4) for j in range(4)])
+_PV_FROM_H = np.array([6 * i + j for i in _PV_H for j in _PV_H])
+_PV_ZV = np.array([6 * 2 + 2, 6 * 2 + 5, 6 * 5 + 2, 6 * 5 + 5])
 # The small products below are ``ndarray.dot``: the same BLAS call as ``np.dot`` and ``@``
 # (PyArray_MatrixProduct2), without the module function's Python-level dispatch (``@`` costs more still).
 _sum = np.add.reduce
@@ -565,12 +571,31 @@ class PositionKf:
         the parameters stay the same."""
         key = (Ts, self.g, self.mass, self.pitch_sign, self.roll_sign, self.noise)
         if self._block_cache is None or self._block_cache[0] != key:
-            A0, B0, Q = self._base_model(Ts)
-            vertical = tuple(float(v) for v in (A0[2, 5], B0[2, 2], B0[2, 3], B0[5, 2], B0[5, 3],
-                                                Q[2, 2], Q[2, 5], Q[5, 2], Q[5, 5]))
-            yaw = tuple(float(v) for v in (A0[8, 11], B0[8, 4], Q[8, 8], Q[8, 11], Q[11, 8], Q[11, 11]))
-            self._block_cache = (key, (A0[_HH].copy(), Q[_HH].copy(), vertical, yaw))
+            self._block_cache = (key, self._block_entries(Ts))
         return self._block_cache[1]
+
+    def _block_entries(self, Ts: float) -> tuple:
+        """:meth:`_base_model`'s block entries for ``Ts`` written out: A = I + Ts (the position and
+        drift rows), Q = E Σ Eᵀ entry by entry, each product in the order the matrix product forms it
+        (so the same numbers: tests/control/estimation/test_position_kf_blocks.py). In real time the
+        step differs on every tick, so the cache above rarely holds: building the 12x12 model for each
+        step was a tenth of the station's loop at 10 drones (measured)."""
+        h2 = 0.5 * Ts * Ts
+        n = self.noise
+        a2, w2, y2 = n.accel_process_std ** 2, n.gyro_bias_walk_std ** 2 * Ts, n.yaw_rate_process_std ** 2
+        A = np.eye(8)
+        A[0, 2] = A[1, 3] = A[4, 6] = A[5, 7] = Ts
+        pp, pv, vp, vv = (h2 * a2) * h2, (h2 * a2) * Ts, (Ts * a2) * h2, (Ts * a2) * Ts
+        Q = np.zeros((8, 8))
+        Q[0, 0] = Q[1, 1] = pp
+        Q[0, 2] = Q[1, 3] = pv
+        Q[2, 0] = Q[3, 1] = vp
+        Q[2, 2] = Q[3, 3] = vv
+        Q[6, 6] = Q[7, 7] = w2
+        m = self.mass
+        vertical = (Ts, h2 / m, -h2, Ts / m, -Ts, pp, pv, vp, vv)
+        yaw = (Ts, Ts, (Ts * y2) * Ts, 0.0, 0.0, w2)
+        return A, Q, vertical, yaw
 
     def _propagate_blocks(self, Ts: float, u: tuple[float, float, float, float]) -> bool:
         """:meth:`_propagate` per block (the covariance is block-diagonal: module constants)."""
@@ -776,17 +801,20 @@ class PositionKf:
                                       tuple[float, float], np.ndarray, bool, str]:
         """(time, position, velocity, (φ̂_b, θ̂_b), covariance, healthy, reason): what :meth:`state`
         holds that the pipeline reads on every tick, without building the snapshot (the same values;
-        the covariance a read-only copy)."""
+        the covariance the 6x6 position-velocity part, as the ESEKF's: what the planner reads, a
+        read-only copy)."""
         blk = self._blk
         if blk is not None and self._Pf is None:
             # a new array (never the filter's own): the blocks are the filter's storage
-            P = self._full_covariance()
+            P = np.zeros((6, 6))
+            P.put(_PV_FROM_H, blk[1].take(_H_PV))
+            P.put(_PV_ZV, blk[3][0:4])
             P.setflags(write=False)
             xh = blk[0].tolist()
             z, vz = blk[2][0], blk[2][1]
             return (self._t, (xh[0], xh[1], z), (xh[2], xh[3], vz), (xh[4], xh[5]), P, self._healthy,
                     self._reason)
-        P = self._P.copy()
+        P = self._P[0:6, 0:6].copy()
         P.setflags(write=False)
         x = self._x.tolist()
         return (self._t, (x[0], x[1], x[2]), (x[3], x[4], x[5]), (x[6], x[7]), P, self._healthy,

@@ -82,3 +82,22 @@ def test_per_block_filter_turns_unhealthy_after_the_same_rejections():
     assert fast.state().healthy == ref.state().healthy is False
     assert fast.state().reason == ref.state().reason
     assert "in a row" in fast.state().reason
+
+
+def test_block_model_written_out_is_the_dense_models_numbers_for_any_step():
+    """Real time steps the filter by a different Ts on every tick, so the per-block model is written
+    out entry by entry instead of cut from the 12x12 one: the same numbers, bit for bit, for steps
+    from 0.1 ms to 0.2 s (and a noise setting other than the default)."""
+    from groundstation.control.estimation.position_kf import _HH
+
+    for kf in (PositionKf(0.033), PositionKf(0.041, PositionKfNoise(accel_process_std=2.0,
+                                                                   gyro_bias_walk_std=0.03))):
+        for Ts in [*np.random.default_rng(7).uniform(1e-4, 0.2, 300), 0.01, 1 / 120]:
+            A0, B0, Q = kf._base_model(float(Ts))
+            A, Qh, vertical, yaw = kf._block_entries(float(Ts))
+            np.testing.assert_array_equal(A, A0[_HH])
+            np.testing.assert_array_equal(Qh, Q[_HH])
+            assert vertical == tuple(float(v) for v in (A0[2, 5], B0[2, 2], B0[2, 3], B0[5, 2], B0[5, 3],
+                                                        Q[2, 2], Q[2, 5], Q[5, 2], Q[5, 5]))
+            assert yaw == tuple(float(v) for v in (A0[8, 11], B0[8, 4], Q[8, 8], Q[8, 11], Q[11, 8],
+                                                   Q[11, 11]))

@@ -42,9 +42,10 @@ def test_snapshot_covariance_is_a_read_only_copy_of_the_blocks() -> None:
     for i in range(20):
         _step(kf, i)
     *_, cov, healthy, _ = kf.estimate_parts()
-    assert healthy and cov.shape == (12, 12) and not cov.flags.writeable
-    np.testing.assert_array_equal(cov, kf._P)
-    assert cov[0, 2] == 0.0 and cov[2, 8] == 0.0 and cov[0, 0] > 0.0    # the blocks, in their places
+    # the position-velocity part (what the planner reads, as the ESEKF's 6x6)
+    assert healthy and cov.shape == (6, 6) and not cov.flags.writeable
+    np.testing.assert_array_equal(cov, kf._P[0:6, 0:6])
+    assert cov[0, 2] == 0.0 and cov[2, 5] != 0.0 and cov[0, 3] != 0.0 and cov[0, 0] > 0.0  # the blocks' places
     before = kf._P.copy()
     cov.setflags(write=True)
     cov[:] = 1e6                                                          # the caller's copy only
