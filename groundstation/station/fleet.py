@@ -249,6 +249,7 @@ class FleetShell:
                 for tr in out.transitions:
                     self.recorder.event(tr)
             outputs.append(out)
+        self.planner.flush()   # the worker's board updates of this tick, in one write
         if self.recorder is not None:
             self.recorder.loop_timing(t, {r.name: round(r.tick_s.last * 1e3, 4) for r in self.records},
                                       None if lateness_s is None else round(lateness_s * 1e3, 4))

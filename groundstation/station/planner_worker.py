@@ -91,7 +91,8 @@ def wait_writable(fd: int, timeout_s: float) -> bool:
 def _worker_main(conn, board_config: AgentBoardConfig, parent_pid: int | None = None) -> None:
     """The worker's loop: ("add", name, config, obstacle config, Λ_c), ("scene", name, obstacles,
     planes), ("agent", state, now) (the station's board accepted it), ("plan", request) answered
-    with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("stop",). It ends
+    with ("plan", name, sequence, solution) or ("error", name, sequence, text), ("batch", [those],
+    handled in order), ("stop",). It ends
     at "stop", at the pipe's end of file, or when a reply cannot be sent: the station is gone."""
     end_with_parent(parent_pid)
     drones: dict[str, DronePlanner] = {}
@@ -105,31 +106,38 @@ def _worker_main(conn, board_config: AgentBoardConfig, parent_pid: int | None = 
             msg = conn.recv()
         except (EOFError, OSError):
             return
-        kind = msg[0]
-        if kind == "stop":
+        if msg[0] == "stop":
             return
-        try:
-            if kind == "agent":
-                board.offer(msg[1], msg[2])
-            elif kind == "plan":
-                req: PlanRequest = msg[1]
-                reply = ("plan", req.drone, req.sequence, drones[req.drone].solve(board, req))
-            elif kind == "add":
-                _, name, config, obstacle_config, lambda_c = msg
-                drones[name] = DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
-            elif kind == "scene":
-                _, name, obstacles, planes = msg
-                drones[name].obstacles, drones[name].planes = obstacles, planes
-        except Exception as exc:   # a bad message must not end the worker (the loop falls back)
-            if kind != "plan":
-                _log.error("planner worker: %s failed: %s", kind, exc)
-                continue
-            reply = ("error", msg[1].drone, msg[1].sequence, f"{type(exc).__name__}: {exc}")
-        if kind == "plan":
-            try:
-                conn.send(reply)
-            except OSError:      # the station closed its end (or died): nobody to plan for
-                return
+        for one in (msg[1] if msg[0] == "batch" else (msg,)):
+            reply = _handle(one, drones, board)
+            if reply is not None:
+                try:
+                    conn.send(reply)
+                except OSError:      # the station closed its end (or died): nobody to plan for
+                    return
+
+
+def _handle(msg: tuple, drones: dict[str, DronePlanner], board: AgentBoard) -> tuple | None:
+    """One request in the worker: the reply to a "plan", None for the others."""
+    kind = msg[0]
+    try:
+        if kind == "agent":
+            board.offer(msg[1], msg[2])
+        elif kind == "plan":
+            req: PlanRequest = msg[1]
+            return ("plan", req.drone, req.sequence, drones[req.drone].solve(board, req))
+        elif kind == "add":
+            _, name, config, obstacle_config, lambda_c = msg
+            drones[name] = DronePlanner(ObstacleMpc(config, obstacle_config, lambda_c))
+        elif kind == "scene":
+            _, name, obstacles, planes = msg
+            drones[name].obstacles, drones[name].planes = obstacles, planes
+    except Exception as exc:   # a bad message must not end the worker (the loop falls back)
+        if kind != "plan":
+            _log.error("planner worker: %s failed: %s", kind, exc)
+            return None
+        return ("error", msg[1].drone, msg[1].sequence, f"{type(exc).__name__}: {exc}")
+    return None
 
 
 class PlannerProcess:
@@ -163,13 +171,24 @@ class PlannerProcess:
         """Plans that missed ``timeout_s`` (a brake-to-hover fallback each)."""
         self.dead_reason = ""
         self._replies: dict[str, tuple] = {}
+        self._queued: list[tuple] = []
+        """Board updates not sent yet (:meth:`_on_agent`), in the order the board accepted them."""
         # the worker's board mirrors this one: every state accepted from now on, and those held now
         for state in board.stored_states():
             self._send(("agent", state, state.stamp_s))
         board.listeners.append(self._on_agent)
 
     def _on_agent(self, state: AgentState, now_s: float) -> None:
-        self._send(("agent", state, now_s))
+        # queued: sent with the next request or at the end of the fleet's tick (:meth:`flush`), in
+        # one write. One write per accepted state woke the worker on the loop's core each time
+        # (measured, 10 drones: a twentieth of the loop's time in the pipe's sends)
+        self._queued.append(("agent", state, now_s))
+
+    def flush(self) -> None:
+        """Send the queued board updates (the fleet shell calls it after every tick)."""
+        if self._queued:
+            queued, self._queued = self._queued, []
+            self._send(("batch", queued))
 
     @property
     def pid(self) -> int | None:
@@ -199,14 +218,18 @@ class PlannerProcess:
             _log.error("planner worker stopped (%s): the pipelines plan inline from now on", reason)
 
     def register(self, name: str, mpc: ObstacleMpc) -> None:
+        self.flush()
         self._send(("add", name, mpc.config, mpc.oc, tuple(float(x) for x in mpc.lambda_c)))
 
     def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
+        self.flush()
         self._send(("scene", name, obstacles, planes))
 
     def submit(self, req: PlanRequest) -> bool:
-        """False if the worker is gone (the caller then plans inline)."""
-        return self._send(("plan", req))
+        """False if the worker is gone (the caller then plans inline). The queued board updates go in
+        the same write, first: the worker's board is then the station's as the request was made."""
+        queued, self._queued = self._queued, []
+        return self._send(("batch", [*queued, ("plan", req)]))
 
     def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
         """The solution of request ``sequence`` of drone ``name``, or the reason there is none."""

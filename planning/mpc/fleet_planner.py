@@ -63,6 +63,9 @@ class Planner(Protocol):
 
     def collect(self, name: str, sequence: int) -> ObstacleSolution | str: ...
 
+    def flush(self) -> None:
+        """Send what is queued for the planner (the fleet shell calls it after every tick)."""
+
     def close(self) -> None: ...
 
 
@@ -149,6 +152,9 @@ class InlinePlanner:
     def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
         seq, sol = self._results.pop(name, (-1, None))
         return sol if seq == sequence and sol is not None else f"no plan {sequence} was submitted"
+
+    def flush(self) -> None:
+        """Nothing queued inline (the worker's planner sends its board updates here)."""
 
     def close(self) -> None:
         self._results.clear()
