@@ -45,7 +45,8 @@ def test_snapshot_covariance_is_a_read_only_copy_of_the_blocks() -> None:
     # the position-velocity part (what the planner reads, as the ESEKF's 6x6)
     assert healthy and cov.shape == (6, 6) and not cov.flags.writeable
     np.testing.assert_array_equal(cov, kf._P[0:6, 0:6])
-    assert cov[0, 2] == 0.0 and cov[2, 5] != 0.0 and cov[0, 3] != 0.0 and cov[0, 0] > 0.0  # the blocks' places
+    # the blocks in their places: x-z none, z-vz and x-vx coupled
+    assert cov[0, 2] == 0.0 and cov[2, 5] != 0.0 and cov[0, 3] != 0.0 and cov[0, 0] > 0.0
     before = kf._P.copy()
     cov.setflags(write=True)
     cov[:] = 1e6                                                          # the caller's copy only

@@ -3,6 +3,7 @@ missed and still go through the event loop; an overloaded loop warns with its fi
 fleet once, only while a drone flies. Every clock here is a fake one: nothing waits on the wall."""
 
 import asyncio
+import itertools
 
 import pytest
 
@@ -55,7 +56,7 @@ def test_a_loop_behind_its_clock_still_reads_its_sockets_between_ticks():
     asyncio.run(loop())
     ticks = [i for i, e in enumerate(events) if e == "tick"]
     assert len(ticks) == 20
-    assert all(b - a >= 2 and "read" in events[a:b] for a, b in zip(ticks, ticks[1:]))
+    assert all(b - a >= 2 and "read" in events[a:b] for a, b in itertools.pairwise(ticks))
     assert clock.skipped == 19            # each late tick skipped the one slot it overran
 
 
