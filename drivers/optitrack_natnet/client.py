@@ -271,13 +271,37 @@ class MocapHealth:
     are dropped undecoded and :meth:`NatNetClient.connect` refused it); None otherwise."""
 
 
+DRAIN_MAX = 64
+"""The most datagrams read from a socket in one event-loop iteration (:class:`_Protocol`)."""
+
+
 class _Protocol(asyncio.DatagramProtocol):
-    def __init__(self, client: NatNetClient, channel: str) -> None:
+    """Hands each datagram to the client, and drains the socket on every ready event (at most
+    :data:`DRAIN_MAX`): asyncio reads one datagram per loop iteration, so a loop that runs a 10-15 ms
+    tick per iteration read about 70 of Motive's 120 frames a second, the rest queued in the
+    socket, and the poses aged without bound until every drone's mocap timed out (measured with 10
+    drones). The bound keeps a flood from holding the loop."""
+
+    def __init__(self, client: NatNetClient, channel: str, sock: socket.socket | None = None) -> None:
         self.client = client
         self.channel = channel
+        self._sock = sock
+        """The transport's own (non-blocking) socket; asyncio's wrapper of it has no recvfrom."""
 
     def datagram_received(self, data: bytes, addr: tuple[str, int]) -> None:
         self.client._datagram(data, addr, self.channel)
+        sock = self._sock
+        if sock is None:
+            return
+        for _ in range(DRAIN_MAX - 1):
+            try:
+                data, addr = sock.recvfrom(65536)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError as exc:
+                self.error_received(exc)
+                return
+            self.client._datagram(data, addr, self.channel)
 
     def error_received(self, exc: Exception) -> None:
         self.client.log.warn(f"socket-{self.channel}", f"NatNet {self.channel} socket error: {exc}")
@@ -377,20 +401,22 @@ class NatNetClient:
         loop = asyncio.get_running_loop()
         self._server_addr = (await _resolve(loop, cfg.server), cfg.command_port)
         check_route(cfg.interface, self._server_addr, cfg.server)
+        command = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
+            command.bind((cfg.interface, 0))
+            command.setblocking(False)
             transport, _ = await loop.create_datagram_endpoint(
-                lambda: _Protocol(self, "command"), local_addr=(cfg.interface, 0), family=socket.AF_INET)
+                lambda: _Protocol(self, "command", command), sock=command)
         except OSError as exc:
+            command.close()
             raise MocapError(f"cannot open a UDP socket on interface {cfg.interface}: "
                              f"{exc.strerror}") from None
         self._command = transport
-        sock = transport.get_extra_info("socket")
-        if sock is not None:
-            # unicast frames arrive here: a large buffer holds Motive's frames while the loop is
-            # busy, rather than losing them to a full one (a flood of big forged frames fills the
-            # default 208 KiB in a few datagrams); as the multicast socket's
-            with contextlib.suppress(OSError):
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
+        # unicast frames arrive here: a large buffer holds Motive's frames while the loop is
+        # busy, rather than losing them to a full one (a flood of big forged frames fills the
+        # default 208 KiB in a few datagrams); as the multicast socket's
+        with contextlib.suppress(OSError):
+            command.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, _RCVBUF_BYTES)
         wanted = NatNetVersion.parse(cfg.version) if cfg.version else None
         info = await self._ask("serverinfo", encode_connect(wanted), retries=3)
         if not isinstance(info, ServerInfo):
@@ -480,7 +506,7 @@ class NatNetClient:
                              "is there a route for it on that interface?)") from None
         sock.setblocking(False)
         loop = asyncio.get_running_loop()
-        self._data, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, "data"), sock=sock)
+        self._data, _ = await loop.create_datagram_endpoint(lambda: _Protocol(self, "data", sock), sock=sock)
 
     def _send(self, datagram: bytes) -> None:
         if self._command is not None:
