@@ -8,6 +8,11 @@ station's clock. So: ``station = cf + offset``, ``offset`` the smallest ``receiv
 last ``window_s`` (the packets that came through fastest; a sliding minimum follows the two crystals'
 drift, some 50 ppm, and a lost or queued packet only ever makes ``receive − cf`` larger). A sample is
 then placed at most the link's smallest latency before it really was, never after its arrival.
+
+:class:`MotiveClock` does the same for Motive's frame timestamps (seconds since Motive started, no
+wrap): a pose is then stamped when its frame arrives at the fastest, not when a busy loop got round
+to reading the socket. Stamped on reading, a loop 7 ms late put a 1 m/s drone's pose 7 mm (14 σ of
+the filter's mocap noise) off its track, and the KF refused it (measured, 8-10 drones at take-off).
 """
 
 from __future__ import annotations
@@ -21,6 +26,9 @@ WRAP_S = (1 << 24) / 1000.0
 
 class FirmwareClock:
     """Maps one Crazyflie's log timestamps [s] to the receive clock [s] (module doc)."""
+
+    wrap_s: float | None = WRAP_S
+    """The sender's clock wraps after this long [s] (None: it never wraps; any step back is a restart)."""
 
     def __init__(self, window_s: float = 2.0) -> None:
         if not (isinstance(window_s, int | float) and math.isfinite(window_s) and window_s > 0.0):
@@ -36,14 +44,14 @@ class FirmwareClock:
         """The firmware time ``cf_time_s`` of a packet received at ``receive_time`` on the receive clock."""
         raw = float(cf_time_s)
         if self._last_raw is not None and raw < self._last_raw:
-            if self._last_raw - raw > WRAP_S / 2:
+            if self.wrap_s is not None and self._last_raw - raw > self.wrap_s / 2:
                 self._wraps += 1
             else:   # back by less than half a wrap: the firmware restarted
                 self._wraps = 0
                 self._offsets.clear()
                 self.restarts += 1
         self._last_raw = raw
-        cf = raw + self._wraps * WRAP_S
+        cf = raw + self._wraps * (self.wrap_s or 0.0)
         offset = receive_time - cf
         q = self._offsets
         while q and q[-1][1] >= offset:
@@ -52,3 +60,10 @@ class FirmwareClock:
         while q[0][0] < receive_time - self.window_s:
             q.popleft()
         return cf + q[0][1]
+
+
+class MotiveClock(FirmwareClock):
+    """Maps Motive's frame timestamps [s since Motive started] to the receive clock [s] (module doc):
+    no wrap; a timestamp that goes back is Motive restarted, and the mapping starts over."""
+
+    wrap_s = None

@@ -37,7 +37,7 @@ from groundstation.config.station_config import Config, FaultConfig, station_lin
 from groundstation.control.math.quaternion import yaw_of_unit
 from groundstation.control.vehicle.thrust_map import ThrustMap
 from groundstation.core.drone_pipeline import DronePipeline
-from groundstation.core.firmware_clock import FirmwareClock
+from groundstation.core.firmware_clock import FirmwareClock, MotiveClock
 from groundstation.core.flight_state import Transition
 from groundstation.core.pipeline_inputs import LinkChange, PipelineInput, PoseSample, TelemetrySample
 from groundstation.core.pipeline_outputs import TickOutput
@@ -172,6 +172,11 @@ class SessionWatch:
         return True
 
 
+PLANNER_TICK_WAIT = 0.2
+"""The share of a control period the loop may wait for the planner worker's replies in one tick, all
+drones together (planner_worker.py ``tick_wait_s``)."""
+
+
 @dataclass
 class LoopStats:
     lateness_s: RecentSamples = field(default_factory=RecentSamples)
@@ -210,7 +215,8 @@ class RealtimeStation:
         self.fleet = FleetShell(config, thrust_maps, scenario=scenario, planner=planner,
                                 planner_process=config.station.planner_process,
                                 planner_timeout_s=1.0 / config.station.control_rate_hz,
-                                planner_time_limit_s=planner_time_limit_s)
+                                planner_time_limit_s=planner_time_limit_s,
+                                planner_tick_wait_s=PLANNER_TICK_WAIT / config.station.control_rate_hz)
         if observer is not None:
             self.fleet.observers.append(observer)
         self.scenario = self.fleet.scenario
@@ -246,6 +252,8 @@ class RealtimeStation:
         self.estimator_setups: list = []
         self._link_up_next_tick = [False] * len(config.drones)
         self._imu_clocks = [FirmwareClock() for _ in config.drones]
+        self._motive_clock = MotiveClock()
+        """Motive's frame times on the station clock (the poses' stamps)."""
         """Each link's log timestamps on the station clock (the IMU samples' times)."""
         self._battery_v: list[float | None] = [None] * len(config.drones)
         """The newest ``pm.vbat`` of each drone, carried by its IMU samples."""
@@ -313,7 +321,11 @@ class RealtimeStation:
         if i is None or not pose.tracking_valid:
             return
         self._last_pose_t = pose.receive_time - self._t0
-        self.fleet.submit(i, PoseSample(self._last_pose_t, pose.position, pose.quaternion))
+        # stamped by Motive's own frame time on the receive clock: when the frame arrives at the
+        # fastest, not when the loop read it (firmware_clock.py MotiveClock)
+        t = self._last_pose_t if pose.motive_time_s is None else \
+            self._motive_clock.to_receive_clock(pose.motive_time_s, pose.receive_time) - self._t0
+        self.fleet.submit(i, PoseSample(t, pose.position, pose.quaternion))
         if self._frame is not None:
             self._frame.set()
 
