@@ -8,7 +8,8 @@ planner (planning/mpc/fleet_planner.py: inline, or the station's worker process)
 previous command u(k−1), the reference window over the horizon, the self radius r_d (6.14) and the
 scene: the obstacles (less one the drone is inside of, :meth:`PlanScheduler.obstacles_to_avoid`),
 the geofence walls and ceiling (6.27), and the floor too in mission and hold. The plan submitted on
-tick k is applied on tick k+1 (:meth:`PlanScheduler.apply_pending`), in every mode; a planner that
+tick k is applied on tick k+1 (:meth:`PlanScheduler.apply_pending`), in every mode (in real time a
+worker's plan still on its way waits for the next tick, within the worker's deadline); a planner that
 gives no plan is replaced by the MPC's brake to hover. A worker process that died is replaced by
 an inline planner.
 
@@ -62,6 +63,11 @@ Reference = Callable[[float], PositionReference]
 """A reference trajectory: its (position, velocity, ...) at a time [s] since it began."""
 
 
+MAX_PLAN_DEFER_TICKS = 3
+"""The latest tick after its submit a plan is applied on (the worker's deadline, two periods, falls
+before it: a plan not in by then has become its brake-to-hover fallback)."""
+
+
 class PlanScheduler:
     """One drone's planning (module docstring).
 
@@ -102,6 +108,8 @@ class PlanScheduler:
         self._plan_sequence = 0
         self._pending_plan: tuple[PlanRequest, int] | None = None
         """The plan request submitted and not yet applied, with its tick index."""
+        self._deferred: int | None = None
+        """The sequence number of the request the worker had not answered on its next tick."""
         self.last_plan: ObstacleSolution | None = None
         """The plan applied last."""
         self.fallback_since: float | None = None
@@ -205,14 +213,24 @@ class PlanScheduler:
 
     def apply_pending(self, t: float, tick_index: int) -> ObstacleSolution | None:
         """The plan submitted on the previous tick, to apply now at ``t`` (its ``command`` is the new
-        u); one older than that (the drone left the closed loop in between) is dropped (None)."""
-        pending, self._pending_plan = self._pending_plan, None
+        u). In real time a worker's plan not in yet is asked for again on the next ticks, at most
+        :data:`MAX_PLAN_DEFER_TICKS` after the submit (None until then: the command stays); one older
+        than that (the drone left the closed loop in between) is dropped (None)."""
+        pending = self._pending_plan
         if pending is None:
             return None
         req, tick = pending
-        if tick != tick_index - 1:
+        age = tick_index - tick
+        if not (age == 1 or (req.sequence == self._deferred and 1 < age <= MAX_PLAN_DEFER_TICKS)):
+            self._pending_plan = None
             return None
         sol = self.planner.collect(self.name, req.sequence)
+        if sol is None:
+            # not in yet, within its deadline (a worker with a per-tick wait): the command stays, and
+            # the next tick asks again; the worker says "late" at the deadline
+            self._deferred = req.sequence
+            return None
+        self._pending_plan = None
         if isinstance(sol, str):
             sol = self.mpc.brake_to_hover(req.state, req.previous_command, sol)
         self.counters.plans += 1

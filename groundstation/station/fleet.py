@@ -144,6 +144,7 @@ class FleetShell:
         planner_process: bool = False,
         planner_timeout_s: float = 60.0,
         planner_time_limit_s: float = 1.0,
+        planner_tick_wait_s: float | None = None,
     ) -> None:
         maps = list(thrust_maps)
         if len(maps) != len(config.drones):
@@ -155,7 +156,8 @@ class FleetShell:
             self.planner = planner
         else:
             self.board = AgentBoard()
-            self.planner = (PlannerProcess(self.board, timeout_s=planner_timeout_s) if planner_process
+            self.planner = (PlannerProcess(self.board, timeout_s=planner_timeout_s,
+                                           tick_wait_s=planner_tick_wait_s) if planner_process
                             else InlinePlanner(self.board))
         self.pipelines = [
             DronePipeline(config, d, i, maps[i], self.board, planner_time_limit_s=planner_time_limit_s,

@@ -33,6 +33,7 @@ from __future__ import annotations
 import contextlib
 import ctypes
 import logging
+import math
 import multiprocessing
 import os
 import select
@@ -147,9 +148,16 @@ class PlannerProcess:
 
     process = True
 
-    def __init__(self, board: AgentBoard, timeout_s: float = 0.01) -> None:
+    def __init__(self, board: AgentBoard, timeout_s: float = 0.01, tick_wait_s: float | None = None) -> None:
         self.board = board
         self.timeout_s = float(timeout_s)
+        self.tick_wait_s = tick_wait_s
+        """The longest the loop waits for replies in one fleet tick, all drones together [s] (None: as
+        long as a reply's deadline allows). A reply not in by then is asked for again on the next
+        tick, until its deadline: a late worker never stalls the loop for a period per drone
+        (measured, 8 drones: 50-90 ms without a datagram read, every drone's mocap lost)."""
+        self._budget_s = math.inf if tick_wait_s is None else float(tick_wait_s)
+        self._submitted: dict[str, tuple[int, float]] = {}
         ctx = multiprocessing.get_context("spawn")
         self._conn, child = ctx.Pipe(duplex=True)
         self._proc = ctx.Process(target=_worker_main, args=(child, board.config, os.getpid()),
@@ -185,7 +193,9 @@ class PlannerProcess:
         self._queued.append(("agent", state, now_s))
 
     def flush(self) -> None:
-        """Send the queued board updates (the fleet shell calls it after every tick)."""
+        """Send the queued board updates (the fleet shell calls it after every tick), and give the
+        next tick its wait for replies (``tick_wait_s``)."""
+        self._budget_s = math.inf if self.tick_wait_s is None else float(self.tick_wait_s)
         if self._queued:
             queued, self._queued = self._queued, []
             self._send(("batch", queued))
@@ -229,18 +239,33 @@ class PlannerProcess:
         """False if the worker is gone (the caller then plans inline). The queued board updates go in
         the same write, first: the worker's board is then the station's as the request was made."""
         queued, self._queued = self._queued, []
+        self._submitted[req.drone] = (req.sequence, time.monotonic())
         return self._send(("batch", [*queued, ("plan", req)]))
 
-    def collect(self, name: str, sequence: int) -> ObstacleSolution | str:
-        """The solution of request ``sequence`` of drone ``name``, or the reason there is none."""
-        deadline = time.monotonic() + self.timeout_s
+    def collect(self, name: str, sequence: int) -> ObstacleSolution | str | None:
+        """The solution of request ``sequence`` of drone ``name``, the reason there is none, or None:
+        not in yet, and its deadline (the tick since the submit and ``timeout_s`` more) not passed,
+        but this tick's wait (``tick_wait_s``) spent: ask again on the next tick."""
+        deferrable = self.tick_wait_s is not None
+        seq_at = self._submitted.get(name)
+        if deferrable and seq_at is not None and seq_at[0] == sequence:
+            deadline = seq_at[1] + 2.0 * self.timeout_s
+        else:   # one wait of timeout_s, now
+            deadline = time.monotonic() + self.timeout_s
         while True:
             got = self._replies.pop(name, None)
             if got is not None and got[0] == sequence:
                 return got[1]
-            remaining = deadline - time.monotonic()
+            now = time.monotonic()
+            wait = max(deadline - now, 0.0)
+            if deferrable:
+                wait = min(wait, max(self._budget_s, 0.0))
             try:
-                if not self._conn.poll(max(remaining, 0.0)):
+                ready = self._conn.poll(wait)
+                self._budget_s -= time.monotonic() - now
+                if not ready:
+                    if deferrable and time.monotonic() < deadline:
+                        return None
                     self.late += 1
                     return f"planner worker late: no plan within {self.timeout_s * 1e3:.0f} ms"
                 kind, drone, seq, payload = self._conn.recv()

@@ -49,7 +49,7 @@ from groundstation.planning.mpc.fleet_planner import InlinePlanner
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.station.lockstep_sim import GLITCH_PERIOD_S, initial_yaws_rad, simulated_vehicles
 from groundstation.station.planner_worker import PlannerProcess, end_with_parent
-from groundstation.station.realtime_service import RealtimeStation
+from groundstation.station.realtime_service import PLANNER_TICK_WAIT, RealtimeStation
 from groundstation.station.sim_firmware_build import sim_firmware_config_for, simulated_thrust_map_for
 
 _log = logging.getLogger(__name__)
@@ -549,7 +549,8 @@ def run_realtime_sim(
     # real time (measured: 267 ms behind, and mocap-lost failsafes, in a clean-clone run)
     maps = simulated_thrust_maps(config)
     board = AgentBoard()
-    planner = (PlannerProcess(board, timeout_s=1.0 / config.station.control_rate_hz)
+    period = 1.0 / config.station.control_rate_hz
+    planner = (PlannerProcess(board, timeout_s=period, tick_wait_s=PLANNER_TICK_WAIT * period)
                if config.station.planner_process else InlinePlanner(board))
     try:
         return _run_realtime_sim(config, scenario, duration_s, observer, progress, station_hook,

@@ -61,7 +61,8 @@ class Planner(Protocol):
 
     def submit(self, req: PlanRequest) -> bool: ...
 
-    def collect(self, name: str, sequence: int) -> ObstacleSolution | str: ...
+    def collect(self, name: str, sequence: int) -> ObstacleSolution | str | None:
+        """The plan, the reason there is none, or None: not in yet, ask again next tick (a worker)."""
 
     def flush(self) -> None:
         """Send what is queued for the planner (the fleet shell calls it after every tick)."""

@@ -129,3 +129,56 @@ def test_a_drone_on_the_floor_is_on_the_board_on_its_planner_ticks_with_fresh_mo
     s = _scheduler(index=0, board=board)
     s.offer_floor_state(0.5, 10, pose, 0.25)                              # mocap 0.5 s old
     assert board.agents(0.5) == []
+
+
+class _SlowPlanner:
+    """A worker whose answer comes ``after`` collects late (None until then), then the inline plan."""
+
+    process = True
+    dead_reason = ""
+
+    def __init__(self, after: int) -> None:
+        from groundstation.planning.mpc.fleet_planner import InlinePlanner
+
+        self.inline = InlinePlanner(AgentBoard())
+        self.after = after
+        self.asked = 0
+        self.board = self.inline.board
+
+    def register(self, name, mpc) -> None:
+        self.inline.register(name, mpc)
+
+    def set_scene(self, name, obstacles, planes) -> None:
+        self.inline.set_scene(name, obstacles, planes)
+
+    def submit(self, req) -> bool:
+        self.asked = 0
+        return self.inline.submit(req)
+
+    def collect(self, name, sequence):
+        self.asked += 1
+        return None if self.asked <= self.after else self.inline.collect(name, sequence)
+
+    def flush(self) -> None: ...
+
+    def close(self) -> None: ...
+
+
+def test_a_plan_still_on_its_way_is_applied_on_a_later_tick_within_the_limit():
+    s = _scheduler(planner=_SlowPlanner(after=1))
+    _submit(s, 10)
+    assert s.apply_pending(1.1, 11) is None                  # not in yet: the command stays
+    plan = s.apply_pending(1.2, 12)
+    assert plan is not None and not plan.fallback and s.counters.plans == 1
+    assert s.apply_pending(1.3, 13) is None                  # applied once
+
+
+def test_a_plan_later_than_the_defer_limit_is_dropped():
+    from groundstation.core.plan_scheduler import MAX_PLAN_DEFER_TICKS
+
+    slow = _SlowPlanner(after=10)
+    s = _scheduler(planner=slow)
+    _submit(s, 10)
+    got = [s.apply_pending(0.1 * k, k) for k in range(11, 11 + MAX_PLAN_DEFER_TICKS + 2)]
+    assert got == [None] * len(got) and s.counters.plans == 0
+    assert slow.asked == MAX_PLAN_DEFER_TICKS                # asked on each tick up to the limit only

@@ -201,3 +201,53 @@ def test_the_worker_exits_when_the_station_end_of_its_pipe_closes():
         if worker._proc.is_alive():
             worker._proc.kill()
             worker._proc.join(5.0)
+
+
+def test_a_late_worker_costs_the_loop_its_tick_wait_not_a_period_per_drone():
+    """Real time gives the collects of one fleet tick a shared wait (``tick_wait_s``): a plan not in
+    by then is asked for again on the next tick (None), and turns into the "late" reason only at its
+    deadline, the tick since the submit plus ``timeout_s``. Measured before: each of 8 drones' collects
+    waited a whole period for a busy worker, and the loop read no datagram for 50-90 ms."""
+    import dataclasses
+    import os
+    import signal
+    import time
+
+    board = AgentBoard()
+    worker = PlannerProcess(board, timeout_s=0.05, tick_wait_s=0.002)
+    pid = worker._proc.pid
+    try:
+        worker.register("cf1", ObstacleMpc(CFG, ObstacleMpcConfig(), (0.5, 0.5, 0.5)))
+        worker.register("cf2", ObstacleMpc(CFG, ObstacleMpcConfig(), (0.5, 0.5, 0.5)))
+        req = _requests(1)[0][0]
+        other = dataclasses.replace(req, drone="cf2")
+        os.kill(pid, signal.SIGSTOP)                  # busy: it answers nothing for now
+        worker.flush()
+        worker.submit(req)
+        worker.submit(other)
+        c0 = time.perf_counter()
+        assert worker.collect("cf1", req.sequence) is None      # not yet: ask again next tick
+        assert worker.collect("cf2", other.sequence) is None    # the tick's wait is spent: at once
+        waited = time.perf_counter() - c0
+        assert waited < 0.045, f"the loop waited {waited * 1e3:.1f} ms for a stopped worker"
+        os.kill(pid, signal.SIGCONT)
+        worker.flush()                                # the next tick: its own wait
+        got = None
+        for _ in range(200):                          # bounded: at most the deadline, then "late"
+            got = worker.collect("cf1", req.sequence)
+            if got is not None:
+                break
+            worker.flush()
+        assert got is not None and not isinstance(got, str) and not got.fallback   # the plan came
+        os.kill(pid, signal.SIGSTOP)
+        worker.flush()
+        late = dataclasses.replace(req, sequence=req.sequence + 1)
+        worker.submit(late)
+        time.sleep(0.11)                              # past its deadline (2 x 50 ms)
+        worker.flush()
+        said = worker.collect("cf1", late.sequence)
+        assert isinstance(said, str) and "late" in said and worker.late == 1
+    finally:
+        if worker._proc.is_alive():
+            os.kill(pid, signal.SIGCONT)
+        worker.close()
