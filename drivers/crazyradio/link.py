@@ -206,7 +206,11 @@ class LinkConfig:
     cache_dir: str | None = None
     """TOC cache directory (default :func:`default_cache_dir`); ``""`` disables the cache."""
     imu_period_ms: int = 10
-    attitude_period_ms: int = 10
+    """The IMU block (the ESEKF's input, the blind descent's vertical accelerometer, the loss clock)."""
+    attitude_period_ms: int = 100
+    """The attitude block: of it the station reads the battery voltage and the supervisor's state,
+    so 10 Hz. At 100 Hz (before) it was half the downlink and a quarter of the station's core spent
+    in cflib's packet threads at 10 drones (measured), for readings nobody used."""
     motor_period_ms: int = 100
     health_period_s: float = 1.0
     reconnect: bool = True
@@ -273,8 +277,8 @@ class OneSlotMailbox:
 # 2000 °/s). It runs at 100 Hz whatever the estimator: its timestamps are the link's loss and rate
 # clock (LinkHealth), and flight logs stay uniform (a KF flight can be replayed with the ESEKF).
 # Over the radio each packet rides in the ack of one of the station's packets (the 100 Hz setpoints,
-# 50 Hz extpose and cflib's null-packet polling): 100 + 100 + 10 log packets/s, with one Crazyradio
-# per drone as the station plans (shared/reference/libraries.md, "Capacity at 100 Hz per drone").
+# 50 Hz extpose and cflib's null-packet polling): 100 + 10 + 10 log packets/s
+# (drivers/crazyradio/radio_capacity.py; shared/reference/libraries.md, "Capacity at 100 Hz per drone").
 # The IMU block was already there for the loss clock: logging it for the ESEKF costs no extra packet.
 IMU_BLOCK = ("imu", "imu_period_ms", [("gyro.x", "float"), ("gyro.y", "float"), ("gyro.z", "float"),
                                       ("acc.x", "float"), ("acc.y", "float"), ("acc.z", "float")])

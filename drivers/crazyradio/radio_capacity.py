@@ -24,8 +24,9 @@ when the station has nothing to send, so the downlink rides on them: a link need
 sends a setpoint per control tick (``station.control_rate_hz``), an external pose at
 ``station.extpose_rate_hz``, cflib pings every 0.1 s (``cflib/crazyflie/link_statistics.py``,
 ``Latency._ping_thread``), and the Crazyflie streams the station's log blocks (``drivers/crazyradio/
-link.py``: IMU and attitude every 10 ms, motors every 100 ms): 100 + 50 + 10 = 160 up and
-100 + 100 + 10 + 10 = 220 down, so **220 packets/s per drone**, set by the telemetry.
+link.py``: IMU every 10 ms, attitude and motors every 100 ms): 100 + 50 + 10 = 160 up and
+100 + 10 + 10 + 10 = 130 down, so **160 packets/s per drone**, set by the setpoints and poses (the
+attitude block ran at 100 Hz before, and made it 220, set by the telemetry).
 
 **Capacity** (:class:`RadioProfile`):
 
@@ -36,13 +37,13 @@ link.py``: IMU and attitude every 10 ms, motors every 100 ms): 100 + 50 + 10 = 1
   the dongle's address (and channel) by USB control transfer (cflib's one ``_SharedRadio`` thread
   per dongle serialises the links: ``cflib/crtp/radiodriver.py``), so two or more links share
   about 200 packets/s. Users report cflib failing beyond 3-4 Crazyflies per radio
-  (whoenig/uav_trajectories#2; shared/reference/libraries.md §C.4). With this station's 220
-  packets/s per drone, **one drone per Crazyradio** fits (55 %), two do not.
+  (whoenig/uav_trajectories#2; shared/reference/libraries.md §C.4). With this station's 160
+  packets/s per drone, **one drone per Crazyradio** fits (40 %), two do not (160 %).
 * ``inline``: Crazyradio 2.0 firmware >= 5.1 in inline mode (the packet and its radio settings in
   one USB transfer), which cflib does not speak yet (Crazyswarm2's C++ link does). One Crazyflie:
   1274 packets/s, 3 ms ping; two: 685 each (1370), 5.7 ms; three: 456 each (1368), 8 ms: "each
   added Crazyflie shares the 1000+ pk/s radio capacity" (bitcraze/crazyradio2-firmware issue #23,
-  PR #25). Six drones of this station's fit one such radio (96 %); four are comfortable (64 %).
+  PR #25). Eight drones of this station's fit one such radio (93 %); six are comfortable (70 %).
 
 **The model of a shared radio** (:func:`radio_load`): one server of capacity C(n) for the n links
 on the dongle (cflib's shared radio thread takes the links' packets in turn).
@@ -250,8 +251,8 @@ class RadioLoad:
         return self.utilisation >= WARN_UTILISATION
 
     def describe(self) -> str:
-        """One line with the numbers, e.g. ``4 drones × 220 pk/s = 880 pk/s of its 1370 pk/s
-        (Crazyradio 2.0 inline mode): 64 %, round trip ~3.7 ms``."""
+        """One line with the numbers, e.g. ``4 drones × 160 pk/s = 640 pk/s of its 1370 pk/s
+        (Crazyradio 2.0 inline mode): 47 %, round trip ~3.7 ms``."""
         each = {round(s.demand_pps) for s in self.shares}
         n = self.links
         what = "drone" if n == 1 else "drones"
@@ -305,7 +306,7 @@ def radio_load(profile: RadioProfile, demands: Sequence[LinkDemand], *, polling:
     """The state of one radio that carries the links ``demands`` (the module's model).
 
     ``polling`` (cflib's driver, the default): a link that polls continuously
-    (:func:`polls_continuously`: at this station's 220 packets/s, every one) keeps the dongle busy
+    (:func:`polls_continuously`: at this station's 160 packets/s, every one) keeps the dongle busy
     with null packets between its own, so every packet waits its turn behind the other links'
     polls: the queues are full whatever the demand, the wait is at its bound and the round trip is
     the saturated one the measurements give (a ping through cflib on a shared radio costs as much

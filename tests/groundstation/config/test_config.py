@@ -668,13 +668,13 @@ def test_a_radio_uri_that_cflib_would_misread_is_refused(tmp_path: Path, uri: st
 
 
 def test_a_radio_over_its_capacity_is_refused_with_the_numbers(tmp_path: Path):
-    """Issue 21: two drones of this station need 2 × 220 packets/s; two links on one dongle with
+    """Issue 21: two drones of this station need 2 × 160 packets/s; two links on one dongle with
     cflib's legacy protocol carry about 200 (crazyradio2-firmware PR #25): refused, with the numbers
     and the way out. In Crazyradio 2.0 inline mode (1370 pk/s) or at a measured capacity they fit."""
     text = (_on_radio("cf1", "radio://0/80/2M/E7E7E7E701", (-0.5, 0.5))
             + _on_radio("cf2", "radio://0/80/2M/E7E7E7E702", (0.5, -0.5)))
-    message = refused(tmp_path, text, "radio 0", "2 drones × 220 pk/s = 440 pk/s of its 200 pk/s",
-                      "legacy protocol", "220 %", "setpoints at 62 Hz", "cf1 (radio://0/80/2M/E7E7E7E701)")
+    message = refused(tmp_path, text, "radio 0", "2 drones × 160 pk/s = 320 pk/s of its 200 pk/s",
+                      "legacy protocol", "160 %", "setpoints at 62 Hz", "cf1 (radio://0/80/2M/E7E7E7E701)")
     assert "[[radios]]" in message
     inline = load_config(write(tmp_path, '[radio]\nprotocol = "inline"\n' + text))
     assert inline.radio.protocol == "inline" and [d.radio for d in inline.drones] == [0, 0]

@@ -22,25 +22,25 @@ def _fleet(n: int, per_radio: int, protocol: str = "inline", uri: str = "udp") -
 
 
 def test_ten_drones_on_three_inline_radios_fit_and_report_each_radio():
-    """The issue's 10 drones on 3 simulated radios: 4 + 4 + 2 drones × 220 pk/s of 1370 each."""
+    """The issue's 10 drones on 3 simulated radios: 4 + 4 + 2 drones × 160 pk/s of 1370 each."""
     cfg = parse_config(_fleet(10, 4), "<t>")
     budgets = radio_budgets(cfg)
     assert [b.label for b in budgets] == ["radio 0", "radio 1", "radio 2"]
     assert [len(b.drones) for b in budgets] == [4, 4, 2]
     first = budgets[0].to_dict()
-    assert first["demand_pps"] == 880.0 and first["capacity_pps"] == 1370.0
-    assert first["utilisation"] == pytest.approx(880 / 1370, abs=1e-3) and first["status"] == "ok"
+    assert first["demand_pps"] == 640.0 and first["capacity_pps"] == 1370.0
+    assert first["utilisation"] == pytest.approx(640 / 1370, abs=1e-3) and first["status"] == "ok"
     assert first["setpoint_hz"] == {"cf1": 100.0, "cf2": 100.0, "cf3": 100.0, "cf4": 100.0}
     assert budget_warnings(cfg) == []
 
 
 def test_a_crowded_radio_is_warned_with_the_numbers():
-    """Five drones on one inline radio: 1100 of 1370 pk/s, 80 %: flown, but warned."""
-    cfg = parse_config(_fleet(5, 5), "<t>")
+    """Seven drones on one inline radio: 1120 of 1370 pk/s, 82 %: flown, but warned."""
+    cfg = parse_config(_fleet(7, 7), "<t>")
     (budget,) = radio_budgets(cfg)
     assert budget.status == "crowded"
     (line,) = budget_warnings(cfg)
-    assert "radio 0: 5 drones × 220 pk/s = 1100 pk/s of its 1370 pk/s" in line and "80 %" in line
+    assert "radio 0: 7 drones × 160 pk/s = 1120 pk/s of its 1370 pk/s" in line and "82 %" in line
 
 
 def test_inline_figures_for_a_real_radio_are_warned_about_cflib():
@@ -71,7 +71,7 @@ def test_the_checks_radio_row_gives_the_budget_the_measurements_and_the_simulate
            "drones": {"cf1": {"setpoint_hz": 99.0}, "cf2": {"setpoint_hz": 97.0}}}
     row = radio_load_judgment(budget, MeasuredRadio(0.02, 6.5, None), sim).row(budget.label, "radio load")
     assert row.go and row.subject == "radio 0"
-    assert "4 drones × 220 pk/s = 880 pk/s of its 1370 pk/s" in row.value
+    assert "4 drones × 160 pk/s = 640 pk/s of its 1370 pk/s" in row.value
     assert "loss 2.0 %" in row.value and "ping 6.5 ms" in row.value and "(worst drone)" in row.value
     assert "busy 66 %" in row.value and "downlink loss 1.2 %" in row.value and "setpoints 97 Hz" in row.value
     # a report of another shape is said, never a traceback
