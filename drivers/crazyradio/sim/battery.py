@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -171,6 +172,30 @@ class BatteryModel:
         self._soc = min(1.0, max(0.0, self._soc - i * dt / self._capacity_c))
         self._voltage = None
         return self.voltage
+
+    @staticmethod
+    def step_all(models: Sequence[BatteryModel], currents_a: np.ndarray, dt: float) -> list[float]:
+        """:meth:`step` of each of ``models`` with its current ``currents_a[k]`` [A] for ``dt`` [s], at
+        once (a fleet's batteries), for batteries of one OCV table (the first's): the same
+        operations, so the same floats (tests/drivers/crazyradio/sim/test_sim_fleet_firmware.py).
+        The currents are trusted (the simulated firmware's own, finite); returns the terminal
+        voltages [V]."""
+        first = models[0]
+        soc = np.array([m._soc for m in models])
+        soc -= currents_a * dt / np.array([m._capacity_c for m in models])
+        np.maximum(soc, 0.0, out=soc)
+        np.minimum(soc, 1.0, out=soc)
+        ocv = np.interp(soc, first._soc_points, first._v_points)
+        volts = ocv - currents_a * np.array([m.params.internal_resistance_ohm for m in models])
+        np.maximum(volts, 0.0, out=volts)
+        out = volts.tolist()
+        for m, i, s, v in zip(models, currents_a.tolist(), soc.tolist(), out, strict=True):
+            m._current, m._soc, m._voltage = i, s, v
+        return out
+
+    def shares_table_with(self, other: BatteryModel) -> bool:
+        """Whether ``other`` has this battery's OCV table (:meth:`step_all` takes the first's)."""
+        return self.params.ocv_table == other.params.ocv_table
 
     def set_state_of_charge(self, soc: float) -> None:
         """Set the state of charge (0..1), e.g. for the fault "nearly empty battery"."""

@@ -80,21 +80,9 @@ _YZX, _ZXY = np.array([1, 2, 0]), np.array([2, 0, 1])
 
 def _battery_steps(models: list[BatteryModel], grams: np.ndarray, dt: float) -> list[float]:
     """``model.step(motor_current_estimate(g), dt)`` for each battery and its motors' thrust ``g``
-    [g], at once, for batteries of one OCV table (the same operations, so the same floats; pinned by
-    the tests against BatteryModel.step). Returns the terminal voltages [V]."""
-    current = np.interp(grams, _THRUST_G, _CURRENT_A)
-    first = models[0]
-    soc = np.array([m._soc for m in models])
-    soc -= current * dt / np.array([m._capacity_c for m in models])
-    np.maximum(soc, 0.0, out=soc)
-    np.minimum(soc, 1.0, out=soc)
-    ocv = np.interp(soc, first._soc_points, first._v_points)
-    volts = ocv - current * np.array([m.params.internal_resistance_ohm for m in models])
-    np.maximum(volts, 0.0, out=volts)
-    out = volts.tolist()
-    for m, i, s, v in zip(models, current.tolist(), soc.tolist(), out, strict=True):
-        m._current, m._soc, m._voltage = i, s, v
-    return out
+    [g], at once, for batteries of one OCV table (:meth:`BatteryModel.step_all`; pinned by the tests
+    against BatteryModel.step). Returns the terminal voltages [V]."""
+    return BatteryModel.step_all(models, np.interp(grams, _THRUST_G, _CURRENT_A), dt)
 
 
 def firmware_backend(n: int, backend: str = "auto") -> str:
@@ -260,9 +248,7 @@ class FleetFirmware:
         self._cutoff_max = float(self._cutoff.max())
         self._idle_max = float(self._idle.max())
         batteries = [fw.battery for fw in fws]
-        self._one_battery_table = all(
-            np.array_equal(b._soc_points, batteries[0]._soc_points)
-            and np.array_equal(b._v_points, batteries[0]._v_points) for b in batteries)
+        self._one_battery_table = all(b.shares_table_with(batteries[0]) for b in batteries)
         self._k_l = np.array([fw.params_physical.k_l for fw in fws])
 
     def _allocate(self, n: int) -> None:
