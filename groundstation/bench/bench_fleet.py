@@ -27,8 +27,10 @@ Figures:
   transactions that carried a packet), uplink and downlink loss, the uplink wait, and per drone the
   setpoints per second that reached its firmware;
 * the issue's summary: ``fleet`` {``drones``, ``max_lag_ms``, ``backend_cpu_per_drone``,
-  ``failsafes`` (a count), ``collisions``} and ``radio_figures`` [{``uri_index``, ``drones``,
-  ``packets_per_s``, ``loss``, ``latency_ms_p99``, ``setpoint_hz``}] (``radios`` is the count).
+  ``failsafes`` (a count), ``collisions``} and ``radios`` [{``uri_index``, ``drones``,
+  ``packets_per_s``, ``loss``, ``latency_ms_p99``, ``setpoint_hz``}] (``radio_count`` is the count);
+* ``loop``: the station's loop: lateness p99, deadline misses, ticks skipped, the time it ran under
+  90 % of its ticks (``overloaded_s``) and the worst share of its ticks it ran in a second.
 
 The real-time figures need a quiet machine: the load average is printed with them.
 """
@@ -124,7 +126,7 @@ def fleet_report(cfg: Config, radios: int, protocol: str, seconds: float, cpu: i
     return {
         "date": datetime.date.today().isoformat(), "machine": machine_description(),
         "load_average": {"before": load_before, "after": _loadavg()},
-        "drones": len(cfg.drones), "radios": radios, "protocol": protocol, "seconds": seconds,
+        "drones": len(cfg.drones), "radio_count": radios, "protocol": protocol, "seconds": seconds,
         "backend_cpu": cpu, "flown_s": summary["duration_s"],
         "backend": backend,
         "max_lateness_ms": worst,
@@ -135,7 +137,9 @@ def fleet_report(cfg: Config, radios: int, protocol: str, seconds: float, cpu: i
         "collisions": summary["collisions"],
         "final_states": {n: v["final_state"] for n, v in d.items()},
         "rmse_m": {n: v["rmse_m"] for n, v in d.items()},
-        "loop": {k: summary.get("loop", {}).get(k) for k in ("lateness_p99_ms", "deadline_misses")},
+        "loop": {k: summary.get("loop", {}).get(k) for k in (
+            "lateness_p99_ms", "deadline_misses", "ticks_skipped", "overloaded_s", "worst_ran_fraction",
+            "overload_landing_t")},
         "mocap_to_setpoint_ms": summary.get("mocap_to_setpoint_ms"),
         "radio_model": backend.get("radios", {}),
         # the issue's summary keys (issue 21): the fleet in one record, and each radio's figures
@@ -143,7 +147,7 @@ def fleet_report(cfg: Config, radios: int, protocol: str, seconds: float, cpu: i
                   "backend_cpu_per_drone": backend.get("cpu_per_drone"),
                   "failsafes": sum(len(v) for v in failsafes.values()),
                   "collisions": summary["collisions"]},
-        "radio_figures": radio_figures(backend.get("radios", {})),
+        "radios": radio_figures(backend.get("radios", {})),
     }
 
 
@@ -177,6 +181,13 @@ def print_report(out: dict) -> None:
           f"over 2 ms late, skipped {b.get('skipped_s')} s")
     print(f"  back end CPU: {b.get('flight_cpu_fraction')} of a core for {out['drones']} drones = "
           f"{out['cpu_per_drone']} per drone")
+    loop = out.get("loop") or {}
+    if loop.get("worst_ran_fraction") is not None:
+        print(f"  station loop: lateness p99 {loop.get('lateness_p99_ms')} ms, {loop.get('ticks_skipped')} "
+              f"ticks skipped, {loop.get('overloaded_s')} s under 90 % of its ticks (worst second "
+              f"{100 * loop['worst_ran_fraction']:.0f} %)"
+              + (f", the fleet landed for it at t = {loop['overload_landing_t']} s"
+                 if loop.get("overload_landing_t") is not None else ""))
     m = b.get("motive") or {}
     print(f"  simulated Motive: {m.get('frames')} frames, sent at worst {m.get('max_ms')} ms late, "
           f"{100 * (m.get('within_1ms') or 0):.1f} % within 1 ms")

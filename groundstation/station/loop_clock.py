@@ -133,7 +133,7 @@ class OverloadGuard:
     (``land_fraction`` 0: never lands)."""
 
     def __init__(self, drones: int, period_s: float, *, warn_fraction: float = 0.9,
-                 land_fraction: float = 0.5, land_after_s: float = 2.0, warn_every_s: float = 5.0) -> None:
+                 land_fraction: float = 0.5, land_after_s: float = 2.0, warn_every_s: float = 30.0) -> None:
         if not 0.0 <= land_fraction <= warn_fraction <= 1.0:
             raise ValueError(f"overload fractions must satisfy 0 <= land ({land_fraction}) <= warn "
                              f"({warn_fraction}) <= 1")
@@ -173,7 +173,7 @@ class OverloadGuard:
             self.overloaded_s += dt
             if t - self._warned_at >= self.warn_every_s:
                 self._warned_at = t
-                warning = self.describe(figures) + ": the fleet is more than this machine can fly"
+                warning = self.describe(figures) + ": the loop cannot keep its rate with this fleet here"
         land = False
         below = self.land_fraction > 0.0 and figures.ran_fraction < self.land_fraction
         if below and flying:

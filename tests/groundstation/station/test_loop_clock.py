@@ -104,7 +104,7 @@ def test_overload_on_the_ground_warns_but_never_lands_and_recovery_resets_the_co
     ground = _fly(guard, starved, 0.0, 5.0, flying=False)
     assert not any(v.land for v in ground)
     warned = [v.warning for v in ground if v.warning]
-    assert len(warned) == 1 and "the fleet is more than this machine can fly" in warned[0]  # rate-limited
+    assert len(warned) == 1 and "cannot keep its rate" in warned[0]  # rate-limited
     # in the air: 1.5 s starved, a recovered second, 1.5 s starved again: never 2 s in a row
     air = (_fly(guard, starved, 10.0, 1.5, True) + _fly(guard, healthy, 11.5, 1.0, True)
            + _fly(guard, starved, 12.5, 1.5, True))

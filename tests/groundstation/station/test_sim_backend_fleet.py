@@ -158,7 +158,8 @@ def test_bench_fleet_reports_the_back_end_and_each_radio(capsys):
     assert out["radio_model"]["0"]["drones"]["cf1"]["setpoint_hz"] == pytest.approx(100.0, abs=1.0)
     assert out["fleet"] == {"drones": 2, "max_lag_ms": 3.2, "backend_cpu_per_drone": 0.1, "failsafes": 0,
                             "collisions": 0}
-    (fig,) = out["radio_figures"]
+    (fig,) = out["radios"]                       # the key: one record per radio
+    assert out["radio_count"] == 1
     assert fig["uri_index"] == 0 and fig["drones"] == ["cf1", "cf2"] and fig["loss"] == 0.0
     assert fig["packets_per_s"] == pytest.approx(200.0, rel=0.05)      # 2 drones x 100 setpoints
     assert fig["latency_ms_p99"] is not None and fig["setpoint_hz"]["cf2"] == pytest.approx(100.0, abs=1.0)
