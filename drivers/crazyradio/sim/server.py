@@ -170,12 +170,25 @@ class LatenessStats(LatencyStats):
     and a histogram on :data:`LATENESS_BINS_MS` (``bench fleet``'s "never more than 5 ms")."""
 
     bins_ms: tuple[float, ...] = LATENESS_BINS_MS
+    max_at_s: float | None = None
+    """The world time of the latest step [s] (where to look for what held the world up)."""
+    over_5ms_at_s: list[float] = field(default_factory=list)
+    """The world times of the first steps more than 5 ms late [s] (at most 20 kept)."""
+
+    def add_at(self, late_s: float, world_time_s: float) -> None:
+        if late_s > self.max_s:
+            self.max_at_s = world_time_s
+        if late_s > 5e-3 and len(self.over_5ms_at_s) < 20:
+            self.over_5ms_at_s.append(round(world_time_s, 3))
+        self.add(late_s)
 
     def summary(self) -> dict:
         total = sum(self.hist) or 1
         return {"max_ms": round(self.max_s * 1e3, 3), "batches": sum(self.hist),
                 "over_2ms": round(sum(self.hist[3:]) / total, 5),
-                "over_5ms": round(sum(self.hist[4:]) / total, 5)}
+                "over_5ms": round(sum(self.hist[4:]) / total, 5),
+                "max_at_s": None if self.max_at_s is None else round(self.max_at_s, 3),
+                "over_5ms_at_s": list(self.over_5ms_at_s)}
 
 
 class SimServer:
@@ -495,7 +508,7 @@ class SimServer:
             done = self.world.step_count - self._anchor_steps
             now = self.clock()
             late = now - self._anchor - self.pacer.stats.skipped_s - (done + 1) * dt / self.speed
-            self.lateness.add(max(0.0, late))
+            self.lateness.add_at(max(0.0, late), self.world.time)
             if now - self._io_at > IO_PERIOD_S:
                 # catching up (the pacer runs every due step in one poll): the sockets and the
                 # radios are served between steps all the same, not after the whole backlog

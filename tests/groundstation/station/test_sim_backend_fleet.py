@@ -54,6 +54,9 @@ def test_a_world_catching_up_still_serves_its_sockets_and_measures_its_lateness(
         assert server.lateness.max_s == pytest.approx(0.050 + 49 * 0.5e-3 - 1e-3, abs=1e-6)
         summary = server.lateness.summary()
         assert summary["batches"] == 50 and summary["over_5ms"] == 1.0
+        # where to look: the world time of the latest step and of the first ones over 5 ms
+        assert summary["max_at_s"] == pytest.approx(0.049) and len(summary["over_5ms_at_s"]) == 20
+        assert summary["over_5ms_at_s"][0] == pytest.approx(0.0)
     finally:
         client.close()
         server.close()
