@@ -27,6 +27,7 @@ import contextlib
 import dataclasses
 import logging
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -171,6 +172,10 @@ class SessionWatch:
         self.cause = SessionEnd("+".join(kinds), t, "; ".join(parts) + "; no drone flying")
         return True
 
+
+STATION_SWITCH_INTERVAL_S = 5e-4
+"""The station's interpreter hands its lock to a waiting thread after this long [s] while it flies
+(Python's default: 5 ms), so the loop's thread gets it back soon (:meth:`RealtimeStation.run`)."""
 
 PLANNER_TICK_WAIT = 0.2
 """The share of a control period the loop may wait for the planner worker's replies in one tick, all
@@ -330,6 +335,17 @@ class RealtimeStation:
             self._frame.set()
 
     async def run(self, duration_s: float, progress: Callable[[float, float], None] | None = None) -> dict:
+        # the loop's thread shares one interpreter lock with cflib's threads (four per link) and the
+        # flight recorder's: at Python's 5 ms switch interval a tick that had to hand the lock over
+        # got it back up to 5 ms later (bench soak, 4 drones: a drone's tick p99 6 ms)
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(STATION_SWITCH_INTERVAL_S)
+        try:
+            return await self._run(duration_s, progress)
+        finally:
+            sys.setswitchinterval(switch_interval)
+
+    async def _run(self, duration_s: float, progress: Callable[[float, float], None] | None) -> dict:
         cfg = self.config
         self._t0 = time.monotonic()
         m = cfg.mocap

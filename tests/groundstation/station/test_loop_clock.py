@@ -126,3 +126,34 @@ def test_overload_settings_are_checked_at_the_configuration_edge(key, value, exp
     with pytest.raises(ConfigError) as err:
         parse_config({"station": {key: value}, "drones": [{"name": "cf1", "uri": "sim://"}]})
     assert key in str(err.value) and expected in str(err.value)
+
+
+def test_the_station_hands_the_interpreter_lock_on_within_half_a_millisecond_while_it_flies():
+    """The loop shares the interpreter lock with cflib's and the recorder's threads: at Python's
+    5 ms switch interval a tick got it back up to 5 ms late (bench soak, 4 drones: deadline misses
+    917/min, a drone's tick p99 6 ms; at 0.5 ms: 4/min, 3 ms). Set for the flight, restored after,
+    also when the flight raises."""
+    import sys
+
+    from groundstation.station.realtime_service import STATION_SWITCH_INTERVAL_S, RealtimeStation
+
+    seen: list[float] = []
+
+    async def inner(self, duration_s, progress):
+        seen.append(sys.getswitchinterval())
+        if duration_s < 0:
+            raise RuntimeError("the flight failed")
+        return {"ok": True}
+
+    before = sys.getswitchinterval()
+    station = RealtimeStation.__new__(RealtimeStation)       # the wrapper only: no sockets here
+    original = RealtimeStation._run
+    RealtimeStation._run = inner
+    try:
+        assert asyncio.run(station.run(1.0)) == {"ok": True}
+        with pytest.raises(RuntimeError):
+            asyncio.run(station.run(-1.0))
+    finally:
+        RealtimeStation._run = original
+    assert seen == [STATION_SWITCH_INTERVAL_S] * 2 and STATION_SWITCH_INTERVAL_S <= 5e-4
+    assert sys.getswitchinterval() == before
