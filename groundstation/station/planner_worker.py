@@ -196,6 +196,9 @@ class PlannerProcess:
         """Send the queued board updates (the fleet shell calls it after every tick), and give the
         next tick its wait for replies (``tick_wait_s``)."""
         self._budget_s = math.inf if self.tick_wait_s is None else float(self.tick_wait_s)
+        self._send_queued()
+
+    def _send_queued(self) -> None:
         if self._queued:
             queued, self._queued = self._queued, []
             self._send(("batch", queued))
@@ -228,11 +231,11 @@ class PlannerProcess:
             _log.error("planner worker stopped (%s): the pipelines plan inline from now on", reason)
 
     def register(self, name: str, mpc: ObstacleMpc) -> None:
-        self.flush()
+        self._send_queued()
         self._send(("add", name, mpc.config, mpc.oc, tuple(float(x) for x in mpc.lambda_c)))
 
     def set_scene(self, name: str, obstacles: tuple[Ellipsoid, ...], planes: tuple[Plane, ...]) -> None:
-        self.flush()
+        self._send_queued()          # in order, without giving the tick a new wait
         self._send(("scene", name, obstacles, planes))
 
     def submit(self, req: PlanRequest) -> bool:
