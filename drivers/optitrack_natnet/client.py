@@ -237,6 +237,9 @@ class MocapPose:
     latency_s: float | None
     """Exposure to arrival [s] when clock-synced, else Motive's exposure-to-transmit; None if the
     cameras give no mid-exposure stamp."""
+    transmit_latency_s: float | None = None
+    """Motive's own mid-exposure to transmit [s] from the frame's stamps (natnet.md §7), None when
+    the frame has none: what takes a pose stamped on arrival back to its exposure."""
 
 
 @dataclass(frozen=True)
@@ -888,8 +891,11 @@ class NatNetClient:
             exposure = self._clock_sync.to_local(mid)
             if exposure is not None:
                 latency = now - exposure
-        if latency is None and clock_hz:
-            latency = frame.system_latency_s(clock_hz)
+        transmit = frame.system_latency_s(clock_hz) if clock_hz else None
+        if transmit is not None and not 0.0 <= transmit < 1.0:
+            transmit = None               # stamps out of order or implausible: not used
+        if latency is None:
+            latency = transmit
         seen: set[int] = set()
         present: list[int] = []
         full = 0
@@ -924,7 +930,7 @@ class NatNetClient:
                     continue
             present.append(rb.id)
             valid = rb.tracking_valid is not False
-            pose = self._pose(rb, frame, now, exposure, latency) if valid else None
+            pose = self._pose(rb, frame, now, exposure, latency, transmit) if valid else None
             tracker.update(frame.frame_number, now, valid,
                            None if latency is None else 1000.0 * latency)
             if pose is None:
@@ -978,7 +984,7 @@ class NatNetClient:
         return tracker
 
     def _pose(self, rb, frame: FrameOfData, now: float, exposure: float | None,
-              latency: float | None) -> MocapPose:
+              latency: float | None, transmit: float | None = None) -> MocapPose:
         """A tracked body's pose in the world frame; :meth:`_corrupt_body` has already refused any
         frame whose tracked bodies are not finite, in the lab and unit quaternions."""
         p = rb.position
@@ -989,7 +995,7 @@ class NatNetClient:
             body_id=rb.id, name=self._names.get(rb.id), position=self.axes.position_to_world(p),
             quaternion=qw, tracking_valid=True, mean_error=rb.mean_error,
             frame_number=frame.frame_number, motive_time_s=frame.timestamp, receive_time=now,
-            exposure_time=exposure, latency_s=latency)
+            exposure_time=exposure, latency_s=latency, transmit_latency_s=transmit)
 
     # test/diagnostic helper
     def stream_version_supported(self) -> bool:

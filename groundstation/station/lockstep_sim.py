@@ -11,8 +11,9 @@ steps, the firmware's 500 Hz loops inside them, a control tick every 10 ms.
 
 With the delays of real time, deterministically: Motive exposes a frame at ``[mocap]
 expected_rate_hz`` on its own schedule (the world's truth at that millisecond) and the station gets
-it ``[sim] mocap_latency_s`` later, stamped then, as the real-time service stamps a frame on arrival
-(at 120 Hz and a 100 Hz tick the newest pose is 4-12 ms old); each packet of a tick reaches its
+it ``[sim] mocap_latency_s`` later, stamped with its exposure, as the real-time service stamps a
+frame (Motive's frame time less its exposure-to-transmit latency; at 120 Hz and a 100 Hz tick the
+newest pose is 4-12 ms old when it is used); each packet of a tick reaches its
 firmware ``[sim] radio_latency_s`` later (5 ms: the simulated legacy radio's mean uplink wait for
 one drone). Without them lockstep flew a height loop that limit-cycled in every real-time soak
 (tests/groundstation/station/test_lockstep_delays.py).
@@ -294,8 +295,8 @@ class LockstepSimulation:
 
     def _expose_due(self) -> None:
         """Take the world's truth for every exposure due by now: the frame reaches the station
-        ``[sim] mocap_latency_s`` after it (stamped then, as the real-time service stamps a frame
-        with its arrival)."""
+        ``[sim] mocap_latency_s`` after it, stamped with its exposure (as the real-time service
+        stamps it)."""
         while self._exposure_step() <= self.world.step_count:
             exposed = self._exposures * self._exposure_period
             positions, quats = self.world.poses()       # copies
@@ -344,7 +345,7 @@ class LockstepSimulation:
                 # last millisecond, before the last physics step
                 gyro, acc = _imu_sample(self._imu_entries[i])
                 fleet.submit(i, TelemetrySample(t - self.world.dt, battery, gyro_rad_s=gyro, accel_mps2=acc))
-            for arrived, exposed, frame_positions, frame_quats in frames:
+            for _arrived, exposed, frame_positions, frame_quats in frames:
                 # the cameras' faults act at the exposure: a dropped or swapped frame is one
                 # exposed while the fault lasts, whenever it reaches the station
                 if self._active("mocap_dropout", i, exposed) is not None:
@@ -354,7 +355,10 @@ class LockstepSimulation:
                 if glitch is not None and int((exposed - glitch.start_s) / GLITCH_PERIOD_S) % 2 == 0:
                     # a marker swap: the body is reported ``vector`` away, on and off
                     position = position + np.asarray(glitch.vector)
-                fleet.submit(i, world_truth_pose(arrived, position, frame_quats[i],
+                # stamped at its exposure, as the real-time service stamps it (Motive's frame
+                # time less its exposure-to-transmit latency): the estimators fuse it at the time
+                # it was measured, and it reaches them ``mocap_latency_s`` later
+                fleet.submit(i, world_truth_pose(exposed, position, frame_quats[i],
                                                  self.config.sim.mocap_noise_m, self.rng))
         if telemetry_due:
             self._next_telemetry += TELEMETRY_PERIOD_S

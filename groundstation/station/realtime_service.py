@@ -327,9 +327,13 @@ class RealtimeStation:
             return
         self._last_pose_t = pose.receive_time - self._t0
         # stamped by Motive's own frame time on the receive clock: when the frame arrives at the
-        # fastest, not when the loop read it (firmware_clock.py MotiveClock)
+        # fastest, not when the loop read it (firmware_clock.py MotiveClock), less Motive's own
+        # exposure-to-transmit latency: the estimators fuse a pose at its exposure (the ESEKF, its
+        # IMU samples at theirs, refused poses stamped 4 ms late at 1 m/s and hit the obstacle)
         t = self._last_pose_t if pose.motive_time_s is None else \
             self._motive_clock.to_receive_clock(pose.motive_time_s, pose.receive_time) - self._t0
+        if pose.motive_time_s is not None and pose.transmit_latency_s is not None:
+            t -= pose.transmit_latency_s
         self.fleet.submit(i, PoseSample(t, pose.position, pose.quaternion))
         if self._frame is not None:
             self._frame.set()

@@ -25,14 +25,17 @@ def _helix(**sim_changes):
 
 
 def test_poses_arrive_on_motives_schedule_with_their_age_and_the_truth_of_their_exposure():
+    """Each frame reaches the station ``mocap_latency_s`` after its exposure (on the first tick
+    after that), stamped with its exposure (as the real-time service stamps it: the estimators fuse
+    it at the time it was measured), carrying the truth of that instant."""
     cfg = _helix(mocap_noise_m=0.0)
     sim = LockstepSimulation(cfg, "helix")
-    poses: list[PoseSample] = []
+    poses: list[tuple[float, PoseSample]] = []
     submit = sim.fleet.submit
 
     def spy(i, msg):
-        if isinstance(msg, PoseSample):
-            poses.append(msg)
+        if isinstance(msg, PoseSample):      # the station's clock: world steps since the run began
+            poses.append(((sim.world.step_count - sim._start_step) * sim.world.dt, msg))
         return submit(i, msg)
 
     sim.fleet.submit = spy
@@ -49,18 +52,22 @@ def test_poses_arrive_on_motives_schedule_with_their_age_and_the_truth_of_their_
     rate = cfg.mocap.expected_rate_hz
     latency = cfg.sim.mocap_latency_s
     assert latency == pytest.approx(0.004) and rate == 120.0
-    stamps = np.array([p.t for p in poses])
-    k = np.round((stamps - latency) * rate)
-    np.testing.assert_allclose(stamps, k / rate + latency, atol=1e-9)    # exposure + 4 ms
+    stamps = np.array([p.t for _, p in poses])
+    k = np.round(stamps * rate)
+    np.testing.assert_allclose(stamps, k / rate, atol=1e-9)               # the exposure
     assert np.all(np.diff(k) == 1)                                        # every frame, in order
-    for p, j in zip(poses, k.astype(int), strict=True):
+    for (_, p), j in zip(poses, k.astype(int), strict=True):
         np.testing.assert_allclose(p.position, truth[j], atol=1e-12)     # the truth at its exposure
+    # handed over 4 ms after the exposure at the earliest, on the first tick after that
+    handed = np.array([w for w, _ in poses])
+    delay = handed - stamps
+    assert delay.min() >= latency - 1e-9 and delay.max() <= latency + 0.01 + 1e-9
     # at a tick the newest pose is 4 ms (just arrived) to 4 + 8.3 ms (a frame period) old
     ticks = np.arange(0.01, 1.5, 0.01)
-    newest = np.array([stamps[stamps <= t + 1e-9].max() for t in ticks])
+    newest = np.array([stamps[handed <= t + 1e-9].max() for t in ticks])
     age = ticks - newest
-    assert age.min() >= 0.0 and age.max() <= latency + 1.0 / rate + 1e-9
-    assert np.mean(age) > 0.003
+    assert age.min() >= latency - 1e-9 and age.max() <= latency + 1.0 / rate + 1e-9
+    assert np.mean(age) > 0.007
 
 
 def test_setpoints_reach_the_firmware_the_radio_latency_after_their_tick():
