@@ -194,6 +194,13 @@ def build_parser() -> argparse.ArgumentParser:
     _output(rp, "--summary-json", "file", "write the comparison as JSON")
     _inputs(rp, ("LOG.mcap", "log"), ("--config", "config"))
 
+    init = sub.add_parser("init", help="write lab.toml and sim.toml into DIR: a lab's configuration to "
+                                       "start from")
+    init.add_argument("directory", metavar="DIR", nargs="?", default=".",
+                      help="where to write them (default: here; created if missing, its parent must exist)")
+    init.add_argument("--force", action="store_true", help="replace lab.toml and sim.toml if they exist")
+    init.set_defaults(output_paths=(("DIR", "directory", "dir"),))
+
     keygen = sub.add_parser("keygen", help="CurveZMQ keys for the API (needed to bind it beyond loopback)")
     keygen.add_argument("directory", metavar="DIR", help="where to write server.key(_secret), client keys "
                         "and clients/ (created if missing, owner-only; its parent must exist)")
@@ -258,7 +265,7 @@ def build_parser() -> argparse.ArgumentParser:
     mon.add_argument("--json", action="store_true", help="one JSON object per refresh, per line")
 
     demo = sub.add_parser("physics-demo", help="run the Crazyflie 2.0 physics checks headless and "
-                                               "print a summary (the default `make run` for now)")
+                                               "print a summary (open loop: the plant alone, no controller)")
     demo.add_argument("--step", type=positive_seconds, default=1e-3,
                       help="physics step in seconds (default 0.001)")
     demo.add_argument("--integrator", choices=("rk4", "rk5"), default="rk4")
@@ -414,6 +421,10 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_replay(args.log, config=args.config, info_only=args.info, export=args.export,
                               realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json)
+        if args.command == "init":
+            from groundstation.cli.init_command import run_init
+
+            return run_init(args.directory, force=args.force)
         if args.command == "keygen":
             from groundstation.api.station_api import KeysExistError, generate_keys, stale_client_keys
 

@@ -97,7 +97,8 @@ def run_physics_demo(step: float = 1e-3, integrator: str = "rk4") -> int:
 
     wall = time.perf_counter() - wall0
     width = max(len(r[0]) for r in rows)
-    print("Crazyflie 2.0 physics demo (SPEC chapter 1; open loop, no controller yet)")
+    print("Crazyflie 2.0 physics demo (SPEC chapter 1; open loop: the plant alone, no controller; "
+          "`groundstation sim` flies the whole pipeline)")
     print(f"  step {step * 1e3:g} ms, {integrator}, mass {p.mass * 1e3:.0f} g, "
           f"hover {p.hover_rotor_speed:.0f} rad/s, max thrust {p.max_thrust:.3f} N")
     for what, result, note in rows:

@@ -5,16 +5,29 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from importlib import resources
 from pathlib import Path
 
 from groundstation.config.station_config import Config, ConfigError, parse_radio_uri, validate
 
-_PACKAGE_DIR = Path(__file__).resolve().parents[1]
-"""groundstation/ (installed: the package; in a checkout: its folder)."""
-# the shipped configs: installed as package data beside the package (groundstation/configs), in a
-# checkout at the top of the repository
-CONFIG_DIR = next((d for d in (_PACKAGE_DIR / "configs", _PACKAGE_DIR.parent / "configs") if d.is_dir()),
-                  _PACKAGE_DIR.parent / "configs")
+
+def _shipped_config_dir() -> Path:
+    """The shipped configs' folder, found as package data through ``importlib.resources``: installed
+    (a wheel, editable or not) it is ``groundstation/configs`` inside the package; in a checkout on
+    PYTHONPATH the package path covers the checkout's top (groundstation/__init__.py), so it is the
+    top-level configs/. A pip install unpacks the data to files, so the folder is a real one."""
+    try:
+        sim = resources.files("groundstation.configs").joinpath("sim.toml")
+    except ModuleNotFoundError:    # a damaged install without its package data
+        sim = None
+    if isinstance(sim, Path) and sim.is_file():
+        return sim.parent
+    # (callers then name the missing file: "...configs/sim.toml: cannot read the configuration")
+    return Path(__file__).resolve().parents[1] / "configs"
+
+
+CONFIG_DIR = _shipped_config_dir()
+"""The shipped configuration (``sim.toml``, ``lab.example.toml``)."""
 SCENARIO_DIR = CONFIG_DIR / "scenarios"
 
 
