@@ -120,6 +120,35 @@ class FlightLog:
                 continue
         return out
 
+    def plans(self, drone: str) -> list[dict | None]:
+        """The ``plan`` member of each of ``drone``'s outputs (the MPC plan applied on that tick, None
+        on a tick that applied none), aligned with :meth:`setpoints`: the same messages are skipped.
+        A log written before plans were recorded, or a plan member that is not an object, gives None."""
+        cached = self._decoded.get(f"/{drone}/setpoint")
+        if cached is not None:
+            return [_plan_or_none(m.get("plan")) for _, m in cached]
+        out: list[dict | None] = []
+        for _, raw in self.messages.get(f"/{drone}/setpoint", []):
+            match = _SETPOINT_MEMBER.search(raw, 0, 200)
+            if match is None:
+                try:
+                    whole = json.loads(raw)
+                    whole.get("setpoint")          # as :meth:`setpoints`: a non-object is skipped
+                except (ValueError, AttributeError):
+                    continue
+                out.append(_plan_or_none(whole.get("plan")))
+                continue
+            at = raw.find(_PLAN_MEMBER, match.end())
+            if at < 0:
+                out.append(None)
+                continue
+            try:
+                value, _ = _JSON.raw_decode(raw[at + len(_PLAN_MEMBER):].decode("utf-8", "replace"))
+            except ValueError:
+                value = None
+            out.append(_plan_or_none(value))
+        return out
+
     @property
     def last_log_ns(self) -> int | None:
         ends = [c.last_ns for c in self.channels.values() if c.last_ns is not None]
@@ -128,6 +157,12 @@ class FlightLog:
 
 # the recorder's compact JSON: {"t":..,"state":"..","setpoint":[r,p,y,thrust] or null,...}
 _SETPOINT_MEMBER = re.compile(rb'^\{"t":[^,]*,"state":"[a-z_]*","setpoint":(null|\[[^\]]*\])')
+_PLAN_MEMBER = b'"plan":'
+_JSON = json.JSONDecoder()
+
+
+def _plan_or_none(value) -> dict | None:
+    return value if isinstance(value, dict) else None
 
 
 class _DamageError(Exception):

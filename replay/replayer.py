@@ -4,9 +4,16 @@ The recorded configuration (or another, e.g. with retuned gains) builds the flee
 the run did (groundstation/station/fleet.py: same drones, same thrust maps, one agent board,
 planners inline: the same plans as the run's worker, groundstation/station/planner_worker.py); the
 recorded inputs, read back as the typed messages they were, go through its one entry in their
-recorded order, and each tick's setpoint is compared with the recorded one. With the recording's own
-configuration a simulated flight replays bit for bit (a real-time run whose OSQP solves hit their
-time limit may differ on those plans: the limit is wall-clock).
+recorded order, and each tick's setpoint is compared with the recorded one.
+
+Plans go through replay/plan_replay.py: each is solved again and handed over on the tick the run
+applied it (a real-time run's worker delivers some a tick or two late). With the recording's own
+configuration, a plan the run applied that the re-solve does not reproduce (OSQP's wall-clock time
+limit, a late worker) is taken from the log, and the tick named in :attr:`ReplayResult.plan_notes`:
+lockstep and real-time logs both replay bit for bit. Every tick whose setpoint still differs is
+counted in ``mismatched_ticks`` and the first :data:`MAX_LISTED` are listed with the reason
+(:attr:`ReplayResult.differences`): the plan applied on that tick differs, a setpoint on one side
+only, or the consequence of an earlier difference.
 """
 
 from __future__ import annotations
@@ -41,40 +48,67 @@ from groundstation.core.pipeline_inputs import (
     Tick,
     TrajectoryRequest,
 )
+from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.planning.scene.obstacles import Ellipsoid
 from groundstation.replay.flight_log import FlightLog
 from groundstation.replay.log_schema import INPUTS
+from groundstation.replay.plan_replay import PlanReplayer
 from groundstation.station.fleet import FleetShell
 
 FIELDS = ("roll_deg", "pitch_deg", "yaw_rate_dps", "thrust")
 
 
+MAX_LISTED = 100
+"""At most this many differing ticks are listed with their reason (all are counted)."""
+
+
 @dataclasses.dataclass
 class ReplayResult:
-    """How the recomputed setpoints compare with the recorded ones. ``max_command_diff`` is the
-    largest absolute difference over every compared field (degrees, deg/s or thrust counts; 0:
-    identical); a tick where one side sent nothing and the other something counts in
-    ``mismatched_ticks`` and makes the difference infinite."""
+    """How the recomputed setpoints compare with the recorded ones. ``max_diff``: the largest absolute
+    difference per field over the ticks where both sides sent a setpoint (degrees, deg/s or thrust
+    counts); ``mismatched_ticks``: every compared tick whose setpoint differs in any way, of which
+    ``one_sided_ticks`` sent one on one side only; ``max_command_diff`` is 0 exactly when no tick
+    differs (infinite when a tick sent a setpoint on one side only)."""
 
     messages: int
     duration_s: float
     ticks: int = 0
     compared: int = 0
     mismatched_ticks: int = 0
+    one_sided_ticks: int = 0
     max_diff: dict[str, float] = dataclasses.field(default_factory=lambda: {f: 0.0 for f in FIELDS})
     recomputed: dict[str, list] = dataclasses.field(default_factory=dict)
     wall_s: float = 0.0
+    differences: list[dict] = dataclasses.field(default_factory=list)
+    """The first :data:`MAX_LISTED` differing ticks: drone, tick, t, the fields' differences, reason."""
+    reasons: dict[str, int] = dataclasses.field(default_factory=dict)
+    """How many differing ticks each kind of reason explains."""
+    plan_notes: list[dict] = dataclasses.field(default_factory=list)
+    """Ticks where the run's plan and the replay's re-solve differ (replay/plan_replay.py PlanNote)."""
+    plans_from_log: int = 0
+    """Ticks on which the run's recorded plan was applied in place of a re-solve that differed."""
+    plans_differing: int = 0
+    plans_deferred: int = 0
+    """Plans handed over later than the tick after their submit, as the run applied them."""
 
     @property
     def max_command_diff(self) -> float:
-        return math.inf if self.mismatched_ticks else max(self.max_diff.values())
+        return math.inf if self.one_sided_ticks else max(self.max_diff.values())
+
+    @property
+    def identical(self) -> bool:
+        return self.mismatched_ticks == 0
 
     def summary(self) -> dict:
         return {"max_command_diff": None if math.isinf(self.max_command_diff) else self.max_command_diff,
                 "max_diff": self.max_diff, "mismatched_ticks": self.mismatched_ticks,
+                "one_sided_ticks": self.one_sided_ticks, "identical": self.identical,
                 "messages": self.messages, "duration_s": round(self.duration_s, 3), "ticks": self.ticks,
                 "compared_ticks": self.compared, "wall_s": round(self.wall_s, 3),
-                "speed_x": round(self.duration_s / self.wall_s, 1) if self.wall_s > 0 else None}
+                "speed_x": round(self.duration_s / self.wall_s, 1) if self.wall_s > 0 else None,
+                "reasons": dict(self.reasons), "differences": self.differences,
+                "plans_from_log": self.plans_from_log, "plans_differing": self.plans_differing,
+                "plans_deferred": self.plans_deferred, "plan_notes": self.plan_notes}
 
 
 def recorded_config(log: FlightLog) -> Config:
@@ -86,11 +120,13 @@ def recorded_config(log: FlightLog) -> Config:
     return parse_config(data, f"{log.path} (recorded configuration)", name=log.run_info.get("scenario", ""))
 
 
-def build_fleet(config: Config, log: FlightLog, planner_process: bool = False) -> FleetShell:
+def build_fleet(config: Config, log: FlightLog, planner_process: bool = False,
+                planner: PlanReplayer | None = None) -> FleetShell:
     """The run's fleet: its pipelines with the recorded thrust maps and planner limit.
-    ``planner_process``: the planners in a worker process (the same plans as inline). Off by
-    default: a replay runs its ticks back to back, so the tick after a submit waits for the plan
-    anyway, and one drone replays slower that way (measured 9.7x against 16.6x real time)."""
+    ``planner``: the replay's planner (replay/plan_replay.py); else ``planner_process``: the planners
+    in a worker process (the same plans as inline), or inline. The worker is off by default: a replay
+    runs its ticks back to back, so the tick after a submit waits for the plan anyway, and one drone
+    replays slower that way (measured 9.7x against 16.6x real time)."""
     tmap = thrust_map_from_dict(log.run_info["thrust_map"])
     # each drone's own map (a fleet may mix firmware builds); older logs hold the first drone's only
     per_drone = log.run_info.get("thrust_maps") or {}
@@ -98,7 +134,7 @@ def build_fleet(config: Config, log: FlightLog, planner_process: bool = False) -
             else tmap for d in config.drones]
     limit = float(log.run_info.get("planner_time_limit_s", 1.0))
     # no real-time budget here: the worker's reply is awaited however long a plan takes
-    return FleetShell(config, maps, scenario=str(log.run_info.get("scenario", "")),
+    return FleetShell(config, maps, scenario=str(log.run_info.get("scenario", "")), planner=planner,
                       planner_process=planner_process, planner_timeout_s=60.0, planner_time_limit_s=limit)
 
 
@@ -150,7 +186,11 @@ def input_message(m: dict) -> PipelineInput | None:
 
 def replay(log: FlightLog, config: Config | None = None, *, realtime: bool = False,
            progress: Callable[[float], None] | None = None, planner_process: bool = False) -> ReplayResult:
-    """Feed ``log``'s inputs through fresh pipelines (module docstring)."""
+    """Feed ``log``'s inputs through fresh pipelines (module docstring). ``config`` None: the recorded
+    one, whose plans the run applied are reproduced where a re-solve differs; another configuration
+    re-solves every plan (the run's plan timing kept). ``planner_process``: plan in a worker process
+    instead, as the run did (no recorded plan timing then)."""
+    use_recorded = config is None
     config = config or recorded_config(log)
     names = [d.name for d in config.drones]
     drones = log.run_info["config"].get("drones", [])
@@ -160,23 +200,38 @@ def replay(log: FlightLog, config: Config | None = None, *, realtime: bool = Fal
         raise ValueError(f"the configuration's drones {names} are not the recorded ones {recorded_names}: "
                          "a replay needs the same drones in the same order")
     started = time.perf_counter()
+    planner = None
+    if not planner_process:
+        limit = log.run_info.get("planner_time_limit_s")
+        planner = PlanReplayer(AgentBoard(), {n: log.plans(n) for n in names}, use_recorded=use_recorded,
+                               realtime=log.run_info.get("mode") != "lockstep",
+                               time_limit_s=float(limit) if isinstance(limit, int | float) else None)
     try:
-        fleet = build_fleet(config, log, planner_process)
+        fleet = build_fleet(config, log, planner_process, planner)
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"{log.path}: the recorded thrust map or planner settings cannot be used: "
                          f"{type(exc).__name__}: {exc}") from None
     try:
-        return _replay(log, fleet, names, realtime, progress, started)
+        result = _replay(log, fleet, names, realtime, progress, started, planner)
     finally:
         fleet.close()
+    if planner is not None:
+        result.plan_notes = [n.as_dict() for n in planner.notes]
+        result.plans_from_log = planner.replaced
+        result.plans_differing = planner.differing
+        result.plans_deferred = planner.deferred
+    return result
 
 
 def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
-            progress: Callable[[float], None] | None, started: float) -> ReplayResult:
+            progress: Callable[[float], None] | None, started: float,
+            planner: PlanReplayer | None = None) -> ReplayResult:
     """The clock of a replay: the log's inputs in their order, each through the fleet shell's one
-    entry; each tick's setpoint compared with the recorded one."""
+    entry; each tick's setpoint compared with the recorded one, and each difference explained."""
     by_name = {p.name: i for i, p in enumerate(fleet.pipelines)}
     recorded = {n: log.setpoints(n) for n in names}
+    plans = planner.recorded if planner is not None else {n: log.plans(n) for n in names}
+    first_diff: dict[str, tuple[int, float]] = {}
     index = dict.fromkeys(names, 0)
     ticks = [m for m in log.inputs if m.get("kind") == "tick"]
     try:
@@ -204,6 +259,8 @@ def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
                 delay = msg.t - (time.perf_counter() - started)
                 if delay > 0:
                     time.sleep(min(delay, t_end + 1.0))
+            if planner is not None and isinstance(msg, Tick):
+                planner.tick[p.name] = index[p.name]
             out = fleet.submit(i, msg)
         except (KeyError, TypeError, ValueError, IndexError) as exc:
             # a message the recorder could not have written (a damaged or foreign log): named, not a traceback
@@ -221,19 +278,56 @@ def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
             continue                              # the log ended before this tick's output
         theirs = recorded[p.name][i]
         result.compared += 1
+        diffs: dict[str, float] | None = None
         if (mine is None) != (theirs is None):
-            result.mismatched_ticks += 1
+            result.one_sided_ticks += 1
+            diffs = {}
         elif mine is not None:
             for f, a, b in zip(FIELDS, mine, theirs, strict=True):
                 d = abs(float(a) - float(b))
                 if d > result.max_diff[f]:
                     result.max_diff[f] = d
+                if d != 0.0 or a != b:        # NaN on one side counts too
+                    diffs = diffs or {}
+                    diffs[f] = d
+        if diffs is not None:
+            rec_plan = plans[p.name][i] if i < len(plans[p.name]) else None
+            reason = _difference_reason(mine, theirs, out.plan, rec_plan, first_diff.get(p.name))
+            result.mismatched_ticks += 1
+            kind = reason.split(":")[0]
+            result.reasons[kind] = result.reasons.get(kind, 0) + 1
+            if len(result.differences) < MAX_LISTED:
+                result.differences.append({"drone": p.name, "tick": i, "t": out.t, "fields": diffs,
+                                           "reason": reason})
+            first_diff.setdefault(p.name, (i, out.t))
         if progress is not None and k % 2000 == 0:
             progress(k / total)
     result.wall_s = time.perf_counter() - started
     if progress is not None:
         progress(1.0)
     return result
+
+
+def _difference_reason(mine, theirs, plan, recorded_plan: dict | None,
+                       earlier: tuple[int, float] | None) -> str:
+    """Why a tick's setpoint differs from the recorded one (the text before the first colon is its
+    kind, counted in ``ReplayResult.reasons``)."""
+    if (mine is None) != (theirs is None):
+        side = "the replay" if mine is not None else "the run"
+        what = f"a setpoint on one side only: only {side} sent one"
+        return what if earlier is None else f"{what} (after the difference at tick {earlier[0]})"
+    if (plan is None) != (recorded_plan is None):
+        applied = "the run" if recorded_plan is not None else "the replay"
+        return f"plan timing: only {applied} applied a plan on this tick"
+    if plan is not None and recorded_plan is not None:
+        rec = recorded_plan.get("command")
+        own = [float(x) for x in plan.command]
+        if rec != own:
+            return f"plan: the plan applied differs (recorded u = {rec}, replayed u = {own})"
+    if earlier is not None:
+        return f"follows: from the difference at tick {earlier[0]} (t = {earlier[1]:.3f} s)"
+    return ("unexplained: the same inputs and the same plan gave another setpoint (please report it "
+            "with the log)")
 
 
 def progress_bar(fraction: float) -> None:

@@ -22,7 +22,15 @@ alone still runs everything, serially.
 
 from __future__ import annotations
 
+import os
+
 import pytest
+
+# One OpenBLAS thread per process, as the groundstation command and `make test` set it, also for a
+# bare `pytest`: set before numpy is first imported. With OpenBLAS's default threads a planner worker
+# and the inline planner can differ in the last bits of a plan under load (seen twice: the
+# worker-equals-inline test failed beside a real-time flight).
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 REALTIME_MODULES = frozenset({
     "test_sim_realtime",

@@ -117,7 +117,20 @@ class _QuietReopenNoise(logging.Filter):
         return True
 
 
-# the noise filter first: the traceback filter rewrites the message (its text is what both read)
+class _NoDongleIsReportedByTheStation(logging.Filter):
+    """cflib logs "Couldn't load link driver: ..." (no Crazyradio plugged in, a driver that cannot
+    open) as an ERROR before it calls the link's ``connection_failed``, whose reason the station
+    reports itself: the check table's radio row, the link's event. The duplicate goes to DEBUG."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.levelno >= logging.WARNING and isinstance(record.msg, str) \
+                and record.msg.startswith("Couldn't load link driver"):
+            record.levelno, record.levelname = logging.DEBUG, "DEBUG"
+        return True
+
+
+# the noise filters first: the traceback filter rewrites the message (its text is what both read)
+logging.getLogger("cflib.crazyflie").addFilter(_NoDongleIsReportedByTheStation())
 logging.getLogger("cflib.crazyflie").addFilter(_QuietReopenNoise())
 logging.getLogger("cflib.crazyflie").addFilter(_NoTracebackInCflibWarnings())
 logging.getLogger("cflib.crazyflie.log").addFilter(_QuietReopenNoise())

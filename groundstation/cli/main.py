@@ -190,6 +190,8 @@ def build_parser() -> argparse.ArgumentParser:
     _output(rp, "--export", "dir", "write one CSV per channel into DIR (created if missing; files already "
             "there are never replaced)", metavar="DIR")
     rp.add_argument("--realtime", action="store_true", help="replay at 1x instead of as fast as possible")
+    rp.add_argument("--strict", action="store_true", help="exit 1 if any tick's setpoint differs from the "
+                    "recorded one (default: 0, the differences named)")
     _output(rp, "--rrd", "file", "write recorded and recomputed setpoints to a Rerun file")
     _output(rp, "--summary-json", "file", "write the comparison as JSON")
     _inputs(rp, ("LOG.mcap", "log"), ("--config", "config"))
@@ -384,6 +386,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from groundstation.cli.terminal_logging import install_terminal_logging
+
+    install_terminal_logging()   # every library's log lines: one line each, rate-limited, no traceback
     problem = check_outputs(args)
     if problem:
         label = f"{args.command} {args.bench}" if args.command == "bench" else args.command
@@ -420,7 +425,8 @@ def _main(argv: Sequence[str] | None) -> int:
             from groundstation.cli.replay_command import run_replay
 
             return run_replay(args.log, config=args.config, info_only=args.info, export=args.export,
-                              realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json)
+                              realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json,
+                              strict=args.strict)
         if args.command == "init":
             from groundstation.cli.init_command import run_init
 

@@ -25,9 +25,50 @@ from groundstation.replay.replayer import (
     write_comparison_rrd,
 )
 
+LISTED_ON_TERMINAL = 10
+"""Differing ticks and plan notes printed (all are in ``--summary-json``)."""
+
+
+def print_plan_notes(result, recorded_config_used: bool) -> None:
+    """The plans the run applied that a re-solve does not reproduce, and what was done with them."""
+    if result.plans_deferred:
+        print(f"  {result.plans_deferred} plan(s) handed over a tick or two after their submit, as the run's "
+              "planner worker delivered them")
+    if not result.plans_differing:
+        return
+    if recorded_config_used:
+        print(f"  {result.plans_from_log} plan(s) taken from the log: the run applied another plan than "
+              "the replay's re-solve (the run reproduced; the ticks below)")
+    else:
+        print(f"  {result.plans_differing} plan(s) re-solved differ from the run's (another configuration: "
+              "the re-solved ones were used)")
+    for n in result.plan_notes[:LISTED_ON_TERMINAL]:
+        d = "no plan" if n["difference_mps"] is None else f"|du| {n['difference_mps']:.3g} m/s"
+        print(f"    {n['drone']} tick {n['tick']}: {d}: {n['cause']}")
+    if result.plans_differing > LISTED_ON_TERMINAL:
+        print(f"    ... {result.plans_differing - LISTED_ON_TERMINAL} more (--summary-json lists "
+              f"up to {len(result.plan_notes)})")
+
+
+def print_differences(result) -> None:
+    """Each differing tick's reason, by kind, then the first few ticks."""
+    if result.identical:
+        return
+    kinds = ", ".join(f"{k} {v}" for k, v in sorted(result.reasons.items(), key=lambda kv: -kv[1]))
+    print(f"  why: {kinds}" + (f"; {result.one_sided_ticks} sent a setpoint on one side only"
+                               if result.one_sided_ticks else ""))
+    for d in result.differences[:LISTED_ON_TERMINAL]:
+        fields = ", ".join(f"{k} {v:.4g}" for k, v in d["fields"].items()) or "setpoint on one side"
+        print(f"    {d['drone']} tick {d['tick']} (t = {d['t']:.3f} s): {fields}: {d['reason']}")
+    if result.mismatched_ticks > LISTED_ON_TERMINAL:
+        print(f"    ... {result.mismatched_ticks - LISTED_ON_TERMINAL} more (--summary-json lists "
+              f"up to {len(result.differences)})")
+
 
 def run_replay(path: str, *, config: str | None = None, info_only: bool = False, export: str | None = None,
-               realtime: bool = False, rrd: str | None = None, summary_json: str | None = None) -> int:
+               realtime: bool = False, rrd: str | None = None, summary_json: str | None = None,
+               strict: bool = False) -> int:
+    """``strict``: exit 1 when any tick differs."""
     try:
         log = read_flight_log(path)
     except FlightLogError as exc:
@@ -51,7 +92,10 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
         print(f"wrote {len(files)} CSV files to {export}: {', '.join(f.name for f in files)}")
         return 0
     try:
-        cfg = load_config(config) if config else recorded_config(log)
+        # None: the recorded configuration, whose plans the run applied are reproduced
+        cfg = load_config(config) if config else None
+        if cfg is None:
+            recorded_config(log)          # a log whose configuration does not load: said here
     except ConfigError as exc:
         print(f"groundstation replay: {exc}", file=sys.stderr)
         return 2
@@ -64,15 +108,15 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
     what = "the recorded configuration" if not config else f"the configuration {config}"
     print(f"replayed {log.path} with {what}: {s['ticks']} ticks over {s['duration_s']:.1f} s of flight "
           f"in {s['wall_s']:.2f} s ({s['speed_x']}x real time), {s['messages']} messages")
-    if result.mismatched_ticks:
-        print(f"  {result.mismatched_ticks} of {result.compared} ticks sent a setpoint on one side only")
+    print_plan_notes(result, config is None)
     diffs = ", ".join(f"{f} {result.max_diff[f]:.6g}" for f in FIELDS)
-    verdict = ("identical to the recorded commands" if s["max_command_diff"] == 0
-               else "the commands differ from the recorded ones")
+    verdict = ("identical to the recorded commands" if result.identical
+               else f"{result.mismatched_ticks} of {result.compared} ticks differ from the recorded ones")
     print(f"  max |recomputed - recorded|: {diffs}: {verdict}")
+    print_differences(result)
     if not log.complete:
         print("  (the log was cut short: the replay covers what was recovered)")
-    status = 0
+    status = 1 if strict and not result.identical else 0
     if rrd:
         try:
             write_comparison_rrd(log, result, rrd)
