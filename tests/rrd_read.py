@@ -29,3 +29,16 @@ def scalar_series(path, entity: str) -> np.ndarray:
         values = b.column("Scalars:scalars").to_pylist()
         rows.extend((t / 1e9, v[0]) for t, v in zip(ns, values, strict=True) if v)
     return np.asarray(sorted(rows)).reshape(-1, 2)
+
+
+def component_rows(path, entity: str, column: str) -> list:
+    """Every logged value of ``column`` (e.g. ``LineStrips3D:strips``, ``SeriesLines:names``) of
+    ``entity`` itself (not its children), static rows included, in the order of the chunks."""
+    out: list = []
+    for chunk in RrdReader(str(path)).stream().filter(content=entity).to_chunks():
+        if str(chunk.entity_path) != entity:
+            continue
+        b = chunk.to_record_batch()
+        if column in b.schema.names:
+            out.extend(v for v in b.column(column).to_pylist() if v is not None)
+    return out

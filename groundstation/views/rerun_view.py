@@ -50,6 +50,28 @@ _COLOURS = [
 ]
 
 
+_AXIS_COLOURS = {"x": (214, 39, 40), "y": (44, 160, 44), "z": (31, 119, 180)}
+
+
+def _lighter(colour: tuple[int, int, int]) -> tuple[int, int, int]:
+    return tuple(int(c + (255 - c) * 0.55) for c in colour)  # type: ignore[return-value]
+
+
+_NAMED_SERIES = (
+    ("plots/roll_deg", (214, 39, 40), "roll measured"),
+    ("plots/pitch_deg", (31, 119, 180), "pitch measured"),
+    ("plots/roll_cmd_deg", _lighter((214, 39, 40)), "roll commanded"),
+    ("plots/pitch_cmd_deg", _lighter((31, 119, 180)), "pitch commanded"),
+    ("plots/error", (148, 103, 189), "|reference - position| [m]"),
+    ("plots/thrust_n", (255, 127, 14), "thrust [N]"),
+    ("plots/pwm", (255, 127, 14), "thrust command (PWM)"),
+    ("health/battery_v", (44, 160, 44), "battery [V]"),
+    ("health/link_up", (31, 119, 180), "link up (1)"),
+    ("health/mocap_age_ms", (214, 39, 40), "mocap pose age [ms]"),
+)
+"""(entity under /<drone>/, colour, legend name) of the other series."""
+
+
 @dataclass(frozen=True)
 class _Frame:
     t: float
@@ -183,24 +205,31 @@ class RunView:
                 ),
                 static=True,
             )
-        for i, n in enumerate(self.names):
-            c = _COLOURS[i % len(_COLOURS)]
-            for axis in ("x", "y", "z"):
-                rec.log(
-                    f"/{n}/plots/position/{axis}", rr.SeriesLines(colors=[c], names=[f"{axis}"]), static=True
-                )
-                rec.log(
-                    f"/{n}/plots/reference/{axis}",
-                    rr.SeriesLines(colors=[(160, 160, 160)], names=[f"{axis} ref"]),
-                    static=True,
-                )
+        for n in self.names:
+            # each axis its own colour (x red, y green, z blue, as Rerun draws the axes), the
+            # reference in the same colour, lighter and thinner, each with its legend entry
+            for axis, colour in _AXIS_COLOURS.items():
+                rec.log(f"/{n}/plots/position/{axis}",
+                        rr.SeriesLines(colors=[colour], names=[f"{axis} measured"], widths=[2.0]),
+                        static=True)
+                rec.log(f"/{n}/plots/reference/{axis}",
+                        rr.SeriesLines(colors=[_lighter(colour)], names=[f"{axis} reference"], widths=[1.0]),
+                        static=True)
+                rec.log(f"/{n}/plots/velocity/{axis}",
+                        rr.SeriesLines(colors=[colour], names=[f"v{axis} estimated"]), static=True)
+                rec.log(f"/{n}/plots/sliding/{axis}",
+                        rr.SeriesLines(colors=[colour], names=[f"s{axis} sliding variable"]), static=True)
+            for entity, colour, label in _NAMED_SERIES:
+                rec.log(f"/{n}/{entity}", rr.SeriesLines(colors=[colour], names=[label]), static=True)
 
     # ------------------------------------------------------------------------------ feeding
     def observe(self, view: StepView) -> None:
         """Called by the loop after each tick: copy and enqueue (drops when full, never blocks)."""
         k = round(view.t * self.config.station.control_rate_hz)
         transitions = [tr for o in view.outputs for tr in o.transitions]
-        if k % LOG_EVERY_TICKS and not transitions:
+        # a plan is applied on one tick in ten (the tick after its submit, staggered per drone):
+        # that tick is kept whatever its parity, or a drone whose plans land on odd ticks shows none
+        if k % LOG_EVERY_TICKS and not transitions and all(o.plan is None for o in view.outputs):
             return
         rows = tuple(
             (

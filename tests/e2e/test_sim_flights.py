@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 import pytest
-from rrd_read import log_texts, scalar_series
+from rrd_read import component_rows, log_texts, scalar_series
 
 from groundstation.config.station_config import parse_config
 from groundstation.core.failsafe_descent import MAX_TRIM_DEG
@@ -101,6 +101,18 @@ def test_one_drone_takeoff_helix_land(tmp_path):
     assert len(roll) > 100 and np.abs(roll[:, 1]).max() < 25.0 and len(roll_cmd) > 100
     tick = scalar_series(rrd, "/loop/cf1/tick_ms")
     assert len(tick) > 100 and np.all(tick[:, 1] > 0.0)
+    # the MPC's predicted path, every plan applied (about one per 0.1 s of closed loop): H_p + 1 points
+    plans = component_rows(rrd, "/world/plans/cf1", "LineStrips3D:strips")
+    closed_loop_s = sum(d["time_in_state_s"].get(s, 0.0) for s in ("takeoff", "mission", "landing"))
+    assert len(plans) >= 0.8 * closed_loop_s / 0.1, (len(plans), closed_loop_s)
+    assert all(len(strip[0]) == sim.pipelines[0].scheduler.mpc_config.horizon + 1 for strip in plans[:5])
+    # x, y and z of the position plot in three colours, each series named in the legend
+    colours = {axis: component_rows(rrd, f"/cf1/plots/position/{axis}", "SeriesLines:colors")[0][0]
+               for axis in "xyz"}
+    assert len(set(colours.values())) == 3
+    names = [component_rows(rrd, f"/cf1/plots/{kind}/{axis}", "SeriesLines:names")[0][0]
+             for kind in ("position", "reference") for axis in "xyz"]
+    assert names == ["x measured", "y measured", "z measured", "x reference", "y reference", "z reference"]
 
 
 def test_three_drones_cross_an_obstacle_without_collision(tmp_path):
