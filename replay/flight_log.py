@@ -80,6 +80,8 @@ class FlightLog:
     channels: dict[str, ChannelStats]
     complete: bool
     notes: list[str] = field(default_factory=list)
+    input_log_ns: list[int] = field(default_factory=list)
+    """The MCAP log time [ns] of each of :attr:`inputs`."""
     _decoded: dict[str, list[tuple[int, dict]]] = field(default_factory=dict, repr=False)
 
     @property
@@ -352,6 +354,7 @@ def read_flight_log(path: str | Path) -> FlightLog:
     channels: dict[str, ChannelStats] = {}
     messages: dict[str, list[tuple[int, bytes]]] = {}
     inputs: list[dict] = []
+    input_log_ns: list[int] = []
     run_info: dict | None = None
     notes: list[str] = []
     complete = True
@@ -380,6 +383,7 @@ def read_flight_log(path: str | Path) -> FlightLog:
                 if topic == INPUTS:
                     if isinstance(data, dict):
                         inputs.append(data)
+                        input_log_ns.append(message.log_time)
                     else:
                         notes.append(f"{topic}: a message that is not a JSON object was skipped")
                 elif isinstance(data, dict):
@@ -419,6 +423,7 @@ def read_flight_log(path: str | Path) -> FlightLog:
         notes.append(f"{gaps} gap(s) in the input sequence: the recorder dropped messages; the replay "
                      "of the ticks after a gap may differ")
     log = FlightLog(p, run_info, inputs, messages, channels, complete, notes)
+    log.input_log_ns = input_log_ns
     for _, note in log.decoded("/recorder"):
         if isinstance(note, dict):
             notes.append(f"recorder: {note.get('note', '')} ({note.get('dropped', 0)})")

@@ -22,7 +22,6 @@ import csv
 import dataclasses
 import math
 import re
-import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -51,7 +50,7 @@ from groundstation.core.pipeline_inputs import (
 from groundstation.planning.scene.agent_board import AgentBoard
 from groundstation.planning.scene.obstacles import Ellipsoid
 from groundstation.replay.flight_log import FlightLog
-from groundstation.replay.log_schema import INPUTS
+from groundstation.replay.log_schema import INPUTS, RUN_INFO
 from groundstation.replay.plan_replay import PlanReplayer
 from groundstation.station.fleet import FleetShell
 
@@ -330,22 +329,23 @@ def _difference_reason(mine, theirs, plan, recorded_plan: dict | None,
             "with the log)")
 
 
-def progress_bar(fraction: float) -> None:
-    width = 30
-    filled = round(fraction * width)
-    sys.stderr.write(f"\rreplay [{'#' * filled}{'.' * (width - filled)}] {fraction:4.0%}")
-    if fraction >= 1.0:
-        sys.stderr.write("\n")
-    sys.stderr.flush()
-
-
 def info(log: FlightLog) -> str:
     """``replay --info``: the channels with counts, durations and the largest gap."""
     ri = log.run_info
     lines = [f"{log.path}: {ri.get('mode')} run of '{ri.get('scenario')}', groundstation "
              f"{ri.get('package_version')}, schema v{ri.get('schema_version')}, started "
-             f"{ri.get('started_utc')}; {'complete' if log.complete else 'RECOVERED'}",
-             f"{'channel':28s} {'schema':34s} {'messages':>9s} {'duration s':>11s} {'max gap s':>10s}"]
+             f"{ri.get('started_utc')}; {'complete' if log.complete else 'RECOVERED'}"]
+    ticks = [m.get("t") for m in log.inputs if m.get("kind") == "tick"]
+    ticks = [t for t in ticks if isinstance(t, int | float) and math.isfinite(t)]
+    first, last = log.channels.get(RUN_INFO), log.last_log_ns
+    written = (last - first.first_ns) / 1e9 if first and first.first_ns is not None and last else 0.0
+    if ticks:
+        drones = len({m.get("drone") for m in log.inputs if m.get("kind") == "tick"})
+        lines.append(f"flight: {len(ticks)} ticks of {drones} drone(s), t = {min(ticks):.2f} .. "
+                     f"{max(ticks):.2f} s on the pipeline's clock ({max(ticks) - min(ticks):.1f} s flown); "
+                     f"written over {written:.1f} s of wall time ({ri.get('mode')}: the columns below "
+                     "are wall time)")
+    lines.append(f"{'channel':28s} {'schema':34s} {'messages':>9s} {'wall s':>11s} {'max gap s':>10s}")
     for topic in sorted(log.channels):
         c = log.channels[topic]
         span = (c.last_ns - c.first_ns) / 1e9 if c.first_ns is not None and c.last_ns is not None else 0.0
@@ -408,8 +408,10 @@ def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
     d.mkdir(exist_ok=True)
     written = []
     topics = {topic: log.decoded(topic) for topic in log.messages}
-    topics[INPUTS] = [(0, m) for m in log.inputs]
-    topics["/run_info"] = [(0, log.run_info)]
+    stamps = log.input_log_ns if len(log.input_log_ns) == len(log.inputs) else [None] * len(log.inputs)
+    topics[INPUTS] = list(zip(stamps, log.inputs, strict=True))
+    info_stats = log.channels.get("/run_info")
+    topics["/run_info"] = [(info_stats.first_ns if info_stats else None, log.run_info)]
     for topic, rows in sorted(topics.items()):
         flat = []
         for log_ns, m in rows:
@@ -417,13 +419,19 @@ def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
             _flatten("", m, row)
             flat.append(row)
         columns: list[str] = []
+        filled: set[str] = set()
         for row in flat:
-            for k in row:
+            for k, v in row.items():
                 if k not in columns:
                     columns.append(k)
+                if v is not None and v != "":
+                    filled.add(k)
+        # a column no row fills (a null member, or one written as a list elsewhere: ``reference``
+        # beside ``reference[0]``) is left out; DictWriter drops the rows' keys for it
+        columns = [c for c in columns if c in filled]
         path = d / names[topic]
         with open(path, "x", newline="") as f:     # "x": never over a file that appeared meanwhile
-            w = csv.DictWriter(f, fieldnames=columns)
+            w = csv.DictWriter(f, fieldnames=columns, extrasaction="ignore")
             w.writeheader()
             w.writerows(flat)
         written.append(path)

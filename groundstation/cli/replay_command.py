@@ -12,6 +12,7 @@ import json
 import sys
 from pathlib import Path
 
+from groundstation.cli.progress_line import ProgressLine
 from groundstation.config.station_config import ConfigError, load_config
 from groundstation.replay.flight_log import FlightLogError, read_flight_log
 from groundstation.replay.replayer import (
@@ -19,7 +20,6 @@ from groundstation.replay.replayer import (
     ExportError,
     export_csv,
     info,
-    progress_bar,
     recorded_config,
     replay,
     write_comparison_rrd,
@@ -100,7 +100,12 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
         print(f"groundstation replay: {exc}", file=sys.stderr)
         return 2
     try:
-        result = replay(log, cfg, realtime=realtime, progress=progress_bar if sys.stderr.isatty() else None)
+        line = ProgressLine("replay", 100.0, "% of the log")   # a terminal only, after 2 s
+        try:
+            result = replay(log, cfg, realtime=realtime,
+                            progress=(lambda f: line.update(100.0 * f)) if line.enabled else None)
+        finally:
+            line.close()
     except ValueError as exc:
         print(f"groundstation replay: {exc}", file=sys.stderr)
         return 2

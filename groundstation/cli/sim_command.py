@@ -263,14 +263,13 @@ def run_sim(
     sim = LockstepSimulation(cfg, name, observer=observer)
     recorder = _start_recording(log_path, cfg, "lockstep", name, sim, 1.0)
     started = time.perf_counter()
-    tty = sys.stderr.isatty()
+    from groundstation.cli.progress_line import ProgressLine
+
+    line = ProgressLine("  sim", duration_s)       # on a terminal only, after 2 s (cli/progress_line.py)
 
     def progress(t: float, total: float) -> None:
-        if tty:
-            done = min(t / total, 1.0)
-            bar = "#" * int(30 * done)
-            states = " ".join(f"{p.name}:{p.state.value}" for p in sim.pipelines[:6])
-            print(f"\r  [{bar:<30}] {t:6.1f}/{total:.0f} s  {states}   ", end="", file=sys.stderr, flush=True)
+        line.total = total
+        line.update(t, " ".join(f"{p.name}:{p.state.value}" for p in sim.pipelines[:6]))
 
     previous = signal.signal(signal.SIGINT, _ctrl_c(lambda: sim))
     try:
@@ -279,9 +278,8 @@ def run_sim(
         signal.signal(signal.SIGINT, previous)
         if view is not None:
             view.close()
+        line.close()
         _stop_recording(recorder)
-    if tty:
-        print(file=sys.stderr)
     wall = time.perf_counter() - started
     _say(format_table(summary))
     flown = summary["duration_s"]

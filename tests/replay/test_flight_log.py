@@ -427,7 +427,8 @@ def test_bit_flips_and_cuts_never_crash_or_hang_the_reader(tiny, tmp_path):
         if log is not None:
             assert log.message_count <= full.message_count
             if not log.complete:
-                assert log.notes and "were recovered" in log.notes[-1]
+                # the recovery note; a flipped sequence number also adds a gap note after it
+                assert any("were recovered" in n for n in log.notes), log.notes
             # the first three damaged logs with inputs, and every 40th case after (which cases give
             # one depends on the chunks, and those on the machine's speed: flushes are timed)
             if log.inputs and not log.complete and (outcomes["replayed"] < 3 or k % 40 == 0):
