@@ -123,6 +123,16 @@ def test_export_writes_one_csv_per_channel_with_the_recorded_values(flight, tmp_
     with open(tmp_path / "cf1_pose.csv") as f:
         poses = list(csv.DictReader(f))
     assert "pose.position.z" in poses[0] and max(float(r["pose.position.z"]) for r in poses) > 0.7
+    # every input with its log time, in the order written; no column that no row fills
+    with open(tmp_path / "inputs.csv") as f:
+        inputs = list(csv.DictReader(f))
+    stamps = [int(r["log_time_ns"]) for r in inputs]
+    assert len(inputs) == len(log.inputs) and min(stamps) > 0 and stamps == sorted(stamps)
+    for name in files:
+        with open(tmp_path / name) as f:
+            table = list(csv.DictReader(f))
+        empty = [c for c in table[0] if all(r[c] == "" for r in table)]
+        assert empty == [], (name, empty)
 
 
 def test_a_truncated_log_reads_and_replays_what_was_recovered(flight, tmp_path):
