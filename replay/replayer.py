@@ -438,15 +438,28 @@ def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
     return written
 
 
-def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path) -> None:
+def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path | None,
+                         mode: str = "save") -> None:
     """A Rerun recording with the recorded and the recomputed setpoints side by side, per drone, on
     the ``sim_time`` timeline (the pipeline clock): ``/cf1/recorded/thrust`` next to
-    ``/cf1/replayed/thrust``."""
+    ``/cf1/replayed/thrust``. ``mode``: ``save`` to ``path``, ``spawn`` a viewer (saved to
+    ``path`` instead when no viewer is installed), ``serve`` a web viewer on 127.0.0.1."""
+    import shutil
+
     import numpy as np
     import rerun as rr
 
     rec = rr.RecordingStream("groundstation-replay")
-    rec.save(str(path))
+    if mode == "spawn" and shutil.which("rerun") is not None:
+        rec.spawn()
+    elif mode == "serve":
+        rr.serve_web_viewer(open_browser=False, connect_to=rec.serve_grpc())
+    elif mode in ("save", "spawn"):
+        if path is None:
+            raise OSError("no Rerun viewer to spawn (rerun not on PATH) and no --rrd path to save to")
+        rec.save(str(path))
+    else:
+        raise ValueError(f"rerun mode {mode!r}: expected spawn, serve or save")
     for name, rows in result.recomputed.items():
         for side, data in (("recorded", [(m["t"], m.get("setpoint")) for m in log.outputs(name)]),
                            ("replayed", rows)):

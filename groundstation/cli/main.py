@@ -129,6 +129,17 @@ def check_outputs(args: argparse.Namespace) -> str | None:
     return None
 
 
+RERUN_MODES = ("spawn", "serve", "save", "connect", "none")
+"""``--rerun MODE``: [outputs] rerun's choices (groundstation/config/station_config.py RERUN_OUTPUTS)."""
+
+
+def _rerun_mode(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--rerun", choices=RERUN_MODES, default=None, metavar="MODE",
+                   help="the live view: spawn a Rerun viewer, serve a web viewer on 127.0.0.1, save to "
+                        "a file (--rrd or [outputs] rrd_path), connect to a running viewer, or none "
+                        "(default: the configuration's [outputs] rerun)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="groundstation",
@@ -151,7 +162,8 @@ def build_parser() -> argparse.ArgumentParser:
                      help="simulated seconds at most (default: the scenario's; ends when all landed)")
     sim.add_argument("--fast", action="store_true", help="lockstep in process, as fast as possible")
     _output(sim, "--rrd", "file", "save the Rerun recording here (default: the config's)")
-    sim.add_argument("--no-rerun", action="store_true", help="no Rerun output at all")
+    sim.add_argument("--no-rerun", action="store_true", help="no Rerun output at all (= --rerun none)")
+    _rerun_mode(sim)
     _output(sim, "--summary-json", "file", "also write the summary as JSON")
     sim.add_argument("--seed", type=int, default=None, help="random seed (default: the scenario's)")
     _output(sim, "--record", "log", "the flight log (MCAP, a new file; default runs/<date-time>.mcap)")
@@ -164,6 +176,7 @@ def build_parser() -> argparse.ArgumentParser:
     fly.add_argument("--duration", type=positive_seconds, default=600.0,
                      help="longest session in seconds (default 600; Ctrl-C lands earlier)")
     _output(fly, "--rrd", "file", "save the Rerun recording here")
+    _rerun_mode(fly)
     _output(fly, "--summary-json", "file", "also write the summary as JSON")
     _output(fly, "--record", "log", "the flight log (MCAP, a new file; default runs/<date-time>.mcap)")
     fly.add_argument("--no-record", action="store_true", help="no flight log")
@@ -193,6 +206,9 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--strict", action="store_true", help="exit 1 if any tick's setpoint differs from the "
                     "recorded one (default: 0, the differences named)")
     _output(rp, "--rrd", "file", "write recorded and recomputed setpoints to a Rerun file")
+    rp.add_argument("--rerun", choices=("spawn", "serve", "save", "none"), default=None, metavar="MODE",
+                    help="the comparison in Rerun: spawn a viewer, serve a web viewer, save (to --rrd), "
+                         "none (default: save when --rrd is given)")
     _output(rp, "--summary-json", "file", "write the comparison as JSON")
     _inputs(rp, ("LOG.mcap", "log"), ("--config", "config"))
 
@@ -402,15 +418,19 @@ def _main(argv: Sequence[str] | None) -> int:
         if args.command == "sim":
             from groundstation.cli.sim_command import run_sim
 
+            if args.no_rerun and args.rerun not in (None, "none"):
+                parser.error(f"--no-rerun and --rerun {args.rerun} contradict each other: give one")
             return run_sim(config=args.config, scenario=args.scenario, drones=args.drones,
                            duration=args.duration, fast=args.fast, rrd=args.rrd,
-                           summary_json=args.summary_json, seed=args.seed, no_rerun=args.no_rerun,
+                           summary_json=args.summary_json, seed=args.seed,
+                           no_rerun=args.no_rerun or args.rerun == "none", rerun=args.rerun,
                            record=args.record, no_record=args.no_record)
         if args.command == "fly":
             from groundstation.cli.sim_command import run_fly_command
 
             return run_fly_command(args.config, args.duration, args.rrd, args.summary_json,
-                                   record=args.record, no_record=args.no_record, force=args.force)
+                                   record=args.record, no_record=args.no_record, force=args.force,
+                                   rerun=args.rerun)
         if args.command == "check":
             from groundstation.cli.preflight_check import run_check_command
 
@@ -426,7 +446,7 @@ def _main(argv: Sequence[str] | None) -> int:
 
             return run_replay(args.log, config=args.config, info_only=args.info, export=args.export,
                               realtime=args.realtime, rrd=args.rrd, summary_json=args.summary_json,
-                              strict=args.strict)
+                              strict=args.strict, rerun=args.rerun)
         if args.command == "init":
             from groundstation.cli.init_command import run_init
 

@@ -8,6 +8,7 @@ stderr instead, and the exit status is 1.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import sys
 from pathlib import Path
@@ -67,8 +68,12 @@ def print_differences(result) -> None:
 
 def run_replay(path: str, *, config: str | None = None, info_only: bool = False, export: str | None = None,
                realtime: bool = False, rrd: str | None = None, summary_json: str | None = None,
-               strict: bool = False) -> int:
-    """``strict``: exit 1 when any tick differs."""
+               strict: bool = False, rerun: str | None = None) -> int:
+    """``strict``: exit 1 when any tick differs. ``rerun``: where the comparison goes in Rerun
+    (spawn, serve, save: to ``rrd``, none); default save when ``rrd`` is given."""
+    if rerun == "save" and not rrd:
+        print("groundstation replay: --rerun save needs --rrd PATH (where to save it)", file=sys.stderr)
+        return 2
     try:
         log = read_flight_log(path)
     except FlightLogError as exc:
@@ -122,12 +127,23 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
     if not log.complete:
         print("  (the log was cut short: the replay covers what was recovered)")
     status = 1 if strict and not result.identical else 0
-    if rrd:
+    mode = rerun or ("save" if rrd else "none")
+    if mode != "none":
         try:
-            write_comparison_rrd(log, result, rrd)
-            print(f"Rerun recording: {rrd} (recorded and replayed setpoints; open it with: rerun {rrd})")
+            write_comparison_rrd(log, result, rrd, mode=mode)
+            if mode == "save":
+                print(f"Rerun recording: {rrd} (recorded and replayed setpoints; open it with: rerun {rrd})")
+            elif mode == "spawn":
+                print("Rerun: the recorded and replayed setpoints sent to the viewer")
+            else:
+                print("Rerun web viewer: http://127.0.0.1:9090 (the recorded and replayed setpoints); "
+                      "Ctrl-C stops serving it", flush=True)
+                import threading
+
+                with contextlib.suppress(KeyboardInterrupt):
+                    threading.Event().wait()
         except (OSError, RuntimeError) as exc:        # rerun's file sink raises RuntimeError
-            print(f"groundstation replay: --rrd {rrd}: the Rerun recording could not be written: {exc}",
+            print(f"groundstation replay: --rerun {mode}: the Rerun recording could not be written: {exc}",
                   file=sys.stderr)
             status = 1
     if summary_json:

@@ -104,6 +104,13 @@ def refuse_sim_faults(config_path: str, command: str) -> bool:
     return message is not None
 
 
+def with_rerun_mode(cfg: Config, mode: str | None) -> Config:
+    """``cfg`` with [outputs] rerun set to ``mode`` (``--rerun``; None: unchanged)."""
+    if mode is None or mode == cfg.outputs.rerun:
+        return cfg
+    return dataclasses.replace(cfg, outputs=dataclasses.replace(cfg.outputs, rerun=mode))
+
+
 def _config_output_problem(cfg: Config, rrd: str | None, summary_json: str | None, no_rerun: bool) -> str:
     """Why the configuration's own output paths cannot be written (their directories are created),
     as ``"[outputs] key PATH: what"``, or ''; the command line's paths override them."""
@@ -223,9 +230,12 @@ def run_sim(
     no_rerun: bool = False,
     record: str | None = None,
     no_record: bool = False,
+    rerun: str | None = None,
 ) -> int:
+    """``rerun``: the [outputs] rerun mode for this run (``--rerun``), else the configuration's."""
     try:
         cfg, name = resolve_config(config, scenario)
+        cfg = with_rerun_mode(cfg, rerun)
         if drones is not None:
             cfg = with_drone_count(cfg, drones)
         if seed is not None:
@@ -351,13 +361,14 @@ def _run_realtime(cfg, name, duration_s, view, observer, summary_json, log_path=
 
 
 def run_fly_command(config_path: str, duration_s: float, rrd: str | None, summary_json: str | None,
-                    record: str | None = None, no_record: bool = False, force: str | None = None) -> int:
+                    record: str | None = None, no_record: bool = False, force: str | None = None,
+                    rerun: str | None = None) -> int:
     """``groundstation fly``: the lab. Runs ``groundstation check`` first and refuses to take off on
     a no-go unless ``force`` gives a reason (printed, and kept in the flight log's ``/run_info``
     with the whole check); then connects to Motive and every drone; a drone or Motive that does not
     answer stops the session with a clear message before anything flies."""
     try:
-        cfg = load_config(config_path)
+        cfg = with_rerun_mode(load_config(config_path), rerun)
     except ConfigError as exc:
         print(f"groundstation fly: {exc}", file=sys.stderr)
         return 2

@@ -421,3 +421,20 @@ def test_keygen_refuses_to_overwrite_keys_without_force(tmp_path, capsys):
     assert main(["keygen", str(keys), "--force"]) == 0
     assert (keys / "server.key_secret").read_bytes() != secret
     assert stat.S_IMODE((keys / "server.key_secret").stat().st_mode) == 0o600
+
+
+def test_rerun_mode_flag_saves_the_live_view_and_contradictions_are_refused(tmp_path):
+    rrd = tmp_path / "view.rrd"
+    out = run_cli("sim", "--fast", "--scenario", "hover", "--duration", "2", "--rerun", "save", "--rrd",
+                  str(rrd), "--no-record")
+    assert out.returncode == 0, out.stderr
+    assert rrd.is_file() and rrd.stat().st_size > 10_000
+    bad = run_cli("sim", "--fast", "--no-rerun", "--rerun", "spawn")
+    assert bad.returncode == 2 and "--no-rerun and --rerun spawn contradict" in bad.stderr
+    unknown = run_cli("sim", "--fast", "--rerun", "browser")
+    assert unknown.returncode == 2 and "invalid choice: 'browser'" in unknown.stderr
+
+
+def test_replay_rerun_save_needs_a_path(tmp_path):
+    out = run_cli("replay", str(tmp_path / "x.mcap"), "--rerun", "save")
+    assert out.returncode == 2 and "--rerun save needs --rrd PATH" in out.stderr
