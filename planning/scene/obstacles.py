@@ -330,6 +330,24 @@ def geofence(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...
     return tuple(planes)
 
 
+def plane_name(plane: Plane) -> str | None:
+    """A geofence plane as a lab names it ("the +x wall, x = 2.0 m", "the floor, z = 0.0 m",
+    "the ceiling, z = 2.5 m"), or None for a plane that is not square to an axis. A plane's normal
+    points inside, so the +x wall (the box's high-x side) has normal −x."""
+    normal = np.asarray(plane.normal, float)
+    axis = int(np.argmax(np.abs(normal)))
+    if not (abs(abs(normal[axis]) - 1.0) < 1e-9 and np.count_nonzero(np.abs(normal) > 1e-9) == 1):
+        return None
+    letter = "xyz"[axis]
+    value = float(np.asarray(plane.point, float)[axis])
+    high = normal[axis] < 0.0
+    if axis == 2:
+        what = "the ceiling" if high else "the floor"
+    else:
+        what = f"the {'+' if high else '-'}{letter} wall"
+    return f"{what}, {letter} = {value:.2f} m"
+
+
 def flight_planes(lower: Sequence[float], upper: Sequence[float]) -> tuple[Plane, ...]:
     """The geofence's walls and ceiling as planner planes (6.27): the floor is left out, since
     take-off starts and landing ends on it (the pipeline adds it in mission and hold)."""

@@ -49,7 +49,13 @@ import numpy as np
 from scipy.optimize import minimize_scalar
 
 from groundstation.control.position.position_smc import PositionReference
-from groundstation.planning.scene.obstacles import CRAZYFLIE_HALF_SIZE_M, SF_CONSTRAINT, Ellipsoid, Plane
+from groundstation.planning.scene.obstacles import (
+    CRAZYFLIE_HALF_SIZE_M,
+    SF_CONSTRAINT,
+    Ellipsoid,
+    Plane,
+    plane_name,
+)
 
 FloatArray = np.ndarray
 
@@ -241,9 +247,14 @@ def check_scene(samples: FloatArray, ellipsoids: Sequence[Ellipsoid] = (), plane
         i, others = _pick(idx, n, times, points)
         worst = int(idx[np.argmin(margins[idx])])
         signed = float(normal @ (points[i] - point))
-        msg = (f"{_where(i, n, times, points)} is {-margins[i]:.3f} m outside plane {j} "
-               f"(normal {_fmt(normal)}, point {_fmt(point)} m): expected n·(p − point) >= {r_d:.3f} m "
-               f"(the drone's radius), got {signed:.3f} m")
+        named = plane_name(plane)
+        if named is not None:
+            msg = (f"{_where(i, n, times, points)} is {-margins[i]:.3f} m beyond {named} (plane {j}): "
+                   f"expected at least the drone's radius {r_d:.3f} m inside it, got {signed:.3f} m")
+        else:
+            msg = (f"{_where(i, n, times, points)} is {-margins[i]:.3f} m outside plane {j} "
+                   f"(normal {_fmt(normal)}, point {_fmt(point)} m): expected n·(p − point) >= {r_d:.3f} m "
+                   f"(the drone's radius), got {signed:.3f} m")
         if margins[worst] < margins[i] - 5e-4:
             msg += f"; worst {-margins[worst]:.3f} m outside at {_where(worst, n, times, points)}"
         problems.append(msg + others)

@@ -87,12 +87,12 @@ def _wrong_types(commands: StationCommands) -> int:
 
 
 HOSTILE_TRAJECTORIES = [
-    ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 9.0}, "outside plane"),
-    ({"kind": "waypoints", "points": [[0, 0, 1], [10, 10, 10]]}, "outside plane"),
+    ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 9.0}, "beyond the "),
+    ({"kind": "waypoints", "points": [[0, 0, 1], [10, 10, 10]]}, "beyond the "),
     ({"kind": "hover", "position": [0, 0, -1]}, "below the lowest flying height"),
     ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 0.3, "climb_mps": 1.0, "duration_s": 3600},
-     "outside plane 4"),
-    ({"kind": "figure8", "centre": [0, 0, 1], "half_length_m": 10.0}, "outside plane"),
+     "beyond the ceiling, z = 2.50 m (plane 4)"),
+    ({"kind": "figure8", "centre": [0, 0, 1], "half_length_m": 10.0}, "beyond the "),
     # issue 19: flown as a 0.135 m circle, 0.23 s late, with no warning; now refused with what fits
     ({"kind": "helix", "centre": [0, 0, 1], "radius_m": 0.4, "frequency_hz": 0.5}, "at most 0.227 Hz"),
 ]

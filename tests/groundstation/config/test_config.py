@@ -458,7 +458,7 @@ def test_more_obstacles_than_the_planner_takes_are_refused(tmp_path: Path):
 
 def test_a_trajectory_that_leaves_the_geofence_is_refused_before_anything_flies(tmp_path: Path):
     text = drone("cf1", trajectory='{ kind = "hover", position = [2.5, 0.0, 1.0], duration_s = 2.0 }')
-    refused(tmp_path, text, "drones[0].trajectory", "'cf1'", "goal", "outside plane")
+    refused(tmp_path, text, "drones[0].trajectory", "'cf1'", "goal", "beyond the ")
 
 
 def test_a_goal_inside_an_obstacle_is_refused_but_a_path_through_one_is_not(tmp_path: Path):
@@ -475,7 +475,7 @@ def test_drones_copies_whose_shifted_trajectory_leaves_the_geofence_say_why(tmp_
     from groundstation.config.shipped_configs import with_drone_count
 
     cfg = load_config(ROOT / "configs" / "scenarios" / "swap4.toml")
-    with pytest.raises(ConfigError, match=r"outside plane .*\(--drones 1 flies copies of the first drone"):
+    with pytest.raises(ConfigError, match=r"beyond the .*\(--drones 1 flies copies of the first drone"):
         with_drone_count(cfg, 1)
 
 

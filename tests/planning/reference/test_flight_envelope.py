@@ -34,12 +34,12 @@ def _from_hover(**trajectory) -> list[str]:
 
 
 @pytest.mark.parametrize(("trajectory", "needle"), [
-    ({"kind": "helix", "centre": (0.0, 0.0, 1.0), "radius_m": 9.0}, "outside plane"),
-    ({"kind": "waypoints", "points": ((0.0, 0.0, 1.0), (10.0, 10.0, 10.0))}, "outside plane"),
+    ({"kind": "helix", "centre": (0.0, 0.0, 1.0), "radius_m": 9.0}, "beyond the "),
+    ({"kind": "waypoints", "points": ((0.0, 0.0, 1.0), (10.0, 10.0, 10.0))}, "beyond the "),
     ({"kind": "hover", "position": (0.0, 0.0, -1.0)}, "below the lowest flying height"),
     ({"kind": "helix", "centre": (0.0, 0.0, 1.0), "radius_m": 0.3, "climb_mps": 1.0, "duration_s": 3600.0},
-     "outside plane 4"),                                     # the ceiling
-    ({"kind": "figure8", "centre": (0.0, 0.0, 1.0), "half_length_m": 10.0}, "outside plane"),
+     "beyond the ceiling"),                                     # the ceiling
+    ({"kind": "figure8", "centre": (0.0, 0.0, 1.0), "half_length_m": 10.0}, "beyond the "),
     ({"kind": "helix", "centre": (0.0, 0.0, 1.0), "radius_m": 0.4, "frequency_hz": 0.5},
      "faster than the planner's velocity bound"),           # 1.26 m/s
     ({"kind": "helix", "centre": (0.0, 0.0, 1.0), "radius_m": 0.25, "frequency_hz": 0.62},

@@ -52,9 +52,8 @@ def test_sample_reference_rejects_open_ended_spans():
 def test_hover_outside_the_geofence_names_time_point_plane_and_excess():
     s = sample_reference(Hover((2, 2, 4.1)), 1.0)
     with pytest.raises(SceneError, match=r"^goal \(t=1\.000 s\) \(2\.000, 2\.000, 4\.100\) m is 0\.146 m "
-                                         r"outside plane 5 \(normal \(0\.000, 0\.000, -1\.000\), point "
-                                         r"\(4\.000, 4\.000, 4\.000\) m\): expected n·\(p − point\) >= "
-                                         r"0\.046 m .*got -0\.100 m") as info:
+                                         r"beyond the ceiling, z = 4\.00 m \(plane 5\): expected at least "
+                                         r"the drone's radius 0\.046 m inside it, got -0\.100 m") as info:
         check_scene(s, planes=FENCE)
     # a hover is on the wrong side at every sample: reported once, with where the reference starts
     assert len(info.value.problems) == 1
@@ -67,7 +66,8 @@ def test_waypoints_leaving_the_geofence_report_the_first_reference_time_not_the_
     wp = Waypoints([(1, 1, 1), (1, 1, 3.99), (1, 1, 1)])
     s = sample_reference(wp, wp.duration_s)
     with pytest.raises(SceneError, match=r"reference at t=\d+\.\d{3} s \(1\.000, 1\.000, 3\.9\d\d\) m is "
-                                         r"0\.0\d\d m outside plane 5.*worst 0\.036 m outside") as info:
+                                         r"0\.0\d\d m beyond the ceiling, z = 4\.00 m \(plane 5\)"
+                                         r".*worst 0\.036 m outside") as info:
         check_scene(s, planes=FENCE)
     assert "goal" not in str(info.value)
     # the same trajectory inside a taller room is fine
@@ -77,7 +77,8 @@ def test_waypoints_leaving_the_geofence_report_the_first_reference_time_not_the_
 def test_within_the_drone_radius_of_a_wall_is_outside():
     floor = Plane((0, 0, 1), (0, 0, 0))
     check_scene(np.array([[0.0, 0.0, 0.046]]), planes=[floor])
-    with pytest.raises(SceneError, match=r"goal \(sample 0\).*0\.016 m outside plane 0.*got 0\.030 m"):
+    with pytest.raises(SceneError, match=r"goal \(sample 0\).*0\.016 m beyond the floor, z = 0\.00 m "
+                                         r"\(plane 0\).*got 0\.030 m"):
         check_scene(np.array([[0.0, 0.0, 0.03]]), planes=[floor])
 
 
