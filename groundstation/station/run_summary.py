@@ -268,8 +268,19 @@ def format_table(summary: dict) -> str:
             ", ".join(d["failsafes"]) or "none",
         ]
         lines.append("  ".join(f"{v:<{w}}" if w else v for v, (_, w) in zip(row, cols, strict=True)))
+    lines.append(timing_note(summary["mode"]))
     lines.extend(process_fault_lines(summary))
     return "\n".join(lines)
+
+
+def timing_note(mode: str) -> str:
+    """What the tick and misses columns measure in ``mode`` (printed under the table)."""
+    if mode == "lockstep":
+        return ("(tick: the station's compute per control tick on this machine; misses: ticks whose compute "
+                "alone took longer than the control period. Lockstep waits for nothing, so both are this "
+                "machine's CPU time, not the flight's)")
+    return ("(tick: the station's compute per control tick; misses: ticks whose start lateness plus compute "
+            "exceeded the control period, so their setpoint went out after the next tick was due)")
 
 
 def process_fault_lines(summary: dict) -> list[str]:
