@@ -37,6 +37,7 @@ REALTIME_MODULES = frozenset({
     "test_bench_attack",
     "test_process_faults",
     "test_preflight_check",
+    "test_radio_tools",
 })
 
 

@@ -54,7 +54,7 @@ import queue
 import threading
 import time
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -663,6 +663,45 @@ class CrazyflieLink:
         if element is None:
             return "missing"
         return "ro" if element.access == 1 else "rw"  # cflib's RO_ACCESS
+
+    def param_names(self) -> list[str]:
+        """Every ``group.name`` in the connected firmware's parameter TOC."""
+        self._require_connected()
+        return sorted(f"{g}.{n}" for g, names in self._cf.param.toc.toc.items() for n in names)
+
+    # ------------------------------------------------------------------ log variables (any thread)
+
+    def log_variable_names(self) -> list[str]:
+        """Every ``group.name`` in the connected firmware's log TOC."""
+        self._require_connected()
+        return sorted(f"{g}.{n}" for g, names in self._cf.log.toc.toc.items() for n in names)
+
+    def add_log_block(self, variables: Sequence[str], period_ms: int,
+                      on_sample: Callable[[int, dict[str, float]], None], name: str = "user") -> None:
+        """Stream ``variables`` (``group.name``, as the log TOC has them, each fetched as its own
+        type) every ``period_ms`` [ms], 10..2540 in steps of 10: ``on_sample(timestamp_ms, values)``
+        on cflib's thread. LinkError naming the variables the TOC lacks, or a block too large for
+        one packet (26 bytes of values: cflib's limit)."""
+        self._require_connected()
+        from cflib.crazyflie.log import LogConfig
+
+        if not isinstance(period_ms, int) or period_ms % 10 or not 10 <= period_ms <= 2540:
+            raise LinkError(f"log period must be a multiple of 10 ms in 10..2540, got {period_ms!r}")
+        toc = self._cf.log.toc
+        missing = [v for v in variables if "." not in v or toc.get_element_by_complete_name(v) is None]
+        if missing:
+            raise LinkError(f"{self.uri}: no log variable {', '.join(repr(v) for v in missing)} in the "
+                            "Crazyflie's log TOC")
+        conf = LogConfig(name=name, period_in_ms=period_ms)
+        for v in variables:
+            conf.add_variable(v)
+        try:
+            self._cf.log.add_config(conf)
+        except AttributeError as exc:        # cflib: too large, or too many blocks/variables
+            raise LinkError(f"{self.uri}: the log block {', '.join(variables)} cannot be added: "
+                            f"{exc}") from None
+        conf.data_received_cb.add_callback(lambda ts, data, logconf: on_sample(int(ts), dict(data)))
+        conf.start()
 
     def _check_param_name(self, name: str) -> Any:
         element = self._cf.param.toc.get_element_by_complete_name(name) if "." in name else None

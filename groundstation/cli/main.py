@@ -219,6 +219,53 @@ def build_parser() -> argparse.ArgumentParser:
     init.add_argument("--force", action="store_true", help="replace lab.toml and sim.toml if they exist")
     init.set_defaults(output_paths=(("DIR", "directory", "dir"),))
 
+    radio = sub.add_parser("radio", help="Crazyradio tools: scan for Crazyflies")
+    radio_sub = radio.add_subparsers(dest="radio", metavar="TOOL", required=True)
+    scan = radio_sub.add_parser("scan", help="the Crazyflies the Crazyradio hears on every channel, and the "
+                                             "simulated ones on udp://127.0.0.1:19850-19859")
+    scan.add_argument("--address", metavar="HEX", help="the radio address to scan for (10 hex digits; "
+                      "default cflib's E7E7E7E7E7)")
+    scan.add_argument("--no-udp", action="store_true", help="the Crazyradio only")
+
+    param = sub.add_parser("param", help="read or write a Crazyflie parameter (radio:// or udp://)")
+    param_sub = param.add_subparsers(dest="param", metavar="ACTION", required=True)
+    pget = param_sub.add_parser("get", help="print a parameter's value")
+    pset = param_sub.add_parser("set", help="write a parameter and print what the Crazyflie reports")
+    for pp in (pget, pset):
+        pp.add_argument("uri", metavar="URI", help="radio://0/80/2M/E7E7E7E7E7 or udp://127.0.0.1:19850")
+        pp.add_argument("name", metavar="NAME", help="group.name, e.g. stabilizer.estimator")
+        pp.add_argument("--timeout", type=positive_seconds, default=10.0,
+                        help="connect timeout [s] (default 10; a first uncached connect over radio: 30)")
+    pset.add_argument("value", metavar="VALUE", help="a number")
+
+    logp = sub.add_parser("log", help="stream Crazyflie log variables live (and plot them in Rerun)")
+    logp.add_argument("uri", metavar="URI", help="radio://... or udp://127.0.0.1:19850")
+    logp.add_argument("variables", metavar="VAR", nargs="+", help="group.name, e.g. stateEstimate.z pm.vbat")
+    logp.add_argument("--period-ms", type=int, default=100, help="sample period [ms], 10..2540 in steps of "
+                      "10 (default 100)")
+    logp.add_argument("--duration", type=positive_seconds, default=None, help="stop after S seconds "
+                      "(default: Ctrl-C)")
+    logp.add_argument("--rerun", choices=("spawn", "serve", "save", "none"), default="none", metavar="MODE",
+                      help="also plot in Rerun: spawn a viewer, serve a web viewer, save to --rrd")
+    _output(logp, "--rrd", "file", "the Rerun file for --rerun save")
+    logp.add_argument("--timeout", type=positive_seconds, default=10.0, help="connect timeout [s]")
+
+    status = sub.add_parser("status", help="the fleet's state, battery, link and failsafes: a live table "
+                                           "over a running station's API")
+    status.add_argument("--endpoint", default="tcp://127.0.0.1:7770", help="the station's [api] "
+                        "command_endpoint (default tcp://127.0.0.1:7770)")
+    status.add_argument("--keys", metavar="DIR", help="CurveZMQ keys (groundstation keygen) for a station "
+                        "beyond loopback")
+    status.add_argument("--period", type=positive_seconds, default=0.5, help="refresh period [s]")
+    status.add_argument("--once", action="store_true", help="print the table once and exit")
+    status.add_argument("--duration", type=positive_seconds, default=None, help="stop after S seconds")
+    status.add_argument("--wait", type=positive_seconds, default=15.0, help="how long to wait for the "
+                        "station's first answer [s] (default 15)")
+
+    comp = sub.add_parser("completion", help="print a shell completion script: "
+                                             "eval \"$(groundstation completion bash)\"")
+    comp.add_argument("shell", choices=("bash", "zsh"))
+
     keygen = sub.add_parser("keygen", help="CurveZMQ keys for the API (needed to bind it beyond loopback)")
     keygen.add_argument("directory", metavar="DIR", help="where to write server.key(_secret), client keys "
                         "and clients/ (created if missing, owner-only; its parent must exist)")
@@ -451,6 +498,28 @@ def _main(argv: Sequence[str] | None) -> int:
             from groundstation.cli.init_command import run_init
 
             return run_init(args.directory, force=args.force)
+        if args.command == "radio":
+            from groundstation.cli.radio_tools import run_radio_scan
+
+            return run_radio_scan(args.address, udp=not args.no_udp)
+        if args.command == "param":
+            from groundstation.cli.radio_tools import run_param
+
+            return run_param(args.param, args.uri, args.name, getattr(args, "value", None), args.timeout)
+        if args.command == "log":
+            from groundstation.cli.radio_tools import run_log
+
+            return run_log(args.uri, args.variables, args.period_ms, args.duration, args.rerun, args.rrd,
+                           args.timeout)
+        if args.command == "status":
+            from groundstation.cli.fleet_status import run_status
+
+            return run_status(args.endpoint, args.keys, args.period, args.once, args.duration, args.wait)
+        if args.command == "completion":
+            from groundstation.cli.shell_completion import completion_script
+
+            print(completion_script(build_parser(), args.shell))
+            return 0
         if args.command == "keygen":
             from groundstation.api.station_api import KeysExistError, generate_keys, stale_client_keys
 
