@@ -254,8 +254,8 @@ def build_parser() -> argparse.ArgumentParser:
                                            "over a running station's API")
     status.add_argument("--endpoint", default="tcp://127.0.0.1:7770", help="the station's [api] "
                         "command_endpoint (default tcp://127.0.0.1:7770)")
-    status.add_argument("--keys", metavar="DIR", help="CurveZMQ keys (groundstation keygen) for a station "
-                        "beyond loopback")
+    status.add_argument("--keys", metavar="KEYS_DIR", help="CurveZMQ keys (groundstation keygen) for a "
+                        "station beyond loopback")
     status.add_argument("--period", type=positive_seconds, default=0.5, help="refresh period [s]")
     status.add_argument("--once", action="store_true", help="print the table once and exit")
     status.add_argument("--duration", type=positive_seconds, default=None, help="stop after S seconds")

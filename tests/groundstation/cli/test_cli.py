@@ -231,7 +231,8 @@ def _argv(prefix: tuple, flag: str | None, value: str, tmp: Path) -> list[str]:
     """A command line that would run (and, unchecked, fly or connect) with ``flag value``."""
     base = {"sim": ["--fast", "--scenario", "hover", "--duration", "1", "--no-rerun", "--no-record"],
             "fly": ["--config", str(tmp / "lab.toml")], "check": ["--config", str(tmp / "lab.toml")],
-            "replay": [str(tmp / "flight.mcap")]}.get(prefix[0], [])
+            "replay": [str(tmp / "flight.mcap")],
+            "log": ["udp://127.0.0.1:9", "pm.vbat", "--rerun", "save"]}.get(prefix[0], [])
     if prefix[0] == "sim" and flag in ("--rrd", "--record"):
         base = [b for b in base if b not in ("--no-rerun", "--no-record")]
     return [*prefix, *base, *([flag, value] if flag else [value])]
