@@ -1,9 +1,12 @@
 """The flight log's channels and their JSON schemas (version 1), shared by the recorder and the reader.
 
-Every channel is JSON (``message_encoding = "json"``) with a ``jsonschema`` schema whose name
-carries the version (``groundstation.PipelineInput.v1``); poses are also written in Foxglove's
-well-known ``foxglove.PoseInFrame`` so that Foxglove shows them without any set-up. docs/FLIGHT_LOG.md
-describes each field. A reader refuses a log whose ``/run_info`` says a newer ``schema_version``.
+Every channel but ``/natnet/raw`` is JSON (``message_encoding = "json"``) with a ``jsonschema``
+schema whose name carries the version (``groundstation.PipelineInput.v1``). Beside them, in Foxglove's
+well-known JSON schemas (so that Foxglove shows them without any set-up): the poses
+(``foxglove.PoseInFrame``), the drones as transforms (``foxglove.FrameTransform``), the geofence,
+obstacles and MPC plans (``foxglove.SceneUpdate``) and the flight-state events (``foxglove.Log``).
+``/natnet/raw`` is protobuf (the datagram as a ``bytes`` field). docs/FLIGHT_LOG.md describes each
+field. A reader refuses a log whose ``/run_info`` says a newer ``schema_version``.
 
 Times: ``t`` fields are the pipeline's clock [s] (the station's monotonic clock from the start of
 the run, or the lockstep's virtual time) and are what a replay uses; an MCAP message's
@@ -24,8 +27,18 @@ EVENTS = "/events"
 LOOP = "/loop"
 RECORDER = "/recorder"
 NATNET_RAW = "/natnet/raw"
-"""Raw NatNet datagrams (real time only): message_encoding "" (bytes as received), no schema;
-``publish_time`` is the receive time on the pipeline clock [ns], ``log_time`` the wall clock."""
+"""Raw NatNet datagrams (real time only), one message each: protobuf ``groundstation.v1.NatNetDatagram``
+(:data:`NATNET_DATAGRAM_DESCRIPTOR`, its one field ``bytes data = 1`` the datagram as received);
+``publish_time`` is the receive time on the pipeline clock [ns], ``log_time`` the wall clock. Logs
+written before this have message_encoding "" and no schema: the message is the datagram itself."""
+TRANSFORMS = "/tf"
+"""``foxglove.FrameTransform``: world -> each drone's body frame (``child_frame_id`` the drone's name),
+one per mocap pose the pipeline got."""
+SCENE = "/scene"
+"""``foxglove.SceneUpdate``: the geofence box and the obstacles (ellipsoids), at the start and again
+on each obstacle update."""
+LOG = "/log"
+"""``foxglove.Log``: the flight-state transitions of ``/events`` as log lines (failsafes as warnings)."""
 
 
 def setpoint_topic(drone: str) -> str:
@@ -34,6 +47,136 @@ def setpoint_topic(drone: str) -> str:
 
 def pose_topic(drone: str) -> str:
     return f"/{drone}/pose"
+
+
+def plan_topic(drone: str) -> str:
+    """``foxglove.SceneUpdate``: each MPC plan applied, its predicted path as a line strip."""
+    return f"/{drone}/plan"
+
+
+# ---------------------------------------------------------------- Foxglove's well-known schemas
+# Foxglove's published JSON schemas, field for field (names, types, ``required``, bounds, enum values;
+# the descriptions left out): https://github.com/foxglove/foxglove-sdk/tree/main/schemas/jsonschema
+# (PoseInFrame.json, FrameTransform.json, SceneUpdate.json, Log.json, as of foxglove-sdk commit
+# ca8a1ced73b2737d03e2e3f282b57359a1a4cb72). Foxglove knows these messages by the schema name;
+# tests/replay/test_foxglove_log.py checks both these schemas and every message written in them
+# against a copy of the published files. Times are {sec, nsec}: the pipeline clock, as ``t``.
+
+
+def _fg_object(title: str | None, properties: dict, required: bool = True) -> dict:
+    out: dict = {"type": "object"}
+    if title:
+        out = {"title": title, **out}
+    out["properties"] = properties
+    if required:
+        out["required"] = list(properties)
+    return out
+
+
+def _fg_time(title: str = "time") -> dict:
+    # time: sec >= 0; duration: sec signed. Neither lists its members as required.
+    sec = {"type": "integer", "minimum": 0} if title == "time" else {"type": "integer"}
+    return {"type": "object", "title": title,
+            "properties": {"sec": sec, "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999}}}
+
+
+def _fg_numbers(title: str, keys: str) -> dict:
+    return _fg_object(title, {k: {"type": "number"} for k in keys})
+
+
+def _fg_enum(title: str, values: list[str]) -> dict:
+    return {"title": title, "oneOf": [{"title": v, "const": i} for i, v in enumerate(values)]}
+
+
+def _fg_array(items: dict) -> dict:
+    return {"type": "array", "items": items}
+
+
+def _fg_pose() -> dict:
+    return _fg_object("foxglove.Pose", {"position": _fg_numbers("foxglove.Vector3", "xyz"),
+                                        "orientation": _fg_numbers("foxglove.Quaternion", "xyzw")})
+
+
+def _fg_color() -> dict:
+    return _fg_numbers("foxglove.Color", "rgba")
+
+
+def _fg_number() -> dict:
+    return {"type": "number"}
+
+
+def _fg_boolean() -> dict:
+    return {"type": "boolean"}
+
+
+def _fg_string() -> dict:
+    return {"type": "string"}
+
+
+def _fg_indices() -> dict:
+    return _fg_array({"type": "integer", "minimum": 0})
+
+
+def _fg_scene_entity() -> dict:
+    def sized(title: str) -> dict:
+        return _fg_object(title, {"pose": _fg_pose(), "size": _fg_numbers("foxglove.Vector3", "xyz"),
+                                  "color": _fg_color()})
+
+    return _fg_object("foxglove.SceneEntity", {
+        "timestamp": _fg_time(),
+        "frame_id": _fg_string(),
+        "id": _fg_string(),
+        "lifetime": _fg_time("duration"),
+        "frame_locked": _fg_boolean(),
+        "metadata": _fg_array(_fg_object("foxglove.KeyValuePair",
+                                         {"key": _fg_string(), "value": _fg_string()})),
+        "arrows": _fg_array(_fg_object("foxglove.ArrowPrimitive", {
+            "pose": _fg_pose(), "shaft_length": _fg_number(), "shaft_diameter": _fg_number(),
+            "head_length": _fg_number(), "head_diameter": _fg_number(), "color": _fg_color()})),
+        "cubes": _fg_array(sized("foxglove.CubePrimitive")),
+        "spheres": _fg_array(sized("foxglove.SpherePrimitive")),
+        "cylinders": _fg_array(_fg_object("foxglove.CylinderPrimitive", {
+            "pose": _fg_pose(), "size": _fg_numbers("foxglove.Vector3", "xyz"), "bottom_scale": _fg_number(),
+            "top_scale": _fg_number(), "color": _fg_color()})),
+        "lines": _fg_array(_fg_object("foxglove.LinePrimitive", {
+            "type": _fg_enum("foxglove.LineType", ["LINE_STRIP", "LINE_LOOP", "LINE_LIST"]),
+            "pose": _fg_pose(), "thickness": _fg_number(), "scale_invariant": _fg_boolean(),
+            "points": _fg_array(_fg_numbers("foxglove.Point3", "xyz")), "color": _fg_color(),
+            "colors": _fg_array(_fg_color()), "indices": _fg_indices()})),
+        "triangles": _fg_array(_fg_object("foxglove.TriangleListPrimitive", {
+            "pose": _fg_pose(), "points": _fg_array(_fg_numbers("foxglove.Point3", "xyz")),
+            "color": _fg_color(), "colors": _fg_array(_fg_color()), "indices": _fg_indices()})),
+        "texts": _fg_array(_fg_object("foxglove.TextPrimitive", {
+            "pose": _fg_pose(), "billboard": _fg_boolean(), "font_size": _fg_number(),
+            "scale_invariant": _fg_boolean(), "color": _fg_color(), "text": _fg_string()})),
+        "models": _fg_array(_fg_object("foxglove.ModelPrimitive", {
+            "pose": _fg_pose(), "scale": _fg_numbers("foxglove.Vector3", "xyz"), "color": _fg_color(),
+            "override_color": _fg_boolean(), "url": _fg_string(), "media_type": _fg_string(),
+            "data": {"type": "string", "contentEncoding": "base64"}})),
+    })
+
+
+_FOXGLOVE: dict[str, dict] = {
+    "foxglove.PoseInFrame": _fg_object("foxglove.PoseInFrame", {
+        "timestamp": _fg_time(), "frame_id": _fg_string(), "pose": _fg_pose()}),
+    "foxglove.FrameTransform": _fg_object("foxglove.FrameTransform", {
+        "timestamp": _fg_time(), "parent_frame_id": _fg_string(), "child_frame_id": _fg_string(),
+        "translation": _fg_numbers("foxglove.Vector3", "xyz"),
+        "rotation": _fg_numbers("foxglove.Quaternion", "xyzw")}),
+    "foxglove.SceneUpdate": _fg_object("foxglove.SceneUpdate", {
+        "deletions": _fg_array(_fg_object("foxglove.SceneEntityDeletion", {
+            "timestamp": _fg_time(),
+            "type": _fg_enum("foxglove.SceneEntityDeletionType", ["MATCHING_ID", "ALL"]),
+            "id": _fg_string()})),
+        "entities": _fg_array(_fg_scene_entity())}),
+    "foxglove.Log": _fg_object("foxglove.Log", {
+        "timestamp": _fg_time(),
+        "level": _fg_enum("foxglove.LogLevel", ["UNKNOWN", "DEBUG", "INFO", "WARNING", "ERROR", "FATAL"]),
+        "message": _fg_string(), "name": _fg_string(), "file": _fg_string(),
+        "line": {"type": "integer", "minimum": 0}}),
+}
+FOXGLOVE_SCHEMAS = tuple(_FOXGLOVE)
+"""The Foxglove well-known schemas the log uses (all JSON)."""
 
 
 _VEC3 = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3}
@@ -132,19 +275,7 @@ SCHEMAS: dict[str, dict] = {
         "type": "object",
         "properties": {"dropped": {"type": "integer"}, "note": {"type": "string"}},
     },
-    "foxglove.PoseInFrame": {
-        "title": "foxglove.PoseInFrame",
-        "type": "object",
-        "properties": {
-            "timestamp": {"type": "object", "properties": {"sec": {"type": "integer"},
-                                                           "nsec": {"type": "integer"}}},
-            "frame_id": {"type": "string"},
-            "pose": {"type": "object", "properties": {
-                "position": {"type": "object", "properties": {k: {"type": "number"} for k in "xyz"}},
-                "orientation": {"type": "object", "properties": {k: {"type": "number"} for k in "xyzw"}},
-            }},
-        },
-    },
+    **{name: _FOXGLOVE[name] for name in FOXGLOVE_SCHEMAS},
 }
 
 TOPIC_SCHEMA = {
@@ -153,6 +284,9 @@ TOPIC_SCHEMA = {
     EVENTS: "groundstation.Transition.v1",
     LOOP: "groundstation.LoopTiming.v1",
     RECORDER: "groundstation.RecorderNote.v1",
+    TRANSFORMS: "foxglove.FrameTransform",
+    SCENE: "foxglove.SceneUpdate",
+    LOG: "foxglove.Log",
 }
 
 
@@ -164,8 +298,81 @@ def schema_for(topic: str) -> str:
         return "groundstation.TickOutput.v1"
     if topic.endswith("/pose"):
         return "foxglove.PoseInFrame"
+    if topic.endswith("/plan"):
+        return "foxglove.SceneUpdate"
     raise KeyError(topic)
 
 
 def schema_bytes(name: str) -> bytes:
     return json.dumps(SCHEMAS[name], sort_keys=True).encode()
+
+
+# ---------------------------------------------------------------- /natnet/raw: protobuf
+# The raw datagrams stay bytes: a protobuf message whose one field is the datagram costs 2-4 bytes
+# more than the datagram (a JSON message with base64 a third more, and less compressible), and
+# protobuf is an encoding Foxglove and ``rerun mcap convert`` decode from the schema in the file. The
+# schema is this FileDescriptorSet, written out here (no protobuf package needed):
+#     syntax = "proto3"; package groundstation.v1; message NatNetDatagram { bytes data = 1; }
+NATNET_DATAGRAM_SCHEMA = "groundstation.v1.NatNetDatagram"
+
+
+def _pb_varint(n: int) -> bytes:
+    out = bytearray()
+    while True:
+        byte, n = n & 0x7F, n >> 7
+        out.append(byte | (0x80 if n else 0))
+        if not n:
+            return bytes(out)
+
+
+def _pb_bytes(field: int, payload: bytes | str) -> bytes:
+    """A length-delimited protobuf field."""
+    data = payload.encode() if isinstance(payload, str) else payload
+    return _pb_varint(field << 3 | 2) + _pb_varint(len(data)) + data
+
+
+def _pb_int(field: int, value: int) -> bytes:
+    return _pb_varint(field << 3) + _pb_varint(value)
+
+
+NATNET_DATAGRAM_DESCRIPTOR = _pb_bytes(1, b"".join((           # FileDescriptorSet.file
+    _pb_bytes(1, "groundstation/v1/natnet_datagram.proto"),      # FileDescriptorProto.name
+    _pb_bytes(2, "groundstation.v1"),                            # .package
+    _pb_bytes(4, _pb_bytes(1, "NatNetDatagram") + _pb_bytes(2, b"".join((   # .message_type: name, field
+        _pb_bytes(1, "data"), _pb_int(3, 1), _pb_int(4, 1), _pb_int(5, 12),  # name, number, optional, bytes
+        _pb_bytes(10, "data"))))),                               # json_name
+    _pb_bytes(12, "proto3"),                                     # .syntax
+)))
+"""The ``groundstation.v1.NatNetDatagram`` schema's data (schema encoding ``protobuf``)."""
+
+
+def natnet_datagram_message(datagram: bytes) -> bytes:
+    """A ``/natnet/raw`` message: ``NatNetDatagram{data: datagram}`` (field 1, length-delimited)."""
+    return b"\x0a" + _pb_varint(len(datagram)) + datagram if datagram else b""   # proto3: empty left out
+
+
+def natnet_datagram_bytes(message_encoding: str, data: bytes) -> bytes:
+    """The datagram in a ``/natnet/raw`` message of either form: protobuf (this version) or the bytes
+    themselves (logs written before, message_encoding ""). ValueError for a message that is neither."""
+    if message_encoding == "":
+        return data
+    if message_encoding != "protobuf":
+        raise ValueError(f"/natnet/raw: unknown message encoding {message_encoding[:40]!r}")
+    if not data:
+        return b""                      # proto3 leaves out an empty field
+    if data[0] != 0x0A:
+        raise ValueError("/natnet/raw: the message does not start with field 1 (bytes)")
+    n = shift = 0
+    at = 1
+    while True:
+        if at >= len(data) or shift > 63:
+            raise ValueError("/natnet/raw: the message's length is cut")
+        byte = data[at]
+        n |= (byte & 0x7F) << shift
+        at += 1
+        shift += 7
+        if not byte & 0x80:
+            break
+    if at + n != len(data):
+        raise ValueError(f"/natnet/raw: the message says {n} bytes where {len(data) - at} follow")
+    return data[at:]

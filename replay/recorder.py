@@ -6,6 +6,12 @@ encodes JSON and writes MCAP (replay/log_schema.py) with small zstd chunks, flus
 flush period of the flight. A full queue drops (counted, and noted in the log); a disk that
 fills up (any OSError) stops the recording with a warning and the flight goes on.
 
+Beside the ground station's own channels the writer thread derives Foxglove's well-known messages
+(log_schema.py): a ``foxglove.FrameTransform`` per pose, a ``foxglove.SceneUpdate`` per plan applied
+(from the TickOutput's ``plan``), a ``foxglove.Log`` per transition, and the static scene (geofence,
+obstacles) once from ``/run_info``'s configuration before the writer starts, again on an obstacle
+update. None of it is the control loop's: it queues what it queued before.
+
 The file has chunk indexes but no message indexes (``MESSAGE_INDEXES``): with a message index per
 channel per chunk the writer's summary was 5 MB per half hour (measured with tracemalloc, 20
 channels). A chunk holds at most 0.5 s, so its index alone seeks to within half a second, and this
@@ -40,12 +46,19 @@ from mcap.writer import CompressionType, IndexType, Writer
 from groundstation.replay.log_schema import (
     EVENTS,
     INPUTS,
+    LOG,
     LOOP,
+    NATNET_DATAGRAM_DESCRIPTOR,
+    NATNET_DATAGRAM_SCHEMA,
     NATNET_RAW,
     PROFILE,
     RECORDER,
     RUN_INFO,
+    SCENE,
     SCHEMA_VERSION,
+    TRANSFORMS,
+    natnet_datagram_message,
+    plan_topic,
     pose_topic,
     schema_bytes,
     schema_for,
@@ -126,6 +139,117 @@ def tick_output_fields(out) -> dict:
             "soft": bool(plan.soft), "reason": plan.reason},
         "error": out.error or None,
     }
+
+
+# ---------------------------------------------------------------- Foxglove's messages (log_schema.py)
+WORLD_FRAME = "world"
+_IDENTITY = {"x": 0.0, "y": 0.0, "z": 0.0, "w": 1.0}
+_GEOFENCE_COLOUR = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 0.12}
+_GEOFENCE_EDGE_COLOUR = {"r": 0.5, "g": 0.5, "b": 0.5, "a": 0.8}
+_OBSTACLE_COLOUR = {"r": 0.8, "g": 0.24, "b": 0.24, "a": 0.45}
+_PLAN_COLOUR = {"r": 0.1, "g": 0.6, "b": 1.0, "a": 1.0}
+_SOFT_PLAN_COLOUR = {"r": 1.0, "g": 0.6, "b": 0.0, "a": 1.0}
+_FALLBACK_PLAN_COLOUR = {"r": 1.0, "g": 0.1, "b": 0.1, "a": 1.0}
+_LOG_INFO, _LOG_WARNING, _LOG_ERROR = 2, 3, 4
+"""foxglove.LogLevel values."""
+_PLAN_DECIMALS = 4
+"""A plan's points in the scene to 0.1 mm (a view: the plan's command is in /<drone>/setpoint)."""
+
+
+def foxglove_time(t: float) -> dict:
+    """A pipeline-clock time [s] as Foxglove's ``{sec, nsec}`` (a time before 0 as 0)."""
+    t = max(float(t), 0.0) if math.isfinite(t) else 0.0
+    sec = math.floor(t)
+    return {"sec": sec, "nsec": min(int((t - sec) * 1e9), 999_999_999)}
+
+
+def _vec(p) -> dict:
+    return {"x": float(p[0]), "y": float(p[1]), "z": float(p[2])}
+
+
+def _entity(entity_id: str, t: float, **primitives) -> dict:
+    """A ``foxglove.SceneEntity`` in the world frame, kept until replaced (lifetime 0), with the
+    primitives given and every other list empty (the schema requires them all)."""
+    entity = {"timestamp": foxglove_time(t), "frame_id": WORLD_FRAME, "id": entity_id,
+              "lifetime": {"sec": 0, "nsec": 0}, "frame_locked": False, "metadata": []}
+    for kind in ("arrows", "cubes", "spheres", "cylinders", "lines", "triangles", "texts", "models"):
+        entity[kind] = primitives.pop(kind, [])
+    if "metadata" in primitives:
+        entity["metadata"] = [{"key": k, "value": str(v)} for k, v in primitives.pop("metadata").items()]
+    if primitives:
+        raise TypeError(f"not a scene entity field: {sorted(primitives)}")
+    return entity
+
+
+def _line(kind: int, points, colour: dict, thickness: float) -> dict:
+    return {"type": kind, "pose": {"position": _vec((0, 0, 0)), "orientation": dict(_IDENTITY)},
+            "thickness": thickness, "scale_invariant": False, "points": points, "color": colour,
+            "colors": [], "indices": []}
+
+
+def geofence_entity(lower, upper, t: float = 0.0) -> dict:
+    """The geofence box: a translucent cube and its twelve edges (a line list)."""
+    lo = [float(x) for x in lower]
+    hi = [float(x) for x in upper]
+    centre = [(a + b) / 2 for a, b in zip(lo, hi, strict=True)]
+    size = [b - a for a, b in zip(lo, hi, strict=True)]
+    corners = [(x, y, z) for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])]
+    edges = [_vec(corners[i]) for a in range(8) for b in range(a + 1, 8)
+             if bin(a ^ b).count("1") == 1 for i in (a, b)]
+    cube = {"pose": {"position": _vec(centre), "orientation": dict(_IDENTITY)}, "size": _vec(size),
+            "color": _GEOFENCE_COLOUR}
+    return _entity("geofence", t, cubes=[cube], lines=[_line(2, edges, _GEOFENCE_EDGE_COLOUR, 0.01)])
+
+
+def obstacles_entity(obstacles, t: float = 0.0) -> dict:
+    """The obstacles (``[{centre, half_axes}]`` as in the log, axis-aligned ellipsoids) as spheres
+    scaled to their axes, all in one entity (an update replaces them all)."""
+    spheres = [{"pose": {"position": _vec(o["centre"]), "orientation": dict(_IDENTITY)},
+                "size": _vec([2 * float(a) for a in o["half_axes"]]), "color": _OBSTACLE_COLOUR}
+               for o in obstacles]
+    return _entity("obstacles", t, spheres=spheres)
+
+
+def plan_entity(drone: str, t: float, plan) -> dict | None:
+    """An MPC plan (an ObstacleSolution) as a line strip through its predicted positions (the first
+    three columns of ``plan.predicted``); None when it has none or they are not finite."""
+    predicted = getattr(plan, "predicted", None)
+    if predicted is None:
+        return None
+    rows = [[float(v) for v in row[:3]] for row in predicted]
+    if not rows or not all(math.isfinite(v) for row in rows for v in row):
+        return None
+    points = [{"x": round(x, _PLAN_DECIMALS), "y": round(y, _PLAN_DECIMALS), "z": round(z, _PLAN_DECIMALS)}
+              for x, y, z in rows]
+    fallback, soft = bool(plan.fallback), bool(plan.soft)
+    colour = _FALLBACK_PLAN_COLOUR if fallback else _SOFT_PLAN_COLOUR if soft else _PLAN_COLOUR
+    return _entity(f"{drone}/plan", t, lines=[_line(0, points, colour, 0.01)],
+                   metadata={"drone": drone, "fallback": fallback, "soft": soft, "reason": plan.reason})
+
+
+def scene_update(*entities: dict) -> dict:
+    return {"deletions": [], "entities": list(entities)}
+
+
+def scene_from_config(config_data: dict) -> list[dict]:
+    """The static scene of a run's configuration (``config_to_data``'s form, as in ``/run_info``):
+    the geofence and the obstacles; what the data does not hold is left out."""
+    entities = []
+    safety = config_data.get("safety")
+    if isinstance(safety, dict) and "geofence_lower" in safety and "geofence_upper" in safety:
+        entities.append(geofence_entity(safety["geofence_lower"], safety["geofence_upper"]))
+    entities.append(obstacles_entity(config_data.get("obstacles") or []))
+    return entities
+
+
+def transition_log(tr) -> dict:
+    """A flight-state transition as a ``foxglove.Log`` line: a failsafe's a warning, an emergency
+    an error."""
+    new = tr.new.value
+    level = _LOG_ERROR if new == "emergency" else _LOG_WARNING if tr.failsafe else _LOG_INFO
+    text = f"{tr.old.value} → {new}: {tr.reason}" + (f" (failsafe {tr.failsafe})" if tr.failsafe else "")
+    return {"timestamp": foxglove_time(tr.t), "level": level, "message": text, "name": tr.drone,
+            "file": "", "line": 0}
 
 
 class SpooledChunkIndexes:
@@ -227,7 +351,20 @@ class FlightRecorder:
         self._raw_lock = threading.Lock()
         self._raw_queued = 0
         """Bytes of raw datagrams in the queue (``natnet_datagram``)."""
-        self._write(RUN_INFO, {"schema_version": SCHEMA_VERSION, **run_info}, time.time_ns())
+        self._last_t = 0.0
+        """The pipeline clock of the last pose or tick written (the time of an obstacle update)."""
+        self._obstacles: list | None = None
+        """The obstacles last written to ``/scene``."""
+        wall = time.time_ns()
+        self._write(RUN_INFO, {"schema_version": SCHEMA_VERSION, **run_info}, wall)
+        config = run_info.get("config")
+        config = config if isinstance(config, dict) else {}
+        try:
+            # the static scene once, before the flight (run_info's config, as config_to_data gives it)
+            self._write(SCENE, scene_update(*scene_from_config(config)), wall)
+            self._obstacles = list(config.get("obstacles") or [])
+        except (TypeError, ValueError, KeyError, IndexError) as exc:
+            _log.warning("flight recorder: no scene in the log: %s", exc)
         self._writer.flush()
         self._thread = threading.Thread(target=self._run, name="flight-recorder", daemon=True)
         self._thread.start()
@@ -278,12 +415,17 @@ class FlightRecorder:
     def _channel(self, topic: str) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            name = schema_for(topic)
+            if topic == NATNET_RAW:
+                name, encoding, schema, message_encoding = (NATNET_DATAGRAM_SCHEMA, "protobuf",
+                                                            NATNET_DATAGRAM_DESCRIPTOR, "protobuf")
+            else:
+                name = schema_for(topic)
+                encoding, schema, message_encoding = "jsonschema", schema_bytes(name), "json"
             sid = self._schemas.get(name)
             if sid is None:
-                sid = self._writer.register_schema(name, "jsonschema", schema_bytes(name))
+                sid = self._writer.register_schema(name, encoding, schema)
                 self._schemas[name] = sid
-            cid = self._writer.register_channel(topic, "json", sid)
+            cid = self._writer.register_channel(topic, message_encoding, sid)
             self._channels[topic] = cid
         return cid
 
@@ -303,30 +445,44 @@ class FlightRecorder:
             if what == "pose":
                 w, x, y, z = fields["quaternion"]
                 px, py, pz = fields["position"]
-                sec = math.floor(fields["t"])
+                stamp = foxglove_time(fields["t"])
+                position = {"x": px, "y": py, "z": pz}
+                orientation = {"x": x, "y": y, "z": z, "w": w}
+                self._last_t = fields["t"]
                 self._write(pose_topic(drone), {
-                    "timestamp": {"sec": sec, "nsec": int((fields["t"] - sec) * 1e9)},
-                    "frame_id": "world",
-                    "pose": {"position": {"x": px, "y": py, "z": pz},
-                             "orientation": {"x": x, "y": y, "z": z, "w": w}},
+                    "timestamp": stamp,
+                    "frame_id": WORLD_FRAME,
+                    "pose": {"position": position, "orientation": orientation},
                 }, wall)
+                self._write(TRANSFORMS, {"timestamp": stamp, "parent_frame_id": WORLD_FRAME,
+                                         "child_frame_id": drone, "translation": position,
+                                         "rotation": orientation}, wall)
+            elif what == "tick":
+                self._last_t = fields["t"]
+            elif what == "obstacles" and fields["obstacles"] != self._obstacles:
+                # one update reaches every drone's pipeline: the scene is written once for it
+                self._obstacles = fields["obstacles"]
+                self._write(SCENE, scene_update(obstacles_entity(fields["obstacles"], self._last_t)), wall)
         elif kind == "out":
             _, drone, out, wall = item
             self._write(setpoint_topic(drone), tick_output_fields(out), wall)
+            if out.plan is not None:
+                entity = plan_entity(drone, out.t, out.plan)
+                if entity is not None:
+                    self._write(plan_topic(drone), scene_update(entity), wall)
         elif kind == "event":
             _, tr, wall = item
             self._write(EVENTS, {"t": tr.t, "drone": tr.drone, "from": tr.old.value, "to": tr.new.value,
                                  "reason": tr.reason, "failsafe": tr.failsafe}, wall)
+            self._write(LOG, transition_log(tr), wall)
         elif kind == "loop":
             self._write(LOOP, item[1], item[2])
         elif kind == "raw":
             _, data, received_s, wall = item
             with self._raw_lock:
                 self._raw_queued -= len(data)
-            cid = self._channels.get(NATNET_RAW)
-            if cid is None:
-                cid = self._channels[NATNET_RAW] = self._writer.register_channel(NATNET_RAW, "", 0)
-            self._writer.add_message(cid, wall, data, max(int(received_s * 1e9), 0))
+            self._writer.add_message(self._channel(NATNET_RAW), wall, natnet_datagram_message(data),
+                                     max(int(received_s * 1e9), 0))
             self.written += 1
 
     def _run(self) -> None:
