@@ -391,7 +391,8 @@ def export_names(log: FlightLog) -> dict[str, str]:
     return names
 
 
-def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
+def export_csv(log: FlightLog, directory: str | Path,
+               progress: Callable[[int, int], None] | None = None) -> list[Path]:
     """One CSV per channel (:func:`export_names`), JSON fields flattened (``setpoint[0]``,
     ``pose.position.x``), the MCAP log time in ``log_time_ns``. ``directory`` is created if missing
     (its parent must exist); a file there that the export would write is never replaced: ExportError
@@ -412,7 +413,12 @@ def export_csv(log: FlightLog, directory: str | Path) -> list[Path]:
     topics[INPUTS] = list(zip(stamps, log.inputs, strict=True))
     info_stats = log.channels.get("/run_info")
     topics["/run_info"] = [(info_stats.first_ns if info_stats else None, log.run_info)]
+    total = sum(len(rows) for rows in topics.values())
+    done = 0
     for topic, rows in sorted(topics.items()):
+        if progress is not None:
+            progress(done, total)
+        done += len(rows)
         flat = []
         for log_ns, m in rows:
             row: dict = {"log_time_ns": log_ns}

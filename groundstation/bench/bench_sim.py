@@ -233,7 +233,13 @@ def measure_full_stack(n: int, sim_s: float = FULL_SIM_S, scenario: str = FULL_S
     sim = LockstepSimulation(cfg, scenario)  # set-up (thrust maps, planner) is not measured
     c0 = time.process_time()
     t0 = time.perf_counter()
-    summary = sim.run(duration_s=sim_s)
+    from groundstation.views.progress_line import ProgressLine
+
+    line = ProgressLine(f"  {n} drone(s)", sim_s)       # a terminal only, after 2 s; nothing in a pipe
+    try:
+        summary = sim.run(duration_s=sim_s, progress=lambda t, total: line.update(t))
+    finally:
+        line.close()
     wall = time.perf_counter() - t0
     cpu = time.process_time() - c0
     simulated = sim.world.time

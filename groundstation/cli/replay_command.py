@@ -13,7 +13,6 @@ import json
 import sys
 from pathlib import Path
 
-from groundstation.cli.progress_line import ProgressLine
 from groundstation.config.station_config import ConfigError, load_config
 from groundstation.replay.flight_log import FlightLogError, read_flight_log
 from groundstation.replay.replayer import (
@@ -25,6 +24,7 @@ from groundstation.replay.replayer import (
     replay,
     write_comparison_rrd,
 )
+from groundstation.views.progress_line import ProgressLine
 
 LISTED_ON_TERMINAL = 10
 """Differing ticks and plan notes printed (all are in ``--summary-json``)."""
@@ -86,7 +86,12 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
         return 0
     if export:
         try:
-            files = export_csv(log, export)
+            line = ProgressLine("export", 1.0, "messages", show_rate=False)
+            try:
+                files = export_csv(log, export, progress=lambda done, total: (
+                    setattr(line, "total", float(total)), line.update(done)))
+            finally:
+                line.close()
         except ExportError as exc:
             print(f"groundstation replay: --export {export}: {exc}", file=sys.stderr)
             return 2

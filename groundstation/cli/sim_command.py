@@ -273,9 +273,9 @@ def run_sim(
     sim = LockstepSimulation(cfg, name, observer=observer)
     recorder = _start_recording(log_path, cfg, "lockstep", name, sim, 1.0)
     started = time.perf_counter()
-    from groundstation.cli.progress_line import ProgressLine
+    from groundstation.views.progress_line import ProgressLine
 
-    line = ProgressLine("  sim", duration_s)       # on a terminal only, after 2 s (cli/progress_line.py)
+    line = ProgressLine("  sim", duration_s)       # on a terminal only, after 2 s (views/progress_line.py)
 
     def progress(t: float, total: float) -> None:
         line.total = total

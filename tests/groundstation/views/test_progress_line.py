@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from groundstation.cli.progress_line import SHOW_AFTER_S, ProgressLine
+from groundstation.views.progress_line import SHOW_AFTER_S, ProgressLine
 
 
 class _Tty(io.StringIO):
