@@ -140,6 +140,10 @@ class FlightLog:
                     continue
                 out.append(_plan_or_none(whole.get("plan")))
                 continue
+            try:
+                json.loads(match.group(1))     # as :meth:`setpoints`: an undecodable setpoint is skipped
+            except ValueError:
+                continue
             at = raw.find(_PLAN_MEMBER, match.end())
             if at < 0:
                 out.append(None)

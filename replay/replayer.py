@@ -243,6 +243,8 @@ def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
                           recomputed={n: [] for n in names})
     total = len(log.inputs)
     for k, m in enumerate(log.inputs):
+        if progress is not None and k % 2000 == 0:
+            progress(k / total)
         drone = m.get("drone")
         i = by_name.get(drone) if isinstance(drone, str) else None
         if i is None:
@@ -286,9 +288,10 @@ def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
                 d = abs(float(a) - float(b))
                 if d > result.max_diff[f]:
                     result.max_diff[f] = d
-                if d != 0.0 or a != b:        # NaN on one side counts too
+                both_nan = isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b)
+                if not both_nan and (d != 0.0 or a != b):     # NaN on one side only counts too
                     diffs = diffs or {}
-                    diffs[f] = d
+                    diffs[f] = d if math.isfinite(d) else None
         if diffs is not None:
             rec_plan = plans[p.name][i] if i < len(plans[p.name]) else None
             reason = _difference_reason(mine, theirs, out.plan, rec_plan, first_diff.get(p.name))
@@ -299,8 +302,6 @@ def _replay(log: FlightLog, fleet: FleetShell, names: list[str], realtime: bool,
                 result.differences.append({"drone": p.name, "tick": i, "t": out.t, "fields": diffs,
                                            "reason": reason})
             first_diff.setdefault(p.name, (i, out.t))
-        if progress is not None and k % 2000 == 0:
-            progress(k / total)
     result.wall_s = time.perf_counter() - started
     if progress is not None:
         progress(1.0)
@@ -445,7 +446,7 @@ def export_csv(log: FlightLog, directory: str | Path,
 
 
 def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path | None,
-                         mode: str = "save") -> None:
+                         mode: str = "save") -> str:
     """A Rerun recording with the recorded and the recomputed setpoints side by side, per drone, on
     the ``sim_time`` timeline (the pipeline clock): ``/cf1/recorded/thrust`` next to
     ``/cf1/replayed/thrust``. ``mode``: ``save`` to ``path``, ``spawn`` a viewer (saved to
@@ -456,6 +457,7 @@ def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path 
     import rerun as rr
 
     rec = rr.RecordingStream("groundstation-replay")
+    used = mode
     if mode == "spawn" and shutil.which("rerun") is not None:
         rec.spawn()
     elif mode == "serve":
@@ -464,6 +466,7 @@ def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path 
         if path is None:
             raise OSError("no Rerun viewer to spawn (rerun not on PATH) and no --rrd path to save to")
         rec.save(str(path))
+        used = "save"
     else:
         raise ValueError(f"rerun mode {mode!r}: expected spawn, serve or save")
     for name, rows in result.recomputed.items():
@@ -480,3 +483,4 @@ def write_comparison_rrd(log: FlightLog, result: ReplayResult, path: str | Path 
                                  columns=rr.Scalars.columns(scalars=values[:, j]))
     rec.flush()
     rec.disconnect()
+    return used

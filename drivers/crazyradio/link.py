@@ -664,6 +664,17 @@ class CrazyflieLink:
             return "missing"
         return "ro" if element.access == 1 else "rw"  # cflib's RO_ACCESS
 
+    def param_type(self, name: str) -> str | None:
+        """The C type of ``group.name`` in the parameter TOC (cflib's ``ctype``: ``uint8_t``,
+        ``float``, ...), None if the firmware lacks it."""
+        self._require_connected()
+        group, _, short = name.partition(".")
+        try:
+            element = self._cf.param.toc.get_element(group, short)
+        except (AttributeError, KeyError):
+            element = None
+        return None if element is None else str(element.ctype)
+
     def param_names(self) -> list[str]:
         """Every ``group.name`` in the connected firmware's parameter TOC."""
         self._require_connected()

@@ -247,7 +247,7 @@ def build_parser() -> argparse.ArgumentParser:
                       "(default: Ctrl-C)")
     logp.add_argument("--rerun", choices=("spawn", "serve", "save", "none"), default="none", metavar="MODE",
                       help="also plot in Rerun: spawn a viewer, serve a web viewer, save to --rrd")
-    _output(logp, "--rrd", "file", "the Rerun file for --rerun save")
+    _output(logp, "--rrd", "file", "save the values to this Rerun file (--rerun save)")
     logp.add_argument("--timeout", type=positive_seconds, default=10.0, help="connect timeout [s]")
 
     status = sub.add_parser("status", help="the fleet's state, battery, link and failsafes: a live table "

@@ -12,9 +12,38 @@ from __future__ import annotations
 
 import difflib
 import math
+import struct
 import sys
 import threading
 import time
+
+_INT_RANGES = {"uint8_t": (0, 2**8 - 1), "uint16_t": (0, 2**16 - 1), "uint32_t": (0, 2**32 - 1),
+               "uint64_t": (0, 2**64 - 1), "int8_t": (-(2**7), 2**7 - 1), "int16_t": (-(2**15), 2**15 - 1),
+               "int32_t": (-(2**31), 2**31 - 1), "int64_t": (-(2**63), 2**63 - 1)}
+"""The integer parameter types (cflib's ParamTocElement.types) and the values each holds."""
+_FLOAT_MAX = {"float": 3.4028234663852886e38, "FP16": 65504.0, "double": 1.7976931348623157e308}
+
+
+def value_problem(ctype: str | None, value: float) -> str | None:
+    """Why ``value`` cannot be written to a parameter of C type ``ctype``, or None."""
+    if ctype in _INT_RANGES:
+        lo, hi = _INT_RANGES[ctype]
+        if not float(value).is_integer():
+            return f"expected a whole number (the parameter is {ctype})"
+        if not lo <= value <= hi:
+            return f"expected {lo}..{hi} (the parameter is {ctype})"
+    elif ctype in _FLOAT_MAX and abs(value) > _FLOAT_MAX[ctype]:
+        return f"expected at most {_FLOAT_MAX[ctype]:g} in size (the parameter is {ctype})"
+    return None
+
+
+def _as_stored(ctype: str | None, value: float) -> float:
+    """``value`` as the firmware stores it: a float parameter echoes its float32 (or half)."""
+    if ctype == "float":
+        return struct.unpack("<f", struct.pack("<f", value))[0]
+    if ctype == "FP16":
+        return struct.unpack("<e", struct.pack("<e", value))[0]
+    return float(value)
 
 CONNECT_TIMEOUT_S = 10.0
 """A connect with the TOCs cached takes about a second; an uncached first one over radio up to 30 s
@@ -122,10 +151,15 @@ def run_param(action: str, uri: str, name: str, value: str | None = None,
         if access == "ro":
             _err(command, f"parameter {name} is read-only on {uri} (it is {before})")
             return 2
+        ctype = link.param_type(name)
+        problem = value_problem(ctype, number)
+        if problem:
+            _err(command, f"{name} = {value!r}: {problem}")
+            return 2
         after = link.set_param(name, number)
         try:
-            taken = float(after) == float(number)
-        except ValueError:
+            taken = float(after) in (float(number), _as_stored(ctype, number))
+        except (ValueError, OverflowError, struct.error):
             taken = False
         if not taken:
             # the firmware echoes the value it keeps (a value it does not support is not taken)
@@ -154,6 +188,11 @@ def run_log(uri: str, variables: list[str], period_ms: int = 100, duration_s: fl
     if len(set(variables)) != len(variables):
         _err("log", "a log variable is named twice: give each once")
         return 2
+    if not isinstance(period_ms, int) or period_ms % 10 or not 10 <= period_ms <= 2540:
+        _err("log", f"--period-ms {period_ms}: expected a multiple of 10 ms in 10..2540 (cflib's unit)")
+        return 2
+    if rrd and rerun == "none":
+        rerun = "save"                      # --rrd alone saves there, as replay's does
     if rerun == "save" and not rrd:
         _err("log", "--rerun save needs --rrd PATH (where to save it)")
         return 2
@@ -191,7 +230,8 @@ def run_log(uri: str, variables: list[str], period_ms: int = 100, duration_s: fl
         except KeyboardInterrupt:
             pass
         if samples[0] == 0:
-            _err("log", f"no sample of {', '.join(variables)} came from {uri} in {duration_s:g} s")
+            waited = f" in {duration_s:g} s" if duration_s is not None else ""
+            _err("log", f"no sample of {', '.join(variables)} came from {uri}{waited}")
             return 1
         return 0
     except LinkError as exc:

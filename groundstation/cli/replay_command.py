@@ -59,7 +59,8 @@ def print_differences(result) -> None:
     print(f"  why: {kinds}" + (f"; {result.one_sided_ticks} sent a setpoint on one side only"
                                if result.one_sided_ticks else ""))
     for d in result.differences[:LISTED_ON_TERMINAL]:
-        fields = ", ".join(f"{k} {v:.4g}" for k, v in d["fields"].items()) or "setpoint on one side"
+        shown = (f"{k} {'NaN' if v is None else format(v, '.4g')}" for k, v in d["fields"].items())
+        fields = ", ".join(shown) or "setpoint on one side"
         print(f"    {d['drone']} tick {d['tick']} (t = {d['t']:.3f} s): {fields}: {d['reason']}")
     if result.mismatched_ticks > LISTED_ON_TERMINAL:
         print(f"    ... {result.mismatched_ticks - LISTED_ON_TERMINAL} more (--summary-json lists "
@@ -135,10 +136,13 @@ def run_replay(path: str, *, config: str | None = None, info_only: bool = False,
     mode = rerun or ("save" if rrd else "none")
     if mode != "none":
         try:
-            write_comparison_rrd(log, result, rrd, mode=mode)
-            if mode == "save":
+            used = write_comparison_rrd(log, result, rrd, mode=mode)
+            if used == "save" and mode == "spawn":
+                print("groundstation replay: no Rerun viewer to spawn (rerun not on PATH): saved instead",
+                      file=sys.stderr)
+            if used == "save":
                 print(f"Rerun recording: {rrd} (recorded and replayed setpoints; open it with: rerun {rrd})")
-            elif mode == "spawn":
+            elif used == "spawn":
                 print("Rerun: the recorded and replayed setpoints sent to the viewer")
             else:
                 print("Rerun web viewer: http://127.0.0.1:9090 (the recorded and replayed setpoints); "

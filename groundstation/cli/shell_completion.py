@@ -25,6 +25,10 @@ def _options(parser: argparse.ArgumentParser) -> tuple[list[str], dict[str, list
     flags: list[str] = []
     choices: dict[str, list[str]] = {}
     for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            continue
+        if not action.option_strings and action.choices:
+            flags.extend(str(c) for c in action.choices)     # a positional's fixed words (``bash``)
         for flag in action.option_strings:
             flags.append(flag)
             if action.choices:

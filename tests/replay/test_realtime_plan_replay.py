@@ -156,3 +156,10 @@ def test_strict_replay_exits_non_zero_on_any_difference(worker_like_log, tmp_pat
     loose = subprocess.run([sys.executable, "-m", "groundstation", "replay", str(path), "--config", str(cfg)],
                            capture_output=True, text=True, timeout=240)
     assert loose.returncode == 0
+
+
+def test_the_replay_reports_its_progress_as_it_goes(worker_like_log):
+    path, _ = worker_like_log
+    calls: list[float] = []
+    replay(read_flight_log(path), progress=calls.append)
+    assert len(calls) > 3 and calls == sorted(calls) and calls[0] == 0.0 and calls[-1] == 1.0

@@ -98,6 +98,28 @@ def test_bad_parameters_are_one_line_errors_with_exit_2(served, args, needle):
     assert len(out.stderr.strip().splitlines()) == 1 and "Traceback" not in out.stderr
 
 
+def test_a_float_parameter_takes_a_value_float32_cannot_hold_exactly(served):
+    out = _run("param", "set", served, "locSrv.extPosStdDev", "0.01")
+    assert out.returncode == 0, out.stdout + out.stderr
+    assert out.stdout.startswith("locSrv.extPosStdDev = 0.0099999") and "did not take" not in out.stdout
+    assert _run("param", "set", served, "locSrv.extPosStdDev", "0.05").returncode == 0
+
+
+@pytest.mark.parametrize(("value", "needle"), [("2.5", "expected a whole number (the parameter is uint8_t)"),
+                                               ("1e20", "expected 0..255 (the parameter is uint8_t)"),
+                                               ("-1", "expected 0..255")])
+def test_a_value_an_integer_parameter_cannot_hold_is_refused_before_writing(served, value, needle):
+    before = _run("param", "get", served, "stabilizer.estimator").stdout
+    out = _run("param", "set", served, "stabilizer.estimator", value)
+    assert out.returncode == 2 and needle in out.stderr, out.stderr
+    assert _run("param", "get", served, "stabilizer.estimator").stdout == before     # nothing written
+
+
+def test_a_log_period_cflib_cannot_send_is_refused_before_connecting():
+    out = _run("log", "udp://127.0.0.1:9", "pm.vbat", "--period-ms", "15")
+    assert out.returncode == 2 and "--period-ms 15: expected a multiple of 10 ms" in out.stderr
+
+
 def test_a_read_only_parameter_is_refused(served):
     from groundstation.control.vehicle.params import CRAZYFLIE_2_0_SIMULATED
     from groundstation.drivers.crazyradio.sim.firmware import SimulatedCrazyflie
@@ -181,3 +203,7 @@ def test_completion_script_knows_every_subcommand_and_parses_in_bash(tmp_path):
              '_groundstation; echo "${COMPREPLY[@]}"')
     got = subprocess.run(["bash", "-c", probe], capture_output=True, text=True).stdout.splitlines()
     assert got[0].split() == ["get"] and sorted(got[1].split()) == ["save", "serve", "spawn"]
+    probe = (f'source {script}; COMP_WORDS=(groundstation completion ""); COMP_CWORD=2; _groundstation; '
+             'echo "${COMPREPLY[@]}"')
+    words = subprocess.run(["bash", "-c", probe], capture_output=True, text=True).stdout.split()
+    assert {"bash", "zsh"} <= set(words)
