@@ -190,7 +190,7 @@ def test_mocap_monitor_without_a_server_fails_clearly():
 def test_sim_fast_writes_the_summary_json(tmp_path, capsys):
     out = tmp_path / "summary.json"
     code = main(["sim", "--fast", "--scenario", "hover", "--drones", "2", "--duration", "3",
-                 "--no-rerun", "--summary-json", str(out)])
+                 "--no-rerun", "--no-record", "--summary-json", str(out)])   # no log left in runs/
     assert code == 0
     summary = json.loads(out.read_text())
     assert summary["scenario"] == "hover" and summary["mode"] == "lockstep"
