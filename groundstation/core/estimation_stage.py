@@ -374,10 +374,14 @@ class EstimationStage:
                         why = f"refused {self._gated_in_row} poses in a row, continuous with the track"
                         self._restart_from_mocap(why)
                 elif verdict == RESTARTED:
-                    # the ESEKF restarted itself from this pose (it refused a run of them)
+                    # the ESEKF restarted itself from this pose (it refused a run of them); on the
+                    # floor (a touchdown's impact, the motors' stop) that is expected, as for the KF's
+                    # re-initialisation below: said at INFO there, a warning in the air
                     self.counters.estimator_resets += 1
+                    touchdown = pose.position[2] - self.start_height_m < TOUCHDOWN_LOG_HEIGHT_M
                     self._log.warn("kf_reset", f"{self.name}: {st.kind} restarted from mocap (it refused "
-                                   "poses continuous with the track)")
+                                   "poses continuous with the track)",
+                                   level=logging.INFO if touchdown else logging.WARNING)
                     self._gated_in_row = 0
                 elif verdict == LATE:
                     self.counters.poses_late_for_kf += 1
