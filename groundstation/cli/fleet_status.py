@@ -38,14 +38,34 @@ def format_status(reply: dict, endpoint: str, t_wall: float | None = None) -> st
     return "\n".join(lines)
 
 
+def endpoint_problem(endpoint: str) -> str | None:
+    """Why ``endpoint`` is not a ZeroMQ endpoint a station can bind (``tcp://HOST:PORT``, ``ipc://``),
+    or None."""
+    if endpoint.startswith("ipc://") and len(endpoint) > len("ipc://"):
+        return None
+    if not endpoint.startswith("tcp://"):
+        return "expected tcp://HOST:PORT (the station's [api] command_endpoint, e.g. tcp://127.0.0.1:7770)"
+    host, _, port = endpoint[len("tcp://"):].rpartition(":")
+    if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+        return "expected tcp://HOST:PORT with a port in 1..65535"
+    return None
+
+
 def run_status(endpoint: str, keys_dir: str | None = None, period_s: float = 0.5, once: bool = False,
                duration_s: float | None = None, wait_s: float = WAIT_S) -> int:
+    import zmq
+
     from groundstation.api.station_api import StationClient
 
+    problem = endpoint_problem(endpoint)
+    if problem:
+        print(f"groundstation status: --endpoint {endpoint!r}: {problem}", file=sys.stderr)
+        return 2
     try:
         client = StationClient(endpoint, timeout_s=1.0, keys_dir=keys_dir)
-    except (OSError, ValueError) as exc:
-        print(f"groundstation status: cannot use {endpoint} (keys {keys_dir}): {exc}", file=sys.stderr)
+    except (OSError, ValueError, zmq.ZMQError) as exc:
+        print(f"groundstation status: cannot use {endpoint}" + (f" with the keys in {keys_dir}" if keys_dir
+              else "") + f": {exc}", file=sys.stderr)
         return 2
     tty = sys.stdout.isatty() and not once
     started = time.monotonic()

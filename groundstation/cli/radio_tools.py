@@ -66,8 +66,13 @@ def _like(name: str, names: list[str]) -> str:
 
 def _connect(command: str, uri: str, timeout_s: float):
     """A connected link, or (None, exit status) after a one-line error."""
+    from groundstation.config.station_config import link_uri_problem
     from groundstation.drivers.crazyradio.link import CrazyflieLink, LinkConfig, LinkError
 
+    problem = link_uri_problem(uri)
+    if problem:
+        _err(command, problem)
+        return None, 2
     try:
         link = CrazyflieLink(uri, LinkConfig(connect_timeout_s=timeout_s, reconnect=False,
                                              first_answer_timeout_s=min(FIRST_ANSWER_S, timeout_s)))

@@ -610,6 +610,27 @@ class RadioUri:
 DATARATES = ("250K", "1M", "2M")
 
 
+def link_uri_problem(uri: str) -> str | None:
+    """Why ``uri`` is not a link cflib can open (``radio://`` as :func:`parse_radio_uri` reads it,
+    ``udp://HOST:PORT`` with a port in 1..65535, ``usb://N``), or None: said before cflib sees it,
+    which otherwise fails in its thread ("'NoneType' object cannot be interpreted as an integer")."""
+    if uri.startswith("radio://"):
+        try:
+            parse_radio_uri(uri)
+        except ValueError as exc:
+            return str(exc)
+        return None
+    if uri.startswith("udp://"):
+        host, _, port = uri[len("udp://"):].rpartition(":")
+        if not host or not port.isdigit() or not 1 <= int(port) <= 65535:
+            return f"{uri!r}: expected udp://HOST:PORT with a port in 1..65535 (udp://127.0.0.1:19850)"
+        return None
+    if uri.startswith("usb://"):
+        return None if uri[len("usb://"):].isdigit() else f"{uri!r}: expected usb://N (N the device index)"
+    return (f"{uri!r}: expected a cflib URI (radio://0/80/2M/E7E7E7E701, udp://127.0.0.1:19850, "
+            "usb://0)")
+
+
 def parse_radio_uri(uri: str) -> RadioUri:
     """``radio://<index or serial>/<channel>/<datarate>/<address>[?rate_limit=N]``, with cflib's
     defaults for a part left out (channel 2, 2M, E7E7E7E7E7); ValueError naming the part for what
@@ -765,6 +786,8 @@ def _drone(t: _Table) -> DroneConfig:
             f"expected a cflib URI (radio://0/80/2M/E7E7E7E701, udp://127.0.0.1:19850) "
             f"or sim://, got {uri!r}",
         )
+    if uri.startswith("udp://") and (problem := link_uri_problem(uri)):
+        raise t.fail("uri", problem)   # radio:// URIs are read (and refused) by _drone_radio
     body = t.raw("rigid_body", name)
     if isinstance(body, bool) or not isinstance(body, str | int) or body == "":
         raise t.fail("rigid_body", f"expected Motive's rigid-body name or streaming id, got {body!r}")

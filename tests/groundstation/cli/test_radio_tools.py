@@ -207,3 +207,20 @@ def test_completion_script_knows_every_subcommand_and_parses_in_bash(tmp_path):
              'echo "${COMPREPLY[@]}"')
     words = subprocess.run(["bash", "-c", probe], capture_output=True, text=True).stdout.split()
     assert {"bash", "zsh"} <= set(words)
+
+
+@pytest.mark.parametrize("endpoint", ["garbage", "tcp://127.0.0.1:99999", "tcp://:7770", "udp://127.0.0.1:7770"])
+def test_status_with_a_bad_endpoint_is_a_one_line_error(endpoint):
+    out = _run("status", "--endpoint", endpoint, "--once", "--wait", "1")
+    assert out.returncode == 2 and f"--endpoint {endpoint!r}" in out.stderr and "Traceback" not in out.stderr
+
+
+@pytest.mark.parametrize(("uri", "needle"), [
+    ("udp://127.0.0.1:99999", "a port in 1..65535"),
+    ("radio://0/200/2M/E7E7E7E701", "channel '200': expected an integer 0..125"),
+    ("notauri", "expected a cflib URI"),
+])
+def test_a_uri_cflib_cannot_open_is_refused_before_connecting(uri, needle):
+    for args in (("param", "get", uri, "stabilizer.estimator"), ("log", uri, "pm.vbat")):
+        out = _run(*args)
+        assert out.returncode == 2 and needle in out.stderr and "Traceback" not in out.stderr, out.stderr

@@ -289,6 +289,12 @@ def test_bad_uri(tmp_path: Path, uri: str):
     refused(tmp_path, f'[[drones]]\nname = "cf1"\nuri = "{uri}"\n', "drones[0].uri", "expected a cflib URI")
 
 
+@pytest.mark.parametrize("uri", ["udp://127.0.0.1:99999", "udp://nohost", "udp://", "udp://127.0.0.1:0"])
+def test_a_udp_uri_cflib_cannot_open_is_refused_naming_it(tmp_path: Path, uri: str):
+    refused(tmp_path, f'[[drones]]\nname = "cf1"\nuri = "{uri}"\n', "drones[0].uri",
+            "expected udp://HOST:PORT with a port in 1..65535", repr(uri))
+
+
 @pytest.mark.parametrize("name", ["", "cf 1", "cf.1"])
 def test_bad_drone_name(tmp_path: Path, name: str):
     refused(tmp_path, f'[[drones]]\nname = "{name}"\nuri = "sim://"\n', "drones[0].name")
