@@ -202,6 +202,12 @@ def default_cache_dir() -> Path:
     return Path(base) / "crazyflie-groundstation" / "toc"
 
 
+def valid_log_period_ms(period_ms: object) -> bool:
+    """A log block period cflib can send [ms]: it sends it in 10 ms units, 1..254 (reference §4)."""
+    return isinstance(period_ms, int) and not isinstance(period_ms, bool) and period_ms % 10 == 0 \
+        and 10 <= period_ms <= 2540
+
+
 @dataclass(frozen=True)
 class LinkConfig:
     """Settings of one link."""
@@ -246,8 +252,7 @@ class LinkConfig:
                 raise ValueError(f"LinkConfig.{name} must be a positive number of seconds, got {v!r}")
         for name in ("imu_period_ms", "attitude_period_ms", "motor_period_ms"):
             v = getattr(self, name)
-            # cflib sends the period in 10 ms units, 1..254 (reference §4).
-            if not isinstance(v, int) or v % 10 != 0 or not 10 <= v <= 2540:
+            if not valid_log_period_ms(v):
                 raise ValueError(f"LinkConfig.{name} must be a multiple of 10 ms in 10..2540, got {v!r}")
         if not isinstance(self.reconnect, bool):
             raise ValueError(f"LinkConfig.reconnect must be true or false, got {self.reconnect!r}")
@@ -654,12 +659,7 @@ class CrazyflieLink:
         """``"rw"``, ``"ro"`` or ``"missing"``: ``group.name`` in the connected firmware's parameter
         TOC, and whether it can be written. Looked up with cflib's ``Toc.get_element``, which (unlike
         the lookup behind :meth:`get_param`) logs nothing for a parameter the firmware lacks."""
-        self._require_connected()
-        group, _, short = name.partition(".")
-        try:
-            element = self._cf.param.toc.get_element(group, short)
-        except (AttributeError, KeyError):
-            element = None
+        element = self._param_element(name)
         if element is None:
             return "missing"
         return "ro" if element.access == 1 else "rw"  # cflib's RO_ACCESS
@@ -667,13 +667,17 @@ class CrazyflieLink:
     def param_type(self, name: str) -> str | None:
         """The C type of ``group.name`` in the parameter TOC (cflib's ``ctype``: ``uint8_t``,
         ``float``, ...), None if the firmware lacks it."""
+        element = self._param_element(name)
+        return None if element is None else str(element.ctype)
+
+    def _param_element(self, name: str) -> Any:
+        """cflib's TOC element of ``group.name``, or None (the quiet lookup: :meth:`param_access`)."""
         self._require_connected()
         group, _, short = name.partition(".")
         try:
-            element = self._cf.param.toc.get_element(group, short)
+            return self._cf.param.toc.get_element(group, short)
         except (AttributeError, KeyError):
-            element = None
-        return None if element is None else str(element.ctype)
+            return None
 
     def param_names(self) -> list[str]:
         """Every ``group.name`` in the connected firmware's parameter TOC."""
@@ -696,7 +700,7 @@ class CrazyflieLink:
         self._require_connected()
         from cflib.crazyflie.log import LogConfig
 
-        if not isinstance(period_ms, int) or period_ms % 10 or not 10 <= period_ms <= 2540:
+        if not valid_log_period_ms(period_ms):
             raise LinkError(f"log period must be a multiple of 10 ms in 10..2540, got {period_ms!r}")
         toc = self._cf.log.toc
         missing = [v for v in variables if "." not in v or toc.get_element_by_complete_name(v) is None]

@@ -193,7 +193,9 @@ def run_log(uri: str, variables: list[str], period_ms: int = 100, duration_s: fl
     if len(set(variables)) != len(variables):
         _err("log", "a log variable is named twice: give each once")
         return 2
-    if not isinstance(period_ms, int) or period_ms % 10 or not 10 <= period_ms <= 2540:
+    from groundstation.drivers.crazyradio.link import valid_log_period_ms
+
+    if not valid_log_period_ms(period_ms):
         _err("log", f"--period-ms {period_ms}: expected a multiple of 10 ms in 10..2540 (cflib's unit)")
         return 2
     if rrd and rerun == "none":

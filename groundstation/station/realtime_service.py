@@ -257,9 +257,9 @@ class RealtimeStation:
         self.estimator_setups: list = []
         self._link_up_next_tick = [False] * len(config.drones)
         self._imu_clocks = [FirmwareClock() for _ in config.drones]
+        """Each link's log timestamps on the station clock (the IMU samples' times)."""
         self._motive_clock = MotiveClock()
         """Motive's frame times on the station clock (the poses' stamps)."""
-        """Each link's log timestamps on the station clock (the IMU samples' times)."""
         self._battery_v: list[float | None] = [None] * len(config.drones)
         """The newest ``pm.vbat`` of each drone, carried by its IMU samples."""
 
